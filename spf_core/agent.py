@@ -1,0 +1,244 @@
+"""The agent: an auxiliary task (which owns the encoder) composed with SAC or PPO.
+
+    agent = Agent(cfg, obs_dim, act_dim)
+    action, logp = agent.act(obs)                # acting (numpy in, numpy out)
+    agent.sac_step(buffer)                       # SAC: one aux update, one SAC update
+    agent.ppo_update(segments)                   # PPO: GAE + epochs on a complete rollout
+    agent.aux_step(buffer)                       # one aux update (pre-training, PPO's K2)
+    agent.state_dict() / load_state_dict(...)    # everything needed to continue identically
+
+`Policy` is the part an actor needs (observation normaliser, phi_s, actor head); `make_policy`
+builds the same module stand-alone, so weights published by a learner load into an actor.
+All actions live in [-1, 1]; envs are rescaled to that box by `envs.make_env`.
+"""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import torch
+from torch import nn
+
+from .auxiliary import Auxiliary, make_auxiliary
+from .buffers import Batch, ReplayBuffer
+from .config import RunConfig
+from .encoders import make_block
+from .ppo import PPO, GaussianActor
+from .sac import SAC, SquashedGaussianActor
+
+
+def resolve_device(name: str) -> torch.device:
+    """'auto' -> cuda when a GPU is present, else cpu."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+class RunningMeanStd(nn.Module):
+    """Running mean and variance of observations (parallel-variance update), clipped normalisation."""
+
+    def __init__(self, dim: int, clip: float = 10.0):
+        super().__init__()
+        self.register_buffer("mean", torch.zeros(dim, dtype=torch.float64))
+        self.register_buffer("var", torch.ones(dim, dtype=torch.float64))
+        self.register_buffer("count", torch.tensor(1e-4, dtype=torch.float64))
+        self.clip = clip
+
+    @torch.no_grad()
+    def update(self, x: np.ndarray) -> None:
+        x = torch.as_tensor(x, dtype=torch.float64, device=self.mean.device).reshape(-1, self.mean.shape[0])
+        n = x.shape[0]
+        batch_mean, batch_var = x.mean(0), x.var(0, unbiased=False)
+        total = self.count + n
+        delta = batch_mean - self.mean
+        self.var.copy_((self.var * self.count + batch_var * n + delta ** 2 * self.count * n / total) / total)
+        self.mean.add_(delta * n / total)
+        self.count.copy_(total)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        z = (x - self.mean.to(x.dtype)) / torch.sqrt(self.var.to(x.dtype) + 1e-8)
+        return z.clamp(-self.clip, self.clip)
+
+
+class Policy(nn.Module):
+    """obs -> normalise -> phi_s -> actor. What a learner publishes and an actor loads."""
+
+    def __init__(self, obs_norm: nn.Module, phi_s: nn.Module, actor: nn.Module):
+        super().__init__()
+        self.obs_norm = obs_norm
+        self.phi_s = phi_s
+        self.actor = actor
+
+    def from_normalized(self, obs: torch.Tensor, deterministic: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.actor(self.phi_s(obs), deterministic)
+
+    def forward(self, obs: torch.Tensor, deterministic: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.from_normalized(self.obs_norm(obs), deterministic)
+
+    @torch.no_grad()
+    def act(self, obs: np.ndarray, deterministic: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """Numpy [D] or [N, D] -> (action, behaviour log-prob); eval mode (BatchNorm running stats)."""
+        was_training = self.training
+        self.eval()
+        x = torch.as_tensor(np.asarray(obs, np.float32), device=next(self.parameters()).device)
+        single = x.ndim == 1
+        a, logp = self(x.unsqueeze(0) if single else x, deterministic)
+        self.train(was_training)
+        a, logp = a.cpu().numpy(), logp.cpu().numpy()
+        return (a[0], logp[0]) if single else (a, logp)
+
+
+def _phi_s(cfg: RunConfig, obs_dim: int) -> tuple[nn.Module, int]:
+    if cfg.aux.kind == "raw":
+        return nn.Identity(), obs_dim
+    block = make_block(obs_dim, cfg.encoder)
+    return block, block.out_dim
+
+
+def _obs_norm(cfg: RunConfig, obs_dim: int) -> nn.Module:
+    return RunningMeanStd(obs_dim) if cfg.algo == "ppo" and cfg.ppo.obs_norm else nn.Identity()
+
+
+def make_policy(cfg: RunConfig, obs_dim: int, act_dim: int) -> Policy:
+    """A stand-alone policy with exactly the learner's parameter names and shapes."""
+    phi_s, z_dim = _phi_s(cfg, obs_dim)
+    if cfg.algo == "sac":
+        actor: nn.Module = SquashedGaussianActor(z_dim, act_dim, cfg.sac.hidden)
+    else:
+        actor = GaussianActor(z_dim, act_dim, cfg.ppo.hidden)
+    return Policy(_obs_norm(cfg, obs_dim), phi_s, actor)
+
+
+class Agent(nn.Module):
+    """Encoder + auxiliary task + RL algorithm, on one device."""
+
+    def __init__(self, cfg: RunConfig, obs_dim: int, act_dim: int, device: str | torch.device | None = None):
+        super().__init__()
+        self.cfg = cfg
+        self.obs_dim, self.act_dim = obs_dim, act_dim
+        self.device = resolve_device(device or cfg.train.device)
+        torch.manual_seed(cfg.train.seed)
+        self.rng = np.random.default_rng(cfg.train.seed)
+        self.aux: Auxiliary = make_auxiliary(cfg.aux.kind, obs_dim, act_dim, cfg.aux, cfg.encoder)
+        enc = self.aux.encoder
+        if cfg.algo == "sac":
+            self.rl: nn.Module = SAC(enc.state_dim, enc.state_action_dim, act_dim, cfg.sac)
+        else:
+            self.rl = PPO(enc.state_dim, act_dim, cfg.ppo)
+        self.obs_norm = _obs_norm(cfg, obs_dim)
+        phi_s = enc.phi_s if cfg.aux.kind != "raw" else nn.Identity()
+        self.policy = Policy(self.obs_norm, phi_s, self.rl.actor)
+        self.register_buffer("env_steps", torch.zeros((), dtype=torch.int64))
+        self.register_buffer("rl_updates", torch.zeros((), dtype=torch.int64))
+        # Module.to() moves parameters in place, so the optimisers built above stay valid.
+        self.to(self.device)
+
+    # ---- acting -------------------------------------------------------------------------
+    def act(self, obs: np.ndarray, deterministic: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        return self.policy.act(obs, deterministic)
+
+    def policy_state(self) -> dict[str, torch.Tensor]:
+        """The tensors an actor needs, on the CPU, float32."""
+        return {k: v.detach().to("cpu", torch.float32) for k, v in self.policy.state_dict().items()}
+
+    # ---- learning -----------------------------------------------------------------------
+    @property
+    def n_future(self) -> int:
+        return getattr(self.aux, "n_future", 0)
+
+    def observe(self, obs: np.ndarray) -> None:
+        """Update observation statistics (PPO with obs_norm) from newly collected observations."""
+        if isinstance(self.obs_norm, RunningMeanStd):
+            self.obs_norm.update(obs)
+
+    def sample(self, buffer: ReplayBuffer, batch_size: int, n_future: int = 0) -> Batch:
+        batch = buffer.sample(batch_size, self.rng, self.device, n_future)
+        return self.normalize(batch)
+
+    def normalize(self, batch: Batch) -> Batch:
+        if isinstance(self.obs_norm, RunningMeanStd):
+            batch.obs, batch.next_obs = self.obs_norm(batch.obs), self.obs_norm(batch.next_obs)
+            if batch.future_obs is not None:
+                batch.future_obs = self.obs_norm(batch.future_obs)
+        return batch
+
+    @torch.no_grad()
+    def next_action(self, next_obs: torch.Tensor) -> torch.Tensor:
+        """a_{t+1} ~ pi(. | phi_s(s_{t+1})) on the online features, as the authors do."""
+        was_training = self.policy.training
+        self.policy.eval()
+        a, _ = self.policy.from_normalized(next_obs)
+        self.policy.train(was_training)
+        return a.clamp(-1.0, 1.0)
+
+    def aux_step(self, buffer: ReplayBuffer) -> dict[str, float]:
+        """One auxiliary update on a fresh minibatch (no-op for raw states)."""
+        if not self.aux.trains:
+            return {}
+        return self.aux.update(self.sample(buffer, self.cfg.aux.batch_size, self.n_future), self.next_action)
+
+    def pretrain(self, buffer: ReplayBuffer, updates: int) -> dict[str, float]:
+        metrics: dict[str, float] = {}
+        for _ in range(updates if self.aux.trains else 0):
+            metrics = self.aux_step(buffer)
+        return metrics
+
+    def sac_step(self, buffer: ReplayBuffer) -> dict[str, float]:
+        """The paper's per-env-step SAC update: aux on one minibatch, SAC on a separately sampled one."""
+        metrics = self.aux_step(buffer)
+        metrics.update(self.rl.update(self.sample(buffer, self.cfg.sac.batch_size), self.aux.encoder))
+        self.rl_updates += 1
+        return metrics
+
+    def ppo_update(self, segments: list[dict[str, np.ndarray]]) -> dict[str, float]:
+        """PPO epochs on a complete rollout: a list of time-ordered segments (one per actor chunk).
+
+        Each segment holds obs, act, logp, rew, next_obs, terminated, truncated [n, ...]; a
+        segment's last row is a cut for GAE (bootstrapped with V(next_obs) unless terminated).
+        """
+        enc = self.aux.encoder
+        feats, acts, logps, advs, rets = [], [], [], [], []
+        was_training = enc.training
+        enc.eval()
+        with torch.no_grad():
+            for seg in segments:
+                t = {k: torch.as_tensor(np.asarray(v), device=self.device) for k, v in seg.items()}
+                z = enc.state(self.obs_norm(t["obs"].float()))
+                z_next = enc.state(self.obs_norm(t["next_obs"].float()))
+                cut = t["terminated"].bool() | t["truncated"].bool()
+                cut[-1] = True
+                adv, ret = self.rl.advantages(z, z_next, t["rew"].float(), t["terminated"], cut)
+                feats.append(z), acts.append(t["act"].float()), logps.append(t["logp"].float())
+                advs.append(adv), rets.append(ret)
+        enc.train(was_training)
+        metrics = self.rl.update(torch.cat(feats), torch.cat(acts), torch.cat(logps), torch.cat(advs),
+                                 torch.cat(rets), self.rng)
+        self.rl_updates += 1
+        return metrics
+
+    # ---- checkpointing ------------------------------------------------------------------
+    def optimizers(self) -> dict[str, torch.optim.Optimizer]:
+        opts = dict(self.rl.optimizers())
+        if self.aux.optimizer is not None:
+            opts["aux"] = self.aux.optimizer
+        return opts
+
+    def state_dict_full(self) -> dict:
+        """Networks, targets, optimisers, normalisation statistics, RNG and counters."""
+        rng = {"torch": torch.get_rng_state(), "numpy": json.dumps(self.rng.bit_generator.state)}
+        if self.device.type == "cuda":
+            rng["cuda"] = torch.cuda.get_rng_state(self.device)
+        return {"modules": self.state_dict(), "optimizers": {k: o.state_dict() for k, o in self.optimizers().items()},
+                "rng": rng, "config": self.cfg.model_dump_json(), "obs_dim": self.obs_dim, "act_dim": self.act_dim}
+
+    def load_state_dict_full(self, state: dict) -> None:
+        if (state["obs_dim"], state["act_dim"]) != (self.obs_dim, self.act_dim):
+            raise ValueError(f"checkpoint is for obs dim {state['obs_dim']} / act dim {state['act_dim']}, "
+                             f"agent has {self.obs_dim} / {self.act_dim}")
+        self.load_state_dict(state["modules"])
+        for name, opt in self.optimizers().items():
+            opt.load_state_dict(state["optimizers"][name])
+        torch.set_rng_state(state["rng"]["torch"])
+        if "cuda" in state["rng"] and self.device.type == "cuda":
+            torch.cuda.set_rng_state(state["rng"]["cuda"], self.device)
+        self.rng.bit_generator.state = json.loads(state["rng"]["numpy"])

@@ -1,0 +1,222 @@
+"""Every hyperparameter of an spf run, as typed pydantic models with the paper's defaults.
+
+One model per concern; `RunConfig` composes them. Defaults are the paper's (Table 3 of
+SPF, NeurIPS 2023, and the original SAC / PPO papers). Presets are data: `PRESETS` maps a preset
+name to per-task overrides that `make_config` merges onto the defaults, so `paper` and `small`
+share every code path.
+
+Unknown fields are errors (`extra="forbid"`), so a typo in a config file fails at start with the
+field named, instead of silently training with a default.
+"""
+from __future__ import annotations
+
+import copy
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+AUX_KINDS = ("raw", "ofe", "spf", "sta1", "stan", "rew1", "rewft")
+AuxKind = Literal["raw", "ofe", "spf", "sta1", "stan", "rew1", "rewft"]
+Algo = Literal["sac", "ppo"]
+
+
+class Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+
+class EncoderConfig(Strict):
+    """The state encoder phi_s and state-action encoder phi_sa (OFENet's MLP-DenseNet)."""
+
+    block: Literal["densenet", "mlp", "mlp-cat"] = Field(
+        "densenet", description="Layer block: densenet concatenates every layer's input and "
+        "output; mlp is a plain MLP; mlp-cat concatenates the MLP output with the raw input.")
+    layers: int = Field(8, ge=1, description="Layers per encoder (paper: 8 or 6, per task).")
+    units: int = Field(30, ge=1, description="Units added per layer (paper: 30 or 40, per task).")
+    norm: Literal["batch", "layer", "none"] = Field(
+        "batch", description="Normalisation in every module: batch for SAC, layer for PPO.")
+
+
+class AuxConfig(Strict):
+    """The auxiliary representation task and its prediction networks."""
+
+    kind: AuxKind = Field("spf", description="raw (no encoder), ofe, spf, sta1, stan, rew1, rewft.")
+    L: int = Field(128, ge=4, description="Points sampled over one DTFT period; K = L//2+1 rows predicted.")
+    gamma: float = Field(0.99, gt=0.0, lt=1.0, description="Discount of the predicted state sequence.")
+    predictor_units: int = Field(1024, ge=1, description="Hidden units of the predictor F.")
+    projection_units: int = Field(512, ge=1, description="Hidden units of the projection psi.")
+    projection_dim: int = Field(512, ge=1, description="Output size of psi (and of Projection2).")
+    projection2_units: int = Field(512, ge=1, description="Hidden units of Projection2 (online only).")
+    edge_rows: int = Field(15, ge=0, description="freqloss: lowest and highest rows compared raw, not projected.")
+    n_future: int = Field(3, ge=1, description="StaN: number of future states predicted (paper: 2, 3, 5).")
+    lr: float = Field(3e-4, gt=0.0, description="Adam learning rate of the auxiliary networks.")
+    batch_size: int = Field(256, ge=1, description="Minibatch of one auxiliary update.")
+    tau: float = Field(0.01, gt=0.0, le=1.0, description="EMA coefficient of the target networks.")
+    target_interval: int = Field(1000, ge=1, description="Apply the target EMA every this many aux updates.")
+    target_networks: bool = Field(True, description="False = ablation notarg: the TD target comes from the online networks, with gradients.")
+    freqloss: bool = Field(True, description="False = ablation nofreqloss: project all rows, no raw low/high terms.")
+    projection: bool = Field(True, description="False = ablation noproj: cosine of the raw predictions, no psi.")
+
+    @model_validator(mode="after")
+    def _edge_rows_fit(self) -> "AuxConfig":
+        K = self.L // 2 + 1
+        if self.kind in ("spf", "rewft") and self.freqloss and self.projection and 2 * self.edge_rows >= K:
+            raise ValueError(f"aux.edge_rows={self.edge_rows} leaves no middle rows for K={K} (L={self.L}); "
+                             f"use edge_rows < {(K + 1) // 2}")
+        return self
+
+
+class SACConfig(Strict):
+    """Soft actor-critic: twin Q, learned temperature (Haarnoja et al. 2018b)."""
+
+    hidden: list[int] = Field([256, 256], description="Hidden layers of the actor and of each critic.")
+    actor_lr: float = Field(3e-4, gt=0.0, description="Adam learning rate of the actor.")
+    critic_lr: float = Field(3e-4, gt=0.0, description="Adam learning rate of the critics.")
+    alpha_lr: float = Field(3e-4, gt=0.0, description="Adam learning rate of the log temperature.")
+    gamma: float = Field(0.99, gt=0.0, lt=1.0, description="Reward discount.")
+    tau: float = Field(0.005, gt=0.0, le=1.0, description="Polyak coefficient of the target critics, every update.")
+    batch_size: int = Field(256, ge=1, description="Minibatch of one SAC update (paper: 256).")
+    init_alpha: float = Field(1.0, gt=0.0, description="Initial temperature.")
+    utd: float = Field(1.0, gt=0.0, description="Updates per env step (the paper's 1:1).")
+
+
+class PPOConfig(Strict):
+    """Clipped PPO with GAE (Schulman et al. 2017)."""
+
+    hidden: list[int] = Field([64, 64], description="Hidden layers of the actor and the critic (tanh).")
+    lr: float = Field(3e-4, gt=0.0, description="Adam learning rate of actor and critic.")
+    gamma: float = Field(0.99, gt=0.0, lt=1.0, description="Reward discount.")
+    gae_lambda: float = Field(0.95, ge=0.0, le=1.0, description="GAE lambda.")
+    clip: float = Field(0.2, gt=0.0, description="Ratio clip epsilon.")
+    epochs: int = Field(10, ge=1, description="Optimisation epochs per rollout.")
+    minibatch: int = Field(64, ge=1, description="Minibatch size of one PPO gradient step.")
+    rollout_steps: int = Field(4000, ge=1, description="Env steps per PPO epoch (the paper's 4,000).")
+    ent_coef: float = Field(0.0, ge=0.0, description="Entropy bonus coefficient.")
+    vf_coef: float = Field(0.5, ge=0.0, description="Value loss coefficient.")
+    max_grad_norm: float = Field(0.5, gt=0.0, description="Gradient norm clip.")
+    aux_interval: int = Field(5, ge=1, description="K2: this many aux updates every K2 env steps.")
+    obs_norm: bool = Field(True, description="Normalise observations with running statistics (kept in checkpoints).")
+    max_policy_lag: int = Field(1, ge=0, description="Distributed: drop rollouts older than this many policy versions.")
+
+
+class TrainConfig(Strict):
+    """The training protocol shared by every variant."""
+
+    env_id: str = Field("HalfCheetah-v5", description="gymnasium environment id.")
+    total_steps: int = Field(1_000_000, ge=1, description="Env steps of the whole run (all actors together).")
+    warmup_steps: int = Field(10_000, ge=0, description="Uniform-random-policy steps before learning (SAC 10k, PPO 4k).")
+    pretrain_updates: int = Field(10_000, ge=0, description="Encoder pre-training updates on the warm-up samples.")
+    replay_size: int = Field(100_000, ge=1, description="Replay capacity in transitions (paper 1e5; authors' code 1e6).")
+    eval_interval: int = Field(5_000, ge=1, description="Evaluate the deterministic policy every this many env steps.")
+    eval_episodes: int = Field(10, ge=1, description="Episodes per evaluation.")
+    seed: int = Field(0, description="Run seed; actors use seed + actor id, evaluation seed + 10_000.")
+    device: str = Field("auto", description="torch device: auto (cuda when present), cpu, cuda, cuda:1 ...")
+    torch_threads: int = Field(1, ge=1, description="torch intra-op threads of the learner (one leaves a core to actors).")
+
+
+class RunConfig(Strict):
+    """One run: an algorithm, a representation, and the protocol."""
+
+    algo: Algo = Field("sac", description="RL algorithm: sac or ppo.")
+    preset: str = Field("paper", description="Preset this config was built from (informational).")
+    train: TrainConfig = Field(default_factory=TrainConfig)
+    encoder: EncoderConfig = Field(default_factory=EncoderConfig)
+    aux: AuxConfig = Field(default_factory=AuxConfig)
+    sac: SACConfig = Field(default_factory=SACConfig)
+    ppo: PPOConfig = Field(default_factory=PPOConfig)
+
+
+# Per-task encoder sizes (paper Table: layers x units) and PPO's K2.
+_TASKS: dict[str, dict[str, Any]] = {
+    "HalfCheetah": {"encoder": {"layers": 8, "units": 30}, "ppo": {"aux_interval": 5}},
+    "Walker2d": {"encoder": {"layers": 6, "units": 40}, "ppo": {"aux_interval": 2}},
+    "Hopper": {"encoder": {"layers": 6, "units": 40}, "ppo": {"aux_interval": 150}},
+    "Ant": {"encoder": {"layers": 6, "units": 40}, "ppo": {"aux_interval": 150}},
+    "Swimmer": {"encoder": {"layers": 6, "units": 40}, "ppo": {"aux_interval": 200}},
+    "Humanoid": {"encoder": {"layers": 8, "units": 40}, "ppo": {"aux_interval": 1}},
+}
+_CHEAP_TASK = {"encoder": {"layers": 6, "units": 40}, "ppo": {"aux_interval": 5}}
+
+# Protocol differences between the algorithms (paper Table 3), applied by every preset.
+_BY_ALGO: dict[str, dict[str, Any]] = {
+    "sac": {"encoder": {"norm": "batch"}, "train": {"warmup_steps": 10_000, "pretrain_updates": 10_000}},
+    "ppo": {"encoder": {"norm": "layer"}, "train": {"warmup_steps": 4_000, "pretrain_updates": 10_000}},
+}
+
+# A CPU-sized SPF for demos and tests: same code paths, narrower networks, shorter protocol.
+_SMALL: dict[str, Any] = {
+    "encoder": {"layers": 2, "units": 16},
+    "aux": {"L": 32, "predictor_units": 128, "projection_units": 64, "projection_dim": 64,
+            "projection2_units": 64, "edge_rows": 4, "target_interval": 100, "tau": 0.05},
+    "sac": {"hidden": [64, 64], "actor_lr": 1e-3, "critic_lr": 1e-3, "alpha_lr": 1e-3},
+    "ppo": {"rollout_steps": 2048},
+    "train": {"warmup_steps": 1_000, "pretrain_updates": 200, "eval_interval": 2_000,
+              "eval_episodes": 5, "total_steps": 20_000},
+}
+
+PRESETS: dict[str, dict[str, Any]] = {"paper": {}, "small": _SMALL}
+
+# Ablations of the paper are named bundles of switches, not code paths.
+ABLATIONS: dict[str, dict[str, Any]] = {
+    "notarg": {"aux": {"target_networks": False}},
+    "nofreqloss": {"aux": {"freqloss": False}},
+    "noproj": {"aux": {"projection": False}},
+    "densenet": {"encoder": {"block": "densenet"}},
+    "mlp": {"encoder": {"block": "mlp"}},
+    "mlp-cat": {"encoder": {"block": "mlp-cat"}},
+}
+
+
+def deep_merge(base: dict[str, Any], override: dict[str, Any]) -> dict[str, Any]:
+    """Return `base` with `override` merged in, recursing into nested dicts."""
+    out = copy.deepcopy(base)
+    for key, value in override.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = deep_merge(out[key], value)
+        else:
+            out[key] = copy.deepcopy(value)
+    return out
+
+
+def task_family(env_id: str) -> str:
+    """'HalfCheetah-v5' -> 'HalfCheetah'."""
+    return env_id.split("-")[0]
+
+
+def make_config(env_id: str = "HalfCheetah-v5", algo: str = "sac", aux: str = "spf",
+                preset: str = "paper", ablations: tuple[str, ...] | list[str] = (),
+                overrides: dict[str, Any] | None = None) -> RunConfig:
+    """Build a validated RunConfig: defaults <- algo protocol <- task sizes <- preset <- ablations <- overrides."""
+    if preset not in PRESETS:
+        raise ValueError(f"preset={preset!r} is unknown; choose one of {sorted(PRESETS)}")
+    if algo not in _BY_ALGO:
+        raise ValueError(f"algo={algo!r} is unknown; choose sac or ppo")
+    layers: dict[str, Any] = {"algo": algo, "preset": preset, "train": {"env_id": env_id}, "aux": {"kind": aux}}
+    layers = deep_merge(layers, _BY_ALGO[algo])
+    layers = deep_merge(layers, _TASKS.get(task_family(env_id), _CHEAP_TASK))
+    layers = deep_merge(layers, PRESETS[preset])
+    for name in ablations:
+        if name not in ABLATIONS:
+            raise ValueError(f"ablation {name!r} is unknown; choose from {sorted(ABLATIONS)}")
+        layers = deep_merge(layers, ABLATIONS[name])
+    layers = deep_merge(layers, overrides or {})
+    return RunConfig.model_validate(layers)
+
+
+def parse_override(text: str) -> dict[str, Any]:
+    """'sac.hidden=[128,128]' -> {'sac': {'hidden': [128, 128]}}; values are parsed as JSON when they can be."""
+    import json
+
+    if "=" not in text:
+        raise ValueError(f"override {text!r} must look like section.field=value")
+    path, raw = text.split("=", 1)
+    try:
+        value: Any = json.loads(raw)
+    except json.JSONDecodeError:
+        value = raw
+    out: dict[str, Any] = {}
+    node = out
+    parts = path.strip().split(".")
+    for part in parts[:-1]:
+        node = node.setdefault(part, {})
+    node[parts[-1]] = value
+    return out

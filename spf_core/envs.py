@@ -1,0 +1,116 @@
+"""Environments: gymnasium tasks with actions rescaled to [-1, 1], an episode-tracking runner, evaluation.
+
+`EnvRunner` is the one env loop of the project: the single-process reference loop and the
+distributed actors both step envs through it, so the two are measured on the same code.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import gymnasium as gym
+import numpy as np
+
+ActFn = Callable[[np.ndarray], tuple[np.ndarray, float]]
+
+
+def make_env(env_id: str) -> gym.Env:
+    """gym.make(env_id) with a Box action space rescaled to [-1, 1] (agents all act in that box)."""
+    env = gym.make(env_id)
+    space = env.action_space
+    if not isinstance(space, gym.spaces.Box):
+        raise ValueError(f"{env_id} has a {type(space).__name__} action space; spf needs continuous (Box) actions")
+    if not (np.allclose(space.low, -1.0) and np.allclose(space.high, 1.0)):
+        env = gym.wrappers.RescaleAction(env, -1.0, 1.0)
+    return env
+
+
+def env_dims(env_id: str) -> tuple[int, int]:
+    """(obs_dim, act_dim) of a task."""
+    env = make_env(env_id)
+    dims = int(np.prod(env.observation_space.shape)), int(np.prod(env.action_space.shape))
+    env.close()
+    return dims
+
+
+@dataclass
+class Step:
+    """One transition, plus the finished episode's statistics when it ended one."""
+
+    obs: np.ndarray
+    act: np.ndarray
+    logp: float
+    rew: float
+    next_obs: np.ndarray
+    terminated: bool
+    truncated: bool
+    episode: int
+    episode_return: float | None = None
+    episode_length: int | None = None
+
+
+@dataclass
+class EnvRunner:
+    """Steps one env, tracks episode index / return / length, resets on termination or truncation."""
+
+    env_id: str
+    seed: int
+    env: gym.Env = field(init=False)
+    obs: np.ndarray = field(init=False)
+    episode: int = 0
+    steps: int = 0
+    _ret: float = 0.0
+    _len: int = 0
+
+    def __post_init__(self) -> None:
+        self.env = make_env(self.env_id)
+        self.env.action_space.seed(self.seed)
+        obs, _ = self.env.reset(seed=self.seed)
+        self.obs = np.asarray(obs, np.float32)
+
+    def step(self, act_fn: ActFn) -> Step:
+        obs = self.obs
+        act, logp = act_fn(obs)
+        next_obs, rew, terminated, truncated, _ = self.env.step(np.clip(act, -1.0, 1.0))
+        next_obs = np.asarray(next_obs, np.float32)
+        self._ret += float(rew)
+        self._len += 1
+        self.steps += 1
+        out = Step(obs, np.asarray(act, np.float32), float(logp), float(rew), next_obs, bool(terminated),
+                   bool(truncated), self.episode)
+        if terminated or truncated:
+            out.episode_return, out.episode_length = self._ret, self._len
+            self._ret, self._len = 0.0, 0
+            self.episode += 1
+            next_obs, _ = self.env.reset()
+            next_obs = np.asarray(next_obs, np.float32)
+        self.obs = next_obs
+        return out
+
+    def close(self) -> None:
+        self.env.close()
+
+
+def uniform_policy(rng: np.random.Generator, act_dim: int) -> ActFn:
+    """The warm-up policy: uniform in [-1, 1]^A (log-prob of the uniform density)."""
+    logp = -act_dim * np.log(2.0)
+    return lambda obs: (rng.uniform(-1.0, 1.0, act_dim).astype(np.float32), logp)
+
+
+def evaluate(act_fn: ActFn, env_id: str, episodes: int, seed: int) -> tuple[list[float], list[int]]:
+    """Returns and lengths of `episodes` episodes, env seeds seed, seed+1, ..."""
+    env = make_env(env_id)
+    returns, lengths = [], []
+    for i in range(episodes):
+        obs, _ = env.reset(seed=seed + i)
+        done, ret, length = False, 0.0, 0
+        while not done:
+            act, _ = act_fn(np.asarray(obs, np.float32))
+            obs, rew, terminated, truncated, _ = env.step(np.clip(act, -1.0, 1.0))
+            ret += float(rew)
+            length += 1
+            done = terminated or truncated
+        returns.append(ret)
+        lengths.append(length)
+    env.close()
+    return returns, lengths
