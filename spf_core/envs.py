@@ -5,6 +5,7 @@ distributed actors both step envs through it, so the two are measured on the sam
 """
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -21,7 +22,9 @@ def make_env(env_id: str) -> gym.Env:
     if not isinstance(space, gym.spaces.Box):
         raise ValueError(f"{env_id} has a {type(space).__name__} action space; spf needs continuous (Box) actions")
     if not (np.allclose(space.low, -1.0) and np.allclose(space.high, 1.0)):
-        env = gym.wrappers.RescaleAction(env, -1.0, 1.0)
+        with warnings.catch_warnings():  # gymnasium warns that float64 bounds become float32: harmless here
+            warnings.simplefilter("ignore", UserWarning)
+            env = gym.wrappers.RescaleAction(env, -1.0, 1.0)
     return env
 
 
