@@ -25,6 +25,7 @@ from .buffers import Batch
 from .config import AuxConfig, EncoderConfig
 from .encoders import Encoder, IdentityEncoder, make_norm
 from .fourier import fourier_td_target, num_rows
+from .optim import adam
 
 NextAction = Callable[[torch.Tensor], torch.Tensor]
 Metrics = dict[str, float]
@@ -44,7 +45,7 @@ class Auxiliary(nn.Module):
 
     def build_optimizer(self) -> None:
         params = [p for p in self.online_parameters() if p.requires_grad]
-        self.optimizer = torch.optim.Adam(params, lr=self.cfg.lr) if params else None
+        self.optimizer = adam(params, lr=self.cfg.lr) if params else None
 
     def online_parameters(self):
         return (p for name, p in self.named_parameters() if not name.startswith("target_"))

@@ -12,6 +12,7 @@ from torch import nn
 
 from .buffers import compute_gae
 from .config import PPOConfig
+from .optim import adam
 from .sac import mlp
 
 
@@ -40,7 +41,7 @@ class PPO(nn.Module):
         self.cfg = cfg
         self.actor = GaussianActor(z_s_dim, act_dim, cfg.hidden)
         self.critic = mlp(z_s_dim, cfg.hidden, 1, act=nn.Tanh)
-        self.opt = torch.optim.Adam(list(self.actor.parameters()) + list(self.critic.parameters()), lr=cfg.lr, eps=1e-5)
+        self.opt = adam(list(self.actor.parameters()) + list(self.critic.parameters()), lr=cfg.lr, eps=1e-5)
 
     def value(self, z_s: torch.Tensor) -> torch.Tensor:
         return self.critic(z_s).squeeze(-1)

@@ -20,6 +20,7 @@ from torch import nn
 
 from .buffers import Batch
 from .config import SACConfig
+from .optim import adam
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 
@@ -109,9 +110,9 @@ class SAC(nn.Module):
         self.target_critic = copy.deepcopy(self.critic).requires_grad_(False)
         self.log_alpha = nn.Parameter(torch.tensor(math.log(cfg.init_alpha)))
         self.target_entropy = -float(act_dim)
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.actor_lr)
-        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr)
-        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.alpha_lr)
+        self.actor_opt = adam(self.actor.parameters(), lr=cfg.actor_lr)
+        self.critic_opt = adam(self.critic.parameters(), lr=cfg.critic_lr)
+        self.alpha_opt = adam([self.log_alpha], lr=cfg.alpha_lr)
 
     def update(self, batch: Batch, encoder: nn.Module) -> dict[str, float]:
         with frozen(encoder):
