@@ -74,6 +74,159 @@ def local(env: str = EnvOpt, algo: str = AlgoOpt, aux: str = AuxOpt, preset: str
             json.dump({"config": cfg.model_dump(), "evals": [e.__dict__ for e in result.evals]}, f, indent=1)
 
 
+# ---- services ------------------------------------------------------------------------------
+ConfigOpt = typer.Option(None, "--config", help="Config file (TOML or JSON) with ServiceConfig fields.")
+RunIdOpt = typer.Option(None, "--run-id", help="Run id: every key lives under spf/<run-id>/.")
+ConnectOpt = typer.Option([], "--connect", help="Zenoh endpoint to connect to, e.g. tcp/10.0.0.5:7447 (repeatable).")
+ListenOpt = typer.Option([], "--listen", help="Zenoh endpoint to listen on (repeatable).")
+ModeOpt = typer.Option(None, "--mode", help="Zenoh mode: peer, client or router.")
+SvcEnvOpt = typer.Option(None, "--env", help="gymnasium task id.")
+SvcAlgoOpt = typer.Option(None, "--algo", help="sac or ppo.")
+SvcAuxOpt = typer.Option(None, "--aux", help="raw, ofe, spf, sta1, stan, rew1, rewft.")
+SvcPresetOpt = typer.Option(None, "--preset", help="paper or small.")
+SvcSeedOpt = typer.Option(None, "--seed", help="Run seed.")
+SvcDeviceOpt = typer.Option(None, "--device", help="Learner device: auto, cpu, cuda, cuda:N.")
+
+
+def service_flags(run_id, connect, listen, mode, env, algo, aux, preset, steps, seed, device, ablation, sets) -> dict:
+    """Only the flags actually given, so the file and SPF_* variables fill in the rest."""
+    flags: dict = {}
+    if run_id is not None:
+        flags["run_id"] = run_id
+    bus_flags = {k: v for k, v in {"connect": connect, "listen": listen, "mode": mode}.items() if v}
+    if bus_flags:
+        flags["bus"] = bus_flags
+    agent = {k: v for k, v in {"env": env, "algo": algo, "aux": aux, "preset": preset, "steps": steps,
+                                "seed": seed, "device": device}.items() if v is not None}
+    if ablation:
+        agent["ablations"] = list(ablation)
+    for text in sets:
+        agent["overrides"] = deep_merge(agent.get("overrides", {}), parse_override(text))
+    if agent:
+        flags["agent"] = agent
+    return flags
+
+
+def settings_or_exit(config: Optional[str], flags: dict):
+    from .settings import ConfigError, load_settings
+
+    try:
+        return load_settings(config, flags)
+    except ConfigError as exc:
+        typer.echo(f"spf: {exc}", err=True)
+        raise typer.Exit(2) from exc
+
+
+def setup_logging() -> None:
+    import logging
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+
+
+@app.command()
+def learner(config: Optional[str] = ConfigOpt, run_id: Optional[str] = RunIdOpt, connect: list[str] = ConnectOpt,
+            listen: list[str] = ListenOpt, mode: Optional[str] = ModeOpt, env: Optional[str] = SvcEnvOpt,
+            algo: Optional[str] = SvcAlgoOpt, aux: Optional[str] = SvcAuxOpt, preset: Optional[str] = SvcPresetOpt,
+            steps: Optional[int] = StepsOpt, seed: Optional[int] = SvcSeedOpt, device: Optional[str] = SvcDeviceOpt,
+            ablation: list[str] = AblationOpt, set_: list[str] = SetOpt,
+            resume: Optional[bool] = typer.Option(None, "--resume/--no-resume", help="Continue from the latest checkpoint."),
+            checkpoint_dir: Optional[str] = typer.Option(None, "--checkpoint-dir", help="Checkpoint directory."),
+            free_running: Optional[bool] = typer.Option(None, "--free-running/--paced", help="SAC: ignore the update-to-data ratio.")) -> None:
+    """The learner: trains on transitions from the bus, publishes weights, grants credits."""
+    flags = service_flags(run_id, connect, listen, mode, env, algo, aux, preset, steps, seed, device, ablation, set_)
+    learner_flags = {k: v for k, v in {"resume": resume, "checkpoint_dir": checkpoint_dir,
+                                       "free_running": free_running}.items() if v is not None}
+    if learner_flags:
+        flags["learner"] = learner_flags
+    cfg = settings_or_exit(config, flags)
+    setup_logging()
+    from .learner import Learner
+
+    raise typer.Exit(Learner(cfg).run())
+
+
+@app.command()
+def actor(config: Optional[str] = ConfigOpt, run_id: Optional[str] = RunIdOpt, connect: list[str] = ConnectOpt,
+          listen: list[str] = ListenOpt, mode: Optional[str] = ModeOpt, env: Optional[str] = SvcEnvOpt,
+          algo: Optional[str] = SvcAlgoOpt, aux: Optional[str] = SvcAuxOpt, preset: Optional[str] = SvcPresetOpt,
+          steps: Optional[int] = StepsOpt, seed: Optional[int] = SvcSeedOpt, ablation: list[str] = AblationOpt,
+          set_: list[str] = SetOpt, id: Optional[str] = typer.Option(None, "--id", help="Actor id (default: host name).")) -> None:
+    """An actor: steps one env with the latest weights and streams transitions to the learner."""
+    flags = service_flags(run_id, connect, listen, mode, env, algo, aux, preset, steps, seed, None, ablation, set_)
+    if id is not None:
+        flags["actor"] = {"id": id}
+    cfg = settings_or_exit(config, flags)
+    setup_logging()
+    from .actor import Actor
+
+    raise typer.Exit(Actor(cfg).run())
+
+
+@app.command()
+def recorder(config: Optional[str] = ConfigOpt, run_id: Optional[str] = RunIdOpt, connect: list[str] = ConnectOpt,
+             listen: list[str] = ListenOpt, mode: Optional[str] = ModeOpt,
+             log_dir: Optional[str] = typer.Option(None, "--log-dir", help="Directory for the MCAP files.")) -> None:
+    """The recorder: writes every stream of the run to one MCAP file."""
+    flags = service_flags(run_id, connect, listen, mode, None, None, None, None, None, None, None, [], [])
+    if log_dir is not None:
+        flags["recorder"] = {"log_dir": log_dir}
+    cfg = settings_or_exit(config, flags)
+    setup_logging()
+    from .recorder_service import run_recorder
+
+    raise typer.Exit(run_recorder(cfg))
+
+
+@app.command()
+def router(listen: list[str] = typer.Option(["tcp/0.0.0.0:7447"], "--listen", help="Endpoints to listen on."),
+           config: Optional[str] = typer.Option(None, "--config", help="Zenoh JSON5 router config (auth, ACL).")) -> None:
+    """A Zenoh router in Python, for machines without Docker (compose uses the eclipse/zenoh image)."""
+    setup_logging()
+    from .bus import run_router
+
+    run_router(listen, config)
+
+
+@app.command()
+def up(config: Optional[str] = ConfigOpt, run_id: Optional[str] = RunIdOpt, env: Optional[str] = SvcEnvOpt,
+       algo: Optional[str] = SvcAlgoOpt, aux: Optional[str] = SvcAuxOpt, preset: Optional[str] = SvcPresetOpt,
+       steps: Optional[int] = StepsOpt, seed: Optional[int] = SvcSeedOpt, device: Optional[str] = SvcDeviceOpt,
+       ablation: list[str] = AblationOpt, set_: list[str] = SetOpt,
+       actors: int = typer.Option(2, "--actors", min=1, help="Number of actor processes."),
+       run_dir: str = typer.Option("runs", "--run-dir", help="Logs, MCAP files and checkpoints go under <run-dir>/<run-id>/.")) -> None:
+    """The whole topology on this machine: Zenoh router on loopback, recorder, learner, N actors."""
+    from pathlib import Path
+
+    from rich.console import Console
+
+    from .launcher import Topology, default_run_id
+
+    flags = service_flags(run_id, [], [], None, env, algo, aux, preset, steps, seed, device, ablation, set_)
+    cfg = settings_or_exit(config, flags)
+    if run_id is None and "run_id" not in cfg.model_fields_set:
+        cfg.run_id = default_run_id()
+    base = Path(run_dir) / cfg.run_id
+    cfg.learner.checkpoint_dir = str(base / "checkpoints")
+    cfg.recorder.log_dir = str(base)
+    console = Console()
+    rc = cfg.agent.resolve()
+    console.print(f"[bold]spf up[/] run {cfg.run_id}: {rc.train.env_id} {rc.algo}-{rc.aux.kind} preset={rc.preset} "
+                  f"steps={rc.train.total_steps} actors={actors}")
+    base.mkdir(parents=True, exist_ok=True)
+    code = Topology(cfg, actors, base, console).run()
+    mcaps = sorted(base.glob("*.mcap"))
+    console.print(f"recording: {mcaps[-1] if mcaps else 'none'}; checkpoint: {base / 'checkpoints' / cfg.run_id / 'latest.pt'}")
+    raise typer.Exit(code)
+
+
+@app.command()
+def inspect(path: str = typer.Argument(..., help="An MCAP file written by the recorder.")) -> None:
+    """Channels, message counts, time span and run config of a recording."""
+    from .recorder import format_inspection, inspect_mcap
+
+    typer.echo(format_inspection(inspect_mcap(path)))
+
+
 def main() -> None:
     app()
 

@@ -1,0 +1,200 @@
+"""The actor process: step one env with the latest weights, send what the learner's credits allow.
+
+Flow control: the learner grants a cumulative number of env steps per actor (`Credits`); the
+actor never steps beyond it, so a slow or dead learner makes actors pause instead of filling
+Zenoh's queues (a BLOCKed put that cannot progress for seconds closes the link). Until the first
+weights arrive the actor samples uniformly in [-1, 1] (the warm-up policy, version -1).
+
+A restarted actor with the same id continues the learner's count: its first credit says how many
+steps and which sequence number the learner already has from this id.
+"""
+from __future__ import annotations
+
+import logging
+import threading
+import time
+
+import numpy as np
+import torch
+
+from spf_core.agent import make_policy
+from spf_core.envs import EnvRunner, Step, env_dims, uniform_policy
+
+from . import bus, wire
+from .policy_sync import WeightsMismatch, load_weights
+from .settings import ServiceConfig
+
+log = logging.getLogger("spf.actor")
+
+
+class CreditState:
+    """The latest grant from the learner, shared between Zenoh's callback thread and the loop."""
+
+    def __init__(self) -> None:
+        self.changed = threading.Condition()
+        self.granted = -1
+        self.received_steps = 0
+        self.received_seq = -1
+
+    def update(self, msg: wire.Credits) -> None:
+        with self.changed:
+            if msg.granted >= self.granted:
+                self.granted, self.received_steps, self.received_seq = msg.granted, msg.received_steps, msg.received_seq
+                self.changed.notify_all()
+
+    def wait_for_more(self, sent: int, timeout: float) -> int:
+        with self.changed:
+            if self.granted <= sent:
+                self.changed.wait(timeout)
+            return self.granted
+
+
+class Actor:
+    def __init__(self, cfg: ServiceConfig):
+        torch.set_num_threads(1)
+        self.cfg = cfg
+        self.run_cfg = cfg.agent.resolve()
+        self.run_id, self.id = cfg.run_id, wire.validate_id(cfg.actor_id(), "actor id")
+        self.seed = cfg.actor_seed(self.id)
+        self.obs_dim, self.act_dim = env_dims(self.run_cfg.train.env_id)
+        self.policy = make_policy(self.run_cfg, self.obs_dim, self.act_dim).eval()
+        self.version = -1
+        self.random_policy = uniform_policy(np.random.default_rng(self.seed), self.act_dim)
+        torch.manual_seed(self.seed)
+        self.rejects = wire.RejectCounter(log)
+        self.credits = CreditState()
+        self.stop = threading.Event()
+        self._latest_weights: bytes | None = None
+        self._weights_lock = threading.Lock()
+        self.sent_steps = 0
+        self.messages_sent = 0
+
+    # ---- bus callbacks (Zenoh's thread: keep them short) ---------------------------------
+    def on_credits(self, key: str, payload: bytes) -> None:
+        msg = self.rejects.decode(key, payload, wire.Credits, self.run_id)
+        if msg is not None and msg.actor == self.id:
+            self.credits.update(msg)
+
+    def on_weights(self, key: str, payload: bytes) -> None:
+        with self._weights_lock:
+            self._latest_weights = payload
+
+    def on_control(self, key: str, payload: bytes) -> None:
+        msg = self.rejects.decode(key, payload, wire.Control, self.run_id)
+        if msg is not None and msg.command == "stop":
+            log.info("actor %s: stop requested (%s)", self.id, msg.reason)
+            self.stop.set()
+            with self.credits.changed:
+                self.credits.changed.notify_all()
+
+    # ---- weights ---------------------------------------------------------------------------
+    def weights_pending(self) -> bool:
+        with self._weights_lock:
+            return self._latest_weights is not None
+
+    def apply_latest_weights(self) -> None:
+        with self._weights_lock:
+            payload, self._latest_weights = self._latest_weights, None
+        if payload is None:
+            return
+        msg = self.rejects.decode(wire.weights_key(self.run_id), payload, wire.Weights, self.run_id)
+        if msg is None or msg.version <= self.version:
+            return
+        try:
+            load_weights(self.policy, msg, self.obs_dim, self.act_dim)
+        except WeightsMismatch as exc:
+            self.rejects.count(wire.WireError("shape", str(exc)), wire.weights_key(self.run_id))
+            return
+        self.version = msg.version
+
+    def act(self, obs: np.ndarray) -> tuple[np.ndarray, float]:
+        if self.version < 0:
+            return self.random_policy(obs)
+        a, logp = self.policy.act(obs)
+        return a, float(logp)
+
+    # ---- main loop -------------------------------------------------------------------------
+    def run(self) -> int:
+        session = bus.open_session(self.cfg.bus)
+        try:
+            return self._run(session)
+        finally:
+            session.close()
+
+    def _run(self, session) -> int:
+        run, me = self.run_id, self.id
+        subs = [bus.subscribe(session, wire.credits_key(run, me), self.on_credits),
+                bus.subscribe(session, wire.weights_key(run), self.on_weights),
+                bus.subscribe(session, wire.control_key(run), self.on_control)]
+        token = bus.declare_alive(session, wire.alive_key(run, "actor", me))
+        transitions = bus.data_publisher(session, wire.transitions_key(run, me))
+        episodes = bus.data_publisher(session, wire.episodes_key(run, me))
+        metrics = session.declare_publisher(wire.metrics_key(run, f"actor-{me}"))
+        latest = bus.fetch_latest(session, wire.weights_key(run), timeout=2.0)
+        if latest is not None:
+            self.on_weights(wire.weights_key(run), latest)
+        if not self.wait_first_credit():
+            log.error("actor %s: no learner granted credit within %.0f s on run %s", me,
+                      self.cfg.actor.first_credit_timeout_s, run)
+            return 2
+        self.sent_steps = self.credits.received_steps
+        stamp_tx = wire.Stamper(run, me, start_seq=self.credits.received_seq + 1)
+        stamp_ep, stamp_m = wire.Stamper(run, me), wire.Stamper(run, me)
+        runner = EnvRunner(self.run_cfg.train.env_id, self.seed)
+        rows: list[Step] = []
+        last_metrics, steps_at_metrics, t_metrics = time.monotonic(), 0, time.monotonic()
+        try:
+            def flush() -> None:
+                transitions.put(wire.encode(self.batch_message(stamp_tx(), rows, runner.steps - len(rows))))
+                self.sent_steps += len(rows)
+                self.messages_sent += 1
+                rows.clear()
+
+            while not self.stop.is_set():
+                if self.weights_pending() and rows:
+                    flush()  # a batch is collected by one policy version (PPO's staleness check needs it)
+                self.apply_latest_weights()
+                granted = self.credits.granted
+                stepped = self.sent_steps + len(rows)
+                if stepped < granted:
+                    s = runner.step(self.act)
+                    rows.append(s)
+                    if s.episode_return is not None:
+                        episodes.put(wire.encode(wire.Episode(stamp_ep(), ret=s.episode_return, length=s.episode_length,
+                                                              policy_version=self.version, env_steps=runner.steps)))
+                if rows and (len(rows) >= self.cfg.actor.batch or self.sent_steps + len(rows) >= granted):
+                    flush()
+                elif stepped >= granted:
+                    self.credits.wait_for_more(self.sent_steps, timeout=0.2)
+                now = time.monotonic()
+                if now - last_metrics >= 1.0:
+                    rate = (runner.steps - steps_at_metrics) / (now - t_metrics)
+                    metrics.put(wire.encode(wire.Metrics(stamp_m(), values={
+                        "env_steps": runner.steps, "sent_steps": self.sent_steps, "steps_per_s": rate,
+                        "policy_version": self.version, "rejected": self.rejects.total})))
+                    last_metrics, steps_at_metrics, t_metrics = now, runner.steps, now
+        finally:
+            runner.close()
+            token.undeclare()
+            for sub in subs:
+                sub.undeclare()
+        log.info("actor %s: stopped after %d env steps, %d sent", me, runner.steps, self.sent_steps)
+        return 0
+
+    def wait_first_credit(self) -> bool:
+        deadline = time.monotonic() + self.cfg.actor.first_credit_timeout_s
+        while self.credits.granted < 0 and not self.stop.is_set():
+            if time.monotonic() > deadline:
+                return False
+            self.credits.wait_for_more(-1, timeout=0.5)
+        return not self.stop.is_set()
+
+    def batch_message(self, header: wire.Header, rows: list[Step], first_step: int) -> wire.TransitionBatch:
+        with_logp = self.run_cfg.algo == "ppo"
+        return wire.TransitionBatch(
+            header, policy_version=self.version, first_step=first_step,
+            obs=np.stack([r.obs for r in rows]), act=np.stack([r.act for r in rows]),
+            rew=np.array([r.rew for r in rows], np.float32), next_obs=np.stack([r.next_obs for r in rows]),
+            terminated=np.array([r.terminated for r in rows]), truncated=np.array([r.truncated for r in rows]),
+            episode=np.array([r.episode for r in rows], np.int64),
+            logp=np.array([r.logp for r in rows], np.float32) if with_logp else None)

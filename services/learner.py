@@ -1,0 +1,417 @@
+"""The learner process: ingest actors' transitions, train, publish weights, grant credits.
+
+One thread runs the loop below; Zenoh's threads only enqueue (bus.Inbox) or set flags.
+
+    drain inbox -> strict decode, seq check, credit check -> replay (and PPO rollout)
+    SAC: updates until rl_updates == (global env steps - warm-up) * utd   (the paper's 1:1)
+    PPO: K2 aux updates per K2 ingested steps; PPO epochs once the rollout is complete
+    grant credits so actors run at most `credit_window` steps ahead of the updates
+    weights every N updates, metrics every second, evaluation every E env steps, checkpoints
+
+Global env steps are counted from what was *received*, so they are exact: credits never let the
+actors together exceed `train.total_steps`, and a batch beyond an actor's credit is refused.
+"""
+from __future__ import annotations
+
+import logging
+import signal
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from spf_core.agent import Agent, make_policy
+from spf_core.buffers import ReplayBuffer
+from spf_core.checkpoint import load_checkpoint, restore, save_checkpoint
+from spf_core.envs import env_dims, evaluate
+
+from . import bus, wire
+from .policy_sync import weights_message
+from .settings import ServiceConfig
+
+log = logging.getLogger("spf.learner")
+
+
+@dataclass
+class ActorBook:
+    """What the learner knows of one actor id."""
+
+    stream: int
+    received: int = 0
+    granted: int = 0
+    next_seq: int = 0
+    gaps: int = 0
+    duplicates: int = 0
+    alive: bool = False
+
+
+@dataclass
+class Counters:
+    over_credit: int = 0
+    stale: int = 0
+    wrong_sender: int = 0
+    evals: int = 0
+    extra: dict = field(default_factory=dict)
+
+
+class Learner:
+    def __init__(self, cfg: ServiceConfig):
+        self.cfg = cfg
+        self.rc = cfg.agent.resolve()
+        torch.set_num_threads(self.rc.train.torch_threads)
+        self.run_id = cfg.run_id
+        self.obs_dim, self.act_dim = env_dims(self.rc.train.env_id)
+        self.agent = Agent(self.rc, self.obs_dim, self.act_dim)
+        self.buffer = ReplayBuffer(self.rc.train.replay_size, self.obs_dim, self.act_dim)
+        self.actors: dict[str, ActorBook] = {}
+        self.counters = Counters()
+        self.rejects = wire.RejectCounter(log)
+        self.env_steps = 0
+        self.version = 0
+        self.pretrained = False
+        self.epoch_start = 0
+        self.rollout: list[wire.TransitionBatch] = []
+        self.aux_debt = 0
+        self.next_eval = self.rc.train.eval_interval
+        self.metrics: dict[str, float] = {}
+        self.stop = threading.Event()
+        self._alive_lock = threading.Lock()
+        self._alive_events: list[tuple[str, bool]] = []
+        self._eval_thread: threading.Thread | None = None
+        self._eval_queue: list[int] = []
+        self.ckpt_path = Path(cfg.learner.checkpoint_dir) / self.run_id / "latest.pt"
+        if cfg.learner.resume:
+            self.resume()
+
+    # ---- checkpoints ------------------------------------------------------------------------
+    def resume(self) -> None:
+        if not self.ckpt_path.exists():
+            log.warning("learner: --resume but no checkpoint at %s; starting fresh", self.ckpt_path)
+            return
+        extra = restore(self.agent, load_checkpoint(self.ckpt_path), self.buffer)
+        self.env_steps, self.version = int(extra["env_steps"]), int(extra["version"])
+        self.pretrained, self.epoch_start = bool(extra["pretrained"]), int(extra["epoch_start"])
+        self.next_eval = int(extra["next_eval"])
+        for actor, (stream, received, next_seq) in extra["actors"].items():
+            # Credits granted but not received before the crash are void: granted = received.
+            self.actors[actor] = ActorBook(int(stream), int(received), int(received), int(next_seq))
+        log.info("learner: resumed %s at %d env steps, %d updates, weights v%d", self.ckpt_path, self.env_steps,
+                 int(self.agent.rl_updates), self.version)
+
+    def checkpoint(self) -> None:
+        extra = {"env_steps": self.env_steps, "version": self.version, "pretrained": self.pretrained,
+                 "epoch_start": self.epoch_start, "next_eval": self.next_eval,
+                 "actors": {a: [b.stream, b.received, b.next_seq] for a, b in self.actors.items()}}
+        save_checkpoint(self.ckpt_path, self.agent, self.buffer, extra)
+
+    # ---- ingestion --------------------------------------------------------------------------
+    def book(self, actor: str) -> ActorBook:
+        if actor not in self.actors:
+            self.actors[actor] = ActorBook(stream=len(self.actors))
+        return self.actors[actor]
+
+    def ingest(self, key: str, payload: bytes) -> None:
+        msg = self.rejects.decode(key, payload, wire.TransitionBatch, self.run_id)
+        if msg is None:
+            return
+        _, _, actor = wire.parse_key(key)
+        if msg.header.sender != actor:
+            self.counters.wrong_sender += 1
+            return
+        if msg.obs.shape[1] != self.obs_dim or msg.act.shape[1] != self.act_dim:
+            self.rejects.count(wire.WireError("shape", f"transitions of obs dim {msg.obs.shape[1]} / act dim "
+                                                       f"{msg.act.shape[1]}, env has {self.obs_dim} / {self.act_dim}"), key)
+            return
+        b = self.book(actor)
+        if not self.accept_seq(b, msg.header.seq):
+            return
+        if b.received + msg.n > b.granted:
+            self.counters.over_credit += 1
+            return
+        b.received += msg.n
+        self.env_steps += msg.n
+        self.store(msg, b.stream)
+
+    def accept_seq(self, b: ActorBook, seq: int) -> bool:
+        """Duplicates are dropped; a gap (messages lost in between) is counted and the batch kept."""
+        if seq < b.next_seq:
+            b.duplicates += 1
+            return False
+        b.gaps += seq - b.next_seq
+        b.next_seq = seq + 1
+        return True
+
+    def store(self, msg: wire.TransitionBatch, stream: int) -> None:
+        act = np.clip(msg.act, -1.0, 1.0)  # the env saw the clipped action; PPO keeps the raw one for logp
+        self.buffer.add(msg.obs, act, msg.rew, msg.next_obs, msg.terminated, msg.truncated, msg.episode, stream)
+        self.agent.observe(msg.obs)
+        if self.rc.algo == "ppo" and self.pretrained:
+            if msg.policy_version < self.version - self.rc.ppo.max_policy_lag or msg.logp is None:
+                self.counters.stale += 1
+            else:
+                self.rollout.append(msg)
+            self.aux_debt += msg.n
+
+    # ---- training -----------------------------------------------------------------------------
+    @property
+    def warmup(self) -> int:
+        return min(self.rc.train.warmup_steps, self.rc.train.total_steps)
+
+    def sac_updates_due(self) -> int:
+        if self.cfg.learner.free_running:
+            return 1 if len(self.buffer) else 0
+        return int((self.env_steps - self.warmup) * self.rc.sac.utd) - int(self.agent.rl_updates)
+
+    def train(self) -> bool:
+        """Do up to max_updates_per_poll updates; True if any work was done."""
+        if not self.pretrained:
+            if self.env_steps < self.warmup or len(self.buffer) == 0:
+                return False
+            self.metrics.update(self.agent.pretrain(self.buffer, self.rc.train.pretrain_updates))
+            self.pretrained = True
+            self.epoch_start = self.env_steps
+            return True
+        return self.train_sac() if self.rc.algo == "sac" else self.train_ppo()
+
+    def train_sac(self) -> bool:
+        n = min(self.sac_updates_due(), self.cfg.learner.max_updates_per_poll)
+        for _ in range(max(n, 0)):
+            self.metrics.update(self.agent.sac_step(self.buffer))
+        return n > 0
+
+    def train_ppo(self) -> bool:
+        k2 = self.rc.ppo.aux_interval
+        did = False
+        while self.aux_debt >= k2:
+            for _ in range(k2):
+                self.metrics.update(self.agent.aux_step(self.buffer))
+            self.aux_debt -= k2
+            did = True
+        if self.rollout_complete():
+            if self.rollout:
+                self.metrics.update(self.agent.ppo_update(rollout_segments(self.rollout)))
+            self.rollout = []
+            self.epoch_start = self.env_steps
+            return True
+        return did
+
+    def rollout_complete(self) -> bool:
+        rows = sum(m.n for m in self.rollout)
+        outstanding = sum(b.granted - b.received for b in self.actors.values())
+        return rows >= self.rc.ppo.rollout_steps or (self.env_steps >= self.credit_limit() and outstanding == 0
+                                                      and self.env_steps > self.epoch_start)
+
+    # ---- credits --------------------------------------------------------------------------------
+    def credit_limit(self) -> int:
+        """The most global env steps the actors may have taken by now."""
+        total = self.rc.train.total_steps
+        if not self.pretrained:
+            return self.warmup
+        if self.rc.algo == "ppo":
+            return min(self.epoch_start + self.rc.ppo.rollout_steps, total)
+        alive = max(1, sum(b.alive for b in self.actors.values()))
+        window = self.cfg.learner.credit_window * alive
+        if self.cfg.learner.free_running:
+            return min(self.env_steps + window, total)
+        return min(self.warmup + int(int(self.agent.rl_updates) / self.rc.sac.utd) + window, total)
+
+    def grant_credits(self) -> None:
+        alive = sorted(a for a, b in self.actors.items() if b.alive)
+        if not alive:
+            return
+        granted_total = sum(b.granted for b in self.actors.values())
+        free = self.credit_limit() - granted_total
+        if free <= 0:
+            return
+        share, extra = divmod(free, len(alive))
+        for i, actor in enumerate(alive):
+            self.actors[actor].granted += share + (1 if i < extra else 0)
+
+    def on_alive(self, key: str, alive: bool) -> None:
+        with self._alive_lock:
+            self._alive_events.append((key, alive))
+
+    def apply_alive_events(self) -> None:
+        with self._alive_lock:
+            events, self._alive_events = self._alive_events, []
+        for key, alive in events:
+            actor = key.rsplit("/", 1)[-1]
+            b = self.book(actor)
+            b.alive = alive
+            if not alive:
+                # Credit an actor held when it died is void; it is re-granted to the living.
+                b.granted = b.received
+                log.info("learner: actor %s gone (%d steps received)", actor, b.received)
+            else:
+                log.info("learner: actor %s up", actor)
+
+    # ---- evaluation ----------------------------------------------------------------------------------
+    def maybe_evaluate(self, publish_eval, final: bool = False) -> None:
+        while self.env_steps >= self.next_eval and self.pretrained:
+            self._eval_queue.append(self.next_eval)
+            self.next_eval += self.rc.train.eval_interval
+        if final and (not self._eval_queue or self._eval_queue[-1] != self.env_steps):
+            self._eval_queue.append(self.env_steps)
+        if self._eval_queue and (self._eval_thread is None or not self._eval_thread.is_alive()):
+            at = self._eval_queue.pop(0)
+            policy = make_policy(self.rc, self.obs_dim, self.act_dim)
+            policy.load_state_dict(self.agent.policy_state())
+            version = self.version
+            self._eval_thread = threading.Thread(target=self.run_eval, args=(policy, version, at, publish_eval),
+                                                 daemon=True, name="evaluator")
+            self._eval_thread.start()
+
+    def run_eval(self, policy, version: int, at_steps: int, publish_eval) -> None:
+        act = lambda obs: (policy.act(obs, deterministic=True)[0], 0.0)  # noqa: E731
+        returns, lengths = evaluate(act, self.rc.train.env_id, self.rc.train.eval_episodes, self.rc.train.seed + 10_000)
+        self.counters.evals += 1
+        self.metrics["eval_return"] = float(np.mean(returns))
+        publish_eval(at_steps, version, returns, lengths)
+
+    def finish_evals(self, publish_eval) -> None:
+        self.maybe_evaluate(publish_eval, final=True)
+        while self._eval_queue or (self._eval_thread is not None and self._eval_thread.is_alive()):
+            if self._eval_thread is not None:
+                self._eval_thread.join()
+            self.maybe_evaluate(publish_eval)
+
+    # ---- the loop -------------------------------------------------------------------------------------
+    @property
+    def done(self) -> bool:
+        if self.env_steps < self.rc.train.total_steps:
+            return False
+        if self.rc.algo == "sac":
+            return self.cfg.learner.free_running or self.sac_updates_due() <= 0
+        return not self.rollout
+
+    def run(self) -> int:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: self.stop.set())
+        session = bus.open_session(self.cfg.bus)
+        try:
+            return self._run(session)
+        finally:
+            session.close()
+
+    def _run(self, session) -> int:
+        run = self.run_id
+        me = "learner"
+        inbox = bus.Inbox(session, wire.transitions_wildcard(run), capacity=8192)
+        alive_sub = bus.watch_alive(session, wire.alive_wildcard(run, "actor"), self.on_alive)
+        token = bus.declare_alive(session, wire.alive_key(run, "learner", me))
+        weights = bus.LatestValue(session, wire.weights_key(run))
+        metrics_pub = session.declare_publisher(wire.metrics_key(run, me))
+        eval_pub = bus.data_publisher(session, wire.eval_key(run))
+        control_pub = bus.data_publisher(session, wire.control_key(run))
+        credit_pubs: dict[str, object] = {}
+        stamp = {k: wire.Stamper(run, me) for k in ("weights", "metrics", "eval", "control")}
+        credit_stamps: dict[str, wire.Stamper] = {}
+
+        def publish_weights() -> None:
+            self.version += 1
+            msg = weights_message(self.agent, stamp["weights"](), self.version, self.env_steps)
+            weights.put(wire.encode(msg))
+
+        def publish_eval(at: int, version: int, returns: list[float], lengths: list[int]) -> None:
+            eval_pub.put(wire.encode(wire.Eval(stamp["eval"](), env_steps=at, policy_version=version,
+                                               returns=[float(r) for r in returns], lengths=[int(x) for x in lengths])))
+
+        def publish_credits() -> None:
+            for actor, b in self.actors.items():
+                if actor not in credit_pubs:
+                    credit_pubs[actor] = bus.data_publisher(session, wire.credits_key(run, actor))
+                    credit_stamps[actor] = wire.Stamper(run, me)
+                credit_pubs[actor].put(wire.encode(wire.Credits(credit_stamps[actor](), actor=actor, granted=b.granted,
+                                                                received_seq=b.next_seq - 1, received_steps=b.received)))
+
+        if self.pretrained:
+            publish_weights()  # resumed: actors get the restored policy at once
+        last_updates_at_weights = int(self.agent.rl_updates)
+        last_ckpt = int(self.agent.rl_updates)
+        t_metrics, updates_at_metrics, last_credit_pub = time.monotonic(), int(self.agent.rl_updates), 0.0
+        log.info("learner: run %s, %s-%s on %s, %d env steps", run, self.rc.algo, self.rc.aux.kind,
+                 self.rc.train.env_id, self.rc.train.total_steps)
+        try:
+            while not self.stop.is_set() and not self.done:
+                self.apply_alive_events()
+                for key, payload in inbox.drain(256):
+                    self.ingest(key, payload)
+                was_pretrained = self.pretrained
+                updates_before = int(self.agent.rl_updates)
+                worked = self.train()
+                updates = int(self.agent.rl_updates)
+                if (self.pretrained and not was_pretrained) or (self.rc.algo == "ppo" and updates > updates_before) or \
+                        updates - last_updates_at_weights >= self.cfg.learner.weights_every:
+                    publish_weights()
+                    last_updates_at_weights = updates
+                if updates - last_ckpt >= self.cfg.learner.checkpoint_every:
+                    self.checkpoint()
+                    last_ckpt = updates
+                before = {a: b.granted for a, b in self.actors.items()}
+                self.grant_credits()
+                now = time.monotonic()
+                if any(b.granted != before.get(a) for a, b in self.actors.items()) or now - last_credit_pub > 0.5:
+                    publish_credits()
+                    last_credit_pub = now
+                self.maybe_evaluate(publish_eval)
+                if now - t_metrics >= self.cfg.learner.metrics_interval_s:
+                    rate = (updates - updates_at_metrics) / (now - t_metrics)
+                    metrics_pub.put(wire.encode(wire.Metrics(stamp["metrics"](), values=self.metric_values(rate, inbox))))
+                    t_metrics, updates_at_metrics = now, updates
+                if not worked:
+                    item = inbox.get(timeout=0.02)
+                    if item is not None:
+                        self.ingest(*item)
+            publish_weights()
+            self.finish_evals(publish_eval)
+            self.checkpoint()
+            metrics_pub.put(wire.encode(wire.Metrics(stamp["metrics"](), values=self.metric_values(0.0, inbox))))
+            reason = "interrupted" if self.stop.is_set() else "step budget reached"
+            control_pub.put(wire.encode(wire.Control(stamp["control"](), command="stop", reason=reason)))
+            time.sleep(0.5)  # let the stop message leave before the session closes
+            log.info("learner: %s at %d env steps, %d updates; checkpoint %s", reason, self.env_steps,
+                     int(self.agent.rl_updates), self.ckpt_path)
+        finally:
+            inbox.close()
+            alive_sub.undeclare()
+            weights.close()
+            token.undeclare()
+        return 0
+
+    def metric_values(self, updates_per_s: float, inbox: bus.Inbox) -> dict[str, float]:
+        values: dict[str, float] = {k: float(v) for k, v in self.metrics.items() if np.isfinite(v)}
+        values.update({"env_steps": self.env_steps, "rl_updates": int(self.agent.rl_updates),
+                       "aux_updates": int(self.agent.aux.updates), "updates_per_s": updates_per_s,
+                       "policy_version": self.version, "replay_size": len(self.buffer), "inbox": inbox.qsize(),
+                       "inbox_dropped": inbox.dropped, "gaps": sum(b.gaps for b in self.actors.values()),
+                       "duplicates": sum(b.duplicates for b in self.actors.values()),
+                       "over_credit": self.counters.over_credit, "stale": self.counters.stale,
+                       "wrong_sender": self.counters.wrong_sender, "actors_alive": sum(b.alive for b in self.actors.values())})
+        values.update({f"rejected_{k}": v for k, v in self.rejects.counts().items()})
+        return values
+
+
+def rollout_segments(batches: list[wire.TransitionBatch]) -> list[dict[str, np.ndarray]]:
+    """Concatenate each actor's consecutive batches (by seq) into time-ordered GAE segments."""
+    by_actor: dict[str, list[wire.TransitionBatch]] = {}
+    for m in batches:
+        by_actor.setdefault(m.header.sender, []).append(m)
+    segments = []
+    for msgs in by_actor.values():
+        msgs.sort(key=lambda m: m.header.seq)
+        run: list[wire.TransitionBatch] = []
+        for m in msgs:
+            if run and m.header.seq != run[-1].header.seq + 1:
+                segments.append(_concat(run))
+                run = []
+            run.append(m)
+        segments.append(_concat(run))
+    return segments
+
+
+def _concat(msgs: list[wire.TransitionBatch]) -> dict[str, np.ndarray]:
+    names = ("obs", "act", "logp", "rew", "next_obs", "terminated", "truncated")
+    return {n: np.concatenate([getattr(m, n) for m in msgs]) for n in names}

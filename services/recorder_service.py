@@ -1,0 +1,74 @@
+"""The recorder process: one MCAP file per run (per recorder start), until the run's stop message."""
+from __future__ import annotations
+
+import logging
+import signal
+import threading
+import time
+from pathlib import Path
+
+from . import bus, wire
+from .recorder import Recorder, RecorderError
+from .settings import ServiceConfig
+
+log = logging.getLogger("spf.recorder")
+
+
+def recording_path(log_dir: str, run_id: str) -> Path:
+    """<log_dir>/<run>-<UTC time>.mcap: a restarted recorder starts a new file of the same run."""
+    stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime())
+    path = Path(log_dir) / f"{run_id}-{stamp}.mcap"
+    n = 1
+    while path.exists():
+        path = Path(log_dir) / f"{run_id}-{stamp}-{n}.mcap"
+        n += 1
+    return path
+
+
+def recorded_config(cfg: ServiceConfig) -> dict:
+    """The service config (secrets removed) and the resolved RunConfig, for offline tools."""
+    out = cfg.model_dump(mode="json", exclude={"bus": {"password"}})
+    out["resolved"] = cfg.agent.resolve().model_dump(mode="json")
+    return out
+
+
+def run_recorder(cfg: ServiceConfig) -> int:
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    run = cfg.run_id
+    path = recording_path(cfg.recorder.log_dir, run)
+    session = bus.open_session(cfg.bus)
+    rejects = wire.RejectCounter(log)
+
+    def on_control(key: str, payload: bytes) -> None:
+        msg = rejects.decode(key, payload, wire.Control, run)
+        if msg is not None and msg.command == "stop":
+            stop.set()
+
+    try:
+        try:
+            Path(cfg.recorder.log_dir).mkdir(parents=True, exist_ok=True)
+            recorder = Recorder(session, run, path, recorded_config(cfg))
+        except (RecorderError, OSError) as exc:
+            log.error("recorder: cannot record run %s: %s", run, exc)
+            return 3
+        control = bus.subscribe(session, wire.control_key(run), on_control)
+        token = bus.declare_alive(session, wire.alive_key(run, "recorder", "0"))
+        log.info("recorder: run %s -> %s", run, path)
+        while not stop.wait(0.5):
+            if recorder.error is not None:
+                log.error("recorder: %s", recorder.error)
+                break
+        time.sleep(0.5)  # messages published just before the stop are still in flight
+        token.undeclare()
+        control.undeclare()
+        try:
+            recorder.close()
+        except RecorderError as exc:
+            log.error("recorder: %s (complete chunks are recoverable)", exc)
+            return 3
+        log.info("recorder: %s closed, %d messages", path, sum(recorder.counts().values()))
+        return 0
+    finally:
+        session.close()

@@ -1,0 +1,136 @@
+"""One configuration for every service: a file, then `SPF_*` environment variables, then flags.
+
+    spf learner --config run.toml --steps 50000        # flags win over env vars over the file
+    SPF_RUN_ID=cheetah SPF_BUS__CONNECT='["tcp/router:7447"]' spf actor
+
+Nested fields use `__` in environment variables (`SPF_AGENT__PRESET=small`,
+`SPF_LEARNER__WEIGHTS_EVERY=50`); lists and dicts are JSON. A config file is TOML or JSON
+with the same field names. Every model forbids unknown fields, so a typo fails at start with
+the field named. The algorithmic config is a *recipe* (`AgentRecipe`: task, algo, aux, preset,
+ablations, overrides) resolved by `spf_core.config.make_config`, so learner and actors started
+from the same recipe build networks of the same shapes.
+"""
+from __future__ import annotations
+
+import json
+import os
+import socket
+import zlib
+from pathlib import Path
+from typing import Any, Optional
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
+
+from spf_core.config import RunConfig, deep_merge, make_config
+
+from .bus import BusConfig
+
+
+class Section(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class AgentRecipe(Section):
+    """What to train; resolved by spf_core.config.make_config."""
+
+    env: str = Field("HalfCheetah-v5", description="gymnasium task id.")
+    algo: str = Field("sac", description="sac or ppo.")
+    aux: str = Field("spf", description="raw, ofe, spf, sta1, stan, rew1, rewft.")
+    preset: str = Field("small", description="paper or small.")
+    ablations: list[str] = Field(default_factory=list, description="notarg, nofreqloss, noproj, mlp, mlp-cat.")
+    steps: Optional[int] = Field(None, ge=1, description="Total env steps of the run (all actors); default: the preset's.")
+    seed: int = Field(0, description="Run seed; actor k uses seed + k.")
+    device: str = Field("auto", description="Learner torch device: auto, cpu, cuda, cuda:N.")
+    overrides: dict[str, Any] = Field(default_factory=dict, description="Nested overrides of any RunConfig field.")
+
+    def resolve(self) -> RunConfig:
+        over = deep_merge({"train": {"seed": self.seed, "device": self.device}}, self.overrides)
+        if self.steps is not None:
+            over = deep_merge(over, {"train": {"total_steps": self.steps}})
+        return make_config(self.env, self.algo, self.aux, self.preset, tuple(self.ablations), over)
+
+
+class LearnerSettings(Section):
+    """The learner process."""
+
+    weights_every: int = Field(50, ge=1, description="Publish policy weights every this many RL updates.")
+    checkpoint_every: int = Field(5000, ge=1, description="Checkpoint every this many RL updates (and at shutdown).")
+    checkpoint_dir: str = Field("runs/checkpoints", description="Checkpoints go to <checkpoint_dir>/<run_id>/.")
+    resume: bool = Field(False, description="Continue from the latest checkpoint of this run id.")
+    free_running: bool = Field(False, description="SAC: update as fast as possible instead of the paper's update-to-data ratio.")
+    credit_window: int = Field(256, ge=1, description="Env steps actors may run ahead of the learner's updates, per actor.")
+    metrics_interval_s: float = Field(1.0, gt=0, description="Seconds between metrics messages.")
+    max_updates_per_poll: int = Field(16, ge=1, description="Updates between two looks at the inbox (keeps ingestion live).")
+
+
+class ActorSettings(Section):
+    """An actor process."""
+
+    id: str = Field("", description="Actor id (letters, digits, - and _); default: the host name.")
+    batch: int = Field(64, ge=1, le=4096, description="Transitions per message.")
+    first_credit_timeout_s: float = Field(120.0, gt=0, description="Give up if no learner grants credit within this time.")
+
+
+class RecorderSettings(Section):
+    """The recorder process."""
+
+    log_dir: str = Field("runs/logs", description="MCAP files go to <log_dir>/<run_id>-<start time>.mcap.")
+
+
+class ServiceConfig(BaseSettings):
+    """Shared by `spf learner`, `spf actor`, `spf recorder` and `spf up`."""
+
+    model_config = SettingsConfigDict(env_prefix="SPF_", env_nested_delimiter="__", extra="forbid")
+
+    run_id: str = Field("run0", description="Run id: the key prefix spf/<run_id>/ of every stream.")
+    bus: BusConfig = Field(default_factory=BusConfig)
+    agent: AgentRecipe = Field(default_factory=AgentRecipe)
+    learner: LearnerSettings = Field(default_factory=LearnerSettings)
+    actor: ActorSettings = Field(default_factory=ActorSettings)
+    recorder: RecorderSettings = Field(default_factory=RecorderSettings)
+
+    @classmethod
+    def settings_customise_sources(cls, settings_cls: type[BaseSettings], init_settings: PydanticBaseSettingsSource,
+                                   env_settings: PydanticBaseSettingsSource, dotenv_settings: PydanticBaseSettingsSource,
+                                   file_secret_settings: PydanticBaseSettingsSource):
+        # Flags (init) over environment variables; the file is merged under both by `load_settings`.
+        return init_settings, env_settings
+
+    def actor_id(self) -> str:
+        return self.actor.id or "".join(c if c.isalnum() or c in "-_" else "-" for c in socket.gethostname())
+
+    def actor_seed(self, actor_id: str) -> int:
+        """run seed + actor id for numeric ids (spf up uses 0, 1, ...); a stable hash otherwise."""
+        offset = int(actor_id) if actor_id.isdigit() else zlib.crc32(actor_id.encode()) % 100_000
+        return self.agent.seed + 1 + offset
+
+
+class ConfigError(ValueError):
+    """A bad configuration value; the message names the field."""
+
+
+def read_config_file(path: str | os.PathLike) -> dict[str, Any]:
+    path = Path(path)
+    if not path.exists():
+        raise ConfigError(f"config file {path} does not exist")
+    text = path.read_text()
+    if path.suffix == ".json":
+        return json.loads(text)
+    import tomllib
+
+    return tomllib.loads(text)
+
+
+def load_settings(config_file: str | None = None, flags: dict[str, Any] | None = None) -> ServiceConfig:
+    """File < env vars < flags, validated; the algorithmic recipe is resolved once to fail early."""
+    file_values = read_config_file(config_file) if config_file else {}
+    try:
+        from_env = ServiceConfig()  # environment only: tells which fields the env set
+        env_values = from_env.model_dump(exclude_unset=True)
+        merged = deep_merge(deep_merge(file_values, env_values), flags or {})
+        cfg = ServiceConfig(**merged)
+        cfg.agent.resolve()
+    except (ValidationError, ValueError) as exc:
+        raise ConfigError(f"bad configuration: {exc}") from exc
+    return cfg

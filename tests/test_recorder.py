@@ -1,0 +1,214 @@
+"""The recorder writes what the bus carried, byte for byte, into one readable MCAP file."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from mcap.exceptions import McapError
+from mcap.reader import make_reader
+
+from services import bus, wire
+from services.recorder import CONFIG_METADATA, Recorder, RecorderError, format_inspection, inspect_mcap
+
+RUN = "rec-test"
+CONFIG = {"run": RUN, "algo": "sac", "seed": 3, "sac": {"batch_size": 256, "gamma": 0.99}}
+
+
+def free_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+def wait_until(condition, timeout: float = 10.0) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if condition():
+            return True
+        time.sleep(0.01)
+    return condition()
+
+
+@pytest.fixture
+def lone_session():
+    session = bus.open_session(bus.BusConfig(listen=[f"tcp/127.0.0.1:{free_port()}"]))
+    yield session
+    session.close()
+
+
+@pytest.fixture
+def sessions():
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    recorder_side = bus.open_session(bus.BusConfig(listen=[endpoint]))
+    sender_side = bus.open_session(bus.BusConfig(connect=[endpoint]))
+    yield recorder_side, sender_side
+    sender_side.close()
+    recorder_side.close()
+
+
+def transition_payload(stamp: wire.Stamper, first_step: int, n: int = 64) -> bytes:
+    rng = np.random.default_rng(first_step)
+    return wire.encode(wire.TransitionBatch(
+        stamp(), policy_version=1, first_step=first_step, obs=rng.normal(size=(n, 5)), act=rng.normal(size=(n, 2)),
+        rew=rng.normal(size=n), next_obs=rng.normal(size=(n, 5)), terminated=np.zeros(n, bool),
+        truncated=np.zeros(n, bool), episode=np.zeros(n, np.int64)))
+
+
+def publish_all(session, streams: dict[str, list[bytes]]) -> None:
+    """Put every payload of every key, waiting first for the recorder to match each publisher."""
+    publishers = {key: bus.data_publisher(session, key) for key in streams}
+    for publisher in publishers.values():
+        assert bus.wait_for_subscriber(publisher, timeout=5.0)
+    for key, payloads in streams.items():
+        for payload in payloads:
+            publishers[key].put(payload)
+
+
+def recorded_stream(tmp_path, sessions):
+    """Record transitions, metrics, an episode and one malformed payload; return (path, sent)."""
+    recorder_side, sender_side = sessions
+    actor, learner = wire.Stamper(RUN, "actor-0"), wire.Stamper(RUN, "learner")
+    sent = {
+        wire.transitions_key(RUN, "actor-0"): [transition_payload(actor, 64 * i) for i in range(50)],
+        wire.metrics_key(RUN, "learner"): [
+            wire.encode(wire.Metrics(learner(), values={"loss": 0.5 / (i + 1), "updates": i})) for i in range(5)],
+        wire.episodes_key(RUN, "actor-0"): [wire.encode(wire.Episode(
+            wire.Stamper(RUN, "actor-0")(), ret=-3.5, length=1000, policy_version=1, env_steps=1000))],
+        wire.metrics_key(RUN, "broken"): [b"\xc1 definitely not msgpack"],
+    }
+    path = tmp_path / "logs" / f"{RUN}.mcap"
+    recorder = Recorder(recorder_side, RUN, path, CONFIG)
+    publish_all(sender_side, sent)
+    total = sum(len(p) for p in sent.values())
+    assert wait_until(lambda: sum(recorder.counts().get(key, 0) for key in sent) == total)
+    counts = recorder.counts()
+    rejects = recorder.rejects.counts()
+    recorder.close()
+    return path, sent, counts, rejects
+
+
+def test_recording_keeps_one_channel_per_key_with_identical_bytes(tmp_path, sessions):
+    path, sent, counts, rejects = recorded_stream(tmp_path, sessions)
+    assert {key: counts[key] for key in sent} == {key: len(p) for key, p in sent.items()}
+    assert rejects["malformed"] == 1
+    with open(path, "rb") as stream:
+        reader = make_reader(stream)
+        received: dict[str, list[bytes]] = {}
+        for schema, channel, message in reader.iter_messages(log_time_order=False):
+            if channel.message_encoding == "msgpack":
+                assert schema is None and channel.schema_id == 0
+                received.setdefault(channel.topic, []).append(message.data)
+        summary = reader.get_summary()
+        metadata = {record.name: record.metadata for record in reader.iter_metadata()}
+    assert received == sent
+    assert sorted(c.topic for c in summary.channels.values() if c.message_encoding == "msgpack") == sorted(sent)
+    assert json.loads(metadata[CONFIG_METADATA]["sac"]) == CONFIG["sac"]
+    assert metadata[CONFIG_METADATA]["algo"] == '"sac"'
+
+
+def test_publish_time_is_the_header_time_and_log_time_the_receive_time(tmp_path, sessions):
+    path, sent, _, _ = recorded_stream(tmp_path, sessions)
+    with open(path, "rb") as stream:
+        for _, channel, message in make_reader(stream).iter_messages(topics=[wire.transitions_key(RUN, "actor-0")]):
+            batch = wire.decode(message.data, wire.TransitionBatch, RUN)
+            assert message.publish_time == int(batch.header.t * 1e9)
+            assert message.sequence == batch.header.seq
+            assert 0 <= message.log_time - message.publish_time < 10e9
+
+
+def test_scalar_streams_also_get_a_json_channel_with_a_schema(tmp_path, sessions):
+    path, _, counts, _ = recorded_stream(tmp_path, sessions)
+    json_topic = wire.metrics_key(RUN, "learner") + "/json"
+    with open(path, "rb") as stream:
+        decoded = [(schema, channel, json.loads(message.data))
+                   for schema, channel, message in make_reader(stream).iter_messages(topics=[json_topic])]
+    assert len(decoded) == 5 == counts[json_topic]
+    schema, channel, first = decoded[0]
+    assert channel.message_encoding == "json" and schema.encoding == "jsonschema"
+    assert json.loads(schema.data)["properties"]["values"]["type"] == "object"
+    assert first["values"] == {"loss": 0.5, "updates": 0} and first["sender"] == "learner"
+    assert wire.metrics_key(RUN, "broken") + "/json" not in counts
+
+
+def test_inspect_mcap_reports_channels_counts_span_and_config(tmp_path, sessions):
+    path, sent, _, _ = recorded_stream(tmp_path, sessions)
+    info = inspect_mcap(path)
+    counts = {c["topic"]: c["count"] for c in info["channels"]}
+    assert info["complete"]
+    for key, payloads in sent.items():
+        assert counts[key] == len(payloads)
+    assert counts[wire.episodes_key(RUN, "actor-0") + "/json"] == 1
+    assert info["message_count"] == sum(counts.values())
+    assert info["config"] == CONFIG
+    assert 0 <= info["duration_s"] < 10 and info["end_ns"] >= info["start_ns"] > 0
+    report = format_inspection(info)
+    assert wire.transitions_key(RUN, "actor-0") in report and "50" in report and "complete" in report
+
+
+def test_inspect_mcap_recovers_complete_chunks_of_a_file_without_footer(tmp_path, sessions):
+    path, sent, _, _ = recorded_stream(tmp_path, sessions)
+    torn = tmp_path / "torn.mcap"
+    shutil.copy(path, torn)
+    with open(torn, "r+b") as stream:
+        stream.truncate(os.path.getsize(torn) - 200)
+    info = inspect_mcap(torn)
+    assert not info["complete"]
+    assert info["config"] == CONFIG
+    assert {c["topic"]: c["count"] for c in info["channels"]}[wire.transitions_key(RUN, "actor-0")] == 50
+
+
+RECORDER_PROCESS = """
+import sys, time
+from services import bus
+from services.recorder import Recorder
+session = bus.open_session(bus.BusConfig(listen=[sys.argv[1]]))
+recorder = Recorder(session, sys.argv[2], sys.argv[3], {"seed": 1}, flush_interval_s=0.2)
+print("ready", flush=True)
+time.sleep(60)
+"""
+
+
+def test_killed_recorder_loses_at_most_the_chunk_in_progress(tmp_path):
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    path = tmp_path / "killed.mcap"
+    process = subprocess.Popen([sys.executable, "-c", RECORDER_PROCESS, endpoint, RUN, str(path)],
+                               stdout=subprocess.PIPE, text=True)
+    try:
+        assert process.stdout.readline().strip() == "ready"
+        sender = bus.open_session(bus.BusConfig(connect=[endpoint]))
+        actor = wire.Stamper(RUN, "actor-0")
+        sent = [transition_payload(actor, 64 * i) for i in range(20)]
+        publish_all(sender, {wire.transitions_key(RUN, "actor-0"): sent})
+        time.sleep(1.0)
+        sender.close()
+    finally:
+        process.send_signal(signal.SIGKILL)
+        process.wait(10)
+    with open(path, "rb") as stream:
+        with pytest.raises(McapError):
+            make_reader(stream).get_summary()
+    info = inspect_mcap(path)
+    assert not info["complete"] and info["config"] == {"seed": 1}
+    assert {c["topic"]: c["count"] for c in info["channels"]} == {wire.transitions_key(RUN, "actor-0"): 20}
+
+
+def test_unwritable_directory_raises_a_clear_recorder_error(tmp_path, lone_session):
+    blocker = tmp_path / "not-a-directory"
+    blocker.write_text("a file where the log directory should be")
+    with pytest.raises(RecorderError, match="cannot create MCAP file .*writable"):
+        Recorder(lone_session, RUN, blocker / "run.mcap", CONFIG)
+
+
+@pytest.mark.skipif(not os.path.exists("/dev/full"), reason="needs /dev/full to simulate a full disk")
+def test_full_disk_raises_a_clear_recorder_error(lone_session):
+    with pytest.raises(RecorderError, match="No space left"):
+        Recorder(lone_session, RUN, "/dev/full", CONFIG)
