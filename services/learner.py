@@ -82,6 +82,7 @@ class Learner:
         self._alive_events: list[tuple[str, bool]] = []
         self._eval_thread: threading.Thread | None = None
         self._eval_queue: list[int] = []
+        self._last_scheduled = -1
         self.ckpt_path = Path(cfg.learner.checkpoint_dir) / self.run_id / "latest.pt"
         if cfg.learner.resume:
             self.resume()
@@ -252,13 +253,15 @@ class Learner:
     def maybe_evaluate(self, publish_eval, final: bool = False) -> None:
         while self.env_steps >= self.next_eval and self.pretrained:
             self._eval_queue.append(self.next_eval)
+            self._last_scheduled = self.next_eval
             self.next_eval += self.rc.train.eval_interval
-        if final and (not self._eval_queue or self._eval_queue[-1] != self.env_steps):
+        if final and self._last_scheduled != self.env_steps:
             self._eval_queue.append(self.env_steps)
+            self._last_scheduled = self.env_steps
         if self._eval_queue and (self._eval_thread is None or not self._eval_thread.is_alive()):
             at = self._eval_queue.pop(0)
             policy = make_policy(self.rc, self.obs_dim, self.act_dim)
-            policy.load_state_dict(self.agent.policy_state())
+            policy.load_state_dict(self.agent.policy.state_dict())
             version = self.version
             self._eval_thread = threading.Thread(target=self.run_eval, args=(policy, version, at, publish_eval),
                                                  daemon=True, name="evaluator")

@@ -29,7 +29,7 @@ def load_weights(policy: Policy, msg: wire.Weights, obs_dim: int, act_dim: int) 
     if (msg.obs_dim, msg.act_dim) != (obs_dim, act_dim):
         raise WeightsMismatch(f"weights v{msg.version} for obs dim {msg.obs_dim} / act dim {msg.act_dim}, "
                               f"env has {obs_dim} / {act_dim}")
-    own = policy.state_dict()
+    own = {k: v for k, v in policy.state_dict().items() if v.is_floating_point()}
     missing, extra = sorted(own.keys() - msg.tensors.keys()), sorted(msg.tensors.keys() - own.keys())
     if missing or extra:
         raise WeightsMismatch(f"weights v{msg.version} ({msg.algo}-{msg.aux}) do not fit this policy: "

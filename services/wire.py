@@ -253,7 +253,8 @@ def _require_text(value: Any, name: str, max_len: int = MAX_TEXT_LEN, allow_empt
 def _as_array(value: Any, dtype: np.dtype, name: str) -> np.ndarray:
     """``value`` as a C-contiguous array of ``dtype`` (no copy when it already is one)."""
     try:
-        array = np.ascontiguousarray(value, dtype=dtype)
+        # np.asarray, not np.ascontiguousarray: the latter turns 0-d arrays into shape (1,).
+        array = np.asarray(value, dtype=dtype, order="C")
     except (TypeError, ValueError) as error:
         raise WireError("malformed", f"{name} is not convertible to {dtype.str}: {error}") from None
     if array.size > MAX_ARRAY_ELEMENTS:

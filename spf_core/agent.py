@@ -88,6 +88,11 @@ class Policy(nn.Module):
         return (a[0], logp[0]) if single else (a, logp)
 
 
+def policy_tensors(policy: Policy) -> dict[str, torch.Tensor]:
+    """A policy's floating-point state (weights, normaliser and BatchNorm statistics) as CPU float32."""
+    return {k: v.detach().to("cpu", torch.float32) for k, v in policy.state_dict().items() if v.is_floating_point()}
+
+
 def _phi_s(cfg: RunConfig, obs_dim: int) -> tuple[nn.Module, int]:
     if cfg.aux.kind == "raw":
         return nn.Identity(), obs_dim
@@ -138,8 +143,8 @@ class Agent(nn.Module):
         return self.policy.act(obs, deterministic)
 
     def policy_state(self) -> dict[str, torch.Tensor]:
-        """The tensors an actor needs, on the CPU, float32."""
-        return {k: v.detach().to("cpu", torch.float32) for k, v in self.policy.state_dict().items()}
+        """The tensors an actor needs, on the CPU, float32 (BatchNorm's integer step counter is not needed)."""
+        return policy_tensors(self.policy)
 
     # ---- learning -----------------------------------------------------------------------
     @property

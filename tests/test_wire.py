@@ -364,3 +364,11 @@ def test_decoding_arbitrary_bytes_raises_only_wire_error(payload, expected_type)
         wire.decode(payload, expected_type, RUN)
     except WireError as error:
         assert error.kind in wire.REJECT_KINDS
+
+
+def test_zero_dim_tensors_keep_their_shape():
+    import numpy as np
+
+    msg = wire.Weights(wire.Header("r", "learner", 0, 0.0), version=1, updates=0, env_steps=0, obs_dim=3, act_dim=1,
+                       algo="sac", aux="spf", tensors={"scalar": np.ones((), np.float32)})
+    assert wire.decode(wire.encode(msg), wire.Weights, "r").tensors["scalar"].shape == ()

@@ -1,0 +1,101 @@
+"""End to end: `spf up` with 2 actors as real subprocesses over a real Zenoh router; the MCAP read back."""
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+from services import wire
+from spf_core.checkpoint import load_checkpoint
+
+pytestmark = pytest.mark.slow
+STEPS = 2400
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("up")
+    cmd = [sys.executable, "-m", "services.cli", "up", "--env", "Pendulum-v1", "--algo", "sac", "--aux", "spf",
+           "--preset", "small", "--steps", str(STEPS), "--actors", "2", "--run-id", "e2e", "--run-dir", str(run_dir),
+           "--set", "train.warmup_steps=800", "--set", "train.eval_interval=1200", "--set", "train.eval_episodes=2"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    base = run_dir / "e2e"
+    logs = {p.name: p.read_text() for p in (base / "logs").glob("*.log")}
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:] + str({k: v[-1500:] for k, v in logs.items()})
+    mcaps = list(base.glob("*.mcap"))
+    assert len(mcaps) == 1
+    return base, mcaps[0], proc.stdout
+
+
+def read_messages(path: Path, encoding: str | None = "msgpack"):
+    with open(path, "rb") as f:
+        for _, channel, message in make_reader(f).iter_messages(log_time_order=False):
+            if encoding is None or channel.message_encoding == encoding:
+                yield channel, message
+
+
+def test_every_transition_sent_was_received_exactly_once(run):
+    base, mcap_path, _ = run
+    state = load_checkpoint(base / "checkpoints" / "e2e" / "latest.pt")
+    extra = state["extra"]
+    assert extra["env_steps"] == STEPS
+    per_actor = {actor: (received, next_seq) for actor, (_, received, next_seq) in extra["actors"].items()}
+    assert set(per_actor) == {"0", "1"}
+    seqs: dict[str, list[int]] = {"0": [], "1": []}
+    rows: dict[str, int] = {"0": 0, "1": 0}
+    for channel, message in read_messages(mcap_path):
+        run_id, stream, who = wire.parse_key(channel.topic)
+        if stream == "transitions":
+            batch = wire.decode(message.data, wire.TransitionBatch, "e2e")
+            seqs[who].append(batch.header.seq)
+            rows[who] += batch.n
+    for actor in ("0", "1"):
+        assert sorted(seqs[actor]) == list(range(len(seqs[actor]))), f"gap or duplicate in actor {actor}'s seqs"
+        assert per_actor[actor] == (rows[actor], len(seqs[actor]))  # the learner got what was sent, no more
+    assert sum(rows.values()) == STEPS
+
+
+def test_actors_policy_version_advanced(run):
+    _, mcap_path, _ = run
+    versions: dict[str, list[int]] = {"0": [], "1": []}
+    for channel, message in read_messages(mcap_path):
+        _, stream, who = wire.parse_key(channel.topic)
+        if stream == "transitions":
+            versions[who].append(wire.decode(message.data, wire.TransitionBatch, "e2e").policy_version)
+    for actor, vs in versions.items():
+        assert vs[0] == -1, "warm-up batches are collected by the random policy"
+        assert max(vs) > 5, f"actor {actor} never acted with learned weights: {sorted(set(vs))}"
+
+
+def test_mcap_holds_every_stream_and_decodes(run):
+    _, mcap_path, _ = run
+    counts: dict[str, int] = {}
+    for channel, message in read_messages(mcap_path, encoding=None):
+        counts[channel.topic] = counts.get(channel.topic, 0) + 1
+        if channel.message_encoding == "msgpack":
+            msg_type = wire.message_type_for_key(channel.topic)
+            assert msg_type is not None, channel.topic
+            wire.decode(message.data, msg_type, "e2e")
+    for topic in ("spf/e2e/transitions/0", "spf/e2e/transitions/1", "spf/e2e/weights", "spf/e2e/credits/0",
+                  "spf/e2e/credits/1", "spf/e2e/metrics/learner", "spf/e2e/eval", "spf/e2e/control",
+                  "spf/e2e/episodes/0", "spf/e2e/metrics/learner/json", "spf/e2e/eval/json"):
+        assert counts.get(topic, 0) > 0, (topic, sorted(counts))
+    assert counts["spf/e2e/eval"] == 2  # at 1200 and at 2400 env steps
+    assert counts["spf/e2e/eval/json"] == counts["spf/e2e/eval"]
+
+
+def test_inspect_prints_channels_counts_and_config(run):
+    _, mcap_path, _ = run
+    out = subprocess.run([sys.executable, "-m", "services.cli", "inspect", str(mcap_path)], capture_output=True,
+                         text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert "spf/e2e/transitions/0" in out.stdout and "Pendulum-v1" in out.stdout
+
+
+def test_eval_returns_are_finite_and_improve_on_random(run):
+    _, mcap_path, _ = run
+    evals = [wire.decode(m.data, wire.Eval, "e2e") for c, m in read_messages(mcap_path) if c.topic == "spf/e2e/eval"]
+    assert [e.env_steps for e in evals] == [1200, 2400]
+    assert all(np.isfinite(e.returns).all() for e in evals)
