@@ -1,0 +1,113 @@
+"""Late joiners, wrong-shape weights and bad messages, against real service processes on a real router."""
+from __future__ import annotations
+
+import threading
+
+import msgpack
+import numpy as np
+import pytest
+
+from services import bus, wire
+from spf_core.checkpoint import load_checkpoint
+from tests.topology import Topology, wait_until
+
+pytestmark = pytest.mark.slow
+RUN = "faults"
+AGENT = {"SPF_AGENT__ENV": "Pendulum-v1", "SPF_AGENT__ALGO": "sac", "SPF_AGENT__AUX": "raw",
+         "SPF_AGENT__PRESET": "small", "SPF_AGENT__STEPS": "6000",
+         "SPF_AGENT__OVERRIDES": '{"train": {"warmup_steps": 500, "eval_interval": 100000, "eval_episodes": 1}}'}
+
+
+class Tap:
+    """A test-side session recording decoded messages of the run."""
+
+    def __init__(self, session):
+        self.lock = threading.Lock()
+        self.first_version: dict[str, int] = {}
+        self.actor_metrics: dict[str, dict] = {}
+        self.learner_metrics: dict = {}
+        self.weights_version = 0
+        self.subs = [bus.subscribe(session, wire.run_wildcard(RUN), self.on_message)]
+
+    def on_message(self, key: str, payload: bytes) -> None:
+        try:
+            _, stream, who = wire.parse_key(key)
+        except ValueError:
+            return
+        with self.lock:
+            try:
+                if stream == "transitions":
+                    self.first_version.setdefault(who, wire.decode(payload, wire.TransitionBatch, RUN).policy_version)
+                elif stream == "metrics" and who == "learner":
+                    self.learner_metrics = wire.decode(payload, wire.Metrics, RUN).values
+                elif stream == "metrics":
+                    self.actor_metrics[who] = wire.decode(payload, wire.Metrics, RUN).values
+                elif stream == "weights":
+                    self.weights_version = wire.decode(payload, wire.Weights, RUN).version
+            except wire.WireError:
+                pass  # the tests' own bad messages
+
+
+def valid_batch(sender: str, seq: int, obs_dim: int = 3, run: str = RUN, n: int = 4) -> wire.TransitionBatch:
+    obs = np.zeros((n, obs_dim), np.float32)
+    return wire.TransitionBatch(wire.Header(run, sender, seq, 0.0), policy_version=0, first_step=0, obs=obs,
+                                act=np.zeros((n, 1), np.float32), rew=np.zeros(n), next_obs=obs,
+                                terminated=np.zeros(n, bool), truncated=np.zeros(n, bool), episode=np.zeros(n, np.int64))
+
+
+def bad_payloads() -> dict[str, bytes]:
+    good = wire.encode(valid_batch("intruder", 0))
+    wire_map = msgpack.unpackb(good)
+    nan = dict(wire_map, rew={"dtype": "<f4", "shape": [4], "data": np.full(4, np.nan, np.float32).tobytes()})
+    bomb = dict(wire_map, obs={"dtype": "<f4", "shape": [2**40, 3], "data": b""})
+    return {"malformed": b"\x00not msgpack at all", "truncated": good[: len(good) // 2],
+            "version": msgpack.packb(dict(wire_map, v=99)), "run": wire.encode(valid_batch("intruder", 1, run="other")),
+            "shape": wire.encode(valid_batch("intruder", 2, obs_dim=5)), "nonfinite": msgpack.packb(nan),
+            "too_large": msgpack.packb(bomb)}
+
+
+@pytest.fixture
+def topology(tmp_path):
+    topo = Topology(tmp_path, RUN, AGENT)
+    topo.start_router()
+    yield topo
+    topo.stop()
+
+
+def test_late_actor_gets_weights_at_once_and_bad_input_is_counted_not_fatal(topology):
+    session = topology.session()
+    try:
+        tap = Tap(session)
+        topology.start("learner", "learner")
+        topology.start("actor-0", "actor", "--id", "0")
+        assert wait_until(lambda: tap.weights_version >= 3, 120), topology.log("learner") + topology.log("actor-0")
+
+        topology.start("actor-late", "actor", "--id", "late")
+        assert wait_until(lambda: "late" in tap.first_version, 60), topology.log("actor-late")
+        assert tap.first_version["late"] >= 1, "a late actor must act with the current weights from its first batch"
+        assert tap.first_version["0"] == -1
+
+        # Weights of another shape (an 11-dim task) on the weights key: the actors refuse them, clearly.
+        bad = wire.Weights(wire.Header(RUN, "learner", 0, 0.0), version=10_000, updates=0, env_steps=0, obs_dim=11,
+                           act_dim=3, algo="sac", aux="raw", tensors={"actor.net.0.weight": np.zeros((64, 11))})
+        session.put(wire.weights_key(RUN), wire.encode(bad))
+        for kind, payload in bad_payloads().items():
+            session.put(wire.transitions_key(RUN, "intruder"), payload)
+        session.put(wire.transitions_key(RUN, "stranger"), wire.encode(valid_batch("stranger", 0)))  # no credit
+
+        assert topology.wait("learner", 180) == 0, topology.log("learner")
+        assert topology.wait("actor-0", 30) == 0
+        assert topology.wait("actor-late", 30) == 0
+        log = topology.log("actor-0")
+        assert "weights v10000 for obs dim 11 / act dim 3, env has 3 / 1" in log, log[-2000:]
+        m = tap.learner_metrics
+        for kind in bad_payloads():
+            assert m[f"rejected_{kind}"] >= 1, (kind, m)
+        assert m["over_credit"] == 1
+        assert m["env_steps"] == 6000 and m["gaps"] == 0 and m["duplicates"] == 0
+        state = load_checkpoint(topology.tmp / "ckpt" / RUN / "latest.pt")
+        assert state["extra"]["env_steps"] == 6000
+        assert all(np.isfinite(v.numpy()).all() for v in state["agent"]["modules"].values() if v.is_floating_point())
+        assert state["extra"]["actors"]["stranger"][1] == 0  # known, but nothing of it stored
+    finally:
+        session.close()
