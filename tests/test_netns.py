@@ -1,0 +1,158 @@
+"""Across machines: router, learner and actor on three network hosts, joined only via the router.
+
+Each "machine" is a Linux network namespace made by this test, wired to the router's namespace
+by its own veth pair and subnet, with no route between learner and actor:
+
+    learner ns 10.200.1.2 ---- 10.200.1.1  router ns  10.200.2.1 ---- 10.200.2.2 actor ns
+                                  (zenoh router on tcp/0.0.0.0:7447, recorder on its loopback)
+
+The services run with `ip netns exec NS spf ...` exactly as on separate hosts: learner and actor
+are Zenoh clients that connect only to the router's address on their own link (the one command
+of deploy/README.md for a remote actor). The router loads deploy/zenoh-router.json5 unchanged.
+The 10.200.x.y addresses exist only inside these namespaces, which are always deleted at the end.
+
+Needs root and iproute2 (`ip netns add` must work); skipped otherwise.
+"""
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import subprocess
+import sys
+
+import pytest
+
+from tests.test_compose_topology import REPO, SPF, Service, base_env, report, start_service, stop_all, wait_exit
+
+STEPS = 1200
+RUN_ID = "netns"
+ROUTER_PORT = 7447
+LINKS = {  # namespace role -> (router side address, host side address), one /24 each
+    "learner": ("10.200.1.1", "10.200.1.2"),
+    "actor": ("10.200.2.1", "10.200.2.2"),
+}
+
+
+def ip(*args: str, check: bool = True) -> subprocess.CompletedProcess:
+    return subprocess.run(["ip", *args], capture_output=True, text=True, check=check, timeout=30)
+
+
+def netns_unavailable() -> str | None:
+    """Why this test cannot run here, or None."""
+    if os.geteuid() != 0:
+        return "needs root to create network namespaces"
+    if shutil.which("ip") is None:
+        return "needs iproute2's `ip`"
+    probe = f"spfprobe{os.getpid()}"
+    added = ip("netns", "add", probe, check=False)
+    if added.returncode != 0:
+        return f"`ip netns add` failed: {added.stderr.strip()}"
+    try:
+        entered = subprocess.run(["ip", "netns", "exec", probe, "true"], check=False, capture_output=True,
+                                 text=True, timeout=30)
+        if entered.returncode != 0:
+            return f"`ip netns exec` failed: {entered.stderr.strip()}"
+    finally:
+        ip("netns", "del", probe, check=False)
+    return None
+
+
+@pytest.fixture
+def hosts():
+    """Three namespaces, router <-> learner and router <-> actor; deleted (and emptied) at teardown."""
+    reason = netns_unavailable()
+    if reason:
+        pytest.skip(reason)
+    tag = os.getpid() % 100_000
+    names = {role: f"spf{tag}{role}" for role in ("router", "learner", "actor")}
+    created: list[str] = []
+    try:
+        for name in names.values():
+            ip("netns", "add", name)
+            created.append(name)
+            ip("-n", name, "link", "set", "lo", "up")  # `ip netns exec` starts with lo down
+        for role, (router_addr, host_addr) in LINKS.items():
+            router_end, host_end = f"to-{role}", "to-router"
+            ip("link", "add", router_end, "netns", names["router"], "type", "veth",
+               "peer", "name", host_end, "netns", names[role])
+            ip("-n", names["router"], "addr", "add", f"{router_addr}/24", "dev", router_end)
+            ip("-n", names[role], "addr", "add", f"{host_addr}/24", "dev", host_end)
+            ip("-n", names["router"], "link", "set", router_end, "up")
+            ip("-n", names[role], "link", "set", host_end, "up")
+        yield names
+    finally:
+        for name in created:
+            for pid in ip("netns", "pids", name, check=False).stdout.split():
+                try:  # only processes this test started can live in its namespaces
+                    os.kill(int(pid), 9)
+                except (ProcessLookupError, ValueError):
+                    pass
+            ip("netns", "del", name, check=False)
+
+
+def in_ns(name: str) -> tuple[str, ...]:
+    return ("ip", "netns", "exec", name)
+
+
+def wait_for_router(ns: str, address: str, timeout: float, router: Service) -> None:
+    """From namespace `ns`, wait until tcp/address:7447 accepts connections."""
+    probe = ("import socket, sys, time\n"
+             f"deadline = time.monotonic() + {timeout}\n"
+             "while time.monotonic() < deadline:\n"
+             "    with socket.socket() as s:\n"
+             "        s.settimeout(0.5)\n"
+             f"        if s.connect_ex(({address!r}, {ROUTER_PORT})) == 0: sys.exit(0)\n"
+             "    time.sleep(0.1)\n"
+             "sys.exit(1)\n")
+    done = subprocess.run([*in_ns(ns), sys.executable, "-c", probe], check=False, capture_output=True, text=True,
+                          timeout=timeout + 10)
+    assert done.returncode == 0, f"router not reachable at {address}:{ROUTER_PORT} from {ns}\n{router.tail()}"
+
+
+def service_env(connect: str, **extra: str) -> dict[str, str]:
+    return {**base_env(), "SPF_RUN_ID": RUN_ID, "SPF_BUS__MODE": "client",
+            "SPF_BUS__CONNECT": f'["tcp/{connect}:{ROUTER_PORT}"]', "SPF_AGENT__ENV": "Pendulum-v1",
+            "SPF_AGENT__ALGO": "sac", "SPF_AGENT__AUX": "raw", "SPF_AGENT__PRESET": "small",
+            "SPF_AGENT__STEPS": str(STEPS), **extra}
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(240)
+def test_learner_and_actor_on_separate_hosts_train_through_the_router(hosts, tmp_path):
+    from spf_core.checkpoint import load_checkpoint
+
+    unreachable = ip("-n", hosts["actor"], "route", "get", LINKS["learner"][1], check=False)
+    assert unreachable.returncode != 0, "actor host must reach the learner only through the router"
+
+    logs, checkpoints = tmp_path / "service-logs", tmp_path / "checkpoints"
+    services: list[Service] = []
+    try:
+        router = start_service("router", [SPF, "router", "--config", str(REPO / "deploy" / "zenoh-router.json5")],
+                               base_env(), logs, prefix=in_ns(hosts["router"]))
+        services.append(router)
+        for role, (router_addr, _) in LINKS.items():
+            wait_for_router(hosts[role], router_addr, 20, router)
+        recorder = start_service("recorder", [SPF, "recorder"],
+                                 service_env("127.0.0.1", SPF_RECORDER__LOG_DIR=str(tmp_path / "mcap")),
+                                 logs, prefix=in_ns(hosts["router"]))
+        learner = start_service("learner", [SPF, "learner"],
+                                service_env(LINKS["learner"][0], SPF_LEARNER__CHECKPOINT_DIR=str(checkpoints)),
+                                logs, prefix=in_ns(hosts["learner"]))
+        actor = start_service("actor", [SPF, "actor"], service_env(LINKS["actor"][0], SPF_ACTOR__ID="remote-1"),
+                              logs, prefix=in_ns(hosts["actor"]))
+        services += [recorder, learner, actor]
+        wait_exit([learner], timeout=150)
+        wait_exit([actor, recorder], timeout=30)
+        for service in (learner, actor, recorder):
+            assert service.proc.returncode == 0, f"{service.name} did not exit 0\n{report(services)}"
+        stop_all([router])
+        assert router.proc.returncode == 0, router.tail()
+    finally:
+        stop_all(services)
+
+    extra = load_checkpoint(checkpoints / RUN_ID / "latest.pt")["extra"]
+    assert extra["env_steps"] >= STEPS, extra
+    logged = re.search(r"step budget reached at (\d+) env steps", learner.log.read_text())
+    assert logged and int(logged.group(1)) == extra["env_steps"], learner.tail()
+    assert list((tmp_path / "mcap").glob("*.mcap")), "recorder on the router host wrote no MCAP file"
