@@ -169,9 +169,10 @@ class Learner:
     def train(self) -> bool:
         """Do up to max_updates_per_poll updates; True if any work was done."""
         if not self.pretrained:
-            if self.env_steps < self.warmup or len(self.buffer) == 0:
+            if self.env_steps < self.warmup:
                 return False
-            self.metrics.update(self.agent.pretrain(self.buffer, self.rc.train.pretrain_updates))
+            if len(self.buffer):  # no warm-up at all: nothing to pre-train on
+                self.metrics.update(self.agent.pretrain(self.buffer, self.rc.train.pretrain_updates))
             self.pretrained = True
             self.epoch_start = self.env_steps
             return True

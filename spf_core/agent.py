@@ -75,17 +75,27 @@ class Policy(nn.Module):
     def forward(self, obs: torch.Tensor, deterministic: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
         return self.from_normalized(self.obs_norm(obs), deterministic)
 
-    @torch.no_grad()
     def act(self, obs: np.ndarray, deterministic: bool = False) -> tuple[np.ndarray, np.ndarray]:
-        """Numpy [D] or [N, D] -> (action, behaviour log-prob); eval mode (BatchNorm running stats)."""
+        """Numpy [D] or [N, D] -> (action, behaviour log-prob); eval mode (BatchNorm running stats).
+
+        On the actors' hot path (one call per env step): no mode switch unless needed, no autograd.
+        """
         was_training = self.training
-        self.eval()
-        x = torch.as_tensor(np.asarray(obs, np.float32), device=next(self.parameters()).device)
-        single = x.ndim == 1
-        a, logp = self(x.unsqueeze(0) if single else x, deterministic)
-        self.train(was_training)
+        if was_training:
+            self.eval()
+        with torch.inference_mode():
+            x = torch.from_numpy(np.asarray(obs, np.float32))
+            if x.device != self._device():
+                x = x.to(self._device())
+            single = x.ndim == 1
+            a, logp = self(x.unsqueeze(0) if single else x, deterministic)
+        if was_training:
+            self.train()
         a, logp = a.cpu().numpy(), logp.cpu().numpy()
         return (a[0], logp[0]) if single else (a, logp)
+
+    def _device(self) -> torch.device:
+        return self.actor.parameters().__next__().device
 
 
 def policy_tensors(policy: Policy) -> dict[str, torch.Tensor]:
