@@ -45,6 +45,8 @@ class BusConfig(BaseModel):
         False, description="Find peers by UDP multicast; off so that a lab LAN does not auto-join other runs.")
     config_file: str | None = Field(
         None, description="Zenoh JSON5 config file (auth, ACL, TLS); fields set here explicitly override it.")
+    connect_timeout_s: float = Field(
+        60.0, ge=0, description="Client mode: keep retrying the router this long at start (services may start first).")
     user: str | None = Field(None, description="Zenoh usrpwd authentication user name (needs password).")
     password: str | None = Field(None, description="Zenoh usrpwd authentication password (needs user).")
 
@@ -99,6 +101,8 @@ def _config_overrides(cfg: BusConfig) -> dict[str, object]:
         overrides["listen/endpoints"] = cfg.listen
     if "multicast_scouting" in explicit:
         overrides["scouting/multicast/enabled"] = cfg.multicast_scouting
+    if cfg.mode == "client" and "connect_timeout_s" in explicit:
+        overrides["connect/timeout_ms"] = int(cfg.connect_timeout_s * 1000)
     if cfg.user is not None:
         overrides["transport/auth/usrpwd/user"] = cfg.user
         overrides["transport/auth/usrpwd/password"] = cfg.password
@@ -111,7 +115,8 @@ def open_session(cfg: BusConfig) -> zenoh.Session:
         return zenoh.open(zenoh_config(cfg))
     except zenoh.ZError as error:
         raise BusError(
-            f"cannot open Zenoh session (mode={cfg.mode}, connect={cfg.connect}, listen={cfg.listen}): {error}. "
+            f"cannot open Zenoh session (mode={cfg.mode}, connect={cfg.connect}, listen={cfg.listen}): "
+            f"{str(error).rstrip('.')}. "
             f"Is the router/peer up, the endpoint free, and are the credentials right?"
         ) from None
 

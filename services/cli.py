@@ -14,6 +14,8 @@ import typer
 
 from spf_core.config import RunConfig, deep_merge, make_config, parse_override
 
+from .offline_cli import register as register_offline_commands
+
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="SPF: distributed RL with Fourier state-sequence representations.")
 
 EnvOpt = typer.Option("HalfCheetah-v5", "--env", help="gymnasium task id.")
@@ -225,6 +227,10 @@ def inspect(path: str = typer.Argument(..., help="An MCAP file written by the re
     from .recorder import format_inspection, inspect_mcap
 
     typer.echo(format_inspection(inspect_mcap(path)))
+
+
+# replay, learn-offline, eval, recover and plot live in services/offline_cli.py.
+register_offline_commands(app)
 
 
 def main() -> None:

@@ -251,7 +251,11 @@ class Learner:
                 log.info("learner: actor %s up", actor)
 
     # ---- evaluation ----------------------------------------------------------------------------------
-    def maybe_evaluate(self, publish_eval, final: bool = False) -> None:
+    def maybe_evaluate(self, publish_eval, publish_weights, final: bool = False) -> None:
+        """Start the next due evaluation (one at a time, in a thread) on freshly published weights.
+
+        Publishing first makes the evaluated policy exactly the recorded weights of `version`.
+        """
         while self.env_steps >= self.next_eval and self.pretrained:
             self._eval_queue.append(self.next_eval)
             self._last_scheduled = self.next_eval
@@ -261,6 +265,7 @@ class Learner:
             self._last_scheduled = self.env_steps
         if self._eval_queue and (self._eval_thread is None or not self._eval_thread.is_alive()):
             at = self._eval_queue.pop(0)
+            publish_weights()
             policy = make_policy(self.rc, self.obs_dim, self.act_dim)
             policy.load_state_dict(self.agent.policy.state_dict())
             version = self.version
@@ -275,12 +280,12 @@ class Learner:
         self.metrics["eval_return"] = float(np.mean(returns))
         publish_eval(at_steps, version, returns, lengths)
 
-    def finish_evals(self, publish_eval) -> None:
-        self.maybe_evaluate(publish_eval, final=True)
+    def finish_evals(self, publish_eval, publish_weights) -> None:
+        self.maybe_evaluate(publish_eval, publish_weights, final=True)
         while self._eval_queue or (self._eval_thread is not None and self._eval_thread.is_alive()):
             if self._eval_thread is not None:
                 self._eval_thread.join()
-            self.maybe_evaluate(publish_eval)
+            self.maybe_evaluate(publish_eval, publish_weights)
 
     # ---- the loop -------------------------------------------------------------------------------------
     @property
@@ -360,7 +365,7 @@ class Learner:
                 if any(b.granted != before.get(a) for a, b in self.actors.items()) or now - last_credit_pub > 0.5:
                     publish_credits()
                     last_credit_pub = now
-                self.maybe_evaluate(publish_eval)
+                self.maybe_evaluate(publish_eval, publish_weights)
                 if now - t_metrics >= self.cfg.learner.metrics_interval_s:
                     rate = (updates - updates_at_metrics) / (now - t_metrics)
                     metrics_pub.put(wire.encode(wire.Metrics(stamp["metrics"](), values=self.metric_values(rate, inbox))))
@@ -369,8 +374,8 @@ class Learner:
                     item = inbox.get(timeout=0.02)
                     if item is not None:
                         self.ingest(*item)
+            self.finish_evals(publish_eval, publish_weights)
             publish_weights()
-            self.finish_evals(publish_eval)
             self.checkpoint()
             metrics_pub.put(wire.encode(wire.Metrics(stamp["metrics"](), values=self.metric_values(0.0, inbox))))
             reason = "interrupted" if self.stop.is_set() else "step budget reached"

@@ -1,0 +1,277 @@
+"""The offline commands of the `spf` CLI: replay, learn-offline, eval, recover, plot {curves, recovered, dtft}.
+
+    spf replay RUN.mcap --speed max --connect tcp/127.0.0.1:7447 --wait-subscriber
+    spf learn-offline RUN.mcap --aux ofe --updates 5000 --out ofe.pt --eval-episodes 10
+    spf eval RUN.mcap --version latest --episodes 10        (or: spf eval --checkpoint latest.pt)
+    spf recover BROKEN.mcap -o FIXED.mcap
+    spf plot curves a.mcap b.mcap c.mcap -o curves.png --label-by aux
+    spf plot recovered --checkpoint latest.pt --dims 0 1 2 3 -o recovered.png
+    spf plot dtft --checkpoint latest.pt -o dtft.png
+
+`register(app)` adds them to the main app. The heavy imports (torch, matplotlib, zenoh) happen inside
+the commands, so importing the CLI for any other service stays fast.
+"""
+from __future__ import annotations
+
+import signal
+from pathlib import Path
+from typing import Callable, Optional
+
+import typer
+
+# Options that take several values (`--dims 0 1 2 3`, `--topics a b`) collect the values that follow them;
+# click only knows fixed arity, so the extra tokens are picked up from the context.
+MULTI_VALUE = {"allow_extra_args": True}
+
+plot_app = typer.Typer(no_args_is_help=True, help="Figures of recorded runs and SPF agents (PNG, matplotlib Agg).")
+
+
+def register(app: typer.Typer) -> None:
+    """Add the offline commands to the main `spf` app."""
+    app.command("replay", context_settings=MULTI_VALUE)(replay)
+    app.command("learn-offline")(learn_offline)
+    app.command("eval")(eval_policy)
+    app.command("recover")(recover)
+    app.add_typer(plot_app, name="plot")
+
+
+def fail(message: str, code: int = 2) -> typer.Exit:
+    """Print ``spf: message`` on stderr and return the Exit to raise."""
+    typer.echo(f"spf: {message}", err=True)
+    return typer.Exit(code)
+
+
+def extra_values(ctx: typer.Context, given: list, convert: Callable, option: str) -> list:
+    """``given`` plus the values that followed a multi-value option on the command line."""
+    values = list(given)
+    for token in ctx.args:
+        try:
+            values.append(convert(token))
+        except ValueError:
+            raise fail(f"unexpected argument {token!r} (after {option}?)") from None
+    if ctx.args and not given:
+        raise fail(f"unexpected arguments {ctx.args}")
+    return values
+
+
+# ---- replay -------------------------------------------------------------------------------------------------
+def replay(ctx: typer.Context,
+           path: Path = typer.Argument(..., help="A recording written by the spf recorder."),
+           speed: str = typer.Option("1.0", "--speed", help="Pace: 1.0 = as recorded, 2 = twice as fast, max = as fast as possible."),
+           topics: list[str] = typer.Option([], "--topics", help="Zenoh key expressions to replay (default: every wire channel); "
+                                            "relative ones are under spf/<run>/, e.g. 'transitions/*'. Several may follow."),
+           connect: list[str] = typer.Option([], "--connect", help="Zenoh endpoint to connect to (repeatable)."),
+           listen: list[str] = typer.Option([], "--listen", help="Zenoh endpoint to listen on (peer default: tcp/127.0.0.1:0)."),
+           mode: str = typer.Option("peer", "--mode", help="Zenoh mode: peer, client or router."),
+           wait_subscriber: bool = typer.Option(False, "--wait-subscriber", help="Before a key's first message, wait for a subscriber to match it."),
+           wait_timeout: float = typer.Option(5.0, "--wait-timeout", help="Seconds --wait-subscriber waits per key.")) -> None:
+    """Re-publish a recording's wire messages on the Zenoh bus: same keys, identical bytes, log-time order."""
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    from . import bus, offline
+
+    topics = extra_values(ctx, topics, str, "--topics")
+    try:
+        pace = offline.parse_speed(speed)
+        recording = offline.open_recording(path)
+        selected = offline.select_topics(recording, topics)
+        # A replaying peer needs no listener reachable from elsewhere: keep Zenoh's any-interface default off.
+        cfg = bus.BusConfig(mode=mode, connect=connect, listen=listen or (["tcp/127.0.0.1:0"] if mode == "peer" else []))
+    except ValueError as error:  # RecordingError, a bad pattern or speed, pydantic's ValidationError
+        raise fail(str(error)) from None
+    if not selected:
+        raise fail(f"no wire channel of {path} matches {topics}; it has {recording.msgpack_topics}")
+    total = sum(recording.channels[t]["count"] for t in selected)
+    console = Console(stderr=True)
+    try:
+        session = bus.open_session(cfg)
+    except bus.BusError as error:
+        raise fail(str(error)) from None
+    stop = _stop_on_first_interrupt()
+    try:
+        with Progress(TextColumn("replay"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
+                      console=console, transient=False) as progress:
+            task = progress.add_task("replay", total=total)
+            stats = offline.replay(recording, session, speed=pace, topics=selected,
+                                   wait_subscriber_s=wait_timeout if wait_subscriber else None,
+                                   on_sent=lambda n: progress.advance(task, n), stop=stop)
+    finally:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+        session.close()
+    state = "interrupted after" if stats.interrupted else "replayed"
+    console.print(f"{state} {stats.sent} messages on {len(stats.per_topic)} keys in {stats.seconds:.2f} s "
+                  f"(run {recording.run}, speed {speed})", soft_wrap=True)
+    for topic in stats.unmatched:
+        console.print(f"[yellow]no subscriber matched {topic} within {wait_timeout:.1f} s")
+    if stats.interrupted:
+        raise typer.Exit(130)
+
+
+def _stop_on_first_interrupt():
+    """Ctrl-C sets the returned event (a clean stop after the current put); a second Ctrl-C raises."""
+    import threading
+
+    stop = threading.Event()
+
+    def on_interrupt(*_: object) -> None:
+        stop.set()
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+
+    signal.signal(signal.SIGINT, on_interrupt)
+    return stop
+
+
+# ---- learn-offline ----------------------------------------------------------------------------------------------
+def learn_offline(path: Path = typer.Argument(..., help="A recording with transitions."),
+                  algo: Optional[str] = typer.Option(None, "--algo", help="sac (default: the recorded one)."),
+                  aux: Optional[str] = typer.Option(None, "--aux", help="raw, ofe, spf, sta1, stan, rew1, rewft (default: recorded)."),
+                  preset: Optional[str] = typer.Option(None, "--preset", help="Merge this preset's sizes onto the recorded config."),
+                  set_: list[str] = typer.Option([], "--set", help="Override any field: section.field=value (repeatable)."),
+                  updates: int = typer.Option(1000, "--updates", min=0, help="Updates to run (SAC: aux + SAC update each)."),
+                  aux_only: bool = typer.Option(False, "--aux-only", help="Only train the representation (aux updates)."),
+                  pretrain_updates: int = typer.Option(0, "--pretrain-updates", min=0, help="Aux-only updates before the main ones."),
+                  log_every: Optional[int] = typer.Option(None, "--log-every", min=1, help="Print losses every this many updates (default: 10 lines)."),
+                  device: Optional[str] = typer.Option(None, "--device", help="torch device (default: the recorded train.device)."),
+                  out: Optional[Path] = typer.Option(None, "--out", "-o", help="Checkpoint path (default: next to the recording)."),
+                  eval_episodes: int = typer.Option(0, "--eval-episodes", min=0, help="Evaluate the result on this many episodes."),
+                  seed: Optional[int] = typer.Option(None, "--seed", help="Evaluation env seed (default: the learner's).")) -> None:
+    """Train a fresh agent in-process on a recording's transitions (no env stepping), save a checkpoint."""
+    from rich.console import Console
+
+    from . import offline
+
+    console = Console()
+    sets = list(set_) + ([f"train.device={device}"] if device else [])
+    try:
+        recording = offline.open_recording(path)
+        cfg = offline.offline_config(recording, algo=algo, aux=aux, preset=preset, sets=sets)
+    except ValueError as error:
+        raise fail(str(error)) from None
+    out = out or path.with_name(f"{recording.run}-offline-{cfg.algo}-{cfg.aux.kind}.pt")
+    what = "aux" if aux_only else f"{cfg.algo} + aux"
+    console.print(f"[bold]spf learn-offline[/] {path.name}: {cfg.train.env_id} {cfg.algo}-{cfg.aux.kind} "
+                  f"preset={cfg.preset}, {updates} {what} updates", soft_wrap=True)
+
+    def show(i: int, metrics: dict[str, float]) -> None:
+        shown = {k: v for k, v in sorted(metrics.items()) if "loss" in k or k == "alpha"}
+        console.print(f"update {i:>7}/{updates}  " + "  ".join(f"{k}={v:.4g}" for k, v in shown.items()), soft_wrap=True)
+
+    try:
+        result = offline.learn_offline(recording, cfg, updates, aux_only=aux_only, pretrain_updates=pretrain_updates,
+                                       log_every=log_every or max(updates // 10, 1), on_log=show)
+    except (ValueError, FloatingPointError) as error:
+        raise fail(str(error), code=1) from None
+    saved = offline.save_offline_checkpoint(result, out, recording)
+    console.print(f"{len(result.buffer)} transitions, {updates} updates in {result.seconds:.1f} s "
+                  f"({updates / max(result.seconds, 1e-9):.1f}/s); checkpoint {saved}", soft_wrap=True)
+    if eval_episodes:
+        typer.echo(_format_eval(offline.evaluate_checkpoint(saved, eval_episodes, seed)))
+
+
+# ---- eval ---------------------------------------------------------------------------------------------------
+def eval_policy(path: Optional[Path] = typer.Argument(None, help="A recording holding Weights messages."),
+                version: Optional[str] = typer.Option(None, "--version", help="Weights version to evaluate, or 'latest' (default with a recording)."),
+                checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="Evaluate this checkpoint instead of a recording."),
+                episodes: int = typer.Option(10, "--episodes", min=1, help="Episodes to run."),
+                seed: Optional[int] = typer.Option(None, "--seed", help="First env seed (default: the learner's evaluation seed, run seed + 10000).")) -> None:
+    """Evaluate a recorded policy version or a checkpoint with the deterministic policy."""
+    from . import offline
+
+    if (path is None) == (checkpoint is None):
+        raise fail("give either a recording (RUN.mcap [--version V]) or --checkpoint PATH")
+    if version is not None and version != "latest" and not version.isdigit():
+        raise fail(f"--version {version!r} must be a non-negative integer or 'latest'")
+    try:
+        if checkpoint is not None:
+            summary = offline.evaluate_checkpoint(checkpoint, episodes, seed)
+        else:
+            summary = offline.evaluate_recorded(offline.open_recording(path), version or "latest", episodes, seed)
+    except ValueError as error:  # RecordingError, WeightsMismatch, a refused checkpoint
+        raise fail(str(error), code=1) from None
+    typer.echo(_format_eval(summary))
+
+
+def _format_eval(summary) -> str:
+    return (f"{summary.source}\n"
+            f"return over {len(summary.returns)} episodes: mean {summary.mean:.2f}  std {summary.std:.2f}  "
+            f"min {summary.min:.2f}  max {summary.max:.2f}  (mean length {sum(summary.lengths) / len(summary.lengths):.0f})")
+
+
+# ---- recover ------------------------------------------------------------------------------------------------
+def recover(broken: Path = typer.Argument(..., help="An MCAP file whose writer was killed."),
+            out: Optional[Path] = typer.Option(None, "--out", "-o", help="Output file (default: BROKEN.recovered.mcap).")) -> None:
+    """Rewrite a torn recording into a valid MCAP file with every complete chunk."""
+    from rich.console import Console
+    from rich.table import Table
+
+    from . import offline
+
+    try:
+        report = offline.recover(broken, out)
+    except (OSError, offline.RecordingError) as error:
+        raise fail(str(error), code=1) from None
+    table = Table(title=f"recovered {report.messages} messages into {report.output}")
+    table.add_column("channel")
+    table.add_column("messages", justify="right")
+    for topic, count in sorted(report.per_topic.items()):
+        table.add_row(topic, str(count))
+    console = Console()
+    console.print(table)
+    state = "the input was complete" if report.input_complete else f"torn tail: {report.stop_reason or 'end of data'}"
+    console.print(f"{report.chunks} complete chunks, {report.good_bytes} of {report.file_bytes} bytes kept, "
+                  f"{report.bytes_lost} bytes lost at the tail ({state})", soft_wrap=True)
+
+
+# ---- plots --------------------------------------------------------------------------------------------------
+@plot_app.command("curves")
+def plot_curves(paths: list[Path] = typer.Argument(..., help="Recordings; runs of the same variant are averaged as seeds."),
+                out: Path = typer.Option(Path("curves.png"), "--out", "-o", help="PNG to write."),
+                label_by: str = typer.Option("variant", "--label-by", help="variant (algo-aux), algo, aux, run, env, "
+                                             "or a dotted config field such as encoder.block.")) -> None:
+    """Learning curves: evaluation return vs global env steps, mean over seeds with a min-max band."""
+    from . import plots
+
+    try:
+        fig = plots.plot_curves(paths, out, label_by)
+    except ValueError as error:
+        raise fail(str(error), code=1) from None
+    labels = [text.get_text() for ax in fig.axes if ax.get_legend() for text in ax.get_legend().get_texts()]
+    typer.echo(f"wrote {out}: {', '.join(labels)}")
+
+
+@plot_app.command("recovered", context_settings=MULTI_VALUE)
+def plot_recovered(ctx: typer.Context,
+                   checkpoint: Path = typer.Option(..., "--checkpoint", help="An SPF agent's checkpoint."),
+                   episode_steps: int = typer.Option(300, "--episode-steps", min=2, help="Longest episode to roll out."),
+                   dims: list[int] = typer.Option([], "--dims", help="State dimensions to draw (default: the first 4)."),
+                   seed: Optional[int] = typer.Option(None, "--seed", help="Env seed (default: the learner's evaluation seed)."),
+                   out: Path = typer.Option(Path("recovered.png"), "--out", "-o", help="PNG to write.")) -> None:
+    """True states vs states recovered from the SPF prediction k = 1..5 steps earlier (inverse DTFT)."""
+    from . import plots
+
+    dims = extra_values(ctx, dims, int, "--dims")
+    try:
+        plots.plot_recovered(checkpoint, out, episode_steps, dims, seed)
+    except ValueError as error:
+        raise fail(str(error), code=1) from None
+    typer.echo(f"wrote {out}")
+
+
+@plot_app.command("dtft", context_settings=MULTI_VALUE)
+def plot_dtft(ctx: typer.Context,
+              checkpoint: Path = typer.Option(..., "--checkpoint", help="An SPF agent's checkpoint."),
+              episode_steps: int = typer.Option(1000, "--episode-steps", min=2, help="Longest episode to roll out."),
+              window: int = typer.Option(200, "--window", min=1, help="Compare the DTFT of the episode's last this many states."),
+              dims: list[int] = typer.Option([], "--dims", help="State dimensions to draw (default: the first 4)."),
+              seed: Optional[int] = typer.Option(None, "--seed", help="Env seed (default: the learner's evaluation seed)."),
+              out: Path = typer.Option(Path("dtft.png"), "--out", "-o", help="PNG to write.")) -> None:
+    """True discounted DTFT of an episode's last states vs the SPF prediction at that step (magnitudes)."""
+    from . import plots
+
+    dims = extra_values(ctx, dims, int, "--dims")
+    try:
+        plots.plot_dtft(checkpoint, out, episode_steps, window, dims, seed)
+    except ValueError as error:
+        raise fail(str(error), code=1) from None
+    typer.echo(f"wrote {out}")

@@ -1,0 +1,327 @@
+"""Offline tools work on a real recording: replay, recover, eval, learn-offline and the plots.
+
+One small real run (`spf up`, Pendulum, SAC-SPF, two actors) is recorded once for the whole module;
+replays go over real Zenoh sessions on loopback, and every file is a real MCAP file.
+"""
+from __future__ import annotations
+
+import collections
+import json
+import math
+import os
+import re
+import shutil
+import socket
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.data_stream import ReadDataStream
+from mcap.reader import make_reader
+from mcap.records import Chunk, Message
+from mcap.stream_reader import breakup_chunk
+from PIL import Image
+from typer.testing import CliRunner
+
+from services import bus, offline, plots, wire
+from services.cli import app
+from spf_core.checkpoint import load_checkpoint
+
+REPO = Path(__file__).resolve().parents[1]
+RUN = "offline-test"
+RUN_STEPS = 1200
+
+
+@dataclass(frozen=True)
+class RecordedRun:
+    mcap: Path
+    checkpoint: Path
+
+
+def free_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+def spf(*args: str):
+    """Run an `spf` command in-process (the real app, no subprocess start-up cost)."""
+    return CliRunner().invoke(app, [str(a) for a in args], catch_exceptions=False)
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory) -> RecordedRun:
+    """A real ~15 s SAC-SPF run on Pendulum: recording and final checkpoint."""
+    base = tmp_path_factory.mktemp("offline-run")
+    env = {k: v for k, v in os.environ.items() if not k.startswith("SPF_")}
+    cmd = [sys.executable, "-m", "services.cli", "up", "--env", "Pendulum-v1", "--algo", "sac", "--aux", "spf",
+           "--preset", "small", "--steps", str(RUN_STEPS), "--actors", "2", "--run-id", RUN, "--run-dir", str(base),
+           "--set", "train.warmup_steps=400", "--set", "train.eval_interval=600", "--set", "train.eval_episodes=1",
+           "--set", "train.pretrain_updates=50"]
+    done = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=180)
+    logs = "\n".join(f"--- {p.name}\n{p.read_text(errors='replace')[-2000:]}" for p in (base / RUN / "logs").glob("*.log"))
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:] + logs
+    mcaps = sorted((base / RUN).glob("*.mcap"))
+    checkpoint = base / RUN / "checkpoints" / RUN / "latest.pt"
+    assert mcaps and checkpoint.exists(), logs
+    return RecordedRun(mcaps[-1], checkpoint)
+
+
+@pytest.fixture(scope="module")
+def ofe_checkpoint(run, tmp_path_factory) -> tuple[Path, str]:
+    """`spf learn-offline --aux ofe` on the SPF recording: (checkpoint, its console output)."""
+    out = tmp_path_factory.mktemp("offline-ofe") / "ofe.pt"
+    result = spf("learn-offline", run.mcap, "--aux", "ofe", "--updates", "30", "--log-every", "10", "--out", out)
+    assert result.exit_code == 0, result.output
+    return out, result.output
+
+
+def recorded_wire_messages(path: Path) -> dict[str, list[bytes]]:
+    """Every msgpack payload per key, in file order, read with the plain mcap reader."""
+    out: dict[str, list[bytes]] = collections.defaultdict(list)
+    with open(path, "rb") as stream:
+        for _, channel, message in make_reader(stream).iter_messages(log_time_order=False):
+            if channel.message_encoding == "msgpack":
+                out[channel.topic].append(bytes(message.data))
+    return out
+
+
+# ---- replay ---------------------------------------------------------------------------------------------
+def test_replay_delivers_every_wire_message_in_order_with_identical_bytes(run):
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    received: dict[str, list[bytes]] = collections.defaultdict(list)
+    lock = threading.Lock()
+
+    def on_message(key: str, payload: bytes) -> None:
+        with lock:
+            received[key].append(payload)
+
+    expected = recorded_wire_messages(run.mcap)
+    total = sum(map(len, expected.values()))
+    session = bus.open_session(bus.BusConfig(listen=[endpoint]))
+    try:
+        subscriber = bus.subscribe(session, wire.run_wildcard(RUN), on_message)
+        done = subprocess.run([sys.executable, "-m", "services.cli", "replay", str(run.mcap), "--speed", "max",
+                               "--connect", endpoint, "--wait-subscriber"],
+                              cwd=REPO, capture_output=True, text=True, timeout=60)
+        assert done.returncode == 0, done.stdout + done.stderr
+        deadline = time.monotonic() + 10
+        while sum(map(len, received.values())) < total and time.monotonic() < deadline:
+            time.sleep(0.05)
+        subscriber.undeclare()
+    finally:
+        session.close()
+    assert set(received) == set(expected), "replay must cover exactly the msgpack channels (no /json twins)"
+    for key, payloads in expected.items():
+        assert received[key] == payloads, f"{key}: {len(received[key])} of {len(payloads)} messages, or reordered"
+    assert f"replayed {total} messages" in done.stderr + done.stdout
+
+
+def test_replay_keeps_recorded_pace_and_only_selected_topics(run):
+    recording = offline.open_recording(run.mcap)
+    topics = offline.select_topics(recording, ["weights", "eval"])
+    assert topics == [wire.eval_key(RUN), wire.weights_key(RUN)]
+    log_times = [m.log_time for m in offline.iter_messages(run.mcap, topics)]
+    assert log_times == sorted(log_times)
+    speed = 20.0
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    received = collections.Counter()
+    listener = bus.open_session(bus.BusConfig(listen=[endpoint]))
+    sender = bus.open_session(bus.BusConfig(connect=[endpoint], listen=["tcp/127.0.0.1:0"]))
+    try:
+        subscriber = bus.subscribe(listener, wire.run_wildcard(RUN), lambda key, _: received.update([key]))
+        stats = offline.replay(recording, sender, speed=speed, topics=topics, wait_subscriber_s=5.0)
+        deadline = time.monotonic() + 5
+        while sum(received.values()) < stats.sent and time.monotonic() < deadline:
+            time.sleep(0.02)
+        subscriber.undeclare()
+    finally:
+        sender.close()
+        listener.close()
+    span_s = (log_times[-1] - log_times[0]) / 1e9
+    assert stats.sent == len(log_times) and not stats.unmatched
+    assert stats.seconds >= 0.9 * span_s / speed, (stats.seconds, span_s)
+    assert received == collections.Counter({t: recording.channels[t]["count"] for t in topics})
+
+
+# ---- recover --------------------------------------------------------------------------------------------
+def cut_inside_last_chunk(source: Path, target: Path) -> tuple[int, int]:
+    """Copy ``source`` cut in the middle of its last chunk (no footer, no summary).
+
+    Returns (cut offset, start offset of the torn chunk).
+    """
+    with open(source, "rb") as stream:
+        chunks = sorted(make_reader(stream).get_summary().chunk_indexes, key=lambda c: c.chunk_start_offset)
+    assert len(chunks) >= 2, "the recording should span several chunks"
+    cut = chunks[-1].chunk_start_offset + chunks[-1].chunk_length // 2
+    target.write_bytes(source.read_bytes()[:cut])
+    return cut, chunks[-1].chunk_start_offset
+
+
+def messages_in_complete_chunks(source: Path, cut: int) -> int:
+    """Messages of the chunks that end before ``cut``, counted from the intact original."""
+    with open(source, "rb") as stream:
+        reader = make_reader(stream)
+        complete = [c for c in reader.get_summary().chunk_indexes if c.chunk_start_offset + c.chunk_length <= cut]
+        count = 0
+        for index in complete:
+            stream.seek(index.chunk_start_offset + 9)  # opcode + record length
+            chunk = Chunk.read(ReadDataStream(stream))
+            count += sum(isinstance(r, Message) for r in breakup_chunk(chunk))
+    return count
+
+
+def test_recover_keeps_every_message_of_the_complete_chunks(run, tmp_path):
+    broken = tmp_path / "broken.mcap"
+    cut, torn_chunk_start = cut_inside_last_chunk(run.mcap, broken)
+    with open(broken, "rb") as stream, pytest.raises(Exception):
+        make_reader(stream).get_summary()  # a torn file has no footer: the indexed reader refuses it
+    fixed = tmp_path / "fixed.mcap"
+    result = spf("recover", broken, "-o", fixed)
+    assert result.exit_code == 0, result.output
+    expected = messages_in_complete_chunks(run.mcap, cut)
+    with open(fixed, "rb") as stream:
+        reader = make_reader(stream)
+        summary = reader.get_summary()
+        assert summary is not None and summary.statistics.message_count == expected
+        metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+        decoded = 0
+        for _, channel, message in reader.iter_messages(log_time_order=False):
+            if channel.message_encoding == "msgpack":
+                wire.decode(message.data, wire.message_type_for_key(channel.topic), RUN)
+            else:
+                json.loads(message.data)
+            decoded += 1
+    assert decoded == expected
+    assert "resolved" in metadata["spf.config"] and metadata["spf.recording"]["run"] == RUN
+    assert f"recovered {expected} messages" in result.output
+    kept = torn_chunk_start  # everything before the torn chunk (the last whole chunk's indexes included)
+    assert f"{kept} of {cut} bytes kept, {cut - kept} bytes lost at the tail" in result.output
+    torn = [(m.topic, m.data) for m in offline.iter_messages(broken)]
+    assert torn == [(m.topic, m.data) for m in offline.iter_messages(fixed)], "torn and recovered files must agree"
+
+
+def test_recover_of_a_complete_file_loses_nothing(run, tmp_path):
+    report = offline.recover(run.mcap, tmp_path / "copy.mcap")
+    assert report.input_complete and report.bytes_lost == 0
+    assert report.messages == sum(c["count"] for c in offline.open_recording(run.mcap).channels.values())
+
+
+# ---- eval -----------------------------------------------------------------------------------------------
+def test_eval_of_the_latest_recorded_version_prints_a_finite_mean(run):
+    result = spf("eval", run.mcap, "--version", "latest", "--episodes", "2")
+    assert result.exit_code == 0, result.output
+    mean = float(re.search(r"mean (-?[\d.]+)", result.output).group(1))
+    assert math.isfinite(mean) and "over 2 episodes" in result.output
+
+
+def test_recorded_latest_weights_act_exactly_like_the_final_checkpoint(run):
+    recorded = offline.evaluate_recorded(offline.open_recording(run.mcap), "latest", episodes=2)
+    checkpoint = offline.evaluate_checkpoint(run.checkpoint, episodes=2)
+    assert recorded.returns == checkpoint.returns
+
+
+def test_eval_names_the_missing_version(run):
+    result = CliRunner().invoke(app, ["eval", str(run.mcap), "--version", "99999"])
+    assert result.exit_code == 1 and "no weights version 99999" in result.output
+
+
+# ---- learn-offline -------------------------------------------------------------------------------------
+def test_replay_buffer_holds_every_recorded_transition(run):
+    recording = offline.open_recording(run.mcap)
+    rows = sum(wire.decode(m.data, wire.TransitionBatch, RUN).n
+               for m in offline.iter_messages(run.mcap, offline.topics_of_stream(recording, "transitions")))
+    buffer = offline.build_replay_buffer(offline.load_transitions(recording))
+    assert len(buffer) == rows == RUN_STEPS
+    assert np.abs(buffer.act[: len(buffer)]).max() <= 1.0
+
+
+def test_learn_offline_trains_another_aux_kind_from_the_spf_recording(ofe_checkpoint):
+    path, output = ofe_checkpoint
+    state = load_checkpoint(path)
+    cfg = json.loads(state["agent"]["config"])
+    assert cfg["aux"]["kind"] == "ofe" and cfg["algo"] == "sac" and cfg["train"]["env_id"] == "Pendulum-v1"
+    assert int(state["agent"]["modules"]["rl_updates"]) == 30
+    losses = [float(v) for v in re.findall(r"_loss=(\S+)", output)]
+    assert len(losses) >= 3 * 4 and all(math.isfinite(v) for v in losses), output
+
+
+# ---- plots ----------------------------------------------------------------------------------------------
+def png_size(path: Path) -> tuple[int, int]:
+    with Image.open(path) as image:
+        image.verify()
+    with Image.open(path) as image:
+        return image.size
+
+
+def expected_pixels(fig) -> tuple[int, int]:
+    width, height = fig.get_size_inches() * plots.DPI
+    return round(width), round(height)
+
+
+def test_plot_curves_draws_one_line_per_variant_with_a_seed_band(run, tmp_path):
+    second_seed = tmp_path / "copy.mcap"
+    shutil.copy(run.mcap, second_seed)
+    out = tmp_path / "curves.png"
+    result = spf("plot", "curves", run.mcap, second_seed, "-o", out, "--label-by", "aux")
+    assert result.exit_code == 0, result.output
+    assert png_size(out) == (700, 450)
+    fig = plots.plot_curves([run.mcap, second_seed], tmp_path / "again.png")
+    (ax,) = fig.axes
+    assert [line.get_label() for line in ax.lines] == ["SAC-SPF (2 runs)"]
+    assert len(ax.collections) == 1, "two runs of a variant get a min-max band"
+    assert [t.get_text() for t in ax.get_legend().get_texts()] == ["SAC-SPF (2 runs)"]
+    assert ax.get_xlabel() == "environment steps" and ax.get_ylabel() == "evaluation return"
+    assert ax.get_title() == "Pendulum-v1"
+    steps = ax.lines[0].get_xdata()
+    assert steps[-1] == RUN_STEPS
+
+
+def test_seeds_are_averaged_on_a_common_step_grid():
+    a = offline.RunCurve(Path("a"), "SAC-SPF", "T", np.array([0, 100, 200]), np.array([0.0, 10.0, 20.0]))
+    b = offline.RunCurve(Path("b"), "SAC-SPF", "T", np.array([50, 150]), np.array([30.0, 40.0]))
+    curve = offline.aggregate_seeds([a, b])
+    assert curve.steps.tolist() == [0, 50, 100, 150, 200]
+    assert curve.mean.tolist() == [0.0, 17.5, 22.5, 27.5, 20.0]  # a run counts only inside its own range
+    assert curve.low.tolist() == [0.0, 5.0, 10.0, 15.0, 20.0]
+    assert curve.high.tolist() == [0.0, 30.0, 35.0, 40.0, 20.0]
+    assert curve.runs == 2
+
+
+def test_plot_recovered_draws_true_and_five_recoveries_per_dimension(run, tmp_path):
+    out = tmp_path / "recovered.png"
+    result = spf("plot", "recovered", "--checkpoint", run.checkpoint, "--episode-steps", "60", "--dims", "0", "2",
+                 "-o", out)
+    assert result.exit_code == 0, result.output
+    fig = plots.plot_recovered(run.checkpoint, tmp_path / "again.png", episode_steps=60, dims=[0, 2])
+    assert png_size(out) == expected_pixels(fig) == (1000, 480)
+    assert len(fig.axes) == 2 and all(len(ax.lines) == 6 for ax in fig.axes)
+    labels = [t.get_text() for t in fig.axes[0].get_legend().get_texts()]
+    assert labels == ["true $s_t$"] + [f"from $t-{k}$" for k in range(1, 6)]
+    assert [ax.get_ylabel() for ax in fig.axes] == ["$s_t[0]$", "$s_t[2]$"]
+    true, first = fig.axes[0].lines[0].get_ydata(), fig.axes[0].lines[1].get_ydata()
+    assert len(true) == 61 and np.isnan(first[0]) and np.isfinite(first[1:]).all()
+
+
+def test_plot_dtft_compares_true_and_predicted_magnitudes(run, tmp_path):
+    out = tmp_path / "dtft.png"
+    result = spf("plot", "dtft", "--checkpoint", run.checkpoint, "-o", out)
+    assert result.exit_code == 0, result.output
+    fig = plots.plot_dtft(run.checkpoint, tmp_path / "again.png")
+    assert png_size(out) == expected_pixels(fig) == (1000, 640)
+    assert len(fig.axes) == 3, "Pendulum has 3 state dimensions, all drawn by default"
+    for ax in fig.axes:
+        assert len(ax.lines) == 2
+        assert [t.get_text() for t in ax.get_legend().get_texts()][1] == "predicted $F(s_t, a_t)$"
+        assert len(ax.lines[0].get_xdata()) == 32 // 2 + 1  # K rows for the small preset's L = 32
+
+
+def test_plot_recovered_refuses_an_agent_without_spf(ofe_checkpoint, tmp_path):
+    path, _ = ofe_checkpoint
+    result = CliRunner().invoke(app, ["plot", "recovered", "--checkpoint", str(path), "-o", str(tmp_path / "x.png")])
+    assert result.exit_code == 1 and "needs an SPF agent" in result.output and "sac-ofe" in result.output
