@@ -28,19 +28,31 @@ log = logging.getLogger("spf.actor")
 
 
 class CreditState:
-    """The latest grant from the learner, shared between Zenoh's callback thread and the loop."""
+    """The latest grant from the learner, shared between Zenoh's callback thread and the loop.
+
+    Grants only grow while one learner lives. When the learner's liveliness token goes away,
+    `learner_gone` voids the grant: a restarted (resumed) learner knows less than the old one did,
+    so the actor waits for its first grant and adopts its counts (`epoch` tells the loop to resync).
+    """
 
     def __init__(self) -> None:
         self.changed = threading.Condition()
         self.granted = -1
         self.received_steps = 0
         self.received_seq = -1
+        self.epoch = 0
 
     def update(self, msg: wire.Credits) -> None:
         with self.changed:
             if msg.granted >= self.granted:
                 self.granted, self.received_steps, self.received_seq = msg.granted, msg.received_steps, msg.received_seq
                 self.changed.notify_all()
+
+    def learner_gone(self) -> None:
+        with self.changed:
+            self.granted = -1
+            self.epoch += 1
+            self.changed.notify_all()
 
     def wait_for_more(self, sent: int, timeout: float) -> int:
         with self.changed:
@@ -59,6 +71,7 @@ class Actor:
         self.obs_dim, self.act_dim = env_dims(self.run_cfg.train.env_id)
         self.policy = make_policy(self.run_cfg, self.obs_dim, self.act_dim).eval()
         self.version = -1
+        self._any_version = False
         self.random_policy = uniform_policy(np.random.default_rng(self.seed), self.act_dim)
         torch.manual_seed(self.seed)
         self.rejects = wire.RejectCounter(log)
@@ -79,6 +92,12 @@ class Actor:
         with self._weights_lock:
             self._latest_weights = payload
 
+    def on_learner_alive(self, key: str, alive: bool) -> None:
+        if not alive:
+            log.warning("actor %s: the learner is gone; pausing until a learner grants credit again", self.id)
+            self._any_version = True  # a resumed learner restarts from its checkpoint's (lower) version
+            self.credits.learner_gone()
+
     def on_control(self, key: str, payload: bytes) -> None:
         msg = self.rejects.decode(key, payload, wire.Control, self.run_id)
         if msg is not None and msg.command == "stop":
@@ -98,7 +117,7 @@ class Actor:
         if payload is None:
             return
         msg = self.rejects.decode(wire.weights_key(self.run_id), payload, wire.Weights, self.run_id)
-        if msg is None or msg.version <= self.version:
+        if msg is None or (msg.version <= self.version and not self._any_version):
             return
         try:
             load_weights(self.policy, msg, self.obs_dim, self.act_dim)
@@ -106,6 +125,7 @@ class Actor:
             self.rejects.count(wire.WireError("shape", str(exc)), wire.weights_key(self.run_id))
             return
         self.version = msg.version
+        self._any_version = False
 
     def act(self, obs: np.ndarray) -> tuple[np.ndarray, float]:
         if self.version < 0:
@@ -125,7 +145,8 @@ class Actor:
         run, me = self.run_id, self.id
         subs = [bus.subscribe(session, wire.credits_key(run, me), self.on_credits),
                 bus.subscribe(session, wire.weights_key(run), self.on_weights),
-                bus.subscribe(session, wire.control_key(run), self.on_control)]
+                bus.subscribe(session, wire.control_key(run), self.on_control),
+                bus.watch_alive(session, wire.alive_key(run, "learner", "learner"), self.on_learner_alive)]
         token = bus.declare_alive(session, wire.alive_key(run, "actor", me))
         transitions = bus.data_publisher(session, wire.transitions_key(run, me))
         episodes = bus.data_publisher(session, wire.episodes_key(run, me))
@@ -150,7 +171,14 @@ class Actor:
                 self.messages_sent += 1
                 rows.clear()
 
+            epoch = self.credits.epoch
             while not self.stop.is_set():
+                if self.credits.epoch != epoch and self.credits.granted >= 0:
+                    # A new learner: its count of our steps is the truth; what it never got is lost, not resent.
+                    epoch = self.credits.epoch
+                    self.sent_steps = self.credits.received_steps
+                    log.info("actor %s: new learner holds %d of our steps; continuing at seq %d", me,
+                             self.sent_steps, self.credits.received_seq + 1)
                 if self.weights_pending() and rows:
                     flush()  # a batch is collected by one policy version (PPO's staleness check needs it)
                 self.apply_latest_weights()
@@ -162,7 +190,7 @@ class Actor:
                     if s.episode_return is not None:
                         episodes.put(wire.encode(wire.Episode(stamp_ep(), ret=s.episode_return, length=s.episode_length,
                                                               policy_version=self.version, env_steps=runner.steps)))
-                if rows and (len(rows) >= self.cfg.actor.batch or self.sent_steps + len(rows) >= granted):
+                if rows and granted >= 0 and (len(rows) >= self.cfg.actor.batch or self.sent_steps + len(rows) >= granted):
                     flush()
                 elif stepped >= granted:
                     self.credits.wait_for_more(self.sent_steps, timeout=0.2)

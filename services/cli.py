@@ -229,6 +229,41 @@ def inspect(path: str = typer.Argument(..., help="An MCAP file written by the re
     typer.echo(format_inspection(inspect_mcap(path)))
 
 
+@app.command()
+def reproduce(path: str = typer.Argument(..., help="An MCAP file of a whole run (recorder started before the learner)."),
+              checkpoint: Optional[str] = typer.Option(None, "--checkpoint", help="Also compare with this checkpoint's agent."),
+              out: Optional[str] = typer.Option(None, "--out", help="Save the reproduced agent as a checkpoint.")) -> None:
+    """Re-run the recorded learner offline from its trace; exit 0 only if the final weights are identical."""
+    from spf_core.checkpoint import load_checkpoint, save_checkpoint, state_hash
+
+    from .reproduce import ReproduceError
+    from .reproduce import reproduce as run_reproduction
+
+    try:
+        result = run_reproduction(path)
+    except ReproduceError as exc:
+        typer.echo(f"spf reproduce: {exc}", err=True)
+        raise typer.Exit(2) from exc
+    typer.echo(f"run {result.run}: replayed {result.ops} ops; {int(result.core.agent.env_steps)} env steps, "
+               f"{int(result.core.agent.rl_updates)} RL updates")
+    typer.echo(f"reproduced final state sha256 {result.final_hash}")
+    typer.echo(f"recorded   final state sha256 {result.recorded_hash or '(none: the run did not finish)'}")
+    same = result.identical
+    if checkpoint:
+        from spf_core.agent import Agent
+
+        state = load_checkpoint(checkpoint)
+        online = Agent(result.core.rc, result.core.agent.obs_dim, result.core.agent.act_dim, device="cpu")
+        online.load_state_dict_full(state["agent"])
+        ckpt_hash = state_hash(online)
+        typer.echo(f"checkpoint final state sha256 {ckpt_hash}")
+        same = same and ckpt_hash == result.final_hash
+    if out:
+        save_checkpoint(out, result.core.agent, result.core.buffer)
+    typer.echo("identical" if same else "DIFFERENT")
+    raise typer.Exit(0 if same else 1)
+
+
 # replay, learn-offline, eval, recover and plot live in services/offline_cli.py.
 register_offline_commands(app)
 

@@ -155,7 +155,11 @@ class Topology:
                 while learner.proc.poll() is None:
                     time.sleep(0.5)
                     live.update(self.dashboard.table(total, self.services))
-                    if any(s.proc.poll() not in (None, 0) for s in self.services):
+                    # A failed recorder or actor is reported at the end, but training goes on without it;
+                    # with no actor or no router left it cannot, so everything stops.
+                    actors = [s for s in self.services if s.name.startswith("actor-")]
+                    router_down = self.services[0].proc.poll() is not None
+                    if router_down or all(s.proc.poll() not in (None, 0) for s in actors):
                         failed = True
                         break
                 live.update(self.dashboard.table(total, self.services))

@@ -23,14 +23,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from spf_core.agent import Agent, make_policy
-from spf_core.buffers import ReplayBuffer
-from spf_core.checkpoint import load_checkpoint, restore, save_checkpoint
+from spf_core.agent import make_policy
+from spf_core.checkpoint import load_checkpoint, restore, save_checkpoint, state_hash
 from spf_core.envs import env_dims, evaluate
 
 from . import bus, wire
 from .policy_sync import weights_message
 from .settings import ServiceConfig
+from .training import TrainingCore
 
 log = logging.getLogger("spf.learner")
 
@@ -64,8 +64,8 @@ class Learner:
         torch.set_num_threads(self.rc.train.torch_threads)
         self.run_id = cfg.run_id
         self.obs_dim, self.act_dim = env_dims(self.rc.train.env_id)
-        self.agent = Agent(self.rc, self.obs_dim, self.act_dim)
-        self.buffer = ReplayBuffer(self.rc.train.replay_size, self.obs_dim, self.act_dim)
+        self.core = TrainingCore(self.rc, self.obs_dim, self.act_dim)
+        self.agent, self.buffer, self.metrics = self.core.agent, self.core.buffer, self.core.metrics
         self.actors: dict[str, ActorBook] = {}
         self.counters = Counters()
         self.rejects = wire.RejectCounter(log)
@@ -76,7 +76,6 @@ class Learner:
         self.rollout: list[wire.TransitionBatch] = []
         self.aux_debt = 0
         self.next_eval = self.rc.train.eval_interval
-        self.metrics: dict[str, float] = {}
         self.stop = threading.Event()
         self._alive_lock = threading.Lock()
         self._alive_events: list[tuple[str, bool]] = []
@@ -98,6 +97,7 @@ class Learner:
         self.next_eval = int(extra["next_eval"])
         for actor, (stream, received, next_seq) in extra["actors"].items():
             # Credits granted but not received before the crash are void: granted = received.
+            self.core.streams[actor] = int(stream)
             self.actors[actor] = ActorBook(int(stream), int(received), int(received), int(next_seq))
         log.info("learner: resumed %s at %d env steps, %d updates, weights v%d", self.ckpt_path, self.env_steps,
                  int(self.agent.rl_updates), self.version)
@@ -111,7 +111,7 @@ class Learner:
     # ---- ingestion --------------------------------------------------------------------------
     def book(self, actor: str) -> ActorBook:
         if actor not in self.actors:
-            self.actors[actor] = ActorBook(stream=len(self.actors))
+            self.actors[actor] = ActorBook(stream=self.core.stream(actor))
         return self.actors[actor]
 
     def ingest(self, key: str, payload: bytes) -> None:
@@ -134,7 +134,7 @@ class Learner:
             return
         b.received += msg.n
         self.env_steps += msg.n
-        self.store(msg, b.stream)
+        self.store(msg)
 
     def accept_seq(self, b: ActorBook, seq: int) -> bool:
         """Duplicates are dropped; a gap (messages lost in between) is counted and the batch kept."""
@@ -145,10 +145,8 @@ class Learner:
         b.next_seq = seq + 1
         return True
 
-    def store(self, msg: wire.TransitionBatch, stream: int) -> None:
-        act = np.clip(msg.act, -1.0, 1.0)  # the env saw the clipped action; PPO keeps the raw one for logp
-        self.buffer.add(msg.obs, act, msg.rew, msg.next_obs, msg.terminated, msg.truncated, msg.episode, stream)
-        self.agent.observe(msg.obs)
+    def store(self, msg: wire.TransitionBatch) -> None:
+        self.core.store(msg)
         if self.rc.algo == "ppo" and self.pretrained:
             if msg.policy_version < self.version - self.rc.ppo.max_policy_lag or msg.logp is None:
                 self.counters.stale += 1
@@ -171,8 +169,7 @@ class Learner:
         if not self.pretrained:
             if self.env_steps < self.warmup:
                 return False
-            if len(self.buffer):  # no warm-up at all: nothing to pre-train on
-                self.metrics.update(self.agent.pretrain(self.buffer, self.rc.train.pretrain_updates))
+            self.core.pretrain()
             self.pretrained = True
             self.epoch_start = self.env_steps
             return True
@@ -180,21 +177,20 @@ class Learner:
 
     def train_sac(self) -> bool:
         n = min(self.sac_updates_due(), self.cfg.learner.max_updates_per_poll)
-        for _ in range(max(n, 0)):
-            self.metrics.update(self.agent.sac_step(self.buffer))
+        if n > 0:
+            self.core.sac(n)
         return n > 0
 
     def train_ppo(self) -> bool:
         k2 = self.rc.ppo.aux_interval
         did = False
         while self.aux_debt >= k2:
-            for _ in range(k2):
-                self.metrics.update(self.agent.aux_step(self.buffer))
+            self.core.aux(k2)
             self.aux_debt -= k2
             did = True
         if self.rollout_complete():
             if self.rollout:
-                self.metrics.update(self.agent.ppo_update(rollout_segments(self.rollout)))
+                self.core.ppo(self.rollout)
             self.rollout = []
             self.epoch_start = self.env_steps
             return True
@@ -266,7 +262,8 @@ class Learner:
         if self._eval_queue and (self._eval_thread is None or not self._eval_thread.is_alive()):
             at = self._eval_queue.pop(0)
             publish_weights()
-            policy = make_policy(self.rc, self.obs_dim, self.act_dim)
+            with torch.random.fork_rng(devices=[]):  # building modules draws from the RNG training uses
+                policy = make_policy(self.rc, self.obs_dim, self.act_dim)
             policy.load_state_dict(self.agent.policy.state_dict())
             version = self.version
             self._eval_thread = threading.Thread(target=self.run_eval, args=(policy, version, at, publish_eval),
@@ -315,8 +312,14 @@ class Learner:
         metrics_pub = session.declare_publisher(wire.metrics_key(run, me))
         eval_pub = bus.data_publisher(session, wire.eval_key(run))
         control_pub = bus.data_publisher(session, wire.control_key(run))
+        trace_pub = bus.data_publisher(session, wire.trace_key(run))
         credit_pubs: dict[str, object] = {}
-        stamp = {k: wire.Stamper(run, me) for k in ("weights", "metrics", "eval", "control")}
+        stamp = {k: wire.Stamper(run, me) for k in ("weights", "metrics", "eval", "control", "trace")}
+
+        def publish_trace() -> None:
+            ops = self.core.take_trace()
+            if ops:
+                trace_pub.put(wire.encode(wire.Trace(stamp["trace"](), ops=ops)))
         credit_stamps: dict[str, wire.Stamper] = {}
 
         def publish_weights() -> None:
@@ -351,6 +354,7 @@ class Learner:
                 was_pretrained = self.pretrained
                 updates_before = int(self.agent.rl_updates)
                 worked = self.train()
+                publish_trace()
                 updates = int(self.agent.rl_updates)
                 if (self.pretrained and not was_pretrained) or (self.rc.algo == "ppo" and updates > updates_before) or \
                         updates - last_updates_at_weights >= self.cfg.learner.weights_every:
@@ -377,6 +381,8 @@ class Learner:
             self.finish_evals(publish_eval, publish_weights)
             publish_weights()
             self.checkpoint()
+            self.core.trace.append(["final", state_hash(self.agent)])
+            publish_trace()
             metrics_pub.put(wire.encode(wire.Metrics(stamp["metrics"](), values=self.metric_values(0.0, inbox))))
             reason = "interrupted" if self.stop.is_set() else "step budget reached"
             control_pub.put(wire.encode(wire.Control(stamp["control"](), command="stop", reason=reason)))
@@ -402,25 +408,3 @@ class Learner:
         values.update({f"rejected_{k}": v for k, v in self.rejects.counts().items()})
         return values
 
-
-def rollout_segments(batches: list[wire.TransitionBatch]) -> list[dict[str, np.ndarray]]:
-    """Concatenate each actor's consecutive batches (by seq) into time-ordered GAE segments."""
-    by_actor: dict[str, list[wire.TransitionBatch]] = {}
-    for m in batches:
-        by_actor.setdefault(m.header.sender, []).append(m)
-    segments = []
-    for msgs in by_actor.values():
-        msgs.sort(key=lambda m: m.header.seq)
-        run: list[wire.TransitionBatch] = []
-        for m in msgs:
-            if run and m.header.seq != run[-1].header.seq + 1:
-                segments.append(_concat(run))
-                run = []
-            run.append(m)
-        segments.append(_concat(run))
-    return segments
-
-
-def _concat(msgs: list[wire.TransitionBatch]) -> dict[str, np.ndarray]:
-    names = ("obs", "act", "logp", "rew", "next_obs", "terminated", "truncated")
-    return {n: np.concatenate([getattr(m, n) for m in msgs]) for n in names}

@@ -63,7 +63,7 @@ class WireError(ValueError):
 
 
 STREAMS_WITH_ID = ("transitions", "credits", "episodes", "metrics")
-STREAMS_WITHOUT_ID = ("weights", "eval", "control")
+STREAMS_WITHOUT_ID = ("weights", "eval", "control", "trace")
 ALIVE_STREAM = "alive"
 
 
@@ -144,6 +144,11 @@ def eval_key(run: str) -> str:
 def control_key(run: str) -> str:
     """``spf/<run>/control``: run-wide commands (stop)."""
     return f"{run_prefix(run)}/control"
+
+
+def trace_key(run: str) -> str:
+    """``spf/<run>/trace``: the learner's training trace, for exact offline reproduction."""
+    return f"{run_prefix(run)}/trace"
 
 
 def alive_key(run: str, role: str, id: str) -> str:
@@ -481,8 +486,51 @@ class Control:
         _require_text(self.reason, "reason")
 
 
-Message = TransitionBatch | Weights | Credits | Episode | Metrics | Eval | Control
-M = TypeVar("M", TransitionBatch, Weights, Credits, Episode, Metrics, Eval, Control)
+TRACE_OPS = ("ingest", "pretrain", "sac", "aux", "ppo", "final")
+
+
+@dataclass(frozen=True, slots=True)
+class Trace:
+    """Learner -> recorder: what the learner did, in order, since its previous Trace.
+
+    ``ops`` is a list of ``["ingest", actor, seq]`` (that transition batch entered the replay),
+    ``["pretrain", n]`` / ``["sac", n]`` / ``["aux", n]`` (n updates of that kind),
+    ``["ppo", [[actor, seq], ...]]`` (one PPO update on exactly those batches) and
+    ``["final", sha256]`` (hash of the final agent state). With the recorded transitions this
+    is everything needed to re-run the learner offline to bit-identical weights.
+    """
+
+    TYPE: ClassVar[str] = "trace"
+    header: Header
+    ops: list
+
+    def __post_init__(self) -> None:
+        if type(self.ops) is not list:
+            raise WireError("malformed", f"ops must be a list, got {type(self.ops).__name__}")
+        for op in self.ops:
+            _check_trace_op(op)
+
+
+def _check_trace_op(op: Any) -> None:
+    if type(op) is not list or not op or op[0] not in TRACE_OPS:
+        raise WireError("malformed", f"trace op {op!r:.60} is not [name, ...] with name in {TRACE_OPS}")
+    name, args = op[0], op[1:]
+    if name == "ingest" and len(args) == 2:
+        _require_id(args[0], "trace actor")
+        _require_int(args[1], "trace seq", minimum=0)
+    elif name in ("pretrain", "sac", "aux") and len(args) == 1:
+        _require_int(args[0], f"trace {name} count", minimum=0)
+    elif name == "ppo" and len(args) == 1 and type(args[0]) is list:
+        for pair in args[0]:
+            _check_trace_op(["ingest", *pair] if type(pair) is list else pair)
+    elif name == "final" and len(args) == 1:
+        _require_text(args[0], "trace hash", MAX_ID_LEN, allow_empty=False)
+    else:
+        raise WireError("malformed", f"trace op {op!r:.60} has the wrong arguments")
+
+
+Message = TransitionBatch | Weights | Credits | Episode | Metrics | Eval | Control | Trace
+M = TypeVar("M", TransitionBatch, Weights, Credits, Episode, Metrics, Eval, Control, Trace)
 
 STREAM_TYPES: dict[str, type] = {
     "transitions": TransitionBatch,
@@ -492,6 +540,7 @@ STREAM_TYPES: dict[str, type] = {
     "metrics": Metrics,
     "eval": Eval,
     "control": Control,
+    "trace": Trace,
 }
 
 
@@ -622,6 +671,7 @@ _BODY_CODECS: dict[type, tuple[tuple[str, _Codec], ...]] = {
     Metrics: (("values", _SCALAR_MAP),),
     Eval: (("env_steps", _INT), ("policy_version", _INT), ("returns", _FLOAT_LIST), ("lengths", _INT_LIST)),
     Control: (("command", _STR), ("reason", _STR)),
+    Trace: (("ops", _Codec(list, lambda value, name: _require_wire_list(value, name))),),
 }
 
 _WIRE_KEYS: dict[type, frozenset[str]] = {

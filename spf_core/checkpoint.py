@@ -5,6 +5,7 @@ accepted, so a checkpoint from an untrusted source cannot run code when it is op
 """
 from __future__ import annotations
 
+import hashlib
 import os
 from pathlib import Path
 from typing import Any
@@ -44,3 +45,13 @@ def restore(agent: Agent, state: dict[str, Any], buffer: ReplayBuffer | None = N
     if buffer is not None and "replay" in state:
         buffer.load_state_dict(state["replay"])
     return state.get("extra", {})
+
+
+def state_hash(agent: Agent) -> str:
+    """sha256 over every tensor of the agent's state dict (names, dtypes, shapes, bytes), in name order."""
+    digest = hashlib.sha256()
+    for name, tensor in sorted(agent.state_dict().items()):
+        t = tensor.detach().cpu().contiguous()
+        digest.update(f"{name}|{t.dtype}|{tuple(t.shape)}|".encode())
+        digest.update(t.numpy().tobytes() if t.dtype != torch.bfloat16 else t.float().numpy().tobytes())
+    return digest.hexdigest()

@@ -90,7 +90,8 @@ def test_usrpwd_credentials_from_config_are_checked_by_the_listener(tmp_path, en
     try:
         bus.open_session(bus.BusConfig(mode="client", connect=[endpoint], user="alice", password="secret")).close()
         with pytest.raises(bus.BusError):
-            bus.open_session(bus.BusConfig(mode="client", connect=[endpoint], user="alice", password="wrong"))
+            bus.open_session(bus.BusConfig(mode="client", connect=[endpoint], user="alice", password="wrong",
+                                           connect_timeout_s=1))
     finally:
         server.close()
 
@@ -98,7 +99,7 @@ def test_usrpwd_credentials_from_config_are_checked_by_the_listener(tmp_path, en
 def test_client_without_router_fails_naming_the_endpoint():
     dead = f"tcp/127.0.0.1:{free_port()}"
     with pytest.raises(bus.BusError, match=dead):
-        bus.open_session(bus.BusConfig(mode="client", connect=[dead]))
+        bus.open_session(bus.BusConfig(mode="client", connect=[dead], connect_timeout_s=1))
 
 
 def test_20k_transitions_in_batches_of_64_all_arrive_in_order(listener, connector):

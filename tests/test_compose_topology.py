@@ -15,13 +15,10 @@ in substituted and nothing else:
 - the image's own environment (MUJOCO_GL=disable, unbuffered Python) is set, plus
   OMP_NUM_THREADS=1 so five processes share two cores.
 
-The file is parsed with PyYAML when it is importable, else with the small YAML subset parser
-below (block mappings and sequences, quoted and flow scalars, anchors, aliases, `<<` merges),
-which refuses anything outside that subset rather than guess.
+The file is parsed with PyYAML (a dev dependency), as docker compose would read it.
 """
 from __future__ import annotations
 
-import copy
 import json
 import os
 import re
@@ -35,6 +32,7 @@ from importlib.metadata import version
 from pathlib import Path
 
 import pytest
+import yaml
 import zenoh
 
 REPO = Path(__file__).resolve().parents[1]
@@ -55,197 +53,8 @@ IMAGE_ENV = {"MUJOCO_GL": "disable", "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS":
 # ---------------------------------------------------------------------------------------------
 
 
-class YamlSubsetError(ValueError):
-    """The file uses YAML outside the subset parsed here: install PyYAML or simplify the file."""
-
-
-def _strip_comment(line: str) -> str:
-    quote = None
-    for i, ch in enumerate(line):
-        if quote:
-            if ch == quote:
-                quote = None
-        elif ch in "'\"" and (i == 0 or line[i - 1] in " \t[,:{"):
-            quote = ch
-        elif ch == "#" and (i == 0 or line[i - 1] in " \t"):
-            return line[:i]
-    return line
-
-
-def _is_item(text: str) -> bool:
-    return text == "-" or text.startswith("- ")
-
-
-def _key_split(text: str) -> tuple[str, str] | None:
-    """('key', 'rest') for 'key: rest' or 'key:', else None."""
-    if text[:1] in "'\"":
-        end = text.find(text[0], 1)
-        if end < 0 or text[end + 1:end + 2] != ":":
-            return None
-        return text[1:end], text[end + 2:].strip()
-    if text[:1] in "[{":
-        return None
-    match = re.match(r"^([^\s:][^:]*?):(\s+(.*))?$", text)
-    if not match:
-        return None
-    return match.group(1), (match.group(3) or "").strip()
-
-
-def _flow_items(text: str, line: int) -> list[str]:
-    items, current, quote = [], "", None
-    for ch in text:
-        if quote:
-            current += ch
-            if ch == quote:
-                quote = None
-        elif ch in "'\"":
-            quote = ch
-            current += ch
-        elif ch in "[]{}":
-            raise YamlSubsetError(f"line {line}: nested flow collections are not supported")
-        elif ch == ",":
-            items.append(current.strip())
-            current = ""
-        else:
-            current += ch
-    if current.strip():
-        items.append(current.strip())
-    return items
-
-
-def _scalar(text: str, line: int):
-    if text.startswith('"'):
-        return json.loads(text)
-    if text.startswith("'"):
-        if len(text) < 2 or not text.endswith("'"):
-            raise YamlSubsetError(f"line {line}: unterminated single-quoted scalar {text!r}")
-        return text[1:-1].replace("''", "'")
-    if text.startswith("["):
-        if not text.endswith("]"):
-            raise YamlSubsetError(f"line {line}: flow sequence must fit on one line: {text!r}")
-        return [_scalar(item, line) for item in _flow_items(text[1:-1], line)]
-    if text == "{}":
-        return {}
-    if text[:1] in "{|>!%@`&*":
-        raise YamlSubsetError(f"line {line}: unsupported YAML construct {text!r}")
-    if re.fullmatch(r"true|True|TRUE", text):
-        return True
-    if re.fullmatch(r"false|False|FALSE", text):
-        return False
-    if text in ("null", "Null", "NULL", "~"):
-        return None
-    if re.fullmatch(r"[-+]?\d+", text):
-        return int(text)
-    if re.fullmatch(r"[-+]?(\d+\.\d*|\.\d+)([eE][-+]?\d+)?", text):
-        return float(text)
-    if ": " in text:
-        raise YamlSubsetError(f"line {line}: plain scalar with ': ' (quote it): {text!r}")
-    return text
-
-
-class MiniYaml:
-    """The YAML subset compose files are written in; raises YamlSubsetError beyond it."""
-
-    def __init__(self, text: str):
-        self.lines: list[tuple[int, str, int]] = []
-        for number, raw in enumerate(text.splitlines(), 1):
-            body = _strip_comment(raw).rstrip()
-            if not body.strip() or body.strip() in ("---", "..."):
-                continue
-            if "\t" in body[: len(body) - len(body.lstrip())]:
-                raise YamlSubsetError(f"line {number}: tab in indentation")
-            self.lines.append((len(body) - len(body.lstrip(" ")), body.strip(), number))
-        self.anchors: dict[str, object] = {}
-        self.i = 0
-
-    def parse(self):
-        if not self.lines:
-            return None
-        value = self._block(self.lines[0][0])
-        if self.i != len(self.lines):
-            raise YamlSubsetError(f"line {self.lines[self.i][2]}: unexpected content {self.lines[self.i][1]!r}")
-        return value
-
-    def _block(self, indent: int):
-        return self._sequence(indent) if _is_item(self.lines[self.i][1]) else self._mapping(indent)
-
-    def _mapping(self, indent: int) -> dict:
-        explicit: dict = {}
-        merged: dict = {}
-        while self.i < len(self.lines):
-            ind, text, number = self.lines[self.i]
-            if ind < indent or (ind == indent and _is_item(text)):
-                break
-            if ind > indent:
-                raise YamlSubsetError(f"line {number}: unexpected indentation")
-            split = _key_split(text)
-            if split is None:
-                raise YamlSubsetError(f"line {number}: expected 'key: value', got {text!r}")
-            key, rest = split
-            self.i += 1
-            value = self._value(rest, indent, number, same_indent_sequence=True)
-            if key == "<<":
-                for base in value if isinstance(value, list) else [value]:
-                    if not isinstance(base, dict):
-                        raise YamlSubsetError(f"line {number}: '<<' needs a mapping alias")
-                    for k, v in base.items():
-                        merged.setdefault(k, v)
-            elif key in explicit:
-                raise YamlSubsetError(f"line {number}: duplicate key {key!r}")
-            else:
-                explicit[key] = value
-        return {**merged, **explicit}
-
-    def _value(self, rest: str, indent: int, number: int, same_indent_sequence: bool):
-        anchor = None
-        if rest.startswith("&"):
-            anchor, _, rest = rest[1:].partition(" ")
-            rest = rest.strip()
-        if rest.startswith("*"):
-            if rest[1:] not in self.anchors:
-                raise YamlSubsetError(f"line {number}: unknown alias {rest!r}")
-            value = copy.deepcopy(self.anchors[rest[1:]])
-        elif rest:
-            value = _scalar(rest, number)
-        elif self.i < len(self.lines) and self.lines[self.i][0] > indent:
-            value = self._block(self.lines[self.i][0])
-        elif (same_indent_sequence and self.i < len(self.lines) and self.lines[self.i][0] == indent
-              and _is_item(self.lines[self.i][1])):
-            value = self._sequence(indent)
-        else:
-            value = None
-        if anchor:
-            self.anchors[anchor] = value
-        return value
-
-    def _sequence(self, indent: int) -> list:
-        items = []
-        while self.i < len(self.lines):
-            ind, text, number = self.lines[self.i]
-            if ind < indent or (ind == indent and not _is_item(text)):
-                break
-            if ind > indent:
-                raise YamlSubsetError(f"line {number}: unexpected indentation")
-            rest = text[1:].strip()
-            if rest and rest[0] not in "&*" and _key_split(rest) is not None:
-                # "- key: value": a mapping whose keys sit at the column after "- ".
-                self.lines[self.i] = (ind + len(text) - len(text[1:].lstrip()), rest, number)
-                items.append(self._mapping(self.lines[self.i][0]))
-            else:
-                self.i += 1
-                items.append(self._value(rest, indent, number, same_indent_sequence=False))
-        return items
-
-
 def load_yaml(path: Path):
-    text = path.read_text()
-    try:
-        import yaml
-    except ImportError:
-        return MiniYaml(text).parse()
-    parsed = yaml.safe_load(text)
-    assert MiniYaml(text).parse() == parsed, "the subset parser disagrees with PyYAML on " + str(path)
-    return parsed
+    return yaml.safe_load(path.read_text())
 
 
 _INTERPOLATION = re.compile(r"\$\$|\$\{([A-Za-z_][A-Za-z0-9_]*)(?:(:?-)([^}]*))?\}|\$([A-Za-z_][A-Za-z0-9_]*)")
@@ -302,34 +111,6 @@ def compose() -> dict:
 # ---------------------------------------------------------------------------------------------
 # The compose file and the router configs, statically
 # ---------------------------------------------------------------------------------------------
-
-
-def test_yaml_subset_parser_reads_anchors_merges_and_flow_values():
-    text = """
-x-env: &env
-  A: "1"   # a comment
-  B: '["tcp/router:7447"]'
-svc:
-  environment:
-    <<: *env
-    B: override
-  list:
-  - "-c"
-  - /etc/x
-  devices:
-    - driver: nvidia
-      capabilities: [gpu, 'utility']
-  flag: true
-"""
-    parsed = MiniYaml(text).parse()
-    assert parsed["svc"]["environment"] == {"A": "1", "B": "override"}
-    assert parsed["x-env"]["B"] == '["tcp/router:7447"]'
-    assert parsed["svc"]["list"] == ["-c", "/etc/x"]
-    assert parsed["svc"]["devices"] == [{"driver": "nvidia", "capabilities": ["gpu", "utility"]}]
-    assert parsed["svc"]["flag"] is True
-    with pytest.raises(YamlSubsetError):
-        MiniYaml("a: |\n  block\n").parse()
-    assert interpolate("${X:-d} ${Y-e} $$ ${Z}", {"Y": ""}) == "d  $ "
 
 
 def test_compose_services_are_the_cli_subcommands(compose):
@@ -430,7 +211,7 @@ def test_auth_router_forwards_only_what_each_role_may_publish(tmp_path):
 
     def login(user: str, password: str | None = None) -> zenoh.Session:
         return bus.open_session(bus.BusConfig(mode="client", connect=[f"tcp/127.0.0.1:{port}"], user=user,
-                                              password=password or passwords[user]))
+                                              password=password or passwords[user], connect_timeout_s=1))
 
     sessions: list[zenoh.Session] = []
     with zenoh.open(router_config):

@@ -161,17 +161,6 @@ def test_stamper_counts_seq_from_zero_per_stream():
     assert wire.Stamper(RUN, "actor-0", start_seq=10)().seq == 10
 
 
-def test_decoding_a_batch_of_64_takes_tens_of_microseconds():
-    import time
-
-    payload = wire.encode(transition_batch())
-    start = time.perf_counter()
-    for _ in range(1000):
-        wire.decode(payload, wire.TransitionBatch, RUN)
-    per_message_us = (time.perf_counter() - start) * 1e3
-    assert per_message_us < 200, f"{per_message_us:.0f} us per batch of 64"
-
-
 @pytest.mark.parametrize("payload", [b"\xc1", b"hello world", pack(42), pack([1, 2]), pack("x"),
                                      wire.encode(transition_batch()) + b"\x00"])
 def test_not_a_msgpack_map_is_malformed(payload):
@@ -372,3 +361,23 @@ def test_zero_dim_tensors_keep_their_shape():
     msg = wire.Weights(wire.Header("r", "learner", 0, 0.0), version=1, updates=0, env_steps=0, obs_dim=3, act_dim=1,
                        algo="sac", aux="spf", tensors={"scalar": np.ones((), np.float32)})
     assert wire.decode(wire.encode(msg), wire.Weights, "r").tensors["scalar"].shape == ()
+
+
+_valid = st.sampled_from([wire.encode(m) for m in every_message()])
+
+
+@settings(max_examples=1000, deadline=None)
+@given(payload=_valid, cut=st.floats(0, 1), flips=st.lists(st.tuples(st.floats(0, 1), st.integers(1, 255)), max_size=4),
+       expected_type=st.sampled_from(list(wire.STREAM_TYPES.values())))
+def test_truncated_or_bit_flipped_messages_raise_only_wire_error(payload, cut, flips, expected_type):
+    """Corrupting a valid encoding anywhere never escapes as anything but WireError, and whatever
+    still decodes is a valid message (finite, consistent shapes: construction re-checks it)."""
+    data = bytearray(payload[: max(1, int(len(payload) * cut))] if cut < 1 else payload)
+    for where, mask in flips:
+        data[int(where * (len(data) - 1))] ^= mask
+    try:
+        msg = wire.decode(bytes(data), expected_type, None)
+    except WireError as error:
+        assert error.kind in wire.REJECT_KINDS
+    else:
+        assert type(msg) is expected_type

@@ -1,0 +1,104 @@
+"""`spf reproduce run.mcap`: re-run a recorded learner offline to the same final weights.
+
+The online learner is asynchronous (several actors, credits, clocks), but every state change of
+its training goes through `TrainingCore` and is recorded on `spf/<run>/trace`. Replaying those
+ops on the recorded transition batches, from the recorded config and seed, rebuilds the agent
+exactly; the result is checked against the `final` hash the learner recorded.
+
+Holds on the same machine (torch build, CPU kind, thread count). It breaks when: the recording
+misses trace or transition messages (a recorder started late or died: reported), the learner
+was resumed from a checkpoint mid-run (its pre-crash history is in another file), or the
+learner ran on a GPU with non-deterministic kernels.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from mcap.reader import make_reader
+
+from spf_core.checkpoint import state_hash
+from spf_core.config import RunConfig
+from spf_core.envs import env_dims
+
+from . import wire
+from .training import TrainingCore
+
+
+class ReproduceError(RuntimeError):
+    """The recording cannot be reproduced (missing messages, resumed run): says which."""
+
+
+@dataclass
+class Reproduction:
+    run: str
+    ops: int
+    final_hash: str
+    recorded_hash: str | None
+    core: TrainingCore
+
+    @property
+    def identical(self) -> bool:
+        return self.recorded_hash is not None and self.final_hash == self.recorded_hash
+
+
+def read_recording(path: str | Path) -> tuple[RunConfig, str, dict[tuple[str, int], bytes], list[wire.Trace]]:
+    """The resolved config, run id, transition payloads by (actor, seq), and the traces in seq order."""
+    batches: dict[tuple[str, int], bytes] = {}
+    traces: list[wire.Trace] = []
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        metadata = {m.name: m.metadata for m in reader.iter_metadata()}
+        config = metadata.get("spf.config")
+        if config is None or "resolved" not in config:
+            raise ReproduceError(f"{path} has no spf.config metadata with the resolved run config")
+        rc = RunConfig.model_validate(json.loads(config["resolved"]))
+        run = json.loads(config["run_id"])
+        for _, channel, message in reader.iter_messages(log_time_order=False):
+            if channel.message_encoding != "msgpack":
+                continue
+            _, stream, who = wire.parse_key(channel.topic)
+            if stream == "transitions":
+                header = wire.decode(message.data, wire.TransitionBatch, run).header
+                batches[(header.sender, header.seq)] = message.data
+            elif stream == "trace":
+                traces.append(wire.decode(message.data, wire.Trace, run))
+    traces.sort(key=lambda t: t.header.seq)
+    if not traces:
+        raise ReproduceError(f"{path} holds no learner trace (spf/{run}/trace)")
+    missing = sorted(set(range(traces[-1].header.seq + 1)) - {t.header.seq for t in traces})
+    if missing:
+        raise ReproduceError(f"{path} misses trace messages {missing[:5]}... (the recorder started late or lost them)")
+    return rc, run, batches, traces
+
+
+def reproduce(path: str | Path) -> Reproduction:
+    rc, run, payloads, traces = read_recording(path)
+    torch.set_num_threads(rc.train.torch_threads)
+    core = TrainingCore(rc, *env_dims(rc.train.env_id), device="cpu")
+    recorded_hash, n_ops = None, 0
+
+    def batch(actor: str, seq: int) -> wire.TransitionBatch:
+        if (actor, seq) not in payloads:
+            raise ReproduceError(f"transition batch seq {seq} of actor {actor} was ingested online but is not recorded")
+        return wire.decode(payloads[(actor, seq)], wire.TransitionBatch, run)
+
+    for trace in traces:
+        for op in trace.ops:
+            n_ops += 1
+            name, args = op[0], op[1:]
+            if name == "ingest":
+                core.store(batch(*args))
+            elif name == "pretrain":
+                core.pretrain(args[0])
+            elif name == "sac":
+                core.sac(args[0])
+            elif name == "aux":
+                core.aux(args[0])
+            elif name == "ppo":
+                core.ppo([batch(actor, seq) for actor, seq in args[0]])
+            elif name == "final":
+                recorded_hash = args[0]
+    return Reproduction(run, n_ops, state_hash(core.agent), recorded_hash, core)

@@ -1,0 +1,88 @@
+"""The learner's training state and the operations it is changed by, each one traced.
+
+`TrainingCore` is shared by the online learner (which decides *when* to do what, from credits,
+clocks and arrivals) and by `spf reproduce` (which replays the recorded decisions). Every
+state change goes through one of its methods and appends an op to `trace`, so the recorded
+trace plus the recorded transitions determine the final weights bit for bit (same machine,
+same torch build and thread count).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from spf_core.agent import Agent
+from spf_core.buffers import ReplayBuffer
+from spf_core.config import RunConfig
+
+from . import wire
+
+
+class TrainingCore:
+    def __init__(self, rc: RunConfig, obs_dim: int, act_dim: int, device: str | None = None):
+        self.rc = rc
+        self.agent = Agent(rc, obs_dim, act_dim, device=device)
+        self.buffer = ReplayBuffer(rc.train.replay_size, obs_dim, act_dim)
+        self.streams: dict[str, int] = {}
+        self.trace: list[list] = []
+        self.metrics: dict[str, float] = {}
+
+    def stream(self, actor: str) -> int:
+        """A stable replay stream index per actor id (keeps each actor's episodes linked)."""
+        return self.streams.setdefault(actor, len(self.streams))
+
+    def store(self, msg: wire.TransitionBatch) -> None:
+        actor = msg.header.sender
+        act = np.clip(msg.act, -1.0, 1.0)  # the env saw the clipped action; PPO keeps the raw one for logp
+        self.buffer.add(msg.obs, act, msg.rew, msg.next_obs, msg.terminated, msg.truncated, msg.episode,
+                        self.stream(actor))
+        self.agent.observe(msg.obs)
+        self.agent.env_steps += msg.n
+        self.trace.append(["ingest", actor, msg.header.seq])
+
+    def pretrain(self, n: int | None = None) -> None:
+        """`n` aux updates on the warm-up data (default: the config's, none without warm-up data)."""
+        if n is None:
+            n = self.rc.train.pretrain_updates if len(self.buffer) else 0
+        self.metrics.update(self.agent.pretrain(self.buffer, n))
+        self.trace.append(["pretrain", n])
+
+    def sac(self, n: int) -> None:
+        for _ in range(n):
+            self.metrics.update(self.agent.sac_step(self.buffer))
+        self.trace.append(["sac", n])
+
+    def aux(self, n: int) -> None:
+        for _ in range(n):
+            self.metrics.update(self.agent.aux_step(self.buffer))
+        self.trace.append(["aux", n])
+
+    def ppo(self, batches: list[wire.TransitionBatch]) -> None:
+        self.metrics.update(self.agent.ppo_update(rollout_segments(batches)))
+        self.trace.append(["ppo", [[m.header.sender, m.header.seq] for m in batches]])
+
+    def take_trace(self) -> list[list]:
+        ops, self.trace = self.trace, []
+        return ops
+
+
+def rollout_segments(batches: list[wire.TransitionBatch]) -> list[dict[str, np.ndarray]]:
+    """Concatenate each actor's consecutive batches (by seq) into time-ordered GAE segments."""
+    by_actor: dict[str, list[wire.TransitionBatch]] = {}
+    for m in batches:
+        by_actor.setdefault(m.header.sender, []).append(m)
+    segments = []
+    for msgs in by_actor.values():
+        msgs.sort(key=lambda m: m.header.seq)
+        run: list[wire.TransitionBatch] = []
+        for m in msgs:
+            if run and m.header.seq != run[-1].header.seq + 1:
+                segments.append(_concat(run))
+                run = []
+            run.append(m)
+        segments.append(_concat(run))
+    return segments
+
+
+def _concat(msgs: list[wire.TransitionBatch]) -> dict[str, np.ndarray]:
+    names = ("obs", "act", "logp", "rew", "next_obs", "terminated", "truncated")
+    return {n: np.concatenate([getattr(m, n) for m in msgs]) for n in names}
