@@ -222,11 +222,30 @@ def up(config: Optional[str] = ConfigOpt, run_id: Optional[str] = RunIdOpt, env:
 
 
 @app.command()
-def inspect(path: str = typer.Argument(..., help="An MCAP file written by the recorder.")) -> None:
-    """Channels, message counts, time span and run config of a recording."""
+def inspect(paths: list[str] = typer.Argument(..., help="MCAP files written by the recorder (several: one run's files).")) -> None:
+    """Channels, message counts, time span and run config of a recording (and totals over several files)."""
     from .recorder import format_inspection, inspect_mcap
 
-    typer.echo(format_inspection(inspect_mcap(path)))
+    infos = []
+    for path in paths:
+        try:
+            infos.append(inspect_mcap(path))
+        except Exception as exc:  # a damaged or foreign file: say so, never a traceback
+            typer.echo(f"spf inspect: {path} is not a readable recording ({type(exc).__name__}: {exc}); "
+                       f"try `spf recover {path}`", err=True)
+            raise typer.Exit(2) from exc
+        typer.echo(f"== {path}")
+        typer.echo(format_inspection(infos[-1]))
+    if len(infos) > 1:
+        totals: dict[str, int] = {}
+        for info in infos:
+            for ch in info["channels"]:
+                totals[ch["topic"]] = totals.get(ch["topic"], 0) + ch["count"]
+        start = min(i["start_ns"] for i in infos if i["message_count"])
+        end = max(i["end_ns"] for i in infos if i["message_count"])
+        typer.echo(f"== {len(infos)} files: {sum(totals.values())} messages over {(end - start) / 1e9:.1f} s")
+        for topic, count in sorted(totals.items()):
+            typer.echo(f"  {topic:48s} {count:>9}")
 
 
 @app.command()

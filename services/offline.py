@@ -723,13 +723,30 @@ def aggregate_seeds(runs: list[RunCurve]) -> VariantCurve:
                         np.nanmax(stacked, axis=0), len(runs))
 
 
+def merge_run_files(curves: list[RunCurve]) -> RunCurve:
+    """One run recorded in several files (a restarted recorder opens a new one): union of its evaluations."""
+    by_step: dict[int, float] = {}
+    for curve in sorted(curves, key=lambda c: c.path.stat().st_mtime):
+        by_step.update(zip(curve.steps.tolist(), curve.returns.tolist()))
+    steps = np.array(sorted(by_step), dtype=np.int64)
+    return RunCurve(curves[0].path, curves[0].label, curves[0].env_id, steps,
+                    np.array([by_step[s] for s in steps], dtype=np.float64))
+
+
 def learning_curves(paths: Iterable[str | Path], label_by: str = "variant") -> list[VariantCurve]:
-    """One curve per (task, label), runs with the same label averaged as seeds; runs without evals are skipped."""
-    groups: dict[tuple[str, str], list[RunCurve]] = {}
+    """One curve per (task, label), runs with the same label averaged as seeds; runs without evals are skipped.
+
+    Files of the same run id are one run, not seeds: their evaluations are merged first.
+    """
+    by_run: dict[str, list[RunCurve]] = {}
     for path in dict.fromkeys(Path(p).resolve() for p in paths):  # a file named twice is still one run
-        curve = run_curve(open_recording(path), label_by)
+        recording = open_recording(path)
+        by_run.setdefault(recording.run, []).append(run_curve(recording, label_by))
+    groups: dict[tuple[str, str], list[RunCurve]] = {}
+    for run, files in by_run.items():
+        curve = merge_run_files(files)
         if len(curve.steps) == 0:
-            logger.warning("%s has no evaluations; left out of the curves", path)
+            logger.warning("run %s has no evaluations; left out of the curves", run)
             continue
         groups.setdefault((curve.env_id, curve.label), []).append(curve)
     if not groups:

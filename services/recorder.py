@@ -39,6 +39,7 @@ CONFIG_METADATA = "spf.config"
 RECORDING_METADATA = "spf.recording"
 JSON_SUFFIX = "/json"
 DEFAULT_CHUNK_SIZE = 256 * 1024
+MCAP_MAGIC = b"\x89MCAP0\r\n"
 
 _STOP = object()
 
@@ -339,6 +340,9 @@ def inspect_mcap(path: str | os.PathLike) -> dict[str, Any]:
     "duration_s", "metadata": {name: {key: value}}, "config": {key: parsed JSON value}}``.
     """
     with open(path, "rb") as stream:
+        if stream.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
+            raise RecorderError(f"{path} is not an MCAP file (no MCAP magic at its start)")
+        stream.seek(0)
         info = _inspect_with_summary(stream)
         if info is None:
             stream.seek(0)

@@ -1,8 +1,11 @@
 """Faults survived by real processes on loopback: actor SIGKILL and restart, learner SIGKILL and --resume,
-router restart."""
+router restart, recorder SIGKILL and restart, an unwritable log directory, and a soak with periodic kills."""
 from __future__ import annotations
 
+import os
 import signal
+import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
@@ -124,3 +127,99 @@ def test_router_restart_services_reconnect_and_finish(topology):
     assert topology.wait("learner", 240) == 0, topology.log("learner")[-3000:]
     assert topology.wait("actor-0", 30) == 0, topology.log("actor-0")[-3000:]
     assert load_checkpoint(ckpt)["extra"]["env_steps"] == 4000
+
+
+def spf_cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "services.cli", *args], capture_output=True, text=True, timeout=timeout)
+
+
+EVAL_OFTEN = '{"train": {"warmup_steps": 500, "eval_interval": 1000, "eval_episodes": 1}}'
+
+
+@pytest.mark.parametrize("topology", [4000], indirect=True)
+def test_recorder_sigkill_file_recovers_and_a_restarted_recorder_opens_a_new_file(topology):
+    logs = topology.tmp / "logs"
+    session = topology.session()
+    try:
+        m = LearnerMetrics(session)
+        topology.start("recorder", "recorder")
+        assert wait_until(lambda: list(logs.glob("*.mcap")), 60), topology.log("recorder")
+        topology.start("learner", "learner", SPF_AGENT__OVERRIDES=EVAL_OFTEN)
+        topology.start("actor-0", "actor", "--id", "0")
+        assert wait_until(lambda: m.get("env_steps") >= 2000, 120), topology.log("learner")
+        topology.procs["recorder"].send_signal(signal.SIGKILL)
+        topology.procs["recorder"].wait(10)
+        topology.start("recorder-2", "recorder")
+        assert topology.wait("learner", 240) == 0, topology.log("learner")
+        assert topology.wait("recorder-2", 30) == 0, topology.log("recorder-2")
+    finally:
+        session.close()
+    first, second = sorted(logs.glob("*.mcap"), key=lambda p: p.stat().st_mtime)
+    fixed = topology.tmp / "fixed.mcap"
+    out = spf_cli("recover", str(first), "-o", str(fixed))
+    assert out.returncode == 0, out.stdout + out.stderr
+    out = spf_cli("inspect", str(fixed), str(second))
+    assert out.returncode == 0, out.stderr
+    assert "2 files" in out.stdout and "spf/faults2/transitions/0" in out.stdout
+    plot = topology.tmp / "curves.png"
+    out = spf_cli("plot", "curves", str(fixed), str(second), "-o", str(plot))
+    assert out.returncode == 0 and plot.stat().st_size > 0, out.stdout + out.stderr
+    from services.offline import learning_curves
+
+    (curve,) = learning_curves([fixed, second])
+    assert curve.runs == 1  # two files of one run are one run, not two seeds
+    assert curve.steps[0] <= 2000 and curve.steps[-1] == 4000  # evaluations from both files
+
+
+@pytest.mark.parametrize("topology", [3000], indirect=True)
+def test_unwritable_log_dir_is_reported_and_training_is_unharmed(topology):
+    blocker = topology.tmp / "not-a-dir"
+    blocker.write_text("a file where the log directory should be")
+    topology.start("recorder", "recorder", SPF_RECORDER__LOG_DIR=str(blocker / "logs"))
+    topology.start("learner", "learner")
+    topology.start("actor-0", "actor", "--id", "0")
+    assert topology.wait("recorder", 60) == 3
+    assert "cannot record run faults2" in topology.log("recorder")
+    assert topology.wait("learner", 240) == 0, topology.log("learner")
+    assert load_checkpoint(topology.tmp / "ckpt" / RUN / "latest.pt")["extra"]["env_steps"] == 3000
+
+
+@pytest.mark.parametrize("topology", [10_000_000], indirect=True)
+def test_soak_with_periodic_actor_kills(topology):
+    """SPF_SOAK_SECONDS long (CI: 60 s; the issue's 10-minute soak: SPF_SOAK_SECONDS=600)."""
+    duration = float(os.environ.get("SPF_SOAK_SECONDS", "60"))
+    session = topology.session()
+    try:
+        m = LearnerMetrics(session)
+        learner = topology.start("learner", "learner")
+        topology.start("actor-0", "actor", "--id", "0")
+        topology.start("actor-1", "actor", "--id", "1")
+        assert wait_until(lambda: m.get("rl_updates") > 0, 120), topology.log("learner")
+        t0, kills, peak_rss, restarts = time.monotonic(), 0, 0.0, 0
+        while time.monotonic() - t0 < duration:
+            time.sleep(min(15.0, duration / 4))
+            victim = f"actor-{kills % 2}"
+            running = [n for n, p in topology.procs.items() if n.startswith(victim) and p.poll() is None]
+            for n in running:
+                topology.procs[n].send_signal(signal.SIGKILL)
+                topology.procs[n].wait(10)
+            kills += 1
+            restarts += 1
+            topology.start(f"{victim}-r{restarts}", "actor", "--id", victim[-1])
+            peak_rss = max(peak_rss, rss_mb(learner.pid))
+        learner.send_signal(signal.SIGINT)  # a clean stop: checkpoint, broadcast stop
+        assert learner.wait(120) == 0, topology.log("learner")
+    finally:
+        session.close()
+    state = load_checkpoint(topology.tmp / "ckpt" / RUN / "latest.pt")
+    extra = state["extra"]
+    assert kills >= 3
+    assert extra["env_steps"] == sum(received for _, received, _ in extra["actors"].values())
+    assert m.get("duplicates") == 0
+    assert peak_rss < 1500, f"learner RSS {peak_rss:.0f} MB"
+    from spf_core.agent import Agent
+    from spf_core.config import RunConfig
+
+    agent = Agent(RunConfig.model_validate_json(state["agent"]["config"]), state["agent"]["obs_dim"],
+                  state["agent"]["act_dim"], device="cpu")
+    agent.load_state_dict_full(state["agent"])  # the final checkpoint loads
