@@ -174,11 +174,13 @@ class Actor:
             epoch = self.credits.epoch
             while not self.stop.is_set():
                 if self.credits.epoch != epoch and self.credits.granted >= 0:
-                    # A new learner: its count of our steps is the truth; what it never got is lost, not resent.
+                    # The learner came back (restarted, or after a partition): its count of our steps is the
+                    # truth; what it never got is counted as lost (a seq gap), never sent twice.
                     epoch = self.credits.epoch
+                    lost = self.sent_steps - self.credits.received_steps
                     self.sent_steps = self.credits.received_steps
-                    log.info("actor %s: new learner holds %d of our steps; continuing at seq %d", me,
-                             self.sent_steps, self.credits.received_seq + 1)
+                    log.info("actor %s: learner (re)joined holding %d of our steps up to seq %d; %d sent steps lost",
+                             me, self.sent_steps, self.credits.received_seq, lost)
                 if self.weights_pending() and rows:
                     flush()  # a batch is collected by one policy version (PPO's staleness check needs it)
                 self.apply_latest_weights()

@@ -387,8 +387,11 @@ class Learner:
             reason = "interrupted" if self.stop.is_set() else "step budget reached"
             control_pub.put(wire.encode(wire.Control(stamp["control"](), command="stop", reason=reason)))
             time.sleep(0.5)  # let the stop message leave before the session closes
-            log.info("learner: %s at %d env steps, %d updates; checkpoint %s", reason, self.env_steps,
-                     int(self.agent.rl_updates), self.ckpt_path)
+            log.info("learner: %s at %d env steps, %d updates; checkpoint %s; seq gaps %d, duplicates %d, "
+                     "rejected %d, over credit %d, stale %d", reason, self.env_steps, int(self.agent.rl_updates),
+                     self.ckpt_path, sum(b.gaps for b in self.actors.values()),
+                     sum(b.duplicates for b in self.actors.values()), self.rejects.total, self.counters.over_credit,
+                     self.counters.stale)
         finally:
             inbox.close()
             alive_sub.undeclare()

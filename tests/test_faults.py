@@ -79,7 +79,7 @@ def test_actor_sigkill_then_restart_with_same_id(topology):
         extra = load_checkpoint(topology.tmp / "ckpt" / RUN / "latest.pt")["extra"]
         assert extra["env_steps"] == 5000
         assert extra["actors"]["1"][1] > 0 and extra["actors"]["0"][1] > 0
-        assert "continuing at seq" not in topology.log("actor-1b")  # a plain rejoin, not a learner restart
+        assert "learner (re)joined" not in topology.log("actor-1b")  # a plain rejoin, not a learner restart
     finally:
         session.close()
 

@@ -156,3 +156,51 @@ def test_learner_and_actor_on_separate_hosts_train_through_the_router(hosts, tmp
     logged = re.search(r"step budget reached at (\d+) env steps", learner.log.read_text())
     assert logged and int(logged.group(1)) == extra["env_steps"], learner.tail()
     assert list((tmp_path / "mcap").glob("*.mcap")), "recorder on the router host wrote no MCAP file"
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_actor_host_partitioned_for_10s_reconnects_without_duplicates(hosts, tmp_path):
+    """The actor host's only link goes down for 10 s mid-run, then comes back: the actor reconnects by
+    itself and the run reaches its budget; every transition is delivered once or counted as lost."""
+    import time
+
+    from spf_core.checkpoint import load_checkpoint
+
+    steps = 5000
+    logs, checkpoints = tmp_path / "service-logs", tmp_path / "checkpoints"
+    services: list[Service] = []
+    try:
+        router = start_service("router", [SPF, "router", "--config", str(REPO / "deploy" / "zenoh-router.json5")],
+                               base_env(), logs, prefix=in_ns(hosts["router"]))
+        services.append(router)
+        for role, (router_addr, _) in LINKS.items():
+            wait_for_router(hosts[role], router_addr, 20, router)
+        over = {"SPF_AGENT__STEPS": str(steps), "SPF_AGENT__OVERRIDES": '{"train": {"warmup_steps": 500}}'}
+        learner = start_service("learner", [SPF, "learner"],
+                                service_env(LINKS["learner"][0], SPF_LEARNER__CHECKPOINT_DIR=str(checkpoints), **over),
+                                logs, prefix=in_ns(hosts["learner"]))
+        actor = start_service("actor", [SPF, "actor"], service_env(LINKS["actor"][0], SPF_ACTOR__ID="remote-1", **over),
+                              logs, prefix=in_ns(hosts["actor"]))
+        services += [learner, actor]
+        deadline = time.monotonic() + 120
+        while "actor remote-1 up" not in learner.log.read_text() and time.monotonic() < deadline:
+            time.sleep(0.5)
+        time.sleep(6.0)  # mid-run: past the warm-up, training under way
+        ip("-n", hosts["actor"], "link", "set", "to-router", "down")
+        time.sleep(10.0)
+        ip("-n", hosts["actor"], "link", "set", "to-router", "up")
+        wait_exit([learner], timeout=200)
+        wait_exit([actor], timeout=30)
+        for service in (learner, actor):
+            assert service.proc.returncode == 0, f"{service.name} did not exit 0\n{report(services)}"
+    finally:
+        stop_all(services)
+
+    extra = load_checkpoint(checkpoints / RUN_ID / "latest.pt")["extra"]
+    assert extra["env_steps"] == steps, extra
+    _, received, next_seq = extra["actors"]["remote-1"]
+    assert received == steps
+    final = re.search(r"seq gaps (\d+), duplicates (\d+)", learner.log.read_text())
+    assert final, learner.tail()
+    assert int(final.group(2)) == 0  # lost messages show up as gaps, never as duplicates
