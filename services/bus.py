@@ -337,7 +337,7 @@ def run_router(listen: list[str], config_file: str | None = None, *, stop: threa
 
     Signal handlers can only be installed from the main thread; elsewhere pass ``stop``.
     """
-    cfg = BusConfig(mode="router", listen=listen, config_file=config_file)
+    cfg = BusConfig(mode="router", config_file=config_file, **({"listen": listen} if listen else {}))
     stop = stop or threading.Event()
     session = open_session(cfg)
     restore = _stop_on_signals(stop)

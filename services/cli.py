@@ -119,6 +119,18 @@ def settings_or_exit(config: Optional[str], flags: dict):
         raise typer.Exit(2) from exc
 
 
+def run_service(start) -> None:
+    """Run a service's main; a bus that cannot be joined is a one-line error (exit 3), not a traceback."""
+    from .bus import BusError
+
+    try:
+        code = start()
+    except BusError as exc:
+        typer.echo(f"spf: {exc}", err=True)
+        raise typer.Exit(3) from exc
+    raise typer.Exit(code)
+
+
 def setup_logging() -> None:
     import logging
 
@@ -144,7 +156,7 @@ def learner(config: Optional[str] = ConfigOpt, run_id: Optional[str] = RunIdOpt,
     setup_logging()
     from .learner import Learner
 
-    raise typer.Exit(Learner(cfg).run())
+    run_service(lambda: Learner(cfg).run())
 
 
 @app.command()
@@ -161,7 +173,7 @@ def actor(config: Optional[str] = ConfigOpt, run_id: Optional[str] = RunIdOpt, c
     setup_logging()
     from .actor import Actor
 
-    raise typer.Exit(Actor(cfg).run())
+    run_service(lambda: Actor(cfg).run())
 
 
 @app.command()
@@ -176,17 +188,18 @@ def recorder(config: Optional[str] = ConfigOpt, run_id: Optional[str] = RunIdOpt
     setup_logging()
     from .recorder_service import run_recorder
 
-    raise typer.Exit(run_recorder(cfg))
+    run_service(lambda: run_recorder(cfg))
 
 
 @app.command()
-def router(listen: list[str] = typer.Option(["tcp/0.0.0.0:7447"], "--listen", help="Endpoints to listen on."),
+def router(listen: list[str] = typer.Option([], "--listen", help="Endpoints to listen on (default: the config "
+                                                                 "file's, else tcp/0.0.0.0:7447)."),
            config: Optional[str] = typer.Option(None, "--config", help="Zenoh JSON5 router config (auth, ACL).")) -> None:
     """A Zenoh router in Python, for machines without Docker (compose uses the eclipse/zenoh image)."""
     setup_logging()
     from .bus import run_router
 
-    run_router(listen, config)
+    run_service(lambda: run_router(listen or ([] if config else ["tcp/0.0.0.0:7447"]), config) or 0)
 
 
 @app.command()

@@ -244,6 +244,9 @@ def test_auth_router_forwards_only_what_each_role_may_publish(tmp_path):
             assert [r.ok.payload.to_bytes() for r in answered if r.ok] == [b"learner-reply"]
             with pytest.raises(bus.BusError):
                 sessions.append(login("actor", "wrong-password"))
+            with pytest.raises(bus.BusError):  # no credentials at all: no session, so no puts and no weights
+                sessions.append(bus.open_session(bus.BusConfig(mode="client", connect=[f"tcp/127.0.0.1:{port}"],
+                                                               connect_timeout_s=1)))
             for entity in declared:
                 entity.undeclare()
         finally:
