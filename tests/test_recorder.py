@@ -6,7 +6,6 @@ import json
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -17,25 +16,11 @@ from mcap.exceptions import McapError
 from mcap.reader import make_reader
 
 from services import bus, wire
+from tests.topology import free_port, wait_until
 from services.recorder import CONFIG_METADATA, Recorder, RecorderError, format_inspection, inspect_mcap
 
 RUN = "rec-test"
 CONFIG = {"run": RUN, "algo": "sac", "seed": 3, "sac": {"batch_size": 256, "gamma": 0.99}}
-
-
-def free_port() -> int:
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return probe.getsockname()[1]
-
-
-def wait_until(condition, timeout: float = 10.0) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if condition():
-            return True
-        time.sleep(0.01)
-    return condition()
 
 
 @pytest.fixture
