@@ -71,6 +71,7 @@ class Learner:
         self.rejects = wire.RejectCounter(log)
         self.env_steps = 0
         self.version = 0
+        self.version_updates: dict[int, int] = {}  # weights version -> RL updates when it was published
         self.pretrained = False
         self.epoch_start = 0
         self.rollout: list[wire.TransitionBatch] = []
@@ -148,11 +149,17 @@ class Learner:
     def store(self, msg: wire.TransitionBatch) -> None:
         self.core.store(msg)
         if self.rc.algo == "ppo" and self.pretrained:
-            if msg.policy_version < self.version - self.rc.ppo.max_policy_lag or msg.logp is None:
+            if self.policy_lag(msg.policy_version) > self.rc.ppo.max_policy_lag or msg.logp is None:
                 self.counters.stale += 1
             else:
                 self.rollout.append(msg)
             self.aux_debt += msg.n
+
+    def policy_lag(self, version: int) -> float:
+        """PPO updates since weights `version` were published (evaluations republish without an update)."""
+        if version not in self.version_updates:
+            return float("inf")
+        return int(self.agent.rl_updates) - self.version_updates[version]
 
     # ---- training -----------------------------------------------------------------------------
     @property
@@ -324,6 +331,7 @@ class Learner:
 
         def publish_weights() -> None:
             self.version += 1
+            self.version_updates[self.version] = int(self.agent.rl_updates)
             msg = weights_message(self.agent, stamp["weights"](), self.version, self.env_steps)
             weights.put(wire.encode(msg))
 

@@ -46,7 +46,7 @@ class RunningMeanStd(nn.Module):
 
     @torch.no_grad()
     def update(self, x: np.ndarray) -> None:
-        x = torch.as_tensor(x, dtype=torch.float64, device=self.mean.device).reshape(-1, self.mean.shape[0])
+        x = torch.from_numpy(np.array(x, dtype=np.float64)).to(self.mean.device).reshape(-1, self.mean.shape[0])
         n = x.shape[0]
         batch_mean, batch_var = x.mean(0), x.var(0, unbiased=False)
         total = self.count + n

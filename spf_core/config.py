@@ -95,7 +95,7 @@ class PPOConfig(Strict):
     max_grad_norm: float = Field(0.5, gt=0.0, description="Gradient norm clip.")
     aux_interval: int = Field(5, ge=1, description="K2: this many aux updates every K2 env steps.")
     obs_norm: bool = Field(True, description="Normalise observations with running statistics (kept in checkpoints).")
-    max_policy_lag: int = Field(1, ge=0, description="Distributed: drop rollouts older than this many policy versions.")
+    max_policy_lag: int = Field(1, ge=0, description="Distributed: drop batches collected with weights more than this many PPO updates old.")
 
 
 class TrainConfig(Strict):

@@ -5,7 +5,7 @@ import sys
 
 import pytest
 
-from services.reproduce import ReproduceError, reproduce
+from services.reproduce import ReproduceError, read_recording, reproduce
 
 pytestmark = pytest.mark.slow
 
@@ -47,3 +47,20 @@ def test_reproduction_detects_a_recording_with_missing_messages(recorded_run, tm
     except ReproduceError:
         return  # a trace or batch is missing: reported as such
     assert not result.identical  # or the run's end (and its final hash) is not in the file
+
+
+def test_distributed_ppo_assembles_epochs_from_two_actors_and_reproduces(tmp_path):
+    proc = spf("up", "--env", "InvertedPendulum-v5", "--algo", "ppo", "--aux", "spf", "--steps", "4000", "--actors", "2",
+               "--run-id", "ppo", "--run-dir", str(tmp_path), "--set", "train.warmup_steps=1000",
+               "--set", "train.pretrain_updates=20", "--set", "ppo.rollout_steps=1000", "--set", "train.eval_interval=2000",
+               "--set", "train.eval_episodes=2")
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    learner_log = (tmp_path / "ppo" / "logs" / "learner.log").read_text()
+    assert "step budget reached at 4000 env steps, 3 updates" in learner_log  # (4000 - 1000) / 1000 epochs
+    assert "stale 0" in learner_log
+    (mcap,) = (tmp_path / "ppo").glob("*.mcap")
+    result = reproduce(mcap)
+    assert result.identical, (result.final_hash, result.recorded_hash)
+    ppo_ops = [op for trace in read_recording(mcap)[3] for op in trace.ops if op[0] == "ppo"]
+    assert len(ppo_ops) == 3
+    assert all({actor for actor, _ in op[1]} == {"0", "1"} for op in ppo_ops)  # each epoch holds both actors' data
