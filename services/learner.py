@@ -78,6 +78,7 @@ class Learner:
         self.aux_debt = 0
         self.next_eval = self.rc.train.eval_interval
         self.stop = threading.Event()
+        self.last_update_rate = 0.0
         self._alive_lock = threading.Lock()
         self._alive_events: list[tuple[str, bool]] = []
         self._eval_thread: threading.Thread | None = None
@@ -379,7 +380,7 @@ class Learner:
                     last_credit_pub = now
                 self.maybe_evaluate(publish_eval, publish_weights)
                 if now - t_metrics >= self.cfg.learner.metrics_interval_s:
-                    rate = (updates - updates_at_metrics) / (now - t_metrics)
+                    rate = self.last_update_rate = (updates - updates_at_metrics) / (now - t_metrics)
                     metrics_pub.put(wire.encode(wire.Metrics(stamp["metrics"](), values=self.metric_values(rate, inbox))))
                     t_metrics, updates_at_metrics = now, updates
                 if not worked:
@@ -391,7 +392,7 @@ class Learner:
             self.checkpoint()
             self.core.trace.append(["final", state_hash(self.agent)])
             publish_trace()
-            metrics_pub.put(wire.encode(wire.Metrics(stamp["metrics"](), values=self.metric_values(0.0, inbox))))
+            metrics_pub.put(wire.encode(wire.Metrics(stamp["metrics"](), values=self.metric_values(self.last_update_rate, inbox))))
             reason = "interrupted" if self.stop.is_set() else "step budget reached"
             control_pub.put(wire.encode(wire.Control(stamp["control"](), command="stop", reason=reason)))
             time.sleep(0.5)  # let the stop message leave before the session closes
