@@ -54,22 +54,26 @@ def spf(*args: str):
     return CliRunner().invoke(app, [str(a) for a in args], catch_exceptions=False)
 
 
-@pytest.fixture(scope="module")
-def run(tmp_path_factory) -> RecordedRun:
+def record_run(tmp_path_factory, run_id: str, seed: int) -> RecordedRun:
     """A real ~15 s SAC-SPF run on Pendulum: recording and final checkpoint."""
     base = tmp_path_factory.mktemp("offline-run")
     env = {k: v for k, v in os.environ.items() if not k.startswith("SPF_")}
     cmd = [sys.executable, "-m", "services.cli", "up", "--env", "Pendulum-v1", "--algo", "sac", "--aux", "spf",
-           "--preset", "small", "--steps", str(RUN_STEPS), "--actors", "2", "--run-id", RUN, "--run-dir", str(base),
-           "--set", "train.warmup_steps=400", "--set", "train.eval_interval=600", "--set", "train.eval_episodes=1",
-           "--set", "train.pretrain_updates=50"]
+           "--preset", "small", "--steps", str(RUN_STEPS), "--actors", "2", "--run-id", run_id, "--run-dir", str(base),
+           "--seed", str(seed), "--set", "train.warmup_steps=400", "--set", "train.eval_interval=600",
+           "--set", "train.eval_episodes=1", "--set", "train.pretrain_updates=50"]
     done = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=180)
-    logs = "\n".join(f"--- {p.name}\n{p.read_text(errors='replace')[-2000:]}" for p in (base / RUN / "logs").glob("*.log"))
+    logs = "\n".join(f"--- {p.name}\n{p.read_text(errors='replace')[-2000:]}" for p in (base / run_id / "logs").glob("*.log"))
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:] + logs
-    mcaps = sorted((base / RUN).glob("*.mcap"))
-    checkpoint = base / RUN / "checkpoints" / RUN / "latest.pt"
+    mcaps = sorted((base / run_id).glob("*.mcap"))
+    checkpoint = base / run_id / "checkpoints" / run_id / "latest.pt"
     assert mcaps and checkpoint.exists(), logs
     return RecordedRun(mcaps[-1], checkpoint)
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory) -> RecordedRun:
+    return record_run(tmp_path_factory, RUN, seed=0)
 
 
 @pytest.fixture(scope="module")
@@ -264,9 +268,12 @@ def expected_pixels(fig) -> tuple[int, int]:
     return round(width), round(height)
 
 
-def test_plot_curves_draws_one_line_per_variant_with_a_seed_band(run, tmp_path):
-    second_seed = tmp_path / "copy.mcap"
-    shutil.copy(run.mcap, second_seed)
+def test_plot_curves_draws_one_line_per_variant_with_a_seed_band(run, tmp_path, tmp_path_factory):
+    copy = tmp_path / "copy.mcap"
+    shutil.copy(run.mcap, copy)
+    (same_run,) = offline.learning_curves([run.mcap, copy])
+    assert same_run.runs == 1  # two files of one run id are one run (a restarted recorder), not two seeds
+    second_seed = record_run(tmp_path_factory, RUN + "-s1", seed=1).mcap
     out = tmp_path / "curves.png"
     result = spf("plot", "curves", run.mcap, second_seed, "-o", out, "--label-by", "aux")
     assert result.exit_code == 0, result.output
