@@ -213,6 +213,8 @@ def test_soak_with_periodic_actor_kills(topology):
         session.close()
     state = load_checkpoint(topology.tmp / "ckpt" / RUN / "latest.pt")
     extra = state["extra"]
+    print(f"soak: {duration:.0f} s, {kills} actor kills, {extra['env_steps']} env steps, "
+          f"peak learner RSS {peak_rss:.0f} MB, duplicates {m.get('duplicates'):.0f}, gaps {m.get('gaps'):.0f}")
     assert kills >= 3
     assert extra["env_steps"] == sum(received for _, received, _ in extra["actors"].values())
     assert m.get("duplicates") == 0
