@@ -21,7 +21,7 @@ from spf_core.agent import make_policy
 from spf_core.envs import EnvRunner, Step, env_dims, uniform_policy
 
 from . import bus, wire
-from .policy_sync import WeightsMismatch, load_weights
+from .policy_sync import WeightsMismatch, check_weights, load_weights, policy_shapes
 from .settings import ServiceConfig
 
 log = logging.getLogger("spf.actor")
@@ -77,7 +77,8 @@ class Actor:
         self.rejects = wire.RejectCounter(log)
         self.credits = CreditState()
         self.stop = threading.Event()
-        self._latest_weights: bytes | None = None
+        self._latest_weights: wire.Weights | None = None
+        self.policy_shapes = policy_shapes(self.policy)
         self._weights_lock = threading.Lock()
         self.sent_steps = 0
         self.messages_sent = 0
@@ -89,8 +90,18 @@ class Actor:
             self.credits.update(msg)
 
     def on_weights(self, key: str, payload: bytes) -> None:
+        """Every weights message is checked as it arrives (so each bad one is counted); the newest good one waits."""
+        msg = self.rejects.decode(key, payload, wire.Weights, self.run_id)
+        if msg is None:
+            return
+        try:
+            check_weights(self.policy_shapes, msg, self.obs_dim, self.act_dim)
+        except WeightsMismatch as exc:
+            self.rejects.count(wire.WireError("shape", str(exc)), key)
+            return
         with self._weights_lock:
-            self._latest_weights = payload
+            if self._latest_weights is None or msg.version > self._latest_weights.version:
+                self._latest_weights = msg
 
     def on_learner_alive(self, key: str, alive: bool) -> None:
         if not alive:
@@ -113,17 +124,10 @@ class Actor:
 
     def apply_latest_weights(self) -> None:
         with self._weights_lock:
-            payload, self._latest_weights = self._latest_weights, None
-        if payload is None:
-            return
-        msg = self.rejects.decode(wire.weights_key(self.run_id), payload, wire.Weights, self.run_id)
+            msg, self._latest_weights = self._latest_weights, None
         if msg is None or (msg.version <= self.version and not self._any_version):
             return
-        try:
-            load_weights(self.policy, msg, self.obs_dim, self.act_dim)
-        except WeightsMismatch as exc:
-            self.rejects.count(wire.WireError("shape", str(exc)), wire.weights_key(self.run_id))
-            return
+        load_weights(self.policy, msg, self.obs_dim, self.act_dim)
         self.version = msg.version
         self._any_version = False
 

@@ -24,20 +24,30 @@ def weights_message(agent: Agent, header: wire.Header, version: int, env_steps: 
                         tensors=tensors)
 
 
-def load_weights(policy: Policy, msg: wire.Weights, obs_dim: int, act_dim: int) -> None:
-    """Copy `msg` into `policy`, or raise WeightsMismatch saying what does not fit."""
+def policy_shapes(policy: Policy) -> dict[str, tuple[int, ...]]:
+    """Name -> shape of the floating-point state an actor's policy takes from Weights."""
+    return {k: tuple(v.shape) for k, v in policy.state_dict().items() if v.is_floating_point()}
+
+
+def check_weights(shapes: dict[str, tuple[int, ...]], msg: wire.Weights, obs_dim: int, act_dim: int) -> None:
+    """Raise WeightsMismatch saying what does not fit, before anything is copied."""
     if (msg.obs_dim, msg.act_dim) != (obs_dim, act_dim):
         raise WeightsMismatch(f"weights v{msg.version} for obs dim {msg.obs_dim} / act dim {msg.act_dim}, "
                               f"env has {obs_dim} / {act_dim}")
-    own = {k: v for k, v in policy.state_dict().items() if v.is_floating_point()}
-    missing, extra = sorted(own.keys() - msg.tensors.keys()), sorted(msg.tensors.keys() - own.keys())
+    missing, extra = sorted(shapes.keys() - msg.tensors.keys()), sorted(msg.tensors.keys() - shapes.keys())
     if missing or extra:
         raise WeightsMismatch(f"weights v{msg.version} ({msg.algo}-{msg.aux}) do not fit this policy: "
                               f"missing {missing[:3]}, unexpected {extra[:3]}")
     for name, value in msg.tensors.items():
-        if tuple(value.shape) != tuple(own[name].shape):
+        if tuple(value.shape) != shapes[name]:
             raise WeightsMismatch(f"weights v{msg.version}: {name} has shape {tuple(value.shape)}, "
-                                  f"this policy has {tuple(own[name].shape)} (different preset or task?)")
+                                  f"this policy has {shapes[name]} (different preset or task?)")
+
+
+def load_weights(policy: Policy, msg: wire.Weights, obs_dim: int, act_dim: int) -> None:
+    """Copy `msg` into `policy`, or raise WeightsMismatch saying what does not fit."""
+    check_weights(policy_shapes(policy), msg, obs_dim, act_dim)
+    own = policy.state_dict()
     with torch.no_grad():
         for name, value in msg.tensors.items():
             own[name].copy_(torch.from_numpy(np.array(value, dtype=np.float32)))  # wire arrays are read-only views
