@@ -11,6 +11,7 @@ steps and which sequence number the learner already has from this id.
 from __future__ import annotations
 
 import logging
+import signal
 import threading
 import time
 
@@ -113,9 +114,7 @@ class Actor:
         msg = self.rejects.decode(key, payload, wire.Control, self.run_id)
         if msg is not None and msg.command == "stop":
             log.info("actor %s: stop requested (%s)", self.id, msg.reason)
-            self.stop.set()
-            with self.credits.changed:
-                self.credits.changed.notify_all()
+            self.on_stop_signal()
 
     # ---- weights ---------------------------------------------------------------------------
     def weights_pending(self) -> bool:
@@ -139,11 +138,15 @@ class Actor:
 
     # ---- main loop -------------------------------------------------------------------------
     def run(self) -> int:
-        session = bus.open_session(self.cfg.bus)
-        try:
+        for sig in (signal.SIGINT, signal.SIGTERM):  # docker stop / Ctrl-C: finish the step, leave cleanly
+            signal.signal(sig, lambda *_: self.on_stop_signal())
+        with bus.session_for(self.cfg.bus) as session:
             return self._run(session)
-        finally:
-            session.close()
+
+    def on_stop_signal(self) -> None:
+        self.stop.set()
+        with self.credits.changed:
+            self.credits.changed.notify_all()
 
     def _run(self, session) -> int:
         run, me = self.run_id, self.id

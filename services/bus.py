@@ -8,13 +8,14 @@ that cannot progress for 5 s makes Zenoh close the link, so no consumer may stal
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import queue
 import signal
 import threading
 import time
-from typing import Callable, Literal
+from typing import Callable, Iterator, Literal
 
 import zenoh
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
@@ -119,6 +120,16 @@ def open_session(cfg: BusConfig) -> zenoh.Session:
             f"{str(error).rstrip('.')}. "
             f"Is the router/peer up, the endpoint free, and are the credentials right?"
         ) from None
+
+
+@contextlib.contextmanager
+def session_for(cfg: BusConfig) -> Iterator[zenoh.Session]:
+    """`open_session`, closed on the way out whatever happens."""
+    session = open_session(cfg)
+    try:
+        yield session
+    finally:
+        session.close()
 
 
 def data_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:

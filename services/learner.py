@@ -304,11 +304,8 @@ class Learner:
     def run(self) -> int:
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: self.stop.set())
-        session = bus.open_session(self.cfg.bus)
-        try:
+        with bus.session_for(self.cfg.bus) as session:
             return self._run(session)
-        finally:
-            session.close()
 
     def _run(self, session) -> int:
         run = self.run_id
