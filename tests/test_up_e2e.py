@@ -60,12 +60,19 @@ def test_every_transition_sent_was_received_exactly_once(run):
 def test_actors_policy_version_advanced(run):
     _, mcap_path, _ = run
     versions: dict[str, list[int]] = {"0": [], "1": []}
+    warmup_rows = 0
     for channel, message in read_messages(mcap_path):
         _, stream, who = wire.parse_key(channel.topic)
         if stream == "transitions":
-            versions[who].append(wire.decode(message.data, wire.TransitionBatch, "e2e").policy_version)
+            batch = wire.decode(message.data, wire.TransitionBatch, "e2e")
+            versions[who].append(batch.policy_version)
+            warmup_rows += batch.n if batch.policy_version == -1 else 0
+    # No weights exist before the learner has pre-trained on the global warm-up (800 steps), so at
+    # least that many rows come from the random policy; an actor that starts late (a slow machine)
+    # may join after it and correctly act with the current weights from its first batch.
+    assert warmup_rows >= 800
     for actor, vs in versions.items():
-        assert vs[0] == -1, "warm-up batches are collected by the random policy"
+        assert vs == sorted(vs), f"actor {actor} went back to older weights: {vs}"
         assert max(vs) > 5, f"actor {actor} never acted with learned weights: {sorted(set(vs))}"
 
 
