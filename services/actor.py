@@ -4,6 +4,8 @@ Flow control: the learner grants a cumulative number of env steps per actor (`Cr
 actor never steps beyond it, so a slow or dead learner makes actors pause instead of filling
 Zenoh's queues (a BLOCKed put that cannot progress for seconds closes the link). Until the first
 weights arrive the actor samples uniformly in [-1, 1] (the warm-up policy, version -1).
+A grant may name the weights it is for (`Credits.min_version`, PPO): the actor then waits for
+those weights before it spends the grant, so every rollout is collected by the epoch's policy.
 
 A restarted actor with the same id continues the learner's count: its first credit says how many
 steps and which sequence number the learner already has from this id.
@@ -41,17 +43,19 @@ class CreditState:
         self.granted = -1
         self.received_steps = 0
         self.received_seq = -1
+        self.min_version = -1
         self.epoch = 0
 
     def update(self, msg: wire.Credits) -> None:
         with self.changed:
             if msg.granted >= self.granted:
                 self.granted, self.received_steps, self.received_seq = msg.granted, msg.received_steps, msg.received_seq
+                self.min_version = msg.min_version
                 self.changed.notify_all()
 
     def learner_gone(self) -> None:
         with self.changed:
-            self.granted = -1
+            self.granted, self.min_version = -1, -1
             self.epoch += 1
             self.changed.notify_all()
 
@@ -81,6 +85,7 @@ class Actor:
         self._latest_weights: wire.Weights | None = None
         self.policy_shapes = policy_shapes(self.policy)
         self._weights_lock = threading.Lock()
+        self._weights_arrived = threading.Event()
         self.sent_steps = 0
         self.messages_sent = 0
 
@@ -103,6 +108,7 @@ class Actor:
         with self._weights_lock:
             if self._latest_weights is None or msg.version > self._latest_weights.version:
                 self._latest_weights = msg
+        self._weights_arrived.set()
 
     def on_learner_alive(self, key: str, alive: bool) -> None:
         if not alive:
@@ -129,6 +135,19 @@ class Actor:
         load_weights(self.policy, msg, self.obs_dim, self.act_dim)
         self.version = msg.version
         self._any_version = False
+
+    def holds_required_weights(self) -> bool:
+        """May the credit be spent now? Only with weights of at least `Credits.min_version` from this learner."""
+        need = self.credits.min_version
+        return need < 0 or (self.version >= need and not self._any_version)
+
+    def await_weights(self, session, since: float) -> None:
+        """Wait briefly for the credit's weights; after a second, ask the learner's queryable (a lost put)."""
+        self._weights_arrived.clear()
+        if not self.weights_pending() and not self._weights_arrived.wait(0.2) and time.monotonic() - since > 1.0:
+            latest = bus.fetch_latest(session, wire.weights_key(self.run_id), timeout=1.0)
+            if latest is not None:
+                self.on_weights(wire.weights_key(self.run_id), latest)
 
     def act(self, obs: np.ndarray) -> tuple[np.ndarray, float]:
         if self.version < 0:
@@ -179,6 +198,7 @@ class Actor:
                 rows.clear()
 
             epoch = self.credits.epoch
+            waiting_since = time.monotonic()
             while not self.stop.is_set():
                 if self.credits.epoch != epoch and self.credits.granted >= 0:
                     # The learner came back (restarted, or after a partition): its count of our steps is the
@@ -193,7 +213,10 @@ class Actor:
                 self.apply_latest_weights()
                 granted = self.credits.granted
                 stepped = self.sent_steps + len(rows)
-                if stepped < granted:
+                ready = self.holds_required_weights()
+                if ready:
+                    waiting_since = time.monotonic()
+                if stepped < granted and ready:
                     s = runner.step(self.act)
                     rows.append(s)
                     if s.episode_return is not None:
@@ -203,6 +226,8 @@ class Actor:
                     flush()
                 elif stepped >= granted:
                     self.credits.wait_for_more(self.sent_steps, timeout=0.2)
+                elif not ready:
+                    self.await_weights(session, waiting_since)
                 now = time.monotonic()
                 if now - last_metrics >= 1.0:
                     rate = (runner.steps - steps_at_metrics) / (now - t_metrics)

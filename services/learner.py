@@ -72,6 +72,7 @@ class Learner:
         self.env_steps = 0
         self.version = 0
         self.version_updates: dict[int, int] = {}  # weights version -> RL updates when it was published
+        self.rollout_version = -1  # PPO: the weights this epoch's credits must be spent with (Credits.min_version)
         self.pretrained = False
         self.epoch_start = 0
         self.rollout: list[wire.TransitionBatch] = []
@@ -343,10 +344,17 @@ class Learner:
                     credit_pubs[actor] = bus.data_publisher(session, wire.credits_key(run, actor))
                     credit_stamps[actor] = wire.Stamper(run, me)
                 credit_pubs[actor].put(wire.encode(wire.Credits(credit_stamps[actor](), actor=actor, granted=b.granted,
-                                                                received_seq=b.next_seq - 1, received_steps=b.received)))
+                                                                received_seq=b.next_seq - 1, received_steps=b.received,
+                                                                min_version=self.rollout_version)))
+
+        def publish_policy() -> None:
+            """Weights after pre-training or an RL update (evaluations republish without one)."""
+            publish_weights()
+            if self.rc.algo == "ppo":
+                self.rollout_version = self.version
 
         if self.pretrained:
-            publish_weights()  # resumed: actors get the restored policy at once
+            publish_policy()  # resumed: actors get the restored policy at once
         last_updates_at_weights = int(self.agent.rl_updates)
         last_ckpt = int(self.agent.rl_updates)
         t_metrics, updates_at_metrics, last_credit_pub = time.monotonic(), int(self.agent.rl_updates), 0.0
@@ -364,7 +372,7 @@ class Learner:
                 updates = int(self.agent.rl_updates)
                 if (self.pretrained and not was_pretrained) or (self.rc.algo == "ppo" and updates > updates_before) or \
                         updates - last_updates_at_weights >= self.cfg.learner.weights_every:
-                    publish_weights()
+                    publish_policy()
                     last_updates_at_weights = updates
                 if updates - last_ckpt >= self.cfg.learner.checkpoint_every:
                     self.checkpoint()

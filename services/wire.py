@@ -388,6 +388,9 @@ class Credits:
     monotonic, so a lost or duplicated grant is harmless); ``received_seq`` is the last contiguous
     transition seq the learner received from it (-1: none yet) and ``received_steps`` the env
     steps it holds from it, so a restarted actor with the same id continues both counts.
+    ``min_version``: the actor spends this grant only while it holds weights of at least this
+    version from this learner (-1: any policy, the random warm-up one included). PPO sets it to the
+    epoch's weights, so no rollout is collected with a policy the learner already left behind.
     """
 
     TYPE: ClassVar[str] = "credits"
@@ -396,12 +399,14 @@ class Credits:
     granted: int
     received_seq: int
     received_steps: int = 0
+    min_version: int = -1
 
     def __post_init__(self) -> None:
         _require_id(self.actor, "actor")
         _set(self, "granted", _require_int(self.granted, "granted", minimum=0))
         _set(self, "received_seq", _require_int(self.received_seq, "received_seq", minimum=-1))
         _set(self, "received_steps", _require_int(self.received_steps, "received_steps", minimum=0))
+        _set(self, "min_version", _require_int(self.min_version, "min_version", minimum=-1))
 
 
 @dataclass(frozen=True, slots=True)
@@ -666,7 +671,8 @@ _BODY_CODECS: dict[type, tuple[tuple[str, _Codec], ...]] = {
         ("version", _INT), ("updates", _INT), ("env_steps", _INT), ("obs_dim", _INT),
         ("act_dim", _INT), ("algo", _STR), ("aux", _STR), ("tensors", _TENSORS),
     ),
-    Credits: (("actor", _STR), ("granted", _INT), ("received_seq", _INT), ("received_steps", _INT)),
+    Credits: (("actor", _STR), ("granted", _INT), ("received_seq", _INT), ("received_steps", _INT),
+              ("min_version", _INT)),
     Episode: (("ret", _FLOAT), ("length", _INT), ("policy_version", _INT), ("env_steps", _INT)),
     Metrics: (("values", _SCALAR_MAP),),
     Eval: (("env_steps", _INT), ("policy_version", _INT), ("returns", _FLOAT_LIST), ("lengths", _INT_LIST)),

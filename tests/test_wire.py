@@ -54,7 +54,7 @@ def every_message() -> list:
         transition_batch(logp=True),
         weights(),
         wire.Credits(header(sender="learner"), actor="actor-0", granted=1024, received_seq=-1,
-                     received_steps=128),
+                     received_steps=128, min_version=3),
         wire.Episode(header(), ret=-12.5, length=1000, policy_version=-1, env_steps=1000),
         wire.Metrics(header(sender="learner"), values={"loss/critic": 0.25, "updates": 10}),
         wire.Eval(header(sender="evaluator"), env_steps=5000, policy_version=4, returns=[1.0, 2.5],
