@@ -123,8 +123,9 @@ class FourierPredictor(nn.Module):
         self.heads = nn.Linear(hidden, 2 * rows * signal_dim)
 
     def forward(self, z_sa: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        out = self.heads(self.body(z_sa)).view(-1, 2, self.rows, self.signal_dim)
-        return out[:, 0], out[:, 1]
+        # unbind/split rather than indexing: their backward is one stack/cat, not a zero-fill per slice.
+        re, im = self.heads(self.body(z_sa)).view(-1, 2, self.rows, self.signal_dim).unbind(1)
+        return re, im
 
 
 def negative_cosine(y: torch.Tensor, f: torch.Tensor) -> torch.Tensor:
@@ -190,10 +191,10 @@ class FourierSequence(Auxiliary):
         if not self.cfg.projection:
             return self.raw_cosine(y, f)
         e, K = self.edge, self.rows
-        loss = self.projected_cosine(y[:, e:K - e], f[:, e:K - e])
-        if e > 0:
-            loss = loss + self.raw_cosine(y[:, :e], f[:, :e]) + self.raw_cosine(y[:, K - e:], f[:, K - e:])
-        return loss
+        if e == 0:
+            return self.projected_cosine(y, f)
+        (y_lo, y_mid, y_hi), (f_lo, f_mid, f_hi) = (t.split([e, K - 2 * e, e], dim=1) for t in (y, f))
+        return self.projected_cosine(y_mid, f_mid) + self.raw_cosine(y_lo, f_lo) + self.raw_cosine(y_hi, f_hi)
 
     def raw_cosine(self, y: torch.Tensor, f: torch.Tensor) -> torch.Tensor:
         # With a scalar signal (RewFT) a cosine along D=1 is only a sign: compare across rows instead.
