@@ -4,6 +4,8 @@ Prints, all measured in this one run on this machine:
   * updates/s of one full per-env-step update (aux + SAC) for raw, ofe and spf;
   * spf's time per update over its matmul roofline: FLOPs of one update (torch's FlopCounterMode)
     divided by the sgemm rate of a large square matmul measured in the same process;
+  * where spf's time goes: its aux and SAC halves, and one Linear of the predictor head alone (the
+    floor any update of these shapes can reach here), each as time over its own roofline;
   * SAC-raw against a CleanRL-style reference SAC (two separate Q MLPs, the usual loop) at the
     same sizes: the ratio > 1 means ours is faster.
   * bytes per transition of the replay ring (1e6 HalfCheetah transitions).
@@ -122,6 +124,25 @@ class ReferenceSAC:
                     tp.data.mul_(0.995).add_(0.005 * p.data)
 
 
+def roofline_ratio(fn, device: torch.device, peak: float, seconds: float) -> tuple[float, float]:
+    """(ms per call, time / matmul roofline) of fn."""
+    per_call = 1 / rate(fn, device, seconds)
+    return per_call * 1e3, per_call / (count_flops(fn) / peak)
+
+
+def spf_parts(agent: Agent, buffer: ReplayBuffer, device: torch.device, peak: float, seconds: float) -> None:
+    """Where spf's time goes: its aux and SAC halves, and the floor set by one big Linear at batch 256."""
+    aux_batch, rl_batch = agent.sample(buffer, BATCH), agent.sample(buffer, BATCH)
+    head = agent.aux.predictor.heads  # the largest layer of the update (predictor_units -> 2*K*D)
+    hidden = torch.randn(BATCH, head.in_features, device=device)
+    parts = {"aux update (SPF loss)": lambda: agent.aux.update(aux_batch, agent.next_action),
+             "SAC update (frozen encoder)": lambda: agent.rl.update(rl_batch, agent.aux.encoder),
+             f"one Linear {head.in_features}->{head.out_features} fwd+bwd": lambda: head(hidden).sum().backward()}
+    for name, fn in parts.items():
+        ms, ratio = roofline_ratio(fn, device, peak, seconds)
+        print(f"  spf part: {name:34s} {ms:7.2f} ms  time/roofline = {ratio:5.2f}x")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--device", default="auto")
@@ -145,6 +166,8 @@ def main() -> None:
         roofline = flops / peak
         print(f"sac-{aux:4s} paper preset: {rates[aux]:8.1f} updates/s  {flops / 1e9:6.2f} GFLOP/update  "
               f"time/roofline = {1 / rates[aux] / roofline:5.2f}x")
+
+    spf_parts(agent, buffer, device, peak, args.seconds)
 
     ref = ReferenceSAC(device)
     ref_rate = rate(lambda: ref.update(buffer.sample(BATCH, np.random.default_rng(), device)), device, args.seconds)
