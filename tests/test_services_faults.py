@@ -8,7 +8,9 @@ import numpy as np
 import pytest
 
 from services import bus, wire
+from spf_core.agent import make_policy, policy_tensors
 from spf_core.checkpoint import load_checkpoint
+from spf_core.config import make_config
 from tests.topology import Topology, wait_until
 
 pytestmark = pytest.mark.slow
@@ -110,4 +112,45 @@ def test_late_actor_gets_weights_at_once_and_bad_input_is_counted_not_fatal(topo
         assert all(np.isfinite(v.numpy()).all() for v in state["agent"]["modules"].values() if v.is_floating_point())
         assert state["extra"]["actors"]["stranger"][1] == 0  # known, but nothing of it stored
     finally:
+        session.close()
+
+
+def pendulum_weights(version: int) -> wire.Weights:
+    """Valid weights for the actors of AGENT (SAC, raw states, small preset, Pendulum: obs 3, act 1)."""
+    policy = make_policy(make_config("Pendulum-v1", "sac", "raw", "small"), 3, 1)
+    return wire.Weights(wire.Header(RUN, "learner", version, 0.0), version=version, updates=0, env_steps=0, obs_dim=3,
+                        act_dim=1, algo="sac", aux="raw",
+                        tensors={k: v.numpy() for k, v in policy_tensors(policy).items()})
+
+
+def test_actor_spends_a_credit_only_with_the_weights_it_names(topology):
+    """Credits.min_version: holding credit but not those weights, an actor waits; once they arrive it steps."""
+    session = topology.session()
+    stop = threading.Event()
+
+    def grant() -> None:  # this test plays the learner: 200 steps, to be spent with weights v1 or newer
+        stamp = wire.Stamper(RUN, "learner")
+        while not stop.is_set():
+            session.put(wire.credits_key(RUN, "0"), wire.encode(wire.Credits(
+                stamp(), actor="0", granted=200, received_seq=-1, received_steps=0, min_version=1)))
+            stop.wait(0.2)
+
+    granter = threading.Thread(target=grant, daemon=True)
+    try:
+        tap = Tap(session)
+        granter.start()
+        topology.start("actor-0", "actor", "--id", "0")
+        assert wait_until(lambda: "actor-0" in tap.actor_metrics, 60), topology.log("actor-0")
+        assert not wait_until(lambda: "0" in tap.first_version, 2.0), "the actor stepped without the weights v1"
+        assert tap.actor_metrics["actor-0"]["sent_steps"] == 0
+        session.put(wire.weights_key(RUN), wire.encode(pendulum_weights(1)))
+        assert wait_until(lambda: tap.actor_metrics.get("actor-0", {}).get("sent_steps") == 200, 60), \
+            (tap.actor_metrics, topology.log("actor-0"))
+        assert tap.first_version["0"] == 1
+        session.put(wire.control_key(RUN), wire.encode(wire.Control(wire.Header(RUN, "learner", 0, 0.0), command="stop",
+                                                                    reason="test over")))
+        assert topology.wait("actor-0", 30) == 0, topology.log("actor-0")
+    finally:
+        stop.set()
+        granter.join(5)
         session.close()
