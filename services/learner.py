@@ -57,6 +57,66 @@ class Counters:
     extra: dict = field(default_factory=dict)
 
 
+@dataclass
+class LoopMarks:
+    """When the loop last did each periodic thing (RL updates or monotonic seconds)."""
+
+    updates_at_weights: int
+    updates_at_ckpt: int
+    updates_at_metrics: int
+    t_metrics: float
+    t_credits: float = 0.0
+
+
+class Outbox:
+    """The learner's side of the bus: every key it publishes on, one header Stamper per key."""
+
+    def __init__(self, session, run: str):
+        self.session, self.run = session, run
+        self._weights = bus.LatestValue(session, wire.weights_key(run))
+        self._metrics = session.declare_publisher(wire.metrics_key(run, "learner"))
+        self._eval = bus.data_publisher(session, wire.eval_key(run))
+        self._control = bus.data_publisher(session, wire.control_key(run))
+        self._trace = bus.data_publisher(session, wire.trace_key(run))
+        self._credits: dict[str, object] = {}
+        # The evaluator thread stamps "eval" while the loop stamps the rest: create the shared dict's
+        # entries up front; per-actor credit stamps are added by the loop thread only.
+        self._stamps = {k: wire.Stamper(run, "learner") for k in ("weights", "metrics", "eval", "control", "trace")}
+
+    def stamp(self, stream: str) -> wire.Header:
+        if stream not in self._stamps:
+            self._stamps[stream] = wire.Stamper(self.run, "learner")
+        return self._stamps[stream]()
+
+    def weights(self, msg: wire.Weights) -> None:
+        self._weights.put(wire.encode(msg))
+
+    def metrics(self, values: dict[str, float]) -> None:
+        self._metrics.put(wire.encode(wire.Metrics(self.stamp("metrics"), values=values)))
+
+    def eval(self, at: int, version: int, returns: list[float], lengths: list[int]) -> None:
+        self._eval.put(wire.encode(wire.Eval(self.stamp("eval"), env_steps=at, policy_version=version,
+                                             returns=[float(r) for r in returns], lengths=[int(x) for x in lengths])))
+
+    def trace(self, ops: list) -> None:
+        if ops:
+            self._trace.put(wire.encode(wire.Trace(self.stamp("trace"), ops=ops)))
+
+    def credits(self, actors: dict[str, ActorBook], min_version: int) -> None:
+        for actor, b in actors.items():
+            if actor not in self._credits:
+                self._credits[actor] = bus.data_publisher(self.session, wire.credits_key(self.run, actor))
+            self._credits[actor].put(wire.encode(wire.Credits(
+                self.stamp(f"credits/{actor}"), actor=actor, granted=b.granted, received_seq=b.next_seq - 1,
+                received_steps=b.received, min_version=min_version)))
+
+    def stop(self, reason: str) -> None:
+        self._control.put(wire.encode(wire.Control(self.stamp("control"), command="stop", reason=reason)))
+
+    def close(self) -> None:
+        self._weights.close()
+
+
 class Learner:
     def __init__(self, cfg: ServiceConfig):
         self.cfg = cfg
@@ -80,6 +140,8 @@ class Learner:
         self.next_eval = self.rc.train.eval_interval
         self.stop = threading.Event()
         self.last_update_rate = 0.0
+        self.out: Outbox | None = None  # the bus side, while run() holds a session
+        self.marks: LoopMarks | None = None
         self._alive_lock = threading.Lock()
         self._alive_events: list[tuple[str, bool]] = []
         self._eval_thread: threading.Thread | None = None
@@ -256,7 +318,7 @@ class Learner:
                 log.info("learner: actor %s up", actor)
 
     # ---- evaluation ----------------------------------------------------------------------------------
-    def maybe_evaluate(self, publish_eval, publish_weights, final: bool = False) -> None:
+    def maybe_evaluate(self, final: bool = False) -> None:
         """Start the next due evaluation (one at a time, in a thread) on freshly published weights.
 
         Publishing first makes the evaluated policy exactly the recorded weights of `version`.
@@ -270,28 +332,28 @@ class Learner:
             self._last_scheduled = self.env_steps
         if self._eval_queue and (self._eval_thread is None or not self._eval_thread.is_alive()):
             at = self._eval_queue.pop(0)
-            publish_weights()
+            self.publish_weights()
             with torch.random.fork_rng(devices=[]):  # building modules draws from the RNG training uses
                 policy = make_policy(self.rc, self.obs_dim, self.act_dim)
             policy.load_state_dict(self.agent.policy.state_dict())
             version = self.version
-            self._eval_thread = threading.Thread(target=self.run_eval, args=(policy, version, at, publish_eval),
+            self._eval_thread = threading.Thread(target=self.run_eval, args=(policy, version, at),
                                                  daemon=True, name="evaluator")
             self._eval_thread.start()
 
-    def run_eval(self, policy, version: int, at_steps: int, publish_eval) -> None:
+    def run_eval(self, policy, version: int, at_steps: int) -> None:
         act = lambda obs: (policy.act(obs, deterministic=True)[0], 0.0)  # noqa: E731
         returns, lengths = evaluate(act, self.rc.train.env_id, self.rc.train.eval_episodes, self.rc.train.seed + 10_000)
         self.counters.evals += 1
         self.metrics["eval_return"] = float(np.mean(returns))
-        publish_eval(at_steps, version, returns, lengths)
+        self.out.eval(at_steps, version, returns, lengths)
 
-    def finish_evals(self, publish_eval, publish_weights) -> None:
-        self.maybe_evaluate(publish_eval, publish_weights, final=True)
+    def finish_evals(self) -> None:
+        self.maybe_evaluate(final=True)
         while self._eval_queue or (self._eval_thread is not None and self._eval_thread.is_alive()):
             if self._eval_thread is not None:
                 self._eval_thread.join()
-            self.maybe_evaluate(publish_eval, publish_weights)
+            self.maybe_evaluate()
 
     # ---- the loop -------------------------------------------------------------------------------------
     @property
@@ -309,109 +371,87 @@ class Learner:
             return self._run(session)
 
     def _run(self, session) -> int:
-        run = self.run_id
-        me = "learner"
-        inbox = bus.Inbox(session, wire.transitions_wildcard(run), capacity=8192)
-        alive_sub = bus.watch_alive(session, wire.alive_wildcard(run, "actor"), self.on_alive)
-        token = bus.declare_alive(session, wire.alive_key(run, "learner", me))
-        weights = bus.LatestValue(session, wire.weights_key(run))
-        metrics_pub = session.declare_publisher(wire.metrics_key(run, me))
-        eval_pub = bus.data_publisher(session, wire.eval_key(run))
-        control_pub = bus.data_publisher(session, wire.control_key(run))
-        trace_pub = bus.data_publisher(session, wire.trace_key(run))
-        credit_pubs: dict[str, object] = {}
-        stamp = {k: wire.Stamper(run, me) for k in ("weights", "metrics", "eval", "control", "trace")}
-
-        def publish_trace() -> None:
-            ops = self.core.take_trace()
-            if ops:
-                trace_pub.put(wire.encode(wire.Trace(stamp["trace"](), ops=ops)))
-        credit_stamps: dict[str, wire.Stamper] = {}
-
-        def publish_weights() -> None:
-            self.version += 1
-            self.version_updates[self.version] = int(self.agent.rl_updates)
-            msg = weights_message(self.agent, stamp["weights"](), self.version, self.env_steps)
-            weights.put(wire.encode(msg))
-
-        def publish_eval(at: int, version: int, returns: list[float], lengths: list[int]) -> None:
-            eval_pub.put(wire.encode(wire.Eval(stamp["eval"](), env_steps=at, policy_version=version,
-                                               returns=[float(r) for r in returns], lengths=[int(x) for x in lengths])))
-
-        def publish_credits() -> None:
-            for actor, b in self.actors.items():
-                if actor not in credit_pubs:
-                    credit_pubs[actor] = bus.data_publisher(session, wire.credits_key(run, actor))
-                    credit_stamps[actor] = wire.Stamper(run, me)
-                credit_pubs[actor].put(wire.encode(wire.Credits(credit_stamps[actor](), actor=actor, granted=b.granted,
-                                                                received_seq=b.next_seq - 1, received_steps=b.received,
-                                                                min_version=self.rollout_version)))
-
-        def publish_policy() -> None:
-            """Weights after pre-training or an RL update (evaluations republish without one)."""
-            publish_weights()
-            if self.rc.algo == "ppo":
-                self.rollout_version = self.version
-
-        if self.pretrained:
-            publish_policy()  # resumed: actors get the restored policy at once
-        last_updates_at_weights = int(self.agent.rl_updates)
-        last_ckpt = int(self.agent.rl_updates)
-        t_metrics, updates_at_metrics, last_credit_pub = time.monotonic(), int(self.agent.rl_updates), 0.0
-        log.info("learner: run %s, %s-%s on %s, %d env steps", run, self.rc.algo, self.rc.aux.kind,
-                 self.rc.train.env_id, self.rc.train.total_steps)
+        inbox = bus.Inbox(session, wire.transitions_wildcard(self.run_id), capacity=8192)
+        alive_sub = bus.watch_alive(session, wire.alive_wildcard(self.run_id, "actor"), self.on_alive)
+        token = bus.declare_alive(session, wire.alive_key(self.run_id, "learner", "learner"))
+        self.out = Outbox(session, self.run_id)
         try:
+            if self.pretrained:
+                self.publish_policy()  # resumed: actors get the restored policy at once
+            self.marks = LoopMarks(updates_at_weights=int(self.agent.rl_updates), updates_at_ckpt=int(self.agent.rl_updates),
+                                   updates_at_metrics=int(self.agent.rl_updates), t_metrics=time.monotonic())
+            log.info("learner: run %s, %s-%s on %s, %d env steps", self.run_id, self.rc.algo, self.rc.aux.kind,
+                     self.rc.train.env_id, self.rc.train.total_steps)
             while not self.stop.is_set() and not self.done:
-                self.apply_alive_events()
-                for key, payload in inbox.drain(256):
-                    self.ingest(key, payload)
-                was_pretrained = self.pretrained
-                updates_before = int(self.agent.rl_updates)
-                worked = self.train()
-                publish_trace()
-                updates = int(self.agent.rl_updates)
-                if (self.pretrained and not was_pretrained) or (self.rc.algo == "ppo" and updates > updates_before) or \
-                        updates - last_updates_at_weights >= self.cfg.learner.weights_every:
-                    publish_policy()
-                    last_updates_at_weights = updates
-                if updates - last_ckpt >= self.cfg.learner.checkpoint_every:
-                    self.checkpoint()
-                    last_ckpt = updates
-                before = {a: b.granted for a, b in self.actors.items()}
-                self.grant_credits()
-                now = time.monotonic()
-                if any(b.granted != before.get(a) for a, b in self.actors.items()) or now - last_credit_pub > 0.5:
-                    publish_credits()
-                    last_credit_pub = now
-                self.maybe_evaluate(publish_eval, publish_weights)
-                if now - t_metrics >= self.cfg.learner.metrics_interval_s:
-                    rate = self.last_update_rate = (updates - updates_at_metrics) / (now - t_metrics)
-                    metrics_pub.put(wire.encode(wire.Metrics(stamp["metrics"](), values=self.metric_values(rate, inbox))))
-                    t_metrics, updates_at_metrics = now, updates
-                if not worked:
-                    item = inbox.get(timeout=0.02)
-                    if item is not None:
-                        self.ingest(*item)
-            self.finish_evals(publish_eval, publish_weights)
-            publish_weights()
-            self.checkpoint()
-            self.core.trace.append(["final", state_hash(self.agent)])
-            publish_trace()
-            metrics_pub.put(wire.encode(wire.Metrics(stamp["metrics"](), values=self.metric_values(self.last_update_rate, inbox))))
-            reason = "interrupted" if self.stop.is_set() else "step budget reached"
-            control_pub.put(wire.encode(wire.Control(stamp["control"](), command="stop", reason=reason)))
-            time.sleep(0.5)  # let the stop message leave before the session closes
-            log.info("learner: %s at %d env steps, %d updates; checkpoint %s; seq gaps %d, duplicates %d, "
-                     "rejected %d, over credit %d, stale %d", reason, self.env_steps, int(self.agent.rl_updates),
-                     self.ckpt_path, sum(b.gaps for b in self.actors.values()),
-                     sum(b.duplicates for b in self.actors.values()), self.rejects.total, self.counters.over_credit,
-                     self.counters.stale)
+                self.step(inbox)
+            self.finish(inbox)
         finally:
             inbox.close()
             alive_sub.undeclare()
-            weights.close()
+            self.out.close()
             token.undeclare()
         return 0
+
+    def step(self, inbox: bus.Inbox) -> None:
+        """One pass of the loop: ingest, train, publish what is due, grant credits, wait if idle."""
+        self.apply_alive_events()
+        for key, payload in inbox.drain(256):
+            self.ingest(key, payload)
+        was_pretrained, updates_before = self.pretrained, int(self.agent.rl_updates)
+        worked = self.train()
+        self.out.trace(self.core.take_trace())
+        updates, marks = int(self.agent.rl_updates), self.marks
+        if (self.pretrained and not was_pretrained) or (self.rc.algo == "ppo" and updates > updates_before) or \
+                updates - marks.updates_at_weights >= self.cfg.learner.weights_every:
+            self.publish_policy()
+            marks.updates_at_weights = updates
+        if updates - marks.updates_at_ckpt >= self.cfg.learner.checkpoint_every:
+            self.checkpoint()
+            marks.updates_at_ckpt = updates
+        before = {a: b.granted for a, b in self.actors.items()}
+        self.grant_credits()
+        now = time.monotonic()
+        if any(b.granted != before.get(a) for a, b in self.actors.items()) or now - marks.t_credits > 0.5:
+            self.out.credits(self.actors, self.rollout_version)
+            marks.t_credits = now
+        self.maybe_evaluate()
+        if now - marks.t_metrics >= self.cfg.learner.metrics_interval_s:
+            self.last_update_rate = (updates - marks.updates_at_metrics) / (now - marks.t_metrics)
+            self.out.metrics(self.metric_values(self.last_update_rate, inbox))
+            marks.t_metrics, marks.updates_at_metrics = now, updates
+        if not worked:
+            item = inbox.get(timeout=0.02)
+            if item is not None:
+                self.ingest(*item)
+
+    def finish(self, inbox: bus.Inbox) -> None:
+        """Last evaluations, final weights and checkpoint, the final hash in the trace, then stop everyone."""
+        self.finish_evals()
+        self.publish_weights()
+        self.checkpoint()
+        self.core.trace.append(["final", state_hash(self.agent)])
+        self.out.trace(self.core.take_trace())
+        self.out.metrics(self.metric_values(self.last_update_rate, inbox))
+        reason = "interrupted" if self.stop.is_set() else "step budget reached"
+        self.out.stop(reason)
+        time.sleep(0.5)  # let the stop message leave before the session closes
+        log.info("learner: %s at %d env steps, %d updates; checkpoint %s; seq gaps %d, duplicates %d, "
+                 "rejected %d, over credit %d, stale %d", reason, self.env_steps, int(self.agent.rl_updates),
+                 self.ckpt_path, sum(b.gaps for b in self.actors.values()),
+                 sum(b.duplicates for b in self.actors.values()), self.rejects.total, self.counters.over_credit,
+                 self.counters.stale)
+
+    # ---- publishing ----------------------------------------------------------------------------------
+    def publish_weights(self) -> None:
+        self.version += 1
+        self.version_updates[self.version] = int(self.agent.rl_updates)
+        self.out.weights(weights_message(self.agent, self.out.stamp("weights"), self.version, self.env_steps))
+
+    def publish_policy(self) -> None:
+        """Weights after pre-training or an RL update (evaluations republish without one)."""
+        self.publish_weights()
+        if self.rc.algo == "ppo":
+            self.rollout_version = self.version
 
     def metric_values(self, updates_per_s: float, inbox: bus.Inbox) -> dict[str, float]:
         values: dict[str, float] = {k: float(v) for k, v in self.metrics.items() if np.isfinite(v)}
