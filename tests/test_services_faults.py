@@ -124,7 +124,8 @@ def pendulum_weights(version: int) -> wire.Weights:
 
 
 def test_actor_spends_a_credit_only_with_the_weights_it_names(topology):
-    """Credits.min_version: holding credit but not those weights, an actor waits; once they arrive it steps."""
+    """Credits.min_version: holding credit but not those weights, an actor waits, asks the learner's
+    latest-weights queryable (their put was lost here: never made), and steps once it has them."""
     session = topology.session()
     stop = threading.Event()
 
@@ -143,13 +144,20 @@ def test_actor_spends_a_credit_only_with_the_weights_it_names(topology):
         assert wait_until(lambda: "actor-0" in tap.actor_metrics, 60), topology.log("actor-0")
         assert not wait_until(lambda: "0" in tap.first_version, 2.0), "the actor stepped without the weights v1"
         assert tap.actor_metrics["actor-0"]["sent_steps"] == 0
-        session.put(wire.weights_key(RUN), wire.encode(pendulum_weights(1)))
+        payload = wire.encode(pendulum_weights(1))
+
+        def answer(query) -> None:
+            with query:
+                query.reply(wire.weights_key(RUN), payload)
+
+        queryable = session.declare_queryable(wire.weights_key(RUN), answer)
         assert wait_until(lambda: tap.actor_metrics.get("actor-0", {}).get("sent_steps") == 200, 60), \
             (tap.actor_metrics, topology.log("actor-0"))
         assert tap.first_version["0"] == 1
         session.put(wire.control_key(RUN), wire.encode(wire.Control(wire.Header(RUN, "learner", 0, 0.0), command="stop",
                                                                     reason="test over")))
         assert topology.wait("actor-0", 30) == 0, topology.log("actor-0")
+        queryable.undeclare()
     finally:
         stop.set()
         granter.join(5)
