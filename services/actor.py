@@ -36,6 +36,9 @@ class CreditState:
     Grants only grow while one learner lives. When the learner's liveliness token goes away,
     `learner_gone` voids the grant: a restarted (resumed) learner knows less than the old one did,
     so the actor waits for its first grant and adopts its counts (`epoch` tells the loop to resync).
+    A replacement that comes up while a hung learner's token still stands is never seen to go
+    (Zenoh merges the tokens of one key), so its first grant also counts as the old one going: a
+    learner's credit seqs only grow, and a new learner's start again from 0.
     """
 
     def __init__(self) -> None:
@@ -44,10 +47,18 @@ class CreditState:
         self.received_steps = 0
         self.received_seq = -1
         self.min_version = -1
+        self.last_seq = -1
         self.epoch = 0
+
+    def from_new_learner(self, msg: wire.Credits) -> bool:
+        with self.changed:
+            return msg.header.seq < self.last_seq
 
     def update(self, msg: wire.Credits) -> None:
         with self.changed:
+            if msg.header.seq < self.last_seq:
+                self._void()
+            self.last_seq = msg.header.seq
             if msg.granted >= self.granted:
                 self.granted, self.received_steps, self.received_seq = msg.granted, msg.received_steps, msg.received_seq
                 self.min_version = msg.min_version
@@ -55,9 +66,12 @@ class CreditState:
 
     def learner_gone(self) -> None:
         with self.changed:
-            self.granted, self.min_version = -1, -1
-            self.epoch += 1
-            self.changed.notify_all()
+            self._void()
+
+    def _void(self) -> None:
+        self.granted, self.min_version, self.last_seq = -1, -1, -1
+        self.epoch += 1
+        self.changed.notify_all()
 
     def wait_for_more(self, sent: int, timeout: float) -> int:
         with self.changed:
@@ -92,8 +106,12 @@ class Actor:
     # ---- bus callbacks (Zenoh's thread: keep them short) ---------------------------------
     def on_credits(self, key: str, payload: bytes) -> None:
         msg = self.rejects.decode(key, payload, wire.Credits, self.run_id)
-        if msg is not None and msg.actor == self.id:
-            self.credits.update(msg)
+        if msg is None or msg.actor != self.id:
+            return
+        if self.credits.from_new_learner(msg):
+            log.warning("actor %s: a new learner took over (its credit seq restarted); resyncing", self.id)
+            self._any_version = True  # its weight versions restart from its checkpoint too
+        self.credits.update(msg)
 
     def on_weights(self, key: str, payload: bytes) -> None:
         """Every weights message is checked as it arrives (so each bad one is counted); the newest good one waits."""

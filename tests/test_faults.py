@@ -1,5 +1,5 @@
 """Faults survived by real processes on loopback: actor SIGKILL and restart, learner SIGKILL and --resume,
-router restart, recorder SIGKILL and restart, an unwritable log directory, and a soak with periodic kills."""
+a hung learner replaced before its liveliness expires, router restart, recorder SIGKILL and restart, an unwritable log directory, and a soak with periodic kills."""
 from __future__ import annotations
 
 import os
@@ -111,6 +111,39 @@ def test_learner_sigkill_then_resume_reaches_the_budget(topology):
         assert sum(received for _, received, _ in extra["actors"].values()) == 4000
         assert m.get("duplicates") == 0
     finally:
+        session.close()
+
+
+@pytest.mark.parametrize("topology", [4000], indirect=True)
+def test_hung_learner_replaced_before_its_liveliness_expires(topology):
+    """A learner hangs (SIGSTOP) and a resumed replacement comes up while the hung one's liveliness
+    token still stands, so the actors never see the learner go: Zenoh merges the two tokens of one
+    key. The actors must notice the new learner by its credits (their seq restarts) and resync."""
+    session = topology.session()
+    learner_key = wire.alive_key(RUN, "learner", "learner")
+    events: list[bool] = []
+    watcher = bus.watch_alive(session, learner_key, lambda key, alive: events.append(alive))
+    try:
+        m = LearnerMetrics(session)
+        topology.start("learner", "learner")
+        topology.start("actor-0", "actor", "--id", "0")
+        ckpt = topology.tmp / "ckpt" / RUN / "latest.pt"
+        assert wait_until(lambda: ckpt.exists() and m.get("env_steps") >= 1500, 120), topology.log("learner")
+        topology.procs["learner"].send_signal(signal.SIGSTOP)
+        seen = len(events)
+        topology.start("learner-2", "learner", "--resume")
+        assert wait_until(lambda: "learner: run" in topology.log("learner-2"), 60), topology.log("learner-2")
+        overlapped = False not in events[seen:]  # the replacement's token was declared before the old one expired
+        topology.procs["learner"].send_signal(signal.SIGKILL)
+        topology.procs["learner"].wait(10)
+        assert topology.wait("learner-2", 240) == 0, topology.log("learner-2") + topology.log("actor-0")
+        assert topology.wait("actor-0", 30) == 0, topology.log("actor-0")
+        extra = load_checkpoint(ckpt)["extra"]
+        assert extra["env_steps"] == 4000 and extra["actors"]["0"][1] == 4000
+        if overlapped:
+            assert "a new learner" in topology.log("actor-0"), topology.log("actor-0")
+    finally:
+        watcher.undeclare()
         session.close()
 
 
