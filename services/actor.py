@@ -24,7 +24,7 @@ from spf_core.agent import make_policy
 from spf_core.envs import EnvRunner, Step, env_dims, uniform_policy
 
 from . import bus, wire
-from .policy_sync import WeightsMismatch, check_weights, load_weights, policy_shapes
+from .policy_sync import WeightsMismatch, check_weights, copy_weights, policy_shapes
 from .settings import ServiceConfig
 
 log = logging.getLogger("spf.actor")
@@ -150,7 +150,7 @@ class Actor:
             msg, self._latest_weights = self._latest_weights, None
         if msg is None or (msg.version <= self.version and not self._any_version):
             return
-        load_weights(self.policy, msg, self.obs_dim, self.act_dim)
+        copy_weights(self.policy, msg)  # checked on arrival (on_weights)
         self.version = msg.version
         self._any_version = False
 

@@ -47,6 +47,11 @@ def check_weights(shapes: dict[str, tuple[int, ...]], msg: wire.Weights, obs_dim
 def load_weights(policy: Policy, msg: wire.Weights, obs_dim: int, act_dim: int) -> None:
     """Copy `msg` into `policy`, or raise WeightsMismatch saying what does not fit."""
     check_weights(policy_shapes(policy), msg, obs_dim, act_dim)
+    copy_weights(policy, msg)
+
+
+def copy_weights(policy: Policy, msg: wire.Weights) -> None:
+    """Copy weights that `check_weights` already passed into `policy`."""
     own = policy.state_dict()
     with torch.no_grad():
         for name, value in msg.tensors.items():

@@ -49,6 +49,15 @@ def rss_mb(pid: int) -> float:
     return 0.0
 
 
+def start_training(topology: Topology, session, actors: int = 2) -> LearnerMetrics:
+    """The learner and actors 0..actors-1 as processes; returns a tap on the learner's metrics."""
+    m = LearnerMetrics(session)
+    topology.start("learner", "learner")
+    for i in range(actors):
+        topology.start(f"actor-{i}", "actor", "--id", str(i))
+    return m
+
+
 @pytest.fixture
 def topology(tmp_path, request):
     topo = Topology(tmp_path, RUN, agent_env(request.param))
@@ -61,10 +70,7 @@ def topology(tmp_path, request):
 def test_actor_sigkill_then_restart_with_same_id(topology):
     session = topology.session()
     try:
-        m = LearnerMetrics(session)
-        topology.start("learner", "learner")
-        topology.start("actor-0", "actor", "--id", "0")
-        topology.start("actor-1", "actor", "--id", "1")
+        m = start_training(topology, session)
         assert wait_until(lambda: m.get("env_steps") >= 1500 and m.get("actors_alive") == 2, 120), topology.log("learner")
         topology.procs["actor-1"].send_signal(signal.SIGKILL)
         topology.procs["actor-1"].wait(10)
@@ -88,10 +94,7 @@ def test_actor_sigkill_then_restart_with_same_id(topology):
 def test_learner_sigkill_then_resume_reaches_the_budget(topology):
     session = topology.session()
     try:
-        m = LearnerMetrics(session)
-        topology.start("learner", "learner")
-        topology.start("actor-0", "actor", "--id", "0")
-        topology.start("actor-1", "actor", "--id", "1")
+        m = start_training(topology, session)
         ckpt = topology.tmp / "ckpt" / RUN / "latest.pt"
         assert wait_until(lambda: ckpt.exists() and m.get("env_steps") >= 1500, 120), topology.log("learner")
         topology.procs["learner"].send_signal(signal.SIGKILL)
@@ -124,9 +127,7 @@ def test_hung_learner_replaced_before_its_liveliness_expires(topology):
     events: list[bool] = []
     watcher = bus.watch_alive(session, learner_key, lambda key, alive: events.append(alive))
     try:
-        m = LearnerMetrics(session)
-        topology.start("learner", "learner")
-        topology.start("actor-0", "actor", "--id", "0")
+        m = start_training(topology, session, actors=1)
         ckpt = topology.tmp / "ckpt" / RUN / "latest.pt"
         assert wait_until(lambda: ckpt.exists() and m.get("env_steps") >= 1500, 120), topology.log("learner")
         topology.procs["learner"].send_signal(signal.SIGSTOP)
@@ -227,10 +228,8 @@ def test_soak_with_periodic_actor_kills(topology):
     duration = SOAK_SECONDS
     session = topology.session()
     try:
-        m = LearnerMetrics(session)
-        learner = topology.start("learner", "learner")
-        topology.start("actor-0", "actor", "--id", "0")
-        topology.start("actor-1", "actor", "--id", "1")
+        m = start_training(topology, session)
+        learner = topology.procs["learner"]
         assert wait_until(lambda: m.get("rl_updates") > 0, 120), topology.log("learner")
         t0, kills, peak_rss, restarts = time.monotonic(), 0, 0.0, 0
         while time.monotonic() - t0 < duration:

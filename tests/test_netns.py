@@ -110,6 +110,17 @@ def wait_for_router(ns: str, address: str, timeout: float, router: Service) -> N
     assert done.returncode == 0, f"router not reachable at {address}:{ROUTER_PORT} from {ns}\n{router.tail()}"
 
 
+def start_router_host(hosts: dict[str, str], logs, services: list[Service]) -> Service:
+    """The deploy router config on the router host (added to `services` at once, so it is stopped
+    even if a host cannot reach it), reachable from every other host."""
+    router = start_service("router", [SPF, "router", "--config", str(REPO / "deploy" / "zenoh-router.json5")],
+                           base_env(), logs, prefix=in_ns(hosts["router"]))
+    services.append(router)
+    for role, (router_addr, _) in LINKS.items():
+        wait_for_router(hosts[role], router_addr, 20, router)
+    return router
+
+
 def service_env(connect: str, **extra: str) -> dict[str, str]:
     return {**base_env(), "SPF_RUN_ID": RUN_ID, "SPF_BUS__MODE": "client",
             "SPF_BUS__CONNECT": f'["tcp/{connect}:{ROUTER_PORT}"]', "SPF_AGENT__ENV": "Pendulum-v1",
@@ -128,11 +139,7 @@ def test_learner_and_actor_on_separate_hosts_train_through_the_router(hosts, tmp
     logs, checkpoints = tmp_path / "service-logs", tmp_path / "checkpoints"
     services: list[Service] = []
     try:
-        router = start_service("router", [SPF, "router", "--config", str(REPO / "deploy" / "zenoh-router.json5")],
-                               base_env(), logs, prefix=in_ns(hosts["router"]))
-        services.append(router)
-        for role, (router_addr, _) in LINKS.items():
-            wait_for_router(hosts[role], router_addr, 20, router)
+        router = start_router_host(hosts, logs, services)
         recorder = start_service("recorder", [SPF, "recorder"],
                                  service_env("127.0.0.1", SPF_RECORDER__LOG_DIR=str(tmp_path / "mcap")),
                                  logs, prefix=in_ns(hosts["router"]))
@@ -171,11 +178,7 @@ def test_actor_host_partitioned_for_10s_reconnects_without_duplicates(hosts, tmp
     logs, checkpoints = tmp_path / "service-logs", tmp_path / "checkpoints"
     services: list[Service] = []
     try:
-        router = start_service("router", [SPF, "router", "--config", str(REPO / "deploy" / "zenoh-router.json5")],
-                               base_env(), logs, prefix=in_ns(hosts["router"]))
-        services.append(router)
-        for role, (router_addr, _) in LINKS.items():
-            wait_for_router(hosts[role], router_addr, 20, router)
+        start_router_host(hosts, logs, services)
         over = {"SPF_AGENT__STEPS": str(steps), "SPF_AGENT__OVERRIDES": '{"train": {"warmup_steps": 500}}'}
         learner = start_service("learner", [SPF, "learner"],
                                 service_env(LINKS["learner"][0], SPF_LEARNER__CHECKPOINT_DIR=str(checkpoints), **over),
