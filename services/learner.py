@@ -256,7 +256,7 @@ class Learner:
         k2 = self.rc.ppo.aux_interval
         did = False
         while self.aux_debt >= k2:
-            self.core.aux(k2)
+            self.core.aux(k2, recent=self.env_steps - self.epoch_start)
             self.aux_debt -= k2
             did = True
         if self.rollout_complete():

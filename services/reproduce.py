@@ -96,7 +96,7 @@ def reproduce(path: str | Path) -> Reproduction:
             elif name == "sac":
                 core.sac(args[0])
             elif name == "aux":
-                core.aux(args[0])
+                core.aux(*args)
             elif name == "ppo":
                 core.ppo([batch(actor, seq) for actor, seq in args[0]])
             elif name == "final":

@@ -51,10 +51,11 @@ class TrainingCore:
             self.metrics.update(self.agent.sac_step(self.buffer))
         self.trace.append(["sac", n])
 
-    def aux(self, n: int) -> None:
+    def aux(self, n: int, recent: int | None = None) -> None:
+        """`n` aux updates; PPO samples them from the `recent` rows of its current rollout."""
         for _ in range(n):
-            self.metrics.update(self.agent.aux_step(self.buffer))
-        self.trace.append(["aux", n])
+            self.metrics.update(self.agent.aux_step(self.buffer, recent))
+        self.trace.append(["aux", n] if recent is None else ["aux", n, recent])
 
     def ppo(self, batches: list[wire.TransitionBatch]) -> None:
         self.metrics.update(self.agent.ppo_update(rollout_segments(batches)))

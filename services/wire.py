@@ -525,6 +525,9 @@ def _check_trace_op(op: Any) -> None:
         _require_int(args[1], "trace seq", minimum=0)
     elif name in ("pretrain", "sac", "aux") and len(args) == 1:
         _require_int(args[0], f"trace {name} count", minimum=0)
+    elif name == "aux" and len(args) == 2:  # PPO: [aux, count, rows of the current rollout sampled]
+        _require_int(args[0], "trace aux count", minimum=0)
+        _require_int(args[1], "trace aux recent rows", minimum=0)
     elif name == "ppo" and len(args) == 1 and type(args[0]) is list:
         for pair in args[0]:
             _check_trace_op(["ingest", *pair] if type(pair) is list else pair)

@@ -4,7 +4,8 @@
     action, logp = agent.act(obs)                # acting (numpy in, numpy out)
     agent.sac_step(buffer)                       # SAC: one aux update, one SAC update
     agent.ppo_update(segments)                   # PPO: GAE + epochs on a complete rollout
-    agent.aux_step(buffer)                       # one aux update (pre-training, PPO's K2)
+    agent.aux_step(buffer, recent)               # one aux update (PPO's K2: on the current rollout)
+    agent.pretrain(buffer, n)                    # encoder pre-training on the warm-up data
     agent.state_dict() / load_state_dict(...)    # everything needed to continue identically
 
 `Policy` is the part an actor needs (observation normaliser, phi_s, actor head); `make_policy`
@@ -166,9 +167,10 @@ class Agent(nn.Module):
         if isinstance(self.obs_norm, RunningMeanStd):
             self.obs_norm.update(obs)
 
-    def sample(self, buffer: ReplayBuffer, batch_size: int, n_future: int = 0) -> Batch:
-        batch = buffer.sample(batch_size, self.rng, self.device, n_future)
-        return self.normalize(batch)
+    def sample(self, buffer: ReplayBuffer, batch_size: int, n_future: int = 0, recent: int | None = None) -> Batch:
+        """A minibatch from the whole ring, or from its `recent` newest transitions only."""
+        idx = buffer.sample_indices(batch_size, self.rng, recent)
+        return self.normalize(buffer.gather(idx, self.device, n_future))
 
     def normalize(self, batch: Batch) -> Batch:
         if isinstance(self.obs_norm, RunningMeanStd):
@@ -186,16 +188,22 @@ class Agent(nn.Module):
         self.policy.train(was_training)
         return a.clamp(-1.0, 1.0)
 
-    def aux_step(self, buffer: ReplayBuffer) -> dict[str, float]:
-        """One auxiliary update on a fresh minibatch (no-op for raw states)."""
+    def aux_step(self, buffer: ReplayBuffer, recent: int | None = None, pretraining: bool = False) -> dict[str, float]:
+        """One auxiliary update on a fresh minibatch (no-op for raw states).
+
+        PPO passes `recent` = the rows of the current rollout: the authors' PPO-SPF samples its aux
+        minibatches from the rollout buffer, not from all past data.
+        """
         if not self.aux.trains:
             return {}
-        return self.aux.update(self.sample(buffer, self.cfg.aux.batch_size, self.n_future), self.next_action)
+        batch = self.sample(buffer, self.cfg.aux.batch_size, self.n_future, recent)
+        return self.aux.update(batch, self.next_action, pretraining)
 
     def pretrain(self, buffer: ReplayBuffer, updates: int) -> dict[str, float]:
+        """Encoder pre-training on the warm-up data; target networks do not move (authors' schedule)."""
         metrics: dict[str, float] = {}
         for _ in range(updates if self.aux.trains else 0):
-            metrics = self.aux_step(buffer)
+            metrics = self.aux_step(buffer, pretraining=True)
         return metrics
 
     def sac_step(self, buffer: ReplayBuffer) -> dict[str, float]:

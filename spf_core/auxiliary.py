@@ -2,8 +2,8 @@
 
 Each task owns the online encoder it trains and exposes:
   `loss(batch, next_action) -> (loss, metrics)`   the auxiliary loss of one minibatch
-  `update(batch, next_action) -> metrics`         one Adam step on it, then `update_targets`
-  `update_targets()`                              EMA of target networks every K updates
+  `update(batch, next_action, pretraining) -> metrics`  one Adam step on it, then `update_targets`
+  `update_targets()`                              EMA of target networks every K main-loop updates
 `next_action(next_obs) -> a_{t+1}` samples the current actor on the online state features (the
 authors' choice) and is only used by the Fourier tasks.
 
@@ -41,6 +41,9 @@ class Auxiliary(nn.Module):
         self.encoder = encoder
         self.cfg = cfg
         self.register_buffer("updates", torch.zeros((), dtype=torch.int64))
+        # Main-loop updates only: the target EMA clock. The authors count env steps of the main
+        # loop (one aux update per env step), so pre-training moves no target.
+        self.register_buffer("main_updates", torch.zeros((), dtype=torch.int64))
         self.optimizer: torch.optim.Optimizer | None = None
 
     def build_optimizer(self) -> None:
@@ -53,19 +56,21 @@ class Auxiliary(nn.Module):
     def loss(self, batch: Batch, next_action: NextAction) -> tuple[torch.Tensor, Metrics]:
         raise NotImplementedError
 
-    def update(self, batch: Batch, next_action: NextAction) -> Metrics:
+    def update(self, batch: Batch, next_action: NextAction, pretraining: bool = False) -> Metrics:
         self.train()
         loss, metrics = self.loss(batch, next_action)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         self.optimizer.step()
         self.updates += 1
-        self.update_targets()
+        if not pretraining:
+            self.main_updates += 1
+            self.update_targets()
         metrics["aux_loss"] = float(loss.detach())
         return metrics
 
     def update_targets(self) -> None:
-        """Targets (if any) follow the online networks by EMA every `target_interval` updates."""
+        """Targets (if any) follow the online networks by EMA every `target_interval` main-loop updates."""
 
 
 class RawStates(Auxiliary):
@@ -92,7 +97,10 @@ class NextStateRegression(Auxiliary):
     def __init__(self, obs_dim: int, act_dim: int, cfg: AuxConfig, enc_cfg: EncoderConfig):
         super().__init__(Encoder(obs_dim, act_dim, enc_cfg), cfg)
         self.obs_dim = obs_dim
-        out_dim = {"ofe": obs_dim, "sta1": obs_dim, "stan": cfg.n_future * obs_dim, "rew1": 1}[cfg.kind]
+        # OFENet predicts only the first `ofe_target_dims` state dims (Ant 27, Humanoid 292: the
+        # rest are contact forces); every dim elsewhere.
+        self.target_dims = min(cfg.ofe_target_dims or obs_dim, obs_dim) if cfg.kind == "ofe" else obs_dim
+        out_dim = {"ofe": self.target_dims, "sta1": obs_dim, "stan": cfg.n_future * obs_dim, "rew1": 1}[cfg.kind]
         z = self.encoder.state_action_dim
         self.head = nn.Linear(z, out_dim) if cfg.kind == "ofe" else mlp_head(z, cfg.predictor_units, out_dim, enc_cfg.norm)
         self.build_optimizer()
@@ -110,7 +118,7 @@ class NextStateRegression(Auxiliary):
             mask = batch.future_mask.unsqueeze(-1)
             err = ((pred - batch.future_obs) ** 2 * mask).sum() / (mask.sum() * self.obs_dim).clamp_min(1.0)
             return err, {}
-        return F.mse_loss(pred, batch.next_obs), {}
+        return F.mse_loss(pred, batch.next_obs[:, : self.target_dims]), {}
 
 
 class FourierPredictor(nn.Module):
@@ -133,6 +141,29 @@ def negative_cosine(y: torch.Tensor, f: torch.Tensor) -> torch.Tensor:
     return -F.cosine_similarity(y, f, dim=-1, eps=1e-6).mean()
 
 
+def relative_squared_error(y: torch.Tensor, f: torch.Tensor) -> torch.Tensor:
+    """||f - y||^2 over the batch's mean ||y||^2 (detached): a distance that identifies scale.
+
+    Dividing by the target's size keeps the loss near 1 whatever the state scale (the DTFT's row 0
+    is about 1/(1-gamma) times a state), so it weighs on the shared encoder like the cosine does.
+    """
+    return (f - y).pow(2).sum(-1).mean() / y.detach().pow(2).sum(-1).mean().clamp_min(1e-8)
+
+
+def batch_statistics_only(module: nn.Module) -> nn.Module:
+    """Make every BatchNorm in `module` normalise with the current batch's statistics, always.
+
+    The authors call their target networks with `training=True` under stop-gradient: the target
+    normalises with the batch it sees. Dropping the running statistics does exactly that, in any
+    mode, without a running statistic that could drift or be touched.
+    """
+    for m in module.modules():
+        if isinstance(m, nn.modules.batchnorm._BatchNorm):
+            m.track_running_stats = False
+            m.running_mean = m.running_var = m.num_batches_tracked = None
+    return module
+
+
 class FourierSequence(Auxiliary):
     """SPF (signal = s_{t+1}) and RewFT (signal = r_t): predict the discounted DTFT of the future signal."""
 
@@ -148,11 +179,12 @@ class FourierSequence(Auxiliary):
             self.projection = mlp_head(proj_in, cfg.projection_units, cfg.projection_dim, enc_cfg.norm)
             self.projection2 = mlp_head(cfg.projection_dim, cfg.projection2_units, cfg.projection_dim, enc_cfg.norm)
         if cfg.target_networks:
-            # Targets are deep copies, never in the optimiser, moved only by EMA.
-            self.target_encoder = copy.deepcopy(self.encoder).requires_grad_(False)
-            self.target_predictor = copy.deepcopy(self.predictor).requires_grad_(False)
+            # Targets are deep copies, never in the optimiser, moved only by EMA, normalising with
+            # batch statistics (see `batch_statistics_only`).
+            self.target_encoder = batch_statistics_only(copy.deepcopy(self.encoder).requires_grad_(False))
+            self.target_predictor = batch_statistics_only(copy.deepcopy(self.predictor).requires_grad_(False))
             if cfg.projection:
-                self.target_projection = copy.deepcopy(self.projection).requires_grad_(False)
+                self.target_projection = batch_statistics_only(copy.deepcopy(self.projection).requires_grad_(False))
         self.build_optimizer()
 
     def signal(self, batch: Batch) -> torch.Tensor:
@@ -170,8 +202,6 @@ class FourierSequence(Auxiliary):
             next_re, next_im = self.predictor(state_action_features(self.encoder, batch.next_obs, a_next))
         else:
             with torch.no_grad():
-                self.target_encoder.eval()
-                self.target_predictor.eval()
                 z = state_action_features(self.target_encoder, batch.next_obs, a_next)
                 next_re, next_im = self.target_predictor(z)
         return fourier_td_target(self.signal(batch), next_re, next_im, self.cfg.gamma, self.cfg.L, batch.not_done)
@@ -187,45 +217,47 @@ class FourierSequence(Auxiliary):
         return l_re + l_im, {"aux_loss_re": float(l_re.detach()), "aux_loss_im": float(l_im.detach())}
 
     def part_loss(self, y: torch.Tensor, f: torch.Tensor) -> torch.Tensor:
-        """freqloss for one of Re / Im; reduces to plain projection (nofreqloss) or raw cosine (noproj)."""
+        """freqloss for one of Re / Im; reduces to plain projection (nofreqloss) or raw rows (noproj).
+
+        With a scale-identifying `aux.distance`, the projected rows are also compared raw by that
+        distance: a projection has no meaningful scale, so without it their size would be free.
+        """
         if not self.cfg.projection:
-            return self.raw_cosine(y, f)
+            return self.raw_distance(y, f)
         e, K = self.edge, self.rows
         if e == 0:
-            return self.projected_cosine(y, f)
+            return self.projected_cosine(y, f) + self.raw_scale_term(y, f)
         (y_lo, y_mid, y_hi), (f_lo, f_mid, f_hi) = (t.split([e, K - 2 * e, e], dim=1) for t in (y, f))
-        return self.projected_cosine(y_mid, f_mid) + self.raw_cosine(y_lo, f_lo) + self.raw_cosine(y_hi, f_hi)
+        return (self.projected_cosine(y_mid, f_mid) + self.raw_scale_term(y_mid, f_mid)
+                + self.raw_distance(y_lo, f_lo) + self.raw_distance(y_hi, f_hi))
 
-    def raw_cosine(self, y: torch.Tensor, f: torch.Tensor) -> torch.Tensor:
+    def raw_distance(self, y: torch.Tensor, f: torch.Tensor) -> torch.Tensor:
+        if self.cfg.distance == "mse":
+            return relative_squared_error(y.flatten(1), f.flatten(1))
         # With a scalar signal (RewFT) a cosine along D=1 is only a sign: compare across rows instead.
         if self.signal_dim == 1:
             y, f = y.transpose(1, 2), f.transpose(1, 2)
         return negative_cosine(y, f)
 
+    def raw_scale_term(self, y: torch.Tensor, f: torch.Tensor) -> torch.Tensor | float:
+        return relative_squared_error(y.flatten(1), f.flatten(1)) if self.cfg.distance == "mse" else 0.0
+
     def projected_cosine(self, y: torch.Tensor, f: torch.Tensor) -> torch.Tensor:
-        target_proj = self.target_projection if self.cfg.target_networks else self.projection
         if self.cfg.target_networks:
-            target_proj.eval()
             with torch.no_grad():
-                y_proj = target_proj(y.flatten(1))
+                y_proj = self.target_projection(y.flatten(1))
         else:
-            y_proj = target_proj(y.flatten(1))
+            y_proj = self.projection(y.flatten(1))
         return negative_cosine(y_proj, self.projection2(self.projection(f.flatten(1))))
 
     @torch.no_grad()
     def update_targets(self) -> None:
-        if not self.cfg.target_networks or int(self.updates) % self.cfg.target_interval != 0:
+        if not self.cfg.target_networks or int(self.main_updates) % self.cfg.target_interval != 0:
             return
         tau = self.cfg.tau
         for target, online in self.target_modules():
             for t, o in zip(target.parameters(), online.parameters()):
                 t.lerp_(o, tau)
-            # BatchNorm running statistics follow too (the authors' choice); the counter is copied.
-            for t, o in zip(target.buffers(), online.buffers()):
-                if t.dtype.is_floating_point:
-                    t.lerp_(o, tau)
-                else:
-                    t.copy_(o)
 
 
 def make_auxiliary(kind: str, obs_dim: int, act_dim: int, cfg: AuxConfig, enc_cfg: EncoderConfig) -> Auxiliary:

@@ -88,10 +88,14 @@ class ReplayBuffer:
         if tail and tail[1] == keys[0] and not tail[3]:
             self.next_slot[tail[0]] = slots[0]
 
-    def sample_indices(self, batch_size: int, rng: np.random.Generator) -> np.ndarray:
+    def sample_indices(self, batch_size: int, rng: np.random.Generator, recent: int | None = None) -> np.ndarray:
+        """Uniform slots of the whole ring, or of its `recent` most recently written transitions."""
         if self.size == 0:
             raise ValueError("cannot sample from an empty replay buffer")
-        return rng.integers(0, self.size, size=batch_size)
+        if recent is None or recent >= self.size:
+            return rng.integers(0, self.size, size=batch_size)
+        back = rng.integers(1, max(recent, 1) + 1, size=batch_size)
+        return (self.ptr - back) % self.capacity
 
     def future_windows(self, idx: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
         """s_{t+1..t+n} [B, n, D] and a validity mask [B, n]: windows stop at episode ends and overwrites."""

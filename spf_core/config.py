@@ -55,6 +55,12 @@ class AuxConfig(Strict):
     target_networks: bool = Field(True, description="False = ablation notarg: the TD target comes from the online networks, with gradients.")
     freqloss: bool = Field(True, description="False = ablation nofreqloss: project all rows, no raw low/high terms.")
     projection: bool = Field(True, description="False = ablation noproj: cosine of the raw predictions, no psi.")
+    distance: Literal["cosine", "mse"] = Field(
+        "cosine", description="How the SPF prediction is compared with its TD target on raw rows: cosine "
+        "(the paper's) is blind to scale; mse (squared error over the target's mean square) identifies "
+        "it, and with a projection also regresses the projected rows raw.")
+    ofe_target_dims: int | None = Field(
+        None, ge=1, description="OFE predicts the first this many state dims (OFENet: Ant 27, Humanoid 292); None = all.")
 
     @model_validator(mode="after")
     def _edge_rows_fit(self) -> "AuxConfig":
@@ -130,9 +136,9 @@ _TASKS: dict[str, dict[str, Any]] = {
     "HalfCheetah": {"encoder": {"layers": 8, "units": 30}, "ppo": {"aux_interval": 5}},
     "Walker2d": {"encoder": {"layers": 6, "units": 40}, "ppo": {"aux_interval": 2}},
     "Hopper": {"encoder": {"layers": 6, "units": 40}, "ppo": {"aux_interval": 150}},
-    "Ant": {"encoder": {"layers": 6, "units": 40}, "ppo": {"aux_interval": 150}},
+    "Ant": {"encoder": {"layers": 6, "units": 40}, "ppo": {"aux_interval": 150}, "aux": {"ofe_target_dims": 27}},
     "Swimmer": {"encoder": {"layers": 6, "units": 40}, "ppo": {"aux_interval": 200}},
-    "Humanoid": {"encoder": {"layers": 8, "units": 40}, "ppo": {"aux_interval": 1}},
+    "Humanoid": {"encoder": {"layers": 8, "units": 40}, "ppo": {"aux_interval": 1}, "aux": {"ofe_target_dims": 292}},
 }
 _CHEAP_TASK = {"encoder": {"layers": 6, "units": 40}, "ppo": {"aux_interval": 5}}
 
@@ -153,7 +159,17 @@ _SMALL: dict[str, Any] = {
               "eval_episodes": 5, "total_steps": 20_000},
 }
 
-PRESETS: dict[str, dict[str, Any]] = {"paper": {}, "small": _SMALL}
+# Between small and paper, for 0.2M-step comparisons on a 2-core CPU: the paper's protocol and
+# encoders, SAC networks and target schedule; the SPF heads at L = 64 (K = 33 rows, the 15/65
+# edge share kept as 8/33) and a quarter of the paper's predictor and projection widths, which
+# are the FLOP-dominant part (the paper preset runs about 8 aux updates/s on one core).
+_CPU: dict[str, Any] = {
+    "aux": {"L": 64, "predictor_units": 256, "projection_units": 128, "projection_dim": 128,
+            "projection2_units": 128, "edge_rows": 8},
+    "train": {"eval_interval": 10_000, "eval_episodes": 5},
+}
+
+PRESETS: dict[str, dict[str, Any]] = {"paper": {}, "cpu": _CPU, "small": _SMALL}
 
 # Ablations of the paper are named bundles of switches, not code paths.
 ABLATIONS: dict[str, dict[str, Any]] = {

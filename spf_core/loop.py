@@ -110,7 +110,7 @@ class LocalTrainer:
                 rows.append(self.env_step(self.policy))
                 if len(rows) % cfg.aux_interval == 0:
                     for _ in range(cfg.aux_interval):
-                        self.metrics.update(self.agent.aux_step(self.buffer))
+                        self.metrics.update(self.agent.aux_step(self.buffer, recent=len(rows)))
             self.metrics.update(self.agent.ppo_update([rollout_segment(rows)]))
 
     def run(self) -> LocalResult:
