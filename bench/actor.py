@@ -17,7 +17,7 @@ from pathlib import Path
 
 import torch
 
-from services import bus, wire
+from services.protocol import bus, wire
 from services.settings import AgentRecipe
 from spf_core.agent import make_policy
 from spf_core.envs import EnvRunner, env_dims

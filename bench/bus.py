@@ -22,7 +22,7 @@ import time
 
 import numpy as np
 
-from services import bus, wire
+from services.protocol import bus, wire
 from services.launcher import free_port, wait_port
 
 RUN = "bench"
@@ -111,7 +111,7 @@ def weights_latency(endpoint: str, samples: int) -> tuple[float, float]:
     from spf_core.agent import Agent, make_policy
     from spf_core.config import make_config
 
-    from services.policy_sync import load_weights, weights_message
+    from services.protocol.policy_sync import load_weights, weights_message
 
     cfg = make_config("HalfCheetah-v5", "sac", "spf", "paper")
     agent = Agent(cfg, 17, 6, device="cpu")

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from services import bus, wire
+from services.protocol import bus, wire
 from services.settings import AgentRecipe
 from spf_core.agent import Agent
 from spf_core.buffers import ReplayBuffer

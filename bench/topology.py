@@ -7,7 +7,7 @@ import sys
 import time
 from pathlib import Path
 
-from services import bus
+from services.protocol import bus
 from services.launcher import free_port, wait_port
 
 

@@ -22,8 +22,8 @@ from rich.console import Console
 from rich.live import Live
 from rich.table import Table
 
-from . import bus, wire
-from .settings import ServiceConfig
+from services.protocol import bus, wire
+from services.settings import ServiceConfig
 
 
 def free_port() -> int:
@@ -137,8 +137,8 @@ class Topology:
         run = self.cfg.run_id
         up: set[str] = set()
         watcher = bus.watch_alive(session, wire.alive_wildcard(run), lambda key, alive: (up.add if alive else up.discard)(key))
-        subs = [bus.subscribe(session, wire.run_prefix(run) + "/" + stream, self.dashboard.on_message)
-                for stream in ("metrics/*", "episodes/*", "eval")]
+        subs = [bus.subscribe(session, key, self.dashboard.on_message)
+                for key in (wire.metrics_wildcard(run), wire.episodes_wildcard(run), wire.eval_key(run))]
         self.services.append(start("recorder", ["recorder", "--config", config], logs))
         if not self.wait_alive(up, wire.alive_key(run, "recorder", "0"), 60):
             self.console.print("[red]recorder did not come up; see its log")
@@ -223,3 +223,17 @@ class Topology:
 
 def default_run_id() -> str:
     return time.strftime("run-%Y%m%d-%H%M%S", time.gmtime())
+
+
+def place_run(cfg: ServiceConfig, run_dir: Path) -> Path:
+    """Where `spf up` keeps a run: <run_dir>/<run id>/ (logs/, the MCAP files, checkpoints/).
+
+    A run id not set by flag, file or environment becomes a fresh time-stamped one.
+    """
+    if "run_id" not in cfg.model_fields_set:
+        cfg.run_id = default_run_id()
+    base = run_dir / cfg.run_id
+    cfg.learner.checkpoint_dir = str(base / "checkpoints")
+    cfg.recorder.log_dir = str(base)
+    base.mkdir(parents=True, exist_ok=True)
+    return base

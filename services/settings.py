@@ -22,9 +22,9 @@ from typing import Any, Optional
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
 
-from spf_core.config import RunConfig, deep_merge, make_config
+from spf_core.config import Ablation, Algo, AuxKind, Preset, RunConfig, choices, deep_merge, make_config
 
-from .bus import BusConfig
+from services.protocol.bus import BusConfig
 
 
 class Section(BaseModel):
@@ -35,12 +35,12 @@ class AgentRecipe(Section):
     """What to train; resolved by spf_core.config.make_config."""
 
     env: str = Field("HalfCheetah-v5", description="gymnasium task id.")
-    algo: str = Field("sac", description="sac or ppo.")
-    aux: str = Field("spf", description="raw, ofe, spf, sta1, stan, rew1, rewft.")
-    preset: str = Field("small", description="paper or small.")
-    ablations: list[str] = Field(default_factory=list, description="notarg, nofreqloss, noproj, mlp, mlp-cat.")
+    algo: Algo = Field("sac", description=choices("RL algorithm", Algo))
+    aux: AuxKind = Field("spf", description=choices("Auxiliary task", AuxKind))
+    preset: Preset = Field("small", description=choices("Sizes", Preset))
+    ablations: list[Ablation] = Field(default_factory=list, description=choices("Paper ablations", Ablation))
     steps: Optional[int] = Field(None, ge=1, description="Total env steps of the run (all actors); default: the preset's.")
-    seed: int = Field(0, description="Run seed; actor k uses seed + k.")
+    seed: int = Field(0, description="Run seed; actor k uses seed + 1 + k (a hashed offset for a non-numeric id).")
     device: str = Field("auto", description="Learner torch device: auto, cpu, cuda, cuda:N.")
     overrides: dict[str, Any] = Field(default_factory=dict, description="Nested overrides of any RunConfig field.")
 
@@ -101,7 +101,7 @@ class ServiceConfig(BaseSettings):
         return self.actor.id or "".join(c if c.isalnum() or c in "-_" else "-" for c in socket.gethostname())
 
     def actor_seed(self, actor_id: str) -> int:
-        """run seed + actor id for numeric ids (spf up uses 0, 1, ...); a stable hash otherwise."""
+        """run seed + 1 + actor id for numeric ids (spf up uses 0, 1, ...); a stable hash in place of the id otherwise."""
         offset = int(actor_id) if actor_id.isdigit() else zlib.crc32(actor_id.encode()) % 100_000
         return self.agent.seed + 1 + offset
 

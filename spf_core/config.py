@@ -11,13 +11,21 @@ field named, instead of silently training with a default.
 from __future__ import annotations
 
 import copy
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-AUX_KINDS = ("raw", "ofe", "spf", "sta1", "stan", "rew1", "rewft")
 AuxKind = Literal["raw", "ofe", "spf", "sta1", "stan", "rew1", "rewft"]
 Algo = Literal["sac", "ppo"]
+Preset = Literal["paper", "small"]
+Ablation = Literal["notarg", "nofreqloss", "noproj", "mlp", "mlp-cat"]
+"""The paper's ablations (each a named bundle of switches, `ABLATIONS`); the DenseNet block is the default."""
+AUX_KINDS: tuple[str, ...] = get_args(AuxKind)
+
+
+def choices(what: str, literal: Any) -> str:
+    """A help text listing a Literal type's values: ``choices("Sizes", Preset)`` -> 'Sizes: paper, small.'"""
+    return f"{what}: {', '.join(get_args(literal))}."
 
 
 class Strict(BaseModel):
@@ -39,7 +47,7 @@ class EncoderConfig(Strict):
 class AuxConfig(Strict):
     """The auxiliary representation task and its prediction networks."""
 
-    kind: AuxKind = Field("spf", description="raw (no encoder), ofe, spf, sta1, stan, rew1, rewft.")
+    kind: AuxKind = Field("spf", description=f"Auxiliary task: {', '.join(get_args(AuxKind))} (raw: no encoder).")
     L: int = Field(128, ge=4, description="Points sampled over one DTFT period; K = L//2+1 rows predicted.")
     gamma: float = Field(0.99, gt=0.0, lt=1.0, description="Discount of the predicted state sequence.")
     predictor_units: int = Field(1024, ge=1, description="Hidden units of the predictor F.")
@@ -108,7 +116,7 @@ class TrainConfig(Strict):
     replay_size: int = Field(100_000, ge=1, description="Replay capacity in transitions (paper 1e5; authors' code 1e6).")
     eval_interval: int = Field(5_000, ge=1, description="Evaluate the deterministic policy every this many env steps.")
     eval_episodes: int = Field(10, ge=1, description="Episodes per evaluation.")
-    seed: int = Field(0, description="Run seed; actors use seed + actor id, evaluation seed + 10_000.")
+    seed: int = Field(0, description="Run seed; actor k uses seed + 1 + k, evaluation seed + 10_000 + i (analysis.EVAL_SEED_OFFSET).")
     device: str = Field("auto", description="torch device: auto (cuda when present), cpu, cuda, cuda:1 ...")
     torch_threads: int = Field(1, ge=1, description="torch intra-op threads of the learner (one leaves a core to actors).")
 
@@ -116,8 +124,8 @@ class TrainConfig(Strict):
 class RunConfig(Strict):
     """One run: an algorithm, a representation, and the protocol."""
 
-    algo: Algo = Field("sac", description="RL algorithm: sac or ppo.")
-    preset: str = Field("paper", description="Preset this config was built from (informational).")
+    algo: Algo = Field("sac", description=f"RL algorithm: {' or '.join(get_args(Algo))}.")
+    preset: Preset = Field("paper", description="Preset this config was built from (informational).")
     train: TrainConfig = Field(default_factory=TrainConfig)
     encoder: EncoderConfig = Field(default_factory=EncoderConfig)
     aux: AuxConfig = Field(default_factory=AuxConfig)
@@ -154,16 +162,17 @@ _SMALL: dict[str, Any] = {
 }
 
 PRESETS: dict[str, dict[str, Any]] = {"paper": {}, "small": _SMALL}
+assert tuple(PRESETS) == get_args(Preset)
 
 # Ablations of the paper are named bundles of switches, not code paths.
 ABLATIONS: dict[str, dict[str, Any]] = {
     "notarg": {"aux": {"target_networks": False}},
     "nofreqloss": {"aux": {"freqloss": False}},
     "noproj": {"aux": {"projection": False}},
-    "densenet": {"encoder": {"block": "densenet"}},
     "mlp": {"encoder": {"block": "mlp"}},
     "mlp-cat": {"encoder": {"block": "mlp-cat"}},
 }
+assert tuple(ABLATIONS) == get_args(Ablation)
 
 
 def deep_merge(base: dict[str, Any], override: dict[str, Any]) -> dict[str, Any]:
@@ -189,7 +198,7 @@ def make_config(env_id: str = "HalfCheetah-v5", algo: str = "sac", aux: str = "s
     if preset not in PRESETS:
         raise ValueError(f"preset={preset!r} is unknown; choose one of {sorted(PRESETS)}")
     if algo not in _BY_ALGO:
-        raise ValueError(f"algo={algo!r} is unknown; choose sac or ppo")
+        raise ValueError(f"algo={algo!r} is unknown; choose one of {', '.join(get_args(Algo))}")
     layers: dict[str, Any] = {"algo": algo, "preset": preset, "train": {"env_id": env_id}, "aux": {"kind": aux}}
     layers = deep_merge(layers, _BY_ALGO[algo])
     layers = deep_merge(layers, _TASKS.get(task_family(env_id), _CHEAP_TASK))

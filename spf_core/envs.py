@@ -15,6 +15,17 @@ import numpy as np
 ActFn = Callable[[np.ndarray], tuple[np.ndarray, float]]
 
 
+ACTION_LOW, ACTION_HIGH = -1.0, 1.0
+
+
+def clip_action(act: np.ndarray) -> np.ndarray:
+    """The action the env executes: every agent acts in [-1, 1]^A (envs are rescaled to that box).
+
+    Replay buffers store this clipped action too; PPO keeps the raw sample for its log-prob.
+    """
+    return np.clip(act, ACTION_LOW, ACTION_HIGH)
+
+
 def make_env(env_id: str) -> gym.Env:
     """gym.make(env_id) with a Box action space rescaled to [-1, 1] (agents all act in that box)."""
     env = gym.make(env_id)
@@ -24,7 +35,7 @@ def make_env(env_id: str) -> gym.Env:
     if not (np.allclose(space.low, -1.0) and np.allclose(space.high, 1.0)):
         with warnings.catch_warnings():  # gymnasium warns that float64 bounds become float32: harmless here
             warnings.simplefilter("ignore", UserWarning)
-            env = gym.wrappers.RescaleAction(env, -1.0, 1.0)
+            env = gym.wrappers.RescaleAction(env, ACTION_LOW, ACTION_HIGH)
     return env
 
 
@@ -74,7 +85,7 @@ class EnvRunner:
     def step(self, act_fn: ActFn) -> Step:
         obs = self.obs
         act, logp = act_fn(obs)
-        next_obs, rew, terminated, truncated, _ = self.env.step(np.clip(act, -1.0, 1.0))
+        next_obs, rew, terminated, truncated, _ = self.env.step(clip_action(act))
         next_obs = np.asarray(next_obs, np.float32)
         self._ret += float(rew)
         self._len += 1
@@ -94,6 +105,17 @@ class EnvRunner:
         self.env.close()
 
 
+def step_columns(steps: list[Step], with_logp: bool = True) -> dict[str, np.ndarray]:
+    """Steps as columns: obs/next_obs [n, D], act [n, A] (as sampled), rew/logp f32 [n], terminated/
+    truncated bool [n], episode i64 [n]; ``logp`` is None without ``with_logp``."""
+    return {"obs": np.stack([s.obs for s in steps]), "act": np.stack([s.act for s in steps]),
+            "rew": np.array([s.rew for s in steps], np.float32), "next_obs": np.stack([s.next_obs for s in steps]),
+            "terminated": np.array([s.terminated for s in steps], bool),
+            "truncated": np.array([s.truncated for s in steps], bool),
+            "episode": np.array([s.episode for s in steps], np.int64),
+            "logp": np.array([s.logp for s in steps], np.float32) if with_logp else None}
+
+
 def uniform_policy(rng: np.random.Generator, act_dim: int) -> ActFn:
     """The warm-up policy: uniform in [-1, 1]^A (log-prob of the uniform density)."""
     logp = -act_dim * np.log(2.0)
@@ -109,7 +131,7 @@ def evaluate(act_fn: ActFn, env_id: str, episodes: int, seed: int) -> tuple[list
         done, ret, length = False, 0.0, 0
         while not done:
             act, _ = act_fn(np.asarray(obs, np.float32))
-            obs, rew, terminated, truncated, _ = env.step(np.clip(act, -1.0, 1.0))
+            obs, rew, terminated, truncated, _ = env.step(clip_action(act))
             ret += float(rew)
             length += 1
             done = terminated or truncated

@@ -18,7 +18,8 @@ import torch
 from .agent import Agent
 from .buffers import ReplayBuffer
 from .config import RunConfig
-from .envs import EnvRunner, Step, env_dims, evaluate, uniform_policy
+from .analysis import evaluate_policy
+from .envs import EnvRunner, Step, clip_action, env_dims, step_columns, uniform_policy
 
 
 @dataclass
@@ -41,8 +42,8 @@ Progress = Callable[[dict], None]
 
 def store(buffer: ReplayBuffer, s: Step) -> None:
     # The env saw the clipped action; PPO keeps the raw sample only for its log-prob.
-    buffer.add(s.obs[None], np.clip(s.act, -1.0, 1.0)[None], np.array([s.rew], np.float32), s.next_obs[None],
-               np.array([s.terminated]), np.array([s.truncated]), np.array([s.episode]))
+    c = step_columns([s])
+    buffer.add(c["obs"], clip_action(c["act"]), c["rew"], c["next_obs"], c["terminated"], c["truncated"], c["episode"])
 
 
 class LocalTrainer:
@@ -79,8 +80,7 @@ class LocalTrainer:
         step = int(self.agent.env_steps)
         if step % self.cfg.train.eval_interval != 0 and step != self.cfg.train.total_steps:
             return
-        act = lambda obs: (self.agent.act(obs, deterministic=True)[0], 0.0)  # noqa: E731
-        returns, _ = evaluate(act, self.cfg.train.env_id, self.cfg.train.eval_episodes, self.cfg.train.seed + 10_000)
+        returns = evaluate_policy(self.agent.policy, self.cfg).returns
         point = EvalPoint(step, float(np.mean(returns)), returns)
         self.result.evals.append(point)
         self.progress({"env_steps": step, "eval_return": point.mean_return, "rl_updates": int(self.agent.rl_updates),
@@ -122,11 +122,9 @@ class LocalTrainer:
 
 
 def rollout_segment(rows: list[Step]) -> dict[str, np.ndarray]:
-    """Time-ordered Steps -> the column arrays `Agent.ppo_update` takes."""
-    return {"obs": np.stack([r.obs for r in rows]), "act": np.stack([r.act for r in rows]),
-            "logp": np.array([r.logp for r in rows], np.float32), "rew": np.array([r.rew for r in rows], np.float32),
-            "next_obs": np.stack([r.next_obs for r in rows]), "terminated": np.array([r.terminated for r in rows]),
-            "truncated": np.array([r.truncated for r in rows])}
+    """One actor's consecutive steps as the GAE segment `Agent.ppo_update` takes."""
+    columns = step_columns(rows)
+    return {k: columns[k] for k in ("obs", "act", "logp", "rew", "next_obs", "terminated", "truncated")}
 
 
 def run_local(cfg: RunConfig, progress: Progress | None = None) -> LocalResult:

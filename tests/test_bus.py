@@ -8,7 +8,7 @@ import time
 import numpy as np
 import pytest
 
-from services import bus, wire
+from services.protocol import bus, wire
 from tests.topology import free_port, wait_until
 
 RUN = "bus-test"

@@ -199,7 +199,7 @@ def test_auth_router_config_loads_with_acl_and_usrpwd():
 
 def test_auth_router_forwards_only_what_each_role_may_publish(tmp_path):
     """Actors' transitions and the learner's weights pass; forged ones never leave the router."""
-    from services import bus
+    from services.protocol import bus
 
     port = free_port()
     credentials = tmp_path / "credentials.txt"
@@ -393,7 +393,7 @@ def router_config_on(tmp_path: Path, endpoint: str, source: Path = ROUTER_CONFIG
 def test_compose_topology_runs_as_local_processes(compose, tmp_path):
     from mcap.reader import make_reader
 
-    from services import wire
+    from services.protocol import wire
 
     port = free_port()
     runs = tmp_path / "runs"

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from services import bus, wire
+from services.protocol import bus, wire
 from spf_core.checkpoint import load_checkpoint
 from tests.topology import Topology, wait_until
 
@@ -198,7 +198,7 @@ def test_recorder_sigkill_file_recovers_and_a_restarted_recorder_opens_a_new_fil
     plot = topology.tmp / "curves.png"
     out = spf_cli("plot", "curves", str(fixed), str(second), "-o", str(plot))
     assert out.returncode == 0 and plot.stat().st_size > 0, out.stdout + out.stderr
-    from services.offline import learning_curves
+    from services.offline.curves import learning_curves
 
     (curve,) = learning_curves([fixed, second])
     assert curve.runs == 1  # two files of one run are one run, not two seeds

@@ -28,7 +28,9 @@ from mcap.stream_reader import breakup_chunk
 from PIL import Image
 from typer.testing import CliRunner
 
-from services import bus, offline, plots, wire
+from services.offline import curves, evaluate, learn, plots, replay
+from services.protocol import bus, wire
+from services.recording import reader, recover
 from services.cli import app
 from spf_core.checkpoint import load_checkpoint
 
@@ -127,10 +129,10 @@ def test_replay_delivers_every_wire_message_in_order_with_identical_bytes(run):
 
 
 def test_replay_keeps_recorded_pace_and_only_selected_topics(run):
-    recording = offline.open_recording(run.mcap)
-    topics = offline.select_topics(recording, ["weights", "eval"])
+    recording = reader.open_recording(run.mcap)
+    topics = replay.select_topics(recording, ["weights", "eval"])
     assert topics == [wire.eval_key(RUN), wire.weights_key(RUN)]
-    log_times = [m.log_time for m in offline.iter_messages(run.mcap, topics)]
+    log_times = [m.log_time for m in reader.iter_messages(run.mcap, topics)]
     assert log_times == sorted(log_times)
     speed = 20.0
     endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -139,7 +141,7 @@ def test_replay_keeps_recorded_pace_and_only_selected_topics(run):
     sender = bus.open_session(bus.BusConfig(connect=[endpoint], listen=["tcp/127.0.0.1:0"]))
     try:
         subscriber = bus.subscribe(listener, wire.run_wildcard(RUN), lambda key, _: received.update([key]))
-        stats = offline.replay(recording, sender, speed=speed, topics=topics, wait_subscriber_s=5.0)
+        stats = replay.replay(recording, sender, speed=speed, topics=topics, wait_subscriber_s=5.0)
         deadline = time.monotonic() + 5
         while sum(received.values()) < stats.sent and time.monotonic() < deadline:
             time.sleep(0.02)
@@ -170,8 +172,8 @@ def cut_inside_last_chunk(source: Path, target: Path) -> tuple[int, int]:
 def messages_in_complete_chunks(source: Path, cut: int) -> int:
     """Messages of the chunks that end before ``cut``, counted from the intact original."""
     with open(source, "rb") as stream:
-        reader = make_reader(stream)
-        complete = [c for c in reader.get_summary().chunk_indexes if c.chunk_start_offset + c.chunk_length <= cut]
+        indexed = make_reader(stream)
+        complete = [c for c in indexed.get_summary().chunk_indexes if c.chunk_start_offset + c.chunk_length <= cut]
         count = 0
         for index in complete:
             stream.seek(index.chunk_start_offset + 9)  # opcode + record length
@@ -190,12 +192,12 @@ def test_recover_keeps_every_message_of_the_complete_chunks(run, tmp_path):
     assert result.exit_code == 0, result.output
     expected = messages_in_complete_chunks(run.mcap, cut)
     with open(fixed, "rb") as stream:
-        reader = make_reader(stream)
-        summary = reader.get_summary()
+        indexed = make_reader(stream)
+        summary = indexed.get_summary()
         assert summary is not None and summary.statistics.message_count == expected
-        metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+        metadata = {m.name: dict(m.metadata) for m in indexed.iter_metadata()}
         decoded = 0
-        for _, channel, message in reader.iter_messages(log_time_order=False):
+        for _, channel, message in indexed.iter_messages(log_time_order=False):
             if channel.message_encoding == "msgpack":
                 wire.decode(message.data, wire.message_type_for_key(channel.topic), RUN)
             else:
@@ -206,14 +208,14 @@ def test_recover_keeps_every_message_of_the_complete_chunks(run, tmp_path):
     assert f"recovered {expected} messages" in result.output
     kept = torn_chunk_start  # everything before the torn chunk (the last whole chunk's indexes included)
     assert f"{kept} of {cut} bytes kept, {cut - kept} bytes lost at the tail" in result.output
-    torn = [(m.topic, m.data) for m in offline.iter_messages(broken)]
-    assert torn == [(m.topic, m.data) for m in offline.iter_messages(fixed)], "torn and recovered files must agree"
+    torn = [(m.topic, m.data) for m in reader.iter_messages(broken)]
+    assert torn == [(m.topic, m.data) for m in reader.iter_messages(fixed)], "torn and recovered files must agree"
 
 
 def test_recover_of_a_complete_file_loses_nothing(run, tmp_path):
-    report = offline.recover(run.mcap, tmp_path / "copy.mcap")
+    report = recover.recover(run.mcap, tmp_path / "copy.mcap")
     assert report.input_complete and report.bytes_lost == 0
-    assert report.messages == sum(c["count"] for c in offline.open_recording(run.mcap).channels.values())
+    assert report.messages == sum(c["count"] for c in reader.open_recording(run.mcap).channels.values())
 
 
 # ---- eval -----------------------------------------------------------------------------------------------
@@ -225,8 +227,8 @@ def test_eval_of_the_latest_recorded_version_prints_a_finite_mean(run):
 
 
 def test_recorded_latest_weights_act_exactly_like_the_final_checkpoint(run):
-    recorded = offline.evaluate_recorded(offline.open_recording(run.mcap), "latest", episodes=2)
-    checkpoint = offline.evaluate_checkpoint(run.checkpoint, episodes=2)
+    recorded = evaluate.evaluate_recorded(reader.open_recording(run.mcap), "latest", episodes=2)
+    checkpoint = evaluate.evaluate_checkpoint(run.checkpoint, episodes=2)
     assert recorded.returns == checkpoint.returns
 
 
@@ -237,10 +239,10 @@ def test_eval_names_the_missing_version(run):
 
 # ---- learn-offline -------------------------------------------------------------------------------------
 def test_replay_buffer_holds_every_recorded_transition(run):
-    recording = offline.open_recording(run.mcap)
+    recording = reader.open_recording(run.mcap)
     rows = sum(wire.decode(m.data, wire.TransitionBatch, RUN).n
-               for m in offline.iter_messages(run.mcap, offline.topics_of_stream(recording, "transitions")))
-    buffer = offline.build_replay_buffer(offline.load_transitions(recording))
+               for m in reader.iter_messages(run.mcap, reader.topics_of_stream(recording, "transitions")))
+    buffer = learn.build_replay_buffer(learn.load_transitions(recording))
     assert len(buffer) == rows == RUN_STEPS
     assert np.abs(buffer.act[: len(buffer)]).max() <= 1.0
 
@@ -271,7 +273,7 @@ def expected_pixels(fig) -> tuple[int, int]:
 def test_plot_curves_draws_one_line_per_variant_with_a_seed_band(run, tmp_path, tmp_path_factory):
     copy = tmp_path / "copy.mcap"
     shutil.copy(run.mcap, copy)
-    (same_run,) = offline.learning_curves([run.mcap, copy])
+    (same_run,) = curves.learning_curves([run.mcap, copy])
     assert same_run.runs == 1  # two files of one run id are one run (a restarted recorder), not two seeds
     second_seed = record_run(tmp_path_factory, RUN + "-s1", seed=1).mcap
     out = tmp_path / "curves.png"
@@ -290,9 +292,9 @@ def test_plot_curves_draws_one_line_per_variant_with_a_seed_band(run, tmp_path, 
 
 
 def test_seeds_are_averaged_on_a_common_step_grid():
-    a = offline.RunCurve(Path("a"), "SAC-SPF", "T", np.array([0, 100, 200]), np.array([0.0, 10.0, 20.0]))
-    b = offline.RunCurve(Path("b"), "SAC-SPF", "T", np.array([50, 150]), np.array([30.0, 40.0]))
-    curve = offline.aggregate_seeds([a, b])
+    a = curves.RunCurve(Path("a"), "SAC-SPF", "T", np.array([0, 100, 200]), np.array([0.0, 10.0, 20.0]))
+    b = curves.RunCurve(Path("b"), "SAC-SPF", "T", np.array([50, 150]), np.array([30.0, 40.0]))
+    curve = curves.aggregate_seeds([a, b])
     assert curve.steps.tolist() == [0, 50, 100, 150, 200]
     assert curve.mean.tolist() == [0.0, 17.5, 22.5, 27.5, 20.0]  # a run counts only inside its own range
     assert curve.low.tolist() == [0.0, 5.0, 10.0, 15.0, 20.0]

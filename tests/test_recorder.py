@@ -15,9 +15,11 @@ import pytest
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
 
-from services import bus, wire
+from services.protocol import bus, wire
 from tests.topology import free_port, wait_until
-from services.recorder import CONFIG_METADATA, Recorder, RecorderError, format_inspection, inspect_mcap
+from services.recording.format import CONFIG_METADATA
+from services.recording.reader import RecordingError, format_inspection, inspect_mcap
+from services.recording.writer import Recorder, RecorderError
 
 RUN = "rec-test"
 CONFIG = {"run": RUN, "algo": "sac", "seed": 3, "sac": {"batch_size": 256, "gamma": 0.99}}
@@ -153,8 +155,8 @@ def test_inspect_mcap_recovers_complete_chunks_of_a_file_without_footer(tmp_path
 
 RECORDER_PROCESS = """
 import sys, time
-from services import bus
-from services.recorder import Recorder
+from services.protocol import bus
+from services.recording.writer import Recorder
 session = bus.open_session(bus.BusConfig(listen=[sys.argv[1]]))
 recorder = Recorder(session, sys.argv[2], sys.argv[3], {"seed": 1}, flush_interval_s=0.2)
 print("ready", flush=True)

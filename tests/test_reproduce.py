@@ -5,7 +5,7 @@ import sys
 
 import pytest
 
-from services.reproduce import ReproduceError, read_recording, reproduce
+from services.offline.reproduce import ReproduceError, read_recording, reproduce
 
 pytestmark = pytest.mark.slow
 

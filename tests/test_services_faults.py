@@ -7,7 +7,7 @@ import msgpack
 import numpy as np
 import pytest
 
-from services import bus, wire
+from services.protocol import bus, wire
 from spf_core.agent import make_policy, policy_tensors
 from spf_core.checkpoint import load_checkpoint
 from spf_core.config import make_config

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from services import wire
+from services.protocol import wire
 from spf_core.checkpoint import load_checkpoint
 
 pytestmark = pytest.mark.slow

@@ -12,8 +12,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from services import wire
-from services.wire import WireError
+from services.protocol import wire
+from services.protocol.wire import WireError
 
 RUN = "run-1"
 

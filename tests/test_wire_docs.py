@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from services import bus, wire
+from services.protocol import bus, wire
 from tests.topology import Topology, wait_until
 
 DOC = Path(__file__).resolve().parents[1] / "docs" / "wire.md"

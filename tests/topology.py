@@ -9,7 +9,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from services import bus
+from services.protocol import bus
 
 
 def free_port() -> int:

@@ -12,19 +12,18 @@ learner ran on a GPU with non-deterministic kernels.
 """
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
 import torch
-from mcap.reader import make_reader
 
-from spf_core.checkpoint import state_hash
+from spf_core.agent import Agent
+from spf_core.checkpoint import load_checkpoint, state_hash
 from spf_core.config import RunConfig
 from spf_core.envs import env_dims
-
-from . import wire
-from .training import TrainingCore
+from services.learner.training import TrainingCore
+from services.protocol import wire
+from services.recording.reader import RecordingError, iter_messages, open_recording, topics_of_stream
 
 
 class ReproduceError(RuntimeError):
@@ -45,26 +44,26 @@ class Reproduction:
 
 
 def read_recording(path: str | Path) -> tuple[RunConfig, str, dict[tuple[str, int], bytes], list[wire.Trace]]:
-    """The resolved config, run id, transition payloads by (actor, seq), and the traces in seq order."""
+    """The resolved config, run id, transition payloads by (actor, seq), and the traces in seq order.
+
+    A torn recording (recorder killed) is read up to its last complete chunk; what is missing then shows
+    as missing trace or transition messages.
+    """
+    try:
+        recording = open_recording(path)
+        rc = recording.run_config()
+    except RecordingError as error:
+        raise ReproduceError(str(error)) from None
+    run = recording.run
     batches: dict[tuple[str, int], bytes] = {}
     traces: list[wire.Trace] = []
-    with open(path, "rb") as f:
-        reader = make_reader(f)
-        metadata = {m.name: m.metadata for m in reader.iter_metadata()}
-        config = metadata.get("spf.config")
-        if config is None or "resolved" not in config:
-            raise ReproduceError(f"{path} has no spf.config metadata with the resolved run config")
-        rc = RunConfig.model_validate(json.loads(config["resolved"]))
-        run = json.loads(config["run_id"])
-        for _, channel, message in reader.iter_messages(log_time_order=False):
-            if channel.message_encoding != "msgpack":
-                continue
-            _, stream, who = wire.parse_key(channel.topic)
-            if stream == "transitions":
-                header = wire.decode(message.data, wire.TransitionBatch, run).header
-                batches[(header.sender, header.seq)] = message.data
-            elif stream == "trace":
-                traces.append(wire.decode(message.data, wire.Trace, run))
+    topics = topics_of_stream(recording, "transitions") + topics_of_stream(recording, "trace")
+    for message in iter_messages(recording.path, topics):
+        if wire.parse_key(message.topic)[1] == "transitions":
+            header = wire.decode(message.data, wire.TransitionBatch, run).header
+            batches[(header.sender, header.seq)] = message.data
+        else:
+            traces.append(wire.decode(message.data, wire.Trace, run))
     traces.sort(key=lambda t: t.header.seq)
     if not traces:
         raise ReproduceError(f"{path} holds no learner trace (spf/{run}/trace)")
@@ -102,3 +101,10 @@ def reproduce(path: str | Path) -> Reproduction:
             elif name == "final":
                 recorded_hash = args[0]
     return Reproduction(run, n_ops, state_hash(core.agent), recorded_hash, core)
+
+
+def checkpoint_hash(path: str | Path, like: TrainingCore) -> str:
+    """The state hash of a checkpoint's agent, rebuilt with the reproduction's config and dims (CPU)."""
+    online = Agent(like.rc, like.agent.obs_dim, like.agent.act_dim, device="cpu")
+    online.load_state_dict_full(load_checkpoint(path)["agent"])
+    return state_hash(online)

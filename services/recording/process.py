@@ -2,14 +2,16 @@
 from __future__ import annotations
 
 import logging
-import signal
 import threading
 import time
 from pathlib import Path
 
-from . import bus, wire
-from .recorder import Recorder, RecorderError
-from .settings import ServiceConfig
+from services.exit_codes import ExitCode
+from services.protocol import bus, wire
+from services.settings import ServiceConfig
+from services.signals import stop_on_signals
+
+from .writer import Recorder, RecorderError
 
 log = logging.getLogger("spf.recorder")
 
@@ -34,8 +36,7 @@ def recorded_config(cfg: ServiceConfig) -> dict:
 
 def run_recorder(cfg: ServiceConfig) -> int:
     stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop_on_signals(stop.set)
     run = cfg.run_id
     path = recording_path(cfg.recorder.log_dir, run)
     session = bus.open_session(cfg.bus)
@@ -52,7 +53,7 @@ def run_recorder(cfg: ServiceConfig) -> int:
             recorder = Recorder(session, run, path, recorded_config(cfg))
         except (RecorderError, OSError) as exc:
             log.error("recorder: cannot record run %s: %s", run, exc)
-            return 3
+            return ExitCode.RECORDING_UNWRITABLE
         control = bus.subscribe(session, wire.control_key(run), on_control)
         token = bus.declare_alive(session, wire.alive_key(run, "recorder", "0"))
         log.info("recorder: run %s -> %s", run, path)
@@ -67,8 +68,19 @@ def run_recorder(cfg: ServiceConfig) -> int:
             recorder.close()
         except RecorderError as exc:
             log.error("recorder: %s (complete chunks are recoverable)", exc)
-            return 3
+            return ExitCode.RECORDING_UNWRITABLE
+        finally:
+            report_losses(recorder, rejects)
         log.info("recorder: %s closed, %d messages", path, sum(recorder.counts().values()))
-        return 0
+        return ExitCode.OK
     finally:
         session.close()
+
+
+def report_losses(recorder: Recorder, control_rejects: wire.RejectCounter) -> None:
+    """Say at exit what was received but not written, and what failed strict decoding (kept in the file)."""
+    rejected = {k: v for k, v in recorder.rejects.counts().items() if v}
+    log.info("recorder: %d messages dropped (not written); %d rejected by strict decoding but kept as received%s; "
+             "%d bad control messages", recorder.dropped, sum(rejected.values()),
+             f" ({', '.join(f'{k} {v}' for k, v in sorted(rejected.items()))})" if rejected else "",
+             control_rejects.total)

@@ -12,13 +12,14 @@ import contextlib
 import json
 import logging
 import queue
-import signal
 import threading
 import time
 from typing import Callable, Iterator, Literal
 
 import zenoh
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from services.signals import stop_on_signals
 
 logger = logging.getLogger(__name__)
 
@@ -304,12 +305,6 @@ class LatestValue:
             self._latest = bytes(payload)
         self._publisher.put(payload)
 
-    @property
-    def latest(self) -> bytes | None:
-        """The last payload put, or None."""
-        with self._lock:
-            return self._latest
-
     def close(self) -> None:
         """Stop publishing and answering queries."""
         self._queryable.undeclare()
@@ -351,7 +346,7 @@ def run_router(listen: list[str], config_file: str | None = None, *, stop: threa
     cfg = BusConfig(mode="router", config_file=config_file, **({"listen": listen} if listen else {}))
     stop = stop or threading.Event()
     session = open_session(cfg)
-    restore = _stop_on_signals(stop)
+    restore = stop_on_signals(stop.set)
     logger.info("zenoh router %s listening on %s", session.zid(), listen)
     try:
         while not stop.wait(0.5):
@@ -360,16 +355,3 @@ def run_router(listen: list[str], config_file: str | None = None, *, stop: threa
         restore()
         session.close()
         logger.info("zenoh router stopped")
-
-
-def _stop_on_signals(stop: threading.Event) -> Callable[[], None]:
-    """Make SIGINT/SIGTERM set ``stop``; return a function that restores the old handlers."""
-    if threading.current_thread() is not threading.main_thread():
-        return lambda: None
-    previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
-
-    def restore() -> None:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
-
-    return restore

@@ -20,7 +20,9 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.ticker import EngFormatter
 
-from . import offline
+from spf_core import analysis
+
+from . import curves as offline_curves
 
 DPI = 100
 CURVE_PANEL_INCHES = (7.0, 4.5)     # one task's learning curves
@@ -57,7 +59,7 @@ def pick_dims(dims: Sequence[int] | None, state_dim: int) -> list[int]:
 
 
 # ---- learning curves --------------------------------------------------------------------------------------
-def curves_figure(curves: list[offline.VariantCurve]) -> Figure:
+def curves_figure(curves: list[offline_curves.VariantCurve]) -> Figure:
     """One panel per task; per variant a line (mean over its seeds) and a min-max band when it has several."""
     tasks = sorted({c.env_id for c in curves})
     labels = sorted({c.label for c in curves})
@@ -78,7 +80,7 @@ def curves_figure(curves: list[offline.VariantCurve]) -> Figure:
     return fig
 
 
-def _draw_variant(ax, curve: offline.VariantCurve, color) -> None:
+def _draw_variant(ax, curve: offline_curves.VariantCurve, color) -> None:
     runs = f"{curve.runs} run{'s' if curve.runs > 1 else ''}"
     ax.plot(curve.steps, curve.mean, color=color, lw=2, marker="o", ms=3, label=f"{curve.label} ({runs})")
     if curve.runs > 1:
@@ -87,7 +89,7 @@ def _draw_variant(ax, curve: offline.VariantCurve, color) -> None:
 
 def plot_curves(paths: Iterable[str | Path], out: str | Path, label_by: str = "variant") -> Figure:
     """Learning curves of recorded runs, grouped by variant (or ``label_by``), written to ``out``."""
-    fig = curves_figure(offline.learning_curves(paths, label_by))
+    fig = curves_figure(offline_curves.learning_curves(paths, label_by))
     save_figure(fig, out)
     return fig
 
@@ -126,12 +128,12 @@ def plot_recovered(checkpoint: str | Path, out: str | Path, episode_steps: int =
                    dims: Sequence[int] | None = None, seed: int | None = None,
                    ks: Sequence[int] = RECOVERY_KS) -> Figure:
     """Roll out one deterministic episode with an SPF checkpoint and draw s_t recovered by inverse DTFT."""
-    agent, _ = offline.agent_from_checkpoint(checkpoint)
-    offline.require_fourier_agent(agent)
+    agent, _ = analysis.agent_from_checkpoint(checkpoint)
+    analysis.require_fourier_agent(agent)
     cfg = agent.cfg
-    seed = cfg.train.seed + offline.EVAL_SEED_OFFSET if seed is None else seed
-    episode = offline.rollout_episode(agent, cfg.train.env_id, episode_steps, seed)
-    true, recovered = offline.recovered_states(agent, episode, ks)
+    seed = analysis.evaluation_seed(cfg) if seed is None else seed
+    episode = analysis.rollout_episode(agent, cfg.train.env_id, episode_steps, seed)
+    true, recovered = analysis.recovered_states(agent, episode, ks)
     dims = pick_dims(dims, true.shape[1])
     title = (f"SPF state recovery on {cfg.train.env_id} ({cfg.algo}-{cfg.aux.kind}, {int(agent.rl_updates)} updates): "
              f"$s_t$ from the predicted DTFT at $(s_{{t-k}}, a_{{t-k}})$")
@@ -141,7 +143,7 @@ def plot_recovered(checkpoint: str | Path, out: str | Path, episode_steps: int =
 
 
 # ---- predicted vs true spectra --------------------------------------------------------------------------------
-def dtft_figure(comparison: offline.SpectrumComparison, dims: Sequence[int], title: str) -> Figure:
+def dtft_figure(comparison: analysis.SpectrumComparison, dims: Sequence[int], title: str) -> Figure:
     """One panel per state dimension: |true DTFT| and |predicted DTFT| over w_k in [0, pi]."""
     width, height = SPECTRUM_PANEL_INCHES
     cols = min(len(dims), 2)
@@ -167,12 +169,12 @@ def dtft_figure(comparison: offline.SpectrumComparison, dims: Sequence[int], tit
 def plot_dtft(checkpoint: str | Path, out: str | Path, episode_steps: int = 1000, window: int = 200,
               dims: Sequence[int] | None = None, seed: int | None = None) -> Figure:
     """Roll out one deterministic episode with an SPF checkpoint; compare the spectrum of its last states."""
-    agent, _ = offline.agent_from_checkpoint(checkpoint)
-    offline.require_fourier_agent(agent)
+    agent, _ = analysis.agent_from_checkpoint(checkpoint)
+    analysis.require_fourier_agent(agent)
     cfg = agent.cfg
-    seed = cfg.train.seed + offline.EVAL_SEED_OFFSET if seed is None else seed
-    episode = offline.rollout_episode(agent, cfg.train.env_id, episode_steps, seed)
-    comparison = offline.dtft_comparison(agent, episode, window)
+    seed = analysis.evaluation_seed(cfg) if seed is None else seed
+    episode = analysis.rollout_episode(agent, cfg.train.env_id, episode_steps, seed)
+    comparison = analysis.dtft_comparison(agent, episode, window)
     dims = pick_dims(dims, comparison.true.shape[1])
     title = (f"Discounted DTFT of $s_{{t+1..t+{comparison.window}}}$ vs SPF prediction at t={comparison.t} "
              f"({cfg.train.env_id}, gamma={cfg.aux.gamma}, L={cfg.aux.L})")

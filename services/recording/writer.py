@@ -1,4 +1,4 @@
-"""Record every stream of one run into one MCAP file, and inspect such files.
+"""The one MCAP writer: record every stream of one run into one MCAP file.
 
 Each concrete key gets its own channel (message encoding ``msgpack``, no schema: msgpack is
 self-describing) holding the payloads exactly as received, malformed ones included, so a replay
@@ -8,12 +8,12 @@ on ``<key>/json`` channels with a JSON Schema, so Foxglove can plot them.
 The Zenoh callback only stamps the receive time and enqueues; a dedicated writer thread does all
 file I/O. Chunks are small (256 KiB) and zstd-compressed, written straight to the file (no
 user-space buffer) and cut at least every ``flush_interval_s``, so a killed recorder loses at
-most the chunk in progress; ``inspect_mcap`` recovers the complete chunks of such a file.
+most the chunk in progress; ``recording.reader`` reads the complete chunks of such a file and
+``recording.recover`` rewrites them into a valid one.
 """
 
 from __future__ import annotations
 
-import io
 import json
 import logging
 import os
@@ -25,21 +25,14 @@ from pathlib import Path
 from typing import Any
 
 import zenoh
-from mcap.exceptions import McapError
-from mcap.reader import make_reader
-from mcap.records import Channel, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
-from services import bus, wire
+from services.protocol import bus, wire
+
+from .format import CONFIG_METADATA, DEFAULT_CHUNK_SIZE, JSON_SUFFIX, MSGPACK, RECORDING_METADATA
 
 logger = logging.getLogger(__name__)
 
-CONFIG_METADATA = "spf.config"
-RECORDING_METADATA = "spf.recording"
-JSON_SUFFIX = "/json"
-DEFAULT_CHUNK_SIZE = 256 * 1024
-MCAP_MAGIC = b"\x89MCAP0\r\n"
 
 _STOP = object()
 
@@ -169,10 +162,10 @@ class Recorder:
         self._writer.add_message(channel_id, log_time=receive_ns, data=payload,
                                  publish_time=publish_ns, sequence=sequence)
         self._bump(key)
-        if msg is not None and type(msg) in JSON_SCHEMAS:
+        if msg is not None and type(msg) in wire.JSON_SCHEMAS:
             json_key = key + JSON_SUFFIX
             json_id = self._json_channels.get(json_key) or self._register_json_channel(json_key, type(msg))
-            self._writer.add_message(json_id, log_time=receive_ns, data=json.dumps(message_json(msg)).encode(),
+            self._writer.add_message(json_id, log_time=receive_ns, data=json.dumps(wire.message_json(msg)).encode(),
                                      publish_time=publish_ns, sequence=sequence)
             self._bump(json_key)
 
@@ -185,7 +178,7 @@ class Recorder:
     def _register_channel(self, key: str) -> int:
         stream = _stream_of(key)
         channel_id = self._writer.register_channel(
-            topic=key, message_encoding="msgpack", schema_id=0,
+            topic=key, message_encoding=MSGPACK, schema_id=0,
             metadata={"stream": stream, "schema_version": str(wire.SCHEMA_VERSION)})
         self._channels[key] = channel_id
         return channel_id
@@ -195,7 +188,7 @@ class Recorder:
         if schema_id is None:
             schema_id = self._writer.register_schema(
                 name=f"spf.{msg_type.__name__}", encoding="jsonschema",
-                data=json.dumps(JSON_SCHEMAS[msg_type]).encode())
+                data=json.dumps(wire.JSON_SCHEMAS[msg_type]).encode())
             self._json_schemas[msg_type] = schema_id
         channel_id = self._writer.register_channel(topic=json_key, message_encoding="json", schema_id=schema_id)
         self._json_channels[json_key] = channel_id
@@ -244,7 +237,7 @@ class Recorder:
         """Stop receiving, write what is queued, finalise the file (summary, footer) and close it.
 
         Raises :class:`RecorderError` if a write failed (the file is then incomplete, but every
-        chunk written before the failure is recoverable by :func:`inspect_mcap`).
+        chunk written before the failure is recoverable by ``recording.recover``).
         """
         if self._closed:
             return
@@ -286,171 +279,3 @@ def _stream_of(key: str) -> str:
 def config_metadata(config: dict[str, Any]) -> dict[str, str]:
     """The run config as MCAP metadata: each top-level key -> its value as JSON text."""
     return {str(name): json.dumps(value, sort_keys=True, default=str) for name, value in config.items()}
-
-
-_HEADER_SCHEMA = {
-    "run": {"type": "string"},
-    "sender": {"type": "string"},
-    "seq": {"type": "integer"},
-    "t": {"type": "number", "description": "wall-clock seconds at send"},
-}
-
-
-def _object_schema(title: str, properties: dict[str, Any]) -> dict[str, Any]:
-    return {"$schema": "http://json-schema.org/draft-07/schema#", "title": title, "type": "object",
-            "properties": {**_HEADER_SCHEMA, **properties}}
-
-
-JSON_SCHEMAS: dict[type, dict[str, Any]] = {
-    wire.Metrics: _object_schema("spf.Metrics", {
-        "values": {"type": "object", "additionalProperties": {"type": "number"}},
-    }),
-    wire.Episode: _object_schema("spf.Episode", {
-        "ret": {"type": "number"}, "length": {"type": "integer"},
-        "policy_version": {"type": "integer"}, "env_steps": {"type": "integer"},
-    }),
-    wire.Eval: _object_schema("spf.Eval", {
-        "env_steps": {"type": "integer"}, "policy_version": {"type": "integer"},
-        "returns": {"type": "array", "items": {"type": "number"}},
-        "lengths": {"type": "array", "items": {"type": "integer"}},
-        "mean_return": {"type": "number", "description": "mean of returns (0 if none), for plotting"},
-    }),
-}
-
-
-def message_json(msg: wire.Metrics | wire.Episode | wire.Eval) -> dict[str, Any]:
-    """The JSON object written on a ``/json`` channel for one scalar message."""
-    header = {"run": msg.header.run, "sender": msg.header.sender, "seq": msg.header.seq, "t": msg.header.t}
-    if isinstance(msg, wire.Metrics):
-        return {**header, "values": msg.values}
-    if isinstance(msg, wire.Episode):
-        return {**header, "ret": msg.ret, "length": msg.length, "policy_version": msg.policy_version,
-                "env_steps": msg.env_steps}
-    mean_return = sum(msg.returns) / len(msg.returns) if msg.returns else 0.0
-    return {**header, "env_steps": msg.env_steps, "policy_version": msg.policy_version,
-            "returns": msg.returns, "lengths": msg.lengths, "mean_return": mean_return}
-
-
-def inspect_mcap(path: str | os.PathLike) -> dict[str, Any]:
-    """Summarise an MCAP file: channels (topic, encodings, message count), time span, metadata.
-
-    Uses the summary section when the file is complete; a file whose writer died has none, so
-    it is then read linearly up to the first incomplete record (``complete`` is False).
-    Returns ``{"path", "complete", "message_count", "channels": [...], "start_ns", "end_ns",
-    "duration_s", "metadata": {name: {key: value}}, "config": {key: parsed JSON value}}``.
-    """
-    with open(path, "rb") as stream:
-        if stream.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
-            raise RecorderError(f"{path} is not an MCAP file (no MCAP magic at its start)")
-        stream.seek(0)
-        info = _inspect_with_summary(stream)
-        if info is None:
-            stream.seek(0)
-            info = _inspect_linearly(stream)
-    info["path"] = str(path)
-    info["config"] = _parse_config(info["metadata"].get(CONFIG_METADATA, {}))
-    return info
-
-
-def _inspect_with_summary(stream: io.BufferedReader) -> dict[str, Any] | None:
-    try:
-        reader = make_reader(stream)
-        summary = reader.get_summary()
-        if summary is None or summary.statistics is None:
-            return None
-        metadata = {record.name: dict(record.metadata) for record in reader.iter_metadata()}
-    except (McapError, ValueError, EOFError, OSError, KeyError, IndexError) as error:
-        logger.info("no usable summary in MCAP file (%s); reading it linearly", error)
-        return None
-    stats = summary.statistics
-    counts = dict(stats.channel_message_counts)
-    channels = [_channel_info(channel, summary.schemas.get(channel.schema_id), counts.get(channel.id, 0))
-                for channel in summary.channels.values()]
-    start, end = (stats.message_start_time, stats.message_end_time) if stats.message_count else (0, 0)
-    return _inspection(True, channels, start, end, metadata)
-
-
-def _inspect_linearly(stream: io.BufferedReader) -> dict[str, Any]:
-    schemas: dict[int, Schema] = {}
-    channels: dict[int, Channel] = {}
-    counts: Counter[int] = Counter()
-    metadata: dict[str, dict[str, str]] = {}
-    start = end = None
-    try:
-        for record in StreamReader(stream, skip_magic=False).records:
-            if isinstance(record, Schema):
-                schemas[record.id] = record
-            elif isinstance(record, Channel):
-                channels[record.id] = record
-            elif isinstance(record, Metadata):
-                metadata[record.name] = dict(record.metadata)
-            elif isinstance(record, Message):
-                counts[record.channel_id] += 1
-                start = record.log_time if start is None else min(start, record.log_time)
-                end = record.log_time if end is None else max(end, record.log_time)
-    except Exception as error:  # noqa: BLE001 - a torn tail can fail in the reader or in zstd
-        logger.info("MCAP file ends in an incomplete record (%s: %s)", type(error).__name__, error)
-    infos = [_channel_info(channel, schemas.get(channel.schema_id), counts[channel.id])
-             for channel in channels.values()]
-    return _inspection(False, infos, start or 0, end or 0, metadata)
-
-
-def _channel_info(channel: Channel, schema: Schema | None, count: int) -> dict[str, Any]:
-    return {
-        "id": channel.id,
-        "topic": channel.topic,
-        "message_encoding": channel.message_encoding,
-        "schema_name": schema.name if schema else "",
-        "schema_encoding": schema.encoding if schema else "",
-        "count": count,
-    }
-
-
-def _inspection(complete: bool, channels: list[dict[str, Any]], start: int, end: int,
-                metadata: dict[str, dict[str, str]]) -> dict[str, Any]:
-    channels = sorted(channels, key=lambda c: c["topic"])
-    return {
-        "complete": complete,
-        "message_count": sum(c["count"] for c in channels),
-        "channels": channels,
-        "start_ns": start,
-        "end_ns": end,
-        "duration_s": (end - start) / 1e9,
-        "metadata": metadata,
-    }
-
-
-def _parse_config(entries: dict[str, str]) -> dict[str, Any]:
-    """Undo :func:`config_metadata`; a value that is not JSON (another tool's) stays a string."""
-    config: dict[str, Any] = {}
-    for name, text in entries.items():
-        try:
-            config[name] = json.loads(text)
-        except ValueError:
-            config[name] = text
-    return config
-
-
-def format_inspection(info: dict[str, Any]) -> str:
-    """A human-readable report of :func:`inspect_mcap`'s result."""
-    state = "complete" if info["complete"] else "INCOMPLETE (no summary; recovered complete chunks)"
-    lines = [
-        f"{info['path']}: {state}",
-        f"  {info['message_count']} messages on {len(info['channels'])} channels, "
-        f"{info['duration_s']:.3f} s ({_format_ns(info['start_ns'])} .. {_format_ns(info['end_ns'])})",
-        "  channels:",
-    ]
-    width = max((len(c["topic"]) for c in info["channels"]), default=0)
-    for channel in info["channels"]:
-        schema = f"  schema {channel['schema_name']} ({channel['schema_encoding']})" if channel["schema_name"] else ""
-        lines.append(f"    {channel['topic']:<{width}}  {channel['count']:>9}  {channel['message_encoding']}{schema}")
-    for name, entries in sorted(info["metadata"].items()):
-        lines.append(f"  metadata {name}:")
-        lines.extend(f"    {key} = {value}" for key, value in sorted(entries.items()))
-    return "\n".join(lines)
-
-
-def _format_ns(ns: int) -> str:
-    if not ns:
-        return "-"
-    return time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime(ns / 1e9)) + f".{ns % 10**9 // 10**6:03d}Z"

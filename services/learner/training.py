@@ -13,8 +13,8 @@ import numpy as np
 from spf_core.agent import Agent
 from spf_core.buffers import ReplayBuffer
 from spf_core.config import RunConfig
-
-from . import wire
+from spf_core.envs import clip_action
+from services.protocol import wire
 
 
 class TrainingCore:
@@ -32,7 +32,7 @@ class TrainingCore:
 
     def store(self, msg: wire.TransitionBatch) -> None:
         actor = msg.header.sender
-        act = np.clip(msg.act, -1.0, 1.0)  # the env saw the clipped action; PPO keeps the raw one for logp
+        act = clip_action(msg.act)  # the env saw the clipped action; PPO keeps the raw one for logp
         self.buffer.add(msg.obs, act, msg.rew, msg.next_obs, msg.terminated, msg.truncated, msg.episode,
                         self.stream(actor))
         self.agent.observe(msg.obs)

@@ -1,14 +1,16 @@
-"""The offline commands of the `spf` CLI: replay, learn-offline, eval, recover, plot {curves, recovered, dtft}.
+"""The offline commands of `spf`, over recordings and checkpoints.
 
+    spf inspect RUN.mcap [MORE.mcap ...]                     channels, counts, time span, config (and totals)
     spf replay RUN.mcap --speed max --connect tcp/127.0.0.1:7447 --wait-subscriber
     spf learn-offline RUN.mcap --aux ofe --updates 5000 --out ofe.pt --eval-episodes 10
     spf eval RUN.mcap --version latest --episodes 10        (or: spf eval --checkpoint latest.pt)
     spf recover BROKEN.mcap -o FIXED.mcap
+    spf reproduce RUN.mcap --checkpoint latest.pt            exit 0 only if the final weights are bit-identical
     spf plot curves a.mcap b.mcap c.mcap -o curves.png --label-by aux
     spf plot recovered --checkpoint latest.pt --dims 0 1 2 3 -o recovered.png
     spf plot dtft --checkpoint latest.pt -o dtft.png
 
-`register(app)` adds them to the main app. The heavy imports (torch, matplotlib, zenoh) happen inside
+The heavy imports (torch, matplotlib, zenoh) happen inside
 the commands, so importing the CLI for any other service stays fast.
 """
 from __future__ import annotations
@@ -19,6 +21,10 @@ from typing import Callable, Optional
 
 import typer
 
+from services.exit_codes import ExitCode
+
+from .options import AUX_HELP, SET_HELP, fail
+
 # Options that take several values (`--dims 0 1 2 3`, `--topics a b`) collect the values that follow them;
 # click only knows fixed arity, so the extra tokens are picked up from the context.
 MULTI_VALUE = {"allow_extra_args": True}
@@ -26,19 +32,8 @@ MULTI_VALUE = {"allow_extra_args": True}
 plot_app = typer.Typer(no_args_is_help=True, help="Figures of recorded runs and SPF agents (PNG, matplotlib Agg).")
 
 
-def register(app: typer.Typer) -> None:
-    """Add the offline commands to the main `spf` app."""
-    app.command("replay", context_settings=MULTI_VALUE)(replay)
-    app.command("learn-offline")(learn_offline)
-    app.command("eval")(eval_policy)
-    app.command("recover")(recover)
-    app.add_typer(plot_app, name="plot")
-
-
-def fail(message: str, code: int = 2) -> typer.Exit:
-    """Print ``spf: message`` on stderr and return the Exit to raise."""
-    typer.echo(f"spf: {message}", err=True)
-    return typer.Exit(code)
+app = typer.Typer()  # the commands are registered on the main app by `register`
+app.add_typer(plot_app, name="plot")
 
 
 def extra_values(ctx: typer.Context, given: list, convert: Callable, option: str) -> list:
@@ -55,6 +50,25 @@ def extra_values(ctx: typer.Context, given: list, convert: Callable, option: str
 
 
 # ---- replay -------------------------------------------------------------------------------------------------
+@app.command("inspect")
+def inspect(paths: list[str] = typer.Argument(..., help="MCAP files written by the recorder (several: one run's files).")) -> None:
+    """Channels, message counts, time span and run config of a recording (and totals over several files)."""
+    from services.recording.reader import format_inspection, inspect_mcap, inspection_totals
+
+    infos = []
+    for path in paths:
+        try:
+            infos.append(inspect_mcap(path))
+        except Exception as exc:  # a damaged or foreign file: say so, never a traceback
+            raise fail(f"inspect: {path} is not a readable recording ({type(exc).__name__}: {exc}); "
+                       f"try `spf recover {path}`", code=ExitCode.UNREADABLE_INPUT) from exc
+        typer.echo(f"== {path}")
+        typer.echo(format_inspection(infos[-1]))
+    if len(infos) > 1:
+        typer.echo(inspection_totals(infos))
+
+
+@app.command("replay", context_settings=MULTI_VALUE)
 def replay(ctx: typer.Context,
            path: Path = typer.Argument(..., help="A recording written by the spf recorder."),
            speed: str = typer.Option("1.0", "--speed", help="Pace: 1.0 = as recorded, 2 = twice as fast, max = as fast as possible."),
@@ -69,13 +83,15 @@ def replay(ctx: typer.Context,
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-    from . import bus, offline
+    from services.offline import replay as offline_replay
+    from services.protocol import bus
+    from services.recording.reader import open_recording
 
     topics = extra_values(ctx, topics, str, "--topics")
     try:
-        pace = offline.parse_speed(speed)
-        recording = offline.open_recording(path)
-        selected = offline.select_topics(recording, topics)
+        pace = offline_replay.parse_speed(speed)
+        recording = open_recording(path)
+        selected = offline_replay.select_topics(recording, topics)
         # A replaying peer needs no listener reachable from elsewhere: keep Zenoh's any-interface default off.
         cfg = bus.BusConfig(mode=mode, connect=connect, listen=listen or (["tcp/127.0.0.1:0"] if mode == "peer" else []))
     except ValueError as error:  # RecordingError, a bad pattern or speed, pydantic's ValidationError
@@ -87,13 +103,13 @@ def replay(ctx: typer.Context,
     try:
         session = bus.open_session(cfg)
     except bus.BusError as error:
-        raise fail(str(error)) from None
+        raise fail(str(error), code=ExitCode.BUS_UNREACHABLE) from None
     stop = _stop_on_first_interrupt()
     try:
         with Progress(TextColumn("replay"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
                       console=console, transient=False) as progress:
             task = progress.add_task("replay", total=total)
-            stats = offline.replay(recording, session, speed=pace, topics=selected,
+            stats = offline_replay.replay(recording, session, speed=pace, topics=selected,
                                    wait_subscriber_s=wait_timeout if wait_subscriber else None,
                                    on_sent=lambda n: progress.advance(task, n), stop=stop)
     finally:
@@ -105,7 +121,7 @@ def replay(ctx: typer.Context,
     for topic in stats.unmatched:
         console.print(f"[yellow]no subscriber matched {topic} within {wait_timeout:.1f} s")
     if stats.interrupted:
-        raise typer.Exit(130)
+        raise typer.Exit(ExitCode.INTERRUPTED)
 
 
 def _stop_on_first_interrupt():
@@ -123,11 +139,12 @@ def _stop_on_first_interrupt():
 
 
 # ---- learn-offline ----------------------------------------------------------------------------------------------
+@app.command("learn-offline")
 def learn_offline(path: Path = typer.Argument(..., help="A recording with transitions."),
                   algo: Optional[str] = typer.Option(None, "--algo", help="sac (default: the recorded one)."),
-                  aux: Optional[str] = typer.Option(None, "--aux", help="raw, ofe, spf, sta1, stan, rew1, rewft (default: recorded)."),
+                  aux: Optional[str] = typer.Option(None, "--aux", help=AUX_HELP + " Default: the recorded one."),
                   preset: Optional[str] = typer.Option(None, "--preset", help="Merge this preset's sizes onto the recorded config."),
-                  set_: list[str] = typer.Option([], "--set", help="Override any field: section.field=value (repeatable)."),
+                  set_: list[str] = typer.Option([], "--set", help=SET_HELP),
                   updates: int = typer.Option(1000, "--updates", min=0, help="Updates to run (SAC: aux + SAC update each)."),
                   aux_only: bool = typer.Option(False, "--aux-only", help="Only train the representation (aux updates)."),
                   pretrain_updates: int = typer.Option(0, "--pretrain-updates", min=0, help="Aux-only updates before the main ones."),
@@ -139,13 +156,14 @@ def learn_offline(path: Path = typer.Argument(..., help="A recording with transi
     """Train a fresh agent in-process on a recording's transitions (no env stepping), save a checkpoint."""
     from rich.console import Console
 
-    from . import offline
+    from services.offline import evaluate, learn
+    from services.recording.reader import open_recording
 
     console = Console()
     sets = list(set_) + ([f"train.device={device}"] if device else [])
     try:
-        recording = offline.open_recording(path)
-        cfg = offline.offline_config(recording, algo=algo, aux=aux, preset=preset, sets=sets)
+        recording = open_recording(path)
+        cfg = learn.offline_config(recording, algo=algo, aux=aux, preset=preset, sets=sets)
     except ValueError as error:
         raise fail(str(error)) from None
     out = out or path.with_name(f"{recording.run}-offline-{cfg.algo}-{cfg.aux.kind}.pt")
@@ -158,25 +176,27 @@ def learn_offline(path: Path = typer.Argument(..., help="A recording with transi
         console.print(f"update {i:>7}/{updates}  " + "  ".join(f"{k}={v:.4g}" for k, v in shown.items()), soft_wrap=True)
 
     try:
-        result = offline.learn_offline(recording, cfg, updates, aux_only=aux_only, pretrain_updates=pretrain_updates,
+        result = learn.learn_offline(recording, cfg, updates, aux_only=aux_only, pretrain_updates=pretrain_updates,
                                        log_every=log_every or max(updates // 10, 1), on_log=show)
     except (ValueError, FloatingPointError) as error:
-        raise fail(str(error), code=1) from None
-    saved = offline.save_offline_checkpoint(result, out, recording)
+        raise fail(str(error), code=ExitCode.FAILED) from None
+    saved = learn.save_offline_checkpoint(result, out, recording)
     console.print(f"{len(result.buffer)} transitions, {updates} updates in {result.seconds:.1f} s "
                   f"({updates / max(result.seconds, 1e-9):.1f}/s); checkpoint {saved}", soft_wrap=True)
     if eval_episodes:
-        typer.echo(_format_eval(offline.evaluate_checkpoint(saved, eval_episodes, seed)))
+        typer.echo(_format_eval(evaluate.evaluate_checkpoint(saved, eval_episodes, seed)))
 
 
 # ---- eval ---------------------------------------------------------------------------------------------------
+@app.command("eval")
 def eval_policy(path: Optional[Path] = typer.Argument(None, help="A recording holding Weights messages."),
                 version: Optional[str] = typer.Option(None, "--version", help="Weights version to evaluate, or 'latest' (default with a recording)."),
                 checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="Evaluate this checkpoint instead of a recording."),
                 episodes: int = typer.Option(10, "--episodes", min=1, help="Episodes to run."),
-                seed: Optional[int] = typer.Option(None, "--seed", help="First env seed (default: the learner's evaluation seed, run seed + 10000).")) -> None:
+                seed: Optional[int] = typer.Option(None, "--seed", help="First env seed (default: the learner's evaluation seed, run seed + EVAL_SEED_OFFSET).")) -> None:
     """Evaluate a recorded policy version or a checkpoint with the deterministic policy."""
-    from . import offline
+    from services.offline import evaluate
+    from services.recording.reader import open_recording
 
     if (path is None) == (checkpoint is None):
         raise fail("give either a recording (RUN.mcap [--version V]) or --checkpoint PATH")
@@ -184,11 +204,11 @@ def eval_policy(path: Optional[Path] = typer.Argument(None, help="A recording ho
         raise fail(f"--version {version!r} must be a non-negative integer or 'latest'")
     try:
         if checkpoint is not None:
-            summary = offline.evaluate_checkpoint(checkpoint, episodes, seed)
+            summary = evaluate.evaluate_checkpoint(checkpoint, episodes, seed)
         else:
-            summary = offline.evaluate_recorded(offline.open_recording(path), version or "latest", episodes, seed)
+            summary = evaluate.evaluate_recorded(open_recording(path), version or "latest", episodes, seed)
     except ValueError as error:  # RecordingError, WeightsMismatch, a refused checkpoint
-        raise fail(str(error), code=1) from None
+        raise fail(str(error), code=ExitCode.FAILED) from None
     typer.echo(_format_eval(summary))
 
 
@@ -199,18 +219,20 @@ def _format_eval(summary) -> str:
 
 
 # ---- recover ------------------------------------------------------------------------------------------------
+@app.command("recover")
 def recover(broken: Path = typer.Argument(..., help="An MCAP file whose writer was killed."),
             out: Optional[Path] = typer.Option(None, "--out", "-o", help="Output file (default: BROKEN.recovered.mcap).")) -> None:
     """Rewrite a torn recording into a valid MCAP file with every complete chunk."""
     from rich.console import Console
     from rich.table import Table
 
-    from . import offline
+    from services.recording.reader import RecordingError
+    from services.recording.recover import recover as recover_file
 
     try:
-        report = offline.recover(broken, out)
-    except (OSError, offline.RecordingError) as error:
-        raise fail(str(error), code=1) from None
+        report = recover_file(broken, out)
+    except (OSError, RecordingError) as error:
+        raise fail(str(error), code=ExitCode.FAILED) from None
     table = Table(title=f"recovered {report.messages} messages into {report.output}")
     table.add_column("channel")
     table.add_column("messages", justify="right")
@@ -230,12 +252,12 @@ def plot_curves(paths: list[Path] = typer.Argument(..., help="Recordings; runs o
                 label_by: str = typer.Option("variant", "--label-by", help="variant (algo-aux), algo, aux, run, env, "
                                              "or a dotted config field such as encoder.block.")) -> None:
     """Learning curves: evaluation return vs global env steps, mean over seeds with a min-max band."""
-    from . import plots
+    from services.offline import plots
 
     try:
         fig = plots.plot_curves(paths, out, label_by)
     except ValueError as error:
-        raise fail(str(error), code=1) from None
+        raise fail(str(error), code=ExitCode.FAILED) from None
     labels = [text.get_text() for ax in fig.axes if ax.get_legend() for text in ax.get_legend().get_texts()]
     typer.echo(f"wrote {out}: {', '.join(labels)}")
 
@@ -248,13 +270,13 @@ def plot_recovered(ctx: typer.Context,
                    seed: Optional[int] = typer.Option(None, "--seed", help="Env seed (default: the learner's evaluation seed)."),
                    out: Path = typer.Option(Path("recovered.png"), "--out", "-o", help="PNG to write.")) -> None:
     """True states vs states recovered from the SPF prediction k = 1..5 steps earlier (inverse DTFT)."""
-    from . import plots
+    from services.offline import plots
 
     dims = extra_values(ctx, dims, int, "--dims")
     try:
         plots.plot_recovered(checkpoint, out, episode_steps, dims, seed)
     except ValueError as error:
-        raise fail(str(error), code=1) from None
+        raise fail(str(error), code=ExitCode.FAILED) from None
     typer.echo(f"wrote {out}")
 
 
@@ -267,11 +289,40 @@ def plot_dtft(ctx: typer.Context,
               seed: Optional[int] = typer.Option(None, "--seed", help="Env seed (default: the learner's evaluation seed)."),
               out: Path = typer.Option(Path("dtft.png"), "--out", "-o", help="PNG to write.")) -> None:
     """True discounted DTFT of an episode's last states vs the SPF prediction at that step (magnitudes)."""
-    from . import plots
+    from services.offline import plots
 
     dims = extra_values(ctx, dims, int, "--dims")
     try:
         plots.plot_dtft(checkpoint, out, episode_steps, window, dims, seed)
     except ValueError as error:
-        raise fail(str(error), code=1) from None
+        raise fail(str(error), code=ExitCode.FAILED) from None
     typer.echo(f"wrote {out}")
+
+
+@app.command("reproduce")
+def reproduce(path: str = typer.Argument(..., help="An MCAP file of a whole run (recorder started before the learner)."),
+              checkpoint: Optional[str] = typer.Option(None, "--checkpoint", help="Also compare with this checkpoint's agent."),
+              out: Optional[str] = typer.Option(None, "--out", help="Save the reproduced agent as a checkpoint.")) -> None:
+    """Re-run the recorded learner offline from its trace; exit 0 only if the final weights are identical."""
+    from spf_core.checkpoint import save_checkpoint
+
+    from services.offline.reproduce import ReproduceError, checkpoint_hash
+    from services.offline.reproduce import reproduce as run_reproduction
+
+    try:
+        result = run_reproduction(path)
+    except ReproduceError as exc:
+        raise fail(f"reproduce: {exc}", code=ExitCode.UNREADABLE_INPUT) from exc
+    typer.echo(f"run {result.run}: replayed {result.ops} ops; {int(result.core.agent.env_steps)} env steps, "
+               f"{int(result.core.agent.rl_updates)} RL updates")
+    typer.echo(f"reproduced final state sha256 {result.final_hash}")
+    typer.echo(f"recorded   final state sha256 {result.recorded_hash or '(none: the run did not finish)'}")
+    same = result.identical
+    if checkpoint:
+        ckpt_hash = checkpoint_hash(checkpoint, result.core)
+        typer.echo(f"checkpoint final state sha256 {ckpt_hash}")
+        same = same and ckpt_hash == result.final_hash
+    if out:
+        save_checkpoint(out, result.core.agent, result.core.buffer)
+    typer.echo("identical" if same else "DIFFERENT")
+    raise typer.Exit(ExitCode.OK if same else ExitCode.FAILED)

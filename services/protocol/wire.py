@@ -19,7 +19,7 @@ import re
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Any, Callable, ClassVar, NamedTuple, TypeVar
+from typing import Any, Callable, ClassVar, NamedTuple, TypeVar, Union
 
 import msgpack
 import numpy as np
@@ -534,33 +534,13 @@ def _check_trace_op(op: Any) -> None:
         raise WireError("malformed", f"trace op {op!r:.60} has the wrong arguments")
 
 
-Message = TransitionBatch | Weights | Credits | Episode | Metrics | Eval | Control | Trace
-M = TypeVar("M", TransitionBatch, Weights, Credits, Episode, Metrics, Eval, Control, Trace)
-
-STREAM_TYPES: dict[str, type] = {
-    "transitions": TransitionBatch,
-    "weights": Weights,
-    "credits": Credits,
-    "episodes": Episode,
-    "metrics": Metrics,
-    "eval": Eval,
-    "control": Control,
-    "trace": Trace,
-}
-
-
-def message_type_for_key(key: str) -> type | None:
-    """The message type carried on a concrete spf key, or None (not an spf data key)."""
-    try:
-        _, stream, _ = parse_key(key)
-    except ValueError:
-        return None
-    return STREAM_TYPES.get(stream)
-
-
 class _Codec(NamedTuple):
+    """How one body field travels: ``encode`` to the msgpack value, ``decode`` back (the message's
+    constructor then checks it), and its ``json`` schema on the recorder's JSON channels."""
+
     encode: Callable[[Any], Any]
     decode: Callable[[Any, str], Any]
+    json: dict[str, Any]
 
 
 def _encode_array(array: np.ndarray) -> dict[str, Any]:
@@ -611,17 +591,6 @@ def _decode_shape(shape: Any, name: str) -> tuple[int, ...]:
     return tuple(shape)
 
 
-def _array_codec(dtype: np.dtype) -> _Codec:
-    return _Codec(_encode_array, lambda value, name: _decode_array(value, name, dtype))
-
-
-def _optional(codec: _Codec) -> _Codec:
-    return _Codec(
-        lambda value: None if value is None else codec.encode(value),
-        lambda value, name: None if value is None else codec.decode(value, name),
-    )
-
-
 def _decode_tensor_map(value: Any, name: str) -> dict[str, np.ndarray]:
     if type(value) is not dict:
         raise WireError("malformed", f"{name} must be a map of name -> array")
@@ -630,70 +599,135 @@ def _decode_tensor_map(value: Any, name: str) -> dict[str, np.ndarray]:
     return {tensor_name: _decode_array(array, f"tensor {tensor_name!r}", F32) for tensor_name, array in value.items()}
 
 
-def _require_wire_list(value: Any, name: str) -> list:
-    if type(value) is not list:
-        raise WireError("malformed", f"{name} must be an array, got {type(value).__name__}")
+def _as_is(value: Any, name: str) -> Any:
+    """Scalars, strings, lists and maps go to the constructor unchanged: it checks them."""
     return value
 
 
-def _require_wire_map(value: Any, name: str) -> dict:
-    if type(value) is not dict:
-        raise WireError("malformed", f"{name} must be a map, got {type(value).__name__}")
-    return value
+def _plain(json_schema: dict[str, Any]) -> _Codec:
+    return _Codec(lambda value: value, _as_is, json_schema)
 
 
-_INT = _Codec(int, lambda value, name: _require_int_strict(value, name))
-_FLOAT = _Codec(float, lambda value, name: _require_finite_float(value, name))
-_STR = _Codec(str, lambda value, name: _require_text(value, name))
-_F32_ARRAY = _array_codec(F32)
-_BOOL_ARRAY = _array_codec(BOOL)
-_I64_ARRAY = _array_codec(I64)
-_TENSORS = _Codec(lambda tensors: {k: _encode_array(v) for k, v in tensors.items()}, _decode_tensor_map)
-_SCALAR_MAP = _Codec(dict, lambda value, name: _require_wire_map(value, name))
-_FLOAT_LIST = _Codec(list, lambda value, name: _require_wire_list(value, name))
-_INT_LIST = _Codec(list, lambda value, name: _require_wire_list(value, name))
+def _array(dtype: np.dtype, optional: bool = False) -> _Codec:
+    def encode(value: np.ndarray | None) -> Any:
+        return None if value is None else _encode_array(value)
+
+    def decode(value: Any, name: str) -> np.ndarray | None:
+        return None if optional and value is None else _decode_array(value, name, dtype)
+
+    return _Codec(encode, decode, {"type": "object", "description": f"array of {dtype.str}"})
 
 
-def _require_int_strict(value: Any, name: str) -> int:
-    """On the wire an integer must be a msgpack int, never a bool or a float."""
-    if type(value) is not int:
-        raise WireError("malformed", f"{name} must be an integer, got {type(value).__name__}")
-    return value
+_INT = _plain({"type": "integer"})
+_FLOAT = _plain({"type": "number"})
+_STR = _plain({"type": "string"})
+_FLOAT_LIST = _plain({"type": "array", "items": {"type": "number"}})
+_INT_LIST = _plain({"type": "array", "items": {"type": "integer"}})
+_SCALAR_MAP = _plain({"type": "object", "additionalProperties": {"type": "number"}})
+_OPS = _plain({"type": "array"})
+_F32_ARRAY, _BOOL_ARRAY, _I64_ARRAY = _array(F32), _array(BOOL), _array(I64)
+_TENSORS = _Codec(lambda tensors: {k: _encode_array(v) for k, v in tensors.items()}, _decode_tensor_map,
+                  {"type": "object"})
 
 
-_BODY_CODECS: dict[type, tuple[tuple[str, _Codec], ...]] = {
-    TransitionBatch: (
+def _eval_mean(msg: Eval) -> float:
+    return sum(msg.returns) / len(msg.returns) if msg.returns else 0.0
+
+
+@dataclass(frozen=True)
+class MessageSpec:
+    """One message type on the wire: its class, its stream (the key's third part), whether the key
+    ends in the sender's id, its body fields in order, and whether the recorder also writes it as
+    JSON (``json_extras``: derived fields added there, e.g. an evaluation's mean return)."""
+
+    cls: type
+    stream: str
+    per_sender: bool
+    fields: tuple[tuple[str, _Codec], ...]
+    as_json: bool = False
+    json_extras: tuple[tuple[str, dict[str, Any], Callable[[Any], Any]], ...] = ()
+    wire_keys: frozenset[str] = field(init=False)  # the exact keys of the msgpack map
+
+    def __post_init__(self) -> None:
+        _set(self, "wire_keys", frozenset(_HEADER_KEYS) | {name for name, _ in self.fields})
+
+
+REGISTRY: tuple[MessageSpec, ...] = (
+    MessageSpec(TransitionBatch, "transitions", True, (
         ("policy_version", _INT), ("first_step", _INT), ("obs", _F32_ARRAY), ("act", _F32_ARRAY),
         ("rew", _F32_ARRAY), ("next_obs", _F32_ARRAY), ("terminated", _BOOL_ARRAY),
-        ("truncated", _BOOL_ARRAY), ("episode", _I64_ARRAY), ("logp", _optional(_F32_ARRAY)),
-    ),
-    Weights: (
+        ("truncated", _BOOL_ARRAY), ("episode", _I64_ARRAY), ("logp", _array(F32, optional=True)))),
+    MessageSpec(Weights, "weights", False, (
         ("version", _INT), ("updates", _INT), ("env_steps", _INT), ("obs_dim", _INT),
-        ("act_dim", _INT), ("algo", _STR), ("aux", _STR), ("tensors", _TENSORS),
-    ),
-    Credits: (("actor", _STR), ("granted", _INT), ("received_seq", _INT), ("received_steps", _INT),
-              ("min_version", _INT)),
-    Episode: (("ret", _FLOAT), ("length", _INT), ("policy_version", _INT), ("env_steps", _INT)),
-    Metrics: (("values", _SCALAR_MAP),),
-    Eval: (("env_steps", _INT), ("policy_version", _INT), ("returns", _FLOAT_LIST), ("lengths", _INT_LIST)),
-    Control: (("command", _STR), ("reason", _STR)),
-    Trace: (("ops", _Codec(list, lambda value, name: _require_wire_list(value, name))),),
+        ("act_dim", _INT), ("algo", _STR), ("aux", _STR), ("tensors", _TENSORS))),
+    MessageSpec(Credits, "credits", True, (
+        ("actor", _STR), ("granted", _INT), ("received_seq", _INT), ("received_steps", _INT),
+        ("min_version", _INT))),
+    MessageSpec(Episode, "episodes", True, (
+        ("ret", _FLOAT), ("length", _INT), ("policy_version", _INT), ("env_steps", _INT)), as_json=True),
+    MessageSpec(Metrics, "metrics", True, (("values", _SCALAR_MAP),), as_json=True),
+    MessageSpec(Eval, "eval", False, (
+        ("env_steps", _INT), ("policy_version", _INT), ("returns", _FLOAT_LIST), ("lengths", _INT_LIST)),
+        as_json=True, json_extras=(("mean_return", {"type": "number", "description": "mean of returns (0 if none), "
+                                                    "for plotting"}, _eval_mean),)),
+    MessageSpec(Control, "control", False, (("command", _STR), ("reason", _STR))),
+    MessageSpec(Trace, "trace", False, (("ops", _OPS),)),
+)
+
+SPECS: dict[type, MessageSpec] = {spec.cls: spec for spec in REGISTRY}
+STREAM_TYPES: dict[str, type] = {spec.stream: spec.cls for spec in REGISTRY}
+STREAMS_WITH_ID = tuple(spec.stream for spec in REGISTRY if spec.per_sender)
+STREAMS_WITHOUT_ID = tuple(spec.stream for spec in REGISTRY if not spec.per_sender)
+Message = Union[tuple(spec.cls for spec in REGISTRY)]  # noqa: UP007 - built from the registry
+M = TypeVar("M")
+
+
+def message_type_for_key(key: str) -> type | None:
+    """The message type carried on a concrete spf key, or None (not an spf data key)."""
+    try:
+        _, stream, _ = parse_key(key)
+    except ValueError:
+        return None
+    return STREAM_TYPES.get(stream)
+
+
+_HEADER_JSON = {
+    "run": {"type": "string"},
+    "sender": {"type": "string"},
+    "seq": {"type": "integer"},
+    "t": {"type": "number", "description": "wall-clock seconds at send"},
 }
 
-_WIRE_KEYS: dict[type, frozenset[str]] = {
-    cls: frozenset(_HEADER_KEYS) | {name for name, _ in codecs} for cls, codecs in _BODY_CODECS.items()
-}
+
+def _json_schema(spec: MessageSpec) -> dict[str, Any]:
+    properties = {name: codec.json for name, codec in spec.fields}
+    properties.update({name: schema for name, schema, _ in spec.json_extras})
+    return {"$schema": "http://json-schema.org/draft-07/schema#", "title": f"spf.{spec.cls.__name__}",
+            "type": "object", "properties": {**_HEADER_JSON, **properties}}
+
+
+JSON_SCHEMAS: dict[type, dict[str, Any]] = {spec.cls: _json_schema(spec) for spec in REGISTRY if spec.as_json}
+
+
+def message_json(msg: Message) -> dict[str, Any]:
+    """The JSON object the recorder writes on a ``/json`` channel for a message with a JSON schema."""
+    spec = SPECS[type(msg)]
+    header = msg.header
+    out: dict[str, Any] = {"run": header.run, "sender": header.sender, "seq": header.seq, "t": header.t}
+    out.update({name: getattr(msg, name) for name, _ in spec.fields})
+    out.update({name: extra(msg) for name, _, extra in spec.json_extras})
+    return out
 
 
 def encode(msg: Message) -> bytes:
     """The msgpack bytes of a message (header and body fields in one flat map)."""
-    codecs = _BODY_CODECS.get(type(msg))
-    if codecs is None:
+    spec = SPECS.get(type(msg))
+    if spec is None:
         raise TypeError(f"not a wire message: {type(msg).__name__}")
     header = msg.header
     wire = {"v": header.v, "type": msg.TYPE, "run": header.run, "sender": header.sender,
             "seq": header.seq, "t": header.t}
-    for name, codec in codecs:
+    for name, codec in spec.fields:
         wire[name] = codec.encode(getattr(msg, name))
     payload = msgpack.packb(wire, use_bin_type=True)
     if len(payload) > MAX_PAYLOAD_BYTES:
@@ -708,14 +742,14 @@ def decode(payload: bytes, expected_type: type[M], run: str | None) -> M:
     Checks, in order: size, msgpack framing, schema version, type tag, exact field set, run id,
     field types, shapes and finiteness.
     """
-    codecs = _BODY_CODECS.get(expected_type)
-    if codecs is None:
+    spec = SPECS.get(expected_type)
+    if spec is None:
         raise TypeError(f"not a wire message type: {expected_type!r}")
     wire = _unpack(payload)
     _check_version(wire)
-    _check_fields(wire, expected_type)
+    _check_fields(wire, spec)
     header = _decode_header(wire, run)
-    body = {name: codec.decode(wire[name], name) for name, codec in codecs}
+    body = {name: codec.decode(wire[name], name) for name, codec in spec.fields}
     return expected_type(header, **body)
 
 
@@ -754,24 +788,21 @@ def _check_version(wire: dict) -> None:
         raise WireError("version", f"schema version {version}, this build speaks {SCHEMA_VERSION}")
 
 
-def _check_fields(wire: dict, expected_type: type) -> None:
-    if wire.get("type") != expected_type.TYPE:
-        raise WireError("malformed", f"type {wire.get('type')!r:.40}, expected {expected_type.TYPE!r}")
-    expected = _WIRE_KEYS[expected_type]
+def _check_fields(wire: dict, spec: MessageSpec) -> None:
+    type_tag = spec.cls.TYPE
+    if wire.get("type") != type_tag:
+        raise WireError("malformed", f"type {wire.get('type')!r:.40}, expected {type_tag!r}")
+    expected = spec.wire_keys
     if wire.keys() != expected:
         missing, extra = sorted(expected - wire.keys()), sorted(wire.keys() - expected)
-        raise WireError("malformed", f"{expected_type.TYPE}: missing fields {missing}, unexpected fields {extra}")
+        raise WireError("malformed", f"{type_tag}: missing fields {missing}, unexpected fields {extra}")
 
 
 def _decode_header(wire: dict, run: str | None) -> Header:
     _require_id(wire["run"], "run")
     if run is not None and wire["run"] != run:
         raise WireError("run", f"message of run {wire['run']!r}, expected {run!r}")
-    seq = _require_int_strict(wire["seq"], "seq")
-    t = wire["t"]
-    if type(t) not in (float, int):
-        raise WireError("malformed", f"t must be a number, got {type(t).__name__}")
-    return Header(wire["run"], wire["sender"], seq, t, wire["v"])
+    return Header(wire["run"], wire["sender"], wire["seq"], wire["t"], wire["v"])
 
 
 class RejectCounter:

@@ -1,9 +1,10 @@
-"""The `spf` command line (typer). Every process of the topology is a subcommand of it.
+"""The service commands of `spf`: every process of the topology, and the single-process reference.
 
     spf local    single-process reference loop (env + agent, no transport)
-    spf up       the whole topology on one machine: Zenoh endpoint, learner, N actors, recorder
+    spf up       the whole topology on one machine: Zenoh router, recorder, learner, N actors
     spf learner | actor | recorder | router    one service each (what docker compose runs)
-    spf inspect  summary of a recorded MCAP run
+
+Heavy imports (torch, zenoh) happen inside the commands, so `spf --help` stays fast.
 """
 from __future__ import annotations
 
@@ -13,25 +14,13 @@ from typing import Optional
 import typer
 
 from spf_core.config import RunConfig, deep_merge, make_config, parse_override
+from services.exit_codes import ExitCode
 
-from .offline_cli import register as register_offline_commands
+from .options import (AblationOpt, AlgoOpt, AuxOpt, ConfigOpt, ConnectOpt, DeviceOpt, EnvOpt, ListenOpt, ModeOpt,
+                      PresetOpt, RunIdOpt, SeedOpt, SetOpt, StepsOpt, SvcAlgoOpt, SvcAuxOpt, SvcDeviceOpt, SvcEnvOpt,
+                      SvcPresetOpt, SvcSeedOpt)
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, help="SPF: distributed RL with Fourier state-sequence representations.")
-
-EnvOpt = typer.Option("HalfCheetah-v5", "--env", help="gymnasium task id.")
-AlgoOpt = typer.Option("sac", "--algo", help="sac or ppo.")
-AuxOpt = typer.Option("spf", "--aux", help="raw, ofe, spf, sta1, stan, rew1, rewft.")
-PresetOpt = typer.Option("small", "--preset", help="paper (exact paper sizes) or small (CPU-sized).")
-StepsOpt = typer.Option(None, "--steps", help="Total env steps (default: the preset's).")
-SeedOpt = typer.Option(0, "--seed", help="Run seed.")
-DeviceOpt = typer.Option("auto", "--device", help="auto, cpu, cuda, cuda:N.")
-AblationOpt = typer.Option([], "--ablation", help="notarg, nofreqloss, noproj, densenet, mlp, mlp-cat (repeatable).")
-SetOpt = typer.Option([], "--set", help="Override any field: section.field=value, e.g. sac.hidden=[128,128] (repeatable).")
-
-
-@app.callback()
-def spf() -> None:
-    """SPF: distributed RL with Fourier state-sequence representations."""
+app = typer.Typer()  # the commands are registered on the main app by `register`
 
 
 def build_run_config(env: str, algo: str, aux: str, preset: str, steps: Optional[int], seed: int, device: str,
@@ -76,20 +65,6 @@ def local(env: str = EnvOpt, algo: str = AlgoOpt, aux: str = AuxOpt, preset: str
             json.dump({"config": cfg.model_dump(), "evals": [e.__dict__ for e in result.evals]}, f, indent=1)
 
 
-# ---- services ------------------------------------------------------------------------------
-ConfigOpt = typer.Option(None, "--config", help="Config file (TOML or JSON) with ServiceConfig fields.")
-RunIdOpt = typer.Option(None, "--run-id", help="Run id: every key lives under spf/<run-id>/.")
-ConnectOpt = typer.Option([], "--connect", help="Zenoh endpoint to connect to, e.g. tcp/10.0.0.5:7447 (repeatable).")
-ListenOpt = typer.Option([], "--listen", help="Zenoh endpoint to listen on (repeatable).")
-ModeOpt = typer.Option(None, "--mode", help="Zenoh mode: peer, client or router.")
-SvcEnvOpt = typer.Option(None, "--env", help="gymnasium task id.")
-SvcAlgoOpt = typer.Option(None, "--algo", help="sac or ppo.")
-SvcAuxOpt = typer.Option(None, "--aux", help="raw, ofe, spf, sta1, stan, rew1, rewft.")
-SvcPresetOpt = typer.Option(None, "--preset", help="paper or small.")
-SvcSeedOpt = typer.Option(None, "--seed", help="Run seed.")
-SvcDeviceOpt = typer.Option(None, "--device", help="Learner device: auto, cpu, cuda, cuda:N.")
-
-
 def service_flags(run_id, connect, listen, mode, env, algo, aux, preset, steps, seed, device, ablation, sets) -> dict:
     """Only the flags actually given, so the file and SPF_* variables fill in the rest."""
     flags: dict = {}
@@ -110,25 +85,25 @@ def service_flags(run_id, connect, listen, mode, env, algo, aux, preset, steps, 
 
 
 def settings_or_exit(config: Optional[str], flags: dict):
-    from .settings import ConfigError, load_settings
+    from services.settings import ConfigError, load_settings
 
     try:
         return load_settings(config, flags)
     except ConfigError as exc:
         typer.echo(f"spf: {exc}", err=True)
-        raise typer.Exit(2) from exc
+        raise typer.Exit(ExitCode.BAD_CONFIG) from exc
 
 
 def run_service(start) -> None:
     """Run a service's main; a bus that cannot be joined is a one-line error (exit 3), not a traceback."""
-    from .bus import BusError
+    from services.protocol.bus import BusError
 
     try:
         code = start()
     except BusError as exc:
         typer.echo(f"spf: {exc}", err=True)
-        raise typer.Exit(3) from exc
-    raise typer.Exit(code)
+        raise typer.Exit(ExitCode.BUS_UNREACHABLE) from exc
+    raise typer.Exit(int(code))
 
 
 def setup_logging() -> None:
@@ -154,7 +129,7 @@ def learner(config: Optional[str] = ConfigOpt, run_id: Optional[str] = RunIdOpt,
         flags["learner"] = learner_flags
     cfg = settings_or_exit(config, flags)
     setup_logging()
-    from .learner import Learner
+    from services.learner.process import Learner
 
     run_service(lambda: Learner(cfg).run())
 
@@ -171,7 +146,7 @@ def actor(config: Optional[str] = ConfigOpt, run_id: Optional[str] = RunIdOpt, c
         flags["actor"] = {"id": id}
     cfg = settings_or_exit(config, flags)
     setup_logging()
-    from .actor import Actor
+    from services.actor.process import Actor
 
     run_service(lambda: Actor(cfg).run())
 
@@ -186,7 +161,7 @@ def recorder(config: Optional[str] = ConfigOpt, run_id: Optional[str] = RunIdOpt
         flags["recorder"] = {"log_dir": log_dir}
     cfg = settings_or_exit(config, flags)
     setup_logging()
-    from .recorder_service import run_recorder
+    from services.recording.process import run_recorder
 
     run_service(lambda: run_recorder(cfg))
 
@@ -197,7 +172,7 @@ def router(listen: list[str] = typer.Option([], "--listen", help="Endpoints to l
            config: Optional[str] = typer.Option(None, "--config", help="Zenoh JSON5 router config (auth, ACL).")) -> None:
     """A Zenoh router in Python, for machines without Docker (compose uses the eclipse/zenoh image)."""
     setup_logging()
-    from .bus import run_router
+    from services.protocol.bus import run_router
 
     run_service(lambda: run_router(listen or ([] if config else ["tcp/0.0.0.0:7447"]), config) or 0)
 
@@ -214,95 +189,16 @@ def up(config: Optional[str] = ConfigOpt, run_id: Optional[str] = RunIdOpt, env:
 
     from rich.console import Console
 
-    from .launcher import Topology, default_run_id
+    from services.launcher import Topology, place_run
 
     flags = service_flags(run_id, [], [], None, env, algo, aux, preset, steps, seed, device, ablation, set_)
     cfg = settings_or_exit(config, flags)
-    if run_id is None and "run_id" not in cfg.model_fields_set:
-        cfg.run_id = default_run_id()
-    base = Path(run_dir) / cfg.run_id
-    cfg.learner.checkpoint_dir = str(base / "checkpoints")
-    cfg.recorder.log_dir = str(base)
+    base = place_run(cfg, Path(run_dir))
     console = Console()
     rc = cfg.agent.resolve()
     console.print(f"[bold]spf up[/] run {cfg.run_id}: {rc.train.env_id} {rc.algo}-{rc.aux.kind} preset={rc.preset} "
                   f"steps={rc.train.total_steps} actors={actors}")
-    base.mkdir(parents=True, exist_ok=True)
     code = Topology(cfg, actors, base, console).run()
     mcaps = sorted(base.glob("*.mcap"))
     console.print(f"recording: {mcaps[-1] if mcaps else 'none'}; checkpoint: {base / 'checkpoints' / cfg.run_id / 'latest.pt'}")
     raise typer.Exit(code)
-
-
-@app.command()
-def inspect(paths: list[str] = typer.Argument(..., help="MCAP files written by the recorder (several: one run's files).")) -> None:
-    """Channels, message counts, time span and run config of a recording (and totals over several files)."""
-    from .recorder import format_inspection, inspect_mcap
-
-    infos = []
-    for path in paths:
-        try:
-            infos.append(inspect_mcap(path))
-        except Exception as exc:  # a damaged or foreign file: say so, never a traceback
-            typer.echo(f"spf inspect: {path} is not a readable recording ({type(exc).__name__}: {exc}); "
-                       f"try `spf recover {path}`", err=True)
-            raise typer.Exit(2) from exc
-        typer.echo(f"== {path}")
-        typer.echo(format_inspection(infos[-1]))
-    if len(infos) > 1:
-        totals: dict[str, int] = {}
-        for info in infos:
-            for ch in info["channels"]:
-                totals[ch["topic"]] = totals.get(ch["topic"], 0) + ch["count"]
-        start = min(i["start_ns"] for i in infos if i["message_count"])
-        end = max(i["end_ns"] for i in infos if i["message_count"])
-        typer.echo(f"== {len(infos)} files: {sum(totals.values())} messages over {(end - start) / 1e9:.1f} s")
-        for topic, count in sorted(totals.items()):
-            typer.echo(f"  {topic:48s} {count:>9}")
-
-
-@app.command()
-def reproduce(path: str = typer.Argument(..., help="An MCAP file of a whole run (recorder started before the learner)."),
-              checkpoint: Optional[str] = typer.Option(None, "--checkpoint", help="Also compare with this checkpoint's agent."),
-              out: Optional[str] = typer.Option(None, "--out", help="Save the reproduced agent as a checkpoint.")) -> None:
-    """Re-run the recorded learner offline from its trace; exit 0 only if the final weights are identical."""
-    from spf_core.checkpoint import load_checkpoint, save_checkpoint, state_hash
-
-    from .reproduce import ReproduceError
-    from .reproduce import reproduce as run_reproduction
-
-    try:
-        result = run_reproduction(path)
-    except ReproduceError as exc:
-        typer.echo(f"spf reproduce: {exc}", err=True)
-        raise typer.Exit(2) from exc
-    typer.echo(f"run {result.run}: replayed {result.ops} ops; {int(result.core.agent.env_steps)} env steps, "
-               f"{int(result.core.agent.rl_updates)} RL updates")
-    typer.echo(f"reproduced final state sha256 {result.final_hash}")
-    typer.echo(f"recorded   final state sha256 {result.recorded_hash or '(none: the run did not finish)'}")
-    same = result.identical
-    if checkpoint:
-        from spf_core.agent import Agent
-
-        state = load_checkpoint(checkpoint)
-        online = Agent(result.core.rc, result.core.agent.obs_dim, result.core.agent.act_dim, device="cpu")
-        online.load_state_dict_full(state["agent"])
-        ckpt_hash = state_hash(online)
-        typer.echo(f"checkpoint final state sha256 {ckpt_hash}")
-        same = same and ckpt_hash == result.final_hash
-    if out:
-        save_checkpoint(out, result.core.agent, result.core.buffer)
-    typer.echo("identical" if same else "DIFFERENT")
-    raise typer.Exit(0 if same else 1)
-
-
-# replay, learn-offline, eval, recover and plot live in services/offline_cli.py.
-register_offline_commands(app)
-
-
-def main() -> None:
-    app()
-
-
-if __name__ == "__main__":
-    main()

@@ -1,0 +1,1 @@
+"""The actor: a thin process around its pure credit state."""

@@ -1,0 +1,107 @@
+"""An actor's credit state: what it may step and send, and when it must wait. Pure, no bus, no threads.
+
+The learner grants a cumulative number of env steps per actor (`wire.Credits`); the actor never steps
+beyond it, so a slow or dead learner makes actors pause instead of filling Zenoh's queues.
+
+- Grants only grow while one learner lives. When the learner goes (its liveliness token vanishes) the
+  grant is void: a restarted (resumed) learner knows less than the old one did, so the actor waits
+  for its first grant and adopts its counts (`resync`); what that learner never got is a seq gap,
+  never sent twice.
+- A replacement that comes up while a hung learner's token still stands is never seen to go (Zenoh
+  merges the tokens of one key), so its first grant also counts as the old one going: a learner's
+  credit seqs only grow, and a new learner's start again from 0.
+- A grant may name the weights it is for (`min_version`, PPO): the actor spends it only while it
+  holds weights of at least that version *from this learner*, so every rollout is collected by the
+  epoch's policy. A new learner's versions restart from its checkpoint, so after a change of learner
+  any version is taken once (`any_version`).
+- A restarted actor with the same id starts from the learner's counts: its first seq is the grant's
+  `received_seq + 1` and its sent steps the grant's `received_steps`.
+"""
+from __future__ import annotations
+
+from services.protocol import wire
+
+NO_GRANT = -1
+
+
+class CreditState:
+    def __init__(self) -> None:
+        self.granted = NO_GRANT      # cumulative env steps the learner allows; -1: no grant (yet, or void)
+        self.received_steps = 0      # env steps the learner holds from us, per its latest grant
+        self.received_seq = -1       # the last transition seq it holds from us
+        self.min_version = -1        # weights the grant must be spent with (-1: any policy)
+        self.last_credit_seq = -1    # seq of the latest grant message: a new learner starts again from 0
+        self.learner_epoch = 0       # +1 whenever the learner changed (gone, or replaced)
+        self.synced_epoch = 0        # the learner epoch whose counts `sent_steps` follows
+        self.sent_steps = 0          # env steps sent (or taken from the learner's count at a resync)
+        self.version = -1            # weights version the policy holds (-1: uniform warm-up policy)
+        self.any_version = False     # a new learner: its next weights are taken whatever their version
+
+    # from the learner
+    def on_credits(self, msg: wire.Credits) -> bool:
+        """Take a grant; True if it comes from a new learner (its credit seq went back)."""
+        new_learner = msg.header.seq < self.last_credit_seq
+        if new_learner:
+            self.learner_gone()
+        self.last_credit_seq = msg.header.seq
+        if msg.granted >= self.granted:
+            self.granted, self.received_steps, self.received_seq = msg.granted, msg.received_steps, msg.received_seq
+            self.min_version = msg.min_version
+        return new_learner
+
+    def learner_gone(self) -> None:
+        """The learner went: its grant is void, and its successor's weight versions start afresh."""
+        self.granted, self.min_version, self.last_credit_seq = NO_GRANT, -1, -1
+        self.learner_epoch += 1
+        self.any_version = True
+
+    @property
+    def has_grant(self) -> bool:
+        return self.granted >= 0
+
+    def start(self) -> int:
+        """At the first grant: continue the learner's counts. Returns the first transition seq to send."""
+        self.sent_steps = self.received_steps
+        self.synced_epoch = self.learner_epoch
+        return self.received_seq + 1
+
+    def resync(self) -> int | None:
+        """After a change of learner, once the new one granted: adopt its count of our steps.
+
+        Returns the steps sent that it never got (lost, a seq gap), or None when there is nothing to do.
+        """
+        if self.synced_epoch == self.learner_epoch or not self.has_grant:
+            return None
+        self.synced_epoch = self.learner_epoch
+        lost = self.sent_steps - self.received_steps
+        self.sent_steps = self.received_steps
+        return lost
+
+    # weights
+    def accepts_weights(self, version: int) -> bool:
+        """Are weights ``version`` newer than the policy's (or from a new learner)?"""
+        return version > self.version or self.any_version
+
+    def adopt_weights(self, version: int) -> None:
+        self.version = version
+        self.any_version = False
+
+    @property
+    def holds_required_weights(self) -> bool:
+        """May the grant be spent now? Only with weights of at least `min_version` from this learner."""
+        return self.min_version < 0 or (self.version >= self.min_version and not self.any_version)
+
+    # stepping and sending
+    def may_step(self, buffered: int) -> bool:
+        """One more env step fits in the grant (``buffered``: steps taken but not sent yet)."""
+        return self.sent_steps + buffered < self.granted and self.holds_required_weights
+
+    def out_of_credit(self, buffered: int) -> bool:
+        return self.sent_steps + buffered >= self.granted
+
+    def should_send(self, buffered: int, batch: int) -> bool:
+        """Send the buffered steps: a full batch, or the last steps of the grant."""
+        return buffered > 0 and self.has_grant and (buffered >= batch or self.sent_steps + buffered >= self.granted)
+
+    def sent(self, n: int) -> None:
+        self.sent_steps += n

@@ -1,0 +1,44 @@
+"""Options shared by several `spf` commands; the lists of choices come from the config's Literal types."""
+from __future__ import annotations
+
+import typer
+
+from spf_core.config import Ablation, Algo, AuxKind, Preset, choices
+from services.exit_codes import ExitCode
+
+ALGO_HELP = choices("RL algorithm", Algo)
+AUX_HELP = choices("Auxiliary task", AuxKind)
+PRESET_HELP = choices("Network and budget sizes", Preset) + " paper: the paper's exact sizes; small: CPU-sized."
+ABLATION_HELP = choices("Paper ablation (repeatable)", Ablation)
+SET_HELP = "Override any field: section.field=value, e.g. sac.hidden=[128,128] (repeatable)."
+
+# spf local: defaults in the flags
+EnvOpt = typer.Option("HalfCheetah-v5", "--env", help="gymnasium task id.")
+AlgoOpt = typer.Option("sac", "--algo", help=ALGO_HELP)
+AuxOpt = typer.Option("spf", "--aux", help=AUX_HELP)
+PresetOpt = typer.Option("small", "--preset", help=PRESET_HELP)
+SeedOpt = typer.Option(0, "--seed", help="Run seed.")
+DeviceOpt = typer.Option("auto", "--device", help="auto, cpu, cuda, cuda:N.")
+StepsOpt = typer.Option(None, "--steps", help="Total env steps (default: the preset's).")
+AblationOpt = typer.Option([], "--ablation", help=ABLATION_HELP)
+SetOpt = typer.Option([], "--set", help=SET_HELP)
+
+# services: only flags actually given override the config file and SPF_* variables
+ConfigOpt = typer.Option(None, "--config", help="Config file (TOML or JSON) with ServiceConfig fields.")
+RunIdOpt = typer.Option(None, "--run-id", help="Run id: every key lives under spf/<run-id>/.")
+ConnectOpt = typer.Option([], "--connect", help="Zenoh endpoint to connect to, e.g. tcp/10.0.0.5:7447 (repeatable).")
+ListenOpt = typer.Option([], "--listen", help="Zenoh endpoint to listen on (repeatable).")
+ModeOpt = typer.Option(None, "--mode", help="Zenoh mode: peer, client or router.")
+SvcEnvOpt = typer.Option(None, "--env", help="gymnasium task id.")
+SvcAlgoOpt = typer.Option(None, "--algo", help=ALGO_HELP)
+SvcAuxOpt = typer.Option(None, "--aux", help=AUX_HELP)
+SvcPresetOpt = typer.Option(None, "--preset", help=PRESET_HELP)
+SvcSeedOpt = typer.Option(None, "--seed", help="Run seed.")
+SvcDeviceOpt = typer.Option(None, "--device", help="Learner device: auto, cpu, cuda, cuda:N.")
+
+
+def fail(message: str, code: int = ExitCode.BAD_CONFIG) -> typer.Exit:
+    """Print ``spf: message`` on stderr and return the Exit to raise."""
+    typer.echo(f"spf: {message}", err=True)
+    return typer.Exit(int(code))
+

@@ -1,0 +1,87 @@
+"""The learner's evaluations: deterministic episodes of a published policy, in a background thread.
+
+One evaluation runs at a time, in order of the env steps at which they fell due (every
+`train.eval_interval` global env steps, and one at the end). The loop publishes weights first and
+hands their copy here, so the evaluated policy is exactly the recorded weights of that version.
+The thread only touches this object's own results (under its lock), never the learner's state.
+"""
+from __future__ import annotations
+
+import threading
+from typing import Callable
+
+import numpy as np
+import torch
+
+from spf_core.agent import Policy, make_policy
+from spf_core.analysis import evaluate_policy
+from spf_core.config import RunConfig
+
+Publish = Callable[[int, int, list[float], list[int]], None]  # (at env steps, version, returns, lengths)
+
+
+class Evaluator:
+    def __init__(self, rc: RunConfig, obs_dim: int, act_dim: int, next_at: int):
+        self.rc, self.obs_dim, self.act_dim = rc, obs_dim, act_dim
+        self.next_at = next_at  # env steps of the next periodic evaluation (checkpointed)
+        self._queue: list[int] = []
+        self._last_scheduled = -1
+        self._thread: threading.Thread | None = None
+        self._lock = threading.Lock()
+        self._evals = 0
+        self._last_return: float | None = None
+
+    def schedule(self, env_steps: int, pretrained: bool, final: bool = False) -> None:
+        """Queue the evaluations due at ``env_steps`` (periodic ones only after pre-training; ``final``: one at the end)."""
+        while pretrained and env_steps >= self.next_at:
+            self._queue.append(self.next_at)
+            self._last_scheduled = self.next_at
+            self.next_at += self.rc.train.eval_interval
+        if final and self._last_scheduled != env_steps:
+            self._queue.append(env_steps)
+            self._last_scheduled = env_steps
+
+    @property
+    def ready(self) -> bool:
+        """An evaluation is queued and none is running."""
+        return bool(self._queue) and not self.running
+
+    @property
+    def running(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    @property
+    def pending(self) -> bool:
+        return bool(self._queue) or self.running
+
+    def start(self, source: Policy, version: int, publish: Publish) -> None:
+        """Evaluate a copy of ``source`` (weights ``version``) for the oldest queued point, in a thread."""
+        at = self._queue.pop(0)
+        with torch.random.fork_rng(devices=[]):  # building modules draws from the RNG training uses
+            policy = make_policy(self.rc, self.obs_dim, self.act_dim)
+        policy.load_state_dict(source.state_dict())
+        self._thread = threading.Thread(target=self._run, args=(policy, version, at, publish), daemon=True,
+                                        name="evaluator")
+        self._thread.start()
+
+    def _run(self, policy: Policy, version: int, at: int, publish: Publish) -> None:
+        summary = evaluate_policy(policy, self.rc)
+        with self._lock:
+            self._evals += 1
+            self._last_return = float(np.mean(summary.returns))
+        publish(at, version, summary.returns, summary.lengths)
+
+    def join(self) -> None:
+        if self._thread is not None:
+            self._thread.join()
+
+    def metrics(self) -> dict[str, float]:
+        """``eval_return`` of the latest finished evaluation (nothing before the first)."""
+        with self._lock:
+            return {} if self._last_return is None else {"eval_return": self._last_return}
+
+    @property
+    def evals(self) -> int:
+        """Evaluations finished so far."""
+        with self._lock:
+            return self._evals

@@ -1,0 +1,342 @@
+"""The learner process: ingest actors' transitions, train, publish weights, grant credits.
+
+One thread runs the loop below; Zenoh's threads only enqueue (bus.Inbox) or set flags.
+
+    drain inbox -> strict decode, shape check, credit ledger (seq, credit) -> replay (and PPO rollout)
+    SAC: updates until rl_updates == (global env steps - warm-up) * utd   (the paper's 1:1)
+    PPO: K2 aux updates per K2 ingested steps; PPO epochs once the rollout is complete
+    grant credits so actors run at most `credit_window` steps ahead of the updates
+    weights every N updates, metrics every second, evaluation every E env steps, checkpoints
+
+The decisions about credit live in `credits` (a pure ledger), every change to the training state in
+`training` (traced ops), evaluations in `evaluator`, the publishers in `outbox`; this module wires
+them to the bus and the clock.
+"""
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from spf_core.checkpoint import load_checkpoint, restore, save_checkpoint, state_hash
+from spf_core.envs import env_dims
+from services.protocol import bus, wire
+from services.protocol.policy_sync import weights_message
+from services.settings import ServiceConfig
+from services.signals import stop_on_signals
+
+from .credits import Admission, CreditLedger, CreditPolicy
+from .evaluator import Evaluator
+from .outbox import Outbox
+from .training import TrainingCore
+
+log = logging.getLogger("spf.learner")
+
+
+@dataclass
+class LoopMarks:
+    """When the loop last did each periodic thing (RL updates or monotonic seconds)."""
+
+    updates_at_weights: int
+    updates_at_ckpt: int
+    updates_at_metrics: int
+    t_metrics: float
+    t_credits: float = 0.0
+
+
+class Learner:
+    def __init__(self, cfg: ServiceConfig):
+        self.cfg = cfg
+        self.rc = rc = cfg.agent.resolve()
+        torch.set_num_threads(rc.train.torch_threads)
+        self.run_id = cfg.run_id
+        self.obs_dim, self.act_dim = env_dims(rc.train.env_id)
+        self.core = TrainingCore(rc, self.obs_dim, self.act_dim)
+        self.agent, self.buffer = self.core.agent, self.core.buffer
+        self.credit_policy = CreditPolicy(
+            total_steps=rc.train.total_steps, warmup=min(rc.train.warmup_steps, rc.train.total_steps), algo=rc.algo,
+            utd=rc.sac.utd, credit_window=cfg.learner.credit_window, free_running=cfg.learner.free_running,
+            rollout_steps=rc.ppo.rollout_steps)
+        self.ledger = CreditLedger()
+        self.evaluator = Evaluator(rc, self.obs_dim, self.act_dim, next_at=rc.train.eval_interval)
+        self.rejects = wire.RejectCounter(log)
+        self.stale = 0
+        self.version = 0
+        self.version_updates: dict[int, int] = {}  # weights version -> RL updates when it was published
+        self.rollout_version = -1  # PPO: the weights this epoch's credits must be spent with (Credits.min_version)
+        self.pretrained = False
+        self.epoch_start = 0
+        self.rollout: list[wire.TransitionBatch] = []
+        self.aux_debt = 0
+        self.stop = threading.Event()
+        self.last_update_rate = 0.0
+        self.out: Outbox | None = None  # the bus side, while run() holds a session
+        self.marks: LoopMarks | None = None
+        self._alive_lock = threading.Lock()
+        self._alive_events: list[tuple[str, bool]] = []
+        self.ckpt_path = Path(cfg.learner.checkpoint_dir) / self.run_id / "latest.pt"
+        if cfg.learner.resume:
+            self.resume()
+
+    @property
+    def env_steps(self) -> int:
+        """Global env steps received (exact: credits never let the actors exceed the budget)."""
+        return self.ledger.env_steps
+
+    # checkpoints
+    def resume(self) -> None:
+        if not self.ckpt_path.exists():
+            log.warning("learner: --resume but no checkpoint at %s; starting fresh", self.ckpt_path)
+            return
+        extra = restore(self.agent, load_checkpoint(self.ckpt_path), self.buffer)
+        self.version = int(extra["version"])
+        self.pretrained, self.epoch_start = bool(extra["pretrained"]), int(extra["epoch_start"])
+        self.evaluator.next_at = int(extra["next_eval"])
+        books = {}
+        for actor, (stream, received, next_seq) in extra["actors"].items():
+            self.core.streams[actor] = int(stream)
+            books[actor] = (int(received), int(next_seq))
+        self.ledger.restore(int(extra["env_steps"]), books)
+        log.info("learner: resumed %s at %d env steps, %d updates, weights v%d", self.ckpt_path, self.env_steps,
+                 int(self.agent.rl_updates), self.version)
+
+    def checkpoint(self) -> None:
+        extra = {"env_steps": self.env_steps, "version": self.version, "pretrained": self.pretrained,
+                 "epoch_start": self.epoch_start, "next_eval": self.evaluator.next_at,
+                 "actors": {a: [self.core.stream(a), b.received, b.next_seq] for a, b in self.ledger.actors.items()}}
+        save_checkpoint(self.ckpt_path, self.agent, self.buffer, extra)
+
+    # ingestion
+    def ingest(self, key: str, payload: bytes) -> None:
+        msg = self.rejects.decode(key, payload, wire.TransitionBatch, self.run_id)
+        if msg is None:
+            return
+        _, _, actor = wire.parse_key(key)
+        if msg.header.sender == actor and (msg.obs.shape[1] != self.obs_dim or msg.act.shape[1] != self.act_dim):
+            self.rejects.count(wire.WireError("shape", f"transitions of obs dim {msg.obs.shape[1]} / act dim "
+                                                       f"{msg.act.shape[1]}, env has {self.obs_dim} / {self.act_dim}"), key)
+            return
+        if msg.header.sender == actor:
+            self.core.stream(actor)  # replay stream numbers follow the order actors are first seen
+        if self.ledger.admit(actor, msg) is Admission.ACCEPTED:
+            self.store(msg)
+
+    def store(self, msg: wire.TransitionBatch) -> None:
+        self.core.store(msg)
+        if self.rc.algo == "ppo" and self.pretrained:
+            if self.policy_lag(msg.policy_version) > self.rc.ppo.max_policy_lag or msg.logp is None:
+                self.stale += 1
+            else:
+                self.rollout.append(msg)
+            self.aux_debt += msg.n
+
+    def policy_lag(self, version: int) -> float:
+        """PPO updates since weights `version` were published (evaluations republish without an update)."""
+        if version not in self.version_updates:
+            return float("inf")
+        return int(self.agent.rl_updates) - self.version_updates[version]
+
+    def on_alive(self, key: str, alive: bool) -> None:
+        with self._alive_lock:
+            self._alive_events.append((key, alive))
+
+    def apply_alive_events(self) -> None:
+        with self._alive_lock:
+            events, self._alive_events = self._alive_events, []
+        for key, alive in events:
+            actor = key.rsplit("/", 1)[-1]
+            self.core.stream(actor)
+            self.ledger.set_alive(actor, alive)
+            if alive:
+                log.info("learner: actor %s up", actor)
+            else:  # its unused credit is void, so it is re-granted to the living
+                log.info("learner: actor %s gone (%d steps received)", actor, self.ledger.actors[actor].received)
+
+    # training
+    def sac_updates_due(self) -> int:
+        if self.cfg.learner.free_running:
+            return 1 if len(self.buffer) else 0
+        return int((self.env_steps - self.credit_policy.warmup) * self.rc.sac.utd) - int(self.agent.rl_updates)
+
+    def train(self) -> bool:
+        """Do up to max_updates_per_poll updates; True if any work was done."""
+        if not self.pretrained:
+            if self.env_steps < self.credit_policy.warmup:
+                return False
+            self.core.pretrain()
+            self.pretrained = True
+            self.epoch_start = self.env_steps
+            return True
+        return self.train_sac() if self.rc.algo == "sac" else self.train_ppo()
+
+    def train_sac(self) -> bool:
+        n = min(self.sac_updates_due(), self.cfg.learner.max_updates_per_poll)
+        if n > 0:
+            self.core.sac(n)
+        return n > 0
+
+    def train_ppo(self) -> bool:
+        k2 = self.rc.ppo.aux_interval
+        did = False
+        while self.aux_debt >= k2:
+            self.core.aux(k2)
+            self.aux_debt -= k2
+            did = True
+        if self.rollout_complete():
+            if self.rollout:
+                self.core.ppo(self.rollout)
+            self.rollout = []
+            self.epoch_start = self.env_steps
+            return True
+        return did
+
+    def rollout_complete(self) -> bool:
+        rows = sum(m.n for m in self.rollout)
+        return rows >= self.rc.ppo.rollout_steps or (self.env_steps >= self.credit_limit()
+                                                      and self.ledger.outstanding == 0
+                                                      and self.env_steps > self.epoch_start)
+
+    def credit_limit(self) -> int:
+        return self.credit_policy.limit(pretrained=self.pretrained, env_steps=self.env_steps,
+                                        rl_updates=int(self.agent.rl_updates), epoch_start=self.epoch_start,
+                                        alive=self.ledger.alive)
+
+    # evaluation
+    def maybe_evaluate(self, final: bool = False) -> None:
+        """Start the next due evaluation on freshly published weights (one at a time, in a thread)."""
+        self.evaluator.schedule(self.env_steps, self.pretrained, final)
+        if self.evaluator.ready:
+            self.publish_weights()
+            self.evaluator.start(self.agent.policy, self.version, self.out.eval)
+
+    def finish_evals(self) -> None:
+        self.maybe_evaluate(final=True)
+        while self.evaluator.pending:
+            self.evaluator.join()
+            self.maybe_evaluate()
+
+    # the loop
+    @property
+    def done(self) -> bool:
+        if self.env_steps < self.rc.train.total_steps:
+            return False
+        if self.rc.algo == "sac":
+            return self.cfg.learner.free_running or self.sac_updates_due() <= 0
+        return not self.rollout
+
+    def run(self) -> int:
+        stop_on_signals(self.stop.set)
+        with bus.session_for(self.cfg.bus) as session:
+            return self._run(session)
+
+    def _run(self, session) -> int:
+        inbox = bus.Inbox(session, wire.transitions_wildcard(self.run_id), capacity=8192)
+        alive_sub = bus.watch_alive(session, wire.alive_wildcard(self.run_id, "actor"), self.on_alive)
+        token = bus.declare_alive(session, wire.alive_key(self.run_id, "learner", "learner"))
+        self.out = Outbox(session, self.run_id)
+        try:
+            if self.pretrained:
+                self.publish_policy()  # resumed: actors get the restored policy at once
+            updates = int(self.agent.rl_updates)
+            self.marks = LoopMarks(updates_at_weights=updates, updates_at_ckpt=updates, updates_at_metrics=updates,
+                                   t_metrics=time.monotonic())
+            log.info("learner: run %s, %s-%s on %s, %d env steps", self.run_id, self.rc.algo, self.rc.aux.kind,
+                     self.rc.train.env_id, self.rc.train.total_steps)
+            while not self.stop.is_set() and not self.done:
+                self.step(inbox)
+            self.finish(inbox)
+        finally:
+            inbox.close()
+            alive_sub.undeclare()
+            self.out.close()
+            token.undeclare()
+        return 0
+
+    def step(self, inbox: bus.Inbox) -> None:
+        """One pass of the loop: ingest, train, publish what is due, grant credits, wait if idle."""
+        self.apply_alive_events()
+        for key, payload in inbox.drain(256):
+            self.ingest(key, payload)
+        worked = self.train_and_publish()
+        self.grant_and_send(time.monotonic())
+        self.maybe_evaluate()
+        self.maybe_send_metrics(inbox)
+        if not worked:
+            item = inbox.get(timeout=0.02)
+            if item is not None:
+                self.ingest(*item)
+
+    def train_and_publish(self) -> bool:
+        """Train what is due, then publish the trace, the weights and a checkpoint when they are due."""
+        was_pretrained, updates_before = self.pretrained, int(self.agent.rl_updates)
+        worked = self.train()
+        self.out.trace(self.core.take_trace())
+        updates, marks = int(self.agent.rl_updates), self.marks
+        if (self.pretrained and not was_pretrained) or (self.rc.algo == "ppo" and updates > updates_before) or \
+                updates - marks.updates_at_weights >= self.cfg.learner.weights_every:
+            self.publish_policy()
+            marks.updates_at_weights = updates
+        if updates - marks.updates_at_ckpt >= self.cfg.learner.checkpoint_every:
+            self.checkpoint()
+            marks.updates_at_ckpt = updates
+        return worked
+
+    def grant_and_send(self, now: float) -> None:
+        """New grants go out at once; unchanged ones are repeated every half second (a lost put is harmless)."""
+        changed = self.ledger.grant(self.credit_limit())
+        if changed or now - self.marks.t_credits > 0.5:
+            self.out.credits(self.ledger.credits(self.out.credit_header, self.rollout_version))
+            self.marks.t_credits = now
+
+    def maybe_send_metrics(self, inbox: bus.Inbox) -> None:
+        now, marks, updates = time.monotonic(), self.marks, int(self.agent.rl_updates)
+        if now - marks.t_metrics >= self.cfg.learner.metrics_interval_s:
+            self.last_update_rate = (updates - marks.updates_at_metrics) / (now - marks.t_metrics)
+            self.out.metrics(self.metric_values(self.last_update_rate, inbox))
+            marks.t_metrics, marks.updates_at_metrics = now, updates
+
+    def finish(self, inbox: bus.Inbox) -> None:
+        """Last evaluations, final weights and checkpoint, the final hash in the trace, then stop everyone."""
+        self.finish_evals()
+        self.publish_weights()
+        self.checkpoint()
+        self.core.trace.append(["final", state_hash(self.agent)])
+        self.out.trace(self.core.take_trace())
+        self.out.metrics(self.metric_values(self.last_update_rate, inbox))
+        reason = "interrupted" if self.stop.is_set() else "step budget reached"
+        self.out.stop(reason)
+        time.sleep(0.5)  # let the stop message leave before the session closes
+        log.info("learner: %s at %d env steps, %d updates; checkpoint %s; seq gaps %d, duplicates %d, "
+                 "rejected %d, over credit %d, stale %d", reason, self.env_steps, int(self.agent.rl_updates),
+                 self.ckpt_path, self.ledger.gaps, self.ledger.duplicates, self.rejects.total,
+                 self.ledger.over_credit, self.stale)
+
+    # publishing
+    def publish_weights(self) -> None:
+        self.version += 1
+        self.version_updates[self.version] = int(self.agent.rl_updates)
+        self.out.weights(weights_message(self.agent, self.out.stamp("weights"), self.version, self.env_steps))
+
+    def publish_policy(self) -> None:
+        """Weights after pre-training or an RL update (evaluations republish without one)."""
+        self.publish_weights()
+        if self.rc.algo == "ppo":
+            self.rollout_version = self.version
+
+    def metric_values(self, updates_per_s: float, inbox: bus.Inbox) -> dict[str, float]:
+        values: dict[str, float] = {k: float(v) for k, v in self.core.metrics.items() if np.isfinite(v)}
+        values.update(self.evaluator.metrics())
+        ledger = self.ledger
+        values.update({"env_steps": self.env_steps, "rl_updates": int(self.agent.rl_updates),
+                       "aux_updates": int(self.agent.aux.updates), "updates_per_s": updates_per_s,
+                       "policy_version": self.version, "replay_size": len(self.buffer), "inbox": inbox.qsize(),
+                       "inbox_dropped": inbox.dropped, "gaps": ledger.gaps, "duplicates": ledger.duplicates,
+                       "over_credit": ledger.over_credit, "stale": self.stale, "wrong_sender": ledger.wrong_sender,
+                       "actors_alive": ledger.alive})
+        values.update({f"rejected_{k}": v for k, v in self.rejects.counts().items()})
+        return values

@@ -1,0 +1,1 @@
+"""Offline tools over recordings and checkpoints: replay, learn, evaluate, curves, reproduce, plots."""

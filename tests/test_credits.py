@@ -1,0 +1,304 @@
+"""The credit decisions as specifications, driven in-process in milliseconds (no bus, no env).
+
+The learner's ledger (`services.learner.credits`) and the actor's credit state
+(`services.actor.credits`) take and return `wire` messages; here several actors, deaths, restarts,
+duplicates, gaps, PPO versions and a replaced learner are played against them directly. The
+subprocess tests (test_faults, test_netns, test_up_e2e) check the same rules end to end.
+"""
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+
+from services.actor.credits import NO_GRANT, CreditState
+from services.learner.credits import Admission, CreditLedger, CreditPolicy
+from services.protocol import wire
+
+RUN = "credits"
+
+
+def batch(actor: str, seq: int, n: int, sender: str | None = None) -> wire.TransitionBatch:
+    return wire.TransitionBatch(
+        wire.Header(RUN, sender or actor, seq, 0.0), policy_version=-1, first_step=0,
+        obs=np.zeros((n, 2), np.float32), act=np.zeros((n, 1), np.float32), rew=np.zeros(n, np.float32),
+        next_obs=np.zeros((n, 2), np.float32), terminated=np.zeros(n, bool), truncated=np.zeros(n, bool),
+        episode=np.zeros(n, np.int64))
+
+
+def sac_policy(total: int = 1000, warmup: int = 100, window: int = 50, free_running: bool = False) -> CreditPolicy:
+    return CreditPolicy(total_steps=total, warmup=warmup, algo="sac", utd=1.0, credit_window=window,
+                        free_running=free_running, rollout_steps=200)
+
+
+class Stamps:
+    """Credit headers as the learner's Outbox issues them: one seq counter per actor key."""
+
+    def __init__(self, start: int = 0):
+        self.seqs: dict[str, itertools.count] = {}
+        self.start = start
+
+    def __call__(self, actor: str) -> wire.Header:
+        seq = self.seqs.setdefault(actor, itertools.count(self.start))
+        return wire.Header(RUN, "learner", next(seq), 0.0)
+
+
+def grants_of(ledger: CreditLedger, min_version: int = -1, stamps: Stamps | None = None) -> dict[str, wire.Credits]:
+    return {c.actor: c for c in ledger.credits(stamps or Stamps(), min_version)}
+
+
+# ---- the learner's ledger -------------------------------------------------------------------------------------
+def test_global_step_budget_is_exact_with_three_actors_sending_all_they_may():
+    policy = sac_policy(total=1003, warmup=100, window=37)
+    ledger = CreditLedger()
+    for actor in ("a", "b", "c"):
+        ledger.set_alive(actor, True)
+    seqs = dict.fromkeys("abc", 0)
+    rl_updates = 0
+    for _ in range(200):
+        pretrained = ledger.env_steps >= policy.warmup
+        limit = policy.limit(pretrained=pretrained, env_steps=ledger.env_steps, rl_updates=rl_updates,
+                             epoch_start=0, alive=ledger.alive)
+        assert limit <= policy.total_steps
+        ledger.grant(limit)
+        for actor, credit in grants_of(ledger).items():  # each actor sends everything it may, in batches of 7
+            room = credit.granted - ledger.actors[actor].received
+            while room > 0:
+                n = min(7, room)
+                assert ledger.admit(actor, batch(actor, seqs[actor], n)) is Admission.ACCEPTED
+                seqs[actor] += 1
+                room -= n
+        if pretrained:
+            rl_updates = ledger.env_steps - policy.warmup  # the learner keeps its 1:1 ratio
+    assert ledger.env_steps == 1003
+    assert sum(b.received for b in ledger.actors.values()) == 1003
+    assert sum(b.granted for b in ledger.actors.values()) == 1003
+    assert ledger.over_credit == 0 and ledger.gaps == 0 and ledger.duplicates == 0
+
+
+def test_grants_share_the_free_steps_among_live_actors_only_and_never_exceed_the_limit():
+    ledger = CreditLedger()
+    ledger.set_alive("a", True)
+    ledger.set_alive("b", True)
+    ledger.book("c")  # known but not alive
+    assert ledger.grant(101) is True
+    assert {a: b.granted for a, b in ledger.actors.items()} == {"a": 51, "b": 50, "c": 0}
+    assert ledger.grant(101) is False  # nothing free: no change
+    assert ledger.grant(90) is False  # a lower limit takes nothing back
+    assert ledger.grant(103) is True
+    assert {a: b.granted for a, b in ledger.actors.items()} == {"a": 52, "b": 51, "c": 0}
+
+
+def test_no_live_actor_gets_nothing():
+    ledger = CreditLedger()
+    ledger.book("a")
+    assert ledger.grant(100) is False and ledger.actors["a"].granted == 0
+
+
+def test_batch_beyond_credit_is_refused_counted_and_not_counted_as_steps():
+    ledger = CreditLedger()
+    ledger.set_alive("a", True)
+    ledger.grant(10)
+    assert ledger.admit("a", batch("a", 0, 8)) is Admission.ACCEPTED
+    assert ledger.admit("a", batch("a", 1, 3)) is Admission.OVER_CREDIT  # 8 + 3 > 10
+    assert ledger.over_credit == 1
+    assert ledger.env_steps == 8 and ledger.actors["a"].received == 8
+    assert ledger.admit("a", batch("a", 2, 2)) is Admission.ACCEPTED  # exactly up to the grant is fine
+    assert ledger.env_steps == 10 and ledger.over_credit == 1
+    assert ledger.actors["a"].gaps == 0  # the refused batch's seq was seen: no gap
+
+
+def test_a_dead_actors_unused_credit_is_regranted_to_the_living():
+    ledger = CreditLedger()
+    ledger.set_alive("a", True)
+    ledger.set_alive("b", True)
+    ledger.grant(100)  # 50 each
+    ledger.admit("a", batch("a", 0, 20))
+    ledger.set_alive("a", False)
+    assert ledger.actors["a"].granted == 20  # its 30 unused steps are void
+    assert ledger.outstanding == 50  # only b's grant is outstanding
+    assert ledger.grant(100) is True
+    assert ledger.actors["b"].granted == 80 and ledger.actors["a"].granted == 20
+    assert sum(b.granted for b in ledger.actors.values()) == 100
+
+
+def test_a_restarted_actor_with_the_same_id_continues_the_seqs_and_steps():
+    ledger = CreditLedger()
+    ledger.set_alive("a", True)
+    ledger.grant(100)
+    for seq in range(3):
+        ledger.admit("a", batch("a", seq, 10))
+    ledger.set_alive("a", False)
+    ledger.set_alive("a", True)  # the same id comes back
+    ledger.grant(100)
+    credit = grants_of(ledger)["a"]
+    assert (credit.received_seq, credit.received_steps, credit.granted) == (2, 30, 100)
+    state = CreditState()
+    state.on_credits(credit)
+    assert state.start() == 3  # its first batch continues the learner's seq count ...
+    assert state.sent_steps == 30  # ... and its step count
+    assert ledger.admit("a", batch("a", 3, 10)) is Admission.ACCEPTED
+    assert ledger.actors["a"].gaps == 0 and ledger.actors["a"].duplicates == 0
+
+
+def test_duplicates_are_dropped_and_gaps_counted_with_the_batch_kept():
+    ledger = CreditLedger()
+    ledger.set_alive("a", True)
+    ledger.grant(1000)
+    assert ledger.admit("a", batch("a", 0, 5)) is Admission.ACCEPTED
+    assert ledger.admit("a", batch("a", 0, 5)) is Admission.DUPLICATE
+    assert ledger.admit("a", batch("a", 4, 5)) is Admission.ACCEPTED  # seqs 1..3 lost: a gap of 3
+    assert ledger.admit("a", batch("a", 2, 5)) is Admission.DUPLICATE  # late, behind the newest: dropped
+    book = ledger.actors["a"]
+    assert (book.duplicates, book.gaps, book.received, book.next_seq) == (2, 3, 10, 5)
+    assert (ledger.duplicates, ledger.gaps, ledger.env_steps) == (2, 3, 10)
+
+
+def test_a_batch_whose_sender_is_not_its_keys_actor_is_refused():
+    ledger = CreditLedger()
+    ledger.set_alive("a", True)
+    ledger.grant(100)
+    assert ledger.admit("a", batch("a", 0, 5, sender="b")) is Admission.WRONG_SENDER
+    assert ledger.wrong_sender == 1 and ledger.env_steps == 0 and "b" not in ledger.actors
+    assert ledger.actors["a"].next_seq == 0
+
+
+def test_credit_messages_carry_the_learner_counts_and_the_weights_version():
+    ledger = CreditLedger()
+    ledger.set_alive("a", True)
+    ledger.grant(40)
+    ledger.admit("a", batch("a", 0, 16))
+    (credit,) = ledger.credits(Stamps(), min_version=7)
+    assert (credit.actor, credit.granted, credit.received_seq, credit.received_steps, credit.min_version) == \
+        ("a", 40, 0, 16, 7)
+    assert wire.decode(wire.encode(credit), wire.Credits, RUN).granted == 40
+
+
+def test_credit_limit_follows_warmup_then_updates_then_budget():
+    policy = sac_policy(total=1000, warmup=100, window=50)
+    limit = lambda **kw: policy.limit(**{"pretrained": True, "env_steps": 0, "rl_updates": 0,  # noqa: E731
+                                         "epoch_start": 0, "alive": 1, **kw})
+    assert limit(pretrained=False, env_steps=500) == 100  # warm-up only until pre-training
+    assert limit() == 150
+    assert limit(alive=3) == 250  # a window per live actor
+    assert limit(alive=0) == 150  # at least one window
+    assert limit(rl_updates=400) == 550
+    assert limit(rl_updates=5000) == 1000  # never beyond the budget
+    half = CreditPolicy(total_steps=1000, warmup=100, algo="sac", utd=0.5, credit_window=50, free_running=False,
+                        rollout_steps=0)
+    assert half.limit(pretrained=True, env_steps=0, rl_updates=100, epoch_start=0, alive=1) == 350
+    free = sac_policy(free_running=True)
+    assert free.limit(pretrained=True, env_steps=300, rl_updates=0, epoch_start=0, alive=2) == 400
+    assert free.limit(pretrained=True, env_steps=990, rl_updates=0, epoch_start=0, alive=2) == 1000
+
+
+def test_ppo_limit_is_one_rollout_per_epoch():
+    policy = CreditPolicy(total_steps=1000, warmup=100, algo="ppo", utd=1.0, credit_window=50, free_running=False,
+                          rollout_steps=300)
+    assert policy.limit(pretrained=True, env_steps=100, rl_updates=0, epoch_start=100, alive=2) == 400
+    assert policy.limit(pretrained=True, env_steps=900, rl_updates=0, epoch_start=900, alive=2) == 1000
+
+
+def test_restore_voids_grants_not_received():
+    ledger = CreditLedger()
+    ledger.restore(70, {"a": (50, 4), "b": (20, 2)})
+    assert ledger.env_steps == 70 and ledger.outstanding == 0
+    assert (ledger.actors["a"].granted, ledger.actors["a"].next_seq) == (50, 4)
+    assert ledger.admit("a", batch("a", 3, 1)) is Admission.DUPLICATE  # already held before the restart
+
+
+# ---- the actor's credit state ---------------------------------------------------------------------------------
+def credits_msg(seq: int, granted: int, received_seq: int = -1, received_steps: int = 0,
+                min_version: int = -1) -> wire.Credits:
+    return wire.Credits(wire.Header(RUN, "learner", seq, 0.0), actor="a", granted=granted, received_seq=received_seq,
+                        received_steps=received_steps, min_version=min_version)
+
+
+def test_actor_steps_and_sends_only_within_its_grant():
+    state = CreditState()
+    assert not state.has_grant and not state.may_step(0) and state.out_of_credit(0)
+    state.on_credits(credits_msg(0, 10))
+    state.start()
+    assert state.may_step(9) and not state.may_step(10)
+    assert not state.should_send(5, batch=8)  # neither a full batch nor the grant's end
+    assert state.should_send(8, batch=8)
+    state.sent(8)
+    assert state.may_step(1) and not state.may_step(2)
+    assert state.should_send(2, batch=8)  # the last steps of the grant go out at once
+    assert not state.should_send(0, batch=8)
+    state.sent(2)
+    assert state.out_of_credit(0) and not state.may_step(0)
+
+
+def test_grants_only_grow_while_one_learner_lives():
+    state = CreditState()
+    state.on_credits(credits_msg(0, 100, received_steps=10))
+    assert state.on_credits(credits_msg(1, 60)) is False  # a late, smaller grant (reordered) changes nothing
+    assert state.granted == 100 and state.received_steps == 10
+    state.on_credits(credits_msg(2, 150, received_steps=40, received_seq=3))
+    assert (state.granted, state.received_steps, state.received_seq) == (150, 40, 3)
+
+
+def test_ppo_grant_waits_for_its_weights_version():
+    state = CreditState()
+    state.adopt_weights(2)
+    state.on_credits(credits_msg(0, 100, min_version=3))
+    state.start()
+    assert not state.holds_required_weights and not state.may_step(0)  # credit held ...
+    assert state.accepts_weights(3) and not state.accepts_weights(2)
+    state.adopt_weights(3)  # ... until the named weights arrive
+    assert state.holds_required_weights and state.may_step(0)
+    state.adopt_weights(4)
+    assert state.may_step(0)  # newer weights will do too
+    state.on_credits(credits_msg(1, 200, min_version=5))
+    assert not state.may_step(0)
+
+
+def test_a_grant_without_a_version_may_be_spent_with_the_warmup_policy():
+    state = CreditState()
+    state.on_credits(credits_msg(0, 10))
+    state.start()
+    assert state.version == -1 and state.holds_required_weights and state.may_step(0)
+
+
+def test_new_learner_is_recognised_by_its_credit_seq_restarting():
+    state = CreditState()
+    assert state.on_credits(credits_msg(0, 100)) is False
+    state.start()
+    for seq in range(1, 6):
+        assert state.on_credits(credits_msg(seq, 100)) is False
+    state.adopt_weights(9)
+    state.sent(100)
+    # A replacement learner (resumed from a checkpoint holding 60 of our steps) starts its seqs at 0 again.
+    assert state.on_credits(credits_msg(0, 80, received_seq=4, received_steps=60, min_version=2)) is True
+    assert state.granted == 80  # its smaller grant is taken: the old one is void
+    assert state.accepts_weights(2)  # its versions restart from its checkpoint: a lower version is taken once
+    assert not state.holds_required_weights  # ... but not spent with the old learner's weights
+    assert state.resync() == 40  # 100 sent, 60 held by the new learner: 40 lost (a seq gap), not resent
+    assert state.sent_steps == 60 and state.resync() is None
+    state.adopt_weights(2)
+    assert state.holds_required_weights and not state.accepts_weights(2)
+    assert state.may_step(0) and not state.may_step(20)
+
+
+def test_learner_gone_voids_the_grant_and_the_actor_waits_for_the_next_one():
+    state = CreditState()
+    state.on_credits(credits_msg(0, 100))
+    state.start()
+    state.sent(30)
+    state.learner_gone()
+    assert state.granted == NO_GRANT and not state.may_step(0) and state.out_of_credit(0)
+    assert not state.should_send(5, batch=1)  # nothing goes out without a grant
+    assert state.resync() is None  # no new grant yet
+    state.on_credits(credits_msg(0, 50, received_steps=25, received_seq=1))
+    assert state.resync() == 5 and state.sent_steps == 25
+    assert state.may_step(24) and not state.may_step(25)
+
+
+@pytest.mark.parametrize("held", [0, 7])
+def test_first_grant_sets_the_first_seq_and_sent_steps(held):
+    state = CreditState()
+    state.on_credits(credits_msg(3, 100, received_seq=held - 1, received_steps=held * 10))
+    assert state.start() == held and state.sent_steps == held * 10
+    assert state.resync() is None
