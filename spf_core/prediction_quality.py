@@ -154,3 +154,39 @@ def _normalized_truth(episodes: list[Episode], aux, normalize, tail: float, max_
                       ep.terminated) for ep in episodes]
     _, _, re, im = episode_truth(normed, aux.cfg.gamma, aux.cfg.L, tail, max_rows)
     return re, im
+
+
+class RecentEpisodes:
+    """The last `keep` completed episodes of each stream, assembled from batches of transitions.
+
+    A learner sees episodes only as interleaved batches from several actors; this keeps the rows
+    of each stream's episode in progress and hands over completed ones, for `predictor_fit`.
+    """
+
+    def __init__(self, keep: int = 4):
+        self.keep = keep
+        self.completed: list[Episode] = []
+        self._open: dict[str, tuple[int, list[np.ndarray], list[np.ndarray], list[np.ndarray]]] = {}
+
+    def add(self, stream: str, obs: np.ndarray, act: np.ndarray, next_obs: np.ndarray, terminated: np.ndarray,
+            truncated: np.ndarray, episode: np.ndarray) -> None:
+        ends = np.flatnonzero(np.asarray(terminated, bool) | np.asarray(truncated, bool))
+        start = 0
+        for stop in [*(ends + 1).tolist(), len(obs)]:
+            if stop > start:
+                self._extend(stream, int(episode[start]), obs[start:stop], act[start:stop], next_obs[start:stop])
+                if stop - 1 in ends:
+                    self._close(stream, bool(terminated[stop - 1]))
+            start = stop
+
+    def _extend(self, stream: str, episode: int, obs, act, next_obs) -> None:
+        current = self._open.get(stream)
+        if current is None or current[0] != episode:  # a new episode (or a lost end): start over
+            current = (episode, [], [], [])
+            self._open[stream] = current
+        current[1].append(obs), current[2].append(act), current[3].append(next_obs)
+
+    def _close(self, stream: str, terminated: bool) -> None:
+        _, obs, act, next_obs = self._open.pop(stream)
+        self.completed.append(Episode(np.concatenate(obs), np.concatenate(act), np.concatenate(next_obs), terminated))
+        del self.completed[:-self.keep]

@@ -19,7 +19,9 @@ def run(tmp_path_factory):
     run_dir = tmp_path_factory.mktemp("up")
     cmd = [sys.executable, "-m", "services.cli", "up", "--env", "Pendulum-v1", "--algo", "sac", "--aux", "spf",
            "--preset", "small", "--steps", str(STEPS), "--actors", "2", "--run-id", "e2e", "--run-dir", str(run_dir),
-           "--set", "train.warmup_steps=800", "--set", "train.eval_interval=1200", "--set", "train.eval_episodes=2"]
+           "--set", "train.warmup_steps=800", "--set", "train.eval_interval=1200", "--set", "train.eval_episodes=2",
+           # gamma 0.97: 200-step Pendulum episodes then hold rows whose future is 95% inside the episode
+           "--set", "aux.gamma=0.97"]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     base = run_dir / "e2e"
     logs = {p.name: p.read_text() for p in (base / "logs").glob("*.log")}
@@ -106,3 +108,20 @@ def test_eval_returns_are_finite_and_improve_on_random(run):
     evals = [wire.decode(m.data, wire.Eval, "e2e") for c, m in read_messages(mcap_path) if c.topic == "spf/e2e/eval"]
     assert [e.env_steps for e in evals] == [1200, 2400]
     assert all(np.isfinite(e.returns).all() for e in evals)
+
+
+def test_learner_reports_how_well_spf_predicts_the_real_future(run, tmp_path):
+    _, mcap_path, _ = run
+    fits = [wire.decode(m.data, wire.Metrics, "e2e").values for c, m in read_messages(mcap_path)
+            if c.topic == "spf/e2e/metrics/learner"]
+    fits = [v for v in fits if "future_cos_edge" in v]
+    assert fits, "no learner metrics message carried the prediction-vs-future fit"
+    last = fits[-1]
+    for name in ("future_cos_edge", "future_cos_mid", "future_cos_row0", "future_cos"):
+        assert -1.0 <= last[name] <= 1.0, (name, last)
+    assert last["future_mag_ratio"] > 0.0
+    png = tmp_path / "fit.png"
+    out = subprocess.run([sys.executable, "-m", "services.cli", "plot", "curves", str(mcap_path), "--metric",
+                          "future_cos_edge", "-o", str(png)], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert png.stat().st_size > 10_000

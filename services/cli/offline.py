@@ -250,12 +250,15 @@ def recover(broken: Path = typer.Argument(..., help="An MCAP file whose writer w
 def plot_curves(paths: list[Path] = typer.Argument(..., help="Recordings; runs of the same variant are averaged as seeds."),
                 out: Path = typer.Option(Path("curves.png"), "--out", "-o", help="PNG to write."),
                 label_by: str = typer.Option("variant", "--label-by", help="variant (algo-aux), algo, aux, run, env, "
-                                             "or a dotted config field such as encoder.block.")) -> None:
+                                             "or a dotted config field such as encoder.block."),
+                metric: Optional[str] = typer.Option(None, "--metric", help="Plot this learner metric instead of the "
+                                                     "evaluation return, e.g. future_cos_edge, future_mag_ratio, "
+                                                     "aux_loss.")) -> None:
     """Learning curves: evaluation return vs global env steps, mean over seeds with a min-max band."""
     from services.offline import plots
 
     try:
-        fig = plots.plot_curves(paths, out, label_by)
+        fig = plots.plot_curves(paths, out, label_by, metric)
     except ValueError as error:
         raise fail(str(error), code=ExitCode.FAILED) from None
     labels = [text.get_text() for ax in fig.axes if ax.get_legend() for text in ax.get_legend().get_texts()]

@@ -25,6 +25,7 @@ import torch
 
 from spf_core.checkpoint import load_checkpoint, restore, save_checkpoint, state_hash
 from spf_core.envs import env_dims
+from spf_core.prediction_quality import RecentEpisodes, predictor_fit
 from services.protocol import bus, wire
 from services.protocol.policy_sync import weights_message
 from services.settings import ServiceConfig
@@ -73,6 +74,8 @@ class Learner:
         self.epoch_start = 0
         self.rollout: list[wire.TransitionBatch] = []
         self.aux_debt = 0
+        self.recent_episodes = RecentEpisodes(keep=4)  # for measuring how well SPF predicts the real future
+        self.future_fit: dict[str, float] = {}
         self.stop = threading.Event()
         self.last_update_rate = 0.0
         self.out: Outbox | None = None  # the bus side, while run() holds a session
@@ -128,6 +131,9 @@ class Learner:
 
     def store(self, msg: wire.TransitionBatch) -> None:
         self.core.store(msg)
+        if self.rc.aux.kind == "spf":
+            self.recent_episodes.add(msg.header.sender, msg.obs, msg.act, msg.next_obs, msg.terminated, msg.truncated,
+                                     msg.episode)
         if self.rc.algo == "ppo" and self.pretrained:
             if self.policy_lag(msg.policy_version) > self.rc.ppo.max_policy_lag or msg.logp is None:
                 self.stale += 1
@@ -213,6 +219,16 @@ class Learner:
         if self.evaluator.ready:
             self.publish_weights()
             self.evaluator.start(self.agent.policy, self.version, self.out.eval)
+            self.measure_future_fit()
+
+    def measure_future_fit(self) -> None:
+        """SPF's prediction vs the empirical discounted DTFT of the last completed episodes (read-only)."""
+        if self.rc.aux.kind != "spf" or not self.recent_episodes.completed:
+            return
+        fit = predictor_fit(self.agent.aux, self.recent_episodes.completed, self.rc.aux.edge_rows,
+                            normalize=self.agent.obs_norm if self.rc.algo == "ppo" and self.rc.ppo.obs_norm else None)
+        if fit is not None:
+            self.future_fit = fit.metrics()
 
     def finish_evals(self) -> None:
         self.maybe_evaluate(final=True)
@@ -331,6 +347,7 @@ class Learner:
     def metric_values(self, updates_per_s: float, inbox: bus.Inbox) -> dict[str, float]:
         values: dict[str, float] = {k: float(v) for k, v in self.core.metrics.items() if np.isfinite(v)}
         values.update(self.evaluator.metrics())
+        values.update(self.future_fit)
         ledger = self.ledger
         values.update({"env_steps": self.env_steps, "rl_updates": int(self.agent.rl_updates),
                        "aux_updates": int(self.agent.aux.updates), "updates_per_s": updates_per_s,

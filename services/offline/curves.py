@@ -67,16 +67,33 @@ def variant_label(recording: Recording, label_by: str = "variant") -> str:
     return f"{label_by}={json.dumps(value) if not isinstance(value, str) else value}"
 
 
-def run_curve(recording: Recording, label_by: str = "variant") -> RunCurve:
-    """The run's Eval messages as (env steps, mean return), sorted by steps; a repeated step keeps the last."""
-    by_step: dict[int, float] = {}
-    for _, msg in decoded(recording, iter_messages(recording.path, topics_of_stream(recording, "eval")), wire.Eval):
-        if msg.returns:
-            by_step[msg.env_steps] = float(np.mean(msg.returns))
+def run_curve(recording: Recording, label_by: str = "variant", metric: str | None = None) -> RunCurve:
+    """The run's Eval messages as (env steps, mean return), sorted by steps; a repeated step keeps the last.
+
+    With `metric`, the learner's metric of that name (e.g. ``future_cos_edge``) at each env step instead.
+    """
+    by_step = eval_by_step(recording) if metric is None else learner_metric_by_step(recording, metric)
     steps = np.array(sorted(by_step), dtype=np.int64)
     returns = np.array([by_step[s] for s in steps], dtype=np.float64)
     return RunCurve(recording.path, variant_label(recording, label_by), recording.run_config().train.env_id, steps,
                     returns)
+
+
+def eval_by_step(recording: Recording) -> dict[int, float]:
+    by_step: dict[int, float] = {}
+    for _, msg in decoded(recording, iter_messages(recording.path, topics_of_stream(recording, "eval")), wire.Eval):
+        if msg.returns:
+            by_step[msg.env_steps] = float(np.mean(msg.returns))
+    return by_step
+
+
+def learner_metric_by_step(recording: Recording, metric: str) -> dict[int, float]:
+    topics = [t for t in topics_of_stream(recording, "metrics") if wire.parse_key(t)[2] == "learner"]
+    by_step: dict[int, float] = {}
+    for _, msg in decoded(recording, iter_messages(recording.path, topics), wire.Metrics):
+        if metric in msg.values and "env_steps" in msg.values:
+            by_step[int(msg.values["env_steps"])] = float(msg.values[metric])
+    return by_step
 
 
 def aggregate_seeds(runs: list[RunCurve]) -> VariantCurve:
@@ -97,7 +114,8 @@ def merge_run_files(curves: list[RunCurve]) -> RunCurve:
                     np.array([by_step[s] for s in steps], dtype=np.float64))
 
 
-def learning_curves(paths: Iterable[str | Path], label_by: str = "variant") -> list[VariantCurve]:
+def learning_curves(paths: Iterable[str | Path], label_by: str = "variant",
+                    metric: str | None = None) -> list[VariantCurve]:
     """One curve per (task, label), runs with the same label averaged as seeds; runs without evals are skipped.
 
     Files of the same run id are one run, not seeds: their evaluations are merged first.
@@ -105,7 +123,7 @@ def learning_curves(paths: Iterable[str | Path], label_by: str = "variant") -> l
     by_run: dict[str, list[RunCurve]] = {}
     for path in dict.fromkeys(Path(p).resolve() for p in paths):  # a file named twice is still one run
         recording = open_recording(path)
-        by_run.setdefault(recording.run, []).append(run_curve(recording, label_by))
+        by_run.setdefault(recording.run, []).append(run_curve(recording, label_by, metric))
     groups: dict[tuple[str, str], list[RunCurve]] = {}
     for run, files in by_run.items():
         curve = merge_run_files(files)
@@ -114,5 +132,6 @@ def learning_curves(paths: Iterable[str | Path], label_by: str = "variant") -> l
             continue
         groups.setdefault((curve.env_id, curve.label), []).append(curve)
     if not groups:
-        raise RecordingError("none of the recordings holds an evaluation (spf/<run>/eval)")
+        what = "an evaluation (spf/<run>/eval)" if metric is None else f"a learner metric {metric!r}"
+        raise RecordingError(f"none of the recordings holds {what}")
     return [aggregate_seeds(runs) for _, runs in sorted(groups.items())]

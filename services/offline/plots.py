@@ -59,7 +59,7 @@ def pick_dims(dims: Sequence[int] | None, state_dim: int) -> list[int]:
 
 
 # ---- learning curves --------------------------------------------------------------------------------------
-def curves_figure(curves: list[offline_curves.VariantCurve]) -> Figure:
+def curves_figure(curves: list[offline_curves.VariantCurve], metric: str | None = None) -> Figure:
     """One panel per task; per variant a line (mean over its seeds) and a min-max band when it has several."""
     tasks = sorted({c.env_id for c in curves})
     labels = sorted({c.label for c in curves})
@@ -72,11 +72,12 @@ def curves_figure(curves: list[offline_curves.VariantCurve]) -> Figure:
             _draw_variant(ax, curve, colors[curve.label])
         ax.set_title(task)
         ax.set_xlabel("environment steps")
-        ax.set_ylabel("evaluation return")
+        ax.set_ylabel("evaluation return" if metric is None else metric)
         ax.xaxis.set_major_formatter(EngFormatter(sep=""))
         ax.grid(alpha=0.3)
         ax.legend(loc="best", fontsize="small")
-    fig.suptitle("Deterministic-policy evaluation return (mean over seeds, band: min-max)")
+    what = "Deterministic-policy evaluation return" if metric is None else f"Learner metric {metric}"
+    fig.suptitle(f"{what} (mean over seeds, band: min-max)")
     return fig
 
 
@@ -87,9 +88,10 @@ def _draw_variant(ax, curve: offline_curves.VariantCurve, color) -> None:
         ax.fill_between(curve.steps, curve.low, curve.high, color=color, alpha=0.2, lw=0)
 
 
-def plot_curves(paths: Iterable[str | Path], out: str | Path, label_by: str = "variant") -> Figure:
+def plot_curves(paths: Iterable[str | Path], out: str | Path, label_by: str = "variant",
+                metric: str | None = None) -> Figure:
     """Learning curves of recorded runs, grouped by variant (or ``label_by``), written to ``out``."""
-    fig = curves_figure(offline_curves.learning_curves(paths, label_by))
+    fig = curves_figure(offline_curves.learning_curves(paths, label_by, metric), metric)
     save_figure(fig, out)
     return fig
 
