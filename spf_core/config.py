@@ -18,8 +18,9 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 AuxKind = Literal["raw", "ofe", "spf", "sta1", "stan", "rew1", "rewft"]
 Algo = Literal["sac", "ppo"]
 Preset = Literal["paper", "cpu", "small"]
-Ablation = Literal["notarg", "nofreqloss", "noproj", "mlp", "mlp-cat"]
-"""The paper's ablations (each a named bundle of switches, `ABLATIONS`); the DenseNet block is the default."""
+Ablation = Literal["notarg", "nofreqloss", "noproj", "mlp", "mlp-cat", "mse"]
+"""The paper's ablations, and spf's scale-identifying `mse` distance (each a named bundle of switches,
+`ABLATIONS`); the DenseNet block and the cosine are the defaults."""
 AUX_KINDS: tuple[str, ...] = get_args(AuxKind)
 
 
@@ -187,6 +188,7 @@ ABLATIONS: dict[str, dict[str, Any]] = {
     "noproj": {"aux": {"projection": False}},
     "mlp": {"encoder": {"block": "mlp"}},
     "mlp-cat": {"encoder": {"block": "mlp-cat"}},
+    "mse": {"aux": {"distance": "mse"}},
 }
 assert tuple(ABLATIONS) == get_args(Ablation)
 
