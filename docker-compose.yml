@@ -24,6 +24,10 @@ x-spf-env: &spf-env
   SPF_AGENT__PRESET: "${SPF_AGENT__PRESET:-small}"
   SPF_AGENT__STEPS: "${SPF_AGENT__STEPS:-20000}"
   SPF_AGENT__SEED: "${SPF_AGENT__SEED:-0}"
+  SPF_AGENT__ABLATIONS: "${SPF_AGENT__ABLATIONS:-[]}"
+  # A JSON object, passed through from the shell when set (no default: compose's ${VAR:-{}}
+  # would append a stray "}" to a value that is set).
+  SPF_AGENT__OVERRIDES:
 
 x-spf-service: &spf-service
   image: spf:latest
@@ -33,6 +37,9 @@ x-spf-service: &spf-service
     args:
       TORCH_INDEX_URL: "${TORCH_INDEX_URL:-https://download.pytorch.org/whl/cpu}"
   init: true
+  # The user the services run as; SPF_UID=$(id -u) SPF_GID=$(id -g) makes ./runs yours
+  # (create ./runs yourself first: a folder Docker creates for a mount belongs to root).
+  user: "${SPF_UID:-0}:${SPF_GID:-0}"
   depends_on:
     - router
 
@@ -45,7 +52,7 @@ services:
       - ./deploy/zenoh-router.json5:/etc/zenoh/zenoh-router.json5:ro
     ports:
       # The one port remote actors need (open it in the firewall of this host).
-      - "7447:7447"
+      - "${SPF_ROUTER_PORT:-7447}:7447"
     environment:
       RUST_LOG: "${RUST_LOG:-info}"
     init: true
@@ -58,7 +65,7 @@ services:
       - router
       - recorder
     volumes:
-      - ./runs:/runs
+      - "${SPF_RUNS_DIR:-./runs}:/runs"
     environment:
       <<: *spf-env
       SPF_AGENT__DEVICE: "${SPF_AGENT__DEVICE:-auto}"
@@ -78,7 +85,7 @@ services:
     <<: *spf-service
     command: ["recorder"]
     volumes:
-      - ./runs:/runs
+      - "${SPF_RUNS_DIR:-./runs}:/runs"
     environment:
       <<: *spf-env
       SPF_RECORDER__LOG_DIR: "/runs/logs"

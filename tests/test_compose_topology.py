@@ -91,7 +91,8 @@ def environment(service: dict) -> dict[str, str]:
     env = service.get("environment") or {}
     if isinstance(env, list):
         env = dict(item.split("=", 1) for item in env)
-    return {k: "" if v is None else str(v).lower() if isinstance(v, bool) else str(v) for k, v in env.items()}
+    # A variable without a value is passed through from the shell, and left unset when the shell has none.
+    return {k: str(v).lower() if isinstance(v, bool) else str(v) for k, v in env.items() if v is not None}
 
 
 def volumes(service: dict) -> dict[str, str]:
