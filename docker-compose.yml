@@ -61,9 +61,13 @@ services:
   learner:
     <<: *spf-service
     command: ["learner"]
+    # After the recorder has opened its file (and so subscribed): a learner that starts first
+    # publishes trace ops nobody records, and `spf reproduce` refuses the recording.
     depends_on:
-      - router
-      - recorder
+      router:
+        condition: service_started
+      recorder:
+        condition: service_healthy
     volumes:
       - "${SPF_RUNS_DIR:-./runs}:/runs"
     environment:
@@ -84,6 +88,12 @@ services:
   recorder:
     <<: *spf-service
     command: ["recorder"]
+    # Healthy once its MCAP file exists: the recorder subscribes right after creating it.
+    healthcheck:
+      test: ["CMD-SHELL", "ls \"$${SPF_RECORDER__LOG_DIR}/$${SPF_RUN_ID}\"-*.mcap >/dev/null 2>&1"]
+      interval: 1s
+      timeout: 5s
+      retries: 120
     volumes:
       - "${SPF_RUNS_DIR:-./runs}:/runs"
     environment:

@@ -50,7 +50,9 @@ RUN pip install --no-deps . \
 # ./runs). Environment variables and flags override these defaults as usual.
 ENV SPF_LEARNER__CHECKPOINT_DIR=/runs/checkpoints \
     SPF_RECORDER__LOG_DIR=/runs/logs
-RUN mkdir -p /runs
+# World-writable (sticky) so that a service run as any user (compose: SPF_UID/SPF_GID) can use
+# it as its working directory when nothing is mounted there.
+RUN mkdir -p /runs && chmod 1777 /runs
 WORKDIR /runs
 
 # Clients only connect out; a router listens on tcp/7447.

@@ -11,7 +11,8 @@
 #     exec root, pid file and socket, no iptables rules, no docker0 bridge and no IP forwarding;
 #  3. python:3.11-slim: pulled if the registry answers, else a STAND-IN: Debian bookworm
 #     (python3 3.11) from `debootstrap --variant=minbase`, with pip usable system-wide as in the
-#     real image (and the CA certificates the host trusts, for a TLS-intercepting proxy);
+#     real image (plus the CA certificates in the host's /usr/local/share/ca-certificates: this
+#     machine's egress goes through a TLS-intercepting proxy, and pip would fail without them);
 #  4. torch: the CPU wheel this machine has (`pip download torch==<pin>`, or SPF_SMOKE_TORCH_WHEEL)
 #     plus its dependencies, served as a PEP 503 simple index on 127.0.0.1 and passed to the
 #     real deploy/Dockerfile as TORCH_INDEX_URL, built on the host network;
@@ -174,6 +175,8 @@ real_image() {
 phase_start "base image python:3.11-slim"
 if ! real_image python:3.11-slim; then
     what="python:3.11-slim: Debian bookworm minbase (debootstrap) with python3 3.11 and system-wide pip"
+    extra_cas=$(compgen -G "/usr/local/share/ca-certificates/*.crt" || true)
+    [ -z "$extra_cas" ] || what="$what, plus this host's CA certificates ($(cat $extra_cas | sha256sum | cut -c1-12))"
     if [ "$(standin_of python:3.11-slim)" = "$what" ]; then
         say "python:3.11-slim: the stand-in built earlier (from the cache)"
     else
@@ -185,10 +188,9 @@ if ! real_image python:3.11-slim; then
         rm -f "$rootfs"/usr/lib/python3*/EXTERNALLY-MANAGED
         ln -sf python3 "$rootfs/usr/bin/python"
         # This host's extra CA certificates (a TLS-intercepting proxy would break pip otherwise).
-        if compgen -G "/usr/local/share/ca-certificates/*.crt" >/dev/null; then
-            cp /usr/local/share/ca-certificates/*.crt "$rootfs/usr/local/share/ca-certificates/"
+        if [ -n "$extra_cas" ]; then
+            cp $extra_cas "$rootfs/usr/local/share/ca-certificates/"
             chroot "$rootfs" update-ca-certificates >/dev/null 2>&1
-            what="$what (plus this host's CA certificates from /usr/local/share/ca-certificates)"
         fi
         chroot "$rootfs" apt-get clean
         rm -rf "$rootfs"/var/lib/apt/lists/* "$rootfs"/var/cache/apt/*.bin "$rootfs"/tmp/*
@@ -211,8 +213,9 @@ if [ ! -f "$index/.complete" ]; then
     rm -rf "$index"; mkdir -p "$index/files"
     src=${SPF_SMOKE_TORCH_WHEEL:-torch==$TORCH_VERSION}
     say "collecting $src and its dependencies with pip download (the host's pip configuration)"
-    python3 -m pip download -q --only-binary=:all: -d "$index/files" "$src" \
-        || die "pip download $src failed"
+    python3 -m pip download -q --only-binary=:all: -d "$index/files" "$src" 2>"$TMP/pip.err" \
+        || { cat "$TMP/pip.err"; die "pip download $src failed"; }
+    grep -v " is ignored: " "$TMP/pip.err" >&2 || true
     compgen -G "$index/files/torch-$TORCH_VERSION+cpu-*.whl" >/dev/null \
         || die "pip found no CPU build of torch $TORCH_VERSION ($(ls "$index/files" | grep '^torch-')); set SPF_SMOKE_TORCH_WHEEL"
     python3 - "$index" <<'PY'
@@ -332,8 +335,9 @@ compose_run() {
         timeout 120 docker wait "$cid" >/dev/null || { compose logs --tail 30; die "[$name] $cid did not exit after the learner's stop"; }
     done
     local elapsed=$(( $(date +%s) - t0 ))
-    mkdir -p "$TMP/$name"
+    mkdir -p "$TMP/$name" "$runs/logs"
     compose logs --no-color >"$TMP/$name/compose.log" 2>&1
+    cp "$TMP/$name/compose.log" "$runs/logs/$SPF_RUN_ID.compose.log"
     local bad=0 ids=()
     for svc in learner recorder actor; do
         for cid in $(cids "$svc"); do
