@@ -32,7 +32,7 @@
 #  9. on exit, success or not: `down` for its compose projects, and stops by pid what it started
 #     (the index server, dockerd and with it its containerd); prints the timings and the stand-ins.
 #
-# Settings (environment): SPF_SMOKE_STEPS (default 2500), SPF_SMOKE_ENV (Pendulum-v1),
+# Settings (environment): SPF_SMOKE_STEPS (default 3000), SPF_SMOKE_ENV (Pendulum-v1),
 # SPF_SMOKE_RUNS ("plain auth"), SPF_SMOKE_AUTH_UID (1000), SPF_SMOKE_CACHE
 # (/var/tmp/spf-compose-smoke: docker data root, torch index, kept between runs),
 # SPF_SMOKE_PYTHON (python with spf installed, for the host checks; default .venv/bin/python),
@@ -42,7 +42,7 @@ set -euo pipefail
 
 REPO=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 CACHE=${SPF_SMOKE_CACHE:-/var/tmp/spf-compose-smoke}
-STEPS=${SPF_SMOKE_STEPS:-2500}
+STEPS=${SPF_SMOKE_STEPS:-3000}
 ENV_ID=${SPF_SMOKE_ENV:-Pendulum-v1}
 RUNS=${SPF_SMOKE_RUNS:-plain auth}
 AUTH_UID=${SPF_SMOKE_AUTH_UID:-1000}
@@ -78,6 +78,8 @@ cleanup() {
         kill "$INDEX_PID" 2>/dev/null; wait "$INDEX_PID" 2>/dev/null
     fi
     if [ -n "$DOCKERD_PID" ]; then
+        # Bound the layer cache in the data root: images no tag points at any more.
+        docker image prune -f >/dev/null 2>&1
         say "cleanup: stopping dockerd (pid $DOCKERD_PID)"
         kill -TERM "$DOCKERD_PID" 2>/dev/null
         for _ in $(seq 60); do kill -0 "$DOCKERD_PID" 2>/dev/null || break; sleep 0.5; done
@@ -127,9 +129,12 @@ elif [ -x "$REPO/.venv/bin/python" ]; then
 else
     PY=python3
 fi
-"$PY" -c "import services.cli, mcap, msgpack, torch" 2>/dev/null \
-    || die "$PY cannot import spf (services.cli), mcap, msgpack and torch: run scripts/setup.sh or set SPF_SMOKE_PYTHON"
-SPF_CLI=("$PY" -m services.cli)
+"$PY" -c "import mcap, msgpack, torch" 2>/dev/null \
+    || die "$PY cannot import mcap, msgpack and torch: run scripts/setup.sh or set SPF_SMOKE_PYTHON"
+# The host's own spf (for inspect and reproduce): the one installed beside that python, else PATH's.
+SPF_BIN=$(dirname "$PY")/spf
+[ -x "$SPF_BIN" ] || SPF_BIN=$(command -v spf) || die "no spf command beside $PY or on PATH: run scripts/setup.sh"
+SPF_CLI=("$SPF_BIN")
 export DOCKER_BUILDKIT=0   # the classic builder: `--network host` and build args as the Dockerfile has them
 phase_end
 

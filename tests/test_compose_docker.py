@@ -1,0 +1,48 @@
+"""docker-compose.yml on a real Docker engine: deploy/compose-smoke.sh, run when CI is set.
+
+The script builds deploy/Dockerfile and runs the compose file with 3 actors scaled to 4 while the
+run goes, once with deploy/zenoh-router.json5 and once with deploy/docker-compose.auth.yml (the
+auth router config, services as a non-root user), and checks the MCAP, the learner's checkpoint,
+`spf inspect` and `spf reproduce` from the host. It installs what it needs with apt-get and
+starts its own dockerd, so it needs root, as CI here is. Where Docker Hub and the PyTorch index
+cannot be reached (here) it uses stand-ins for python:3.11-slim, eclipse/zenoh and the torch
+index, and says so in its output (deploy/README.md).
+
+With CI set, this test runs and fails on anything missing (it never skips); without CI it is
+skipped unless SPF_COMPOSE_DOCKER=1. It takes minutes: most of it is the first image build,
+which later runs take from the layer cache (SPF_SMOKE_CACHE).
+"""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+SCRIPT = REPO / "deploy" / "compose-smoke.sh"
+WANTED = bool(os.environ.get("CI")) or os.environ.get("SPF_COMPOSE_DOCKER") == "1"
+
+
+def test_smoke_script_parses():
+    subprocess.run(["bash", "-n", str(SCRIPT)], check=True)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(2400)
+@pytest.mark.skipif(not WANTED, reason="real Docker run: set CI or SPF_COMPOSE_DOCKER=1 (needs root)")
+def test_compose_up_on_a_real_docker_engine(tmp_path):
+    assert os.geteuid() == 0, "deploy/compose-smoke.sh installs packages and starts dockerd: run as root"
+    env = {**os.environ, "SPF_SMOKE_PYTHON": sys.executable}
+    log = tmp_path / "compose-smoke.log"
+    with open(log, "wb") as out:
+        proc = subprocess.run(["bash", str(SCRIPT)], cwd=REPO, env=env, stdout=out, stderr=subprocess.STDOUT,
+                              stdin=subprocess.DEVNULL, timeout=2300)
+    text = log.read_text(errors="replace")
+    print(text[-6000:])
+    assert proc.returncode == 0, f"deploy/compose-smoke.sh exited {proc.returncode}:\n{text[-8000:]}"
+    for run in ("plain", "auth"):
+        assert f"[{run}] OK: " in text, f"the {run} run did not pass:\n{text[-8000:]}"
+    assert "stopping dockerd" in text or "using the Docker engine" in text
