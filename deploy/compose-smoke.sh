@@ -19,8 +19,11 @@
 #  5. eclipse/zenoh:<version>: pulled if the registry answers, else a STAND-IN built on spf:latest
 #     whose entrypoint takes zenohd's `-c FILE` and runs `spf router --config FILE` (the same
 #     Zenoh library version, the same deploy/zenoh-router*.json5);
-#  6. Compose v2 (`docker compose`) if present, else Compose v1 (`docker-compose`) on a copy of
-#     docker-compose.yml without its top-level `name:` line (v1 rejects it; `-p spf` names the project);
+#  6. Compose v2: `docker compose` if present, else the binary of Debian trixie's docker-compose
+#     package (apt-get download, as a CLI plugin in the cache); Compose v1: Debian 12's
+#     docker-compose, on a copy of docker-compose.yml without its top-level `name:` line (v1
+#     rejects it; `-p spf` names the project). The plain run uses v2, the auth run v1
+#     (SPF_SMOKE_COMPOSE_PLAIN / SPF_SMOKE_COMPOSE_AUTH = v2 or v1);
 #  7. run "plain": `up -d --scale actor=3`, then `--scale actor=4` while the run goes; waits for
 #     the learner to reach SPF_AGENT__STEPS and the actors and recorder to exit; checks from the
 #     host (deploy/compose_smoke_check.py) that the MCAP in ./runs holds every actor's transitions
@@ -112,9 +115,7 @@ missing=()
 command -v docker >/dev/null || missing+=(docker.io)
 command -v dockerd >/dev/null || { docker info >/dev/null 2>&1 || missing+=(docker.io); }
 command -v debootstrap >/dev/null || missing+=(debootstrap)
-if ! docker compose version >/dev/null 2>&1 && ! command -v docker-compose >/dev/null; then
-    missing+=(docker-compose)
-fi
+command -v docker-compose >/dev/null || missing+=(docker-compose)   # Compose v1, for the v1 run
 if [ ${#missing[@]} -gt 0 ]; then
     [ "${SPF_SMOKE_NO_INSTALL:-0}" = 1 ] && die "missing: ${missing[*]} (and SPF_SMOKE_NO_INSTALL=1)"
     [ "$(id -u)" = 0 ] || die "missing: ${missing[*]}; install them or run as root"
@@ -291,24 +292,64 @@ fi
 phase_end
 
 # ---------------------------------------------------------------------------------------------
+# ---------------------------------------------------------------------------------------------
+phase_start "compose"
+# Compose v2: `docker compose` if the client has it, else the Go binary of Debian trixie's
+# docker-compose package (2.x, needs only libc), fetched with apt-get download into the cache and
+# used as a CLI plugin (nothing is installed on the system). Compose v1: Debian 12's docker-compose.
+HAVE_V2=0
 if docker compose version >/dev/null 2>&1; then
-    COMPOSE=(docker compose)
-    COMPOSE_FILE_USED=$REPO/docker-compose.yml
-    say "Compose: $(docker compose version)"
+    HAVE_V2=1
 else
-    COMPOSE=(docker-compose)
-    COMPOSE_FILE_USED=$TMP/docker-compose.v1.yml
-    grep -v '^name:' "$REPO/docker-compose.yml" >"$COMPOSE_FILE_USED"
-    say "Compose: $(docker-compose version --short) (v1) on a copy of docker-compose.yml without its top-level name: line"
-    STANDINS+=("Compose v1 ($(docker-compose version --short), Debian's docker-compose) with -p $PROJECT on a copy of docker-compose.yml without its top-level 'name:' line, in place of Compose v2")
+    plugin=$CACHE/compose-v2/cli-plugins/docker-compose
+    if [ ! -x "$plugin" ]; then
+        say "fetching Compose v2 from Debian trixie's docker-compose package ($MIRROR)"
+        apt_dir=$TMP/apt-trixie
+        mkdir -p "$apt_dir/lists/partial" "$apt_dir/cache/archives/partial" "$apt_dir/deb"
+        echo "deb [signed-by=/usr/share/keyrings/debian-archive-keyring.gpg] $MIRROR trixie main" >"$apt_dir/sources.list"
+        apt_opts=(-o "Dir::Etc::SourceList=$apt_dir/sources.list" -o Dir::Etc::SourceParts=/dev/null
+                  -o "Dir::State::Lists=$apt_dir/lists" -o "Dir::Cache=$apt_dir/cache" -o APT::Sandbox::User=root)
+        if apt-get -qq "${apt_opts[@]}" update >"$apt_dir/log" 2>&1 \
+            && (cd "$apt_dir/deb" && apt-get -qq "${apt_opts[@]}" download docker-compose/trixie >>"$apt_dir/log" 2>&1) \
+            && dpkg-deb -x "$apt_dir"/deb/docker-compose_*.deb "$apt_dir/x" \
+            && "$apt_dir/x/usr/libexec/docker/cli-plugins/docker-compose" version >/dev/null 2>&1; then
+            mkdir -p "$(dirname "$plugin")"
+            cp "$apt_dir/x/usr/libexec/docker/cli-plugins/docker-compose" "$plugin"
+        else
+            tail -5 "$apt_dir/log"; say "no Compose v2: every run uses Compose v1"
+        fi
+    fi
+    if [ -x "$plugin" ]; then
+        mkdir -p "$TMP/docker-config"
+        cp -r "$(dirname "$plugin")" "$TMP/docker-config/"
+        export DOCKER_CONFIG=$TMP/docker-config
+        docker compose version >/dev/null 2>&1 && HAVE_V2=1
+    fi
 fi
+[ "$HAVE_V2" = 1 ] && say "Compose v2: $(docker compose version)"
+say "Compose v1: $(docker-compose version --short 2>/dev/null || echo none)"
+grep -v '^name:' "$REPO/docker-compose.yml" >"$TMP/docker-compose.v1.yml"
+# $1 = v2 or v1: which Compose the next run uses.
+use_compose() {
+    if [ "$1" = v2 ] && [ "$HAVE_V2" = 1 ]; then
+        COMPOSE=(docker compose); COMPOSE_FILE_USED=$REPO/docker-compose.yml; COMPOSE_NAME="Compose v2 ($(docker compose version --short)) on docker-compose.yml as it is"
+    else
+        command -v docker-compose >/dev/null || die "neither Compose v2 nor v1 (docker-compose) is available"
+        COMPOSE=(docker-compose); COMPOSE_FILE_USED=$TMP/docker-compose.v1.yml
+        COMPOSE_NAME="Compose v1 ($(docker-compose version --short), Debian 12's docker-compose) with -p $PROJECT on a copy of docker-compose.yml without its top-level 'name:' line"
+        STANDINS+=("the $run run: $COMPOSE_NAME, in place of Compose v2")
+    fi
+    say "this run: $COMPOSE_NAME"
+}
+phase_end
+
 EXTRA_FILES=()
 compose() {
     local files=(-f "$COMPOSE_FILE_USED")
     for f in ${EXTRA_FILES[@]+"${EXTRA_FILES[@]}"}; do files+=(-f "$f"); done
     "${COMPOSE[@]}" -p "$PROJECT" --project-directory "$REPO" "${files[@]}" "$@"
 }
-cids() { compose ps -q "$1" 2>/dev/null; }
+cids() { compose ps -a -q "$1" 2>/dev/null; }
 learner_log() { docker logs "$(cids learner)" 2>&1; }
 
 free_port() { python3 -c "import socket; s=socket.socket(); s.bind(('127.0.0.1', 0)); print(s.getsockname()[1])"; }
@@ -354,7 +395,7 @@ compose_run() {
         done
     done
     [ "$bad" = 0 ] || { tail -60 "$TMP/$name/compose.log"; die "[$name] a service did not exit 0"; }
-    grep -h "step budget reached" "$TMP/$name/compose.log" | sed 's/^/  /'
+    grep -h "step budget reached" "$TMP/$name/compose.log" | sed -e 's/\x1b\[[0-9;]*[A-Za-z]//g' -e 's/^/  /'
     compose down --remove-orphans -t 10 >/dev/null 2>&1; COMPOSE_STARTED=0
     say "[$name] run over in $elapsed s; checking from the host"
     TIMINGS+=("$name-run ${elapsed}s")
@@ -371,7 +412,7 @@ compose_run() {
         || { tail -20 "$TMP/$name/reproduce.txt"; die "[$name] spf reproduce failed"; }
     tail -3 "$TMP/$name/reproduce.txt" | sed 's/^/  reproduce: /'
     TIMINGS+=("$name-reproduce $(( $(date +%s) - t1 ))s")
-    say "[$name] OK: $mcap"
+    say "[$name] OK with $COMPOSE_NAME: $mcap"
 }
 
 for run in $RUNS; do
@@ -380,6 +421,7 @@ for run in $RUNS; do
             phase_start "compose run: plain router config"
             EXTRA_FILES=()
             unset SPF_UID SPF_GID SPF_RUNS_DIR
+            use_compose "${SPF_SMOKE_COMPOSE_PLAIN:-v2}"
             compose_run plain
             phase_end ;;
         auth)
@@ -398,6 +440,7 @@ for run in $RUNS; do
             export SPF_RUNS_DIR=$REPO/runs/compose-smoke-uid$AUTH_UID
             mkdir -p "$SPF_RUNS_DIR" && chown "$AUTH_UID:$AUTH_UID" "$SPF_RUNS_DIR"
             EXTRA_FILES=("$REPO/deploy/docker-compose.auth.yml")
+            use_compose "${SPF_SMOKE_COMPOSE_AUTH:-v1}"
             compose_run auth
             phase_end ;;
         *) die "unknown run $run (SPF_SMOKE_RUNS: plain, auth)" ;;

@@ -44,5 +44,5 @@ def test_compose_up_on_a_real_docker_engine(tmp_path):
     print(text[-6000:])
     assert proc.returncode == 0, f"deploy/compose-smoke.sh exited {proc.returncode}:\n{text[-8000:]}"
     for run in ("plain", "auth"):
-        assert f"[{run}] OK: " in text, f"the {run} run did not pass:\n{text[-8000:]}"
+        assert f"[{run}] OK with " in text, f"the {run} run did not pass:\n{text[-8000:]}"
     assert "stopping dockerd" in text or "using the Docker engine" in text
