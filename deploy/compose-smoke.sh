@@ -371,7 +371,9 @@ compose_run() {
     done
     [ "$(learner_log | grep -c 'learner: actor .* up')" -ge 3 ] || { compose logs --tail 30; die "[$name] the learner did not see 3 actors"; }
     say "[$name] 3 actors up after $(( $(date +%s) - t0 )) s; scaling to 4 while the run goes"
-    compose up -d --no-build --no-recreate --scale actor=4
+    local learner_before; learner_before=$(cids learner)
+    compose up -d --no-build --scale actor=4   # as deploy/README.md has it: nothing is recreated
+    [ "$(cids learner)" = "$learner_before" ] || die "[$name] scaling up recreated the learner"
     for _ in $(seq 240); do
         [ "$(learner_log | grep -c 'learner: actor .* up')" -ge 4 ] && break; sleep 0.5
     done
