@@ -39,7 +39,8 @@
 # SPF_SMOKE_RUNS ("plain auth"), SPF_SMOKE_AUTH_UID (1000), SPF_SMOKE_CACHE
 # (/var/tmp/spf-compose-smoke: docker data root, torch index, kept between runs),
 # SPF_SMOKE_PYTHON (python with spf installed, for the host checks; default .venv/bin/python),
-# SPF_SMOKE_TORCH_WHEEL, SPF_SMOKE_DEBIAN_MIRROR, SPF_SMOKE_INDEX_PORT, SPF_SMOKE_NO_INSTALL=1,
+# SPF_SMOKE_TORCH_WHEEL, SPF_SMOKE_DEBIAN_MIRROR (default: the bookworm mirror of the host's
+# apt sources), SPF_SMOKE_INDEX_PORT, SPF_SMOKE_NO_INSTALL=1,
 # SPF_SMOKE_TIMEOUT (seconds for one run to reach its budget, default 900).
 set -euo pipefail
 
@@ -50,7 +51,16 @@ ENV_ID=${SPF_SMOKE_ENV:-Pendulum-v1}
 RUNS=${SPF_SMOKE_RUNS:-plain auth}
 AUTH_UID=${SPF_SMOKE_AUTH_UID:-1000}
 RUN_TIMEOUT=${SPF_SMOKE_TIMEOUT:-900}
-MIRROR=${SPF_SMOKE_DEBIAN_MIRROR:-http://deb.debian.org/debian}
+# The Debian mirror this host's apt uses for bookworm (deb822 .sources or one-line .list files).
+apt_mirror() {
+    local uri
+    uri=$(awk '/^URIs:/ {u=$2} /^Suites:/ && / bookworm( |$)/ {print u; exit}' /etc/apt/sources.list.d/*.sources 2>/dev/null || true)
+    [ -n "$uri" ] || uri=$(awk '$1 == "deb" {i = 2; while ($i ~ /^\[/ || $(i - 1) ~ /^\[/ && $(i - 1) !~ /\]$/) i++;
+                                           if ($(i + 1) == "bookworm") {print $i; exit}}' \
+                               /etc/apt/sources.list /etc/apt/sources.list.d/*.list 2>/dev/null || true)
+    echo "$uri"
+}
+MIRROR=${SPF_SMOKE_DEBIAN_MIRROR:-$(apt_mirror)}
 INDEX_PORT=${SPF_SMOKE_INDEX_PORT:-38741}
 PROJECT=spf
 TORCH_VERSION=$(sed -n 's/^ARG TORCH_VERSION=//p' "$REPO/deploy/Dockerfile")
@@ -107,6 +117,7 @@ trap cleanup EXIT
 trap 'exit 130' INT TERM
 
 [ -n "$TORCH_VERSION" ] || die "no ARG TORCH_VERSION in deploy/Dockerfile"
+[ -n "$MIRROR" ] || die "no Debian bookworm mirror in this host's apt sources: set SPF_SMOKE_DEBIAN_MIRROR"
 [ -n "$ZENOH_IMAGE" ] || die "no eclipse/zenoh image in docker-compose.yml"
 
 # ---------------------------------------------------------------------------------------------
@@ -250,7 +261,7 @@ TORCH_INDEX_URL=http://127.0.0.1:$INDEX_PORT/simple
 for _ in $(seq 50); do python3 -c "import urllib.request,sys; urllib.request.urlopen(sys.argv[1] + '/torch/')" \
     "$TORCH_INDEX_URL" 2>/dev/null && break; sleep 0.2; done
 say "torch index: $TORCH_INDEX_URL (pid $INDEX_PID): $(ls "$index/files" | grep '^torch-')"
-STANDINS+=("torch index: $TORCH_INDEX_URL, a loopback simple index serving this machine's torch $TORCH_VERSION CPU wheel and its dependencies, in place of https://download.pytorch.org/whl/cpu")
+STANDINS+=("torch index: $TORCH_INDEX_URL, a loopback simple index serving this machine's torch $TORCH_VERSION CPU wheel and its dependencies, in place of the Dockerfile's default index (PyTorch's CPU index)")
 phase_end
 
 # ---------------------------------------------------------------------------------------------
