@@ -26,6 +26,7 @@ import torch
 from spf_core.agent import make_policy
 from spf_core.checkpoint import load_checkpoint, restore, save_checkpoint, state_hash
 from spf_core.envs import env_dims, evaluate
+from spf_core.runtime import apply_threads
 
 from . import bus, wire
 from .policy_sync import weights_message
@@ -121,7 +122,7 @@ class Learner:
     def __init__(self, cfg: ServiceConfig):
         self.cfg = cfg
         self.rc = cfg.agent.resolve()
-        torch.set_num_threads(self.rc.train.torch_threads)
+        apply_threads(self.rc.train)
         self.run_id = cfg.run_id
         self.obs_dim, self.act_dim = env_dims(self.rc.train.env_id)
         self.core = TrainingCore(self.rc, self.obs_dim, self.act_dim)

@@ -41,6 +41,7 @@ from spf_core.checkpoint import load_checkpoint, restore, save_checkpoint
 from spf_core.config import RunConfig, deep_merge, parse_override
 from spf_core.envs import EnvRunner, evaluate
 from spf_core.fourier import discounted_dtft, recover_states
+from spf_core.runtime import apply_threads
 
 from . import bus, wire
 from .policy_sync import load_weights
@@ -388,7 +389,7 @@ def learn_offline(recording: Recording, cfg: RunConfig, updates: int, *, aux_onl
     """
     if cfg.algo != "sac" and not aux_only:
         raise ValueError(f"algo {cfg.algo} is on-policy: learning offline can only train its encoder (use --aux-only)")
-    torch.set_num_threads(cfg.train.torch_threads)
+    apply_threads(cfg.train)
     transitions = load_transitions(recording)
     buffer = build_replay_buffer(transitions)
     agent = Agent(cfg, buffer.obs.shape[1], buffer.act.shape[1])

@@ -16,12 +16,12 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
-import torch
 from mcap.reader import make_reader
 
 from spf_core.checkpoint import state_hash
 from spf_core.config import RunConfig
 from spf_core.envs import env_dims
+from spf_core.runtime import apply_threads
 
 from . import wire
 from .training import TrainingCore
@@ -76,7 +76,7 @@ def read_recording(path: str | Path) -> tuple[RunConfig, str, dict[tuple[str, in
 
 def reproduce(path: str | Path) -> Reproduction:
     rc, run, payloads, traces = read_recording(path)
-    torch.set_num_threads(rc.train.torch_threads)
+    apply_threads(rc.train)
     core = TrainingCore(rc, *env_dims(rc.train.env_id), device="cpu")
     recorded_hash, n_ops = None, 0
 

@@ -7,6 +7,9 @@
     agent.aux_step(buffer)                       # one aux update (pre-training, PPO's K2)
     agent.state_dict() / load_state_dict(...)    # everything needed to continue identically
 
+Updates run as `train.precision` and `train.compile` say (`runtime.Runtime`): bf16 autocast
+around the aux, SAC and PPO updates, the aux loss and SAC's losses compiled.
+
 `Policy` is the part an actor needs (observation normaliser, phi_s, actor head); `make_policy`
 builds the same module stand-alone, so weights published by a learner load into an actor.
 All actions live in [-1, 1]; envs are rescaled to that box by `envs.make_env`.
@@ -24,6 +27,7 @@ from .buffers import Batch, ReplayBuffer
 from .config import RunConfig
 from .encoders import make_block
 from .ppo import PPO, GaussianActor
+from .runtime import Runtime
 from .sac import SAC, SquashedGaussianActor
 
 
@@ -147,6 +151,13 @@ class Agent(nn.Module):
         self.register_buffer("rl_updates", torch.zeros((), dtype=torch.int64))
         # Module.to() moves parameters in place, so the optimisers built above stay valid.
         self.to(self.device)
+        self.runtime = Runtime(cfg.train, self.device)
+        if self.runtime.compiling:  # per-instance compiled forwards; state_dict names are unchanged
+            if self.aux.trains:
+                self.aux.loss = self.runtime.compile(self.aux.loss, "aux loss")
+            if cfg.algo == "sac":
+                self.rl.critic_loss = self.runtime.compile(self.rl.critic_loss, "SAC critic loss")
+                self.rl.actor_loss = self.runtime.compile(self.rl.actor_loss, "SAC actor loss")
 
     # ---- acting -------------------------------------------------------------------------
     def act(self, obs: np.ndarray, deterministic: bool = False) -> tuple[np.ndarray, np.ndarray]:
@@ -190,7 +201,9 @@ class Agent(nn.Module):
         """One auxiliary update on a fresh minibatch (no-op for raw states)."""
         if not self.aux.trains:
             return {}
-        return self.aux.update(self.sample(buffer, self.cfg.aux.batch_size, self.n_future), self.next_action)
+        batch = self.sample(buffer, self.cfg.aux.batch_size, self.n_future)
+        with self.runtime.autocast():
+            return self.aux.update(batch, self.next_action)
 
     def pretrain(self, buffer: ReplayBuffer, updates: int) -> dict[str, float]:
         metrics: dict[str, float] = {}
@@ -201,7 +214,9 @@ class Agent(nn.Module):
     def sac_step(self, buffer: ReplayBuffer) -> dict[str, float]:
         """The paper's per-env-step SAC update: aux on one minibatch, SAC on a separately sampled one."""
         metrics = self.aux_step(buffer)
-        metrics.update(self.rl.update(self.sample(buffer, self.cfg.sac.batch_size), self.aux.encoder))
+        batch = self.sample(buffer, self.cfg.sac.batch_size)
+        with self.runtime.autocast():
+            metrics.update(self.rl.update(batch, self.aux.encoder))
         self.rl_updates += 1
         return metrics
 
@@ -226,8 +241,9 @@ class Agent(nn.Module):
                 feats.append(z), acts.append(t["act"].float()), logps.append(t["logp"].float())
                 advs.append(adv), rets.append(ret)
         enc.train(was_training)
-        metrics = self.rl.update(torch.cat(feats), torch.cat(acts), torch.cat(logps), torch.cat(advs),
-                                 torch.cat(rets), self.rng)
+        with self.runtime.autocast():
+            metrics = self.rl.update(torch.cat(feats), torch.cat(acts), torch.cat(logps), torch.cat(advs),
+                                     torch.cat(rets), self.rng)
         self.rl_updates += 1
         return metrics
 

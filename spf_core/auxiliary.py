@@ -125,12 +125,12 @@ class FourierPredictor(nn.Module):
     def forward(self, z_sa: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         # unbind/split rather than indexing: their backward is one stack/cat, not a zero-fill per slice.
         re, im = self.heads(self.body(z_sa)).view(-1, 2, self.rows, self.signal_dim).unbind(1)
-        return re, im
+        return re.float(), im.float()  # fp32 under bf16 autocast: the TD recursion and the loss run in fp32
 
 
 def negative_cosine(y: torch.Tensor, f: torch.Tensor) -> torch.Tensor:
     """C(u, v): minus the mean over batch and rows of the cosine similarity along the last axis."""
-    return -F.cosine_similarity(y, f, dim=-1, eps=1e-6).mean()
+    return -F.cosine_similarity(y.float(), f.float(), dim=-1, eps=1e-6).mean()
 
 
 class FourierSequence(Auxiliary):

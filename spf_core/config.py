@@ -110,7 +110,9 @@ class TrainConfig(Strict):
     eval_episodes: int = Field(10, ge=1, description="Episodes per evaluation.")
     seed: int = Field(0, description="Run seed; actors use seed + actor id, evaluation seed + 10_000.")
     device: str = Field("auto", description="torch device: auto (cuda when present), cpu, cuda, cuda:1 ...")
-    torch_threads: int = Field(1, ge=1, description="torch intra-op threads of the learner (one leaves a core to actors).")
+    torch_threads: int = Field(0, ge=0, description="torch intra-op threads of the learner; 0 = every core this process may use (its affinity).")
+    precision: Literal["fp32", "bf16"] = Field("fp32", description="Updates in fp32, or bf16 autocast with fp32 master weights, optimiser state, TD targets and losses.")
+    compile: bool = Field(False, description="Compile the aux and SAC update steps with torch.compile (eager, with a warning, where unavailable).")
 
 
 class RunConfig(Strict):

@@ -13,12 +13,12 @@ from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
-import torch
 
 from .agent import Agent
 from .buffers import ReplayBuffer
 from .config import RunConfig
 from .envs import EnvRunner, Step, env_dims, evaluate, uniform_policy
+from .runtime import apply_threads
 
 
 @dataclass
@@ -49,7 +49,7 @@ class LocalTrainer:
     """State of one local run; `run()` drives it to `train.total_steps`."""
 
     def __init__(self, cfg: RunConfig, progress: Progress | None = None):
-        torch.set_num_threads(cfg.train.torch_threads)
+        apply_threads(cfg.train)
         self.cfg = cfg
         self.obs_dim, self.act_dim = env_dims(cfg.train.env_id)
         self.agent = Agent(cfg, self.obs_dim, self.act_dim)

@@ -25,7 +25,7 @@ class GaussianActor(nn.Module):
         self.log_std = nn.Parameter(torch.zeros(act_dim))
 
     def distribution(self, z_s: torch.Tensor) -> torch.distributions.Normal:
-        return torch.distributions.Normal(self.mean(z_s), self.log_std.exp())
+        return torch.distributions.Normal(self.mean(z_s).float(), self.log_std.exp())  # fp32 under bf16 autocast
 
     def forward(self, z_s: torch.Tensor, deterministic: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
         dist = self.distribution(z_s)
@@ -44,7 +44,7 @@ class PPO(nn.Module):
         self.opt = adam(list(self.actor.parameters()) + list(self.critic.parameters()), lr=cfg.lr, eps=1e-5)
 
     def value(self, z_s: torch.Tensor) -> torch.Tensor:
-        return self.critic(z_s).squeeze(-1)
+        return self.critic(z_s).squeeze(-1).float()
 
     def advantages(self, z_s: torch.Tensor, z_next: torch.Tensor, rew: torch.Tensor, terminated: torch.Tensor,
                    cut: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

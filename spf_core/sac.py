@@ -42,7 +42,7 @@ class SquashedGaussianActor(nn.Module):
         self.net = mlp(in_dim, hidden, 2 * act_dim)
 
     def forward(self, z_s: torch.Tensor, deterministic: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
-        mean, log_std = self.net(z_s).chunk(2, dim=-1)
+        mean, log_std = self.net(z_s).float().chunk(2, dim=-1)  # sampling and log-probs in fp32 under bf16
         if deterministic:
             return torch.tanh(mean), torch.zeros(mean.shape[0], device=mean.device)
         log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(log_std) + 1)
@@ -80,7 +80,7 @@ class TwinCritic(nn.Module):
             x = torch.baddbmm(b, x, w)
             if i < last:
                 x = F.relu(x)
-        return x.squeeze(-1)
+        return x.squeeze(-1).float()  # Q in fp32 under bf16 autocast
 
 
 @contextlib.contextmanager
@@ -115,17 +115,38 @@ class SAC(nn.Module):
         self.alpha_opt = adam([self.log_alpha], lr=cfg.alpha_lr)
 
     def update(self, batch: Batch, encoder: nn.Module) -> dict[str, float]:
+        """Critic step, then actor step (on the updated critic), temperature step, Polyak.
+
+        `critic_loss` and `actor_loss` are the forward passes (what `train.compile` compiles); the
+        optimiser steps stay here.
+        """
         with frozen(encoder):
-            with torch.no_grad():
-                z_s = encoder.state(batch.obs)
-                z_sa = encoder.state_action(z_s, batch.act)
-                target_q = self.target_q(batch, encoder)
-            critic_loss = self.critic_step(z_sa, target_q)
-            actor_loss, logp = self.actor_step(z_s, encoder)
+            loss, z_s = self.critic_loss(batch, encoder)
+            critic_loss = step(self.critic_opt, loss)
+            with frozen(self.critic):
+                loss, logp = self.actor_loss(z_s, encoder)
+            actor_loss = step(self.actor_opt, loss)
+        logp = logp.detach()
         alpha_loss = self.alpha_step(logp)
         self.polyak()
         return {"critic_loss": critic_loss, "actor_loss": actor_loss, "alpha_loss": alpha_loss,
                 "alpha": float(self.log_alpha.detach().exp()), "entropy": float(-logp.mean())}
+
+    def critic_loss(self, batch: Batch, encoder: nn.Module) -> tuple[torch.Tensor, torch.Tensor]:
+        """(twin-Q TD loss, z_s of batch.obs); the encoder and the TD target carry no gradient."""
+        with torch.no_grad():
+            z_s = encoder.state(batch.obs)
+            z_sa = encoder.state_action(z_s, batch.act)
+            target_q = self.target_q(batch, encoder)
+        q = self.critic(z_sa)
+        return F.mse_loss(q, target_q.expand_as(q), reduction="none").mean(1).sum(), z_s
+
+    def actor_loss(self, z_s: torch.Tensor, encoder: nn.Module) -> tuple[torch.Tensor, torch.Tensor]:
+        """(E[alpha log pi - min Q], log pi); gradients reach the actor only (critic and encoder frozen)."""
+        alpha = self.log_alpha.detach().exp()
+        a, logp = self.actor(z_s)
+        q = self.critic(encoder.state_action(z_s, a)).min(0).values
+        return (alpha * logp - q).mean(), logp
 
     def target_q(self, batch: Batch, encoder: nn.Module) -> torch.Tensor:
         alpha = self.log_alpha.detach().exp()
@@ -134,31 +155,8 @@ class SAC(nn.Module):
         q_next = self.target_critic(encoder.state_action(z_s_next, a_next)).min(0).values - alpha * logp_next
         return batch.rew + self.cfg.gamma * batch.not_done * q_next
 
-    def critic_step(self, z_sa: torch.Tensor, target_q: torch.Tensor) -> float:
-        q = self.critic(z_sa)
-        loss = F.mse_loss(q, target_q.expand_as(q), reduction="none").mean(1).sum()
-        self.critic_opt.zero_grad(set_to_none=True)
-        loss.backward()
-        self.critic_opt.step()
-        return float(loss.detach())
-
-    def actor_step(self, z_s: torch.Tensor, encoder: nn.Module) -> tuple[float, torch.Tensor]:
-        alpha = self.log_alpha.detach().exp()
-        a, logp = self.actor(z_s)
-        with frozen(self.critic):
-            q = self.critic(encoder.state_action(z_s, a)).min(0).values
-        loss = (alpha * logp - q).mean()
-        self.actor_opt.zero_grad(set_to_none=True)
-        loss.backward()
-        self.actor_opt.step()
-        return float(loss.detach()), logp.detach()
-
     def alpha_step(self, logp: torch.Tensor) -> float:
-        loss = -(self.log_alpha * (logp + self.target_entropy)).mean()
-        self.alpha_opt.zero_grad(set_to_none=True)
-        loss.backward()
-        self.alpha_opt.step()
-        return float(loss.detach())
+        return step(self.alpha_opt, -(self.log_alpha * (logp + self.target_entropy)).mean())
 
     @torch.no_grad()
     def polyak(self) -> None:
@@ -167,3 +165,11 @@ class SAC(nn.Module):
 
     def optimizers(self) -> dict[str, torch.optim.Optimizer]:
         return {"actor": self.actor_opt, "critic": self.critic_opt, "alpha": self.alpha_opt}
+
+
+def step(opt: torch.optim.Optimizer, loss: torch.Tensor) -> float:
+    """One optimiser step on `loss`; returns its value."""
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    opt.step()
+    return float(loss.detach())
