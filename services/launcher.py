@@ -22,6 +22,9 @@ from rich.console import Console
 from rich.live import Live
 from rich.table import Table
 
+from spf_core.config import deep_merge
+from spf_core.runtime import available_cores
+
 from . import bus, wire
 from .settings import ServiceConfig
 
@@ -114,6 +117,9 @@ class Topology:
     def write_config(self) -> Path:
         cfg = self.cfg.model_copy(deep=True)
         cfg.bus = cfg.bus.model_copy(update={"mode": "client", "connect": [self.endpoint], "listen": []})
+        if cfg.agent.resolve().train.torch_threads == 0:  # auto: the learner leaves a core per actor
+            threads = {"train": {"torch_threads": max(1, available_cores() - self.n_actors)}}
+            cfg.agent = cfg.agent.model_copy(update={"overrides": deep_merge(cfg.agent.overrides, threads)})
         path = self.run_dir / "service.json"
         path.write_text(json.dumps(cfg.model_dump(mode="json", exclude_defaults=False), indent=1))
         return path

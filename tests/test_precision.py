@@ -1,0 +1,164 @@
+"""train.precision, train.compile and train.torch_threads: bf16 changes speed, not what is learned."""
+import logging
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from spf_core.agent import Agent
+from spf_core.checkpoint import state_hash
+from spf_core.config import make_config
+from spf_core.fourier import discounted_dtft, fourier_td_target
+from spf_core.runtime import Runtime, _Compiled, apply_threads, resolve_threads
+from tests.test_core_updates import filled_buffer
+from tests.test_fourier import random_walk
+from spf_core.loop import run_local
+
+
+def small(precision="fp32", compile=False, kind="spf", **train):
+    return make_config("Hopper-v5", "sac", kind, "small",
+                       overrides={"train": {"precision": precision, "compile": compile, **train}})
+
+
+@pytest.fixture(scope="module")
+def hopper_buffer():
+    return filled_buffer("Hopper-v5", 600)
+
+
+@pytest.mark.parametrize("L", [128, 31])
+def test_td_target_fixed_point_holds_in_fp32_under_bf16_autocast(L):
+    """The recursion runs in fp32 inside a bf16 update: F_t = s_{t+1} + Gamma F_{t+1} to fp32 accuracy."""
+    gamma, T, D = 0.99, 4000, 5
+    states = random_walk(T + 10, D, seed=3)
+    t = 2
+    F_t = discounted_dtft(states[t + 1:], gamma, L)
+    F_next = discounted_dtft(states[t + 2:], gamma, L)
+    f32 = lambda x: torch.as_tensor(np.ascontiguousarray(x), dtype=torch.float32)[None]  # noqa: E731
+    with Runtime(small("bf16").train, torch.device("cpu")).autocast():
+        y_re, y_im = fourier_td_target(f32(states[t + 1]), f32(F_next.real), f32(F_next.imag), gamma, L,
+                                       torch.ones(1))
+    assert y_re.dtype == y_im.dtype == torch.float32
+    scale = np.abs(F_t).max()
+    np.testing.assert_allclose(y_re[0].numpy(), F_t.real, atol=1e-6 * scale)
+    np.testing.assert_allclose(y_im[0].numpy(), F_t.imag, atol=1e-6 * scale)
+
+
+def test_bf16_aux_update_computes_target_and_loss_in_fp32(hopper_buffer):
+    agent = Agent(small("bf16"), 11, 3)
+    batch = agent.sample(hopper_buffer, 64)
+    with agent.runtime.autocast():
+        y_re, y_im = agent.aux.td_target(batch, agent.next_action)
+        pred_re, _ = agent.aux.predict(batch.obs, batch.act)
+        loss, _ = agent.aux.loss(batch, agent.next_action)
+        hidden = agent.aux.encoder.phi_s[0].linear(batch.obs)
+    assert hidden.dtype == torch.bfloat16  # the networks do run in bf16
+    assert y_re.dtype == y_im.dtype == pred_re.dtype == loss.dtype == torch.float32
+
+
+def test_bf16_keeps_fp32_master_weights_and_optimiser_state(hopper_buffer):
+    agent = Agent(small("bf16"), 11, 3)
+    for _ in range(3):
+        metrics = agent.sac_step(hopper_buffer)
+    assert all(np.isfinite(v) for v in metrics.values()), metrics
+    assert all(p.dtype == torch.float32 for p in agent.parameters())
+    for opt in agent.optimizers().values():
+        for state in opt.state.values():
+            assert all(v.dtype == torch.float32 for k, v in state.items() if k != "step")
+
+
+def test_bf16_losses_track_fp32_on_the_same_batches(hopper_buffer):
+    """Same seed, same batches: bf16 and fp32 losses of the first updates agree to bf16 accuracy."""
+    losses = {}
+    for precision in ("fp32", "bf16"):
+        agent = Agent(small(precision), 11, 3)
+        losses[precision] = [agent.sac_step(hopper_buffer) for _ in range(3)]
+    for m32, m16 in zip(losses["fp32"], losses["bf16"]):
+        for key in ("aux_loss", "critic_loss", "actor_loss"):
+            assert m16[key] == pytest.approx(m32[key], rel=0.05, abs=0.02), (key, m32[key], m16[key])
+
+
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_same_seed_same_precision_gives_identical_weights(precision, hopper_buffer):
+    """What `spf reproduce` rests on: an update sequence is deterministic on the CPU at either precision."""
+    hashes = set()
+    for _ in range(2):
+        agent = Agent(small(precision), 11, 3)
+        agent.pretrain(hopper_buffer, 2)
+        for _ in range(3):
+            agent.sac_step(hopper_buffer)
+        hashes.add(state_hash(agent))
+    assert len(hashes) == 1
+
+
+def test_torch_threads_zero_means_every_core_of_this_process():
+    assert resolve_threads(3) == 3
+    assert resolve_threads(0) == len(os.sched_getaffinity(0))
+    before = torch.get_num_threads()
+    try:
+        assert apply_threads(small(torch_threads=0).train) == len(os.sched_getaffinity(0)) == torch.get_num_threads()
+    finally:
+        torch.set_num_threads(before)
+
+
+def test_a_failing_compile_falls_back_to_eager_with_a_warning(caplog):
+    def fn(x):
+        return x * 2
+
+    compiled = _Compiled(fn, "test update")
+
+    def broken(*args):
+        raise torch._dynamo.exc.BackendCompilerFailed(lambda *a: None, RuntimeError("no C++ compiler"))
+
+    compiled.compiled = broken
+    with caplog.at_level(logging.WARNING, logger="spf.runtime"):
+        assert torch.equal(compiled(torch.ones(2)), torch.full((2,), 2.0))
+        assert torch.equal(compiled(torch.ones(2)), torch.full((2,), 2.0))
+    assert [r.getMessage() for r in caplog.records if "runs eagerly" in r.getMessage()] != []
+    assert compiled.compiled is None
+
+
+@pytest.mark.slow
+def test_compiled_bf16_updates_train_and_stay_deterministic(hopper_buffer):
+    """torch.compile (inductor) of the aux and SAC losses in bf16: finite, close to eager, same bits twice.
+
+    The second agent reuses the first one's compiled code only through inductor's on-disk cache, as a
+    `spf reproduce` process would.
+    """
+    code = """
+import sys, torch
+from spf_core.agent import Agent
+from spf_core.checkpoint import state_hash
+from tests.test_precision import small
+from tests.test_core_updates import filled_buffer
+buf = filled_buffer("Hopper-v5", 600)
+torch.set_num_threads(1)
+agent = Agent(small("bf16", compile=True), 11, 3)
+agent.pretrain(buf, 2)
+m = [agent.sac_step(buf) for _ in range(3)][-1]
+assert agent.runtime.compiling and all(v == v for v in m.values()), m
+print(state_hash(agent), m["aux_loss"], m["critic_loss"])
+"""
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    runs = [subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=900, cwd=root)
+            for _ in range(2)]
+    for r in runs:
+        assert r.returncode == 0, r.stderr[-3000:]
+    first, second = (r.stdout.split() for r in runs)
+    assert first[0] == second[0]  # identical weights from two processes
+    eager = Agent(small("bf16"), 11, 3)
+    eager.pretrain(hopper_buffer, 2)
+    m = [eager.sac_step(hopper_buffer) for _ in range(3)][-1]
+    assert float(first[1]) == pytest.approx(m["aux_loss"], rel=0.1, abs=0.05)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("aux", ["raw", "spf"])
+def test_sac_learns_pendulum_in_bf16(aux):
+    """The learning tests' thresholds hold with precision=bf16 (same seeds, same budget)."""
+    cfg = make_config("Pendulum-v1", "sac", aux, "small", overrides={"train": {
+        "total_steps": 5000, "warmup_steps": 1000, "eval_interval": 5000, "eval_episodes": 5, "seed": 0,
+        "precision": "bf16"}})
+    assert run_local(cfg).evals[-1].mean_return > -300
