@@ -103,21 +103,27 @@ def test_torch_threads_zero_means_every_core_of_this_process():
         torch.set_num_threads(before)
 
 
-def test_a_failing_compile_falls_back_to_eager_with_a_warning(caplog):
+def test_without_a_cxx_compiler_compile_warns_and_runs_eagerly(monkeypatch, caplog):
+    """Inductor with a C++ compiler that does not exist: a warning names the cause, results are eager ones."""
+    import spf_core.runtime as runtime
+
+    monkeypatch.setattr(torch._inductor.config.cpp, "cxx", ("spf-no-such-c++-compiler",))
+    monkeypatch.setattr(runtime, "_probe", {})
+    scale = float(np.random.default_rng().uniform(2, 3))  # a graph no cache holds
+
     def fn(x):
-        return x * 2
+        return torch.sin(x) * scale + 1
 
-    compiled = _Compiled(fn, "test update")
-
-    def broken(*args):
-        raise torch._dynamo.exc.BackendCompilerFailed(lambda *a: None, RuntimeError("no C++ compiler"))
-
-    compiled.compiled = broken
+    x = torch.linspace(0, 1, 7)
     with caplog.at_level(logging.WARNING, logger="spf.runtime"):
-        assert torch.equal(compiled(torch.ones(2)), torch.full((2,), 2.0))
-        assert torch.equal(compiled(torch.ones(2)), torch.full((2,), 2.0))
-    assert [r.getMessage() for r in caplog.records if "runs eagerly" in r.getMessage()] != []
-    assert compiled.compiled is None
+        assert not runtime.compile_available(torch.device("cpu"))
+        wrapped = _Compiled(fn, "test update")
+        assert torch.equal(wrapped(x), fn(x))
+        assert torch.equal(wrapped(x), fn(x))
+    messages = [r.getMessage() for r in caplog.records]
+    assert any("torch.compile is unavailable" in m for m in messages), messages
+    assert any("runs eagerly from now on" in m for m in messages), messages
+    assert wrapped.compiled is None
 
 
 @pytest.mark.slow
