@@ -21,11 +21,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from spf_core.checkpoint import load_checkpoint, restore, save_checkpoint, state_hash
 from spf_core.envs import env_dims
 from spf_core.prediction_quality import RecentEpisodes, predictor_fit
+from spf_core.runtime import apply_threads
 from services.protocol import bus, wire
 from services.protocol.policy_sync import weights_message
 from services.settings import ServiceConfig
@@ -54,7 +54,7 @@ class Learner:
     def __init__(self, cfg: ServiceConfig):
         self.cfg = cfg
         self.rc = rc = cfg.agent.resolve()
-        torch.set_num_threads(rc.train.torch_threads)
+        apply_threads(rc.train)
         self.run_id = cfg.run_id
         self.obs_dim, self.act_dim = env_dims(rc.train.env_id)
         self.core = TrainingCore(rc, self.obs_dim, self.act_dim)

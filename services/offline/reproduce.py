@@ -21,6 +21,7 @@ from spf_core.agent import Agent
 from spf_core.checkpoint import load_checkpoint, state_hash
 from spf_core.config import RunConfig
 from spf_core.envs import env_dims
+from spf_core.runtime import apply_threads
 from services.learner.training import TrainingCore
 from services.protocol import wire
 from services.recording.reader import RecordingError, iter_messages, open_recording, topics_of_stream
@@ -75,7 +76,7 @@ def read_recording(path: str | Path) -> tuple[RunConfig, str, dict[tuple[str, in
 
 def reproduce(path: str | Path) -> Reproduction:
     rc, run, payloads, traces = read_recording(path)
-    torch.set_num_threads(rc.train.torch_threads)
+    apply_threads(rc.train)
     core = TrainingCore(rc, *env_dims(rc.train.env_id), device="cpu")
     recorded_hash, n_ops = None, 0
 
