@@ -14,6 +14,7 @@ import typer
 
 from spf_core.config import RunConfig, deep_merge, make_config, parse_override
 
+from .experiments.cli import register as register_experiment_commands
 from .offline_cli import register as register_offline_commands
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="SPF: distributed RL with Fourier state-sequence representations.")
@@ -43,9 +44,22 @@ def build_run_config(env: str, algo: str, aux: str, preset: str, steps: Optional
     for text in sets:
         overrides = deep_merge(overrides, parse_override(text))
     try:
-        return make_config(env, algo, aux, preset, tuple(ablations), overrides)
+        cfg = make_config(env, algo, aux, preset, tuple(ablations), overrides)
     except ValueError as exc:  # pydantic's ValidationError is a ValueError and names the field
         raise typer.BadParameter(str(exc)) from exc
+    check_env_or_exit(cfg.train.env_id)
+    return cfg
+
+
+def check_env_or_exit(env_id: str) -> None:
+    """The recipe's task must exist and have Box actions; else one line on stderr, exit 2, nothing started."""
+    from spf_core.envs import check_env
+
+    try:
+        check_env(env_id)
+    except ValueError as exc:
+        typer.echo(f"spf: {exc}; nothing was started", err=True)
+        raise typer.Exit(2) from exc
 
 
 @app.command()
@@ -113,10 +127,12 @@ def settings_or_exit(config: Optional[str], flags: dict):
     from .settings import ConfigError, load_settings
 
     try:
-        return load_settings(config, flags)
+        cfg = load_settings(config, flags)
     except ConfigError as exc:
         typer.echo(f"spf: {exc}", err=True)
         raise typer.Exit(2) from exc
+    check_env_or_exit(cfg.agent.env)
+    return cfg
 
 
 def run_service(start) -> None:
@@ -208,7 +224,12 @@ def up(config: Optional[str] = ConfigOpt, run_id: Optional[str] = RunIdOpt, env:
        steps: Optional[int] = StepsOpt, seed: Optional[int] = SvcSeedOpt, device: Optional[str] = SvcDeviceOpt,
        ablation: list[str] = AblationOpt, set_: list[str] = SetOpt,
        actors: int = typer.Option(2, "--actors", min=1, help="Number of actor processes."),
-       run_dir: str = typer.Option("runs", "--run-dir", help="Logs, MCAP files and checkpoints go under <run-dir>/<run-id>/.")) -> None:
+       run_dir: str = typer.Option("runs", "--run-dir", help="Logs, MCAP files and checkpoints go under <run-dir>/<run-id>/."),
+       resume: bool = typer.Option(False, "--resume", help="The learner continues from <run-dir>/<run-id>/checkpoints/latest.pt."),
+       router: Optional[str] = typer.Option(None, "--router", help="Join this running Zenoh router (e.g. tcp/127.0.0.1:7447) "
+                                            "instead of starting one; spf sweep shares one router between its runs."),
+       tensorboard: Optional[str] = typer.Option(None, "--tensorboard", help="Also write TensorBoard event files to "
+                                                 "DIR/<run-id>/, live from the bus (a subscriber process).")) -> None:
     """The whole topology on this machine: Zenoh router on loopback, recorder, learner, N actors."""
     from pathlib import Path
 
@@ -222,15 +243,17 @@ def up(config: Optional[str] = ConfigOpt, run_id: Optional[str] = RunIdOpt, env:
         cfg.run_id = default_run_id()
     base = Path(run_dir) / cfg.run_id
     cfg.learner.checkpoint_dir = str(base / "checkpoints")
+    cfg.learner.checkpoint_per_run = False
+    cfg.learner.resume = cfg.learner.resume or resume
     cfg.recorder.log_dir = str(base)
     console = Console()
     rc = cfg.agent.resolve()
     console.print(f"[bold]spf up[/] run {cfg.run_id}: {rc.train.env_id} {rc.algo}-{rc.aux.kind} preset={rc.preset} "
                   f"steps={rc.train.total_steps} actors={actors}")
     base.mkdir(parents=True, exist_ok=True)
-    code = Topology(cfg, actors, base, console).run()
+    code = Topology(cfg, actors, base, console, router=router, tensorboard=tensorboard).run()
     mcaps = sorted(base.glob("*.mcap"))
-    console.print(f"recording: {mcaps[-1] if mcaps else 'none'}; checkpoint: {base / 'checkpoints' / cfg.run_id / 'latest.pt'}")
+    console.print(f"recording: {mcaps[-1] if mcaps else 'none'}; checkpoint: {base / 'checkpoints' / 'latest.pt'}")
     raise typer.Exit(code)
 
 
@@ -298,6 +321,8 @@ def reproduce(path: str = typer.Argument(..., help="An MCAP file of a whole run 
 
 # replay, learn-offline, eval, recover and plot live in services/offline_cli.py.
 register_offline_commands(app)
+# sweep, export, video and the live TensorBoard writer live in services/experiments/.
+register_experiment_commands(app)
 
 
 def main() -> None:

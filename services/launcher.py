@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -56,7 +57,8 @@ def spf_command(*args: str) -> list[str]:
 def start(name: str, args: list[str], log_dir: Path) -> Service:
     log_path = log_dir / f"{name}.log"
     log = open(log_path, "wb")
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    # Plain tracebacks in service logs: the exception is then one line that `last_error_line` can report.
+    env = dict(os.environ, PYTHONUNBUFFERED="1", TYPER_STANDARD_TRACEBACK="1")
     proc = subprocess.Popen(spf_command(*args), stdout=log, stderr=subprocess.STDOUT, env=env,
                             start_new_session=True)  # Ctrl-C reaches the launcher only; it stops the rest in order
     return Service(name, proc, log_path)
@@ -103,10 +105,15 @@ class Dashboard:
 
 
 class Topology:
-    def __init__(self, cfg: ServiceConfig, actors: int, run_dir: Path, console: Console):
+    """``router``: join that running router instead of starting one; ``tensorboard``: also run the live
+    TensorBoard writer (a bus subscriber like the recorder) into ``<tensorboard>/<run>/``."""
+
+    def __init__(self, cfg: ServiceConfig, actors: int, run_dir: Path, console: Console, router: str | None = None,
+                 tensorboard: str | None = None):
         self.cfg, self.n_actors, self.run_dir, self.console = cfg, actors, run_dir, console
-        self.port = free_port()
-        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.shared_router, self.tensorboard = router, tensorboard
+        self.port = None if router else free_port()
+        self.endpoint = router or f"tcp/127.0.0.1:{self.port}"
         self.services: list[Service] = []
         self.dashboard = Dashboard()
         self.interrupted = False
@@ -122,11 +129,12 @@ class Topology:
         logs = self.run_dir / "logs"
         logs.mkdir(parents=True, exist_ok=True)
         config = str(self.write_config())
-        router = start("router", ["router", "--listen", self.endpoint], logs)
-        self.services.append(router)
-        if not wait_port(self.port, 30):
-            self.console.print(f"[red]router did not start; see {router.log_path}")
-            return self.shutdown(failed=True)
+        if self.shared_router is None:
+            router = start("router", ["router", "--listen", self.endpoint], logs)
+            self.services.append(router)
+            if not wait_port(self.port, 30):
+                self.console.print(f"[red]router did not start; see {router.log_path}")
+                return self.shutdown(failed=True)
         session = bus.open_session(self.cfg.bus.model_copy(update={"mode": "client", "connect": [self.endpoint], "listen": []}))
         try:
             return self._run(session, config, logs)
@@ -143,6 +151,12 @@ class Topology:
         if not self.wait_alive(up, wire.alive_key(run, "recorder", "0"), 60):
             self.console.print("[red]recorder did not come up; see its log")
             return self.shutdown(failed=True)
+        if self.tensorboard:
+            self.services.append(start("tensorboard", ["tensorboard-writer", "--config", config, "--logdir",
+                                                       str(Path(self.tensorboard) / run)], logs))
+            if not self.wait_alive(up, wire.alive_key(run, "tensorboard", "0"), 60):
+                self.console.print("[red]the TensorBoard writer did not come up; see its log")
+                return self.shutdown(failed=True)
         learner = start("learner", ["learner", "--config", config], logs)
         self.services.append(learner)
         for i in range(self.n_actors):
@@ -158,11 +172,12 @@ class Topology:
                     # A failed recorder or actor is reported at the end, but training goes on without it;
                     # with no actor or no router left it cannot, so everything stops.
                     actors = [s for s in self.services if s.name.startswith("actor-")]
-                    router_down = self.services[0].proc.poll() is not None
+                    router_down = any(s.name == "router" and s.proc.poll() is not None for s in self.services)
                     if router_down or all(s.proc.poll() not in (None, 0) for s in actors):
                         failed = True
                         break
                 live.update(self.dashboard.table(total, self.services))
+            failed = failed or learner.proc.returncode not in (None, 0)  # a dead learner: stop the rest at once
         finally:
             signal.signal(signal.SIGINT, previous)
             watcher.undeclare()
@@ -190,6 +205,7 @@ class Topology:
         """Learner, actors and recorder exit on the learner's stop message; the router goes last."""
         router = [s for s in self.services if s.name == "router"]
         others = [s for s in self.services if s.name != "router"]
+        died = [s for s in self.services if s.proc.poll() not in (None, 0)]  # failed by themselves, not stopped by us
         if failed:
             for s in others:
                 if s.proc.poll() is None:
@@ -202,7 +218,9 @@ class Topology:
                 bad["router"] = s.proc.returncode  # it died before we stopped it
             self.stop(s, grace=0)
         if bad or failed:
-            self.console.print(f"[red]services failed: {bad}; logs in {self.run_dir / 'logs'}")
+            for s in died:
+                self.console.print(f"[red]{s.name} exited {s.proc.returncode}: {last_error_line(s.log_path)}", soft_wrap=True)
+            self.console.print(f"[red]services failed: {bad}; logs in {self.run_dir / 'logs'}", soft_wrap=True)
             return 1
         return 0
 
@@ -219,6 +237,25 @@ class Topology:
             except subprocess.TimeoutExpired:
                 s.proc.kill()
                 s.proc.wait()
+
+
+_EXCEPTION_LINE = re.compile(r"^([A-Za-z_][\w.]*(Error|Exception|Exit|Interrupt|Warning)|spf)\b:")
+
+
+def last_error_line(log_path: Path, tail_bytes: int = 64 * 1024) -> str:
+    """The reason a service died, from its log: the last exception line of a traceback, else the last
+    ERROR log line, else the last line; the log's path when it is empty."""
+    try:
+        with open(log_path, "rb") as f:
+            f.seek(max(f.seek(0, os.SEEK_END) - tail_bytes, 0))
+            lines = [line.strip() for line in f.read().decode(errors="replace").splitlines() if line.strip()]
+    except OSError:
+        lines = []
+    for pattern in (_EXCEPTION_LINE.match, lambda line: " ERROR " in line):
+        found = [line for line in lines if pattern(line)]
+        if found:
+            return found[-1]
+    return lines[-1] if lines else f"(no output; see {log_path})"
 
 
 def default_run_id() -> str:

@@ -147,7 +147,8 @@ class Learner:
         self._eval_thread: threading.Thread | None = None
         self._eval_queue: list[int] = []
         self._last_scheduled = -1
-        self.ckpt_path = Path(cfg.learner.checkpoint_dir) / self.run_id / "latest.pt"
+        ckpt_dir = Path(cfg.learner.checkpoint_dir)
+        self.ckpt_path = (ckpt_dir / self.run_id if cfg.learner.checkpoint_per_run else ckpt_dir) / "latest.pt"
         if cfg.learner.resume:
             self.resume()
 

@@ -178,10 +178,7 @@ def eval_policy(path: Optional[Path] = typer.Argument(None, help="A recording ho
     """Evaluate a recorded policy version or a checkpoint with the deterministic policy."""
     from . import offline
 
-    if (path is None) == (checkpoint is None):
-        raise fail("give either a recording (RUN.mcap [--version V]) or --checkpoint PATH")
-    if version is not None and version != "latest" and not version.isdigit():
-        raise fail(f"--version {version!r} must be a non-negative integer or 'latest'")
+    require_policy_source(path, checkpoint, version)
     try:
         if checkpoint is not None:
             summary = offline.evaluate_checkpoint(checkpoint, episodes, seed)
@@ -190,6 +187,14 @@ def eval_policy(path: Optional[Path] = typer.Argument(None, help="A recording ho
     except ValueError as error:  # RecordingError, WeightsMismatch, a refused checkpoint
         raise fail(str(error), code=1) from None
     typer.echo(_format_eval(summary))
+
+
+def require_policy_source(path: Optional[Path], checkpoint: Optional[Path], version: Optional[str]) -> None:
+    """A policy comes from exactly one of a recording (with an optional version) and a checkpoint."""
+    if (path is None) == (checkpoint is None):
+        raise fail("give either a recording (RUN.mcap [--version V]) or --checkpoint PATH")
+    if version is not None and version != "latest" and not version.isdigit():
+        raise fail(f"--version {version!r} must be a non-negative integer or 'latest'")
 
 
 def _format_eval(summary) -> str:

@@ -56,7 +56,8 @@ class LearnerSettings(Section):
 
     weights_every: int = Field(50, ge=1, description="Publish policy weights every this many RL updates.")
     checkpoint_every: int = Field(5000, ge=1, description="Checkpoint every this many RL updates (and at shutdown).")
-    checkpoint_dir: str = Field("runs/checkpoints", description="Checkpoints go to <checkpoint_dir>/<run_id>/.")
+    checkpoint_dir: str = Field("runs/checkpoints", description="Checkpoints go to <checkpoint_dir>/<run_id>/latest.pt.")
+    checkpoint_per_run: bool = Field(True, description="Off: checkpoints go to <checkpoint_dir>/latest.pt (spf up: runs/<run>/checkpoints/).")
     resume: bool = Field(False, description="Continue from the latest checkpoint of this run id.")
     free_running: bool = Field(False, description="SAC: update as fast as possible instead of the paper's update-to-data ratio.")
     credit_window: int = Field(256, ge=1, description="Env steps actors may run ahead of the learner's updates, per actor.")

@@ -5,6 +5,7 @@ distributed actors both step envs through it, so the two are measured on the sam
 """
 from __future__ import annotations
 
+import difflib
 import warnings
 from dataclasses import dataclass, field
 from typing import Callable
@@ -15,9 +16,9 @@ import numpy as np
 ActFn = Callable[[np.ndarray], tuple[np.ndarray, float]]
 
 
-def make_env(env_id: str) -> gym.Env:
-    """gym.make(env_id) with a Box action space rescaled to [-1, 1] (agents all act in that box)."""
-    env = gym.make(env_id)
+def make_env(env_id: str, **make_kwargs) -> gym.Env:
+    """gym.make(env_id, **make_kwargs) with a Box action space rescaled to [-1, 1] (agents all act in that box)."""
+    env = gym.make(env_id, **make_kwargs)
     space = env.action_space
     if not isinstance(space, gym.spaces.Box):
         raise ValueError(f"{env_id} has a {type(space).__name__} action space; spf needs continuous (Box) actions")
@@ -26,6 +27,23 @@ def make_env(env_id: str) -> gym.Env:
             warnings.simplefilter("ignore", UserWarning)
             env = gym.wrappers.RescaleAction(env, -1.0, 1.0)
     return env
+
+
+def check_env(env_id: str) -> None:
+    """Raise ValueError unless `env_id` is a registered task with Box actions (what every service checks at start).
+
+    An unknown id names the closest registered ids; a task that cannot be built says why.
+    """
+    registered = list(gym.envs.registry)
+    if env_id not in gym.envs.registry:
+        close = difflib.get_close_matches(env_id, registered, n=3, cutoff=0.6)
+        hint = f"closest registered ids: {', '.join(close)}" if close else "see gymnasium.pprint_registry() for the registered ids"
+        raise ValueError(f"unknown env id {env_id!r}; {hint}")
+    try:
+        env = make_env(env_id)
+    except gym.error.Error as exc:  # a missing optional dependency (box2d, ...) and the like
+        raise ValueError(f"{env_id} cannot be created: {exc}") from exc
+    env.close()
 
 
 def env_dims(env_id: str) -> tuple[int, int]:

@@ -66,7 +66,7 @@ def record_run(tmp_path_factory, run_id: str, seed: int) -> RecordedRun:
     logs = "\n".join(f"--- {p.name}\n{p.read_text(errors='replace')[-2000:]}" for p in (base / run_id / "logs").glob("*.log"))
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:] + logs
     mcaps = sorted((base / run_id).glob("*.mcap"))
-    checkpoint = base / run_id / "checkpoints" / run_id / "latest.pt"
+    checkpoint = base / run_id / "checkpoints" / "latest.pt"
     assert mcaps and checkpoint.exists(), logs
     return RecordedRun(mcaps[-1], checkpoint)
 

@@ -22,7 +22,7 @@ def recorded_run(tmp_path_factory):
                "--set", "train.pretrain_updates=50", "--set", "train.eval_interval=800", "--set", "train.eval_episodes=1")
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
     (mcap,) = (base / "repro").glob("*.mcap")
-    return mcap, base / "repro" / "checkpoints" / "repro" / "latest.pt"
+    return mcap, base / "repro" / "checkpoints" / "latest.pt"
 
 
 def test_reproduce_gives_identical_final_weights(recorded_run):

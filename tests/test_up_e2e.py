@@ -38,7 +38,7 @@ def read_messages(path: Path, encoding: str | None = "msgpack"):
 
 def test_every_transition_sent_was_received_exactly_once(run):
     base, mcap_path, _ = run
-    state = load_checkpoint(base / "checkpoints" / "e2e" / "latest.pt")
+    state = load_checkpoint(base / "checkpoints" / "latest.pt")
     extra = state["extra"]
     assert extra["env_steps"] == STEPS
     per_actor = {actor: (received, next_seq) for actor, (_, received, next_seq) in extra["actors"].items()}

@@ -1,0 +1,197 @@
+"""The experiment commands of the `spf` CLI: sweep, export, video, and the live TensorBoard writer.
+
+    spf sweep --env Hopper-v5 --algo sac --aux raw,ofe,spf --seeds 0-2 --steps 200000 --parallel 2 --out runs/hopper
+    spf sweep report runs/hopper [-o docs/results]
+    spf export tensorboard RUN.mcap... --logdir tb/        spf export csv RUN.mcap... -o csv/
+    spf video --checkpoint latest.pt -o hopper.mp4          spf video RUN.mcap --version latest -o hopper.mp4
+    spf tensorboard-writer --config service.json --logdir DIR     (what `spf up --tensorboard DIR` starts)
+
+`register(app)` adds them to the main app; heavy imports happen inside the commands.
+"""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+sweep_app = typer.Typer(help="Variants x seeds through `spf up`, resumable, with a live table; `report` for the results.")
+export_app = typer.Typer(no_args_is_help=True, help="Recordings to TensorBoard event files or CSV tables.")
+
+
+def register(app: typer.Typer) -> None:
+    """Add the experiment commands to the main `spf` app."""
+    app.add_typer(sweep_app, name="sweep")
+    app.add_typer(export_app, name="export")
+    app.command("video")(video)
+    app.command("tensorboard-writer", hidden=True)(tensorboard_writer)
+
+
+def fail(message: str, code: int = 2) -> typer.Exit:
+    typer.echo(f"spf: {message}", err=True)
+    return typer.Exit(code)
+
+
+# ---- sweep -------------------------------------------------------------------------------------------------------
+@sweep_app.callback(invoke_without_command=True)
+def sweep(ctx: typer.Context,
+          env: str = typer.Option("HalfCheetah-v5", "--env", help="gymnasium task id."),
+          algo: str = typer.Option("sac", "--algo", help="Comma-separated: sac, ppo."),
+          aux: str = typer.Option("raw,ofe,spf", "--aux", help="Comma-separated: raw, ofe, spf, sta1, stan, rew1, rewft."),
+          seeds: str = typer.Option("0", "--seeds", help="Seeds: 0-2, or 0,3,5-6."),
+          steps: Optional[int] = typer.Option(None, "--steps", min=1, help="Env steps per run (default: the preset's)."),
+          preset: str = typer.Option("small", "--preset", help="paper or small."),
+          actors: int = typer.Option(2, "--actors", min=1, help="Actor processes per run."),
+          parallel: int = typer.Option(1, "--parallel", min=1, help="Runs at once."),
+          out: Path = typer.Option(Path("runs/sweep"), "--out", help="Folder of the sweep: <out>/<run>/ per run."),
+          set_: list[str] = typer.Option([], "--set", help="Override for every run: section.field=value (repeatable)."),
+          ablation: list[str] = typer.Option([], "--ablation", help="Ablation for every run (repeatable)."),
+          tensorboard: bool = typer.Option(False, "--tensorboard", help="Live TensorBoard event files in <out>/tensorboard/<run>/."),
+          checkpoint_every: Optional[int] = typer.Option(None, "--checkpoint-every", min=1,
+                                                         help="Learner checkpoints every this many updates (default 5000): "
+                                                              "how much an interrupted run can lose.")) -> None:
+    """Run every (algo, aux, seed) of one task through the distributed system, then write the report."""
+    if ctx.invoked_subcommand is not None:
+        return
+    from rich.console import Console
+
+    from . import sweep as sweeps
+
+    try:
+        spec = sweeps.SweepSpec(env, sweeps.parse_list(algo, "algo"), sweeps.parse_list(aux, "aux"),
+                                sweeps.parse_seeds(seeds), steps, preset, actors, parallel, list(set_), list(ablation),
+                                tensorboard, checkpoint_every)
+    except ValueError as error:
+        raise fail(str(error)) from None
+    console = Console(width=None if sys.stdout.isatty() else 120)  # a log file gets whole rows
+    runs = sweeps.plan(spec)
+    console.print(f"[bold]spf sweep[/] {len(runs)} runs ({len(spec.algos) * len(spec.auxes)} variants x "
+                  f"{len(spec.seeds)} seeds) of {env}, {parallel} at once, in {out}", soft_wrap=True)
+    try:
+        code = sweeps.Sweep(spec, out, console).run()
+    except ValueError as error:  # a bad recipe: nothing was started
+        raise fail(f"{error}; nothing was started") from None
+    if code == 130:
+        console.print("interrupted; run the same command again to resume")
+        raise typer.Exit(code)
+    _report(out, None)
+    raise typer.Exit(code)
+
+
+@sweep_app.command("report")
+def sweep_report(folder: Path = typer.Argument(..., help="A sweep's --out folder (or a folder of recordings)."),
+                 dest: Optional[Path] = typer.Option(None, "--out", "-o", help="Where to write (default: the folder).")) -> None:
+    """results.md + results.csv (per variant), runs.csv, curves/<run>.csv and curves.png, from the recordings alone."""
+    _report(folder, dest)
+
+
+def _report(folder: Path, dest: Optional[Path]) -> None:
+    from . import sweep as sweeps
+
+    try:
+        report = sweeps.write_report(folder, dest)
+    except ValueError as error:
+        raise fail(str(error), code=1) from None
+    typer.echo(report.markdown.read_text())
+    typer.echo(f"wrote {report.markdown}, {report.variants_csv}, {report.runs_csv}, {len(report.curves)} curve CSVs"
+               + (f", {report.figure}" if report.figure else ""))
+
+
+# ---- export ------------------------------------------------------------------------------------------------------
+@export_app.command("tensorboard")
+def export_tensorboard(paths: list[Path] = typer.Argument(..., help="Recordings (files of one run are merged)."),
+                       logdir: Path = typer.Option(..., "--logdir", help="TensorBoard log dir: <logdir>/<run>/ per run.")) -> None:
+    """Every metrics, episode and eval stream as TensorBoard scalars (<service>/<name>, step = global env steps)."""
+    from . import export
+
+    try:
+        counts = export.export_tensorboard(paths, logdir)
+    except (ValueError, RuntimeError) as error:
+        raise fail(str(error), code=1) from None
+    for run, n in counts.items():
+        typer.echo(f"{run}: {n} scalars -> {logdir / run}")
+    typer.echo(f"view with: tensorboard --logdir {logdir}")
+
+
+@export_app.command("csv")
+def export_csv(paths: list[Path] = typer.Argument(..., help="Recordings (files of one run are merged)."),
+               out: Path = typer.Option(..., "--out", "-o", help="Folder: <out>/<run>/<group>.csv per run.")) -> None:
+    """Every metrics, episode and eval stream as CSV: one file per service, columns wall_s, global_env_steps, values."""
+    from . import export
+
+    try:
+        written = export.export_csv(paths, out)
+    except ValueError as error:
+        raise fail(str(error), code=1) from None
+    for run, files in written.items():
+        typer.echo(f"{run}: {', '.join(str(p) for p in files)}")
+
+
+# ---- video -------------------------------------------------------------------------------------------------------
+def video(path: Optional[Path] = typer.Argument(None, help="A recording holding Weights messages."),
+          version: Optional[str] = typer.Option(None, "--version", help="Weights version, or 'latest' (default with a recording)."),
+          checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="Render this checkpoint's policy instead."),
+          out: Path = typer.Option(Path("policy.mp4"), "--out", "-o", help="MP4 to write."),
+          episodes: int = typer.Option(3, "--episodes", min=1, help="Episodes to render."),
+          max_steps: int = typer.Option(1000, "--max-steps", min=1, help="Longest episode to render."),
+          seed: Optional[int] = typer.Option(None, "--seed", help="First env seed (default: the learner's evaluation seed)."),
+          fps: int = typer.Option(30, "--fps", min=1, help="Frames per second."),
+          width: int = typer.Option(480, "--width", min=16, help="Frame width (pixels)."),
+          height: int = typer.Option(320, "--height", min=16, help="Frame height (pixels)."),
+          still: Optional[Path] = typer.Option(None, "--still", help="Also save the first episode's last frame as PNG.")) -> None:
+    """Render deterministic episodes of a policy headless (MuJoCo offscreen) to an MP4 with the return drawn on it."""
+    from .video import use_offscreen_gl
+
+    use_offscreen_gl()  # before anything imports mujoco
+    from services import offline
+    from services.offline_cli import require_policy_source
+
+    from .video import VideoError, render_video
+
+    require_policy_source(path, checkpoint, version)
+    try:
+        if checkpoint is not None:
+            agent, _ = offline.agent_from_checkpoint(checkpoint)
+            policy, cfg, what = agent.policy, agent.cfg, f"{checkpoint.name}"
+        else:
+            policy, cfg, msg = offline.policy_from_recording(offline.open_recording(path), version or "latest")
+            what = f"v{msg.version}"
+        seed = cfg.train.seed + offline.EVAL_SEED_OFFSET if seed is None else seed
+        title = f"{cfg.train.env_id} {cfg.algo}-{cfg.aux.kind} {what}"
+        result = render_video(offline.deterministic(policy), cfg.train.env_id, out, episodes=episodes, seed=seed,
+                              max_steps=max_steps, fps=fps, width=width, height=height, title=title, still=still)
+    except (ValueError, VideoError) as error:
+        raise fail(str(error), code=1) from None
+    typer.echo(f"wrote {result.path}: {result.frames} frames, {episodes} episodes (MUJOCO_GL={result.gl}), returns "
+               + ", ".join(f"{r:.1f}" for r in result.returns))
+
+
+# ---- the live TensorBoard writer (a service of `spf up --tensorboard`) --------------------------------------------
+def tensorboard_writer(config: Optional[str] = typer.Option(None, "--config", help="Service config file (as spf up writes)."),
+                       run_id: Optional[str] = typer.Option(None, "--run-id", help="Run id."),
+                       connect: list[str] = typer.Option([], "--connect", help="Zenoh endpoint to connect to (repeatable)."),
+                       logdir: Path = typer.Option(..., "--logdir", help="Event files go here.")) -> None:
+    """Write a live run's metrics, episodes and evaluations as TensorBoard scalars until the run stops."""
+    import logging
+
+    from services.bus import BusError
+    from services.settings import ConfigError, load_settings
+
+    from .live import run_tensorboard_writer
+
+    flags: dict = {}
+    if run_id is not None:
+        flags["run_id"] = run_id
+    if connect:
+        flags["bus"] = {"connect": connect, "mode": "client"}
+    try:
+        cfg = load_settings(config, flags)
+    except ConfigError as error:
+        raise fail(str(error)) from None
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    try:
+        code = run_tensorboard_writer(cfg, str(logdir))
+    except BusError as error:
+        raise fail(str(error), code=3) from None
+    raise typer.Exit(code)

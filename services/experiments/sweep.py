@@ -1,0 +1,546 @@
+"""`spf sweep`: every (variant, seed) through the real distributed system, then a results table and curves.
+
+    spf sweep --env Hopper-v5 --algo sac --aux raw,ofe,spf --seeds 0-2 --steps 200000 --parallel 2 --out runs/hopper
+    spf sweep report runs/hopper
+
+Each run is an `spf up` subprocess with its own run id (``<env>-<algo>-<aux>-s<seed>``) and its own folder
+``<out>/<run>/`` (logs, MCAP recording, checkpoints), all joining one Zenoh router that the sweep starts
+(run ids keep their key spaces apart: ``spf/<run>/**``). The sweep watches every run's learner metrics
+and evaluations on that router for one live table. It is resumable: a run that finished has
+``<out>/<run>/sweep-done.json`` and is skipped; a run with a checkpoint resumes from it (the learner's
+``--resume``); any other is started afresh (recordings of an attempt that left no checkpoint are moved
+to ``<out>/<run>/abandoned/``). Ctrl-C stops the running runs cleanly (each learner checkpoints).
+
+The report is made from the recordings alone (``<out>/*/*.mcap``, read through ``services.offline``).
+"""
+from __future__ import annotations
+
+import csv
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from collections import deque
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Iterable
+
+import numpy as np
+from rich.console import Console
+from rich.live import Live
+from rich.table import Table
+
+from services import bus, offline, wire
+from services.launcher import free_port, last_error_line, wait_port
+from services.recorder import inspect_mcap
+
+DONE_MARKER = "sweep-done.json"
+SPEC_FILE = "sweep.json"
+SPS_WINDOW_S = 15.0
+
+
+# ---- the plan ------------------------------------------------------------------------------------------------
+def parse_seeds(text: str) -> list[int]:
+    """``"0-2"`` -> [0, 1, 2]; ``"0,3,5-6"`` -> [0, 3, 5, 6]."""
+    seeds: list[int] = []
+    for part in text.split(","):
+        part = part.strip()
+        m = re.fullmatch(r"(\d+)(?:-(\d+))?", part)
+        if not m or (m.group(2) is not None and int(m.group(2)) < int(m.group(1))):
+            raise ValueError(f"--seeds {text!r}: use numbers and ranges such as 0-2 or 0,3,5-6")
+        seeds.extend(range(int(m.group(1)), int(m.group(2) or m.group(1)) + 1))
+    return list(dict.fromkeys(seeds))
+
+
+def parse_list(text: str, what: str) -> list[str]:
+    items = [x.strip() for x in text.split(",") if x.strip()]
+    if not items:
+        raise ValueError(f"--{what} {text!r} names nothing")
+    return items
+
+
+@dataclass
+class SweepSpec:
+    """What to run: the product algos x auxes x seeds on one task, and how."""
+
+    env: str
+    algos: list[str]
+    auxes: list[str]
+    seeds: list[int]
+    steps: int | None = None
+    preset: str = "small"
+    actors: int = 2
+    parallel: int = 1
+    sets: list[str] = field(default_factory=list)
+    ablations: list[str] = field(default_factory=list)
+    tensorboard: bool = False
+    checkpoint_every: int | None = None
+
+
+@dataclass(frozen=True)
+class PlannedRun:
+    run_id: str
+    algo: str
+    aux: str
+    seed: int
+
+
+def run_id_for(env: str, algo: str, aux: str, seed: int) -> str:
+    """``Hopper-v5-sac-spf-s0``: letters, digits, '-' and '_' only (it is a key-expression chunk)."""
+    return re.sub(r"[^A-Za-z0-9_-]", "-", f"{env}-{algo}-{aux}-s{seed}")
+
+
+def plan(spec: SweepSpec) -> list[PlannedRun]:
+    """Seeds outermost, so that with --parallel 1 every variant has a first seed early."""
+    return [PlannedRun(run_id_for(spec.env, algo, aux, seed), algo, aux, seed)
+            for seed in spec.seeds for algo in spec.algos for aux in spec.auxes]
+
+
+def recipe_flags(spec: SweepSpec, run: PlannedRun) -> dict:
+    """The run's agent recipe as ServiceConfig flags (what `spf up` builds from its command line)."""
+    from spf_core.config import deep_merge, parse_override
+
+    agent: dict = {"env": spec.env, "algo": run.algo, "aux": run.aux, "preset": spec.preset, "seed": run.seed}
+    if spec.steps is not None:
+        agent["steps"] = spec.steps
+    if spec.ablations:
+        agent["ablations"] = list(spec.ablations)
+    for text in spec.sets:
+        agent["overrides"] = deep_merge(agent.get("overrides", {}), parse_override(text))
+    return {"run_id": run.run_id, "agent": agent}
+
+
+def validate(spec: SweepSpec) -> dict[str, int]:
+    """Resolve every run's recipe and check the task before anything starts; {run: total steps}.
+
+    Raises ValueError naming the run and the problem."""
+    from spf_core.envs import check_env
+
+    from services.settings import ConfigError, load_settings
+
+    check_env(spec.env)
+    totals = {}
+    for run in plan(spec):
+        try:
+            totals[run.run_id] = load_settings(None, recipe_flags(spec, run)).agent.resolve().train.total_steps
+        except ConfigError as exc:
+            raise ValueError(f"run {run.run_id}: {exc}") from exc
+    return totals
+
+
+def run_state(out: Path, run_id: str) -> str:
+    """``done`` (finished in an earlier sweep), ``resume`` (has a checkpoint) or ``new``."""
+    folder = out / run_id
+    if (folder / DONE_MARKER).exists():
+        return "done"
+    if (folder / "checkpoints" / "latest.pt").exists():
+        return "resume"
+    return "new"
+
+
+def up_command(spec: SweepSpec, run: PlannedRun, out: Path, router: str, resume: bool) -> list[str]:
+    cmd = [sys.executable, "-m", "services.cli", "up", "--env", spec.env, "--algo", run.algo, "--aux", run.aux,
+           "--preset", spec.preset, "--seed", str(run.seed), "--actors", str(spec.actors), "--run-id", run.run_id,
+           "--run-dir", str(out), "--router", router]
+    if spec.steps is not None:
+        cmd += ["--steps", str(spec.steps)]
+    for text in spec.sets:
+        cmd += ["--set", text]
+    for name in spec.ablations:
+        cmd += ["--ablation", name]
+    if resume:
+        cmd.append("--resume")
+    if spec.tensorboard:
+        cmd += ["--tensorboard", str(out / "tensorboard")]
+    return cmd
+
+
+# ---- progress from the bus ---------------------------------------------------------------------------------------
+@dataclass
+class RunProgress:
+    total: int
+    status: str = "pending"
+    env_steps: int = 0
+    eval_return: float | None = None
+    eval_steps: int = 0
+    started: float | None = None
+    wall_s: float = 0.0
+    note: str = ""
+    samples: deque = field(default_factory=lambda: deque(maxlen=256))
+
+    def sps(self) -> float | None:
+        """Env steps per second over the last SPS_WINDOW_S seconds of learner metrics."""
+        if len(self.samples) < 2:
+            return None
+        t1, s1 = self.samples[-1]
+        t0, s0 = next(((t, s) for t, s in self.samples if t1 - t <= SPS_WINDOW_S), self.samples[0])
+        return (s1 - s0) / (t1 - t0) if t1 > t0 and s1 > s0 else None
+
+    def eta_s(self) -> float | None:
+        rate = self.sps()
+        return (self.total - self.env_steps) / rate if rate else None
+
+
+class SweepBoard:
+    """Every run's progress, fed by learner metrics and evaluations on the shared router."""
+
+    def __init__(self, totals: dict[str, int]):
+        self.runs = {run: RunProgress(total) for run, total in totals.items()}
+
+    def on_message(self, key: str, payload: bytes) -> None:
+        try:
+            run, stream, who = wire.parse_key(key)
+            progress = self.runs.get(run)
+            if progress is None:
+                return
+            if stream == "metrics" and who == "learner":
+                steps = wire.decode(payload, wire.Metrics, run).values.get("env_steps")
+                if steps is not None:
+                    progress.env_steps = int(steps)
+                    progress.samples.append((time.monotonic(), int(steps)))
+            elif stream == "eval":
+                msg = wire.decode(payload, wire.Eval, run)
+                if msg.returns:
+                    progress.eval_return, progress.eval_steps = float(np.mean(msg.returns)), msg.env_steps
+        except (ValueError, wire.WireError):
+            pass  # the services count bad messages; the table skips them
+
+    def eta_s(self, parallel: int) -> float | None:
+        rates = [r.sps() for r in self.runs.values() if r.status == "running" and r.sps()]
+        left = [r for r in self.runs.values() if r.status in ("pending", "running", "starting")]
+        if not left:
+            return 0.0
+        if not rates:
+            return None
+        return sum(r.total - r.env_steps for r in left) / (float(np.mean(rates)) * min(parallel, len(left)))
+
+    def table(self, title: str, parallel: int) -> Table:
+        done = sum(r.status in ("done", "skipped") for r in self.runs.values())
+        t = Table(title=f"{title}: {done}/{len(self.runs)} done, ETA {format_s(self.eta_s(parallel))}")
+        for name, justify in (("run", "left"), ("status", "left"), ("env steps", "right"), ("steps/s", "right"),
+                              ("eval return", "right"), ("ETA", "right")):
+            t.add_column(name, justify=justify, no_wrap=True)
+        for run, r in self.runs.items():
+            sps = r.sps()
+            running = r.status == "running"
+            t.add_row(run, r.status + (f" ({r.note})" if r.note else ""),
+                      f"{r.env_steps:,}/{r.total:,} {100 * r.env_steps / max(r.total, 1):3.0f}%",
+                      "-" if sps is None or not running else f"{sps:.0f}",
+                      "-" if r.eval_return is None else f"{r.eval_return:.1f} @{r.eval_steps:,}",
+                      format_s(r.eta_s()) if running else ("0s" if r.status in ("done", "skipped") else "-"))
+        return t
+
+
+def format_s(seconds: float | None) -> str:
+    if seconds is None:
+        return "-"
+    seconds = int(seconds)
+    return f"{seconds // 3600}h{seconds % 3600 // 60:02d}m" if seconds >= 3600 else (
+        f"{seconds // 60}m{seconds % 60:02d}s" if seconds >= 60 else f"{seconds}s")
+
+
+# ---- running -----------------------------------------------------------------------------------------------------
+@dataclass
+class Running:
+    run: PlannedRun
+    proc: subprocess.Popen
+    log_path: Path
+    started: float
+
+
+class Sweep:
+    def __init__(self, spec: SweepSpec, out: Path, console: Console):
+        self.spec, self.out, self.console = spec, out, console
+        self.runs = plan(spec)
+        self.stopping = False
+        self.failed: dict[str, str] = {}
+        self._running: dict[str, Running] = {}
+
+    def run(self) -> int:
+        """Run what is left of the sweep; 0 all finished, 1 a run failed, 130 interrupted."""
+        totals = validate(self.spec)  # raises before anything starts
+        self.out.mkdir(parents=True, exist_ok=True)
+        (self.out / SPEC_FILE).write_text(json.dumps(asdict(self.spec), indent=1))
+        board = SweepBoard(totals)
+        pending = []
+        for run in self.runs:
+            if run_state(self.out, run.run_id) == "done":
+                board.runs[run.run_id].status = "skipped"
+                board.runs[run.run_id].env_steps = totals[run.run_id]
+            else:
+                pending.append(run)
+        if not pending:
+            self.console.print(f"every run of {self.out} has finished; nothing to do")
+            return 0
+        port = free_port()
+        endpoint = f"tcp/127.0.0.1:{port}"
+        router_log = open(self.out / "router.log", "ab")
+        router = subprocess.Popen([sys.executable, "-m", "services.cli", "router", "--listen", endpoint],
+                                  stdout=router_log, stderr=subprocess.STDOUT, start_new_session=True)
+        previous = {sig: signal.signal(sig, self.on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            if not wait_port(port, 30):
+                raise RuntimeError(f"the sweep's Zenoh router did not start; see {self.out / 'router.log'}")
+            session = bus.open_session(bus.BusConfig(mode="client", connect=[endpoint], listen=[]))
+            try:
+                subs = [bus.subscribe(session, f"{wire.KEY_ROOT}/*/{stream}", board.on_message)
+                        for stream in ("metrics/learner", "eval")]
+                self.loop(pending, board, endpoint)
+                for sub in subs:
+                    sub.undeclare()
+            finally:
+                session.close()
+        finally:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+            router.send_signal(signal.SIGTERM)
+            try:
+                router.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                router.kill()
+                router.wait()
+            router_log.close()
+        if self.stopping:
+            return 130
+        return 1 if self.failed else 0
+
+    def on_signal(self, *_: object) -> None:
+        first = not self.stopping
+        self.stopping = True
+        for running in list(self._running.values()):
+            if running.proc.poll() is None:  # first: a clean stop (the learner checkpoints); again: terminate
+                running.proc.send_signal(signal.SIGINT if first else signal.SIGTERM)
+
+    def loop(self, pending: list[PlannedRun], board: SweepBoard, router: str) -> None:
+        title = f"spf sweep {self.out}"
+        with Live(board.table(title, self.spec.parallel), console=self.console, refresh_per_second=1) as live:
+            while (pending and not self.stopping) or self._running:
+                while pending and not self.stopping and len(self._running) < self.spec.parallel:
+                    run = pending.pop(0)
+                    self._running[run.run_id] = self.start(run, board.runs[run.run_id], router)
+                for run_id, running in list(self._running.items()):
+                    if running.proc.poll() is not None:
+                        self.finish(running, board.runs[run_id])
+                        del self._running[run_id]
+                for run_id, running in self._running.items():
+                    r = board.runs[run_id]
+                    if r.status == "starting" and r.samples:
+                        r.status = "running"
+                live.update(board.table(title, self.spec.parallel))
+                time.sleep(0.5)
+            live.update(board.table(title, self.spec.parallel))
+
+    def start(self, run: PlannedRun, progress: RunProgress, router: str) -> Running:
+        folder = self.out / run.run_id
+        state = run_state(self.out, run.run_id)
+        if state == "new":
+            stale = list(folder.glob("*.mcap"))
+            if stale:  # an attempt killed before its first checkpoint: its recording is of no run
+                (folder / "abandoned").mkdir(parents=True, exist_ok=True)
+                for path in stale:
+                    path.rename(folder / "abandoned" / path.name)
+        folder.mkdir(parents=True, exist_ok=True)
+        log_path = folder / "up.log"
+        with open(log_path, "ab") as log:
+            log.write(f"\n==== spf sweep: {'resume' if state == 'resume' else 'start'} {time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime())}\n".encode())
+        log = open(log_path, "ab")
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        if self.spec.checkpoint_every is not None:
+            env["SPF_LEARNER__CHECKPOINT_EVERY"] = str(self.spec.checkpoint_every)
+        proc = subprocess.Popen(up_command(self.spec, run, self.out, router, resume=state == "resume"),
+                                stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True)
+        log.close()
+        progress.status, progress.note = "starting", "resumed" if state == "resume" else ""
+        self.console.print(f"{'resume' if state == 'resume' else 'start'} {run.run_id}", soft_wrap=True)
+        return Running(run, proc, log_path, time.monotonic())
+
+    def finish(self, running: Running, progress: RunProgress) -> None:
+        code = running.proc.returncode
+        progress.wall_s += time.monotonic() - running.started
+        run_id = running.run.run_id
+        if code == 0 and not self.stopping:
+            (self.out / run_id / DONE_MARKER).write_text(json.dumps(
+                {"run": run_id, "exit": 0, "finished_unix_s": time.time()}, indent=1))
+            progress.status, progress.env_steps = "done", progress.total
+            self.console.print(f"done {run_id} in {format_s(progress.wall_s)}", soft_wrap=True)
+        elif self.stopping:
+            progress.status = "stopped"
+            self.console.print(f"stopped {run_id} (resumes from its checkpoint next time)", soft_wrap=True)
+        else:
+            reason = up_failure_line(running.log_path)
+            self.failed[run_id] = reason
+            progress.status, progress.note = "failed", f"exit {code}"
+            self.console.print(f"[red]failed {run_id} (exit {code}): {reason}; log {running.log_path}", soft_wrap=True)
+
+
+def up_failure_line(log_path: Path) -> str:
+    """What `spf up` said about a failed service (``learner exited 1: ...``), else the last error line."""
+    try:
+        lines = log_path.read_text(errors="replace").splitlines()
+    except OSError:
+        return f"(see {log_path})"
+    said = [line.strip() for line in lines if re.match(r"^\s*[\w-]+ exited -?\d+: ", line)]
+    return said[-1] if said else last_error_line(log_path)
+
+
+# ---- the report ----------------------------------------------------------------------------------------------------
+@dataclass
+class EvalPoint:
+    env_steps: int
+    policy_version: int
+    mean_return: float
+    min_return: float
+    max_return: float
+    episodes: int
+
+
+@dataclass
+class RunResult:
+    run: str
+    env_id: str
+    variant: str
+    seed: int
+    files: list[Path]
+    evals: list[EvalPoint]
+    wall_s: float
+
+    @property
+    def final(self) -> EvalPoint | None:
+        return self.evals[-1] if self.evals else None
+
+
+def sweep_recordings(folder: Path) -> list[Path]:
+    """``<folder>/<run>/*.mcap`` (not abandoned attempts), or the .mcap files in ``folder`` itself."""
+    return sorted(folder.glob("*/*.mcap")) or sorted(folder.glob("*.mcap"))
+
+
+def collect_results(paths: Iterable[Path]) -> list[RunResult]:
+    """One result per run id: its evaluations over all its files (a later file wins at the same step), the
+    wall time the recordings span (summed over files: a resumed run's pause does not count)."""
+    by_run: dict[str, list[tuple[offline.Recording, dict]]] = {}
+    for path in dict.fromkeys(Path(p) for p in paths):
+        recording = offline.open_recording(path)
+        by_run.setdefault(recording.run, []).append((recording, inspect_mcap(path)))
+    results = []
+    for run, files in sorted(by_run.items()):
+        files.sort(key=lambda f: f[1]["start_ns"])
+        points: dict[int, EvalPoint] = {}
+        for recording, _ in files:
+            messages = offline.iter_messages(recording.path, offline.topics_of_stream(recording, "eval"))
+            for _, msg in offline.decoded(recording, messages, wire.Eval):
+                if msg.returns:
+                    points[msg.env_steps] = EvalPoint(msg.env_steps, msg.policy_version, float(np.mean(msg.returns)),
+                                                      float(np.min(msg.returns)), float(np.max(msg.returns)),
+                                                      len(msg.returns))
+        first = files[0][0]
+        cfg = first.run_config()
+        results.append(RunResult(run, cfg.train.env_id, offline.variant_label(first), cfg.train.seed,
+                                 [r.path for r, _ in files], [points[s] for s in sorted(points)],
+                                 sum(info["duration_s"] for _, info in files)))
+    return results
+
+
+@dataclass
+class VariantSummary:
+    env_id: str
+    variant: str
+    runs: int
+    final_step: int
+    mean: float
+    low: float
+    high: float
+    wall_s: list[float]
+
+
+def summarise(results: list[RunResult]) -> list[VariantSummary]:
+    groups: dict[tuple[str, str], list[RunResult]] = {}
+    for r in results:
+        if r.final is not None:
+            groups.setdefault((r.env_id, r.variant), []).append(r)
+    out = []
+    for (env_id, variant), runs in sorted(groups.items()):
+        finals = np.array([r.final.mean_return for r in runs])
+        out.append(VariantSummary(env_id, variant, len(runs), min(r.final.env_steps for r in runs), float(finals.mean()),
+                                  float(finals.min()), float(finals.max()), [r.wall_s for r in runs]))
+    return out
+
+
+@dataclass
+class Report:
+    markdown: Path
+    variants_csv: Path
+    runs_csv: Path
+    figure: Path | None
+    curves: list[Path]
+    summaries: list[VariantSummary]
+    results: list[RunResult]
+
+
+def write_report(folder: str | Path, dest: str | Path | None = None) -> Report:
+    """results.md, results.csv (per variant), runs.csv (per run), curves/<run>.csv, curves.png in ``dest``."""
+    from services import plots
+
+    folder = Path(folder)
+    dest = Path(dest) if dest is not None else folder
+    paths = sweep_recordings(folder)
+    if not paths:
+        raise offline.RecordingError(f"no recordings under {folder} (expected <run>/<run>-<time>.mcap)")
+    results = collect_results(paths)
+    summaries = summarise(results)
+    dest.mkdir(parents=True, exist_ok=True)
+    curve_files = []
+    for r in results:
+        path = dest / "curves" / f"{r.run}.csv"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with open(path, "w", newline="") as f:
+            table = csv.writer(f)
+            table.writerow(["env_steps", "policy_version", "mean_return", "min_return", "max_return", "episodes"])
+            for p in r.evals:
+                table.writerow([p.env_steps, p.policy_version, f"{p.mean_return:.3f}", f"{p.min_return:.3f}",
+                                f"{p.max_return:.3f}", p.episodes])
+        curve_files.append(path)
+    variants_csv, runs_csv = dest / "results.csv", dest / "runs.csv"
+    with open(variants_csv, "w", newline="") as f:
+        table = csv.writer(f)
+        table.writerow(["env", "variant", "runs", "final_env_steps", "final_return_mean", "final_return_min",
+                        "final_return_max", "wall_s_mean"])
+        for s in summaries:
+            table.writerow([s.env_id, s.variant, s.runs, s.final_step, f"{s.mean:.3f}", f"{s.low:.3f}", f"{s.high:.3f}",
+                            f"{np.mean(s.wall_s):.1f}"])
+    with open(runs_csv, "w", newline="") as f:
+        table = csv.writer(f)
+        table.writerow(["run", "env", "variant", "seed", "final_env_steps", "final_return", "wall_s", "files"])
+        for r in results:
+            table.writerow([r.run, r.env_id, r.variant, r.seed, r.final.env_steps if r.final else "",
+                            f"{r.final.mean_return:.3f}" if r.final else "", f"{r.wall_s:.1f}", len(r.files)])
+    figure = None
+    if summaries:
+        figure = dest / "curves.png"
+        plots.plot_curves(paths, figure, "variant")
+    markdown = dest / "results.md"
+    markdown.write_text(results_markdown(folder, summaries, results, figure, dest))
+    return Report(markdown, variants_csv, runs_csv, figure, curve_files, summaries, results)
+
+
+def results_markdown(folder: Path, summaries: list[VariantSummary], results: list[RunResult], figure: Path | None,
+                     dest: Path) -> str:
+    lines = [f"Generated by `spf sweep report {folder.name}` from the recordings of {len(results)} runs. "
+             "Final return: each run's last deterministic-policy evaluation by the learner (mean over its episodes); "
+             "mean and min-max over seeds. Wall time: the time each run's recordings span.", "",
+             "| env | variant | seeds | final env steps | final return mean | min | max | wall time per run |",
+             "|---|---|---|---|---|---|---|---|"]
+    for s in summaries:
+        walls = ", ".join(format_s(w) for w in s.wall_s)
+        lines.append(f"| {s.env_id} | {s.variant} | {s.runs} | {s.final_step:,} | {s.mean:.1f} | {s.low:.1f} | "
+                     f"{s.high:.1f} | {walls} |")
+    lines += ["", "| run | variant | seed | final env steps | final return | wall time | files |", "|---|---|---|---|---|---|---|"]
+    for r in results:
+        final = r.final
+        lines.append(f"| {r.run} | {r.variant} | {r.seed} | {f'{final.env_steps:,}' if final else '-'} | "
+                     f"{f'{final.mean_return:.1f}' if final else '-'} | {format_s(r.wall_s)} | {len(r.files)} |")
+    if figure is not None:
+        lines += ["", f"![learning curves]({os.path.relpath(figure, dest)})"]
+    return "\n".join(lines) + "\n"
