@@ -1,0 +1,299 @@
+"""Researcher tools: a fail-fast launcher, `spf sweep` (resumable, report), TensorBoard/CSV export, `spf video`.
+
+One small real sweep (InvertedPendulum, SAC-raw and SAC-OFE, one seed, one actor each, live TensorBoard) is
+run once for the module through `spf sweep`, interrupted while its second run trains, and run again: the
+finished run is skipped, the interrupted one resumes from its checkpoint. The report, the exports and a
+video of the recorded policy are then checked against what the recordings hold.
+"""
+from __future__ import annotations
+
+import csv
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from services import offline, wire
+from services.experiments.sweep import DONE_MARKER, parse_seeds, run_id_for
+from services.launcher import last_error_line
+from spf_core.checkpoint import load_checkpoint
+
+ENV = "InvertedPendulum-v5"
+STEPS = 2000
+SWEEP_ARGS = ["--env", ENV, "--algo", "sac", "--aux", "raw,ofe", "--seeds", "0", "--steps", str(STEPS),
+              "--preset", "small", "--actors", "1", "--parallel", "1", "--tensorboard",
+              "--set", "train.warmup_steps=500", "--set", "train.pretrain_updates=50",
+              "--set", "train.eval_interval=500", "--set", "train.eval_episodes=2"]
+RAW, OFE = run_id_for(ENV, "sac", "raw", 0), run_id_for(ENV, "sac", "ofe", 0)
+
+
+def spf_process(*args: str, timeout: float = 120, **kwargs) -> subprocess.CompletedProcess:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("SPF_")}
+    return subprocess.run([sys.executable, "-m", "services.cli", *map(str, args)], capture_output=True, text=True,
+                          timeout=timeout, env=env, **kwargs)
+
+
+# ---- a launcher that fails fast and says why ------------------------------------------------------------------
+def test_unknown_env_id_names_the_closest_registered_ids_and_starts_nothing(tmp_path):
+    proc = spf_process("up", "--env", "Hoper-v5", "--run-dir", tmp_path / "runs", "--run-id", "typo")
+    assert proc.returncode == 2
+    assert "unknown env id 'Hoper-v5'; closest registered ids: Hopper-v5" in proc.stderr
+    assert "nothing was started" in proc.stderr
+    assert not (tmp_path / "runs").exists()
+
+
+@pytest.mark.parametrize("command", [["up"], ["local", "--steps", "10"], ["learner"], ["actor"]])
+def test_a_discrete_action_space_is_refused_before_anything_starts(command, tmp_path):
+    proc = spf_process(*command, "--env", "CartPole-v1", cwd=tmp_path)
+    assert proc.returncode == 2, proc.stdout + proc.stderr
+    assert "CartPole-v1 has a Discrete action space; spf needs continuous (Box) actions" in proc.stderr
+    assert list(tmp_path.iterdir()) == []  # no run folder, no log, no recording
+
+
+def test_last_error_line_is_the_exception_of_the_traceback(tmp_path):
+    log = tmp_path / "learner.log"
+    log.write_text("2026-01-01 00:00:00 spf.learner INFO learner: run r\nTraceback (most recent call last):\n"
+                   '  File "x.py", line 1, in <module>\nValueError: refusing checkpoint latest.pt: not a plain tensor\n'
+                   "2026-01-01 00:00:01 spf.learner INFO shutting down\n")
+    assert last_error_line(log) == "ValueError: refusing checkpoint latest.pt: not a plain tensor"
+    log.write_text("a\n2026 spf.actor ERROR actor 0: no learner granted credit\nb\n")
+    assert last_error_line(log) == "2026 spf.actor ERROR actor 0: no learner granted credit"
+
+
+@pytest.mark.slow
+def test_up_prints_a_failed_services_reason_beside_its_exit_code(tmp_path):
+    """The learner dies after router, recorder and actor started (a corrupt checkpoint to resume from)."""
+    checkpoint = tmp_path / "broken" / "checkpoints" / "latest.pt"
+    checkpoint.parent.mkdir(parents=True)
+    checkpoint.write_bytes(b"not a checkpoint")
+    proc = spf_process("up", "--env", "Pendulum-v1", "--algo", "sac", "--aux", "raw", "--steps", "600", "--actors", "1",
+                       "--run-id", "broken", "--run-dir", tmp_path, "--resume", timeout=180)
+    assert proc.returncode == 1
+    out = " ".join(proc.stdout.split())  # rich wraps long lines
+    assert "learner exited 1: ValueError: refusing checkpoint" in out, proc.stdout
+    assert "services failed:" in out
+
+
+def test_seeds_are_numbers_and_ranges():
+    assert parse_seeds("0-2") == [0, 1, 2]
+    assert parse_seeds("0,3,5-6") == [0, 3, 5, 6]
+    with pytest.raises(ValueError, match="--seeds"):
+        parse_seeds("2-0")
+
+
+# ---- spf sweep: resumable, through the real system ----------------------------------------------------------------
+def evals_in(mcap: Path) -> list[tuple[int, list[float]]]:
+    """Evaluations readable so far from a recording (a file still being written is read up to its last chunk)."""
+    try:
+        recording = offline.open_recording(mcap)
+    except ValueError:
+        return []
+    messages = offline.iter_messages(mcap, offline.topics_of_stream(recording, "eval"))
+    return [(msg.env_steps, list(msg.returns)) for _, msg in offline.decoded(recording, messages, wire.Eval)]
+
+
+@pytest.fixture(scope="module")
+def sweep(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sweep") / "sweep"
+    env = {k: v for k, v in os.environ.items() if not k.startswith("SPF_")}
+    first_log = out.parent / "first.log"
+    with open(first_log, "w") as log:
+        proc = subprocess.Popen([sys.executable, "-m", "services.cli", "sweep", *SWEEP_ARGS, "--out", str(out)],
+                                stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 300
+        while time.monotonic() < deadline and proc.poll() is None:  # interrupt the second run once it has evaluated
+            if (out / RAW / DONE_MARKER).exists() and any(evals_in(p) for p in (out / OFE).glob("*.mcap")):
+                break
+            time.sleep(0.5)
+        assert proc.poll() is None, "the sweep ended before it could be interrupted: " + first_log.read_text()[-3000:]
+        proc.send_signal(signal.SIGINT)
+        first_code = proc.wait(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    interrupted_at = load_checkpoint(out / OFE / "checkpoints" / "latest.pt")["extra"]["env_steps"]
+    raw_files = sorted((out / RAW).glob("*.mcap"))
+    second = spf_process("sweep", *SWEEP_ARGS, "--out", out, timeout=400)
+    return {"out": out, "first_code": first_code, "first_log": first_log.read_text(), "interrupted_at": interrupted_at,
+            "raw_files_before": raw_files, "second": second}
+
+
+@pytest.mark.slow
+def test_an_interrupted_sweep_resumes_its_run_and_skips_the_finished_one(sweep):
+    out, second = sweep["out"], sweep["second"]
+    assert sweep["first_code"] == 130, sweep["first_log"][-3000:]
+    assert 0 < sweep["interrupted_at"] < STEPS  # the interrupted learner checkpointed mid-run
+    assert second.returncode == 0, second.stdout[-3000:] + second.stderr[-2000:]
+    assert f"resume {OFE}" in second.stdout and f"start {RAW}" not in second.stdout
+    assert sorted((out / RAW).glob("*.mcap")) == sweep["raw_files_before"]  # the finished run was not touched
+    assert len(list((out / OFE).glob("*.mcap"))) == 2  # one recording per attempt
+    assert "learner: resumed" in (out / OFE / "logs" / "learner.log").read_text()
+    for run in (RAW, OFE):
+        assert load_checkpoint(out / run / "checkpoints" / "latest.pt")["extra"]["env_steps"] == STEPS
+        assert (out / run / DONE_MARKER).exists()
+    assert not (out / RAW / "checkpoints" / RAW).exists()  # runs/<run>/checkpoints/latest.pt, no run-id subfolder
+
+
+@pytest.mark.slow
+def test_the_sweep_report_is_made_from_the_recordings(sweep):
+    out = sweep["out"]
+    report = spf_process("sweep", "report", out, "-o", out / "report")
+    assert report.returncode == 0, report.stderr
+    dest = out / "report"
+    with open(dest / "results.csv") as f:
+        variants = {row["variant"]: row for row in csv.DictReader(f)}
+    assert set(variants) == {"SAC-RAW", "SAC-OFE"}
+    with open(dest / "runs.csv") as f:
+        runs = {row["run"]: row for row in csv.DictReader(f)}
+    assert runs[OFE]["files"] == "2" and runs[RAW]["files"] == "1"
+    for run, label in ((RAW, "SAC-RAW"), (OFE, "SAC-OFE")):
+        evals = sorted(e for p in (out / run).glob("*.mcap") for e in evals_in(p))
+        final_steps, final_returns = evals[-1]
+        assert final_steps == STEPS
+        assert float(runs[run]["final_return"]) == pytest.approx(np.mean(final_returns), abs=1e-3)
+        assert float(variants[label]["final_return_mean"]) == pytest.approx(np.mean(final_returns), abs=1e-3)
+        assert float(runs[run]["wall_s"]) > 0
+        with open(dest / "curves" / f"{run}.csv") as f:
+            curve = [(int(row["env_steps"]), float(row["mean_return"])) for row in csv.DictReader(f)]
+        assert [s for s, _ in curve] == sorted({s for s, _ in evals})
+    markdown = (dest / "results.md").read_text()
+    assert "| InvertedPendulum-v5 | SAC-OFE | 1 |" in markdown and "![learning curves](curves.png)" in markdown
+    assert (dest / "curves.png").stat().st_size > 10_000
+    assert (out / "results.md").exists()  # the sweep itself wrote one at the end
+
+
+# ---- TensorBoard and CSV --------------------------------------------------------------------------------------------
+def recorded_scalars(mcaps: list[Path]) -> dict[str, list[tuple[int | None, float]]]:
+    """What the recordings say, decoded here with the wire module: learner metrics (stepped by their own
+    env_steps), evaluation means and episode returns (unstepped: actors know only their own steps)."""
+    out: dict[str, list] = {}
+    for mcap in mcaps:
+        recording = offline.open_recording(mcap)
+        for message in offline.iter_messages(mcap, recording.msgpack_topics):
+            _, stream, who = wire.parse_key(message.topic)
+            if stream == "metrics" and who == "learner":
+                values = wire.decode(message.data, wire.Metrics, recording.run).values
+                for name in ("critic_loss", "rl_updates", "env_steps"):
+                    if name in values:
+                        out.setdefault(f"learner/{name}", []).append((int(values["env_steps"]), values[name]))
+            elif stream == "eval":
+                msg = wire.decode(message.data, wire.Eval, recording.run)
+                out.setdefault("eval/mean_return", []).append((msg.env_steps, float(np.mean(msg.returns))))
+            elif stream == "episodes":
+                msg = wire.decode(message.data, wire.Episode, recording.run)
+                out.setdefault(f"episodes/{who}/return", []).append((None, msg.ret))
+    return out
+
+
+def tensorboard_scalars(logdir: Path) -> dict[str, list[tuple[int, float]]]:
+    """Every scalar of the event files in ``logdir``, read with TensorBoard's own reader."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(logdir), size_guidance={"scalars": 0})
+    acc.Reload()
+    return {tag: [(e.step, e.value) for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}
+
+
+def assert_same_scalars(tb: dict, recorded: dict, *, unstepped_order_free: bool = False) -> None:
+    for tag, expected in recorded.items():
+        got = tb[tag]
+        assert len(got) == len(expected), tag
+        if expected[0][0] is None:  # episodes: compare the values (TensorBoard stores float32)
+            values, want = [v for _, v in got], [v for _, v in expected]
+            if unstepped_order_free:
+                values, want = sorted(values), sorted(want)
+            np.testing.assert_allclose(values, want, rtol=1e-6, atol=1e-4, err_msg=tag)
+        else:
+            assert [s for s, _ in got] == [s for s, _ in expected], tag
+            np.testing.assert_allclose([v for _, v in got], [v for _, v in expected], rtol=1e-6, atol=1e-4, err_msg=tag)
+
+
+@pytest.mark.slow
+def test_export_tensorboard_holds_every_recorded_scalar_at_its_global_step(sweep, tmp_path):
+    mcaps = sorted((sweep["out"] / OFE).glob("*.mcap"))  # two files of one run: merged
+    proc = spf_process("export", "tensorboard", *mcaps, "--logdir", tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    tb = tensorboard_scalars(tmp_path / OFE)
+    assert {"learner/critic_loss", "actor-0/steps_per_s", "episodes/0/return", "eval/mean_return"} <= set(tb)
+    assert_same_scalars(tb, recorded_scalars(mcaps))
+    steps = [s for s, _ in tb["actor-0/steps_per_s"]]
+    assert steps == sorted(steps) and steps[-1] <= STEPS  # actors are stepped by the learner's global count
+
+
+@pytest.mark.slow
+def test_up_tensorboard_writes_the_same_scalars_live_from_the_bus(sweep):
+    out = sweep["out"]
+    tb = tensorboard_scalars(out / "tensorboard" / RAW)
+    assert_same_scalars(tb, recorded_scalars(sorted((out / RAW).glob("*.mcap"))), unstepped_order_free=True)
+
+
+@pytest.mark.slow
+def test_export_csv_has_one_table_per_service(sweep, tmp_path):
+    mcaps = sorted((sweep["out"] / RAW).glob("*.mcap"))
+    proc = spf_process("export", "csv", *mcaps, "-o", tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    folder = tmp_path / RAW
+    assert {p.name for p in folder.iterdir()} == {"learner.csv", "actor-0.csv", "episodes-0.csv", "eval.csv"}
+    recorded = recorded_scalars(mcaps)
+    for name, column, tag in (("eval.csv", "mean_return", "eval/mean_return"),
+                              ("learner.csv", "critic_loss", "learner/critic_loss")):
+        with open(folder / name) as f:
+            rows = [(int(r["global_env_steps"]), float(r[column])) for r in csv.DictReader(f) if r[column]]
+        assert [s for s, _ in rows] == [s for s, _ in recorded[tag]], tag
+        np.testing.assert_allclose([v for _, v in rows], [v for _, v in recorded[tag]], rtol=1e-12, err_msg=tag)
+
+
+# ---- videos ------------------------------------------------------------------------------------------------------
+def render_or_skip(*args) -> subprocess.CompletedProcess:
+    """Run `spf video`; without offscreen GL or imageio-ffmpeg, skip locally but fail under CI."""
+    proc = spf_process("video", *args, timeout=300)
+    missing = proc.returncode != 0 and ("offscreen rendering failed" in proc.stderr or "imageio-ffmpeg" in proc.stderr)
+    if missing and not os.environ.get("CI"):
+        pytest.skip(f"no offscreen rendering here ({proc.stderr.strip()}); run bash scripts/setup.sh --video")
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    return proc
+
+
+def video_frames(path: Path) -> list[np.ndarray]:
+    import imageio_ffmpeg
+
+    reader = imageio_ffmpeg.read_frames(str(path))
+    meta = next(reader)
+    width, height = meta["size"]
+    return [np.frombuffer(frame, np.uint8).reshape(height, width, 3) for frame in reader]
+
+
+def test_video_of_a_checkpoint_has_one_frame_per_step_and_is_not_blank(tmp_path):
+    from spf_core.agent import Agent
+    from spf_core.checkpoint import save_checkpoint
+    from spf_core.config import make_config
+    from spf_core.envs import env_dims
+
+    cfg = make_config("HalfCheetah-v5", "sac", "raw", "small", (), {})
+    save_checkpoint(tmp_path / "cheetah.pt", Agent(cfg, *env_dims("HalfCheetah-v5"), device="cpu"))
+    proc = render_or_skip("--checkpoint", tmp_path / "cheetah.pt", "--episodes", "2", "--max-steps", "4",
+                          "--width", "160", "--height", "128", "-o", tmp_path / "cheetah.mp4", "--still", tmp_path / "still.png")
+    assert "10 frames" in proc.stdout  # HalfCheetah never terminates: 2 x (reset + 4 steps)
+    frames = video_frames(tmp_path / "cheetah.mp4")
+    assert len(frames) == 10 and frames[0].shape == (128, 160, 3)
+    for frame in frames:
+        assert frame.std() > 10  # a rendered scene, not a blank frame
+    assert np.abs(frames[0].astype(int) - frames[-1].astype(int)).mean() > 0.5  # the cheetah moved, the caption changed
+    caption = frames[0][:12].astype(int)
+    assert (caption < 40).mean() > 0.5 and (caption > 200).any()  # white text on the dark band
+    assert (tmp_path / "still.png").stat().st_size > 1000
+
+
+@pytest.mark.slow
+def test_video_of_a_recorded_policy_version(sweep, tmp_path):
+    (mcap,) = (sweep["out"] / RAW).glob("*.mcap")
+    proc = render_or_skip(mcap, "--version", "latest", "--episodes", "1", "--max-steps", "3", "--width", "96",
+                          "--height", "96", "-o", tmp_path / "raw.mp4")
+    frames = video_frames(tmp_path / "raw.mp4")
+    assert 2 <= len(frames) <= 4 and f"{len(frames)} frames" in proc.stdout
