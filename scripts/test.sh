@@ -1,6 +1,11 @@
 #!/usr/bin/env bash
-# Set up .venv (create or reuse) and run the whole test suite.
+# Set up .venv (create or reuse) and run the whole test suite. Under CI the video packages are installed
+# too, so the video tests run instead of skipping.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-bash scripts/setup.sh
+if [ -n "${CI:-}" ]; then
+    bash scripts/setup.sh --video
+else
+    bash scripts/setup.sh
+fi
 exec .venv/bin/python -m pytest -q "$@"

@@ -218,6 +218,7 @@ class Topology:
                 bad["router"] = s.proc.returncode  # it died before we stopped it
             self.stop(s, grace=0)
         if bad or failed:
+            self.console.print()  # below the live table
             for s in died:
                 self.console.print(f"[red]{s.name} exited {s.proc.returncode}: {last_error_line(s.log_path)}", soft_wrap=True)
             self.console.print(f"[red]services failed: {bad}; logs in {self.run_dir / 'logs'}", soft_wrap=True)

@@ -73,8 +73,9 @@ def sweep(ctx: typer.Context,
     except ValueError as error:  # a bad recipe: nothing was started
         raise fail(f"{error}; nothing was started") from None
     if code == 130:
-        console.print("interrupted; run the same command again to resume")
+        console.print("\ninterrupted; run the same command again to resume")
         raise typer.Exit(code)
+    console.print()
     _report(out, None)
     raise typer.Exit(code)
 
