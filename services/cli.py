@@ -239,6 +239,14 @@ def up(config: Optional[str] = ConfigOpt, run_id: Optional[str] = RunIdOpt, env:
 
     flags = service_flags(run_id, [], [], None, env, algo, aux, preset, steps, seed, device, ablation, set_)
     cfg = settings_or_exit(config, flags)
+    if tensorboard:
+        from .experiments.export import require_tensorboard
+
+        try:
+            require_tensorboard()
+        except RuntimeError as exc:
+            typer.echo(f"spf: {exc}; nothing was started", err=True)
+            raise typer.Exit(2) from exc
     if run_id is None and "run_id" not in cfg.model_fields_set:
         cfg.run_id = default_run_id()
     base = Path(run_dir) / cfg.run_id

@@ -50,12 +50,19 @@ def _scalar_messages(recording: offline.Recording) -> Iterator[offline.RecordedM
     return offline.iter_messages(recording.path, topics)
 
 
+def require_tensorboard() -> None:
+    """Raise RuntimeError (saying what to install) unless the tensorboard package is there."""
+    import importlib.util
+
+    if importlib.util.find_spec("tensorboard") is None:
+        raise RuntimeError("TensorBoard files need the tensorboard package: pip install 'spf[tensorboard]'")
+
+
 def tensorboard_writer(logdir: str | Path):
     """A TensorBoard SummaryWriter on ``logdir`` (torch's, which writes TensorBoard's own event format)."""
-    try:
-        from torch.utils.tensorboard import SummaryWriter
-    except ImportError as error:  # torch's writer needs the tensorboard package
-        raise RuntimeError("TensorBoard export needs the tensorboard package: pip install 'spf[tensorboard]'") from error
+    require_tensorboard()
+    from torch.utils.tensorboard import SummaryWriter
+
     return SummaryWriter(log_dir=str(logdir), flush_secs=5)
 
 

@@ -9,7 +9,8 @@ Each run is an `spf up` subprocess with its own run id (``<env>-<algo>-<aux>-s<s
 and evaluations on that router for one live table. It is resumable: a run that finished has
 ``<out>/<run>/sweep-done.json`` and is skipped; a run with a checkpoint resumes from it (the learner's
 ``--resume``); any other is started afresh (recordings of an attempt that left no checkpoint are moved
-to ``<out>/<run>/abandoned/``). Ctrl-C stops the running runs cleanly (each learner checkpoints).
+to ``<out>/<run>/abandoned/``). Ctrl-C stops the running runs cleanly (each learner checkpoints); so does a killed sweep
+(its children get SIGINT when it dies, Linux's PR_SET_PDEATHSIG), and the router goes with it.
 
 The report is made from the recordings alone (``<out>/*/*.mcap``, read through ``services.offline``).
 """
@@ -243,6 +244,21 @@ def format_s(seconds: float | None) -> str:
 
 
 # ---- running -----------------------------------------------------------------------------------------------------
+def signal_when_parent_dies(sig: signal.Signals):
+    """A preexec_fn: the child gets ``sig`` if the sweep dies (even by SIGKILL), so no router or run is orphaned.
+
+    Linux's PR_SET_PDEATHSIG; elsewhere nothing (a killed sweep then leaves its children running)."""
+    def preexec() -> None:
+        try:
+            import ctypes
+
+            ctypes.CDLL(None, use_errno=True).prctl(1, int(sig))  # 1 = PR_SET_PDEATHSIG
+        except (OSError, AttributeError):
+            pass
+
+    return preexec if sys.platform.startswith("linux") else None
+
+
 @dataclass
 class Running:
     run: PlannedRun
@@ -279,7 +295,8 @@ class Sweep:
         endpoint = f"tcp/127.0.0.1:{port}"
         router_log = open(self.out / "router.log", "ab")
         router = subprocess.Popen([sys.executable, "-m", "services.cli", "router", "--listen", endpoint],
-                                  stdout=router_log, stderr=subprocess.STDOUT, start_new_session=True)
+                                  stdout=router_log, stderr=subprocess.STDOUT, start_new_session=True,
+                                  preexec_fn=signal_when_parent_dies(signal.SIGTERM))
         previous = {sig: signal.signal(sig, self.on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
         try:
             if not wait_port(port, 30):
@@ -351,7 +368,8 @@ class Sweep:
         if self.spec.checkpoint_every is not None:
             env["SPF_LEARNER__CHECKPOINT_EVERY"] = str(self.spec.checkpoint_every)
         proc = subprocess.Popen(up_command(self.spec, run, self.out, router, resume=state == "resume"),
-                                stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True)
+                                stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True,
+                                preexec_fn=signal_when_parent_dies(signal.SIGINT))  # a clean stop: it checkpoints
         log.close()
         progress.status, progress.note = "starting", "resumed" if state == "resume" else ""
         self.console.print(f"{'resume' if state == 'resume' else 'start'} {run.run_id}", soft_wrap=True)
