@@ -27,6 +27,19 @@ from . import bus, wire
 from .settings import ServiceConfig
 
 
+def endpoint_reachable(endpoint: str, timeout: float = 1.0) -> bool:
+    """Whether a ``tcp/<host>:<port>`` endpoint accepts a connection (other kinds: assumed so)."""
+    kind, _, address = endpoint.partition("/")
+    host, _, port = address.rpartition(":")
+    if kind != "tcp" or not port.isdigit():
+        return True
+    try:
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout):
+            return True
+    except OSError:
+        return False
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -206,7 +219,8 @@ class Topology:
         router = [s for s in self.services if s.name == "router"]
         others = [s for s in self.services if s.name != "router"]
         died = [s for s in self.services if s.proc.poll() not in (None, 0)]  # failed by themselves, not stopped by us
-        if failed:
+        # A shared router that is gone (a sweep that died) carries no stop message: stop the others directly.
+        if failed or (self.shared_router is not None and not endpoint_reachable(self.shared_router)):
             for s in others:
                 if s.proc.poll() is None:
                     s.proc.send_signal(signal.SIGINT)
