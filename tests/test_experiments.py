@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from services import offline, wire
-from services.experiments.sweep import DONE_MARKER, parse_seeds, run_id_for
+from services.experiments.sweep import DONE_MARKER, SweepBoard, parse_seeds, run_id_for
 from services.launcher import last_error_line
 from spf_core.checkpoint import load_checkpoint
 
@@ -84,6 +84,18 @@ def test_seeds_are_numbers_and_ranges():
     assert parse_seeds("0,3,5-6") == [0, 3, 5, 6]
     with pytest.raises(ValueError, match="--seeds"):
         parse_seeds("2-0")
+
+
+def test_sweep_eta_is_the_slowest_running_run_plus_the_pending_steps_in_parallel():
+    board = SweepBoard({"a": 1000, "b": 1000, "c": 1000})
+    for run, start in (("a", 0), ("b", 500)):  # both at 10 steps/s
+        progress = board.runs[run]
+        progress.status, progress.env_steps = "running", start + 100
+        progress.samples.extend([(0.0, start), (10.0, start + 100)])
+    assert board.runs["a"].eta_s() == pytest.approx(90.0)
+    assert board.eta_s(parallel=2) == pytest.approx(90.0 + 1000 / (10.0 * 2))
+    board.runs["b"].samples.clear()
+    assert board.eta_s(parallel=2) is None  # a run without a rate yet: no estimate
 
 
 # ---- spf sweep: resumable, through the real system ----------------------------------------------------------------

@@ -210,13 +210,15 @@ class SweepBoard:
             pass  # the services count bad messages; the table skips them
 
     def eta_s(self, parallel: int) -> float | None:
-        rates = [r.sps() for r in self.runs.values() if r.status == "running" and r.sps()]
-        left = [r for r in self.runs.values() if r.status in ("pending", "running", "starting")]
-        if not left:
+        """The slowest running run's ETA, plus the pending runs' steps at the mean rate, ``parallel`` at once."""
+        running = [r for r in self.runs.values() if r.status in ("running", "starting")]
+        pending = [r for r in self.runs.values() if r.status == "pending"]
+        if not running and not pending:
             return 0.0
-        if not rates:
+        rates = [r.sps() for r in running if r.sps()]
+        if not rates or len(rates) < len(running):
             return None
-        return sum(r.total - r.env_steps for r in left) / (float(np.mean(rates)) * min(parallel, len(left)))
+        return max(r.eta_s() for r in running) + sum(r.total for r in pending) / (float(np.mean(rates)) * parallel)
 
     def table(self, title: str, parallel: int) -> Table:
         done = sum(r.status in ("done", "skipped") for r in self.runs.values())
