@@ -199,6 +199,9 @@ class Actor:
         if latest is not None:
             self.on_weights(wire.weights_key(run), latest)
         if not self.wait_first_credit():
+            if self.stop.is_set():  # stopped (Ctrl-C, or spf up after another service failed) before any credit
+                log.info("actor %s: stopped before the first credit", me)
+                return 0
             log.error("actor %s: no learner granted credit within %.0f s on run %s", me,
                       self.cfg.actor.first_credit_timeout_s, run)
             return 2

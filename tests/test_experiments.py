@@ -76,7 +76,7 @@ def test_up_prints_a_failed_services_reason_beside_its_exit_code(tmp_path):
     assert proc.returncode == 1
     out = " ".join(proc.stdout.split())  # rich wraps long lines
     assert "learner exited 1: ValueError: refusing checkpoint" in out, proc.stdout
-    assert "services failed:" in out
+    assert "services failed: {'learner': 1};" in out  # the others were stopped cleanly, not failed
 
 
 def test_seeds_are_numbers_and_ranges():
