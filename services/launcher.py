@@ -23,8 +23,10 @@ from rich.console import Console
 from rich.live import Live
 from rich.table import Table
 
-from . import bus, wire
-from .settings import ServiceConfig
+from spf_core.config import deep_merge
+from spf_core.runtime import available_cores
+from services.protocol import bus, wire
+from services.settings import ServiceConfig
 
 
 def endpoint_reachable(endpoint: str, timeout: float = 1.0) -> bool:
@@ -108,6 +110,9 @@ class Dashboard:
         t.add_row("updates", f"{int(L.get('rl_updates', 0)):,}  ({L.get('updates_per_s', 0):.1f}/s)")
         t.add_row("policy version", str(int(L.get("policy_version", 0))))
         t.add_row("eval return", "-" if self.eval_return is None else f"{self.eval_return:.1f} @ {self.eval_steps:,}")
+        if "future_cos_edge" in L:  # is SPF learning the future, or only satisfying its loss?
+            t.add_row("spf vs future", f"row cosine edge {L['future_cos_edge']:.2f} mid {L['future_cos_mid']:.2f}  "
+                                       f"|pred|/|true| {L['future_mag_ratio']:.2f}  loss {L.get('aux_loss', 0):.3f}")
         for actor, values in sorted(self.actors.items()):
             ep = self.episodes.get(actor.removeprefix("actor-"))
             t.add_row(actor, f"{values.get('steps_per_s', 0):.0f} steps/s  v{int(values.get('policy_version', -1))}"
@@ -134,6 +139,9 @@ class Topology:
     def write_config(self) -> Path:
         cfg = self.cfg.model_copy(deep=True)
         cfg.bus = cfg.bus.model_copy(update={"mode": "client", "connect": [self.endpoint], "listen": []})
+        if cfg.agent.resolve().train.torch_threads == 0:  # auto: the learner leaves a core per actor
+            threads = {"train": {"torch_threads": max(1, available_cores() - self.n_actors)}}
+            cfg.agent = cfg.agent.model_copy(update={"overrides": deep_merge(cfg.agent.overrides, threads)})
         path = self.run_dir / "service.json"
         path.write_text(json.dumps(cfg.model_dump(mode="json", exclude_defaults=False), indent=1))
         return path
@@ -158,8 +166,8 @@ class Topology:
         run = self.cfg.run_id
         up: set[str] = set()
         watcher = bus.watch_alive(session, wire.alive_wildcard(run), lambda key, alive: (up.add if alive else up.discard)(key))
-        subs = [bus.subscribe(session, wire.run_prefix(run) + "/" + stream, self.dashboard.on_message)
-                for stream in ("metrics/*", "episodes/*", "eval")]
+        subs = [bus.subscribe(session, key, self.dashboard.on_message)
+                for key in (wire.metrics_wildcard(run), wire.episodes_wildcard(run), wire.eval_key(run))]
         self.services.append(start("recorder", ["recorder", "--config", config], logs))
         if not self.wait_alive(up, wire.alive_key(run, "recorder", "0"), 60):
             self.console.print("[red]recorder did not come up; see its log")
@@ -275,3 +283,18 @@ def last_error_line(log_path: Path, tail_bytes: int = 64 * 1024) -> str:
 
 def default_run_id() -> str:
     return time.strftime("run-%Y%m%d-%H%M%S", time.gmtime())
+
+
+def place_run(cfg: ServiceConfig, run_dir: Path) -> Path:
+    """Where `spf up` keeps a run: <run_dir>/<run id>/ (logs/, the MCAP files, checkpoints/).
+
+    A run id not set by flag, file or environment becomes a fresh time-stamped one.
+    """
+    if "run_id" not in cfg.model_fields_set:
+        cfg.run_id = default_run_id()
+    base = run_dir / cfg.run_id
+    cfg.learner.checkpoint_dir = str(base / "checkpoints")
+    cfg.learner.checkpoint_per_run = False  # <run_dir>/<run id>/checkpoints/latest.pt, no second run-id folder
+    cfg.recorder.log_dir = str(base)
+    base.mkdir(parents=True, exist_ok=True)
+    return base

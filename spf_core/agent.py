@@ -4,8 +4,12 @@
     action, logp = agent.act(obs)                # acting (numpy in, numpy out)
     agent.sac_step(buffer)                       # SAC: one aux update, one SAC update
     agent.ppo_update(segments)                   # PPO: GAE + epochs on a complete rollout
-    agent.aux_step(buffer)                       # one aux update (pre-training, PPO's K2)
+    agent.aux_step(buffer, recent)               # one aux update (PPO's K2: on the current rollout)
+    agent.pretrain(buffer, n)                    # encoder pre-training on the warm-up data
     agent.state_dict() / load_state_dict(...)    # everything needed to continue identically
+
+Updates run as `train.precision` and `train.compile` say (`runtime.Runtime`): bf16 autocast
+around the aux, SAC and PPO updates, the aux loss and SAC's losses compiled.
 
 `Policy` is the part an actor needs (observation normaliser, phi_s, actor head); `make_policy`
 builds the same module stand-alone, so weights published by a learner load into an actor.
@@ -24,6 +28,7 @@ from .buffers import Batch, ReplayBuffer
 from .config import RunConfig
 from .encoders import make_block
 from .ppo import PPO, GaussianActor
+from .runtime import Runtime
 from .sac import SAC, SquashedGaussianActor
 
 
@@ -147,6 +152,13 @@ class Agent(nn.Module):
         self.register_buffer("rl_updates", torch.zeros((), dtype=torch.int64))
         # Module.to() moves parameters in place, so the optimisers built above stay valid.
         self.to(self.device)
+        self.runtime = Runtime(cfg.train, self.device)
+        if self.runtime.compiling:  # per-instance compiled forwards; state_dict names are unchanged
+            if self.aux.trains:
+                self.aux.loss = self.runtime.compile(self.aux.loss, "aux loss")
+            if cfg.algo == "sac":
+                self.rl.critic_loss = self.runtime.compile(self.rl.critic_loss, "SAC critic loss")
+                self.rl.actor_loss = self.runtime.compile(self.rl.actor_loss, "SAC actor loss")
 
     # ---- acting -------------------------------------------------------------------------
     def act(self, obs: np.ndarray, deterministic: bool = False) -> tuple[np.ndarray, np.ndarray]:
@@ -166,9 +178,10 @@ class Agent(nn.Module):
         if isinstance(self.obs_norm, RunningMeanStd):
             self.obs_norm.update(obs)
 
-    def sample(self, buffer: ReplayBuffer, batch_size: int, n_future: int = 0) -> Batch:
-        batch = buffer.sample(batch_size, self.rng, self.device, n_future)
-        return self.normalize(batch)
+    def sample(self, buffer: ReplayBuffer, batch_size: int, n_future: int = 0, recent: int | None = None) -> Batch:
+        """A minibatch from the whole ring, or from its `recent` newest transitions only."""
+        idx = buffer.sample_indices(batch_size, self.rng, recent)
+        return self.normalize(buffer.gather(idx, self.device, n_future))
 
     def normalize(self, batch: Batch) -> Batch:
         if isinstance(self.obs_norm, RunningMeanStd):
@@ -186,22 +199,31 @@ class Agent(nn.Module):
         self.policy.train(was_training)
         return a.clamp(-1.0, 1.0)
 
-    def aux_step(self, buffer: ReplayBuffer) -> dict[str, float]:
-        """One auxiliary update on a fresh minibatch (no-op for raw states)."""
+    def aux_step(self, buffer: ReplayBuffer, recent: int | None = None, pretraining: bool = False) -> dict[str, float]:
+        """One auxiliary update on a fresh minibatch (no-op for raw states).
+
+        PPO passes `recent` = the rows of the current rollout: the authors' PPO-SPF samples its aux
+        minibatches from the rollout buffer, not from all past data.
+        """
         if not self.aux.trains:
             return {}
-        return self.aux.update(self.sample(buffer, self.cfg.aux.batch_size, self.n_future), self.next_action)
+        batch = self.sample(buffer, self.cfg.aux.batch_size, self.n_future, recent)
+        with self.runtime.autocast():
+            return self.aux.update(batch, self.next_action, pretraining)
 
     def pretrain(self, buffer: ReplayBuffer, updates: int) -> dict[str, float]:
+        """Encoder pre-training on the warm-up data; target networks do not move (authors' schedule)."""
         metrics: dict[str, float] = {}
         for _ in range(updates if self.aux.trains else 0):
-            metrics = self.aux_step(buffer)
+            metrics = self.aux_step(buffer, pretraining=True)
         return metrics
 
     def sac_step(self, buffer: ReplayBuffer) -> dict[str, float]:
         """The paper's per-env-step SAC update: aux on one minibatch, SAC on a separately sampled one."""
         metrics = self.aux_step(buffer)
-        metrics.update(self.rl.update(self.sample(buffer, self.cfg.sac.batch_size), self.aux.encoder))
+        batch = self.sample(buffer, self.cfg.sac.batch_size)
+        with self.runtime.autocast():
+            metrics.update(self.rl.update(batch, self.aux.encoder))
         self.rl_updates += 1
         return metrics
 
@@ -226,8 +248,9 @@ class Agent(nn.Module):
                 feats.append(z), acts.append(t["act"].float()), logps.append(t["logp"].float())
                 advs.append(adv), rets.append(ret)
         enc.train(was_training)
-        metrics = self.rl.update(torch.cat(feats), torch.cat(acts), torch.cat(logps), torch.cat(advs),
-                                 torch.cat(rets), self.rng)
+        with self.runtime.autocast():
+            metrics = self.rl.update(torch.cat(feats), torch.cat(acts), torch.cat(logps), torch.cat(advs),
+                                     torch.cat(rets), self.rng)
         self.rl_updates += 1
         return metrics
 

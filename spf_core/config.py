@@ -11,13 +11,22 @@ field named, instead of silently training with a default.
 from __future__ import annotations
 
 import copy
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-AUX_KINDS = ("raw", "ofe", "spf", "sta1", "stan", "rew1", "rewft")
 AuxKind = Literal["raw", "ofe", "spf", "sta1", "stan", "rew1", "rewft"]
 Algo = Literal["sac", "ppo"]
+Preset = Literal["paper", "cpu", "small"]
+Ablation = Literal["notarg", "nofreqloss", "noproj", "mlp", "mlp-cat", "mse"]
+"""The paper's ablations, and spf's scale-identifying `mse` distance (each a named bundle of switches,
+`ABLATIONS`); the DenseNet block and the cosine are the defaults."""
+AUX_KINDS: tuple[str, ...] = get_args(AuxKind)
+
+
+def choices(what: str, literal: Any) -> str:
+    """A help text listing a Literal type's values: ``choices("Sizes", Preset)`` -> 'Sizes: paper, small.'"""
+    return f"{what}: {', '.join(get_args(literal))}."
 
 
 class Strict(BaseModel):
@@ -39,7 +48,7 @@ class EncoderConfig(Strict):
 class AuxConfig(Strict):
     """The auxiliary representation task and its prediction networks."""
 
-    kind: AuxKind = Field("spf", description="raw (no encoder), ofe, spf, sta1, stan, rew1, rewft.")
+    kind: AuxKind = Field("spf", description=f"Auxiliary task: {', '.join(get_args(AuxKind))} (raw: no encoder).")
     L: int = Field(128, ge=4, description="Points sampled over one DTFT period; K = L//2+1 rows predicted.")
     gamma: float = Field(0.99, gt=0.0, lt=1.0, description="Discount of the predicted state sequence.")
     predictor_units: int = Field(1024, ge=1, description="Hidden units of the predictor F.")
@@ -55,6 +64,12 @@ class AuxConfig(Strict):
     target_networks: bool = Field(True, description="False = ablation notarg: the TD target comes from the online networks, with gradients.")
     freqloss: bool = Field(True, description="False = ablation nofreqloss: project all rows, no raw low/high terms.")
     projection: bool = Field(True, description="False = ablation noproj: cosine of the raw predictions, no psi.")
+    distance: Literal["cosine", "mse"] = Field(
+        "cosine", description="How the SPF prediction is compared with its TD target on raw rows: cosine "
+        "(the paper's) is blind to scale; mse (squared error over the target's mean square) identifies "
+        "it, and with a projection also regresses the projected rows raw.")
+    ofe_target_dims: int | None = Field(
+        None, ge=1, description="OFE predicts the first this many state dims (OFENet: Ant 27, Humanoid 292); None = all.")
 
     @model_validator(mode="after")
     def _edge_rows_fit(self) -> "AuxConfig":
@@ -108,16 +123,18 @@ class TrainConfig(Strict):
     replay_size: int = Field(100_000, ge=1, description="Replay capacity in transitions (paper 1e5; authors' code 1e6).")
     eval_interval: int = Field(5_000, ge=1, description="Evaluate the deterministic policy every this many env steps.")
     eval_episodes: int = Field(10, ge=1, description="Episodes per evaluation.")
-    seed: int = Field(0, description="Run seed; actors use seed + actor id, evaluation seed + 10_000.")
+    seed: int = Field(0, description="Run seed; actor k uses seed + 1 + k, evaluation seed + 10_000 + i (analysis.EVAL_SEED_OFFSET).")
     device: str = Field("auto", description="torch device: auto (cuda when present), cpu, cuda, cuda:1 ...")
-    torch_threads: int = Field(1, ge=1, description="torch intra-op threads of the learner (one leaves a core to actors).")
+    torch_threads: int = Field(0, ge=0, description="torch intra-op threads of the learner; 0 = every core this process may use (its affinity).")
+    precision: Literal["fp32", "bf16"] = Field("fp32", description="Updates in fp32, or bf16 autocast with fp32 master weights, optimiser state, TD targets and losses.")
+    compile: bool = Field(False, description="Compile the aux and SAC update steps with torch.compile (eager, with a warning, where unavailable).")
 
 
 class RunConfig(Strict):
     """One run: an algorithm, a representation, and the protocol."""
 
-    algo: Algo = Field("sac", description="RL algorithm: sac or ppo.")
-    preset: str = Field("paper", description="Preset this config was built from (informational).")
+    algo: Algo = Field("sac", description=f"RL algorithm: {' or '.join(get_args(Algo))}.")
+    preset: Preset = Field("paper", description="Preset this config was built from (informational).")
     train: TrainConfig = Field(default_factory=TrainConfig)
     encoder: EncoderConfig = Field(default_factory=EncoderConfig)
     aux: AuxConfig = Field(default_factory=AuxConfig)
@@ -130,9 +147,9 @@ _TASKS: dict[str, dict[str, Any]] = {
     "HalfCheetah": {"encoder": {"layers": 8, "units": 30}, "ppo": {"aux_interval": 5}},
     "Walker2d": {"encoder": {"layers": 6, "units": 40}, "ppo": {"aux_interval": 2}},
     "Hopper": {"encoder": {"layers": 6, "units": 40}, "ppo": {"aux_interval": 150}},
-    "Ant": {"encoder": {"layers": 6, "units": 40}, "ppo": {"aux_interval": 150}},
+    "Ant": {"encoder": {"layers": 6, "units": 40}, "ppo": {"aux_interval": 150}, "aux": {"ofe_target_dims": 27}},
     "Swimmer": {"encoder": {"layers": 6, "units": 40}, "ppo": {"aux_interval": 200}},
-    "Humanoid": {"encoder": {"layers": 8, "units": 40}, "ppo": {"aux_interval": 1}},
+    "Humanoid": {"encoder": {"layers": 8, "units": 40}, "ppo": {"aux_interval": 1}, "aux": {"ofe_target_dims": 292}},
 }
 _CHEAP_TASK = {"encoder": {"layers": 6, "units": 40}, "ppo": {"aux_interval": 5}}
 
@@ -153,17 +170,29 @@ _SMALL: dict[str, Any] = {
               "eval_episodes": 5, "total_steps": 20_000},
 }
 
-PRESETS: dict[str, dict[str, Any]] = {"paper": {}, "small": _SMALL}
+# Between small and paper, for 0.2M-step comparisons on a 2-core CPU: the paper's protocol and
+# encoders, SAC networks and target schedule; the SPF heads at L = 64 (K = 33 rows, the 15/65
+# edge share kept as 8/33) and a quarter of the paper's predictor and projection widths, which
+# are the FLOP-dominant part (the paper preset runs about 8 aux updates/s on one core).
+_CPU: dict[str, Any] = {
+    "aux": {"L": 64, "predictor_units": 256, "projection_units": 128, "projection_dim": 128,
+            "projection2_units": 128, "edge_rows": 8},
+    "train": {"eval_interval": 10_000, "eval_episodes": 5},
+}
+
+PRESETS: dict[str, dict[str, Any]] = {"paper": {}, "cpu": _CPU, "small": _SMALL}
+assert tuple(PRESETS) == get_args(Preset)
 
 # Ablations of the paper are named bundles of switches, not code paths.
 ABLATIONS: dict[str, dict[str, Any]] = {
     "notarg": {"aux": {"target_networks": False}},
     "nofreqloss": {"aux": {"freqloss": False}},
     "noproj": {"aux": {"projection": False}},
-    "densenet": {"encoder": {"block": "densenet"}},
     "mlp": {"encoder": {"block": "mlp"}},
     "mlp-cat": {"encoder": {"block": "mlp-cat"}},
+    "mse": {"aux": {"distance": "mse"}},
 }
+assert tuple(ABLATIONS) == get_args(Ablation)
 
 
 def deep_merge(base: dict[str, Any], override: dict[str, Any]) -> dict[str, Any]:
@@ -189,7 +218,7 @@ def make_config(env_id: str = "HalfCheetah-v5", algo: str = "sac", aux: str = "s
     if preset not in PRESETS:
         raise ValueError(f"preset={preset!r} is unknown; choose one of {sorted(PRESETS)}")
     if algo not in _BY_ALGO:
-        raise ValueError(f"algo={algo!r} is unknown; choose sac or ppo")
+        raise ValueError(f"algo={algo!r} is unknown; choose one of {', '.join(get_args(Algo))}")
     layers: dict[str, Any] = {"algo": algo, "preset": preset, "train": {"env_id": env_id}, "aux": {"kind": aux}}
     layers = deep_merge(layers, _BY_ALGO[algo])
     layers = deep_merge(layers, _TASKS.get(task_family(env_id), _CHEAP_TASK))

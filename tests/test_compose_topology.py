@@ -91,7 +91,8 @@ def environment(service: dict) -> dict[str, str]:
     env = service.get("environment") or {}
     if isinstance(env, list):
         env = dict(item.split("=", 1) for item in env)
-    return {k: "" if v is None else str(v).lower() if isinstance(v, bool) else str(v) for k, v in env.items()}
+    # A variable without a value is passed through from the shell, and left unset when the shell has none.
+    return {k: str(v).lower() if isinstance(v, bool) else str(v) for k, v in env.items() if v is not None}
 
 
 def volumes(service: dict) -> dict[str, str]:
@@ -199,7 +200,7 @@ def test_auth_router_config_loads_with_acl_and_usrpwd():
 
 def test_auth_router_forwards_only_what_each_role_may_publish(tmp_path):
     """Actors' transitions and the learner's weights pass; forged ones never leave the router."""
-    from services import bus
+    from services.protocol import bus
 
     port = free_port()
     credentials = tmp_path / "credentials.txt"
@@ -393,7 +394,7 @@ def router_config_on(tmp_path: Path, endpoint: str, source: Path = ROUTER_CONFIG
 def test_compose_topology_runs_as_local_processes(compose, tmp_path):
     from mcap.reader import make_reader
 
-    from services import wire
+    from services.protocol import wire
 
     port = free_port()
     runs = tmp_path / "runs"

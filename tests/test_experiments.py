@@ -18,7 +18,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services import offline, wire
+from services.protocol import wire
+from services.recording import reader
 from services.experiments.sweep import DONE_MARKER, SweepBoard, parse_seeds, run_id_for
 from services.launcher import last_error_line
 from spf_core.checkpoint import load_checkpoint
@@ -102,11 +103,11 @@ def test_sweep_eta_is_the_slowest_running_run_plus_the_pending_steps_in_parallel
 def evals_in(mcap: Path) -> list[tuple[int, list[float]]]:
     """Evaluations readable so far from a recording (a file still being written is read up to its last chunk)."""
     try:
-        recording = offline.open_recording(mcap)
+        recording = reader.open_recording(mcap)
     except ValueError:
         return []
-    messages = offline.iter_messages(mcap, offline.topics_of_stream(recording, "eval"))
-    return [(msg.env_steps, list(msg.returns)) for _, msg in offline.decoded(recording, messages, wire.Eval)]
+    messages = reader.iter_messages(mcap, reader.topics_of_stream(recording, "eval"))
+    return [(msg.env_steps, list(msg.returns)) for _, msg in reader.decoded(recording, messages, wire.Eval)]
 
 
 @pytest.fixture(scope="module")
@@ -186,8 +187,8 @@ def recorded_scalars(mcaps: list[Path]) -> dict[str, list[tuple[int | None, floa
     env_steps), evaluation means and episode returns (unstepped: actors know only their own steps)."""
     out: dict[str, list] = {}
     for mcap in mcaps:
-        recording = offline.open_recording(mcap)
-        for message in offline.iter_messages(mcap, recording.msgpack_topics):
+        recording = reader.open_recording(mcap)
+        for message in reader.iter_messages(mcap, recording.msgpack_topics):
             _, stream, who = wire.parse_key(message.topic)
             if stream == "metrics" and who == "learner":
                 values = wire.decode(message.data, wire.Metrics, recording.run).values

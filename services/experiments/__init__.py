@@ -6,5 +6,5 @@
     video      deterministic episodes rendered offscreen by MuJoCo into an MP4 with the return drawn on it
     cli        the `spf sweep | export | video | tensorboard-writer` commands
 
-Recordings are read through `services.offline` (open_recording, iter_messages), never parsed here.
+Recordings are read through `services.recording.reader` (open_recording, iter_messages), never parsed here.
 """

@@ -16,6 +16,8 @@ from typing import Optional
 
 import typer
 
+from services.exit_codes import ExitCode
+
 sweep_app = typer.Typer(help="Variants x seeds through `spf up`, resumable, with a live table; `report` for the results.")
 export_app = typer.Typer(no_args_is_help=True, help="Recordings to TensorBoard event files or CSV tables.")
 
@@ -28,7 +30,7 @@ def register(app: typer.Typer) -> None:
     app.command("tensorboard-writer", hidden=True)(tensorboard_writer)
 
 
-def fail(message: str, code: int = 2) -> typer.Exit:
+def fail(message: str, code: int = ExitCode.BAD_CONFIG) -> typer.Exit:
     typer.echo(f"spf: {message}", err=True)
     return typer.Exit(code)
 
@@ -93,7 +95,7 @@ def _report(folder: Path, dest: Optional[Path]) -> None:
     try:
         report = sweeps.write_report(folder, dest)
     except ValueError as error:
-        raise fail(str(error), code=1) from None
+        raise fail(str(error), code=ExitCode.FAILED) from None
     typer.echo(report.markdown.read_text())
     typer.echo(f"wrote {report.markdown}, {report.variants_csv}, {report.runs_csv}, {len(report.curves)} curve CSVs"
                + (f", {report.figure}" if report.figure else ""))
@@ -109,7 +111,7 @@ def export_tensorboard(paths: list[Path] = typer.Argument(..., help="Recordings 
     try:
         counts = export.export_tensorboard(paths, logdir)
     except (ValueError, RuntimeError) as error:
-        raise fail(str(error), code=1) from None
+        raise fail(str(error), code=ExitCode.FAILED) from None
     for run, n in counts.items():
         typer.echo(f"{run}: {n} scalars -> {logdir / run}")
     typer.echo(f"view with: tensorboard --logdir {logdir}")
@@ -124,7 +126,7 @@ def export_csv(paths: list[Path] = typer.Argument(..., help="Recordings (files o
     try:
         written = export.export_csv(paths, out)
     except ValueError as error:
-        raise fail(str(error), code=1) from None
+        raise fail(str(error), code=ExitCode.FAILED) from None
     for run, files in written.items():
         typer.echo(f"{run}: {', '.join(str(p) for p in files)}")
 
@@ -145,25 +147,27 @@ def video(path: Optional[Path] = typer.Argument(None, help="A recording holding 
     from .video import use_offscreen_gl
 
     use_offscreen_gl()  # before anything imports mujoco
-    from services import offline
-    from services.offline_cli import require_policy_source
+    from spf_core.analysis import EVAL_SEED_OFFSET, agent_from_checkpoint, deterministic
+    from services.cli.offline import require_policy_source
+    from services.offline.evaluate import policy_from_recording
+    from services.recording.reader import open_recording
 
     from .video import VideoError, render_video
 
     require_policy_source(path, checkpoint, version)
     try:
         if checkpoint is not None:
-            agent, _ = offline.agent_from_checkpoint(checkpoint)
+            agent, _ = agent_from_checkpoint(checkpoint)
             policy, cfg, what = agent.policy, agent.cfg, f"{checkpoint.name}"
         else:
-            policy, cfg, msg = offline.policy_from_recording(offline.open_recording(path), version or "latest")
+            policy, cfg, msg = policy_from_recording(open_recording(path), version or "latest")
             what = f"v{msg.version}"
-        seed = cfg.train.seed + offline.EVAL_SEED_OFFSET if seed is None else seed
+        seed = cfg.train.seed + EVAL_SEED_OFFSET if seed is None else seed
         title = f"{cfg.train.env_id} {cfg.algo}-{cfg.aux.kind} {what}"
-        result = render_video(offline.deterministic(policy), cfg.train.env_id, out, episodes=episodes, seed=seed,
+        result = render_video(deterministic(policy), cfg.train.env_id, out, episodes=episodes, seed=seed,
                               max_steps=max_steps, fps=fps, width=width, height=height, title=title, still=still)
     except (ValueError, VideoError) as error:
-        raise fail(str(error), code=1) from None
+        raise fail(str(error), code=ExitCode.FAILED) from None
     typer.echo(f"wrote {result.path}: {result.frames} frames, {episodes} episodes (MUJOCO_GL={result.gl}), returns "
                + ", ".join(f"{r:.1f}" for r in result.returns))
 
@@ -176,7 +180,7 @@ def tensorboard_writer(config: Optional[str] = typer.Option(None, "--config", he
     """Write a live run's metrics, episodes and evaluations as TensorBoard scalars until the run stops."""
     import logging
 
-    from services.bus import BusError
+    from services.protocol.bus import BusError
     from services.settings import ConfigError, load_settings
 
     from .live import run_tensorboard_writer
@@ -194,5 +198,5 @@ def tensorboard_writer(config: Optional[str] = typer.Option(None, "--config", he
     try:
         code = run_tensorboard_writer(cfg, str(logdir))
     except BusError as error:
-        raise fail(str(error), code=3) from None
+        raise fail(str(error), code=ExitCode.BUS_UNREACHABLE) from None
     raise typer.Exit(code)

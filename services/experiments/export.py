@@ -16,7 +16,8 @@ import logging
 from pathlib import Path
 from typing import Iterable, Iterator
 
-from services import offline, wire
+from services.protocol import wire
+from services.recording import reader
 
 from .scalars import SCALAR_STREAMS, GlobalSteps, Row, row_of
 
@@ -25,9 +26,9 @@ logger = logging.getLogger(__name__)
 
 def recorded_rows(paths: Iterable[str | Path]) -> dict[str, list[Row]]:
     """{run: rows in log-time order} of every scalar stream of the recordings."""
-    by_run: dict[str, list[offline.Recording]] = {}
+    by_run: dict[str, list[reader.Recording]] = {}
     for path in dict.fromkeys(Path(p).resolve() for p in paths):
-        recording = offline.open_recording(path)
+        recording = reader.open_recording(path)
         by_run.setdefault(recording.run, []).append(recording)
     out: dict[str, list[Row]] = {}
     for run, recordings in by_run.items():
@@ -45,9 +46,9 @@ def recorded_rows(paths: Iterable[str | Path]) -> dict[str, list[Row]]:
     return out
 
 
-def _scalar_messages(recording: offline.Recording) -> Iterator[offline.RecordedMessage]:
-    topics = [t for stream in SCALAR_STREAMS for t in offline.topics_of_stream(recording, stream)]
-    return offline.iter_messages(recording.path, topics)
+def _scalar_messages(recording: reader.Recording) -> Iterator[reader.RecordedMessage]:
+    topics = [t for stream in SCALAR_STREAMS for t in reader.topics_of_stream(recording, stream)]
+    return reader.iter_messages(recording.path, topics)
 
 
 def require_tensorboard() -> None:

@@ -9,12 +9,12 @@ from __future__ import annotations
 
 import logging
 import queue
-import signal
 import threading
 import time
 
-from services import bus, wire
+from services.protocol import bus, wire
 from services.settings import ServiceConfig
+from services.signals import stop_on_signals
 
 from .export import tensorboard_writer, write_rows
 from .scalars import GlobalSteps, row_of
@@ -27,8 +27,7 @@ ROLE = "tensorboard"
 def run_tensorboard_writer(cfg: ServiceConfig, logdir: str) -> int:
     """Write the run's scalars to ``logdir`` until the stop message (or SIGINT/SIGTERM); 0 when done."""
     stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop_on_signals(stop.set)
     run = cfg.run_id
     inbox: queue.Queue = queue.Queue()
     rejects = wire.RejectCounter(log)

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from services import wire
+from services.protocol import wire
 
 SCALAR_STREAMS = ("metrics", "episodes", "eval")
 

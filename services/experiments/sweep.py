@@ -12,7 +12,7 @@ and evaluations on that router for one live table. It is resumable: a run that f
 to ``<out>/<run>/abandoned/``). Ctrl-C stops the running runs cleanly (each learner checkpoints); so does a killed sweep
 (its children get SIGINT when it dies, Linux's PR_SET_PDEATHSIG), and the router goes with it.
 
-The report is made from the recordings alone (``<out>/*/*.mcap``, read through ``services.offline``).
+The report is made from the recordings alone (``<out>/*/*.mcap``, read through ``services.recording.reader``).
 """
 from __future__ import annotations
 
@@ -34,9 +34,12 @@ from rich.console import Console
 from rich.live import Live
 from rich.table import Table
 
-from services import bus, offline, wire
 from services.launcher import free_port, last_error_line, wait_port
-from services.recorder import inspect_mcap
+from services.offline.curves import variant_label
+from services.protocol import bus, wire
+from services.recording import reader
+from services.recording.reader import inspect_mcap
+from services.signals import stop_on_signals
 
 DONE_MARKER = "sweep-done.json"
 SPEC_FILE = "sweep.json"
@@ -299,7 +302,7 @@ class Sweep:
         router = subprocess.Popen([sys.executable, "-m", "services.cli", "router", "--listen", endpoint],
                                   stdout=router_log, stderr=subprocess.STDOUT, start_new_session=True,
                                   preexec_fn=signal_when_parent_dies(signal.SIGTERM))
-        previous = {sig: signal.signal(sig, self.on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+        restore_signals = stop_on_signals(self.on_signal)
         try:
             if not wait_port(port, 30):
                 raise RuntimeError(f"the sweep's Zenoh router did not start; see {self.out / 'router.log'}")
@@ -313,8 +316,7 @@ class Sweep:
             finally:
                 session.close()
         finally:
-            for sig, handler in previous.items():
-                signal.signal(sig, handler)
+            restore_signals()
             router.send_signal(signal.SIGTERM)
             try:
                 router.wait(timeout=10)
@@ -440,24 +442,24 @@ def sweep_recordings(folder: Path) -> list[Path]:
 def collect_results(paths: Iterable[Path]) -> list[RunResult]:
     """One result per run id: its evaluations over all its files (a later file wins at the same step), the
     wall time the recordings span (summed over files: a resumed run's pause does not count)."""
-    by_run: dict[str, list[tuple[offline.Recording, dict]]] = {}
+    by_run: dict[str, list[tuple[reader.Recording, dict]]] = {}
     for path in dict.fromkeys(Path(p) for p in paths):
-        recording = offline.open_recording(path)
+        recording = reader.open_recording(path)
         by_run.setdefault(recording.run, []).append((recording, inspect_mcap(path)))
     results = []
     for run, files in sorted(by_run.items()):
         files.sort(key=lambda f: f[1]["start_ns"])
         points: dict[int, EvalPoint] = {}
         for recording, _ in files:
-            messages = offline.iter_messages(recording.path, offline.topics_of_stream(recording, "eval"))
-            for _, msg in offline.decoded(recording, messages, wire.Eval):
+            messages = reader.iter_messages(recording.path, reader.topics_of_stream(recording, "eval"))
+            for _, msg in reader.decoded(recording, messages, wire.Eval):
                 if msg.returns:
                     points[msg.env_steps] = EvalPoint(msg.env_steps, msg.policy_version, float(np.mean(msg.returns)),
                                                       float(np.min(msg.returns)), float(np.max(msg.returns)),
                                                       len(msg.returns))
         first = files[0][0]
         cfg = first.run_config()
-        results.append(RunResult(run, cfg.train.env_id, offline.variant_label(first), cfg.train.seed,
+        results.append(RunResult(run, cfg.train.env_id, variant_label(first), cfg.train.seed,
                                  [r.path for r, _ in files], [points[s] for s in sorted(points)],
                                  sum(info["duration_s"] for _, info in files)))
     return results
@@ -501,13 +503,13 @@ class Report:
 
 def write_report(folder: str | Path, dest: str | Path | None = None) -> Report:
     """results.md, results.csv (per variant), runs.csv (per run), curves/<run>.csv, curves.png in ``dest``."""
-    from services import plots
+    from services.offline import plots
 
     folder = Path(folder)
     dest = Path(dest) if dest is not None else folder
     paths = sweep_recordings(folder)
     if not paths:
-        raise offline.RecordingError(f"no recordings under {folder} (expected <run>/<run>-<time>.mcap)")
+        raise reader.RecordingError(f"no recordings under {folder} (expected <run>/<run>-<time>.mcap)")
     results = collect_results(paths)
     summaries = summarise(results)
     dest.mkdir(parents=True, exist_ok=True)
