@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -26,6 +27,19 @@ from spf_core.config import deep_merge
 from spf_core.runtime import available_cores
 from services.protocol import bus, wire
 from services.settings import ServiceConfig
+
+
+def endpoint_reachable(endpoint: str, timeout: float = 1.0) -> bool:
+    """Whether a ``tcp/<host>:<port>`` endpoint accepts a connection (other kinds: assumed so)."""
+    kind, _, address = endpoint.partition("/")
+    host, _, port = address.rpartition(":")
+    if kind != "tcp" or not port.isdigit():
+        return True
+    try:
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout):
+            return True
+    except OSError:
+        return False
 
 
 def free_port() -> int:
@@ -58,7 +72,8 @@ def spf_command(*args: str) -> list[str]:
 def start(name: str, args: list[str], log_dir: Path) -> Service:
     log_path = log_dir / f"{name}.log"
     log = open(log_path, "wb")
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    # Plain tracebacks in service logs: the exception is then one line that `last_error_line` can report.
+    env = dict(os.environ, PYTHONUNBUFFERED="1", TYPER_STANDARD_TRACEBACK="1")
     proc = subprocess.Popen(spf_command(*args), stdout=log, stderr=subprocess.STDOUT, env=env,
                             start_new_session=True)  # Ctrl-C reaches the launcher only; it stops the rest in order
     return Service(name, proc, log_path)
@@ -108,10 +123,15 @@ class Dashboard:
 
 
 class Topology:
-    def __init__(self, cfg: ServiceConfig, actors: int, run_dir: Path, console: Console):
+    """``router``: join that running router instead of starting one; ``tensorboard``: also run the live
+    TensorBoard writer (a bus subscriber like the recorder) into ``<tensorboard>/<run>/``."""
+
+    def __init__(self, cfg: ServiceConfig, actors: int, run_dir: Path, console: Console, router: str | None = None,
+                 tensorboard: str | None = None):
         self.cfg, self.n_actors, self.run_dir, self.console = cfg, actors, run_dir, console
-        self.port = free_port()
-        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.shared_router, self.tensorboard = router, tensorboard
+        self.port = None if router else free_port()
+        self.endpoint = router or f"tcp/127.0.0.1:{self.port}"
         self.services: list[Service] = []
         self.dashboard = Dashboard()
         self.interrupted = False
@@ -130,11 +150,12 @@ class Topology:
         logs = self.run_dir / "logs"
         logs.mkdir(parents=True, exist_ok=True)
         config = str(self.write_config())
-        router = start("router", ["router", "--listen", self.endpoint], logs)
-        self.services.append(router)
-        if not wait_port(self.port, 30):
-            self.console.print(f"[red]router did not start; see {router.log_path}")
-            return self.shutdown(failed=True)
+        if self.shared_router is None:
+            router = start("router", ["router", "--listen", self.endpoint], logs)
+            self.services.append(router)
+            if not wait_port(self.port, 30):
+                self.console.print(f"[red]router did not start; see {router.log_path}")
+                return self.shutdown(failed=True)
         session = bus.open_session(self.cfg.bus.model_copy(update={"mode": "client", "connect": [self.endpoint], "listen": []}))
         try:
             return self._run(session, config, logs)
@@ -151,6 +172,12 @@ class Topology:
         if not self.wait_alive(up, wire.alive_key(run, "recorder", "0"), 60):
             self.console.print("[red]recorder did not come up; see its log")
             return self.shutdown(failed=True)
+        if self.tensorboard:
+            self.services.append(start("tensorboard", ["tensorboard-writer", "--config", config, "--logdir",
+                                                       str(Path(self.tensorboard) / run)], logs))
+            if not self.wait_alive(up, wire.alive_key(run, "tensorboard", "0"), 60):
+                self.console.print("[red]the TensorBoard writer did not come up; see its log")
+                return self.shutdown(failed=True)
         learner = start("learner", ["learner", "--config", config], logs)
         self.services.append(learner)
         for i in range(self.n_actors):
@@ -166,11 +193,12 @@ class Topology:
                     # A failed recorder or actor is reported at the end, but training goes on without it;
                     # with no actor or no router left it cannot, so everything stops.
                     actors = [s for s in self.services if s.name.startswith("actor-")]
-                    router_down = self.services[0].proc.poll() is not None
+                    router_down = any(s.name == "router" and s.proc.poll() is not None for s in self.services)
                     if router_down or all(s.proc.poll() not in (None, 0) for s in actors):
                         failed = True
                         break
                 live.update(self.dashboard.table(total, self.services))
+            failed = failed or learner.proc.returncode not in (None, 0)  # a dead learner: stop the rest at once
         finally:
             signal.signal(signal.SIGINT, previous)
             watcher.undeclare()
@@ -198,7 +226,9 @@ class Topology:
         """Learner, actors and recorder exit on the learner's stop message; the router goes last."""
         router = [s for s in self.services if s.name == "router"]
         others = [s for s in self.services if s.name != "router"]
-        if failed:
+        died = [s for s in self.services if s.proc.poll() not in (None, 0)]  # failed by themselves, not stopped by us
+        # A shared router that is gone (a sweep that died) carries no stop message: stop the others directly.
+        if failed or (self.shared_router is not None and not endpoint_reachable(self.shared_router)):
             for s in others:
                 if s.proc.poll() is None:
                     s.proc.send_signal(signal.SIGINT)
@@ -210,7 +240,10 @@ class Topology:
                 bad["router"] = s.proc.returncode  # it died before we stopped it
             self.stop(s, grace=0)
         if bad or failed:
-            self.console.print(f"[red]services failed: {bad}; logs in {self.run_dir / 'logs'}")
+            self.console.print()  # below the live table
+            for s in died:
+                self.console.print(f"[red]{s.name} exited {s.proc.returncode}: {last_error_line(s.log_path)}", soft_wrap=True)
+            self.console.print(f"[red]services failed: {bad}; logs in {self.run_dir / 'logs'}", soft_wrap=True)
             return 1
         return 0
 
@@ -229,6 +262,25 @@ class Topology:
                 s.proc.wait()
 
 
+_EXCEPTION_LINE = re.compile(r"^([A-Za-z_][\w.]*(Error|Exception|Exit|Interrupt|Warning)|spf)\b:")
+
+
+def last_error_line(log_path: Path, tail_bytes: int = 64 * 1024) -> str:
+    """The reason a service died, from its log: the last exception line of a traceback, else the last
+    ERROR log line, else the last line; the log's path when it is empty."""
+    try:
+        with open(log_path, "rb") as f:
+            f.seek(max(f.seek(0, os.SEEK_END) - tail_bytes, 0))
+            lines = [line.strip() for line in f.read().decode(errors="replace").splitlines() if line.strip()]
+    except OSError:
+        lines = []
+    for pattern in (_EXCEPTION_LINE.match, lambda line: " ERROR " in line):
+        found = [line for line in lines if pattern(line)]
+        if found:
+            return found[-1]
+    return lines[-1] if lines else f"(no output; see {log_path})"
+
+
 def default_run_id() -> str:
     return time.strftime("run-%Y%m%d-%H%M%S", time.gmtime())
 
@@ -242,6 +294,7 @@ def place_run(cfg: ServiceConfig, run_dir: Path) -> Path:
         cfg.run_id = default_run_id()
     base = run_dir / cfg.run_id
     cfg.learner.checkpoint_dir = str(base / "checkpoints")
+    cfg.learner.checkpoint_per_run = False  # <run_dir>/<run id>/checkpoints/latest.pt, no second run-id folder
     cfg.recorder.log_dir = str(base)
     base.mkdir(parents=True, exist_ok=True)
     return base

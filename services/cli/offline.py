@@ -198,10 +198,7 @@ def eval_policy(path: Optional[Path] = typer.Argument(None, help="A recording ho
     from services.offline import evaluate
     from services.recording.reader import open_recording
 
-    if (path is None) == (checkpoint is None):
-        raise fail("give either a recording (RUN.mcap [--version V]) or --checkpoint PATH")
-    if version is not None and version != "latest" and not version.isdigit():
-        raise fail(f"--version {version!r} must be a non-negative integer or 'latest'")
+    require_policy_source(path, checkpoint, version)
     try:
         if checkpoint is not None:
             summary = evaluate.evaluate_checkpoint(checkpoint, episodes, seed)
@@ -210,6 +207,14 @@ def eval_policy(path: Optional[Path] = typer.Argument(None, help="A recording ho
     except ValueError as error:  # RecordingError, WeightsMismatch, a refused checkpoint
         raise fail(str(error), code=ExitCode.FAILED) from None
     typer.echo(_format_eval(summary))
+
+
+def require_policy_source(path: Optional[Path], checkpoint: Optional[Path], version: Optional[str]) -> None:
+    """A policy comes from exactly one of a recording (with an optional version) and a checkpoint."""
+    if (path is None) == (checkpoint is None):
+        raise fail("give either a recording (RUN.mcap [--version V]) or --checkpoint PATH")
+    if version is not None and version != "latest" and not version.isdigit():
+        raise fail(f"--version {version!r} must be a non-negative integer or 'latest'")
 
 
 def _format_eval(summary) -> str:

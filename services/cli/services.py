@@ -32,9 +32,22 @@ def build_run_config(env: str, algo: str, aux: str, preset: str, steps: Optional
     for text in sets:
         overrides = deep_merge(overrides, parse_override(text))
     try:
-        return make_config(env, algo, aux, preset, tuple(ablations), overrides)
+        cfg = make_config(env, algo, aux, preset, tuple(ablations), overrides)
     except ValueError as exc:  # pydantic's ValidationError is a ValueError and names the field
         raise typer.BadParameter(str(exc)) from exc
+    check_env_or_exit(cfg.train.env_id)
+    return cfg
+
+
+def check_env_or_exit(env_id: str) -> None:
+    """The recipe's task must exist and have Box actions; else one line on stderr, exit 2, nothing started."""
+    from spf_core.envs import check_env
+
+    try:
+        check_env(env_id)
+    except ValueError as exc:
+        typer.echo(f"spf: {exc}; nothing was started", err=True)
+        raise typer.Exit(ExitCode.BAD_CONFIG) from exc
 
 
 @app.command()
@@ -88,10 +101,12 @@ def settings_or_exit(config: Optional[str], flags: dict):
     from services.settings import ConfigError, load_settings
 
     try:
-        return load_settings(config, flags)
+        cfg = load_settings(config, flags)
     except ConfigError as exc:
         typer.echo(f"spf: {exc}", err=True)
         raise typer.Exit(ExitCode.BAD_CONFIG) from exc
+    check_env_or_exit(cfg.agent.env)
+    return cfg
 
 
 def run_service(start) -> None:
@@ -183,7 +198,12 @@ def up(config: Optional[str] = ConfigOpt, run_id: Optional[str] = RunIdOpt, env:
        steps: Optional[int] = StepsOpt, seed: Optional[int] = SvcSeedOpt, device: Optional[str] = SvcDeviceOpt,
        ablation: list[str] = AblationOpt, set_: list[str] = SetOpt,
        actors: int = typer.Option(2, "--actors", min=1, help="Number of actor processes."),
-       run_dir: str = typer.Option("runs", "--run-dir", help="Logs, MCAP files and checkpoints go under <run-dir>/<run-id>/.")) -> None:
+       run_dir: str = typer.Option("runs", "--run-dir", help="Logs, MCAP files and checkpoints go under <run-dir>/<run-id>/."),
+       resume: bool = typer.Option(False, "--resume", help="The learner continues from <run-dir>/<run-id>/checkpoints/latest.pt."),
+       router: Optional[str] = typer.Option(None, "--router", help="Join this running Zenoh router (e.g. tcp/127.0.0.1:7447) "
+                                            "instead of starting one; spf sweep shares one router between its runs."),
+       tensorboard: Optional[str] = typer.Option(None, "--tensorboard", help="Also write TensorBoard event files to "
+                                                 "DIR/<run-id>/, live from the bus (a subscriber process).")) -> None:
     """The whole topology on this machine: Zenoh router on loopback, recorder, learner, N actors."""
     from pathlib import Path
 
@@ -193,12 +213,21 @@ def up(config: Optional[str] = ConfigOpt, run_id: Optional[str] = RunIdOpt, env:
 
     flags = service_flags(run_id, [], [], None, env, algo, aux, preset, steps, seed, device, ablation, set_)
     cfg = settings_or_exit(config, flags)
+    if tensorboard:
+        from services.experiments.export import require_tensorboard
+
+        try:
+            require_tensorboard()
+        except RuntimeError as exc:
+            typer.echo(f"spf: {exc}; nothing was started", err=True)
+            raise typer.Exit(ExitCode.BAD_CONFIG) from exc
     base = place_run(cfg, Path(run_dir))
+    cfg.learner.resume = cfg.learner.resume or resume
     console = Console()
     rc = cfg.agent.resolve()
     console.print(f"[bold]spf up[/] run {cfg.run_id}: {rc.train.env_id} {rc.algo}-{rc.aux.kind} preset={rc.preset} "
                   f"steps={rc.train.total_steps} actors={actors}")
-    code = Topology(cfg, actors, base, console).run()
+    code = Topology(cfg, actors, base, console, router=router, tensorboard=tensorboard).run()
     mcaps = sorted(base.glob("*.mcap"))
-    console.print(f"recording: {mcaps[-1] if mcaps else 'none'}; checkpoint: {base / 'checkpoints' / cfg.run_id / 'latest.pt'}")
+    console.print(f"recording: {mcaps[-1] if mcaps else 'none'}; checkpoint: {base / 'checkpoints' / 'latest.pt'}")
     raise typer.Exit(code)

@@ -82,7 +82,8 @@ class Learner:
         self.marks: LoopMarks | None = None
         self._alive_lock = threading.Lock()
         self._alive_events: list[tuple[str, bool]] = []
-        self.ckpt_path = Path(cfg.learner.checkpoint_dir) / self.run_id / "latest.pt"
+        ckpt_dir = Path(cfg.learner.checkpoint_dir)
+        self.ckpt_path = (ckpt_dir / self.run_id if cfg.learner.checkpoint_per_run else ckpt_dir) / "latest.pt"
         if cfg.learner.resume:
             self.resume()
 
