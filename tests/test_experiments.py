@@ -310,3 +310,13 @@ def test_video_of_a_recorded_policy_version(sweep, tmp_path):
                           "--height", "96", "-o", tmp_path / "raw.mp4")
     frames = video_frames(tmp_path / "raw.mp4")
     assert 2 <= len(frames) <= 4 and f"{len(frames)} frames" in proc.stdout
+
+
+def test_a_variant_with_its_own_ablation_is_its_own_run():
+    from services.experiments.sweep import SweepSpec, plan, recipe_flags
+
+    spec = SweepSpec(env="Hopper-v5", algos=["sac"], auxes=["spf", "spf+mse"], seeds=[0])
+    runs = plan(spec)
+    assert [r.run_id for r in runs] == ["Hopper-v5-sac-spf-s0", "Hopper-v5-sac-spf-mse-s0"]
+    assert "ablations" not in recipe_flags(spec, runs[0])["agent"]
+    assert recipe_flags(spec, runs[1])["agent"]["ablations"] == ["mse"]

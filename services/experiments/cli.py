@@ -40,7 +40,8 @@ def fail(message: str, code: int = ExitCode.BAD_CONFIG) -> typer.Exit:
 def sweep(ctx: typer.Context,
           env: str = typer.Option("HalfCheetah-v5", "--env", help="gymnasium task id."),
           algo: str = typer.Option("sac", "--algo", help="Comma-separated: sac, ppo."),
-          aux: str = typer.Option("raw,ofe,spf", "--aux", help="Comma-separated: raw, ofe, spf, sta1, stan, rew1, rewft."),
+          aux: str = typer.Option("raw,ofe,spf", "--aux", help="Comma-separated: raw, ofe, spf, sta1, stan, rew1, rewft; "
+                                                         "aux+ablation for a variant of its own, e.g. spf+mse."),
           seeds: str = typer.Option("0", "--seeds", help="Seeds: 0-2, or 0,3,5-6."),
           steps: Optional[int] = typer.Option(None, "--steps", min=1, help="Env steps per run (default: the preset's)."),
           preset: str = typer.Option("small", "--preset", help="paper or small."),

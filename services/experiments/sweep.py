@@ -90,6 +90,13 @@ class PlannedRun:
     algo: str
     aux: str
     seed: int
+    ablations: tuple[str, ...] = ()
+
+
+def split_variant(token: str) -> tuple[str, tuple[str, ...]]:
+    """``spf+mse`` -> (``spf``, (``mse``,)): an aux kind with this variant's own ablations."""
+    aux, *ablations = token.split("+")
+    return aux, tuple(ablations)
 
 
 def run_id_for(env: str, algo: str, aux: str, seed: int) -> str:
@@ -99,8 +106,13 @@ def run_id_for(env: str, algo: str, aux: str, seed: int) -> str:
 
 def plan(spec: SweepSpec) -> list[PlannedRun]:
     """Seeds outermost, so that with --parallel 1 every variant has a first seed early."""
-    return [PlannedRun(run_id_for(spec.env, algo, aux, seed), algo, aux, seed)
-            for seed in spec.seeds for algo in spec.algos for aux in spec.auxes]
+    return [planned_run(spec.env, algo, token, seed) for seed in spec.seeds for algo in spec.algos
+            for token in spec.auxes]
+
+
+def planned_run(env: str, algo: str, token: str, seed: int) -> PlannedRun:
+    aux, ablations = split_variant(token)
+    return PlannedRun(run_id_for(env, algo, "-".join((aux, *ablations)), seed), algo, aux, seed, ablations)
 
 
 def recipe_flags(spec: SweepSpec, run: PlannedRun) -> dict:
@@ -110,8 +122,8 @@ def recipe_flags(spec: SweepSpec, run: PlannedRun) -> dict:
     agent: dict = {"env": spec.env, "algo": run.algo, "aux": run.aux, "preset": spec.preset, "seed": run.seed}
     if spec.steps is not None:
         agent["steps"] = spec.steps
-    if spec.ablations:
-        agent["ablations"] = list(spec.ablations)
+    if spec.ablations or run.ablations:
+        agent["ablations"] = [*spec.ablations, *run.ablations]
     for text in spec.sets:
         agent["overrides"] = deep_merge(agent.get("overrides", {}), parse_override(text))
     return {"run_id": run.run_id, "agent": agent}
@@ -153,7 +165,7 @@ def up_command(spec: SweepSpec, run: PlannedRun, out: Path, router: str, resume:
         cmd += ["--steps", str(spec.steps)]
     for text in spec.sets:
         cmd += ["--set", text]
-    for name in spec.ablations:
+    for name in [*spec.ablations, *run.ablations]:
         cmd += ["--ablation", name]
     if resume:
         cmd.append("--resume")
