@@ -15,7 +15,7 @@ pytestmark = pytest.mark.slow
 def final_return(env, algo, aux, steps, warmup, **over):
     cfg = make_config(env, algo, aux, "small", overrides={
         "train": {"total_steps": steps, "warmup_steps": warmup, "eval_interval": steps, "eval_episodes": 5,
-                  "seed": 0}, **over})
+                  "seed": 0, "torch_threads": 1}, **over})  # the thread count the thresholds were measured at
     result = run_local(cfg)
     return result.evals[-1].mean_return
 

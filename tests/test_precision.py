@@ -166,5 +166,5 @@ def test_sac_learns_pendulum_in_bf16(aux):
     """The learning tests' thresholds hold with precision=bf16 (same seeds, same budget)."""
     cfg = make_config("Pendulum-v1", "sac", aux, "small", overrides={"train": {
         "total_steps": 5000, "warmup_steps": 1000, "eval_interval": 5000, "eval_episodes": 5, "seed": 0,
-        "precision": "bf16"}})
+        "torch_threads": 1, "precision": "bf16"}})
     assert run_local(cfg).evals[-1].mean_return > -300
