@@ -127,6 +127,7 @@ def test_without_a_cxx_compiler_compile_warns_and_runs_eagerly(monkeypatch, capl
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(1800)  # two processes compile the updates (minutes each on 2 busy cores)
 def test_compiled_bf16_updates_train_and_stay_deterministic(hopper_buffer):
     """torch.compile (inductor) of the aux and SAC losses in bf16: finite, close to eager, same bits twice.
 
@@ -166,5 +167,5 @@ def test_sac_learns_pendulum_in_bf16(aux):
     """The learning tests' thresholds hold with precision=bf16 (same seeds, same budget)."""
     cfg = make_config("Pendulum-v1", "sac", aux, "small", overrides={"train": {
         "total_steps": 5000, "warmup_steps": 1000, "eval_interval": 5000, "eval_episodes": 5, "seed": 0,
-        "precision": "bf16"}})
+        "torch_threads": 1, "precision": "bf16"}})
     assert run_local(cfg).evals[-1].mean_return > -300
