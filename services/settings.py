@@ -60,6 +60,8 @@ class LearnerSettings(Section):
     resume: bool = Field(False, description="Continue from the latest checkpoint of this run id.")
     free_running: bool = Field(False, description="SAC: update as fast as possible instead of the paper's update-to-data ratio.")
     credit_window: int = Field(256, ge=1, description="Env steps actors may run ahead of the learner's updates, per actor.")
+    first_grant: int = Field(64, ge=1, description="The most env steps a new actor id is granted before it delivered a batch.")
+    lease_s: float = Field(30.0, gt=0, description="A grant unused this long without an accepted batch lapses (re-granted to others).")
     metrics_interval_s: float = Field(1.0, gt=0, description="Seconds between metrics messages.")
     max_updates_per_poll: int = Field(16, ge=1, description="Updates between two looks at the inbox (keeps ingestion live).")
 
@@ -96,6 +98,13 @@ class ServiceConfig(BaseSettings):
                                    file_secret_settings: PydanticBaseSettingsSource):
         # Flags (init) over environment variables; the file is merged under both by `load_settings`.
         return init_settings, env_settings
+
+    def recorded(self) -> dict[str, Any]:
+        """This config (secrets removed) and the resolved RunConfig (``resolved``), as JSON data: what the
+        learner publishes on ``config`` and the recorder writes into the recording's metadata."""
+        out = self.model_dump(mode="json", exclude={"bus": {"password"}})
+        out["resolved"] = self.agent.resolve().model_dump(mode="json")
+        return out
 
     def actor_id(self) -> str:
         return self.actor.id or "".join(c if c.isalnum() or c in "-_" else "-" for c in socket.gethostname())

@@ -86,6 +86,9 @@ def test_grants_share_the_free_steps_among_live_actors_only_and_never_exceed_the
     assert {a: b.granted for a, b in ledger.actors.items()} == {"a": 51, "b": 50, "c": 0}
     assert ledger.grant(101) is False  # nothing free: no change
     assert ledger.grant(90) is False  # a lower limit takes nothing back
+    assert ledger.grant(103) is False  # nothing more before they delivered (the lease)
+    ledger.admit("a", batch("a", 0, 1))
+    ledger.admit("b", batch("b", 0, 1))
     assert ledger.grant(103) is True
     assert {a: b.granted for a, b in ledger.actors.items()} == {"a": 52, "b": 51, "c": 0}
 
@@ -104,9 +107,9 @@ def test_batch_beyond_credit_is_refused_counted_and_not_counted_as_steps():
     assert ledger.admit("a", batch("a", 1, 3)) is Admission.OVER_CREDIT  # 8 + 3 > 10
     assert ledger.over_credit == 1
     assert ledger.env_steps == 8 and ledger.actors["a"].received == 8
-    assert ledger.admit("a", batch("a", 2, 2)) is Admission.ACCEPTED  # exactly up to the grant is fine
+    assert ledger.admit("a", batch("a", 1, 2)) is Admission.ACCEPTED  # exactly up to the grant is fine
     assert ledger.env_steps == 10 and ledger.over_credit == 1
-    assert ledger.actors["a"].gaps == 0  # the refused batch's seq was seen: no gap
+    assert ledger.actors["a"].gaps == 0  # the refused batch did not move the expected seq
 
 
 def test_a_dead_actors_unused_credit_is_regranted_to_the_living():
@@ -115,9 +118,10 @@ def test_a_dead_actors_unused_credit_is_regranted_to_the_living():
     ledger.set_alive("b", True)
     ledger.grant(100)  # 50 each
     ledger.admit("a", batch("a", 0, 20))
+    ledger.admit("b", batch("b", 0, 10))
     ledger.set_alive("a", False)
     assert ledger.actors["a"].granted == 20  # its 30 unused steps are void
-    assert ledger.outstanding == 50  # only b's grant is outstanding
+    assert ledger.outstanding == 40  # only b's grant is outstanding
     assert ledger.grant(100) is True
     assert ledger.actors["b"].granted == 80 and ledger.actors["a"].granted == 20
     assert sum(b.granted for b in ledger.actors.values()) == 100
@@ -206,6 +210,87 @@ def test_restore_voids_grants_not_received():
     assert ledger.env_steps == 70 and ledger.outstanding == 0
     assert (ledger.actors["a"].granted, ledger.actors["a"].next_seq) == (50, 4)
     assert ledger.admit("a", batch("a", 3, 1)) is Admission.DUPLICATE  # already held before the restart
+
+
+def test_a_seq_the_sender_could_not_have_reached_is_refused_and_never_moves_the_expected_seq():
+    ledger = CreditLedger(first_grant=100)
+    ledger.set_alive("a", True)
+    ledger.grant(100)
+    assert ledger.admit("a", batch("a", 0, 10)) is Admission.ACCEPTED
+    assert ledger.admit("a", batch("a", 10**9, 1)) is Admission.IMPLAUSIBLE_SEQ  # 1e9 batches under 90 steps
+    book = ledger.actors["a"]
+    assert (book.next_seq, book.gaps, ledger.implausible_seq, ledger.env_steps) == (1, 0, 1, 10)
+    assert ledger.admit("a", batch("a", 1, 10)) is Admission.ACCEPTED  # the genuine next batch is still taken
+    assert ledger.admit("a", batch("a", 5, 10)) is Admission.ACCEPTED  # 3 lost batches + 10 steps fit the 80 left
+    assert (book.gaps, book.next_seq, ledger.env_steps) == (3, 6, 30)
+    assert ledger.admit("a", batch("a", 6 + 70, 1)) is Admission.IMPLAUSIBLE_SEQ  # 70 lost + 1 > 70 left
+    assert ledger.admit("a", batch("a", 6 + 69, 1)) is Admission.ACCEPTED  # 69 lost batches of 1 + 1: possible
+
+
+def test_a_new_id_gets_one_small_grant_and_more_only_once_it_delivers():
+    ledger = CreditLedger(first_grant=16, lease_s=10.0)
+    ledger.set_alive("a", True)
+    assert ledger.grant(1000, now=0.0) and ledger.actors["a"].granted == 16
+    assert ledger.grant(1000, now=1.0) is False  # nothing delivered yet: no more
+    ledger.admit("a", batch("a", 0, 8), now=2.0)
+    assert ledger.grant(1000, now=2.0) and ledger.actors["a"].granted == 1000  # delivering: the rest
+
+
+def test_twenty_ghost_tokens_cost_at_most_one_small_grant_each_for_one_lease():
+    ledger = CreditLedger(first_grant=16, lease_s=10.0)
+    ledger.set_alive("real", True)
+    ledger.grant(100, now=0.0)
+    ledger.admit("real", batch("real", 0, 16), now=0.5)
+    for i in range(20):
+        ledger.set_alive(f"ghost-{i}", True)
+    seq, received_by_ghosts = 1, {}
+    for t in range(1, 60):  # a minute of loop: the limit keeps growing, the real actor spends what it gets
+        ledger.grant(100 + 50 * t, now=float(t))
+        room = ledger.actors["real"].outstanding
+        if room:
+            assert ledger.admit("real", batch("real", seq, room), now=float(t)) is Admission.ACCEPTED
+            seq += 1
+        for i in range(20):
+            received_by_ghosts[i] = max(received_by_ghosts.get(i, 0), ledger.actors[f"ghost-{i}"].granted)
+    assert all(g <= 16 for g in received_by_ghosts.values())  # each ghost held at most one first grant ...
+    assert all(ledger.actors[f"ghost-{i}"].granted == 0 for i in range(20))  # ... which lapsed after the lease
+    assert ledger.lapsed == 20 and ledger.delivering(60.0) == 1
+    assert ledger.env_steps == 100 + 50 * 59  # the real actor got everything else
+
+
+def test_an_id_whose_batches_are_all_rejected_gets_no_more_credit():
+    ledger = CreditLedger(first_grant=16, lease_s=10.0)
+    ledger.set_alive("bad", True)
+    ledger.grant(1000, now=0.0)
+    for seq in range(50):
+        assert ledger.admit("bad", batch("bad", seq, 100), now=1.0) is Admission.OVER_CREDIT
+    assert ledger.grant(1000, now=5.0) is False and ledger.actors["bad"].granted == 16
+    ledger.grant(1000, now=11.0)
+    assert ledger.actors["bad"].granted == 0 and ledger.actors["bad"].rejected == 50
+    assert ledger.grant(1000, now=100.0) is False  # lapsed: nothing until a batch is accepted
+
+
+def test_a_slow_actors_late_batch_within_its_lapsed_grant_is_still_taken():
+    ledger = CreditLedger(first_grant=16, lease_s=10.0)
+    ledger.set_alive("slow", True)
+    ledger.grant(1000, now=0.0)
+    ledger.grant(1000, now=11.0)  # lapsed
+    assert ledger.actors["slow"].granted == 0
+    assert ledger.admit("slow", batch("slow", 0, 16), now=12.0) is Admission.ACCEPTED
+    assert ledger.grant(1000, now=12.0) and ledger.actors["slow"].granted == 1000
+
+
+def test_a_lapsed_batch_is_refused_when_the_others_took_the_budget():
+    ledger = CreditLedger(first_grant=16, lease_s=10.0)
+    ledger.set_alive("slow", True)
+    ledger.grant(32, now=0.0)
+    ledger.grant(32, now=11.0)  # slow lapses ...
+    ledger.set_alive("fast", True)
+    ledger.grant(32, now=11.0)
+    ledger.admit("fast", batch("fast", 0, 16), now=11.5)
+    ledger.grant(32, now=12.0)  # ... and fast holds all 32
+    assert ledger.admit("slow", batch("slow", 0, 16), now=13.0) is Admission.OVER_CREDIT
+    assert ledger.env_steps == 16 and sum(b.granted for b in ledger.actors.values()) == 32
 
 
 # ---- the actor's credit state ---------------------------------------------------------------------------------

@@ -7,7 +7,17 @@ the `wire.Credits` it returns. The rules:
 - grants are cumulative per actor and never let all actors together exceed the limit
   (`CreditPolicy.limit`, at most the step budget), so the global step count ends exactly there;
 - a batch beyond its actor's grant is refused and counted (`over_credit`); a repeated seq is a
-  duplicate (dropped), a skipped one a gap (counted, the batch kept);
+  duplicate (dropped), a skipped one a gap (counted, the batch kept) - but only a gap the sender
+  could have reached under its grant: every lost batch held at least one step, so a seq more than
+  (granted - received - n) ahead is impossible for an honest sender, refused and counted
+  (`implausible_seq`); a refused batch never moves the expected seq, so no message can make the
+  ledger drop an actor's genuine batches as duplicates;
+- credit goes only to actors that deliver (the lease): a new id gets at most `first_grant` steps;
+  more only once it delivered all it holds or had a batch accepted within `lease_s`. A grant sat
+  on for `lease_s` without an accepted batch lapses (void, re-granted to the others), and a lapsed
+  id gets nothing more until a batch of it is accepted (a late one within its old grant still is,
+  while the budget has room). A liveliness token that never delivers (a ghost) so costs at most
+  one `first_grant`, for at most `lease_s`;
 - a dead actor's unused grant is void (granted = received) and so is re-granted to the living;
 - a restarted actor with the same id continues the seqs and step count the ledger holds for it
   (its grants carry `received_seq` and `received_steps`).
@@ -28,6 +38,7 @@ class Admission(Enum):
     WRONG_SENDER = "wrong_sender"  # the header's sender is not the actor of the key it came on
     DUPLICATE = "duplicate"        # a seq already received from this actor
     OVER_CREDIT = "over_credit"    # more steps than the actor's grant allows
+    IMPLAUSIBLE_SEQ = "implausible_seq"  # a seq the sender could not have reached under its grant
 
 
 @dataclass
@@ -40,6 +51,14 @@ class ActorBook:
     gaps: int = 0
     duplicates: int = 0
     alive: bool = False
+    rejected: int = 0            # batches refused (over credit, implausible seq)
+    granted_at: float | None = None  # when its current outstanding grant was last raised
+    accepted_at: float | None = None  # when a batch of it was last accepted
+    lapsed_grant: int | None = None  # the grant that lapsed (None: not lapsed)
+
+    @property
+    def outstanding(self) -> int:
+        return self.granted - self.received
 
 
 @dataclass(frozen=True)
@@ -71,22 +90,43 @@ class CreditPolicy:
         return min(self.warmup + int(rl_updates / self.utd) + window, self.total_steps)
 
 
-class CreditLedger:
-    """Per-actor books, the global received-step count, and the grant decisions."""
+def _split(n: int, parts: int) -> list[int]:
+    """``n`` in ``parts`` near-equal shares, the first ones one larger."""
+    if parts <= 0:
+        return []
+    share, extra = divmod(n, parts)
+    return [share + (1 if i < extra else 0) for i in range(parts)]
 
-    def __init__(self) -> None:
+
+class CreditLedger:
+    """Per-actor books, the global received-step count, and the grant decisions.
+
+    ``first_grant``: the most a new id is granted before it delivered; ``lease_s``: how long a grant
+    may sit without an accepted batch before it lapses. Times are the caller's clock (``now``).
+    """
+
+    def __init__(self, first_grant: int = 64, lease_s: float = 30.0) -> None:
+        if first_grant < 1 or lease_s <= 0:
+            raise ValueError(f"first_grant must be >= 1 and lease_s > 0, got {first_grant}, {lease_s}")
+        self.first_grant, self.lease_s = first_grant, lease_s
         self.actors: dict[str, ActorBook] = {}
         self.env_steps = 0
         self.over_credit = 0
         self.wrong_sender = 0
+        self.implausible_seq = 0
+        self.lapsed = 0
+        self.limit = 0  # the last limit grant() was given
 
     def book(self, actor: str) -> ActorBook:
         if actor not in self.actors:
             self.actors[actor] = ActorBook()
         return self.actors[actor]
 
-    def admit(self, actor: str, msg: wire.TransitionBatch) -> Admission:
-        """Check a batch that arrived on ``actor``'s key; on ACCEPTED its steps are counted."""
+    def admit(self, actor: str, msg: wire.TransitionBatch, now: float = 0.0) -> Admission:
+        """Check a batch that arrived on ``actor``'s key; on ACCEPTED its steps are counted.
+
+        Only an accepted batch moves the actor's expected seq.
+        """
         if msg.header.sender != actor:
             self.wrong_sender += 1
             return Admission.WRONG_SENDER
@@ -95,12 +135,25 @@ class CreditLedger:
         if seq < b.next_seq:
             b.duplicates += 1
             return Admission.DUPLICATE
-        b.gaps += seq - b.next_seq
+        gap = seq - b.next_seq
+        granted = b.granted if b.lapsed_grant is None else b.lapsed_grant
+        if gap + msg.n > granted - b.received:
+            b.rejected += 1
+            if msg.n > granted - b.received:
+                self.over_credit += 1
+                return Admission.OVER_CREDIT
+            self.implausible_seq += 1
+            return Admission.IMPLAUSIBLE_SEQ
+        if b.lapsed_grant is not None:  # a late batch within the lapsed grant: reinstated if the budget has room
+            if self.limit - sum(o.granted for o in self.actors.values()) < b.lapsed_grant - b.granted:
+                b.rejected += 1
+                self.over_credit += 1
+                return Admission.OVER_CREDIT
+            b.granted, b.lapsed_grant = b.lapsed_grant, None
+        b.gaps += gap
         b.next_seq = seq + 1
-        if b.received + msg.n > b.granted:
-            self.over_credit += 1
-            return Admission.OVER_CREDIT
         b.received += msg.n
+        b.accepted_at = now
         self.env_steps += msg.n
         return Admission.ACCEPTED
 
@@ -111,21 +164,57 @@ class CreditLedger:
         if not alive:
             b.granted = b.received
 
-    def grant(self, limit: int) -> bool:
-        """Share what is left below ``limit`` among the live actors (the first ones get the remainder).
+    def may_get_credit(self, b: ActorBook, now: float) -> bool:
+        """The lease: live, not lapsed, and new, or it delivered all it holds, or a batch within ``lease_s``."""
+        if not b.alive or b.lapsed_grant is not None:
+            return False
+        if b.granted_at is None or b.outstanding == 0:
+            return True
+        return b.accepted_at is not None and now - b.accepted_at <= self.lease_s
+
+    def expire_leases(self, now: float) -> list[str]:
+        """Void the grants sat on for ``lease_s`` without an accepted batch; returns those actors."""
+        lapsed = []
+        for actor, b in self.actors.items():
+            if b.outstanding > 0 and b.lapsed_grant is None and b.granted_at is not None:
+                since = max(b.granted_at, b.accepted_at if b.accepted_at is not None else b.granted_at)
+                if now - since > self.lease_s:
+                    b.lapsed_grant, b.granted = b.granted, b.received
+                    self.lapsed += 1
+                    lapsed.append(actor)
+        return lapsed
+
+    def grant(self, limit: int, now: float = 0.0) -> bool:
+        """Share what is left below ``limit`` among the actors the lease allows (the first ones get the
+        remainder; a new id at most ``first_grant``). Lapses expired leases first.
 
         Returns True if any grant changed.
         """
-        alive = sorted(a for a, b in self.actors.items() if b.alive)
-        if not alive:
+        self.limit = limit
+        self.expire_leases(now)
+        eligible = sorted(a for a, b in self.actors.items() if self.may_get_credit(b, now))
+        if not eligible:
             return False
         free = limit - sum(b.granted for b in self.actors.values())
         if free <= 0:
             return False
-        share, extra = divmod(free, len(alive))
-        for i, actor in enumerate(alive):
-            self.actors[actor].granted += share + (1 if i < extra else 0)
-        return True
+        shares = dict(zip(eligible, _split(free, len(eligible))))
+        new = {a for a in eligible if self.actors[a].granted_at is None}
+        for actor in new:  # a new id gets at most first_grant; what it leaves goes to the others
+            shares[actor] = min(shares[actor], self.first_grant)
+        rest = [a for a in eligible if a not in new]
+        for actor, n in zip(rest, _split(free - sum(shares.values()), len(rest))):
+            shares[actor] += n
+        for actor, n in shares.items():
+            if n > 0:
+                self._raise(actor, n, now)
+        return any(n > 0 for n in shares.values())
+
+    def _raise(self, actor: str, n: int, now: float) -> None:
+        b = self.actors[actor]
+        if b.outstanding == 0:
+            b.granted_at = now  # the lease runs from the grant it has not started spending
+        b.granted += n
 
     def credits(self, stamp: Callable[[str], wire.Header], min_version: int = -1) -> list[wire.Credits]:
         """The grant message of every known actor; ``stamp(actor)`` gives the header of its credits key."""
@@ -142,6 +231,10 @@ class CreditLedger:
     def alive(self) -> int:
         return sum(b.alive for b in self.actors.values())
 
+    def delivering(self, now: float = 0.0) -> int:
+        """Live actors the lease allows credit (a ghost stops counting once it holds its first grant)."""
+        return sum(self.may_get_credit(b, now) for b in self.actors.values())
+
     @property
     def gaps(self) -> int:
         return sum(b.gaps for b in self.actors.values())
@@ -154,4 +247,4 @@ class CreditLedger:
         """After a restart from a checkpoint: per actor (received, next_seq). Grants not received are void."""
         self.env_steps = env_steps
         for actor, (received, next_seq) in actors.items():
-            self.actors[actor] = ActorBook(received=received, granted=received, next_seq=next_seq)
+            self.actors[actor] = ActorBook(received=received, granted=received, next_seq=next_seq, granted_at=0.0)

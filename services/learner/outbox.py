@@ -12,6 +12,7 @@ class Outbox:
     def __init__(self, session, run: str):
         self.session, self.run = session, run
         self._weights = bus.LatestValue(session, wire.weights_key(run))
+        self._config = bus.LatestValue(session, wire.config_key(run))
         self._metrics = bus.data_publisher(session, wire.metrics_key(run, "learner"))
         self._eval = bus.data_publisher(session, wire.eval_key(run))
         self._control = bus.data_publisher(session, wire.control_key(run))
@@ -30,6 +31,10 @@ class Outbox:
 
     def weights(self, msg: wire.Weights) -> None:
         self._weights.put(wire.encode(msg))
+
+    def run_config(self, config: dict) -> None:
+        """The resolved run config, published once and served to late joiners (the recorder)."""
+        self._config.put(wire.encode(wire.RunConfigMessage(self.stamp("config"), config=config)))
 
     def metrics(self, values: dict[str, float]) -> None:
         self._metrics.put(wire.encode(wire.Metrics(self.stamp("metrics"), values=values)))
@@ -55,4 +60,5 @@ class Outbox:
         self._control.put(wire.encode(wire.Control(self.stamp("control"), command="stop", reason=reason)))
 
     def close(self) -> None:
+        self._config.close()
         self._weights.close()

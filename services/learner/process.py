@@ -62,7 +62,7 @@ class Learner:
             total_steps=rc.train.total_steps, warmup=min(rc.train.warmup_steps, rc.train.total_steps), algo=rc.algo,
             utd=rc.sac.utd, credit_window=cfg.learner.credit_window, free_running=cfg.learner.free_running,
             rollout_steps=rc.ppo.rollout_steps)
-        self.ledger = CreditLedger()
+        self.ledger = CreditLedger(first_grant=cfg.learner.first_grant, lease_s=cfg.learner.lease_s)
         self.evaluator = Evaluator(rc, self.obs_dim, self.act_dim, next_at=rc.train.eval_interval)
         self.rejects = wire.RejectCounter(log)
         self.stale = 0
@@ -123,7 +123,7 @@ class Learner:
             return
         if msg.header.sender == actor:
             self.core.stream(actor)  # replay stream numbers follow the order actors are first seen
-        if self.ledger.admit(actor, msg) is Admission.ACCEPTED:
+        if self.ledger.admit(actor, msg, time.monotonic()) is Admission.ACCEPTED:
             self.store(msg)
 
     def store(self, msg: wire.TransitionBatch) -> None:
@@ -140,6 +140,13 @@ class Learner:
         if version not in self.version_updates:
             return float("inf")
         return int(self.agent.rl_updates) - self.version_updates[version]
+
+    def on_control(self, key: str, payload: bytes) -> None:
+        """A stop on ``control`` (under the auth config only the learner's own credential may send one)."""
+        msg = self.rejects.decode(key, payload, wire.Control, self.run_id)
+        if msg is not None and msg.command == "stop" and not self.stop.is_set():
+            log.info("learner: stop requested on control (%s)", msg.reason)
+            self.stop.set()
 
     def on_alive(self, key: str, alive: bool) -> None:
         with self._alive_lock:
@@ -204,7 +211,7 @@ class Learner:
     def credit_limit(self) -> int:
         return self.credit_policy.limit(pretrained=self.pretrained, env_steps=self.env_steps,
                                         rl_updates=int(self.agent.rl_updates), epoch_start=self.epoch_start,
-                                        alive=self.ledger.alive)
+                                        alive=self.ledger.delivering(time.monotonic()))
 
     # evaluation
     def maybe_evaluate(self, final: bool = False) -> None:
@@ -237,9 +244,11 @@ class Learner:
     def _run(self, session) -> int:
         inbox = bus.Inbox(session, wire.transitions_wildcard(self.run_id), capacity=8192)
         alive_sub = bus.watch_alive(session, wire.alive_wildcard(self.run_id, "actor"), self.on_alive)
+        control = bus.subscribe(session, wire.control_key(self.run_id), self.on_control)
         token = bus.declare_alive(session, wire.alive_key(self.run_id, "learner", "learner"))
         self.out = Outbox(session, self.run_id)
         try:
+            self.out.run_config(self.cfg.recorded())
             if self.pretrained:
                 self.publish_policy()  # resumed: actors get the restored policy at once
             updates = int(self.agent.rl_updates)
@@ -252,6 +261,7 @@ class Learner:
             self.finish(inbox)
         finally:
             inbox.close()
+            control.undeclare()
             alive_sub.undeclare()
             self.out.close()
             token.undeclare()
@@ -288,7 +298,7 @@ class Learner:
 
     def grant_and_send(self, now: float) -> None:
         """New grants go out at once; unchanged ones are repeated every half second (a lost put is harmless)."""
-        changed = self.ledger.grant(self.credit_limit())
+        changed = self.ledger.grant(self.credit_limit(), now)
         if changed or now - self.marks.t_credits > 0.5:
             self.out.credits(self.ledger.credits(self.out.credit_header, self.rollout_version))
             self.marks.t_credits = now
@@ -312,9 +322,10 @@ class Learner:
         self.out.stop(reason)
         time.sleep(0.5)  # let the stop message leave before the session closes
         log.info("learner: %s at %d env steps, %d updates; checkpoint %s; seq gaps %d, duplicates %d, "
-                 "rejected %d, over credit %d, stale %d", reason, self.env_steps, int(self.agent.rl_updates),
-                 self.ckpt_path, self.ledger.gaps, self.ledger.duplicates, self.rejects.total,
-                 self.ledger.over_credit, self.stale)
+                 "rejected %d, over credit %d, implausible seq %d, lapsed grants %d, stale %d", reason, self.env_steps,
+                 int(self.agent.rl_updates), self.ckpt_path, self.ledger.gaps, self.ledger.duplicates,
+                 self.rejects.total, self.ledger.over_credit, self.ledger.implausible_seq, self.ledger.lapsed,
+                 self.stale)
 
     # publishing
     def publish_weights(self) -> None:
@@ -337,6 +348,7 @@ class Learner:
                        "policy_version": self.version, "replay_size": len(self.buffer), "inbox": inbox.qsize(),
                        "inbox_dropped": inbox.dropped, "gaps": ledger.gaps, "duplicates": ledger.duplicates,
                        "over_credit": ledger.over_credit, "stale": self.stale, "wrong_sender": ledger.wrong_sender,
+                       "implausible_seq": ledger.implausible_seq, "lapsed": ledger.lapsed,
                        "actors_alive": ledger.alive})
         values.update({f"rejected_{k}": v for k, v in self.rejects.counts().items()})
         return values

@@ -63,7 +63,7 @@ class WireError(ValueError):
 
 
 STREAMS_WITH_ID = ("transitions", "credits", "episodes", "metrics")
-STREAMS_WITHOUT_ID = ("weights", "eval", "control", "trace")
+STREAMS_WITHOUT_ID = ("weights", "eval", "control", "trace", "config")
 ALIVE_STREAM = "alive"
 
 
@@ -149,6 +149,11 @@ def control_key(run: str) -> str:
 def trace_key(run: str) -> str:
     """``spf/<run>/trace``: the learner's training trace, for exact offline reproduction."""
     return f"{run_prefix(run)}/trace"
+
+
+def config_key(run: str) -> str:
+    """``spf/<run>/config``: the learner's resolved run config (a queryable serves it to late joiners)."""
+    return f"{run_prefix(run)}/config"
 
 
 def alive_key(run: str, role: str, id: str) -> str:
@@ -491,6 +496,42 @@ class Control:
         _require_text(self.reason, "reason")
 
 
+MAX_CONFIG_DEPTH = 8
+
+
+@dataclass(frozen=True, slots=True)
+class RunConfigMessage:
+    """Learner -> all: the run config it trains with, as JSON-compatible data (``config``: the service
+    config with secrets removed and ``resolved``, the full resolved RunConfig). The recorder writes it
+    into the recording's metadata, so a recording reproduces whatever the recorder's own settings.
+    """
+
+    TYPE: ClassVar[str] = "run_config"
+    header: Header
+    config: dict
+
+    def __post_init__(self) -> None:
+        if type(self.config) is not dict or not isinstance(self.config.get("resolved"), dict):
+            raise WireError("malformed", "config must be a map holding a 'resolved' map")
+        _check_json_value(self.config, "config", 0)
+
+
+def _check_json_value(value: Any, name: str, depth: int) -> None:
+    if depth > MAX_CONFIG_DEPTH:
+        raise WireError("malformed", f"{name} nests deeper than {MAX_CONFIG_DEPTH}")
+    if type(value) is dict:
+        for key, item in value.items():
+            _require_text(key, f"{name} key", MAX_NAME_LEN, allow_empty=False)
+            _check_json_value(item, f"{name}.{key}", depth + 1)
+    elif type(value) is list:
+        for item in value:
+            _check_json_value(item, f"{name}[i]", depth + 1)
+    elif type(value) is float:
+        _require_finite_float(value, name)
+    elif value is not None and type(value) not in (str, int, bool):
+        raise WireError("malformed", f"{name} is a {type(value).__name__}, not JSON data")
+
+
 TRACE_OPS = ("ingest", "pretrain", "sac", "aux", "ppo", "final")
 
 
@@ -675,6 +716,7 @@ REGISTRY: tuple[MessageSpec, ...] = (
                                                     "for plotting"}, _eval_mean),)),
     MessageSpec(Control, "control", False, (("command", _STR), ("reason", _STR))),
     MessageSpec(Trace, "trace", False, (("ops", _OPS),)),
+    MessageSpec(RunConfigMessage, "config", False, (("config", _plain({"type": "object"})),)),
 )
 
 SPECS: dict[type, MessageSpec] = {spec.cls: spec for spec in REGISTRY}

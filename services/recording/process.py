@@ -28,10 +28,8 @@ def recording_path(log_dir: str, run_id: str) -> Path:
 
 
 def recorded_config(cfg: ServiceConfig) -> dict:
-    """The service config (secrets removed) and the resolved RunConfig, for offline tools."""
-    out = cfg.model_dump(mode="json", exclude={"bus": {"password"}})
-    out["resolved"] = cfg.agent.resolve().model_dump(mode="json")
-    return out
+    """The recorder's own config, written only if no learner ever publishes its config (see `Recorder`)."""
+    return cfg.recorded()
 
 
 def run_recorder(cfg: ServiceConfig) -> int:
@@ -56,6 +54,9 @@ def run_recorder(cfg: ServiceConfig) -> int:
             return ExitCode.RECORDING_UNWRITABLE
         control = bus.subscribe(session, wire.control_key(run), on_control)
         token = bus.declare_alive(session, wire.alive_key(run, "recorder", "0"))
+        config = bus.fetch_latest(session, wire.config_key(run), timeout=2.0)  # a learner already running
+        if config is not None:
+            recorder.offer(wire.config_key(run), config)
         log.info("recorder: run %s -> %s", run, path)
         while not stop.wait(0.5):
             if recorder.error is not None:

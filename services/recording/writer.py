@@ -73,7 +73,10 @@ class Recorder:
     """Subscribes to ``spf/<run>/**`` and writes every message into one MCAP file at ``path``.
 
     ``config`` (the run config, JSON-serialisable) is stored as metadata ``spf.config``, one
-    entry per top-level key with its value as JSON text. Raises :class:`RecorderError` at once if
+    entry per top-level key with its value as JSON text, with ``config_source`` "recorder". When the
+    learner's own config arrives (``spf/<run>/config``), it is written again as ``spf.config`` with
+    ``config_source`` "learner"; readers take the last one, so the recording holds the learner's
+    truth whatever the recorder's settings. Raises :class:`RecorderError` at once if
     the file cannot be created or written; a write failure later is logged, kept in ``error``,
     stops the recording (messages are then dropped, never blocking the bus) and is raised by
     :meth:`close`.
@@ -96,6 +99,7 @@ class Recorder:
         self._json_channels: dict[str, int] = {}
         self._json_schemas: dict[type, int] = {}
         self._dropped = 0
+        self._learner_config: dict[str, Any] | None = None
         self._error: RecorderError | None = None
         self._closed = False
         self._file = _open_output(self.path)
@@ -127,7 +131,7 @@ class Recorder:
 
     def _start_file(self, config: dict[str, Any]) -> None:
         self._writer.start(profile="", library="spf-recorder")
-        self._writer.add_metadata(CONFIG_METADATA, config_metadata(config))
+        self._writer.add_metadata(CONFIG_METADATA, config_metadata({**config, "config_source": "recorder"}))
         self._writer.add_metadata(RECORDING_METADATA, {
             "run": self.run,
             "schema_version": str(wire.SCHEMA_VERSION),
@@ -168,6 +172,17 @@ class Recorder:
             self._writer.add_message(json_id, log_time=receive_ns, data=json.dumps(wire.message_json(msg)).encode(),
                                      publish_time=publish_ns, sequence=sequence)
             self._bump(json_key)
+        if type(msg) is wire.RunConfigMessage and msg.config != self._learner_config:
+            self._learner_config = msg.config
+            self._writer.add_metadata(CONFIG_METADATA, config_metadata({**msg.config, "config_source": "learner"}))
+
+    @property
+    def has_learner_config(self) -> bool:
+        return self._learner_config is not None
+
+    def offer(self, key: str, payload: bytes) -> None:
+        """Record a payload fetched rather than received (the learner's config from its queryable)."""
+        self._on_message(key, payload)
 
     def _decode(self, key: str, payload: bytes) -> wire.Message | None:
         expected_type = wire.message_type_for_key(key)
