@@ -107,6 +107,9 @@ class ServiceConfig(BaseSettings):
         return out
 
     def actor_id(self) -> str:
+        """The actor id: set, else taken from an ``actor-<id>`` login (one identity per actor), else the host name."""
+        if not self.actor.id and self.bus.user and self.bus.user.startswith("actor-"):
+            return self.bus.user.removeprefix("actor-")
         return self.actor.id or "".join(c if c.isalnum() or c in "-_" else "-" for c in socket.gethostname())
 
     def actor_seed(self, actor_id: str) -> int:

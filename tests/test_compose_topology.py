@@ -194,7 +194,7 @@ def test_auth_router_config_loads_with_acl_and_usrpwd():
     assert config_value(config, "transport/auth/usrpwd/dictionary_file") == "deploy/credentials.txt"
     users = {line.split(":", 1)[0] for line in CREDENTIALS_EXAMPLE.read_text().split()}
     acl_users = {u for s in config_value(config, "access_control/subjects") for u in s.get("usernames", [])}
-    assert acl_users <= users | {"actor-remote"}
+    assert acl_users <= users
 
 
 def test_auth_router_forwards_only_what_each_role_may_publish(tmp_path):
@@ -216,7 +216,7 @@ def test_auth_router_forwards_only_what_each_role_may_publish(tmp_path):
     sessions: list[zenoh.Session] = []
     with zenoh.open(router_config):
         try:
-            for user in ("learner", "actor", "recorder"):
+            for user in ("learner", "actor-1", "recorder"):
                 sessions.append(login(user))
             learner, actor, watcher = sessions
             seen: list[tuple[str, bytes]] = []
@@ -227,8 +227,8 @@ def test_auth_router_forwards_only_what_each_role_may_publish(tmp_path):
                 learner.declare_queryable("spf/r/weights", lambda q: q.reply("spf/r/weights", b"learner-reply")),
                 actor.declare_queryable("spf/r/weights", lambda q: q.reply("spf/r/weights", b"forged-reply")),
             ]
-            puts = [(actor, "spf/r/transitions/a1", b"actor-transitions"),
-                    (learner, "spf/r/transitions/a1", b"forged-transitions"),
+            puts = [(actor, "spf/r/transitions/1", b"actor-transitions"),
+                    (learner, "spf/r/transitions/1", b"forged-transitions"),
                     (actor, "spf/r/weights", b"forged-weights"),
                     (learner, "spf/r/weights", b"learner-weights")]
             for session, key, payload in puts:
@@ -243,7 +243,7 @@ def test_auth_router_forwards_only_what_each_role_may_publish(tmp_path):
             answered = watcher.get("spf/r/weights", timeout=2.0, consolidation=zenoh.ConsolidationMode.NONE)
             assert [r.ok.payload.to_bytes() for r in answered if r.ok] == [b"learner-reply"]
             with pytest.raises(bus.BusError):
-                sessions.append(login("actor", "wrong-password"))
+                sessions.append(login("actor-1", "wrong-password"))
             with pytest.raises(bus.BusError):  # no credentials at all: no session, so no puts and no weights
                 sessions.append(bus.open_session(bus.BusConfig(mode="client", connect=[f"tcp/127.0.0.1:{port}"],
                                                                connect_timeout_s=1)))
@@ -463,8 +463,10 @@ def test_compose_topology_runs_under_the_auth_router_config(compose, tmp_path):
         services.append(router)
         wait_for_port("127.0.0.1", port, 20, router)
         for name, user, replica in (("recorder", "recorder", None), ("learner", "learner", None),
-                                    ("actor", "actor", 1)):
+                                    ("actor", "actor-1", 1)):
             env = {**service_env(compose, name, port, runs, replica=replica), **login(user)}
+            if replica is not None:  # one identity per actor: its id is its login's (actor-<id>)
+                env.pop("SPF_ACTOR__ID")
             services.append(start_service(name, [SPF, *compose["services"][name]["command"]], env, logs))
         recorder, learner, actor = services[1:]
         wait_exit([learner], timeout=150)

@@ -3,6 +3,7 @@
     spf local    single-process reference loop (env + agent, no transport)
     spf up       the whole topology on one machine: Zenoh router, recorder, learner, N actors
     spf learner | actor | recorder | router    one service each (what docker compose runs)
+    spf credentials --actors N          the credentials file and per-identity ACL router config for N actors
 
 Heavy imports (torch, zenoh) happen inside the commands, so `spf --help` stays fast.
 """
@@ -175,6 +176,41 @@ def router(listen: list[str] = typer.Option([], "--listen", help="Endpoints to l
     from services.protocol.bus import run_router
 
     run_service(lambda: run_router(listen or ([] if config else ["tcp/0.0.0.0:7447"]), config) or 0)
+
+
+@app.command()
+def credentials(actors: int = typer.Option(0, "--actors", min=0, help="Actor ids 0 .. N-1 (what `spf up` uses)."),
+                ids: list[str] = typer.Option([], "--id", help="An actor id (repeatable), in addition to --actors."),
+                out: str = typer.Option("deploy", "--out", help="Folder for credentials.txt and zenoh-router-auth.json5."),
+                listen: str = typer.Option("tcp/0.0.0.0:7447", "--listen", help="The router's listen endpoint."),
+                force: bool = typer.Option(False, "--force", help="Overwrite an existing credentials.txt.")) -> None:
+    """Write <out>/credentials.txt (fresh random passwords, mode 600) and <out>/zenoh-router-auth.json5 (one
+    user and ACL rule set per actor id: `actor-<id>` may put only on its own keys)."""
+    import os
+    from pathlib import Path
+
+    from services.protocol import acl
+
+    actor_ids = [str(i) for i in range(actors)] + ids
+    if not actor_ids:
+        raise typer.BadParameter("give --actors N and/or --id ID")
+    folder = Path(out)
+    folder.mkdir(parents=True, exist_ok=True)
+    creds = folder / "credentials.txt"
+    if creds.exists() and not force:
+        typer.echo(f"{creds} exists; pass --force to replace it (every service then needs its new password)", err=True)
+        raise typer.Exit(ExitCode.BAD_CONFIG)
+    try:
+        text = acl.credentials(actor_ids)
+        acl_text = acl.router_config(actor_ids, listen, dictionary_file=str(creds))
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc)) from exc
+    fd = os.open(creds, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+    (folder / "zenoh-router-auth.json5").write_text(acl_text)
+    typer.echo(f"wrote {creds} (mode 600) and {folder / 'zenoh-router-auth.json5'} for learner, recorder and "
+               f"{len(actor_ids)} actors ({', '.join(acl.actor_user(a) for a in actor_ids)})")
 
 
 @app.command()

@@ -168,6 +168,13 @@ def alive_wildcard(run: str, role: str | None = None) -> str:
     return f"{run_prefix(run)}/alive/{validate_id(role, 'role')}/*"
 
 
+def any_run_key(stream: str, *ids: str) -> str:
+    """``spf/*/<stream>[/<id>...]``: a stream's key in every run, for access-control rules; an id may be ``*``."""
+    if stream not in STREAMS_WITH_ID + STREAMS_WITHOUT_ID + (ALIVE_STREAM,):
+        raise ValueError(f"unknown stream {stream!r}")
+    return "/".join([KEY_ROOT, "*", stream, *(i if i == "*" else validate_id(i) for i in ids)])
+
+
 def parse_key(key: str) -> tuple[str, str, str | None]:
     """Split a concrete spf key into ``(run, stream, id_or_None)``.
 

@@ -1,0 +1,117 @@
+"""The router's access-control list, one identity per service: who may put, subscribe, query, answer.
+
+    spf credentials --actors 4 --out deploy/     # credentials.txt + zenoh-router-auth.json5
+
+Zenoh's ACL cannot bind a key expression to the login (no `${username}`), so every actor id gets
+its own user (``actor-<id>``), its own rules and its own policy, and may only put on its own keys:
+``transitions/<id>``, ``episodes/<id>``, ``metrics/actor-<id>`` and the liveliness token
+``alive/actor/<id>``. Only the learner may put weights, credits, eval, control, trace and config,
+and answer weights and config queries; only the recorder may subscribe to everything. What a client
+is sent (egress) is what it subscribed to or asked for, so egress is open within ``spf/**``;
+everything else is denied. Zenoh allows a message when any subject matching the sender allows it,
+so there is no catch-all subject.
+"""
+from __future__ import annotations
+
+import json
+import secrets
+
+from . import wire
+
+ACTOR_USER_PREFIX = "actor-"
+ALL_MESSAGES = ("put", "delete", "declare_subscriber", "declare_queryable", "query", "reply",
+                "liveliness_token", "declare_liveliness_subscriber", "liveliness_query")
+
+
+def actor_user(actor_id: str) -> str:
+    """The login of actor ``actor_id`` (an actor started with only this user takes the id from it)."""
+    return ACTOR_USER_PREFIX + wire.validate_id(actor_id, "actor id")
+
+
+def _ingress(rule_id: str, messages: list[str], keys: list[str]) -> dict:
+    return {"id": rule_id, "messages": messages, "flows": ["ingress"], "permission": "allow", "key_exprs": keys}
+
+
+def _identity(name: str, rules: list[dict]) -> tuple[list[dict], dict, dict]:
+    """Rules prefixed by ``name``, the subject of user ``name`` and the policy binding them."""
+    for rule in rules:
+        rule["id"] = f"{name}-{rule['id']}"
+    subject = {"id": name, "usernames": [name]}
+    policy = {"id": name, "rules": ["deliver", *(r["id"] for r in rules)], "subjects": [name]}
+    return rules, subject, policy
+
+
+def learner_rules() -> list[dict]:
+    k = wire.any_run_key
+    return [
+        _ingress("put", ["put"], [k("weights"), k("credits", "*"), k("metrics", "learner"), k("eval"), k("control"),
+                                  k("trace"), k("config")]),
+        _ingress("subscribe", ["declare_subscriber"], [k("transitions", "*"), k("control")]),
+        _ingress("answer", ["declare_queryable", "reply"], [k("weights"), k("config")]),
+        _ingress("alive", ["liveliness_token"], [k("alive", "learner", "learner")]),
+        _ingress("watch", ["declare_liveliness_subscriber", "liveliness_query"], [k("alive", "actor", "*")]),
+    ]
+
+
+def recorder_rules() -> list[dict]:
+    k = wire.any_run_key
+    return [
+        _ingress("subscribe", ["declare_subscriber"], [f"{wire.KEY_ROOT}/**"]),  # the only one that sees everything
+        _ingress("put", ["put"], [k("metrics", "recorder")]),
+        _ingress("alive", ["liveliness_token"], [k("alive", "recorder", "*")]),
+        _ingress("query", ["query"], [k("config"), k("weights")]),
+    ]
+
+
+def actor_rules(actor_id: str) -> list[dict]:
+    k = wire.any_run_key
+    return [
+        _ingress("put", ["put"], [k("transitions", actor_id), k("episodes", actor_id),
+                                  k("metrics", ACTOR_USER_PREFIX + actor_id)]),
+        _ingress("alive", ["liveliness_token"], [k("alive", "actor", actor_id)]),
+        _ingress("subscribe", ["declare_subscriber"], [k("credits", actor_id), k("weights"), k("control")]),
+        _ingress("query", ["query"], [k("weights")]),
+        _ingress("watch", ["declare_liveliness_subscriber", "liveliness_query"], [k("alive", "learner", "learner")]),
+    ]
+
+
+def access_control(actor_ids: list[str]) -> dict:
+    """The ``access_control`` section for the learner, the recorder and these actor ids."""
+    rules = [{"id": "deliver", "messages": list(ALL_MESSAGES), "flows": ["egress"], "permission": "allow",
+              "key_exprs": [f"{wire.KEY_ROOT}/**"]}]
+    subjects, policies = [], []
+    identities = [("learner", learner_rules()), ("recorder", recorder_rules())]
+    identities += [(actor_user(a), actor_rules(a)) for a in actor_ids]
+    for name, own in identities:
+        own_rules, subject, policy = _identity(name, own)
+        rules += own_rules
+        subjects.append(subject)
+        policies.append(policy)
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
+
+
+def router_config(actor_ids: list[str], listen: str = "tcp/0.0.0.0:7447",
+                  dictionary_file: str = "deploy/credentials.txt") -> str:
+    """The whole router config (JSON5): router mode, no multicast, user/password login, the ACL."""
+    config = {
+        "mode": "router",
+        "listen": {"endpoints": [listen]},
+        "scouting": {"multicast": {"enabled": False}},
+        "transport": {"auth": {"usrpwd": {"user": "router", "password": "change-me-router",
+                                          "dictionary_file": dictionary_file}}},
+        "access_control": access_control(actor_ids),
+    }
+    header = (
+        "/// Zenoh router with user/password login and a per-identity access-control list.\n"
+        f"/// Generated by `spf credentials` for actor ids {', '.join(actor_ids)}; the rules: services/protocol/acl.py;\n"
+        "/// and deploy/README.md (\"Authentication and access control\") for adding an actor identity.\n"
+        "/// Users: learner, recorder, and actor-<id> for each actor id (the actor may put only on its own keys).\n"
+        "/// `dictionary_file` is relative to the router's working directory (the repo root for `spf router`,\n"
+        "/// `/` in the compose container, which mounts the credentials at /deploy/credentials.txt).\n")
+    return header + json.dumps(config, indent=2) + "\n"
+
+
+def credentials(actor_ids: list[str], password: callable = lambda user: secrets.token_urlsafe(18)) -> str:
+    """The usrpwd dictionary: ``user:password`` per line for the learner, the recorder and each actor."""
+    users = ["learner", "recorder", *(actor_user(a) for a in actor_ids)]
+    return "".join(f"{user}:{password(user)}\n" for user in users)
