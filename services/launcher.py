@@ -4,12 +4,19 @@
 
 Each service is a real subprocess running the CLI's own subcommand with one shared config file
 (written to <run_dir>/service.json). The launcher watches the bus for a live display, stops
-everything when the learner finishes (or on Ctrl-C), and exits non-zero if any service failed.
+everything when the learner finishes (or on Ctrl-C), and supervises: an actor or the recorder that
+dies is restarted (same id, so the learner continues its seqs and steps) after a back-off that
+doubles per restart, at most `MAX_RESTARTS` times; then it is marked dead. It exits 0 when the
+learner reached its step budget, whatever was restarted (and says what), else non-zero.
+
+It always prints its router endpoint and the one `spf actor` command that joins the run from
+another process or, with `--listen tcp/0.0.0.0:PORT`, another machine.
 """
 from __future__ import annotations
 
 import json
 import os
+import shlex
 import signal
 import socket
 import subprocess
@@ -42,11 +49,34 @@ def wait_port(port: int, timeout: float) -> bool:
     return False
 
 
+MAX_RESTARTS = 5
+RESTART_BACKOFF_S = 1.0  # doubled per restart of the same service, at most RESTART_BACKOFF_MAX_S
+RESTART_BACKOFF_MAX_S = 30.0
+
+
 @dataclass
 class Service:
     name: str
     proc: subprocess.Popen
     log_path: Path
+    args: list[str] = field(default_factory=list)
+    restarts: int = 0
+    restart_at: float | None = None  # monotonic time of the pending restart
+    dead: bool = False  # died once more than MAX_RESTARTS allow
+    exits: list[int] = field(default_factory=list)  # the return codes of the processes that died
+
+    @property
+    def up(self) -> bool:
+        return self.proc.poll() is None
+
+    def state(self) -> str:
+        if self.dead:
+            return f"DEAD ({self.proc.returncode})"
+        if self.up:
+            return "up" + (f" (restarts {self.restarts})" if self.restarts else "")
+        if self.restart_at is not None:
+            return f"restarting ({self.proc.returncode})"
+        return str(self.proc.returncode)
 
 
 def spf_command(*args: str) -> list[str]:
@@ -59,7 +89,59 @@ def start(name: str, args: list[str], log_dir: Path) -> Service:
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     proc = subprocess.Popen(spf_command(*args), stdout=log, stderr=subprocess.STDOUT, env=env,
                             start_new_session=True)  # Ctrl-C reaches the launcher only; it stops the rest in order
-    return Service(name, proc, log_path)
+    return Service(name, proc, log_path, args)
+
+
+def supervise(s: Service, now: float, log_dir: Path) -> str | None:
+    """Restart ``s`` if it died (not a clean exit 0), after its back-off; returns what happened, if anything."""
+    if s.dead or s.up:
+        return None
+    if s.restart_at is None:
+        if s.proc.returncode == 0:
+            return None  # it left cleanly (the run's stop): nothing to restart
+        s.exits.append(s.proc.returncode)
+        if s.restarts >= MAX_RESTARTS:
+            s.dead = True
+            return f"{s.name} died ({s.proc.returncode}) after {s.restarts} restarts: dead"
+        s.restart_at = now + min(RESTART_BACKOFF_S * 2 ** s.restarts, RESTART_BACKOFF_MAX_S)
+        return f"{s.name} died ({s.proc.returncode}); restarting in {s.restart_at - now:.0f} s"
+    if now >= s.restart_at:
+        s.proc = start(s.name, s.args, log_dir).proc
+        s.restarts += 1
+        s.restart_at = None
+        return f"{s.name} restarted ({s.restarts} of at most {MAX_RESTARTS})"
+    return None
+
+
+def join_command(cfg: ServiceConfig, endpoint: str, actor_id: str) -> str:
+    """The one `spf actor` command that joins this run at ``endpoint`` with the run's recipe."""
+    a = cfg.agent
+    args = ["spf", "actor", "--run-id", cfg.run_id, "--mode", "client", "--connect", endpoint, "--env", a.env,
+            "--algo", a.algo, "--aux", a.aux, "--preset", a.preset, "--seed", str(a.seed)]
+    if a.steps is not None:
+        args += ["--steps", str(a.steps)]
+    for ablation in a.ablations:
+        args += ["--ablation", ablation]
+    for path, value in _flatten(a.overrides):
+        args += ["--set", f"{path}={json.dumps(value)}"]
+    return shlex.join([*args, "--id", actor_id])
+
+
+def _flatten(tree: dict, prefix: str = "") -> list[tuple[str, object]]:
+    out: list[tuple[str, object]] = []
+    for key, value in tree.items():
+        path = f"{prefix}{key}"
+        out += _flatten(value, path + ".") if isinstance(value, dict) and value else [(path, value)]
+    return out
+
+
+def advertised_endpoint(listen: str) -> str:
+    """What another machine connects to: a wildcard listen address becomes this host's name."""
+    protocol, _, address = listen.partition("/")
+    host, _, port = address.rpartition(":")
+    if host in ("0.0.0.0", "[::]", "::"):
+        host = socket.gethostname()
+    return f"{protocol}/{host}:{port}"
 
 
 @dataclass
@@ -93,20 +175,31 @@ class Dashboard:
         t.add_row("updates", f"{int(L.get('rl_updates', 0)):,}  ({L.get('updates_per_s', 0):.1f}/s)")
         t.add_row("policy version", str(int(L.get("policy_version", 0))))
         t.add_row("eval return", "-" if self.eval_return is None else f"{self.eval_return:.1f} @ {self.eval_steps:,}")
+        by_name = {s.name: s for s in services}
         for actor, values in sorted(self.actors.items()):
             ep = self.episodes.get(actor.removeprefix("actor-"))
+            service = by_name.get(actor)
+            if service is not None and not service.up:  # its last metrics are stale: say so instead
+                t.add_row(actor, service.state())
+                continue
             t.add_row(actor, f"{values.get('steps_per_s', 0):.0f} steps/s  v{int(values.get('policy_version', -1))}"
                              f"  last episode {'-' if ep is None else f'{ep:.1f}'}")
-        t.add_row("services", "  ".join(f"{s.name}:{'up' if s.proc.poll() is None else s.proc.returncode}"
-                                        for s in services))
+        t.add_row("services", "  ".join(f"{s.name}:{s.state()}" for s in services))
         return t
 
 
 class Topology:
-    def __init__(self, cfg: ServiceConfig, actors: int, run_dir: Path, console: Console):
+    def __init__(self, cfg: ServiceConfig, actors: int, run_dir: Path, console: Console, listen: str | None = None):
         self.cfg, self.n_actors, self.run_dir, self.console = cfg, actors, run_dir, console
-        self.port = free_port()
-        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        if listen:
+            protocol, _, address = listen.partition("/")
+            self.port = int(address.rpartition(":")[2])
+            self.listen = listen
+        else:
+            self.port = free_port()
+            self.listen = f"tcp/127.0.0.1:{self.port}"
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"  # what the local services connect to
+        self.budget_reached = False
         self.services: list[Service] = []
         self.dashboard = Dashboard()
         self.interrupted = False
@@ -122,11 +215,15 @@ class Topology:
         logs = self.run_dir / "logs"
         logs.mkdir(parents=True, exist_ok=True)
         config = str(self.write_config())
-        router = start("router", ["router", "--listen", self.endpoint], logs)
+        router = start("router", ["router", "--listen", self.listen], logs)
         self.services.append(router)
         if not wait_port(self.port, 30):
             self.console.print(f"[red]router did not start; see {router.log_path}")
             return self.shutdown(failed=True)
+        advertised = advertised_endpoint(self.listen)
+        self.console.print(f"router: {self.listen}", soft_wrap=True)
+        self.console.print(f"join: {join_command(self.cfg, advertised, 'remote-1')}", soft_wrap=True, markup=False,
+                           highlight=False)
         session = bus.open_session(self.cfg.bus.model_copy(update={"mode": "client", "connect": [self.endpoint], "listen": []}))
         try:
             return self._run(session, config, logs)
@@ -154,15 +251,20 @@ class Topology:
             with Live(self.dashboard.table(total, self.services), console=self.console, refresh_per_second=2) as live:
                 while learner.proc.poll() is None:
                     time.sleep(0.5)
+                    for s in self.services:  # crashed actors and the recorder come back, up to a limit
+                        if s.name.startswith("actor-") or s.name == "recorder":
+                            event = supervise(s, time.monotonic(), logs)
+                            if event:
+                                live.console.print(event)
                     live.update(self.dashboard.table(total, self.services))
-                    # A failed recorder or actor is reported at the end, but training goes on without it;
-                    # with no actor or no router left it cannot, so everything stops.
+                    # With no actor able to come back, or no router, training cannot go on: everything stops.
                     actors = [s for s in self.services if s.name.startswith("actor-")]
                     router_down = self.services[0].proc.poll() is not None
-                    if router_down or all(s.proc.poll() not in (None, 0) for s in actors):
+                    if router_down or all(s.dead for s in actors):
                         failed = True
                         break
                 live.update(self.dashboard.table(total, self.services))
+            self.budget_reached = learner.proc.returncode == 0 and not self.interrupted and not failed
         finally:
             signal.signal(signal.SIGINT, previous)
             watcher.undeclare()
@@ -195,13 +297,26 @@ class Topology:
                 if s.proc.poll() is None:
                     s.proc.send_signal(signal.SIGINT)
         for s in others:
+            if s.restart_at is not None or s.dead:
+                continue  # died, and its restart was never due: nothing left to stop
             self.stop(s, grace=60)
-        bad = {s.name: s.proc.returncode for s in others if s.proc.returncode != 0}
+        bad = {s.name: s.proc.returncode for s in others
+               if s.proc.returncode != 0 and s.restart_at is None and not s.dead}
         for s in router:
             if s.proc.poll() is not None:
                 bad["router"] = s.proc.returncode  # it died before we stopped it
             self.stop(s, grace=0)
-        if bad or failed:
+        restarted = {s.name: s.restarts for s in others if s.restarts}
+        died = {s.name: s.exits for s in others if s.exits}
+        dead = [s.name for s in others if s.dead]
+        self.console.print(f"restarts: {sum(restarted.values())} {restarted or ''}".rstrip()
+                           + (f"; exits of the processes that died: {died}" if died else "")
+                           + (f"; dead: {dead}" if dead else ""))
+        if self.budget_reached and "learner" not in bad and "router" not in bad:
+            if bad:
+                self.console.print(f"[yellow]step budget reached; services that exited non-zero at the end: {bad}")
+            return 0
+        if bad or failed or dead:
             self.console.print(f"[red]services failed: {bad}; logs in {self.run_dir / 'logs'}")
             return 1
         return 0

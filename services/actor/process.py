@@ -212,6 +212,7 @@ class Actor:
                     self.await_weights(session, waiting_since)
                 metrics.maybe_send(runner.steps)
         finally:
+            metrics.maybe_send(runner.steps, final=True)  # its own count of what it sent, for the recording
             runner.close()
             log.info("actor %s: stopped after %d env steps, %d sent", me, runner.steps, self.sent_steps)
 
@@ -259,12 +260,12 @@ class ActorMetrics:
         self.stamp = wire.Stamper(actor.run_id, actor.id)
         self.t_last, self.steps_at_last = time.monotonic(), 0
 
-    def maybe_send(self, env_steps: int) -> None:
+    def maybe_send(self, env_steps: int, final: bool = False) -> None:
         now = time.monotonic()
-        if now - self.t_last < 1.0:
+        if now - self.t_last < 1.0 and not final:
             return
         a = self.actor
-        rate = (env_steps - self.steps_at_last) / (now - self.t_last)
+        rate = (env_steps - self.steps_at_last) / max(now - self.t_last, 1e-6)
         self.publisher.put(wire.encode(wire.Metrics(self.stamp(), values={
             "env_steps": env_steps, "sent_steps": a.sent_steps, "steps_per_s": rate,
             "policy_version": a.version, "rejected": a.rejects.total})))

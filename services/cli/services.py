@@ -219,6 +219,8 @@ def up(config: Optional[str] = ConfigOpt, run_id: Optional[str] = RunIdOpt, env:
        steps: Optional[int] = StepsOpt, seed: Optional[int] = SvcSeedOpt, device: Optional[str] = SvcDeviceOpt,
        ablation: list[str] = AblationOpt, set_: list[str] = SetOpt,
        actors: int = typer.Option(2, "--actors", min=1, help="Number of actor processes."),
+       listen: Optional[str] = typer.Option(None, "--listen", help="Router endpoint, e.g. tcp/0.0.0.0:7447 to let "
+                                            "other machines join (default: a free loopback port)."),
        run_dir: str = typer.Option("runs", "--run-dir", help="Logs, MCAP files and checkpoints go under <run-dir>/<run-id>/.")) -> None:
     """The whole topology on this machine: Zenoh router on loopback, recorder, learner, N actors."""
     from pathlib import Path
@@ -234,7 +236,15 @@ def up(config: Optional[str] = ConfigOpt, run_id: Optional[str] = RunIdOpt, env:
     rc = cfg.agent.resolve()
     console.print(f"[bold]spf up[/] run {cfg.run_id}: {rc.train.env_id} {rc.algo}-{rc.aux.kind} preset={rc.preset} "
                   f"steps={rc.train.total_steps} actors={actors}")
-    code = Topology(cfg, actors, base, console).run()
+    if listen is not None:
+        from services.protocol.bus import BusConfig
+
+        try:
+            BusConfig(listen=[listen])
+            int(listen.rpartition(":")[2])
+        except ValueError as exc:
+            raise typer.BadParameter(f"--listen {listen!r} should look like tcp/0.0.0.0:7447") from exc
+    code = Topology(cfg, actors, base, console, listen=listen).run()
     mcaps = sorted(base.glob("*.mcap"))
     console.print(f"recording: {mcaps[-1] if mcaps else 'none'}; checkpoint: {base / 'checkpoints' / cfg.run_id / 'latest.pt'}")
     raise typer.Exit(code)
