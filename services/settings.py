@@ -61,7 +61,7 @@ class LearnerSettings(Section):
     free_running: bool = Field(False, description="SAC: update as fast as possible instead of the paper's update-to-data ratio.")
     credit_window: int = Field(256, ge=1, description="Env steps actors may run ahead of the learner's updates, per actor.")
     first_grant: int = Field(64, ge=1, description="The most env steps a new actor id is granted before it delivered a batch.")
-    lease_s: float = Field(30.0, gt=0, description="A grant unused this long without an accepted batch lapses (re-granted to others).")
+    lease_s: float = Field(10.0, gt=0, description="A grant unused this long without an accepted batch lapses (re-granted to others).")
     metrics_interval_s: float = Field(1.0, gt=0, description="Seconds between metrics messages.")
     max_updates_per_poll: int = Field(16, ge=1, description="Updates between two looks at the inbox (keeps ingestion live).")
 

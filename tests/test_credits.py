@@ -236,26 +236,42 @@ def test_a_new_id_gets_one_small_grant_and_more_only_once_it_delivers():
     assert ledger.grant(1000, now=2.0) and ledger.actors["a"].granted == 1000  # delivering: the rest
 
 
-def test_twenty_ghost_tokens_cost_at_most_one_small_grant_each_for_one_lease():
-    ledger = CreditLedger(first_grant=16, lease_s=10.0)
+def test_twenty_ghost_tokens_cost_at_most_one_small_grant_each_and_do_not_slow_the_real_actor():
+    budget = 100 + 50 * 59
+    ledger = CreditLedger(first_grant=16, lease_s=10.0, budget=budget)
     ledger.set_alive("real", True)
     ledger.grant(100, now=0.0)
     ledger.admit("real", batch("real", 0, 16), now=0.5)
     for i in range(20):
         ledger.set_alive(f"ghost-{i}", True)
-    seq, received_by_ghosts = 1, {}
+    seq, most_held = 1, dict.fromkeys(range(20), 0)
     for t in range(1, 60):  # a minute of loop: the limit keeps growing, the real actor spends what it gets
-        ledger.grant(100 + 50 * t, now=float(t))
+        limit = 100 + 50 * t
+        ledger.grant(limit, now=float(t))
         room = ledger.actors["real"].outstanding
         if room:
             assert ledger.admit("real", batch("real", seq, room), now=float(t)) is Admission.ACCEPTED
             seq += 1
+        assert ledger.env_steps == limit  # the real actor ran exactly at the pace limit, ghosts or not
         for i in range(20):
-            received_by_ghosts[i] = max(received_by_ghosts.get(i, 0), ledger.actors[f"ghost-{i}"].granted)
-    assert all(g <= 16 for g in received_by_ghosts.values())  # each ghost held at most one first grant ...
+            most_held[i] = max(most_held[i], ledger.actors[f"ghost-{i}"].granted)
+    assert all(0 < g <= 16 for g in most_held.values())  # each ghost held at most one first grant ...
     assert all(ledger.actors[f"ghost-{i}"].granted == 0 for i in range(20))  # ... which lapsed after the lease
     assert ledger.lapsed == 20 and ledger.delivering(60.0) == 1
-    assert ledger.env_steps == 100 + 50 * 59  # the real actor got everything else
+    assert ledger.env_steps == budget and sum(b.granted for b in ledger.actors.values()) == budget
+
+
+def test_ghost_grants_never_take_the_total_beyond_the_budget():
+    ledger = CreditLedger(first_grant=16, lease_s=10.0, budget=100)
+    for actor in ("real", *(f"ghost-{i}" for i in range(20))):
+        ledger.set_alive(actor, True)
+    for t in range(30):
+        ledger.grant(100, now=float(t))
+        assert sum(b.granted for b in ledger.actors.values()) <= 100
+        room = ledger.actors["real"].outstanding
+        if room:
+            ledger.admit("real", batch("real", ledger.actors["real"].next_seq, room), now=float(t))
+    assert ledger.env_steps == 100  # after the ghosts' grants lapsed, the real actor got the whole budget
 
 
 def test_an_id_whose_batches_are_all_rejected_gets_no_more_credit():

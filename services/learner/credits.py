@@ -17,7 +17,10 @@ the `wire.Credits` it returns. The rules:
   on for `lease_s` without an accepted batch lapses (void, re-granted to the others), and a lapsed
   id gets nothing more until a batch of it is accepted (a late one within its old grant still is,
   while the budget has room). A liveliness token that never delivers (a ghost) so costs at most
-  one `first_grant`, for at most `lease_s`;
+  one `first_grant`, for at most `lease_s`; and while the step `budget` has room, the unspent first
+  grants of ids that have not delivered yet do not count against the pace limit, so ghosts do not
+  slow the actors that deliver (only near the end of the budget can they hold it back, by at most
+  `first_grant` each, for at most `lease_s`);
 - a dead actor's unused grant is void (granted = received) and so is re-granted to the living;
 - a restarted actor with the same id continues the seqs and step count the ledger holds for it
   (its grants carry `received_seq` and `received_steps`).
@@ -102,13 +105,15 @@ class CreditLedger:
     """Per-actor books, the global received-step count, and the grant decisions.
 
     ``first_grant``: the most a new id is granted before it delivered; ``lease_s``: how long a grant
-    may sit without an accepted batch before it lapses. Times are the caller's clock (``now``).
+    may sit without an accepted batch before it lapses; ``budget``: the run's step budget, which all
+    grants together never exceed (None: the limit given to `grant` is the only bound). Times are the
+    caller's clock (``now``).
     """
 
-    def __init__(self, first_grant: int = 64, lease_s: float = 30.0) -> None:
+    def __init__(self, first_grant: int = 64, lease_s: float = 10.0, budget: int | None = None) -> None:
         if first_grant < 1 or lease_s <= 0:
             raise ValueError(f"first_grant must be >= 1 and lease_s > 0, got {first_grant}, {lease_s}")
-        self.first_grant, self.lease_s = first_grant, lease_s
+        self.first_grant, self.lease_s, self.budget = first_grant, lease_s, budget
         self.actors: dict[str, ActorBook] = {}
         self.env_steps = 0
         self.over_credit = 0
@@ -145,7 +150,7 @@ class CreditLedger:
             self.implausible_seq += 1
             return Admission.IMPLAUSIBLE_SEQ
         if b.lapsed_grant is not None:  # a late batch within the lapsed grant: reinstated if the budget has room
-            if self.limit - sum(o.granted for o in self.actors.values()) < b.lapsed_grant - b.granted:
+            if self.room(self.limit) - sum(o.granted for o in self.actors.values()) < b.lapsed_grant - b.granted:
                 b.rejected += 1
                 self.over_credit += 1
                 return Admission.OVER_CREDIT
@@ -195,11 +200,20 @@ class CreditLedger:
         eligible = sorted(a for a, b in self.actors.items() if self.may_get_credit(b, now))
         if not eligible:
             return False
-        free = limit - sum(b.granted for b in self.actors.values())
-        if free <= 0:
-            return False
+        new = [a for a in eligible if self.actors[a].granted_at is None]
+        changed = False
+        if self.budget is not None:  # first grants come out of the budget, not out of the others' pace
+            left = self.budget - sum(b.granted for b in self.actors.values())
+            for actor, n in zip(new, _split(max(left, 0), len(new))):  # many new ids split what is left
+                if min(n, self.first_grant) > 0:
+                    self._raise(actor, min(n, self.first_grant), now)
+                    changed = True
+            eligible = [a for a in eligible if a not in new]
+            new = []
+        free = self.room(limit) - sum(b.granted for b in self.actors.values())
+        if free <= 0 or not eligible:
+            return changed
         shares = dict(zip(eligible, _split(free, len(eligible))))
-        new = {a for a in eligible if self.actors[a].granted_at is None}
         for actor in new:  # a new id gets at most first_grant; what it leaves goes to the others
             shares[actor] = min(shares[actor], self.first_grant)
         rest = [a for a in eligible if a not in new]
@@ -208,7 +222,15 @@ class CreditLedger:
         for actor, n in shares.items():
             if n > 0:
                 self._raise(actor, n, now)
-        return any(n > 0 for n in shares.values())
+        return changed or any(n > 0 for n in shares.values())
+
+    def room(self, limit: int) -> int:
+        """What all grants together may reach: ``limit``, plus (within the budget) the unspent first grants
+        of ids that never delivered, so that ghosts holding them do not hold back the others."""
+        if self.budget is None:
+            return limit
+        probation = sum(b.outstanding for b in self.actors.values() if b.accepted_at is None)
+        return min(limit + probation, self.budget)
 
     def _raise(self, actor: str, n: int, now: float) -> None:
         b = self.actors[actor]

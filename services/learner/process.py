@@ -62,7 +62,8 @@ class Learner:
             total_steps=rc.train.total_steps, warmup=min(rc.train.warmup_steps, rc.train.total_steps), algo=rc.algo,
             utd=rc.sac.utd, credit_window=cfg.learner.credit_window, free_running=cfg.learner.free_running,
             rollout_steps=rc.ppo.rollout_steps)
-        self.ledger = CreditLedger(first_grant=cfg.learner.first_grant, lease_s=cfg.learner.lease_s)
+        self.ledger = CreditLedger(first_grant=cfg.learner.first_grant, lease_s=cfg.learner.lease_s,
+                                   budget=self.credit_policy.total_steps)
         self.evaluator = Evaluator(rc, self.obs_dim, self.act_dim, next_at=rc.train.eval_interval)
         self.rejects = wire.RejectCounter(log)
         self.stale = 0
