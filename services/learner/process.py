@@ -320,6 +320,7 @@ class Learner:
         self.out.trace(self.core.take_trace())
         self.out.metrics(self.metric_values(self.last_update_rate, inbox))
         reason = "interrupted" if self.stop.is_set() else "step budget reached"
+        self.stop.set()  # our own stop, heard back on control, is not a request
         self.out.stop(reason)
         time.sleep(0.5)  # let the stop message leave before the session closes
         log.info("learner: %s at %d env steps, %d updates; checkpoint %s; seq gaps %d, duplicates %d, "
