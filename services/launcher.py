@@ -311,7 +311,7 @@ class Topology:
         dead = [s.name for s in others if s.dead]
         self.console.print(f"restarts: {sum(restarted.values())} {restarted or ''}".rstrip()
                            + (f"; exits of the processes that died: {died}" if died else "")
-                           + (f"; dead: {dead}" if dead else ""))
+                           + (f"; dead: {dead}" if dead else ""), markup=False, highlight=False)
         if self.budget_reached and "learner" not in bad and "router" not in bad:
             if bad:
                 self.console.print(f"[yellow]step budget reached; services that exited non-zero at the end: {bad}")
