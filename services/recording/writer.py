@@ -73,10 +73,10 @@ class Recorder:
     """Subscribes to ``spf/<run>/**`` and writes every message into one MCAP file at ``path``.
 
     ``config`` (the run config, JSON-serialisable) is stored as metadata ``spf.config``, one
-    entry per top-level key with its value as JSON text, with ``config_source`` "recorder". When the
-    learner's own config arrives (``spf/<run>/config``), it is written again as ``spf.config`` with
-    ``config_source`` "learner"; readers take the last one, so the recording holds the learner's
-    truth whatever the recorder's settings. Raises :class:`RecorderError` at once if
+    entry per top-level key with its value as JSON text. When the learner's own config arrives
+    (``spf/<run>/config``), it is written again as ``spf.config`` with ``config_source`` "learner";
+    readers take the last one, so the recording holds the learner's truth whatever the recorder's
+    settings (no ``config_source``: only the recorder's own config was ever known). Raises :class:`RecorderError` at once if
     the file cannot be created or written; a write failure later is logged, kept in ``error``,
     stops the recording (messages are then dropped, never blocking the bus) and is raised by
     :meth:`close`.
@@ -131,7 +131,7 @@ class Recorder:
 
     def _start_file(self, config: dict[str, Any]) -> None:
         self._writer.start(profile="", library="spf-recorder")
-        self._writer.add_metadata(CONFIG_METADATA, config_metadata({**config, "config_source": "recorder"}))
+        self._writer.add_metadata(CONFIG_METADATA, config_metadata(config))
         self._writer.add_metadata(RECORDING_METADATA, {
             "run": self.run,
             "schema_version": str(wire.SCHEMA_VERSION),

@@ -1,0 +1,49 @@
+"""The recorder writes the learner's run config into the recording, whatever its own config says."""
+from __future__ import annotations
+
+import pytest
+
+from services.protocol import bus, wire
+from services.recording.reader import open_recording
+from services.recording.writer import Recorder
+from services.settings import ServiceConfig
+from tests.topology import free_port, wait_until
+
+RUN = "rec-config"
+
+
+@pytest.fixture
+def sessions():
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    recorder_side = bus.open_session(bus.BusConfig(listen=[endpoint]))
+    sender_side = bus.open_session(bus.BusConfig(connect=[endpoint]))
+    yield recorder_side, sender_side
+    sender_side.close()
+    recorder_side.close()
+
+
+def test_the_learners_config_replaces_the_recorders_own_in_the_recording(tmp_path, sessions):
+    recorder_side, sender_side = sessions
+    own = ServiceConfig(run_id=RUN).recorded()  # defaults: HalfCheetah-v5, spf
+    learners = ServiceConfig(run_id=RUN, agent={"env": "Pendulum-v1", "aux": "raw", "steps": 500}).recorded()
+    path = tmp_path / f"{RUN}.mcap"
+    recorder = Recorder(recorder_side, RUN, path, own)
+    publisher = bus.data_publisher(sender_side, wire.config_key(RUN))
+    assert bus.wait_for_subscriber(publisher, 5.0)
+    publisher.put(wire.encode(wire.RunConfigMessage(wire.Stamper(RUN, "learner")(), config=learners)))
+    assert wait_until(lambda: recorder.counts().get(wire.config_key(RUN), 0) == 1, 10)
+    recorder.close()
+    recording = open_recording(path)
+    assert recording.config["config_source"] == "learner"
+    rc = recording.run_config()
+    assert (rc.train.env_id, rc.aux.kind, rc.train.total_steps) == ("Pendulum-v1", "raw", 500)
+
+
+def test_a_run_config_message_must_hold_json_data_and_the_resolved_config():
+    stamp = wire.Stamper(RUN, "learner")
+    with pytest.raises(wire.WireError):
+        wire.RunConfigMessage(stamp(), config={"no": "resolved"})
+    with pytest.raises(wire.WireError):
+        wire.RunConfigMessage(stamp(), config={"resolved": {"x": float("nan")}})
+    msg = wire.RunConfigMessage(stamp(), config={"resolved": {"train": {"env_id": "Pendulum-v1"}}, "run_id": RUN})
+    assert wire.decode(wire.encode(msg), wire.RunConfigMessage, RUN).config == msg.config
