@@ -7,19 +7,10 @@ from services.protocol import bus, wire
 from services.recording.reader import open_recording
 from services.recording.writer import Recorder
 from services.settings import ServiceConfig
-from tests.topology import free_port, wait_until
+from tests.test_recorder import sessions  # noqa: F401 - the fixture: a recorder side and a sender side
+from tests.topology import wait_until
 
 RUN = "rec-config"
-
-
-@pytest.fixture
-def sessions():
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    recorder_side = bus.open_session(bus.BusConfig(listen=[endpoint]))
-    sender_side = bus.open_session(bus.BusConfig(connect=[endpoint]))
-    yield recorder_side, sender_side
-    sender_side.close()
-    recorder_side.close()
 
 
 def test_the_learners_config_replaces_the_recorders_own_in_the_recording(tmp_path, sessions):
