@@ -269,4 +269,5 @@ class CreditLedger:
         """After a restart from a checkpoint: per actor (received, next_seq). Grants not received are void."""
         self.env_steps = env_steps
         for actor, (received, next_seq) in actors.items():
-            self.actors[actor] = ActorBook(received=received, granted=received, next_seq=next_seq, granted_at=0.0)
+            self.actors[actor] = ActorBook(received=received, granted=received, next_seq=next_seq, granted_at=0.0,
+                                           accepted_at=0.0)  # it delivered before: not on probation
