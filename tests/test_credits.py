@@ -309,6 +309,25 @@ def test_a_lapsed_batch_is_refused_when_the_others_took_the_budget():
     assert ledger.env_steps == 16 and sum(b.granted for b in ledger.actors.values()) == 32
 
 
+def test_a_resumed_learner_takes_the_next_batch_of_an_actor_that_sent_batches_it_never_got():
+    ledger = CreditLedger(budget=4000)
+    ledger.restore(422, {"a": (422, 22)})  # the checkpoint holds seqs 0..21; the actor sent up to 24
+    ledger.set_alive("a", True)
+    ledger.grant(438, now=100.0)  # the pace allows only 16 more steps now
+    state = CreditState()
+    state.on_credits(credits_msg(0, 0))
+    state.start()
+    state.sent(422 + 136)  # what it sent to the old learner, 3 batches of it lost with that learner
+    state.learner_gone()
+    credit = grants_of(ledger)["a"]
+    state.on_credits(credit)
+    assert state.resync() == 136
+    room = credit.granted - state.sent_steps
+    assert ledger.admit("a", batch("a", 25, room), now=101.0) is Admission.IMPLAUSIBLE_SEQ  # a gap of 3 > 16 - 16
+    assert ledger.admit("a", batch("a", state.received_seq + 1, room), now=101.0) is Admission.ACCEPTED
+    assert ledger.actors["a"].gaps == 0 and ledger.env_steps == 438
+
+
 # ---- the actor's credit state ---------------------------------------------------------------------------------
 def credits_msg(seq: int, granted: int, received_seq: int = -1, received_steps: int = 0,
                 min_version: int = -1) -> wire.Credits:

@@ -5,8 +5,9 @@ beyond it, so a slow or dead learner makes actors pause instead of filling Zenoh
 
 - Grants only grow while one learner lives. When the learner goes (its liveliness token vanishes) the
   grant is void: a restarted (resumed) learner knows less than the old one did, so the actor waits
-  for its first grant and adopts its counts (`resync`); what that learner never got is a seq gap,
-  never sent twice.
+  for its first grant and adopts its counts (`resync`) and continues at its `received_seq + 1`;
+  what that learner never got is lost (never sent twice), not a seq gap (the learner refuses a gap
+  its grant could not cover).
 - A replacement that comes up while a hung learner's token still stands is never seen to go (Zenoh
   merges the tokens of one key), so its first grant also counts as the old one going: a learner's
   credit seqs only grow, and a new learner's start again from 0.
@@ -68,7 +69,8 @@ class CreditState:
     def resync(self) -> int | None:
         """After a change of learner, once the new one granted: adopt its count of our steps.
 
-        Returns the steps sent that it never got (lost, a seq gap), or None when there is nothing to do.
+        Returns the steps sent that it never got (lost), or None when there is nothing to do; the caller's
+        next batch then has seq ``received_seq + 1``.
         """
         if self.synced_epoch == self.learner_epoch or not self.has_grant:
             return None

@@ -185,7 +185,8 @@ class Actor:
         waiting_since = time.monotonic()
         try:
             while not self.stop.is_set():
-                self.resync_if_new_learner()
+                if self.resync_if_new_learner():  # continue at the new learner's seq: what it never got is lost,
+                    sender.stamp = wire.Stamper(run, me, start_seq=self.credits.received_seq + 1)  # not a gap
                 if self.weights_pending() and sender.rows:
                     sender.flush(runner.steps)  # a batch is collected by one policy version (PPO's staleness check)
                 self.apply_latest_weights()
@@ -216,13 +217,15 @@ class Actor:
             runner.close()
             log.info("actor %s: stopped after %d env steps, %d sent", me, runner.steps, self.sent_steps)
 
-    def resync_if_new_learner(self) -> None:
+    def resync_if_new_learner(self) -> bool:
+        """True if a new learner took over: its counts of our steps and seqs are the truth from now on."""
         with self.changed:
             lost = self.credits.resync()
             held, seq = self.credits.sent_steps, self.credits.received_seq
-        if lost is not None:  # the learner's count of our steps is the truth; what it never got is a seq gap
+        if lost is not None:
             log.info("actor %s: learner (re)joined holding %d of our steps up to seq %d; %d sent steps lost",
                      self.id, held, seq, lost)
+        return lost is not None
 
     def wait_for_credit(self, timeout: float = 0.2) -> None:
         with self.changed:
