@@ -213,3 +213,6 @@ def test_a_docs_only_actor_joins_while_ghosts_and_a_seq_jump_cannot_stall_the_ru
     final = [wire.decode(m.data, wire.Metrics, run).values for t, m in messages(mcap)
              if t == wire.metrics_key(run, "learner")][-1]
     assert final["implausible_seq"] >= 1 and final["env_steps"] == steps
+    print(f"strangers: ghosts' most credit {max(ghosts.values())}, evil {learner['actors']['evil']}, outside "
+          f"{learner['actors']['outside']}, learner counts " + str({k: final[k] for k in (
+              "env_steps", "implausible_seq", "over_credit", "lapsed", "wrong_sender", "gaps", "duplicates")}))
