@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shlex
 import signal
 import socket
@@ -29,8 +30,23 @@ from rich.console import Console
 from rich.live import Live
 from rich.table import Table
 
+from spf_core.config import deep_merge
+from spf_core.runtime import available_cores
 from services.protocol import bus, wire
 from services.settings import ServiceConfig
+
+
+def endpoint_reachable(endpoint: str, timeout: float = 1.0) -> bool:
+    """Whether a ``tcp/<host>:<port>`` endpoint accepts a connection (other kinds: assumed so)."""
+    kind, _, address = endpoint.partition("/")
+    host, _, port = address.rpartition(":")
+    if kind != "tcp" or not port.isdigit():
+        return True
+    try:
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout):
+            return True
+    except OSError:
+        return False
 
 
 def free_port() -> int:
@@ -86,7 +102,8 @@ def spf_command(*args: str) -> list[str]:
 def start(name: str, args: list[str], log_dir: Path) -> Service:
     log_path = log_dir / f"{name}.log"
     log = open(log_path, "wb")
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    # Plain tracebacks in service logs: the exception is then one line that `last_error_line` can report.
+    env = dict(os.environ, PYTHONUNBUFFERED="1", TYPER_STANDARD_TRACEBACK="1")
     proc = subprocess.Popen(spf_command(*args), stdout=log, stderr=subprocess.STDOUT, env=env,
                             start_new_session=True)  # Ctrl-C reaches the launcher only; it stops the rest in order
     return Service(name, proc, log_path, args)
@@ -175,6 +192,9 @@ class Dashboard:
         t.add_row("updates", f"{int(L.get('rl_updates', 0)):,}  ({L.get('updates_per_s', 0):.1f}/s)")
         t.add_row("policy version", str(int(L.get("policy_version", 0))))
         t.add_row("eval return", "-" if self.eval_return is None else f"{self.eval_return:.1f} @ {self.eval_steps:,}")
+        if "future_cos_edge" in L:  # is SPF learning the future, or only satisfying its loss?
+            t.add_row("spf vs future", f"row cosine edge {L['future_cos_edge']:.2f} mid {L['future_cos_mid']:.2f}  "
+                                       f"|pred|/|true| {L['future_mag_ratio']:.2f}  loss {L.get('aux_loss', 0):.3f}")
         by_name = {s.name: s for s in services}
         for actor, values in sorted(self.actors.items()):
             ep = self.episodes.get(actor.removeprefix("actor-"))
@@ -189,16 +209,22 @@ class Dashboard:
 
 
 class Topology:
-    def __init__(self, cfg: ServiceConfig, actors: int, run_dir: Path, console: Console, listen: str | None = None):
+    """``router``: join that running router instead of starting one; ``listen``: the endpoint of the router it
+    starts (default a free loopback port); ``tensorboard``: also run the live TensorBoard writer (a bus
+    subscriber like the recorder) into ``<tensorboard>/<run>/``."""
+
+    def __init__(self, cfg: ServiceConfig, actors: int, run_dir: Path, console: Console, router: str | None = None,
+                 tensorboard: str | None = None, listen: str | None = None):
         self.cfg, self.n_actors, self.run_dir, self.console = cfg, actors, run_dir, console
-        if listen:
-            protocol, _, address = listen.partition("/")
-            self.port = int(address.rpartition(":")[2])
-            self.listen = listen
+        self.shared_router, self.tensorboard = router, tensorboard
+        if router:
+            self.port, self.listen = None, router
+        elif listen:
+            self.port, self.listen = int(listen.rpartition(":")[2]), listen
         else:
             self.port = free_port()
             self.listen = f"tcp/127.0.0.1:{self.port}"
-        self.endpoint = f"tcp/127.0.0.1:{self.port}"  # what the local services connect to
+        self.endpoint = router or f"tcp/127.0.0.1:{self.port}"  # what the local services connect to
         self.budget_reached = False
         self.services: list[Service] = []
         self.dashboard = Dashboard()
@@ -207,6 +233,9 @@ class Topology:
     def write_config(self) -> Path:
         cfg = self.cfg.model_copy(deep=True)
         cfg.bus = cfg.bus.model_copy(update={"mode": "client", "connect": [self.endpoint], "listen": []})
+        if cfg.agent.resolve().train.torch_threads == 0:  # auto: the learner leaves a core per actor
+            threads = {"train": {"torch_threads": max(1, available_cores() - self.n_actors)}}
+            cfg.agent = cfg.agent.model_copy(update={"overrides": deep_merge(cfg.agent.overrides, threads)})
         path = self.run_dir / "service.json"
         path.write_text(json.dumps(cfg.model_dump(mode="json", exclude_defaults=False), indent=1))
         return path
@@ -215,13 +244,14 @@ class Topology:
         logs = self.run_dir / "logs"
         logs.mkdir(parents=True, exist_ok=True)
         config = str(self.write_config())
-        router = start("router", ["router", "--listen", self.listen], logs)
-        self.services.append(router)
-        if not wait_port(self.port, 30):
-            self.console.print(f"[red]router did not start; see {router.log_path}")
-            return self.shutdown(failed=True)
+        if self.shared_router is None:
+            router = start("router", ["router", "--listen", self.listen], logs)
+            self.services.append(router)
+            if not wait_port(self.port, 30):
+                self.console.print(f"[red]router did not start; see {router.log_path}")
+                return self.shutdown(failed=True)
         advertised = advertised_endpoint(self.listen)
-        self.console.print(f"router: {self.listen}", soft_wrap=True)
+        self.console.print(f"router: {self.listen}", soft_wrap=True, markup=False, highlight=False)
         self.console.print(f"join: {join_command(self.cfg, advertised, 'remote-1')}", soft_wrap=True, markup=False,
                            highlight=False)
         session = bus.open_session(self.cfg.bus.model_copy(update={"mode": "client", "connect": [self.endpoint], "listen": []}))
@@ -240,6 +270,12 @@ class Topology:
         if not self.wait_alive(up, wire.alive_key(run, "recorder", "0"), 60):
             self.console.print("[red]recorder did not come up; see its log")
             return self.shutdown(failed=True)
+        if self.tensorboard:
+            self.services.append(start("tensorboard", ["tensorboard-writer", "--config", config, "--logdir",
+                                                       str(Path(self.tensorboard) / run)], logs))
+            if not self.wait_alive(up, wire.alive_key(run, "tensorboard", "0"), 60):
+                self.console.print("[red]the TensorBoard writer did not come up; see its log")
+                return self.shutdown(failed=True)
         learner = start("learner", ["learner", "--config", config], logs)
         self.services.append(learner)
         for i in range(self.n_actors):
@@ -259,11 +295,12 @@ class Topology:
                     live.update(self.dashboard.table(total, self.services))
                     # With no actor able to come back, or no router, training cannot go on: everything stops.
                     actors = [s for s in self.services if s.name.startswith("actor-")]
-                    router_down = self.services[0].proc.poll() is not None
+                    router_down = any(s.name == "router" and s.proc.poll() is not None for s in self.services)
                     if router_down or all(s.dead for s in actors):
                         failed = True
                         break
                 live.update(self.dashboard.table(total, self.services))
+            failed = failed or learner.proc.returncode not in (None, 0)  # a dead learner: stop the rest at once
             self.budget_reached = learner.proc.returncode == 0 and not self.interrupted and not failed
         finally:
             signal.signal(signal.SIGINT, previous)
@@ -292,7 +329,9 @@ class Topology:
         """Learner, actors and recorder exit on the learner's stop message; the router goes last."""
         router = [s for s in self.services if s.name == "router"]
         others = [s for s in self.services if s.name != "router"]
-        if failed:
+        died = [s for s in self.services if s.proc.poll() not in (None, 0)]  # failed by themselves, not stopped by us
+        # A shared router that is gone (a sweep that died) carries no stop message: stop the others directly.
+        if failed or (self.shared_router is not None and not endpoint_reachable(self.shared_router)):
             for s in others:
                 if s.proc.poll() is None:
                     s.proc.send_signal(signal.SIGINT)
@@ -307,17 +346,21 @@ class Topology:
                 bad["router"] = s.proc.returncode  # it died before we stopped it
             self.stop(s, grace=0)
         restarted = {s.name: s.restarts for s in others if s.restarts}
-        died = {s.name: s.exits for s in others if s.exits}
+        exits = {s.name: s.exits for s in others if s.exits}
         dead = [s.name for s in others if s.dead]
         self.console.print(f"restarts: {sum(restarted.values())} {restarted or ''}".rstrip()
-                           + (f"; exits of the processes that died: {died}" if died else "")
+                           + (f"; exits of the processes that died: {exits}" if exits else "")
                            + (f"; dead: {dead}" if dead else ""), markup=False, highlight=False)
         if self.budget_reached and "learner" not in bad and "router" not in bad:
             if bad:
-                self.console.print(f"[yellow]step budget reached; services that exited non-zero at the end: {bad}")
+                self.console.print(f"step budget reached; services that exited non-zero at the end: {bad}",
+                                   markup=False)
             return 0
         if bad or failed or dead:
-            self.console.print(f"[red]services failed: {bad}; logs in {self.run_dir / 'logs'}")
+            self.console.print()  # below the live table
+            for s in died:
+                self.console.print(f"[red]{s.name} exited {s.proc.returncode}: {last_error_line(s.log_path)}", soft_wrap=True)
+            self.console.print(f"[red]services failed: {bad}; logs in {self.run_dir / 'logs'}", soft_wrap=True)
             return 1
         return 0
 
@@ -336,6 +379,25 @@ class Topology:
                 s.proc.wait()
 
 
+_EXCEPTION_LINE = re.compile(r"^([A-Za-z_][\w.]*(Error|Exception|Exit|Interrupt|Warning)|spf)\b:")
+
+
+def last_error_line(log_path: Path, tail_bytes: int = 64 * 1024) -> str:
+    """The reason a service died, from its log: the last exception line of a traceback, else the last
+    ERROR log line, else the last line; the log's path when it is empty."""
+    try:
+        with open(log_path, "rb") as f:
+            f.seek(max(f.seek(0, os.SEEK_END) - tail_bytes, 0))
+            lines = [line.strip() for line in f.read().decode(errors="replace").splitlines() if line.strip()]
+    except OSError:
+        lines = []
+    for pattern in (_EXCEPTION_LINE.match, lambda line: " ERROR " in line):
+        found = [line for line in lines if pattern(line)]
+        if found:
+            return found[-1]
+    return lines[-1] if lines else f"(no output; see {log_path})"
+
+
 def default_run_id() -> str:
     return time.strftime("run-%Y%m%d-%H%M%S", time.gmtime())
 
@@ -349,6 +411,7 @@ def place_run(cfg: ServiceConfig, run_dir: Path) -> Path:
         cfg.run_id = default_run_id()
     base = run_dir / cfg.run_id
     cfg.learner.checkpoint_dir = str(base / "checkpoints")
+    cfg.learner.checkpoint_per_run = False  # <run_dir>/<run id>/checkpoints/latest.pt, no second run-id folder
     cfg.recorder.log_dir = str(base)
     base.mkdir(parents=True, exist_ok=True)
     return base

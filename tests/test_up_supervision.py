@@ -131,7 +131,7 @@ def test_an_actor_killed_mid_run_restarts_the_run_reaches_its_budget_and_three_c
     assert rc == 0, up.report
     assert re.search(r"restarts: 1 \{'actor-0': 1\}", up.output()), up.report
 
-    learner = load_checkpoint(up.base / "checkpoints" / run / "latest.pt")["extra"]
+    learner = load_checkpoint(up.base / "checkpoints" / "latest.pt")["extra"]
     (mcap,) = up.base.glob("*.mcap")
     rows: dict[tuple[str, int], int] = {}
     last_metrics: dict[str, dict] = {}
@@ -201,7 +201,7 @@ def test_a_docs_only_actor_joins_while_ghosts_and_a_seq_jump_cannot_stall_the_ru
         if outside.poll() is None:
             outside.kill()
     assert rc == 0, up.report
-    learner = load_checkpoint(up.base / "checkpoints" / run / "latest.pt")["extra"]
+    learner = load_checkpoint(up.base / "checkpoints" / "latest.pt")["extra"]
     assert learner["env_steps"] == steps, up.report
     held = re.search(r"the learner holds (\d+)", out)
     assert held and int(held.group(1)) > 0, out

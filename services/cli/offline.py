@@ -198,10 +198,7 @@ def eval_policy(path: Optional[Path] = typer.Argument(None, help="A recording ho
     from services.offline import evaluate
     from services.recording.reader import open_recording
 
-    if (path is None) == (checkpoint is None):
-        raise fail("give either a recording (RUN.mcap [--version V]) or --checkpoint PATH")
-    if version is not None and version != "latest" and not version.isdigit():
-        raise fail(f"--version {version!r} must be a non-negative integer or 'latest'")
+    require_policy_source(path, checkpoint, version)
     try:
         if checkpoint is not None:
             summary = evaluate.evaluate_checkpoint(checkpoint, episodes, seed)
@@ -210,6 +207,14 @@ def eval_policy(path: Optional[Path] = typer.Argument(None, help="A recording ho
     except ValueError as error:  # RecordingError, WeightsMismatch, a refused checkpoint
         raise fail(str(error), code=ExitCode.FAILED) from None
     typer.echo(_format_eval(summary))
+
+
+def require_policy_source(path: Optional[Path], checkpoint: Optional[Path], version: Optional[str]) -> None:
+    """A policy comes from exactly one of a recording (with an optional version) and a checkpoint."""
+    if (path is None) == (checkpoint is None):
+        raise fail("give either a recording (RUN.mcap [--version V]) or --checkpoint PATH")
+    if version is not None and version != "latest" and not version.isdigit():
+        raise fail(f"--version {version!r} must be a non-negative integer or 'latest'")
 
 
 def _format_eval(summary) -> str:
@@ -250,12 +255,15 @@ def recover(broken: Path = typer.Argument(..., help="An MCAP file whose writer w
 def plot_curves(paths: list[Path] = typer.Argument(..., help="Recordings; runs of the same variant are averaged as seeds."),
                 out: Path = typer.Option(Path("curves.png"), "--out", "-o", help="PNG to write."),
                 label_by: str = typer.Option("variant", "--label-by", help="variant (algo-aux), algo, aux, run, env, "
-                                             "or a dotted config field such as encoder.block.")) -> None:
+                                             "or a dotted config field such as encoder.block."),
+                metric: Optional[str] = typer.Option(None, "--metric", help="Plot this learner metric instead of the "
+                                                     "evaluation return, e.g. future_cos_edge, future_mag_ratio, "
+                                                     "aux_loss.")) -> None:
     """Learning curves: evaluation return vs global env steps, mean over seeds with a min-max band."""
     from services.offline import plots
 
     try:
-        fig = plots.plot_curves(paths, out, label_by)
+        fig = plots.plot_curves(paths, out, label_by, metric)
     except ValueError as error:
         raise fail(str(error), code=ExitCode.FAILED) from None
     labels = [text.get_text() for ax in fig.axes if ax.get_legend() for text in ax.get_legend().get_texts()]

@@ -9,13 +9,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterable
 
-import torch
 
 from spf_core.agent import Agent
 from spf_core.buffers import ReplayBuffer
 from spf_core.checkpoint import save_checkpoint
 from spf_core.config import RunConfig, deep_merge, parse_override
 from spf_core.envs import clip_action
+from spf_core.runtime import apply_threads
 from services.protocol import wire
 from services.recording.format import CONFIG_METADATA
 from services.recording.reader import Recording, RecordingError, decoded, iter_messages, topics_of_stream
@@ -128,7 +128,7 @@ def learn_offline(recording: Recording, cfg: RunConfig, updates: int, *, aux_onl
     """
     if cfg.algo != "sac" and not aux_only:
         raise ValueError(f"algo {cfg.algo} is on-policy: learning offline can only train its encoder (use --aux-only)")
-    torch.set_num_threads(cfg.train.torch_threads)
+    apply_threads(cfg.train)
     transitions = load_transitions(recording)
     buffer = build_replay_buffer(transitions)
     agent = Agent(cfg, buffer.obs.shape[1], buffer.act.shape[1])
