@@ -185,7 +185,8 @@ class Actor:
         waiting_since = time.monotonic()
         try:
             while not self.stop.is_set():
-                self.resync_if_new_learner()
+                if self.resync_if_new_learner():  # continue at the new learner's seq: what it never got is lost,
+                    sender.stamp = wire.Stamper(run, me, start_seq=self.credits.received_seq + 1)  # not a gap
                 if self.weights_pending() and sender.rows:
                     sender.flush(runner.steps)  # a batch is collected by one policy version (PPO's staleness check)
                 self.apply_latest_weights()
@@ -212,16 +213,19 @@ class Actor:
                     self.await_weights(session, waiting_since)
                 metrics.maybe_send(runner.steps)
         finally:
+            metrics.maybe_send(runner.steps, final=True)  # its own count of what it sent, for the recording
             runner.close()
             log.info("actor %s: stopped after %d env steps, %d sent", me, runner.steps, self.sent_steps)
 
-    def resync_if_new_learner(self) -> None:
+    def resync_if_new_learner(self) -> bool:
+        """True if a new learner took over: its counts of our steps and seqs are the truth from now on."""
         with self.changed:
             lost = self.credits.resync()
             held, seq = self.credits.sent_steps, self.credits.received_seq
-        if lost is not None:  # the learner's count of our steps is the truth; what it never got is a seq gap
+        if lost is not None:
             log.info("actor %s: learner (re)joined holding %d of our steps up to seq %d; %d sent steps lost",
                      self.id, held, seq, lost)
+        return lost is not None
 
     def wait_for_credit(self, timeout: float = 0.2) -> None:
         with self.changed:
@@ -259,12 +263,12 @@ class ActorMetrics:
         self.stamp = wire.Stamper(actor.run_id, actor.id)
         self.t_last, self.steps_at_last = time.monotonic(), 0
 
-    def maybe_send(self, env_steps: int) -> None:
+    def maybe_send(self, env_steps: int, final: bool = False) -> None:
         now = time.monotonic()
-        if now - self.t_last < 1.0:
+        if now - self.t_last < 1.0 and not final:
             return
         a = self.actor
-        rate = (env_steps - self.steps_at_last) / (now - self.t_last)
+        rate = (env_steps - self.steps_at_last) / max(now - self.t_last, 1e-6)
         self.publisher.put(wire.encode(wire.Metrics(self.stamp(), values={
             "env_steps": env_steps, "sent_steps": a.sent_steps, "steps_per_s": rate,
             "policy_version": a.version, "rejected": a.rejects.total})))

@@ -3,6 +3,7 @@
     spf local    single-process reference loop (env + agent, no transport)
     spf up       the whole topology on one machine: Zenoh router, recorder, learner, N actors
     spf learner | actor | recorder | router    one service each (what docker compose runs)
+    spf credentials --actors N          the credentials file and per-identity ACL router config for N actors
 
 Heavy imports (torch, zenoh) happen inside the commands, so `spf --help` stays fast.
 """
@@ -193,6 +194,41 @@ def router(listen: list[str] = typer.Option([], "--listen", help="Endpoints to l
 
 
 @app.command()
+def credentials(actors: int = typer.Option(0, "--actors", min=0, help="Actor ids 0 .. N-1 (what `spf up` uses)."),
+                ids: list[str] = typer.Option([], "--id", help="An actor id (repeatable), in addition to --actors."),
+                out: str = typer.Option("deploy", "--out", help="Folder for credentials.txt and zenoh-router-auth.json5."),
+                listen: str = typer.Option("tcp/0.0.0.0:7447", "--listen", help="The router's listen endpoint."),
+                force: bool = typer.Option(False, "--force", help="Overwrite an existing credentials.txt.")) -> None:
+    """Write <out>/credentials.txt (fresh random passwords, mode 600) and <out>/zenoh-router-auth.json5 (one
+    user and ACL rule set per actor id: `actor-<id>` may put only on its own keys)."""
+    import os
+    from pathlib import Path
+
+    from services.protocol import acl
+
+    actor_ids = [str(i) for i in range(actors)] + ids
+    if not actor_ids:
+        raise typer.BadParameter("give --actors N and/or --id ID")
+    folder = Path(out)
+    folder.mkdir(parents=True, exist_ok=True)
+    creds = folder / "credentials.txt"
+    if creds.exists() and not force:
+        typer.echo(f"{creds} exists; pass --force to replace it (every service then needs its new password)", err=True)
+        raise typer.Exit(ExitCode.BAD_CONFIG)
+    try:
+        text = acl.credentials(actor_ids)
+        acl_text = acl.router_config(actor_ids, listen, dictionary_file=str(creds))
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc)) from exc
+    fd = os.open(creds, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+    (folder / "zenoh-router-auth.json5").write_text(acl_text)
+    typer.echo(f"wrote {creds} (mode 600) and {folder / 'zenoh-router-auth.json5'} for learner, recorder and "
+               f"{len(actor_ids)} actors ({', '.join(acl.actor_user(a) for a in actor_ids)})")
+
+
+@app.command()
 def up(config: Optional[str] = ConfigOpt, run_id: Optional[str] = RunIdOpt, env: Optional[str] = SvcEnvOpt,
        algo: Optional[str] = SvcAlgoOpt, aux: Optional[str] = SvcAuxOpt, preset: Optional[str] = SvcPresetOpt,
        steps: Optional[int] = StepsOpt, seed: Optional[int] = SvcSeedOpt, device: Optional[str] = SvcDeviceOpt,
@@ -202,6 +238,8 @@ def up(config: Optional[str] = ConfigOpt, run_id: Optional[str] = RunIdOpt, env:
        resume: bool = typer.Option(False, "--resume", help="The learner continues from <run-dir>/<run-id>/checkpoints/latest.pt."),
        router: Optional[str] = typer.Option(None, "--router", help="Join this running Zenoh router (e.g. tcp/127.0.0.1:7447) "
                                             "instead of starting one; spf sweep shares one router between its runs."),
+       listen: Optional[str] = typer.Option(None, "--listen", help="Endpoint of the router spf up starts, e.g. "
+                                            "tcp/0.0.0.0:7447 to let other machines join (default: a free loopback port)."),
        tensorboard: Optional[str] = typer.Option(None, "--tensorboard", help="Also write TensorBoard event files to "
                                                  "DIR/<run-id>/, live from the bus (a subscriber process).")) -> None:
     """The whole topology on this machine: Zenoh router on loopback, recorder, learner, N actors."""
@@ -227,7 +265,15 @@ def up(config: Optional[str] = ConfigOpt, run_id: Optional[str] = RunIdOpt, env:
     rc = cfg.agent.resolve()
     console.print(f"[bold]spf up[/] run {cfg.run_id}: {rc.train.env_id} {rc.algo}-{rc.aux.kind} preset={rc.preset} "
                   f"steps={rc.train.total_steps} actors={actors}")
-    code = Topology(cfg, actors, base, console, router=router, tensorboard=tensorboard).run()
+    if listen is not None:
+        from services.protocol.bus import BusConfig
+
+        try:
+            BusConfig(listen=[listen])
+            int(listen.rpartition(":")[2])
+        except ValueError as exc:
+            raise typer.BadParameter(f"--listen {listen!r} should look like tcp/0.0.0.0:7447") from exc
+    code = Topology(cfg, actors, base, console, router=router, tensorboard=tensorboard, listen=listen).run()
     mcaps = sorted(base.glob("*.mcap"))
     console.print(f"recording: {mcaps[-1] if mcaps else 'none'}; checkpoint: {base / 'checkpoints' / 'latest.pt'}")
     raise typer.Exit(code)
