@@ -24,6 +24,7 @@ from rich.table import Table
 
 from services.protocol import bus, wire
 from services.settings import ServiceConfig
+from services.signals import stop_on_signals
 
 
 def free_port() -> int:
@@ -147,7 +148,7 @@ class Topology:
         self.services.append(learner)
         for i in range(self.n_actors):
             self.services.append(start(f"actor-{i}", ["actor", "--config", config, "--id", str(i)], logs))
-        previous = signal.signal(signal.SIGINT, self.on_interrupt)
+        restore_signals = stop_on_signals(self.on_interrupt)  # Ctrl-C or SIGTERM: the learner stops the run
         total = self.cfg.agent.resolve().train.total_steps
         failed = False
         try:
@@ -164,7 +165,7 @@ class Topology:
                         break
                 live.update(self.dashboard.table(total, self.services))
         finally:
-            signal.signal(signal.SIGINT, previous)
+            restore_signals()
             watcher.undeclare()
             for sub in subs:
                 sub.undeclare()
@@ -180,7 +181,7 @@ class Topology:
             time.sleep(0.1)
         return False
 
-    def on_interrupt(self, *_: object) -> None:
+    def on_interrupt(self) -> None:
         self.interrupted = True
         for s in self.services:
             if s.name == "learner" and s.proc.poll() is None:

@@ -5,7 +5,7 @@
     agent.sac_step(buffer)                       # SAC: one aux update, one SAC update
     agent.ppo_update(segments)                   # PPO: GAE + epochs on a complete rollout
     agent.aux_step(buffer)                       # one aux update (pre-training, PPO's K2)
-    agent.state_dict() / load_state_dict(...)    # everything needed to continue identically
+    agent.state_dict_full() / load_state_dict_full(...)  # everything to continue identically (state_dict(): modules only)
 
 `Policy` is the part an actor needs (observation normaliser, phi_s, actor head); `make_policy`
 builds the same module stand-alone, so weights published by a learner load into an actor.

@@ -1,4 +1,4 @@
-"""The one optimiser constructor: Adam, fused where the device supports it.
+"""The one optimiser constructor: Adam, always fused (torch has the fused kernel for CPU and CUDA).
 
 Fused Adam does the whole update in one kernel per parameter group; on the paper-sized SPF
 update it took time per update from 2.0x to 1.7x of the matmul roofline (bench/updates.py).

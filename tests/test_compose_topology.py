@@ -35,6 +35,8 @@ import pytest
 import yaml
 import zenoh
 
+from tests.topology import free_port
+
 REPO = Path(__file__).resolve().parents[1]
 SPF = str(Path(sys.executable).with_name("spf"))
 COMPOSE_FILE = REPO / "docker-compose.yml"
@@ -262,12 +264,6 @@ def test_auth_router_forwards_only_what_each_role_may_publish(tmp_path):
 def config_value(config: zenoh.Config, key: str):
     """A Zenoh config value as Python (``get_json`` returns JSON text)."""
     return json.loads(config.get_json(key))
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @dataclass

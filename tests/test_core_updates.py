@@ -77,10 +77,29 @@ def test_ema_applies_exactly_every_k_updates_with_tau(hopper_buffer):
             torch.testing.assert_close(after, expected, rtol=0, atol=1e-6)
 
 
-def test_notarg_has_no_target_networks_and_gradients_flow_through_target():
-    cfg = small(aux={"target_networks": False})
-    agent = Agent(cfg, *env_dims("Hopper-v5"), device="cpu")
+def td_target_gradients(agent: Agent, buffer: ReplayBuffer) -> dict[str, float]:
+    """|d sum(TD target) / d p| per online aux parameter: how much the target itself trains each one."""
+    aux = agent.aux
+    aux.zero_grad(set_to_none=True)
+    y_re, y_im = aux.td_target(agent.sample(buffer, 32), agent.next_action)
+    if y_re.requires_grad:
+        (y_re.sum() + y_im.sum()).backward()
+    return {n: 0.0 if p.grad is None else float(p.grad.abs().sum()) for n, p in aux.named_parameters()
+            if p.requires_grad}
+
+
+def test_notarg_has_no_target_networks_and_gradients_flow_through_target(hopper_buffer):
+    agent = Agent(small(aux={"target_networks": False}), *env_dims("Hopper-v5"), device="cpu")
     assert not any(n.startswith("target_") for n, _ in agent.aux.named_parameters())
+    grads = td_target_gradients(agent, hopper_buffer)
+    # Without target networks the TD target is the online encoder + predictor at (s', a'): it is trained too.
+    assert any(g > 0 for n, g in grads.items() if n.startswith("encoder.")), grads
+    assert any(g > 0 for n, g in grads.items() if n.startswith("predictor.")), grads
+
+
+def test_with_target_networks_no_gradient_flows_through_the_td_target(hopper_buffer):
+    agent = Agent(small(), *env_dims("Hopper-v5"), device="cpu")
+    assert all(g == 0.0 for g in td_target_gradients(agent, hopper_buffer).values())
 
 
 VARIANTS = [(algo, aux, ()) for algo in ("sac", "ppo") for aux in AUX_KINDS]

@@ -88,6 +88,8 @@ def test_grants_share_the_free_steps_among_live_actors_only_and_never_exceed_the
     assert ledger.grant(90) is False  # a lower limit takes nothing back
     assert ledger.grant(103) is True
     assert {a: b.granted for a, b in ledger.actors.items()} == {"a": 52, "b": 51, "c": 0}
+    assert ledger.grant(104) is True  # a single free step is granted too
+    assert {a: b.granted for a, b in ledger.actors.items()} == {"a": 53, "b": 51, "c": 0}
 
 
 def test_no_live_actor_gets_nothing():
@@ -107,6 +109,8 @@ def test_batch_beyond_credit_is_refused_counted_and_not_counted_as_steps():
     assert ledger.admit("a", batch("a", 2, 2)) is Admission.ACCEPTED  # exactly up to the grant is fine
     assert ledger.env_steps == 10 and ledger.over_credit == 1
     assert ledger.actors["a"].gaps == 0  # the refused batch's seq was seen: no gap
+    assert ledger.admit("a", batch("a", 3, 1)) is Admission.OVER_CREDIT
+    assert ledger.over_credit == 2 and ledger.env_steps == 10
 
 
 def test_a_dead_actors_unused_credit_is_regranted_to_the_living():
@@ -153,6 +157,8 @@ def test_duplicates_are_dropped_and_gaps_counted_with_the_batch_kept():
     book = ledger.actors["a"]
     assert (book.duplicates, book.gaps, book.received, book.next_seq) == (2, 3, 10, 5)
     assert (ledger.duplicates, ledger.gaps, ledger.env_steps) == (2, 3, 10)
+    ledger.admit("a", batch("a", 7, 5))  # seqs 5 and 6 lost too: the gaps add up
+    assert (book.gaps, book.received, book.next_seq) == (5, 15, 8)
 
 
 def test_a_batch_whose_sender_is_not_its_keys_actor_is_refused():
@@ -162,6 +168,8 @@ def test_a_batch_whose_sender_is_not_its_keys_actor_is_refused():
     assert ledger.admit("a", batch("a", 0, 5, sender="b")) is Admission.WRONG_SENDER
     assert ledger.wrong_sender == 1 and ledger.env_steps == 0 and "b" not in ledger.actors
     assert ledger.actors["a"].next_seq == 0
+    ledger.admit("a", batch("a", 1, 5, sender="c"))
+    assert ledger.wrong_sender == 2
 
 
 def test_credit_messages_carry_the_learner_counts_and_the_weights_version():
@@ -173,6 +181,10 @@ def test_credit_messages_carry_the_learner_counts_and_the_weights_version():
     assert (credit.actor, credit.granted, credit.received_seq, credit.received_steps, credit.min_version) == \
         ("a", 40, 0, 16, 7)
     assert wire.decode(wire.encode(credit), wire.Credits, RUN).granted == 40
+    ledger.set_alive("b", True)
+    stamps = Stamps()
+    ledger.credits(stamps)
+    assert [c.header.seq for c in ledger.credits(stamps)] == [1, 1]  # one seq count per actor's credits key
 
 
 def test_credit_limit_follows_warmup_then_updates_then_budget():
@@ -227,17 +239,57 @@ def test_actor_steps_and_sends_only_within_its_grant():
     assert state.may_step(1) and not state.may_step(2)
     assert state.should_send(2, batch=8)  # the last steps of the grant go out at once
     assert not state.should_send(0, batch=8)
+    assert state.out_of_credit(2) and not state.out_of_credit(1)
     state.sent(2)
     assert state.out_of_credit(0) and not state.may_step(0)
+    assert not state.should_send(0, batch=8)  # nothing buffered: nothing to send, even at the grant's end
+
+
+def test_a_batch_of_one_is_sent_at_once():
+    state = CreditState()
+    state.on_credits(credits_msg(0, 100))
+    state.start()
+    assert state.should_send(1, batch=1) and not state.should_send(1, batch=2)
 
 
 def test_grants_only_grow_while_one_learner_lives():
     state = CreditState()
     state.on_credits(credits_msg(0, 100, received_steps=10))
     assert state.on_credits(credits_msg(1, 60)) is False  # a late, smaller grant (reordered) changes nothing
-    assert state.granted == 100 and state.received_steps == 10
+    assert state.granted == 100 and state.grant.received_steps == 10
     state.on_credits(credits_msg(2, 150, received_steps=40, received_seq=3))
-    assert (state.granted, state.received_steps, state.received_seq) == (150, 40, 3)
+    assert (state.granted, state.grant.received_steps, state.grant.received_seq) == (150, 40, 3)
+
+
+def test_a_repeated_grant_updates_the_learner_counts_and_version():
+    state = CreditState()
+    state.on_credits(credits_msg(0, 100, received_steps=10))
+    assert state.on_credits(credits_msg(0, 100, received_steps=10)) is False  # the same message twice: same learner
+    assert state.on_credits(credits_msg(1, 100, received_steps=64, received_seq=0, min_version=4)) is False
+    assert (state.grant.received_steps, state.grant.received_seq, state.min_version) == (64, 0, 4)
+
+
+def test_a_fresh_actor_has_no_grant_and_acts_with_the_warmup_policy():
+    state = CreditState()
+    assert state.granted == NO_GRANT and not state.has_grant and state.sent_steps == 0
+    assert state.version == -1 and state.holds_required_weights  # no grant names a version yet
+    assert state.accepts_weights(1) and not state.accepts_weights(-1)
+    assert state.resync() is None
+    state.on_credits(credits_msg(0, 10))
+    assert state.resync() is None  # a first grant is no change of learner
+
+
+def test_every_change_of_learner_resyncs_once():
+    state = CreditState()
+    state.on_credits(credits_msg(5, 100, received_steps=0))
+    state.start()
+    state.sent(100)
+    for received, lost in ((70, 30), (40, 40)):  # two replacements in a row, each knowing less
+        state.learner_gone()
+        assert state.on_credits(credits_msg(0, received + 10, received_steps=received)) is False  # already gone
+        assert state.resync() == lost
+        assert state.sent_steps == received and state.resync() is None
+        state.sent(10)
 
 
 def test_ppo_grant_waits_for_its_weights_version():

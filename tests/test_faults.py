@@ -3,15 +3,18 @@ a hung learner replaced before its liveliness expires, router restart, recorder 
 from __future__ import annotations
 
 import os
+import re
 import signal
 import subprocess
 import sys
 import threading
 import time
+from collections import Counter
 from pathlib import Path
 
 import pytest
 
+from services.exit_codes import ExitCode
 from services.protocol import bus, wire
 from spf_core.checkpoint import load_checkpoint
 from tests.topology import Topology, wait_until
@@ -27,19 +30,70 @@ def agent_env(steps: int) -> dict[str, str]:
             "SPF_LEARNER__CHECKPOINT_EVERY": "300"}
 
 
-class LearnerMetrics:
+class MetricsTap:
+    """The latest metrics of every service of the run and how many messages each sent (a missing metric fails)."""
+
     def __init__(self, session):
         self.lock = threading.Lock()
-        self.values: dict = {}
-        self.sub = bus.subscribe(session, wire.metrics_key(RUN, "learner"), self.on_message)
+        self.values: dict[str, dict] = {}
+        self.messages: Counter = Counter()
+        self.sub = bus.subscribe(session, wire.metrics_wildcard(RUN), self.on_message)
 
     def on_message(self, key: str, payload: bytes) -> None:
+        service = wire.parse_key(key)[2]
+        values = wire.decode(payload, wire.Metrics, RUN).values
         with self.lock:
-            self.values = wire.decode(payload, wire.Metrics, RUN).values
+            self.values[service] = values
+            self.messages[service] += 1
 
-    def get(self, name: str, default: float = 0.0) -> float:
+    def value(self, name: str, service: str = "learner") -> float:
         with self.lock:
-            return self.values.get(name, default)
+            values = self.values.get(service)
+            assert values is not None and name in values, f"no metric {name!r} from {service} (have {self.values})"
+            return values[name]
+
+    def reached(self, name: str, at_least: float, service: str = "learner") -> bool:
+        """For waits: the metric exists and is at least ``at_least``."""
+        with self.lock:
+            return self.values.get(service, {}).get(name, -float("inf")) >= at_least
+
+    def equals(self, name: str, expected: float, service: str = "learner") -> bool:
+        with self.lock:
+            return self.values.get(service, {}).get(name) == expected
+
+    def count(self, service: str) -> int:
+        with self.lock:
+            return self.messages[service]
+
+
+class TransitionTap:
+    """The transition rows put on the bus, per (actor, seq): a count of the steps independent of the learner's."""
+
+    def __init__(self, session):
+        self.lock = threading.Lock()
+        self.rows: dict[tuple[str, int], int] = {}
+        self.sub = bus.subscribe(session, wire.transitions_wildcard(RUN), self.on_message)
+
+    def on_message(self, key: str, payload: bytes) -> None:
+        msg = wire.decode(payload, wire.TransitionBatch, RUN)
+        with self.lock:
+            self.rows[(msg.header.sender, msg.header.seq)] = msg.n
+
+    def total(self) -> int:
+        with self.lock:
+            return sum(self.rows.values())
+
+    def below(self, actors: dict) -> int:
+        """Rows of the seqs the learner's checkpoint says it holds (seq < next_seq, per actor id)."""
+        with self.lock:
+            return sum(n for (actor, seq), n in self.rows.items() if seq < actors[actor][2])
+
+
+def sent_steps_logged(log: str) -> int:
+    """The actor's own count of the steps it sent, from its last line ('stopped after N env steps, M sent')."""
+    found = re.findall(r"stopped after \d+ env steps, (\d+) sent", log)
+    assert found, log[-2000:]
+    return int(found[-1])
 
 
 def rss_mb(pid: int) -> float:
@@ -49,9 +103,9 @@ def rss_mb(pid: int) -> float:
     return 0.0
 
 
-def start_training(topology: Topology, session, actors: int = 2) -> LearnerMetrics:
-    """The learner and actors 0..actors-1 as processes; returns a tap on the learner's metrics."""
-    m = LearnerMetrics(session)
+def start_training(topology: Topology, session, actors: int = 2) -> MetricsTap:
+    """The learner and actors 0..actors-1 as processes; returns a tap on the run's metrics."""
+    m = MetricsTap(session)
     topology.start("learner", "learner")
     for i in range(actors):
         topology.start(f"actor-{i}", "actor", "--id", str(i))
@@ -71,20 +125,24 @@ def test_actor_sigkill_then_restart_with_same_id(topology):
     session = topology.session()
     try:
         m = start_training(topology, session)
-        assert wait_until(lambda: m.get("env_steps") >= 1500 and m.get("actors_alive") == 2, 120), topology.log("learner")
+        assert wait_until(lambda: m.reached("env_steps", 1500) and m.equals("actors_alive", 2), 120), topology.log("learner")
         topology.procs["actor-1"].send_signal(signal.SIGKILL)
         topology.procs["actor-1"].wait(10)
-        assert wait_until(lambda: m.get("actors_alive") == 1, 30), "liveliness did not report the killed actor"
-        at_kill = m.get("env_steps")
-        assert wait_until(lambda: m.get("env_steps") >= at_kill + 300, 60), "training stopped with one actor gone"
+        assert wait_until(lambda: m.equals("actors_alive", 1), 30), "liveliness did not report the killed actor"
+        at_kill = m.value("env_steps")
+        assert wait_until(lambda: m.reached("env_steps", at_kill + 300), 60), "training stopped with one actor gone"
         topology.start("actor-1b", "actor", "--id", "1")
         assert topology.wait("learner", 240) == 0, topology.log("learner")
         assert topology.wait("actor-0", 30) == 0 and topology.wait("actor-1b", 30) == 0
         assert "actor 1 gone" in topology.log("learner")
-        assert m.get("duplicates") == 0 and m.get("env_steps") == 5000
+        assert m.value("duplicates") == 0 and m.value("env_steps") == 5000
         extra = load_checkpoint(topology.tmp / "ckpt" / RUN / "latest.pt")["extra"]
         assert extra["env_steps"] == 5000
         assert extra["actors"]["1"][1] > 0 and extra["actors"]["0"][1] > 0
+        # The actors' own counts: the survivor sent what the learner holds from it; the restarted one
+        # continued the learner's count of id 1 (its sent steps start from the learner's received steps).
+        assert sent_steps_logged(topology.log("actor-0")) == extra["actors"]["0"][1]
+        assert sent_steps_logged(topology.log("actor-1b")) == extra["actors"]["1"][1]
         assert "learner (re)joined" not in topology.log("actor-1b")  # a plain rejoin, not a learner restart
     finally:
         session.close()
@@ -94,16 +152,21 @@ def test_actor_sigkill_then_restart_with_same_id(topology):
 def test_learner_sigkill_then_resume_reaches_the_budget(topology):
     session = topology.session()
     try:
+        tap = TransitionTap(session)
         m = start_training(topology, session)
         ckpt = topology.tmp / "ckpt" / RUN / "latest.pt"
-        assert wait_until(lambda: ckpt.exists() and m.get("env_steps") >= 1500, 120), topology.log("learner")
+        assert wait_until(lambda: ckpt.exists() and m.reached("env_steps", 1500), 120), topology.log("learner")
         topology.procs["learner"].send_signal(signal.SIGKILL)
         topology.procs["learner"].wait(10)
-        time.sleep(4.0)  # actors run out of credit and pause
+        assert wait_until(lambda: all("the learner is gone" in topology.log(f"actor-{i}") for i in (0, 1)), 30)
+        # The actors pause: alive and looping (their metrics keep coming), but not one transition is sent.
+        sent_at_pause = tap.total()
+        seen = {i: m.count(f"actor-{i}") for i in (0, 1)}
+        assert wait_until(lambda: all(m.count(f"actor-{i}") >= seen[i] + 3 for i in (0, 1)), 30), m.messages
+        assert tap.total() == sent_at_pause, "an actor sent transitions with no learner to grant credit"
         for name in ("actor-0", "actor-1"):
             assert topology.procs[name].poll() is None, f"{name} died with the learner: " + topology.log(name)
             assert rss_mb(topology.procs[name].pid) < 600
-        assert "the learner is gone" in topology.log("actor-0")
         saved = load_checkpoint(ckpt)["extra"]["env_steps"]
         topology.start("learner-2", "learner", "--resume")
         assert topology.wait("learner-2", 240) == 0, topology.log("learner-2")
@@ -111,8 +174,11 @@ def test_learner_sigkill_then_resume_reaches_the_budget(topology):
         assert "resumed" in topology.log("learner-2")
         extra = load_checkpoint(ckpt)["extra"]
         assert saved < 4000 and extra["env_steps"] == 4000
-        assert sum(received for _, received, _ in extra["actors"].values()) == 4000
-        assert m.get("duplicates") == 0
+        # The actors' own counts (resynced to the resumed learner's, then their sends) agree with the learner's.
+        assert sum(sent_steps_logged(topology.log(f"actor-{i}")) for i in (0, 1)) == 4000
+        for i in (0, 1):
+            assert sent_steps_logged(topology.log(f"actor-{i}")) == extra["actors"][str(i)][1]
+        assert m.value("duplicates", "learner") == 0
     finally:
         session.close()
 
@@ -127,22 +193,27 @@ def test_hung_learner_replaced_before_its_liveliness_expires(topology):
     events: list[bool] = []
     watcher = bus.watch_alive(session, learner_key, lambda key, alive: events.append(alive))
     try:
-        m = start_training(topology, session, actors=1)
+        m = MetricsTap(session)
+        # The hung learner announces a 2-minute lease: the router keeps its link (and its token) that long
+        # after it stops answering, so the replacement surely comes up while the old token stands.
+        long_lease = topology.tmp / "long-lease.json5"
+        long_lease.write_text('{ transport: { link: { tx: { lease: 120000 } } }, scouting: { multicast: { enabled: false } } }')
+        topology.start("learner", "learner", SPF_BUS__CONFIG_FILE=str(long_lease))
+        topology.start("actor-0", "actor", "--id", "0")
         ckpt = topology.tmp / "ckpt" / RUN / "latest.pt"
-        assert wait_until(lambda: ckpt.exists() and m.get("env_steps") >= 1500, 120), topology.log("learner")
+        assert wait_until(lambda: ckpt.exists() and m.reached("env_steps", 1500), 120), topology.log("learner")
         topology.procs["learner"].send_signal(signal.SIGSTOP)
         seen = len(events)
         topology.start("learner-2", "learner", "--resume")
         assert wait_until(lambda: "learner: run" in topology.log("learner-2"), 60), topology.log("learner-2")
-        overlapped = False not in events[seen:]  # the replacement's token was declared before the old one expired
+        assert False not in events[seen:], "the hung learner's token expired before the replacement came up"
         topology.procs["learner"].send_signal(signal.SIGKILL)
         topology.procs["learner"].wait(10)
         assert topology.wait("learner-2", 240) == 0, topology.log("learner-2") + topology.log("actor-0")
         assert topology.wait("actor-0", 30) == 0, topology.log("actor-0")
         extra = load_checkpoint(ckpt)["extra"]
         assert extra["env_steps"] == 4000 and extra["actors"]["0"][1] == 4000
-        if overlapped:
-            assert "a new learner" in topology.log("actor-0"), topology.log("actor-0")
+        assert "a new learner" in topology.log("actor-0"), topology.log("actor-0")
     finally:
         watcher.undeclare()
         session.close()
@@ -156,7 +227,7 @@ def test_router_restart_services_reconnect_and_finish(topology):
     assert wait_until(ckpt.exists, 120), topology.log("learner")
     topology.procs["router"].send_signal(signal.SIGKILL)
     topology.procs["router"].wait(10)
-    time.sleep(2.0)
+    time.sleep(2.0)  # the outage itself: services keep retrying while no router listens
     topology.start_router()
     assert topology.wait("learner", 240) == 0, topology.log("learner")[-3000:]
     assert topology.wait("actor-0", 30) == 0, topology.log("actor-0")[-3000:]
@@ -175,12 +246,12 @@ def test_recorder_sigkill_file_recovers_and_a_restarted_recorder_opens_a_new_fil
     logs = topology.tmp / "logs"
     session = topology.session()
     try:
-        m = LearnerMetrics(session)
+        m = MetricsTap(session)
         topology.start("recorder", "recorder")
         assert wait_until(lambda: list(logs.glob("*.mcap")), 60), topology.log("recorder")
         topology.start("learner", "learner", SPF_AGENT__OVERRIDES=EVAL_OFTEN)
         topology.start("actor-0", "actor", "--id", "0")
-        assert wait_until(lambda: m.get("env_steps") >= 2000, 120), topology.log("learner")
+        assert wait_until(lambda: m.reached("env_steps", 2000), 120), topology.log("learner")
         topology.procs["recorder"].send_signal(signal.SIGKILL)
         topology.procs["recorder"].wait(10)
         topology.start("recorder-2", "recorder")
@@ -212,7 +283,7 @@ def test_unwritable_log_dir_is_reported_and_training_is_unharmed(topology):
     topology.start("recorder", "recorder", SPF_RECORDER__LOG_DIR=str(blocker / "logs"))
     topology.start("learner", "learner")
     topology.start("actor-0", "actor", "--id", "0")
-    assert topology.wait("recorder", 60) == 3
+    assert topology.wait("recorder", 60) == ExitCode.RECORDING_UNWRITABLE
     assert "cannot record run faults2" in topology.log("recorder")
     assert topology.wait("learner", 240) == 0, topology.log("learner")
     assert load_checkpoint(topology.tmp / "ckpt" / RUN / "latest.pt")["extra"]["env_steps"] == 3000
@@ -228,9 +299,10 @@ def test_soak_with_periodic_actor_kills(topology):
     duration = SOAK_SECONDS
     session = topology.session()
     try:
+        tap = TransitionTap(session)
         m = start_training(topology, session)
         learner = topology.procs["learner"]
-        assert wait_until(lambda: m.get("rl_updates") > 0, 120), topology.log("learner")
+        assert wait_until(lambda: m.reached("rl_updates", 1), 120), topology.log("learner")
         t0, kills, peak_rss, restarts = time.monotonic(), 0, 0.0, 0
         while time.monotonic() - t0 < duration:
             time.sleep(min(15.0, duration / 4))
@@ -250,10 +322,11 @@ def test_soak_with_periodic_actor_kills(topology):
     state = load_checkpoint(topology.tmp / "ckpt" / RUN / "latest.pt")
     extra = state["extra"]
     print(f"soak: {duration:.0f} s, {kills} actor kills, {extra['env_steps']} env steps, "
-          f"peak learner RSS {peak_rss:.0f} MB, duplicates {m.get('duplicates'):.0f}, gaps {m.get('gaps'):.0f}")
+          f"peak learner RSS {peak_rss:.0f} MB, duplicates {m.value('duplicates'):.0f}, gaps {m.value('gaps'):.0f}")
     assert kills >= 3
-    assert extra["env_steps"] == sum(received for _, received, _ in extra["actors"].values())
-    assert m.get("duplicates") == 0
+    # Counted independently: the rows of every batch the test saw on the bus up to the learner's seqs.
+    assert extra["env_steps"] == tap.below(extra["actors"])
+    assert m.value("duplicates") == 0 and m.value("gaps") == 0 and m.value("over_credit") == 0
     assert peak_rss < 1500, f"learner RSS {peak_rss:.0f} MB"
     from spf_core.agent import Agent
     from spf_core.config import RunConfig

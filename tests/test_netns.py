@@ -11,7 +11,8 @@ are Zenoh clients that connect only to the router's address on their own link (t
 of deploy/README.md for a remote actor). The router loads deploy/zenoh-router.json5 unchanged.
 The 10.200.x.y addresses exist only inside these namespaces, which are always deleted at the end.
 
-Needs root and iproute2 (`ip netns add` must work); skipped otherwise.
+Needs root and iproute2 (`ip netns add` must work); skipped otherwise, except under CI (the `CI`
+environment variable set), where CI runs as root and a skip would hide a broken test: it fails.
 """
 from __future__ import annotations
 
@@ -24,6 +25,7 @@ import sys
 import pytest
 
 from tests.test_compose_topology import REPO, SPF, Service, base_env, report, start_service, stop_all, wait_exit
+from tests.topology import wait_until
 
 STEPS = 1200
 RUN_ID = "netns"
@@ -62,6 +64,8 @@ def netns_unavailable() -> str | None:
 def hosts():
     """Three namespaces, router <-> learner and router <-> actor; deleted (and emptied) at teardown."""
     reason = netns_unavailable()
+    if reason and os.environ.get("CI"):
+        pytest.fail(f"CI must run the network-namespace tests: {reason}")
     if reason:
         pytest.skip(reason)
     tag = os.getpid() % 100_000
@@ -176,22 +180,24 @@ def test_actor_host_partitioned_for_10s_reconnects_without_duplicates(hosts, tmp
 
     steps = 5000
     logs, checkpoints = tmp_path / "service-logs", tmp_path / "checkpoints"
+    ckpt = checkpoints / RUN_ID / "latest.pt"
     services: list[Service] = []
     try:
         start_router_host(hosts, logs, services)
-        over = {"SPF_AGENT__STEPS": str(steps), "SPF_AGENT__OVERRIDES": '{"train": {"warmup_steps": 500}}'}
+        over = {"SPF_AGENT__STEPS": str(steps), "SPF_AGENT__OVERRIDES": '{"train": {"warmup_steps": 500}}',
+                "SPF_LEARNER__CHECKPOINT_EVERY": "100"}
         learner = start_service("learner", [SPF, "learner"],
                                 service_env(LINKS["learner"][0], SPF_LEARNER__CHECKPOINT_DIR=str(checkpoints), **over),
                                 logs, prefix=in_ns(hosts["learner"]))
         actor = start_service("actor", [SPF, "actor"], service_env(LINKS["actor"][0], SPF_ACTOR__ID="remote-1", **over),
                               logs, prefix=in_ns(hosts["actor"]))
         services += [learner, actor]
-        deadline = time.monotonic() + 120
-        while "actor remote-1 up" not in learner.log.read_text() and time.monotonic() < deadline:
-            time.sleep(0.5)
-        time.sleep(6.0)  # mid-run: past the warm-up, training under way
+        # Mid-run: past the warm-up, training under way (the learner has checkpointed after some updates).
+        assert wait_until(lambda: ckpt.exists() and checkpointed_steps(ckpt) >= 1000, 150, interval=0.5), learner.tail()
         ip("-n", hosts["actor"], "link", "set", "to-router", "down")
-        time.sleep(10.0)
+        at_partition = checkpointed_steps(ckpt)
+        time.sleep(10.0)  # the partition itself
+        assert learner.proc.poll() is None and actor.proc.poll() is None, report(services)
         ip("-n", hosts["actor"], "link", "set", "to-router", "up")
         wait_exit([learner], timeout=200)
         wait_exit([actor], timeout=30)
@@ -200,10 +206,21 @@ def test_actor_host_partitioned_for_10s_reconnects_without_duplicates(hosts, tmp
     finally:
         stop_all(services)
 
-    extra = load_checkpoint(checkpoints / RUN_ID / "latest.pt")["extra"]
+    # The partition hit a live run: the budget was still ahead and the learner was waiting for the actor.
+    assert at_partition < steps, at_partition
+    extra = load_checkpoint(ckpt)["extra"]
     assert extra["env_steps"] == steps, extra
     _, received, next_seq = extra["actors"]["remote-1"]
     assert received == steps
     final = re.search(r"seq gaps (\d+), duplicates (\d+)", learner.log.read_text())
     assert final, learner.tail()
     assert int(final.group(2)) == 0  # lost messages show up as gaps, never as duplicates
+
+
+def checkpointed_steps(path) -> int:
+    from spf_core.checkpoint import load_checkpoint
+
+    try:
+        return int(load_checkpoint(path)["extra"]["env_steps"])
+    except (OSError, EOFError, RuntimeError, KeyError):  # being written right now
+        return 0

@@ -11,7 +11,6 @@ import math
 import os
 import re
 import shutil
-import socket
 import subprocess
 import sys
 import threading
@@ -21,16 +20,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from mcap.data_stream import ReadDataStream
 from mcap.reader import make_reader
-from mcap.records import Chunk, Message
-from mcap.stream_reader import breakup_chunk
 from PIL import Image
 from typer.testing import CliRunner
 
 from services.offline import curves, evaluate, learn, plots, replay
 from services.protocol import bus, wire
 from services.recording import reader, recover
+from tests.mcap_cuts import cut_inside_last_chunk, messages_in_complete_chunks
+from tests.topology import free_port
 from services.cli import app
 from spf_core.checkpoint import load_checkpoint
 
@@ -43,12 +41,6 @@ RUN_STEPS = 1200
 class RecordedRun:
     mcap: Path
     checkpoint: Path
-
-
-def free_port() -> int:
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return probe.getsockname()[1]
 
 
 def spf(*args: str):
@@ -156,32 +148,6 @@ def test_replay_keeps_recorded_pace_and_only_selected_topics(run):
 
 
 # ---- recover --------------------------------------------------------------------------------------------
-def cut_inside_last_chunk(source: Path, target: Path) -> tuple[int, int]:
-    """Copy ``source`` cut in the middle of its last chunk (no footer, no summary).
-
-    Returns (cut offset, start offset of the torn chunk).
-    """
-    with open(source, "rb") as stream:
-        chunks = sorted(make_reader(stream).get_summary().chunk_indexes, key=lambda c: c.chunk_start_offset)
-    assert len(chunks) >= 2, "the recording should span several chunks"
-    cut = chunks[-1].chunk_start_offset + chunks[-1].chunk_length // 2
-    target.write_bytes(source.read_bytes()[:cut])
-    return cut, chunks[-1].chunk_start_offset
-
-
-def messages_in_complete_chunks(source: Path, cut: int) -> int:
-    """Messages of the chunks that end before ``cut``, counted from the intact original."""
-    with open(source, "rb") as stream:
-        indexed = make_reader(stream)
-        complete = [c for c in indexed.get_summary().chunk_indexes if c.chunk_start_offset + c.chunk_length <= cut]
-        count = 0
-        for index in complete:
-            stream.seek(index.chunk_start_offset + 9)  # opcode + record length
-            chunk = Chunk.read(ReadDataStream(stream))
-            count += sum(isinstance(r, Message) for r in breakup_chunk(chunk))
-    return count
-
-
 def test_recover_keeps_every_message_of_the_complete_chunks(run, tmp_path):
     broken = tmp_path / "broken.mcap"
     cut, torn_chunk_start = cut_inside_last_chunk(run.mcap, broken)

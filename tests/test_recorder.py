@@ -8,7 +8,6 @@ import shutil
 import signal
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
@@ -16,10 +15,11 @@ from mcap.exceptions import McapError
 from mcap.reader import make_reader
 
 from services.protocol import bus, wire
-from tests.topology import free_port, wait_until
 from services.recording.format import CONFIG_METADATA
 from services.recording.reader import RecordingError, format_inspection, inspect_mcap
 from services.recording.writer import Recorder, RecorderError
+from tests.mcap_cuts import cut_inside_last_chunk, messages_in_complete_chunks
+from tests.topology import free_port, wait_until
 
 RUN = "rec-test"
 CONFIG = {"run": RUN, "algo": "sac", "seed": 3, "sac": {"batch_size": 256, "gamma": 0.99}}
@@ -60,7 +60,7 @@ def publish_all(session, streams: dict[str, list[bytes]]) -> None:
             publishers[key].put(payload)
 
 
-def recorded_stream(tmp_path, sessions):
+def recorded_stream(tmp_path, sessions, **recorder_options):
     """Record transitions, metrics, an episode and one malformed payload; return (path, sent)."""
     recorder_side, sender_side = sessions
     actor, learner = wire.Stamper(RUN, "actor-0"), wire.Stamper(RUN, "learner")
@@ -73,7 +73,7 @@ def recorded_stream(tmp_path, sessions):
         wire.metrics_key(RUN, "broken"): [b"\xc1 definitely not msgpack"],
     }
     path = tmp_path / "logs" / f"{RUN}.mcap"
-    recorder = Recorder(recorder_side, RUN, path, CONFIG)
+    recorder = Recorder(recorder_side, RUN, path, CONFIG, **recorder_options)
     publish_all(sender_side, sent)
     total = sum(len(p) for p in sent.values())
     assert wait_until(lambda: sum(recorder.counts().get(key, 0) for key in sent) == total)
@@ -141,50 +141,116 @@ def test_inspect_mcap_reports_channels_counts_span_and_config(tmp_path, sessions
     assert wire.transitions_key(RUN, "actor-0") in report and "50" in report and "complete" in report
 
 
-def test_inspect_mcap_recovers_complete_chunks_of_a_file_without_footer(tmp_path, sessions):
+def test_inspect_mcap_reads_the_complete_chunks_of_a_file_torn_inside_a_chunk(tmp_path, sessions):
+    path, sent, _, _ = recorded_stream(tmp_path, sessions, chunk_size=16 * 1024)  # several chunks
+    torn = tmp_path / "torn.mcap"
+    cut, _ = cut_inside_last_chunk(path, torn)
+    topic = wire.transitions_key(RUN, "actor-0")
+    expected = messages_in_complete_chunks(path, cut, topic)
+    assert 0 < expected < len(sent[topic])  # the cut lost the torn chunk's messages, and only those
+    info = inspect_mcap(torn)
+    assert not info["complete"]
+    assert info["config"] == CONFIG
+    assert {c["topic"]: c["count"] for c in info["channels"]}[topic] == expected
+
+
+def test_inspect_mcap_of_a_file_without_summary_still_counts_everything(tmp_path, sessions):
     path, sent, _, _ = recorded_stream(tmp_path, sessions)
     torn = tmp_path / "torn.mcap"
     shutil.copy(path, torn)
     with open(torn, "r+b") as stream:
-        stream.truncate(os.path.getsize(torn) - 200)
+        stream.truncate(os.path.getsize(torn) - 200)  # the footer and part of the summary: no chunk lost
     info = inspect_mcap(torn)
     assert not info["complete"]
-    assert info["config"] == CONFIG
     assert {c["topic"]: c["count"] for c in info["channels"]}[wire.transitions_key(RUN, "actor-0")] == 50
 
 
+def test_inspect_mcap_refuses_a_file_that_is_not_mcap(tmp_path):
+    other = tmp_path / "other.mcap"
+    other.write_bytes(b"PK\x03\x04 not an mcap file")
+    with pytest.raises(RecordingError, match="not an MCAP file"):
+        inspect_mcap(other)
+
+
 RECORDER_PROCESS = """
-import sys, time
+import sys
 from services.protocol import bus
 from services.recording.writer import Recorder
 session = bus.open_session(bus.BusConfig(listen=[sys.argv[1]]))
-recorder = Recorder(session, sys.argv[2], sys.argv[3], {"seed": 1}, flush_interval_s=0.2)
+recorder = Recorder(session, sys.argv[2], sys.argv[3], {"seed": 1}, chunk_size=int(sys.argv[4]),
+                    flush_interval_s=float(sys.argv[5]))
 print("ready", flush=True)
-time.sleep(60)
+for line in sys.stdin:  # "count": how many messages the writer has taken so far
+    print(sum(recorder.counts().values()), flush=True)
 """
 
 
-def test_killed_recorder_loses_at_most_the_chunk_in_progress(tmp_path):
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    path = tmp_path / "killed.mcap"
-    process = subprocess.Popen([sys.executable, "-c", RECORDER_PROCESS, endpoint, RUN, str(path)],
-                               stdout=subprocess.PIPE, text=True)
+class RecorderProcess:
+    """A Recorder in a child process that a test can SIGKILL, and ask how many messages it has written."""
+
+    def __init__(self, tmp_path, chunk_size: int, flush_interval_s: float):
+        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        self.path = tmp_path / "killed.mcap"
+        self.process = subprocess.Popen(
+            [sys.executable, "-c", RECORDER_PROCESS, self.endpoint, RUN, str(self.path), str(chunk_size),
+             str(flush_interval_s)], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        assert self.process.stdout.readline().strip() == "ready"
+
+    def written(self) -> int:
+        self.process.stdin.write("count\n")
+        self.process.stdin.flush()
+        return int(self.process.stdout.readline())
+
+    def kill(self) -> None:
+        self.process.send_signal(signal.SIGKILL)
+        self.process.wait(10)
+
+
+def complete_messages_on_disk(path) -> int:
+    """What a reader gets from the file as it is on disk now (complete chunks only)."""
     try:
-        assert process.stdout.readline().strip() == "ready"
-        sender = bus.open_session(bus.BusConfig(connect=[endpoint]))
+        return inspect_mcap(path)["message_count"]
+    except (OSError, RecordingError):
+        return 0
+
+
+def test_killed_recorder_loses_at_most_the_chunk_in_progress(tmp_path):
+    message_bytes = len(transition_payload(wire.Stamper(RUN, "x"), 0))
+    chunk_size = 4 * message_bytes  # a chunk is cut after about 4 messages; no time-based cut
+    recorder = RecorderProcess(tmp_path, chunk_size, flush_interval_s=3600.0)
+    try:
+        sender = bus.open_session(bus.BusConfig(connect=[recorder.endpoint]))
+        actor = wire.Stamper(RUN, "actor-0")
+        sent = [transition_payload(actor, 64 * i) for i in range(22)]
+        publish_all(sender, {wire.transitions_key(RUN, "actor-0"): sent})
+        assert wait_until(lambda: recorder.written() == len(sent), 30)
+        sender.close()
+    finally:
+        recorder.kill()
+    with open(recorder.path, "rb") as stream:
+        with pytest.raises(McapError):
+            make_reader(stream).get_summary()
+    info = inspect_mcap(recorder.path)
+    assert not info["complete"] and info["config"] == {"seed": 1}
+    kept = {c["topic"]: c["count"] for c in info["channels"]}.get(wire.transitions_key(RUN, "actor-0"), 0)
+    lost = len(sent) - kept
+    assert kept >= len(sent) - 5, f"only {kept} of {len(sent)} kept: more than the chunk in progress was lost"
+    assert lost > 0, "nothing was in progress: the test did not kill the writer mid-chunk"
+
+
+def test_killed_recorder_keeps_what_its_timed_flush_wrote(tmp_path):
+    recorder = RecorderProcess(tmp_path, chunk_size=256 * 1024, flush_interval_s=0.2)
+    try:
+        sender = bus.open_session(bus.BusConfig(connect=[recorder.endpoint]))
         actor = wire.Stamper(RUN, "actor-0")
         sent = [transition_payload(actor, 64 * i) for i in range(20)]
         publish_all(sender, {wire.transitions_key(RUN, "actor-0"): sent})
-        time.sleep(1.0)
+        # One chunk holds them all: only the flush interval puts them on disk before the kill.
+        assert wait_until(lambda: complete_messages_on_disk(recorder.path) == len(sent), 30)
         sender.close()
     finally:
-        process.send_signal(signal.SIGKILL)
-        process.wait(10)
-    with open(path, "rb") as stream:
-        with pytest.raises(McapError):
-            make_reader(stream).get_summary()
-    info = inspect_mcap(path)
-    assert not info["complete"] and info["config"] == {"seed": 1}
+        recorder.kill()
+    info = inspect_mcap(recorder.path)
     assert {c["topic"]: c["count"] for c in info["channels"]} == {wire.transitions_key(RUN, "actor-0"): 20}
 
 
@@ -195,7 +261,8 @@ def test_unwritable_directory_raises_a_clear_recorder_error(tmp_path, lone_sessi
         Recorder(lone_session, RUN, blocker / "run.mcap", CONFIG)
 
 
-@pytest.mark.skipif(not os.path.exists("/dev/full"), reason="needs /dev/full to simulate a full disk")
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="/dev/full (a full disk) is Linux's")
 def test_full_disk_raises_a_clear_recorder_error(lone_session):
+    assert os.path.exists("/dev/full"), "Linux without /dev/full: cannot simulate a full disk"
     with pytest.raises(RecorderError, match="No space left"):
         Recorder(lone_session, RUN, "/dev/full", CONFIG)

@@ -5,6 +5,9 @@ import sys
 
 import pytest
 
+from mcap.reader import make_reader
+
+from services.exit_codes import ExitCode
 from services.offline.reproduce import ReproduceError, read_recording, reproduce
 
 pytestmark = pytest.mark.slow
@@ -34,7 +37,7 @@ def test_reproduce_gives_identical_final_weights(recorded_run):
     assert len(set(hashes.values())) == 1 and len(hashes) == 3, hashes
 
 
-def test_reproduction_detects_a_recording_with_missing_messages(recorded_run, tmp_path):
+def test_a_truncated_recording_is_reported_as_truncated_torn_or_recovered(recorded_run, tmp_path):
     mcap, _ = recorded_run
     broken = tmp_path / "broken.mcap"
     shutil.copy(mcap, broken)
@@ -42,11 +45,57 @@ def test_reproduction_detects_a_recording_with_missing_messages(recorded_run, tm
         f.truncate(broken.stat().st_size // 2)
     fixed = tmp_path / "fixed.mcap"
     assert spf("recover", str(broken), "-o", str(fixed)).returncode == 0
-    try:
-        result = reproduce(fixed)
-    except ReproduceError:
-        return  # a trace or batch is missing: reported as such
-    assert not result.identical  # or the run's end (and its final hash) is not in the file
+    for path in (broken, fixed):  # the torn file is read up to its last complete chunk, like the recovered one
+        with pytest.raises(ReproduceError, match="ends before the learner's final state hash.*truncated"):
+            reproduce(path)
+    out = spf("reproduce", str(broken))
+    assert out.returncode == ExitCode.UNREADABLE_INPUT and "truncated" in out.stderr, out.stdout + out.stderr
+
+
+def test_a_recording_missing_a_trace_message_in_the_middle_is_refused(recorded_run, tmp_path):
+    mcap, _ = recorded_run
+    holed = tmp_path / "holed.mcap"
+    drop_one_message(mcap, holed, topic="spf/repro/trace", index=1)
+    with pytest.raises(ReproduceError, match=r"misses trace messages \[1\]"):
+        reproduce(holed)
+
+
+def test_a_recording_missing_an_ingested_batch_is_refused(recorded_run, tmp_path):
+    mcap, _ = recorded_run
+    holed = tmp_path / "holed.mcap"
+    drop_one_message(mcap, holed, topic="spf/repro/transitions/0", index=3)
+    with pytest.raises(ReproduceError, match="seq 3 of actor 0 was ingested online but is not recorded"):
+        reproduce(holed)
+
+
+def drop_one_message(source, target, topic: str, index: int) -> None:
+    """Copy a recording without the ``index``-th message (in log-time order) on ``topic``."""
+    from mcap.writer import Writer
+
+    with open(source, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        with open(target, "wb") as out:
+            writer = Writer(out)
+            writer.start()
+            ids = {}
+            for schema in summary.schemas.values():
+                ids[("s", schema.id)] = writer.register_schema(schema.name, schema.encoding, schema.data)
+            for channel in summary.channels.values():
+                ids[channel.id] = writer.register_channel(channel.topic, channel.message_encoding,
+                                                          ids.get(("s", channel.schema_id), 0), dict(channel.metadata))
+            for record in reader.iter_metadata():
+                writer.add_metadata(record.name, dict(record.metadata))
+            seen = 0
+            for _, channel, message in reader.iter_messages(log_time_order=True):
+                if channel.topic == topic:
+                    seen += 1
+                    if seen - 1 == index:
+                        continue
+                writer.add_message(ids[channel.id], message.log_time, message.data, message.publish_time,
+                                   message.sequence)
+            writer.finish()
+    assert seen > index, f"{topic} has only {seen} messages"
 
 
 def test_distributed_ppo_assembles_epochs_from_two_actors_and_reproduces(tmp_path):

@@ -7,7 +7,9 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
+from services.offline.evaluate import evaluate_recorded
 from services.protocol import wire
+from services.recording.reader import open_recording
 from spf_core.checkpoint import load_checkpoint
 
 pytestmark = pytest.mark.slow
@@ -101,8 +103,15 @@ def test_inspect_prints_channels_counts_and_config(run):
     assert "spf/e2e/transitions/0" in out.stdout and "Pendulum-v1" in out.stdout
 
 
-def test_eval_returns_are_finite_and_improve_on_random(run):
+def test_online_evaluations_are_reproduced_offline_from_the_recorded_weights(run):
+    """2400 steps are too few for SAC to beat random on Pendulum reliably (test_learning checks learning);
+    what must hold is that each evaluation ran the recorded weights of its version on the evaluation seeds."""
     _, mcap_path, _ = run
     evals = [wire.decode(m.data, wire.Eval, "e2e") for c, m in read_messages(mcap_path) if c.topic == "spf/e2e/eval"]
     assert [e.env_steps for e in evals] == [1200, 2400]
-    assert all(np.isfinite(e.returns).all() for e in evals)
+    assert [e.lengths for e in evals] == [[200, 200], [200, 200]]  # Pendulum episodes are truncated at 200
+    recording = open_recording(mcap_path)
+    for e in evals:
+        assert e.policy_version >= 1
+        offline = evaluate_recorded(recording, e.policy_version, episodes=2)
+        np.testing.assert_allclose(offline.returns, e.returns, rtol=1e-6)

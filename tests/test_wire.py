@@ -60,7 +60,14 @@ def every_message() -> list:
         wire.Eval(header(sender="evaluator"), env_steps=5000, policy_version=4, returns=[1.0, 2.5],
                   lengths=[1000, 1000]),
         wire.Control(header(sender="launcher"), command="stop", reason="user pressed Ctrl-C"),
+        trace(),
     ]
+
+
+def trace() -> wire.Trace:
+    return wire.Trace(header(sender="learner"), ops=[
+        ["ingest", "actor-0", 3], ["pretrain", 5], ["sac", 2], ["aux", 1],
+        ["ppo", [["actor-0", 3], ["actor-1", 4]]], ["final", "ab" * 32]])
 
 
 def raw(msg) -> dict:
@@ -216,6 +223,18 @@ def test_missing_extra_or_wrong_typed_fields_are_malformed(tamper):
     assert rejection_kind(pack(m)) == "malformed"
 
 
+@pytest.mark.parametrize("ops", [
+    "ingest", [["ingest", "actor-0"]], [["ingest", "actor/0", 1]], [["ingest", "actor-0", -1]],
+    [["ingest", "actor-0", 1.0]], [["sac"]], [["sac", -2]], [["sac", True]], [["aux", 1, 2]], [["bogus", 1]], [[]],
+    [["ppo", "actor-0"]], [["ppo", [["actor-0"]]]], [["ppo", [["actor-0", -1]]]], [["final", ""]],
+    [["final", "x" * 65]], [["final", 3]], [[["sac"], 1]],
+])
+def test_trace_ops_with_wrong_names_or_arguments_are_malformed(ops):
+    m = raw(trace())
+    m["ops"] = ops
+    assert rejection_kind(pack(m), wire.Trace) == "malformed"
+
+
 def test_unknown_control_command_is_malformed():
     m = raw(wire.Control(header(), command="stop"))
     m["command"] = "reboot"
@@ -333,6 +352,26 @@ def test_reject_counter_is_thread_safe():
     assert counter.counts()["shape"] == 20000
 
 
+def possible_kinds(payload: bytes, expected_type: type, run: str | None) -> set[str]:
+    """The rejection kinds the documented order of checks allows for ``payload`` (docs/wire.md): framing,
+    then the schema version, then the type tag and the exact field set, then run, types, shapes, values."""
+    try:
+        top = msgpack.unpackb(payload, raw=False, strict_map_key=True)
+    except ValueError as error:  # msgpack's framing errors (ExtraData, FormatError, ...) are ValueErrors
+        return {"truncated"} if "incomplete input" in str(error) or "exceeds max_" in str(error) else {"malformed"}
+    except Exception:  # noqa: BLE001 - anything else msgpack refuses is not msgpack
+        return {"malformed"}
+    if type(top) is not dict or type(top.get("v")) is not int:
+        return {"malformed"}
+    if top["v"] != wire.SCHEMA_VERSION:
+        return {"version"}
+    if top.get("type") != expected_type.TYPE or top.keys() != wire.SPECS[expected_type].wire_keys:
+        return {"malformed"}
+    if run is not None and type(top["run"]) is str and top["run"] != run and wire._ID_PATTERN.match(top["run"]):
+        return {"run"}
+    return {"malformed", "shape", "nonfinite", "too_large"}
+
+
 _leaf = st.one_of(st.none(), st.booleans(), st.integers(-2**63, 2**64 - 1), st.floats(), st.text(max_size=8),
                   st.binary(max_size=16))
 _value = st.recursive(_leaf, lambda children: st.one_of(
@@ -341,7 +380,7 @@ _near_miss = st.builds(
     lambda base, changes: pack({**base, **changes}),
     st.sampled_from([raw(m) for m in every_message()]),
     st.dictionaries(st.sampled_from(["v", "type", "run", "seq", "t", "obs", "values", "tensors", "returns",
-                                     "granted", "command", "shape", "logp"]), _value, max_size=3),
+                                     "granted", "command", "shape", "logp", "ops"]), _value, max_size=3),
 )
 _payloads = st.one_of(st.binary(max_size=256), _value.map(pack), _near_miss)
 
@@ -352,7 +391,7 @@ def test_decoding_arbitrary_bytes_raises_only_wire_error(payload, expected_type)
     try:
         wire.decode(payload, expected_type, RUN)
     except WireError as error:
-        assert error.kind in wire.REJECT_KINDS
+        assert error.kind in possible_kinds(payload, expected_type, RUN), (error, payload[:80])
 
 
 def test_zero_dim_tensors_keep_their_shape():
@@ -378,6 +417,9 @@ def test_truncated_or_bit_flipped_messages_raise_only_wire_error(payload, cut, f
     try:
         msg = wire.decode(bytes(data), expected_type, None)
     except WireError as error:
-        assert error.kind in wire.REJECT_KINDS
+        if not flips and len(data) < len(payload):
+            assert error.kind == "truncated", error  # a proper prefix of a valid message, nothing else wrong
+        else:
+            assert error.kind in possible_kinds(bytes(data), expected_type, None), (error, bytes(data)[:80])
     else:
         assert type(msg) is expected_type

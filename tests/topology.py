@@ -9,13 +9,10 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from services.launcher import free_port
 from services.protocol import bus
 
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+__all__ = ["Topology", "free_port", "wait_until"]
 
 
 def wait_until(condition, timeout: float = 30.0, interval: float = 0.05) -> bool:

@@ -26,55 +26,60 @@ NO_GRANT = -1
 
 class CreditState:
     def __init__(self) -> None:
-        self.granted = NO_GRANT      # cumulative env steps the learner allows; -1: no grant (yet, or void)
-        self.received_steps = 0      # env steps the learner holds from us, per its latest grant
-        self.received_seq = -1       # the last transition seq it holds from us
-        self.min_version = -1        # weights the grant must be spent with (-1: any policy)
-        self.last_credit_seq = -1    # seq of the latest grant message: a new learner starts again from 0
-        self.learner_epoch = 0       # +1 whenever the learner changed (gone, or replaced)
-        self.synced_epoch = 0        # the learner epoch whose counts `sent_steps` follows
+        self.grant: wire.Credits | None = None  # the latest grant of the current learner (None: none yet, or void)
+        self.last_credit_seq: int | None = None  # seq of the latest grant message: a new learner starts again from 0
+        self.resync_pending = False  # the learner changed: adopt the next one's count of our steps
         self.sent_steps = 0          # env steps sent (or taken from the learner's count at a resync)
         self.version = -1            # weights version the policy holds (-1: uniform warm-up policy)
         self.any_version = False     # a new learner: its next weights are taken whatever their version
 
+    @property
+    def granted(self) -> int:
+        """Cumulative env steps the learner allows (NO_GRANT: none yet, or void)."""
+        return NO_GRANT if self.grant is None else self.grant.granted
+
+    @property
+    def min_version(self) -> int:
+        """Weights the grant must be spent with (-1: any policy)."""
+        return -1 if self.grant is None else self.grant.min_version
+
+    @property
+    def has_grant(self) -> bool:
+        return self.grant is not None
+
     # from the learner
     def on_credits(self, msg: wire.Credits) -> bool:
         """Take a grant; True if it comes from a new learner (its credit seq went back)."""
-        new_learner = msg.header.seq < self.last_credit_seq
+        new_learner = self.last_credit_seq is not None and msg.header.seq < self.last_credit_seq
         if new_learner:
             self.learner_gone()
         self.last_credit_seq = msg.header.seq
-        if msg.granted >= self.granted:
-            self.granted, self.received_steps, self.received_seq = msg.granted, msg.received_steps, msg.received_seq
-            self.min_version = msg.min_version
+        if msg.granted >= self.granted:  # grants only grow: a smaller one is late (reordered)
+            self.grant = msg
         return new_learner
 
     def learner_gone(self) -> None:
         """The learner went: its grant is void, and its successor's weight versions start afresh."""
-        self.granted, self.min_version, self.last_credit_seq = NO_GRANT, -1, -1
-        self.learner_epoch += 1
+        self.grant, self.last_credit_seq = None, None
+        self.resync_pending = True
         self.any_version = True
-
-    @property
-    def has_grant(self) -> bool:
-        return self.granted >= 0
 
     def start(self) -> int:
         """At the first grant: continue the learner's counts. Returns the first transition seq to send."""
-        self.sent_steps = self.received_steps
-        self.synced_epoch = self.learner_epoch
-        return self.received_seq + 1
+        self.sent_steps = self.grant.received_steps
+        self.resync_pending = False
+        return self.grant.received_seq + 1
 
     def resync(self) -> int | None:
         """After a change of learner, once the new one granted: adopt its count of our steps.
 
         Returns the steps sent that it never got (lost, a seq gap), or None when there is nothing to do.
         """
-        if self.synced_epoch == self.learner_epoch or not self.has_grant:
+        if not (self.resync_pending and self.has_grant):
             return None
-        self.synced_epoch = self.learner_epoch
-        lost = self.sent_steps - self.received_steps
-        self.sent_steps = self.received_steps
+        self.resync_pending = False
+        lost = self.sent_steps - self.grant.received_steps
+        self.sent_steps = self.grant.received_steps
         return lost
 
     # weights

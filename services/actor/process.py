@@ -46,10 +46,7 @@ class Actor:
         self.credits = CreditState()
         self.changed = threading.Condition()  # guards `credits`; notified on every grant, loss of learner, stop
         self.stop = threading.Event()
-        self._latest_weights: wire.Weights | None = None
-        self.policy_shapes = policy_shapes(self.policy)
-        self._weights_lock = threading.Lock()
-        self._weights_arrived = threading.Event()
+        self.weights = WeightsSlot(policy_shapes(self.policy), self.obs_dim, self.act_dim)
         self.messages_sent = 0
 
     @property
@@ -77,14 +74,9 @@ class Actor:
         if msg is None:
             return
         try:
-            check_weights(self.policy_shapes, msg, self.obs_dim, self.act_dim)
+            self.weights.offer(msg)
         except WeightsMismatch as exc:
             self.rejects.count(wire.WireError("shape", str(exc)), key)
-            return
-        with self._weights_lock:
-            if self._latest_weights is None or msg.version > self._latest_weights.version:
-                self._latest_weights = msg
-        self._weights_arrived.set()
 
     def on_learner_alive(self, key: str, alive: bool) -> None:
         if not alive:
@@ -105,13 +97,8 @@ class Actor:
             self.changed.notify_all()
 
     # weights
-    def weights_pending(self) -> bool:
-        with self._weights_lock:
-            return self._latest_weights is not None
-
     def apply_latest_weights(self) -> None:
-        with self._weights_lock:
-            msg, self._latest_weights = self._latest_weights, None
+        msg = self.weights.take()
         if msg is None:
             return
         with self.changed:
@@ -123,9 +110,7 @@ class Actor:
 
     def await_weights(self, session, since: float) -> None:
         """Wait briefly for the grant's weights; after a while, ask the learner's queryable (a lost put)."""
-        self._weights_arrived.clear()
-        if not self.weights_pending() and not self._weights_arrived.wait(FIRST_WEIGHTS_WAIT_S) \
-                and time.monotonic() - since > FETCH_WEIGHTS_AFTER_S:
+        if not self.weights.wait(FIRST_WEIGHTS_WAIT_S) and time.monotonic() - since > FETCH_WEIGHTS_AFTER_S:
             latest = bus.fetch_latest(session, wire.weights_key(self.run_id), timeout=1.0)
             if latest is not None:
                 self.on_weights(wire.weights_key(self.run_id), latest)
@@ -186,7 +171,7 @@ class Actor:
         try:
             while not self.stop.is_set():
                 self.resync_if_new_learner()
-                if self.weights_pending() and sender.rows:
+                if self.weights.pending and sender.rows:
                     sender.flush(runner.steps)  # a batch is collected by one policy version (PPO's staleness check)
                 self.apply_latest_weights()
                 with self.changed:
@@ -218,7 +203,8 @@ class Actor:
     def resync_if_new_learner(self) -> None:
         with self.changed:
             lost = self.credits.resync()
-            held, seq = self.credits.sent_steps, self.credits.received_seq
+            held = self.credits.sent_steps
+            seq = self.credits.grant.received_seq if self.credits.grant is not None else -1
         if lost is not None:  # the learner's count of our steps is the truth; what it never got is a seq gap
             log.info("actor %s: learner (re)joined holding %d of our steps up to seq %d; %d sent steps lost",
                      self.id, held, seq, lost)
@@ -231,6 +217,39 @@ class Actor:
     def batch_message(self, header: wire.Header, rows: list[Step], first_step: int) -> wire.TransitionBatch:
         cols = step_columns(rows, with_logp=self.run_cfg.algo == "ppo")
         return wire.TransitionBatch(header, policy_version=self.version, first_step=first_step, **cols)
+
+
+class WeightsSlot:
+    """The newest weights that passed the shape check and wait for the loop to copy them (Zenoh's thread offers)."""
+
+    def __init__(self, shapes: dict[str, tuple[int, ...]], obs_dim: int, act_dim: int):
+        self.shapes, self.obs_dim, self.act_dim = shapes, obs_dim, act_dim
+        self._lock = threading.Lock()
+        self._latest: wire.Weights | None = None
+        self._arrived = threading.Event()
+
+    def offer(self, msg: wire.Weights) -> None:
+        """Keep ``msg`` if it fits this policy and is newer than what waits; raise WeightsMismatch if it does not fit."""
+        check_weights(self.shapes, msg, self.obs_dim, self.act_dim)
+        with self._lock:
+            if self._latest is None or msg.version > self._latest.version:
+                self._latest = msg
+                self._arrived.set()
+
+    @property
+    def pending(self) -> bool:
+        with self._lock:
+            return self._latest is not None
+
+    def take(self) -> wire.Weights | None:
+        with self._lock:
+            msg, self._latest = self._latest, None
+            self._arrived.clear()
+        return msg
+
+    def wait(self, timeout: float) -> bool:
+        """Wait up to ``timeout`` s for weights to be waiting; True if some are."""
+        return self._arrived.wait(timeout)
 
 
 class BatchSender:

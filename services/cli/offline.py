@@ -15,7 +15,6 @@ the commands, so importing the CLI for any other service stays fast.
 """
 from __future__ import annotations
 
-import signal
 from pathlib import Path
 from typing import Callable, Optional
 
@@ -104,7 +103,17 @@ def replay(ctx: typer.Context,
         session = bus.open_session(cfg)
     except bus.BusError as error:
         raise fail(str(error), code=ExitCode.BUS_UNREACHABLE) from None
-    stop = _stop_on_first_interrupt()
+    import threading
+
+    from services.signals import stop_on_signals
+
+    stop = threading.Event()
+
+    def on_stop() -> None:  # a clean stop after the current put; a second Ctrl-C interrupts at once
+        stop.set()
+        restore_signals()
+
+    restore_signals = stop_on_signals(on_stop)
     try:
         with Progress(TextColumn("replay"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
                       console=console, transient=False) as progress:
@@ -113,7 +122,7 @@ def replay(ctx: typer.Context,
                                    wait_subscriber_s=wait_timeout if wait_subscriber else None,
                                    on_sent=lambda n: progress.advance(task, n), stop=stop)
     finally:
-        signal.signal(signal.SIGINT, signal.default_int_handler)
+        restore_signals()
         session.close()
     state = "interrupted after" if stats.interrupted else "replayed"
     console.print(f"{state} {stats.sent} messages on {len(stats.per_topic)} keys in {stats.seconds:.2f} s "
@@ -124,21 +133,6 @@ def replay(ctx: typer.Context,
         raise typer.Exit(ExitCode.INTERRUPTED)
 
 
-def _stop_on_first_interrupt():
-    """Ctrl-C sets the returned event (a clean stop after the current put); a second Ctrl-C raises."""
-    import threading
-
-    stop = threading.Event()
-
-    def on_interrupt(*_: object) -> None:
-        stop.set()
-        signal.signal(signal.SIGINT, signal.default_int_handler)
-
-    signal.signal(signal.SIGINT, on_interrupt)
-    return stop
-
-
-# ---- learn-offline ----------------------------------------------------------------------------------------------
 @app.command("learn-offline")
 def learn_offline(path: Path = typer.Argument(..., help="A recording with transitions."),
                   algo: Optional[str] = typer.Option(None, "--algo", help="sac (default: the recorded one)."),

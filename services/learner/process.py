@@ -3,12 +3,11 @@
 One thread runs the loop below; Zenoh's threads only enqueue (bus.Inbox) or set flags.
 
     drain inbox -> strict decode, shape check, credit ledger (seq, credit) -> replay (and PPO rollout)
-    SAC: updates until rl_updates == (global env steps - warm-up) * utd   (the paper's 1:1)
-    PPO: K2 aux updates per K2 ingested steps; PPO epochs once the rollout is complete
+    SAC / PPO: the updates `schedule` says are due (the paper's 1:1 for SAC; epochs for PPO)
     grant credits so actors run at most `credit_window` steps ahead of the updates
     weights every N updates, metrics every second, evaluation every E env steps, checkpoints
 
-The decisions about credit live in `credits` (a pure ledger), every change to the training state in
+The decisions about credit live in `credits` (a pure ledger), when to train in `schedule`, every change to the training state in
 `training` (traced ops), evaluations in `evaluator`, the publishers in `outbox`; this module wires
 them to the bus and the clock.
 """
@@ -33,9 +32,12 @@ from services.signals import stop_on_signals
 from .credits import Admission, CreditLedger, CreditPolicy
 from .evaluator import Evaluator
 from .outbox import Outbox
+from .schedule import PpoSchedule, SacSchedule
 from .training import TrainingCore
 
 log = logging.getLogger("spf.learner")
+
+STOP_GRACE_S = 5.0  # after the stop message, wait this long at most for the actors to leave
 
 
 @dataclass
@@ -63,20 +65,20 @@ class Learner:
             utd=rc.sac.utd, credit_window=cfg.learner.credit_window, free_running=cfg.learner.free_running,
             rollout_steps=rc.ppo.rollout_steps)
         self.ledger = CreditLedger()
+        self.sac = SacSchedule(warmup=self.credit_policy.warmup, utd=rc.sac.utd, free_running=cfg.learner.free_running)
+        self.ppo = PpoSchedule(rollout_steps=rc.ppo.rollout_steps, aux_interval=rc.ppo.aux_interval,
+                               max_policy_lag=rc.ppo.max_policy_lag)
         self.evaluator = Evaluator(rc, self.obs_dim, self.act_dim, next_at=rc.train.eval_interval)
         self.rejects = wire.RejectCounter(log)
-        self.stale = 0
         self.version = 0
-        self.version_updates: dict[int, int] = {}  # weights version -> RL updates when it was published
         self.rollout_version = -1  # PPO: the weights this epoch's credits must be spent with (Credits.min_version)
         self.pretrained = False
         self.epoch_start = 0
-        self.rollout: list[wire.TransitionBatch] = []
-        self.aux_debt = 0
         self.stop = threading.Event()
         self.last_update_rate = 0.0
         self.out: Outbox | None = None  # the bus side, while run() holds a session
         self.marks: LoopMarks | None = None
+        self.actors_up: bus.Presence | None = None
         self._alive_lock = threading.Lock()
         self._alive_events: list[tuple[str, bool]] = []
         self.ckpt_path = Path(cfg.learner.checkpoint_dir) / self.run_id / "latest.pt"
@@ -129,17 +131,7 @@ class Learner:
     def store(self, msg: wire.TransitionBatch) -> None:
         self.core.store(msg)
         if self.rc.algo == "ppo" and self.pretrained:
-            if self.policy_lag(msg.policy_version) > self.rc.ppo.max_policy_lag or msg.logp is None:
-                self.stale += 1
-            else:
-                self.rollout.append(msg)
-            self.aux_debt += msg.n
-
-    def policy_lag(self, version: int) -> float:
-        """PPO updates since weights `version` were published (evaluations republish without an update)."""
-        if version not in self.version_updates:
-            return float("inf")
-        return int(self.agent.rl_updates) - self.version_updates[version]
+            self.ppo.add(msg, int(self.agent.rl_updates))
 
     def on_alive(self, key: str, alive: bool) -> None:
         with self._alive_lock:
@@ -159,9 +151,7 @@ class Learner:
 
     # training
     def sac_updates_due(self) -> int:
-        if self.cfg.learner.free_running:
-            return 1 if len(self.buffer) else 0
-        return int((self.env_steps - self.credit_policy.warmup) * self.rc.sac.utd) - int(self.agent.rl_updates)
+        return self.sac.updates_due(self.env_steps, int(self.agent.rl_updates), len(self.buffer))
 
     def train(self) -> bool:
         """Do up to max_updates_per_poll updates; True if any work was done."""
@@ -181,25 +171,16 @@ class Learner:
         return n > 0
 
     def train_ppo(self) -> bool:
-        k2 = self.rc.ppo.aux_interval
-        did = False
-        while self.aux_debt >= k2:
-            self.core.aux(k2)
-            self.aux_debt -= k2
-            did = True
-        if self.rollout_complete():
-            if self.rollout:
-                self.core.ppo(self.rollout)
-            self.rollout = []
+        blocks = self.ppo.aux_blocks_due()
+        for _ in range(blocks):
+            self.core.aux(self.ppo.aux_interval)
+        if self.ppo.rollout_complete(self.env_steps, self.credit_limit(), self.ledger.outstanding, self.epoch_start):
+            rollout = self.ppo.take_rollout()
+            if rollout:
+                self.core.ppo(rollout)
             self.epoch_start = self.env_steps
             return True
-        return did
-
-    def rollout_complete(self) -> bool:
-        rows = sum(m.n for m in self.rollout)
-        return rows >= self.rc.ppo.rollout_steps or (self.env_steps >= self.credit_limit()
-                                                      and self.ledger.outstanding == 0
-                                                      and self.env_steps > self.epoch_start)
+        return blocks > 0
 
     def credit_limit(self) -> int:
         return self.credit_policy.limit(pretrained=self.pretrained, env_steps=self.env_steps,
@@ -227,7 +208,7 @@ class Learner:
             return False
         if self.rc.algo == "sac":
             return self.cfg.learner.free_running or self.sac_updates_due() <= 0
-        return not self.rollout
+        return not self.ppo.rollout
 
     def run(self) -> int:
         stop_on_signals(self.stop.set)
@@ -236,7 +217,7 @@ class Learner:
 
     def _run(self, session) -> int:
         inbox = bus.Inbox(session, wire.transitions_wildcard(self.run_id), capacity=8192)
-        alive_sub = bus.watch_alive(session, wire.alive_wildcard(self.run_id, "actor"), self.on_alive)
+        self.actors_up = bus.Presence(session, wire.alive_wildcard(self.run_id, "actor"), self.on_alive)
         token = bus.declare_alive(session, wire.alive_key(self.run_id, "learner", "learner"))
         self.out = Outbox(session, self.run_id)
         try:
@@ -252,7 +233,7 @@ class Learner:
             self.finish(inbox)
         finally:
             inbox.close()
-            alive_sub.undeclare()
+            self.actors_up.close()
             self.out.close()
             token.undeclare()
         return 0
@@ -310,16 +291,17 @@ class Learner:
         self.out.metrics(self.metric_values(self.last_update_rate, inbox))
         reason = "interrupted" if self.stop.is_set() else "step budget reached"
         self.out.stop(reason)
-        time.sleep(0.5)  # let the stop message leave before the session closes
+        if not self.actors_up.wait_gone(lambda key: True, STOP_GRACE_S):  # they left: the stop got out
+            log.warning("learner: actors %s still up %.0f s after the stop", sorted(self.actors_up.up()), STOP_GRACE_S)
         log.info("learner: %s at %d env steps, %d updates; checkpoint %s; seq gaps %d, duplicates %d, "
                  "rejected %d, over credit %d, stale %d", reason, self.env_steps, int(self.agent.rl_updates),
                  self.ckpt_path, self.ledger.gaps, self.ledger.duplicates, self.rejects.total,
-                 self.ledger.over_credit, self.stale)
+                 self.ledger.over_credit, self.ppo.stale)
 
     # publishing
     def publish_weights(self) -> None:
         self.version += 1
-        self.version_updates[self.version] = int(self.agent.rl_updates)
+        self.ppo.published(self.version, int(self.agent.rl_updates))
         self.out.weights(weights_message(self.agent, self.out.stamp("weights"), self.version, self.env_steps))
 
     def publish_policy(self) -> None:
@@ -336,7 +318,7 @@ class Learner:
                        "aux_updates": int(self.agent.aux.updates), "updates_per_s": updates_per_s,
                        "policy_version": self.version, "replay_size": len(self.buffer), "inbox": inbox.qsize(),
                        "inbox_dropped": inbox.dropped, "gaps": ledger.gaps, "duplicates": ledger.duplicates,
-                       "over_credit": ledger.over_credit, "stale": self.stale, "wrong_sender": ledger.wrong_sender,
+                       "over_credit": ledger.over_credit, "stale": self.ppo.stale, "wrong_sender": ledger.wrong_sender,
                        "actors_alive": ledger.alive})
         values.update({f"rejected_{k}": v for k, v in self.rejects.counts().items()})
         return values

@@ -6,7 +6,8 @@ ops on the recorded transition batches, from the recorded config and seed, rebui
 exactly; the result is checked against the `final` hash the learner recorded.
 
 Holds on the same machine (torch build, CPU kind, thread count). It breaks when: the recording
-misses trace or transition messages (a recorder started late or died: reported), the learner
+misses trace or transition messages (a recorder started late or died: reported, a truncated file by
+its missing final hash), the learner
 was resumed from a checkpoint mid-run (its pre-crash history is in another file), or the
 learner ran on a GPU with non-deterministic kernels.
 """
@@ -67,6 +68,9 @@ def read_recording(path: str | Path) -> tuple[RunConfig, str, dict[tuple[str, in
     traces.sort(key=lambda t: t.header.seq)
     if not traces:
         raise ReproduceError(f"{path} holds no learner trace (spf/{run}/trace)")
+    if not any(op[0] == "final" for op in traces[-1].ops):
+        raise ReproduceError(f"{path} ends before the learner's final state hash (its last trace is seq "
+                             f"{traces[-1].header.seq}): the recording is truncated (recorder killed or stopped early)")
     missing = sorted(set(range(traces[-1].header.seq + 1)) - {t.header.seq for t in traces})
     if missing:
         raise ReproduceError(f"{path} misses trace messages {missing[:5]}... (the recorder started late or lost them)")

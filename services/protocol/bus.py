@@ -277,6 +277,38 @@ def watch_alive(session: zenoh.Session, pattern: str, on_change: OnAliveChange) 
     return session.liveliness().declare_subscriber(pattern, on_sample, history=True)
 
 
+class Presence:
+    """Who is up, from the liveliness tokens matching ``pattern``; a service can wait for the others to leave.
+
+    ``on_change(key, alive)`` (optional) is called too, on Zenoh's callback thread.
+    """
+
+    def __init__(self, session: zenoh.Session, pattern: str, on_change: OnAliveChange | None = None):
+        self._changed = threading.Condition()
+        self._up: set[str] = set()
+        self._on_change = on_change
+        self._subscriber = watch_alive(session, pattern, self._on_alive)
+
+    def _on_alive(self, key: str, alive: bool) -> None:
+        with self._changed:
+            (self._up.add if alive else self._up.discard)(key)
+            self._changed.notify_all()
+        if self._on_change is not None:
+            self._on_change(key, alive)
+
+    def up(self) -> set[str]:
+        with self._changed:
+            return set(self._up)
+
+    def wait_gone(self, keys: Callable[[str], bool], timeout: float) -> bool:
+        """Wait until no token for which ``keys(key)`` holds is up; False if some still are after ``timeout`` s."""
+        with self._changed:
+            return self._changed.wait_for(lambda: not any(keys(k) for k in self._up), timeout)
+
+    def close(self) -> None:
+        self._subscriber.undeclare()
+
+
 class LatestValue:
     """Publishes payloads on one key and answers queries on it with the latest one.
 

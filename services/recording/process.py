@@ -15,6 +15,8 @@ from .writer import Recorder, RecorderError
 
 log = logging.getLogger("spf.recorder")
 
+STOP_GRACE_S = 5.0  # after the stop message, wait this long at most for the other services to leave
+
 
 def recording_path(log_dir: str, run_id: str) -> Path:
     """<log_dir>/<run>-<UTC time>.mcap: a restarted recorder starts a new file of the same run."""
@@ -55,13 +57,19 @@ def run_recorder(cfg: ServiceConfig) -> int:
             log.error("recorder: cannot record run %s: %s", run, exc)
             return ExitCode.RECORDING_UNWRITABLE
         control = bus.subscribe(session, wire.control_key(run), on_control)
-        token = bus.declare_alive(session, wire.alive_key(run, "recorder", "0"))
+        own_key = wire.alive_key(run, "recorder", "0")
+        others = bus.Presence(session, wire.alive_wildcard(run))
+        token = bus.declare_alive(session, own_key)
         log.info("recorder: run %s -> %s", run, path)
         while not stop.wait(0.5):
             if recorder.error is not None:
                 log.error("recorder: %s", recorder.error)
                 break
-        time.sleep(0.5)  # messages published just before the stop are still in flight
+        # The learner's last messages (final trace, weights, metrics) follow its stop: it leaves after them.
+        if stop.is_set() and not others.wait_gone(lambda key: key != own_key, STOP_GRACE_S):
+            log.warning("recorder: %s still up %.0f s after the stop; closing the file anyway",
+                        sorted(others.up() - {own_key}), STOP_GRACE_S)
+        others.close()
         token.undeclare()
         control.undeclare()
         try:
