@@ -23,3 +23,16 @@ def stop_on_signals(on_stop: Callable[[], None]) -> Callable[[], None]:
             signal.signal(sig, handler)
 
     return restore
+
+
+def stop_then_interrupt() -> tuple[threading.Event, Callable[[], None]]:
+    """An event set by the first SIGINT/SIGTERM (a clean stop); the handlers are then restored, so a second
+    Ctrl-C interrupts at once. Returns (event, restore)."""
+    stop = threading.Event()
+
+    def on_stop() -> None:
+        stop.set()
+        restore()
+
+    restore = stop_on_signals(on_stop)
+    return stop, restore

@@ -110,7 +110,7 @@ def test_batch_beyond_credit_is_refused_counted_and_not_counted_as_steps():
     assert ledger.env_steps == 10 and ledger.over_credit == 1
     assert ledger.actors["a"].gaps == 0  # the refused batch's seq was seen: no gap
     assert ledger.admit("a", batch("a", 3, 1)) is Admission.OVER_CREDIT
-    assert ledger.over_credit == 2 and ledger.env_steps == 10
+    assert ledger.over_credit == 2 and ledger.over_credit_steps == 4 and ledger.env_steps == 10
 
 
 def test_a_dead_actors_unused_credit_is_regranted_to_the_living():

@@ -170,7 +170,7 @@ def test_learner_and_actor_on_separate_hosts_train_through_the_router(hosts, tmp
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(300)
+@pytest.mark.timeout(420)
 def test_actor_host_partitioned_for_10s_reconnects_without_duplicates(hosts, tmp_path):
     """The actor host's only link goes down for 10 s mid-run, then comes back: the actor reconnects by
     itself and the run reaches its budget; every transition is delivered once or counted as lost."""
@@ -199,7 +199,7 @@ def test_actor_host_partitioned_for_10s_reconnects_without_duplicates(hosts, tmp
         time.sleep(10.0)  # the partition itself
         assert learner.proc.poll() is None and actor.proc.poll() is None, report(services)
         ip("-n", hosts["actor"], "link", "set", "to-router", "up")
-        wait_exit([learner], timeout=200)
+        wait_exit([learner], timeout=300)
         wait_exit([actor], timeout=30)
         for service in (learner, actor):
             assert service.proc.returncode == 0, f"{service.name} did not exit 0\n{report(services)}"

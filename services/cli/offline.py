@@ -103,17 +103,9 @@ def replay(ctx: typer.Context,
         session = bus.open_session(cfg)
     except bus.BusError as error:
         raise fail(str(error), code=ExitCode.BUS_UNREACHABLE) from None
-    import threading
+    from services.signals import stop_then_interrupt
 
-    from services.signals import stop_on_signals
-
-    stop = threading.Event()
-
-    def on_stop() -> None:  # a clean stop after the current put; a second Ctrl-C interrupts at once
-        stop.set()
-        restore_signals()
-
-    restore_signals = stop_on_signals(on_stop)
+    stop, restore_signals = stop_then_interrupt()  # a clean stop after the current put; twice: at once
     try:
         with Progress(TextColumn("replay"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
                       console=console, transient=False) as progress:

@@ -77,7 +77,8 @@ class CreditLedger:
     def __init__(self) -> None:
         self.actors: dict[str, ActorBook] = {}
         self.env_steps = 0
-        self.over_credit = 0
+        self.over_credit = 0        # batches refused beyond their actor's grant ...
+        self.over_credit_steps = 0  # ... and the env steps they held
         self.wrong_sender = 0
 
     def book(self, actor: str) -> ActorBook:
@@ -99,6 +100,7 @@ class CreditLedger:
         b.next_seq = seq + 1
         if b.received + msg.n > b.granted:
             self.over_credit += 1
+            self.over_credit_steps += msg.n
             return Admission.OVER_CREDIT
         b.received += msg.n
         self.env_steps += msg.n

@@ -318,7 +318,7 @@ class Learner:
                        "aux_updates": int(self.agent.aux.updates), "updates_per_s": updates_per_s,
                        "policy_version": self.version, "replay_size": len(self.buffer), "inbox": inbox.qsize(),
                        "inbox_dropped": inbox.dropped, "gaps": ledger.gaps, "duplicates": ledger.duplicates,
-                       "over_credit": ledger.over_credit, "stale": self.ppo.stale, "wrong_sender": ledger.wrong_sender,
+                       "over_credit": ledger.over_credit, "over_credit_steps": ledger.over_credit_steps, "stale": self.ppo.stale, "wrong_sender": ledger.wrong_sender,
                        "actors_alive": ledger.alive})
         values.update({f"rejected_{k}": v for k, v in self.rejects.counts().items()})
         return values
