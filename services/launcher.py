@@ -34,6 +34,7 @@ from spf_core.config import deep_merge
 from spf_core.runtime import available_cores
 from services.protocol import bus, wire
 from services.settings import ServiceConfig
+from services.signals import stop_on_signals
 
 
 def endpoint_reachable(endpoint: str, timeout: float = 1.0) -> bool:
@@ -280,7 +281,7 @@ class Topology:
         self.services.append(learner)
         for i in range(self.n_actors):
             self.services.append(start(f"actor-{i}", ["actor", "--config", config, "--id", str(i)], logs))
-        previous = signal.signal(signal.SIGINT, self.on_interrupt)
+        restore_signals = stop_on_signals(self.on_interrupt)  # Ctrl-C or SIGTERM: the learner stops the run
         total = self.cfg.agent.resolve().train.total_steps
         failed = False
         try:
@@ -303,7 +304,7 @@ class Topology:
             failed = failed or learner.proc.returncode not in (None, 0)  # a dead learner: stop the rest at once
             self.budget_reached = learner.proc.returncode == 0 and not self.interrupted and not failed
         finally:
-            signal.signal(signal.SIGINT, previous)
+            restore_signals()
             watcher.undeclare()
             for sub in subs:
                 sub.undeclare()
@@ -319,7 +320,7 @@ class Topology:
             time.sleep(0.1)
         return False
 
-    def on_interrupt(self, *_: object) -> None:
+    def on_interrupt(self) -> None:
         self.interrupted = True
         for s in self.services:
             if s.name == "learner" and s.proc.poll() is None:

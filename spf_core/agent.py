@@ -6,7 +6,7 @@
     agent.ppo_update(segments)                   # PPO: GAE + epochs on a complete rollout
     agent.aux_step(buffer, recent)               # one aux update (PPO's K2: on the current rollout)
     agent.pretrain(buffer, n)                    # encoder pre-training on the warm-up data
-    agent.state_dict() / load_state_dict(...)    # everything needed to continue identically
+    agent.state_dict_full() / load_state_dict_full(...)  # everything to continue identically (state_dict(): modules only)
 
 Updates run as `train.precision` and `train.compile` say (`runtime.Runtime`): bf16 autocast
 around the aux, SAC and PPO updates, the aux loss and SAC's losses compiled.

@@ -116,7 +116,8 @@ class CreditLedger:
         self.first_grant, self.lease_s, self.budget = first_grant, lease_s, budget
         self.actors: dict[str, ActorBook] = {}
         self.env_steps = 0
-        self.over_credit = 0
+        self.over_credit = 0        # batches refused beyond their actor's grant ...
+        self.over_credit_steps = 0  # ... and the env steps they held
         self.wrong_sender = 0
         self.implausible_seq = 0
         self.lapsed = 0
@@ -146,6 +147,7 @@ class CreditLedger:
             b.rejected += 1
             if msg.n > granted - b.received:
                 self.over_credit += 1
+                self.over_credit_steps += msg.n
                 return Admission.OVER_CREDIT
             self.implausible_seq += 1
             return Admission.IMPLAUSIBLE_SEQ
@@ -153,6 +155,7 @@ class CreditLedger:
             if self.room(self.limit) - sum(o.granted for o in self.actors.values()) < b.lapsed_grant - b.granted:
                 b.rejected += 1
                 self.over_credit += 1
+                self.over_credit_steps += msg.n
                 return Admission.OVER_CREDIT
             b.granted, b.lapsed_grant = b.lapsed_grant, None
         b.gaps += gap

@@ -15,6 +15,8 @@ from .writer import Recorder, RecorderError
 
 log = logging.getLogger("spf.recorder")
 
+STOP_GRACE_S = 5.0  # after the stop message, wait this long at most for the other services to leave
+
 
 def recording_path(log_dir: str, run_id: str) -> Path:
     """<log_dir>/<run>-<UTC time>.mcap: a restarted recorder starts a new file of the same run."""
@@ -53,7 +55,9 @@ def run_recorder(cfg: ServiceConfig) -> int:
             log.error("recorder: cannot record run %s: %s", run, exc)
             return ExitCode.RECORDING_UNWRITABLE
         control = bus.subscribe(session, wire.control_key(run), on_control)
-        token = bus.declare_alive(session, wire.alive_key(run, "recorder", "0"))
+        own_key = wire.alive_key(run, "recorder", "0")
+        others = bus.Presence(session, wire.alive_wildcard(run))
+        token = bus.declare_alive(session, own_key)
         config = bus.fetch_latest(session, wire.config_key(run), timeout=2.0)  # a learner already running
         if config is not None:
             recorder.offer(wire.config_key(run), config)
@@ -62,7 +66,11 @@ def run_recorder(cfg: ServiceConfig) -> int:
             if recorder.error is not None:
                 log.error("recorder: %s", recorder.error)
                 break
-        time.sleep(0.5)  # messages published just before the stop are still in flight
+        # The learner's last messages (final trace, weights, metrics) follow its stop: it leaves after them.
+        if stop.is_set() and not others.wait_gone(lambda key: key != own_key, STOP_GRACE_S):
+            log.warning("recorder: %s still up %.0f s after the stop; closing the file anyway",
+                        sorted(others.up() - {own_key}), STOP_GRACE_S)
+        others.close()
         token.undeclare()
         control.undeclare()
         try:
