@@ -75,6 +75,7 @@ class Learner:
         self.version = 0
         self.rollout_version = -1  # PPO: the weights this epoch's credits must be spent with (Credits.min_version)
         self.pretrained = False
+        self.pretrain_done = 0  # encoder pre-training updates so far (they run in slices)
         self.epoch_start = 0
         self.recent_episodes = RecentEpisodes(keep=4)  # for measuring how well SPF predicts the real future
         self.future_fit: dict[str, float] = {}
@@ -103,6 +104,7 @@ class Learner:
         extra = restore(self.agent, load_checkpoint(self.ckpt_path), self.buffer)
         self.version = int(extra["version"])
         self.pretrained, self.epoch_start = bool(extra["pretrained"]), int(extra["epoch_start"])
+        self.pretrain_done = int(extra.get("pretrain_done", 0))
         self.evaluator.next_at = int(extra["next_eval"])
         books = {}
         for actor, (stream, received, next_seq) in extra["actors"].items():
@@ -114,6 +116,7 @@ class Learner:
 
     def checkpoint(self) -> None:
         extra = {"env_steps": self.env_steps, "version": self.version, "pretrained": self.pretrained,
+                 "pretrain_done": self.pretrain_done,
                  "epoch_start": self.epoch_start, "next_eval": self.evaluator.next_at,
                  "actors": {a: [self.core.stream(a), b.received, b.next_seq] for a, b in self.ledger.actors.items()}}
         save_checkpoint(self.ckpt_path, self.agent, self.buffer, extra)
@@ -173,9 +176,16 @@ class Learner:
         if not self.pretrained:
             if self.env_steps < self.credit_policy.warmup:
                 return False
-            self.core.pretrain()
-            self.pretrained = True
-            self.epoch_start = self.env_steps
+            # In slices, like every other update, so metrics, liveliness and credits stay live through
+            # the paper's 10,000 pre-training updates (20 minutes on a CPU at the paper's sizes).
+            todo = (self.rc.train.pretrain_updates if len(self.buffer) else 0) - self.pretrain_done
+            n = min(todo, self.cfg.learner.max_updates_per_poll)
+            if n > 0:
+                self.core.pretrain(n)
+                self.pretrain_done += n
+            if n == todo:
+                self.pretrained = True
+                self.epoch_start = self.env_steps
             return True
         return self.train_sac() if self.rc.algo == "sac" else self.train_ppo()
 
