@@ -79,12 +79,18 @@ class Dashboard:
                 values = wire.decode(payload, wire.Metrics, None).values
                 (self.learner.update(values) if who == "learner" else self.actors.setdefault(who, {}).update(values))
             elif stream == "episodes":
+                self.episodes.pop(who, None)  # re-inserted last: the newest episode comes last
                 self.episodes[who] = wire.decode(payload, wire.Episode, None).ret
             elif stream == "eval":
                 msg = wire.decode(payload, wire.Eval, None)
                 self.eval_return, self.eval_steps = sum(msg.returns) / len(msg.returns), msg.env_steps
         except wire.WireError:
             pass  # the services count bad messages; the display just skips them
+
+    def latest_episode(self, actor: str) -> float | None:
+        """The last episode of an actor's envs (streams `<actor>` or `<actor>-<k>`)."""
+        returns = [r for who, r in self.episodes.items() if who == actor or who.startswith(f"{actor}-")]
+        return returns[-1] if returns else None
 
     def table(self, total_steps: int, services: list[Service]) -> Table:
         t = Table(title="spf up", show_header=False, expand=False)
@@ -94,7 +100,7 @@ class Dashboard:
         t.add_row("policy version", str(int(L.get("policy_version", 0))))
         t.add_row("eval return", "-" if self.eval_return is None else f"{self.eval_return:.1f} @ {self.eval_steps:,}")
         for actor, values in sorted(self.actors.items()):
-            ep = self.episodes.get(actor.removeprefix("actor-"))
+            ep = self.latest_episode(actor.removeprefix("actor-"))
             t.add_row(actor, f"{values.get('steps_per_s', 0):.0f} steps/s  v{int(values.get('policy_version', -1))}"
                              f"  last episode {'-' if ep is None else f'{ep:.1f}'}")
         t.add_row("services", "  ".join(f"{s.name}:{'up' if s.proc.poll() is None else s.proc.returncode}"

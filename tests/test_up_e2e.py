@@ -106,3 +106,37 @@ def test_eval_returns_are_finite_and_improve_on_random(run):
     evals = [wire.decode(m.data, wire.Eval, "e2e") for c, m in read_messages(mcap_path) if c.topic == "spf/e2e/eval"]
     assert [e.env_steps for e in evals] == [1200, 2400]
     assert all(np.isfinite(e.returns).all() for e in evals)
+
+
+def test_actor_with_4_envs_reaches_the_exact_budget_with_per_env_seqs(tmp_path):
+    """One actor process, 4 envs in one batched forward, PPO: each env is its own stream `0-<k>`."""
+    steps, run_id = 1200, "e2e-envs"
+    cmd = [sys.executable, "-m", "services.cli", "up", "--env", "Pendulum-v1", "--algo", "ppo", "--aux", "raw",
+           "--preset", "small", "--steps", str(steps), "--actors", "1", "--envs-per-actor", "4", "--run-id", run_id,
+           "--run-dir", str(tmp_path), "--set", "ppo.rollout_steps=400", "--set", "train.warmup_steps=0",
+           "--set", "train.eval_interval=100000", "--set", "train.eval_episodes=1"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    base = tmp_path / run_id
+    logs = {p.name: p.read_text()[-1500:] for p in (base / "logs").glob("*.log")}
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:] + str(logs)
+    extra = load_checkpoint(base / "checkpoints" / run_id / "latest.pt")["extra"]
+    assert extra["env_steps"] == steps
+    streams = [f"0-{k}" for k in range(4)]
+    per_env = {actor: (received, next_seq) for actor, (_, received, next_seq) in extra["actors"].items()}
+    assert set(per_env) == set(streams)
+    seqs: dict[str, list[int]] = {s: [] for s in streams}
+    rows: dict[str, int] = {s: 0 for s in streams}
+    episodes: dict[str, list[int]] = {s: [] for s in streams}
+    for channel, message in read_messages(next(base.glob("*.mcap"))):
+        _, stream, who = wire.parse_key(channel.topic)
+        if stream == "transitions":
+            batch = wire.decode(message.data, wire.TransitionBatch, run_id)
+            assert batch.header.sender == who
+            seqs[who].append(batch.header.seq)
+            rows[who] += batch.n
+            episodes[who] += batch.episode.tolist()
+    for s in streams:
+        assert sorted(seqs[s]) == list(range(len(seqs[s]))), f"gap or duplicate in env stream {s}'s seqs"
+        assert per_env[s] == (rows[s], len(seqs[s]))
+        assert episodes[s] == sorted(episodes[s]) and rows[s] > 200  # each env's own episodes, in order; all stepped
+    assert sum(rows.values()) == steps

@@ -1,9 +1,11 @@
-"""The actor process: step one env with the latest weights, send what the learner's credits allow.
+"""The actor process: step K envs with the latest weights, one batched policy forward per step, and
+send what the learner's credits allow.
 
-The decisions (what may be stepped and sent, when to wait, which weights to take, how to resync
-with a new learner) are `credits.CreditState`'s; this module holds it under a lock shared with
-Zenoh's callback thread and wires it to the env and the bus. Until the first weights arrive the
-actor samples uniformly in [-1, 1] (the warm-up policy, version -1).
+Each env is its own stream on the wire (`streams.Streams`: `<actor>-<k>`, or `<actor>` for K = 1)
+with its own credit state (`credits.CreditState`: what may be stepped and sent, when to wait, which
+weights to take, how to resync with a new learner). This module holds them under a lock shared with
+Zenoh's callback thread and wires them to the envs and the bus. Until the first weights arrive each
+env samples uniformly in [-1, 1] (the warm-up policy, version -1).
 """
 from __future__ import annotations
 
@@ -23,7 +25,7 @@ from services.protocol.policy_sync import WeightsMismatch, check_weights, copy_w
 from services.settings import ServiceConfig
 from services.signals import stop_on_signals
 
-from .credits import CreditState
+from .streams import Streams, stream_ids
 
 log = logging.getLogger("spf.actor")
 
@@ -38,13 +40,15 @@ class Actor:
         self.run_cfg = cfg.agent.resolve()
         self.run_id, self.id = cfg.run_id, wire.validate_id(cfg.actor_id(), "actor id")
         self.seed = cfg.actor_seed(self.id)
+        self.stream_ids = stream_ids(self.id, cfg.actor.envs)
+        self.seeds = [cfg.actor_seed(s) for s in self.stream_ids]  # K = 1: the actor's own seed, as ever
         self.obs_dim, self.act_dim = env_dims(self.run_cfg.train.env_id)
         self.policy = make_policy(self.run_cfg, self.obs_dim, self.act_dim).eval()
-        self.random_policy = uniform_policy(np.random.default_rng(self.seed), self.act_dim)
+        self.random_policies = [uniform_policy(np.random.default_rng(seed), self.act_dim) for seed in self.seeds]
         torch.manual_seed(self.seed)
         self.rejects = wire.RejectCounter(log)
-        self.credits = CreditState()
-        self.changed = threading.Condition()  # guards `credits`; notified on every grant, loss of learner, stop
+        self.streams = Streams(self.stream_ids)
+        self.changed = threading.Condition()  # guards `streams`; notified on every grant, loss of learner, stop
         self.stop = threading.Event()
         self._latest_weights: wire.Weights | None = None
         self.policy_shapes = policy_shapes(self.policy)
@@ -54,22 +58,22 @@ class Actor:
 
     @property
     def version(self) -> int:
-        return self.credits.version
+        return self.streams.version
 
     @property
     def sent_steps(self) -> int:
-        return self.credits.sent_steps
+        return self.streams.sent_steps
 
     # bus callbacks (Zenoh's thread: keep them short)
     def on_credits(self, key: str, payload: bytes) -> None:
         msg = self.rejects.decode(key, payload, wire.Credits, self.run_id)
-        if msg is None or msg.actor != self.id:
+        if msg is None or msg.actor != wire.parse_key(key)[2]:
             return
         with self.changed:
-            new_learner = self.credits.on_credits(msg)
+            new_learner = self.streams.on_credits(msg)
             self.changed.notify_all()
         if new_learner:
-            log.warning("actor %s: a new learner took over (its credit seq restarted); resyncing", self.id)
+            log.warning("actor %s: a new learner took over (its credit seq restarted); resyncing", msg.actor)
 
     def on_weights(self, key: str, payload: bytes) -> None:
         """Every weights message is checked as it arrives (so each bad one is counted); the newest good one waits."""
@@ -90,7 +94,7 @@ class Actor:
         if not alive:
             log.warning("actor %s: the learner is gone; pausing until a learner grants credit again", self.id)
             with self.changed:
-                self.credits.learner_gone()
+                self.streams.learner_gone()
                 self.changed.notify_all()
 
     def on_control(self, key: str, payload: bytes) -> None:
@@ -115,11 +119,11 @@ class Actor:
         if msg is None:
             return
         with self.changed:
-            if not self.credits.accepts_weights(msg.version):
+            if not self.streams.accepts_weights(msg.version):
                 return
         copy_weights(self.policy, msg)  # checked on arrival (on_weights)
         with self.changed:
-            self.credits.adopt_weights(msg.version)
+            self.streams.adopt_weights(msg.version)
 
     def await_weights(self, session, since: float) -> None:
         """Wait briefly for the grant's weights; after a while, ask the learner's queryable (a lost put)."""
@@ -130,11 +134,12 @@ class Actor:
             if latest is not None:
                 self.on_weights(wire.weights_key(self.run_id), latest)
 
-    def act(self, obs: np.ndarray) -> tuple[np.ndarray, float]:
+    def act(self, obs: np.ndarray, envs: list[int]) -> tuple[np.ndarray, np.ndarray]:
+        """Actions and log-probs [n, A], [n] for the observations [n, D] of ``envs``: ONE policy forward."""
         if self.version < 0:
-            return self.random_policy(obs)
-        a, logp = self.policy.act(obs)
-        return a, float(logp)
+            pairs = [self.random_policies[k](o) for k, o in zip(envs, obs)]
+            return np.stack([a for a, _ in pairs]), np.array([lp for _, lp in pairs], np.float32)
+        return self.policy.act(obs)
 
     # main loop
     def run(self) -> int:
@@ -144,11 +149,11 @@ class Actor:
 
     def _run(self, session) -> int:
         run, me = self.run_id, self.id
-        subs = [bus.subscribe(session, wire.credits_key(run, me), self.on_credits),
-                bus.subscribe(session, wire.weights_key(run), self.on_weights),
-                bus.subscribe(session, wire.control_key(run), self.on_control),
-                bus.watch_alive(session, wire.alive_key(run, "learner", "learner"), self.on_learner_alive)]
-        token = bus.declare_alive(session, wire.alive_key(run, "actor", me))
+        subs = [bus.subscribe(session, wire.credits_key(run, s), self.on_credits) for s in self.stream_ids]
+        subs += [bus.subscribe(session, wire.weights_key(run), self.on_weights),
+                 bus.subscribe(session, wire.control_key(run), self.on_control),
+                 bus.watch_alive(session, wire.alive_key(run, "learner", "learner"), self.on_learner_alive)]
+        tokens = [bus.declare_alive(session, wire.alive_key(run, "actor", s)) for s in self.stream_ids]
         try:
             latest = bus.fetch_latest(session, wire.weights_key(run), timeout=2.0)
             if latest is not None:
@@ -159,11 +164,10 @@ class Actor:
                 log.error("actor %s: no learner granted credit within %.0f s on run %s", me,
                           self.cfg.actor.first_credit_timeout_s, run)
                 return ExitCode.NO_CREDIT
-            with self.changed:
-                first_seq = self.credits.start()
-            self.collect(session, first_seq)
+            self.collect(session)
         finally:
-            token.undeclare()
+            for token in tokens:
+                token.undeclare()
             for sub in subs:
                 sub.undeclare()
         return 0
@@ -171,62 +175,75 @@ class Actor:
     def wait_first_credit(self) -> bool:
         deadline = time.monotonic() + self.cfg.actor.first_credit_timeout_s
         with self.changed:
-            return self.changed.wait_for(lambda: self.credits.has_grant or self.stop.is_set(),
+            return self.changed.wait_for(lambda: self.streams.has_grant or self.stop.is_set(),
                                          timeout=max(deadline - time.monotonic(), 0.0)) and not self.stop.is_set()
 
-    def collect(self, session, first_seq: int) -> None:
-        """Step the env and send batches until stopped, as the credit state allows."""
-        run, me = self.run_id, self.id
-        sender = BatchSender(self, bus.data_publisher(session, wire.transitions_key(run, me)), first_seq)
-        episodes = bus.data_publisher(session, wire.episodes_key(run, me))
-        stamp_ep = wire.Stamper(run, me)
-        metrics = ActorMetrics(self, bus.data_publisher(session, wire.metrics_key(run, f"actor-{me}")))
-        runner = EnvRunner(self.run_cfg.train.env_id, self.seed)
+    def collect(self, session) -> None:
+        """Step the envs (one batched forward for all that may step) and send batches until stopped."""
+        run = self.run_id
+        streams = self.streams.list
+        senders: list[BatchSender | None] = [None] * len(streams)
+        transitions = [bus.data_publisher(session, wire.transitions_key(run, s)) for s in self.stream_ids]
+        episodes = [bus.data_publisher(session, wire.episodes_key(run, s)) for s in self.stream_ids]
+        stamp_ep = [wire.Stamper(run, s) for s in self.stream_ids]
+        metrics = ActorMetrics(self, bus.data_publisher(session, wire.metrics_key(run, f"actor-{self.id}")))
+        runners = [EnvRunner(self.run_cfg.train.env_id, seed) for seed in self.seeds]
+        batch = self.cfg.actor.batch
         waiting_since = time.monotonic()
+        env_steps = 0
         try:
             while not self.stop.is_set():
+                with self.changed:
+                    started = self.streams.start_granted()
+                for k, first_seq in started:  # a stream's seqs start where the learner's count of it ends
+                    senders[k] = BatchSender(self, streams[k], transitions[k], first_seq)
                 self.resync_if_new_learner()
-                if self.weights_pending() and sender.rows:
-                    sender.flush(runner.steps)  # a batch is collected by one policy version (PPO's staleness check)
+                if self.weights_pending():
+                    for k in self.streams.with_rows():
+                        senders[k].flush(runners[k].steps)  # a batch is collected by one policy version (PPO)
                 self.apply_latest_weights()
                 with self.changed:
-                    buffered = len(sender.rows)
-                    ready = self.credits.holds_required_weights
-                    step = self.credits.may_step(buffered)
-                    out_of_credit = self.credits.out_of_credit(buffered)
-                if ready:
+                    plan = self.streams.plan()
+                if not plan.lacks_weights:
                     waiting_since = time.monotonic()
-                if step:
-                    s = runner.step(self.act)
-                    sender.rows.append(s)
-                    if s.episode_return is not None:
-                        episodes.put(wire.encode(wire.Episode(stamp_ep(), ret=s.episode_return, length=s.episode_length,
-                                                              policy_version=self.version, env_steps=runner.steps)))
+                if plan.step:
+                    obs = np.stack([runners[k].obs for k in plan.step])
+                    acts, logps = self.act(obs, plan.step)
+                    for j, k in enumerate(plan.step):
+                        s = runners[k].step_action(acts[j], float(logps[j]))
+                        streams[k].rows.append(s)
+                        if s.episode_return is not None:
+                            episodes[k].put(wire.encode(wire.Episode(
+                                stamp_ep[k](), ret=s.episode_return, length=s.episode_length,
+                                policy_version=self.version, env_steps=runners[k].steps)))
+                    env_steps += len(plan.step)
                 with self.changed:
-                    send = self.credits.should_send(len(sender.rows), self.cfg.actor.batch)
-                if send:
-                    sender.flush(runner.steps)
-                elif out_of_credit:
-                    self.wait_for_credit()
-                elif not ready:
-                    self.await_weights(session, waiting_since)
-                metrics.maybe_send(runner.steps)
+                    send = self.streams.to_send(batch)
+                for k in send:
+                    senders[k].flush(runners[k].steps)
+                if not plan.step and not send:
+                    if plan.lacks_weights:
+                        self.await_weights(session, waiting_since)
+                    else:
+                        self.wait_for_credit()
+                metrics.maybe_send(env_steps)
         finally:
-            runner.close()
-            log.info("actor %s: stopped after %d env steps, %d sent", me, runner.steps, self.sent_steps)
+            for r in runners:
+                r.close()
+            log.info("actor %s: stopped after %d env steps in %d envs, %d sent", self.id, env_steps,
+                     len(runners), self.sent_steps)
 
     def resync_if_new_learner(self) -> None:
         with self.changed:
-            lost = self.credits.resync()
-            held, seq = self.credits.sent_steps, self.credits.received_seq
-        if lost is not None:  # the learner's count of our steps is the truth; what it never got is a seq gap
+            resynced = self.streams.resync()
+        for stream, lost, held, seq in resynced:  # the learner's count of our steps is the truth; the rest is a gap
             log.info("actor %s: learner (re)joined holding %d of our steps up to seq %d; %d sent steps lost",
-                     self.id, held, seq, lost)
+                     stream, held, seq, lost)
 
     def wait_for_credit(self, timeout: float = 0.2) -> None:
         with self.changed:
-            sent = self.credits.sent_steps
-            self.changed.wait_for(lambda: self.credits.granted > sent or self.stop.is_set(), timeout=timeout)
+            sent = [s.credits.sent_steps for s in self.streams.list]
+            self.changed.wait_for(lambda: self.streams.credit_grew(sent) or self.stop.is_set(), timeout=timeout)
 
     def batch_message(self, header: wire.Header, rows: list[Step], first_step: int) -> wire.TransitionBatch:
         cols = step_columns(rows, with_logp=self.run_cfg.algo == "ppo")
@@ -234,20 +251,19 @@ class Actor:
 
 
 class BatchSender:
-    """The actor's transition batches: the rows collected since the last send, and their seq stamps."""
+    """One env stream's transition batches: its rows since the last send, and their seq stamps."""
 
-    def __init__(self, actor: Actor, publisher, first_seq: int):
-        self.actor, self.publisher = actor, publisher
-        self.stamp = wire.Stamper(actor.run_id, actor.id, start_seq=first_seq)
-        self.rows: list[Step] = []
+    def __init__(self, actor: Actor, stream, publisher, first_seq: int):
+        self.actor, self.stream, self.publisher = actor, stream, publisher
+        self.stamp = wire.Stamper(actor.run_id, stream.id, start_seq=first_seq)
 
     def flush(self, runner_steps: int) -> None:
-        rows = self.rows
+        rows = self.stream.rows
         self.publisher.put(wire.encode(self.actor.batch_message(self.stamp(), rows, runner_steps - len(rows))))
         with self.actor.changed:
-            self.actor.credits.sent(len(rows))
+            self.stream.credits.sent(len(rows))
+            self.stream.rows = []
         self.actor.messages_sent += 1
-        self.rows = []
 
 
 class ActorMetrics:
@@ -267,5 +283,5 @@ class ActorMetrics:
         rate = (env_steps - self.steps_at_last) / (now - self.t_last)
         self.publisher.put(wire.encode(wire.Metrics(self.stamp(), values={
             "env_steps": env_steps, "sent_steps": a.sent_steps, "steps_per_s": rate,
-            "policy_version": a.version, "rejected": a.rejects.total})))
+            "policy_version": a.version, "rejected": a.rejects.total, "envs": len(a.stream_ids)})))
         self.t_last, self.steps_at_last = now, env_steps

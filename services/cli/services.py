@@ -139,11 +139,13 @@ def actor(config: Optional[str] = ConfigOpt, run_id: Optional[str] = RunIdOpt, c
           listen: list[str] = ListenOpt, mode: Optional[str] = ModeOpt, env: Optional[str] = SvcEnvOpt,
           algo: Optional[str] = SvcAlgoOpt, aux: Optional[str] = SvcAuxOpt, preset: Optional[str] = SvcPresetOpt,
           steps: Optional[int] = StepsOpt, seed: Optional[int] = SvcSeedOpt, ablation: list[str] = AblationOpt,
-          set_: list[str] = SetOpt, id: Optional[str] = typer.Option(None, "--id", help="Actor id (default: host name).")) -> None:
-    """An actor: steps one env with the latest weights and streams transitions to the learner."""
+          set_: list[str] = SetOpt, id: Optional[str] = typer.Option(None, "--id", help="Actor id (default: host name)."),
+          envs: Optional[int] = typer.Option(None, "--envs", min=1, help="Envs stepped together (one batched forward).")) -> None:
+    """An actor: steps its envs with the latest weights and streams transitions to the learner."""
     flags = service_flags(run_id, connect, listen, mode, env, algo, aux, preset, steps, seed, None, ablation, set_)
-    if id is not None:
-        flags["actor"] = {"id": id}
+    actor_flags = {k: v for k, v in {"id": id, "envs": envs}.items() if v is not None}
+    if actor_flags:
+        flags["actor"] = actor_flags
     cfg = settings_or_exit(config, flags)
     setup_logging()
     from services.actor.process import Actor
@@ -183,6 +185,8 @@ def up(config: Optional[str] = ConfigOpt, run_id: Optional[str] = RunIdOpt, env:
        steps: Optional[int] = StepsOpt, seed: Optional[int] = SvcSeedOpt, device: Optional[str] = SvcDeviceOpt,
        ablation: list[str] = AblationOpt, set_: list[str] = SetOpt,
        actors: int = typer.Option(2, "--actors", min=1, help="Number of actor processes."),
+       envs_per_actor: Optional[int] = typer.Option(None, "--envs-per-actor", min=1,
+                                                    help="Envs per actor process, one batched forward per step."),
        run_dir: str = typer.Option("runs", "--run-dir", help="Logs, MCAP files and checkpoints go under <run-dir>/<run-id>/.")) -> None:
     """The whole topology on this machine: Zenoh router on loopback, recorder, learner, N actors."""
     from pathlib import Path
@@ -192,12 +196,14 @@ def up(config: Optional[str] = ConfigOpt, run_id: Optional[str] = RunIdOpt, env:
     from services.launcher import Topology, place_run
 
     flags = service_flags(run_id, [], [], None, env, algo, aux, preset, steps, seed, device, ablation, set_)
+    if envs_per_actor is not None:
+        flags["actor"] = {"envs": envs_per_actor}
     cfg = settings_or_exit(config, flags)
     base = place_run(cfg, Path(run_dir))
     console = Console()
     rc = cfg.agent.resolve()
     console.print(f"[bold]spf up[/] run {cfg.run_id}: {rc.train.env_id} {rc.algo}-{rc.aux.kind} preset={rc.preset} "
-                  f"steps={rc.train.total_steps} actors={actors}")
+                  f"steps={rc.train.total_steps} actors={actors}x{cfg.actor.envs} envs")
     code = Topology(cfg, actors, base, console).run()
     mcaps = sorted(base.glob("*.mcap"))
     console.print(f"recording: {mcaps[-1] if mcaps else 'none'}; checkpoint: {base / 'checkpoints' / cfg.run_id / 'latest.pt'}")
