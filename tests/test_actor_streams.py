@@ -128,3 +128,30 @@ def test_a_grant_for_another_actor_is_ignored():
     msg = wire.Credits(wire.Header(RUN, "learner", 0, 0.0), actor="b-0", granted=10, received_seq=-1,
                        received_steps=0, min_version=-1)
     assert streams.on_credits(msg) is False and not streams.has_grant
+
+
+@pytest.mark.parametrize("algo,aux", [("sac", "spf"), ("ppo", "raw")])
+def test_the_traced_batched_policy_acts_exactly_as_the_policy_and_follows_copied_weights(algo, aux):
+    import numpy as np
+    import torch
+
+    from services.actor.process import TracedPolicy
+    from services.protocol.policy_sync import copy_weights
+    from services.settings import AgentRecipe
+    from spf_core.agent import make_policy, policy_tensors
+
+    cfg = AgentRecipe(env="HalfCheetah-v5", algo=algo, aux=aux, preset="small").resolve()
+    policy, other = make_policy(cfg, 17, 6).eval(), make_policy(cfg, 17, 6)
+    traced = TracedPolicy(policy)
+    for n in (16, 3):
+        obs = np.random.default_rng(n).normal(size=(n, 17)).astype(np.float32)
+        traced(obs)  # the first call of a batch size traces it
+        if n == 3:  # new weights reach the traces (they share the policy's tensors)
+            tensors = {k: v.numpy() for k, v in policy_tensors(other).items()}
+            copy_weights(policy, wire.Weights(wire.Header(RUN, "learner", 0, 0.0), version=1, updates=0, env_steps=0,
+                                              obs_dim=17, act_dim=6, algo=algo, aux=aux, tensors=tensors))
+        torch.manual_seed(0)
+        a, logp = traced(obs)
+        torch.manual_seed(0)
+        b, logq = policy.act(obs)
+        assert a.shape == (n, 6) and np.array_equal(a, b) and np.array_equal(logp, logq)

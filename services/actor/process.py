@@ -12,11 +12,12 @@ from __future__ import annotations
 import logging
 import threading
 import time
+import warnings
 
 import numpy as np
 import torch
 
-from spf_core.agent import make_policy
+from spf_core.agent import Policy, make_policy
 from spf_core.envs import EnvRunner, Step, env_dims, step_columns, uniform_policy
 from services.exit_codes import ExitCode
 
@@ -33,6 +34,28 @@ FIRST_WEIGHTS_WAIT_S = 0.2   # wait this long for the grant's weights to arrive 
 FETCH_WEIGHTS_AFTER_S = 1.0  # ... and after this long without them, ask the learner's queryable (a lost put)
 
 
+class TracedPolicy:
+    """`Policy.act` for [n, D] observations through TorchScript traces of its eval-mode forward, one per batch
+    size n (at most K): the same ops on the same tensors (copied weights apply at once), with less of eager
+    mode's per-op overhead, which is most of a small policy's forward on the actors' hot path."""
+
+    def __init__(self, policy: Policy):
+        self.policy = policy.eval()
+        self.traces: dict[int, torch.jit.ScriptModule] = {}
+
+    def __call__(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        with torch.inference_mode():
+            x = torch.from_numpy(obs)
+            trace = self.traces.get(len(obs))
+            if trace is None:
+                with warnings.catch_warnings():  # shape-dependent Python in the forward: traced per batch size
+                    warnings.simplefilter("ignore", torch.jit.TracerWarning)
+                    warnings.simplefilter("ignore", DeprecationWarning)  # torch.jit.trace, still the fastest here
+                    trace = self.traces[len(obs)] = torch.jit.trace(self.policy, (x,), check_trace=False)
+            a, logp = trace(x)
+        return a.numpy(), logp.numpy()
+
+
 class Actor:
     def __init__(self, cfg: ServiceConfig):
         torch.set_num_threads(1)
@@ -44,6 +67,7 @@ class Actor:
         self.seeds = [cfg.actor_seed(s) for s in self.stream_ids]  # K = 1: the actor's own seed, as ever
         self.obs_dim, self.act_dim = env_dims(self.run_cfg.train.env_id)
         self.policy = make_policy(self.run_cfg, self.obs_dim, self.act_dim).eval()
+        self.batched_act = TracedPolicy(self.policy)
         self.random_policies = [uniform_policy(np.random.default_rng(seed), self.act_dim) for seed in self.seeds]
         torch.manual_seed(self.seed)
         self.rejects = wire.RejectCounter(log)
@@ -139,7 +163,7 @@ class Actor:
         if self.version < 0:
             pairs = [self.random_policies[k](o) for k, o in zip(envs, obs)]
             return np.stack([a for a, _ in pairs]), np.array([lp for _, lp in pairs], np.float32)
-        return self.policy.act(obs)
+        return self.batched_act(obs)
 
     # main loop
     def run(self) -> int:
