@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from services.actor.process import TracedPolicy
 from services.protocol import bus, wire
 from services.settings import AgentRecipe
 from spf_core.agent import make_policy
@@ -53,13 +54,13 @@ def bare_loop_rate(recipe: AgentRecipe, envs: int, seconds: float, with_policy: 
     torch.set_num_threads(1)
     cfg = recipe.resolve()
     obs_dim, act_dim = env_dims(cfg.train.env_id)
-    policy = make_policy(cfg, obs_dim, act_dim).eval()
+    policy = TracedPolicy(make_policy(cfg, obs_dim, act_dim))  # what the actor runs
     runners = [EnvRunner(cfg.train.env_id, 1 + k) for k in range(envs)]
     rng = np.random.default_rng(0)
 
     def step_all() -> None:
         if with_policy:
-            acts, logps = policy.act(np.stack([r.obs for r in runners]))
+            acts, logps = policy(np.stack([r.obs for r in runners]))
         else:
             acts, logps = rng.uniform(-1.0, 1.0, (envs, act_dim)).astype(np.float32), np.zeros(envs, np.float32)
         for r, a, lp in zip(runners, acts, logps):
