@@ -18,8 +18,9 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 AuxKind = Literal["raw", "ofe", "spf", "sta1", "stan", "rew1", "rewft"]
 Algo = Literal["sac", "ppo"]
 Preset = Literal["paper", "cpu", "small"]
-Ablation = Literal["notarg", "nofreqloss", "noproj", "mlp", "mlp-cat"]
-"""The paper's ablations (each a named bundle of switches, `ABLATIONS`); the DenseNet block is the default."""
+Ablation = Literal["notarg", "nofreqloss", "noproj", "mlp", "mlp-cat", "mse"]
+"""The paper's ablations, and spf's scale-identifying `mse` distance (each a named bundle of switches,
+`ABLATIONS`); the DenseNet block and the cosine are the defaults."""
 AUX_KINDS: tuple[str, ...] = get_args(AuxKind)
 
 
@@ -124,7 +125,9 @@ class TrainConfig(Strict):
     eval_episodes: int = Field(10, ge=1, description="Episodes per evaluation.")
     seed: int = Field(0, description="Run seed; actor k uses seed + 1 + k, evaluation seed + 10_000 + i (analysis.EVAL_SEED_OFFSET).")
     device: str = Field("auto", description="torch device: auto (cuda when present), cpu, cuda, cuda:1 ...")
-    torch_threads: int = Field(1, ge=1, description="torch intra-op threads of the learner (one leaves a core to actors).")
+    torch_threads: int = Field(0, ge=0, description="torch intra-op threads of the learner; 0 = every core this process may use (its affinity).")
+    precision: Literal["fp32", "bf16"] = Field("fp32", description="Updates in fp32, or bf16 autocast with fp32 master weights, optimiser state, TD targets and losses.")
+    compile: bool = Field(False, description="Compile the aux and SAC update steps with torch.compile (eager, with a warning, where unavailable).")
 
 
 class RunConfig(Strict):
@@ -187,6 +190,7 @@ ABLATIONS: dict[str, dict[str, Any]] = {
     "noproj": {"aux": {"projection": False}},
     "mlp": {"encoder": {"block": "mlp"}},
     "mlp-cat": {"encoder": {"block": "mlp-cat"}},
+    "mse": {"aux": {"distance": "mse"}},
 }
 assert tuple(ABLATIONS) == get_args(Ablation)
 

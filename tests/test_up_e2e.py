@@ -19,7 +19,9 @@ def run(tmp_path_factory):
     run_dir = tmp_path_factory.mktemp("up")
     cmd = [sys.executable, "-m", "services.cli", "up", "--env", "Pendulum-v1", "--algo", "sac", "--aux", "spf",
            "--preset", "small", "--steps", str(STEPS), "--actors", "2", "--run-id", "e2e", "--run-dir", str(run_dir),
-           "--set", "train.warmup_steps=800", "--set", "train.eval_interval=1200", "--set", "train.eval_episodes=2"]
+           "--set", "train.warmup_steps=800", "--set", "train.eval_interval=1200", "--set", "train.eval_episodes=2",
+           # gamma 0.97: 200-step Pendulum episodes then hold rows whose future is 95% inside the episode
+           "--set", "aux.gamma=0.97"]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     base = run_dir / "e2e"
     logs = {p.name: p.read_text() for p in (base / "logs").glob("*.log")}
@@ -38,7 +40,7 @@ def read_messages(path: Path, encoding: str | None = "msgpack"):
 
 def test_every_transition_sent_was_received_exactly_once(run):
     base, mcap_path, _ = run
-    state = load_checkpoint(base / "checkpoints" / "e2e" / "latest.pt")
+    state = load_checkpoint(base / "checkpoints" / "latest.pt")
     extra = state["extra"]
     assert extra["env_steps"] == STEPS
     per_actor = {actor: (received, next_seq) for actor, (_, received, next_seq) in extra["actors"].items()}
@@ -108,6 +110,23 @@ def test_eval_returns_are_finite_and_improve_on_random(run):
     assert all(np.isfinite(e.returns).all() for e in evals)
 
 
+def test_learner_reports_how_well_spf_predicts_the_real_future(run, tmp_path):
+    _, mcap_path, _ = run
+    fits = [wire.decode(m.data, wire.Metrics, "e2e").values for c, m in read_messages(mcap_path)
+            if c.topic == "spf/e2e/metrics/learner"]
+    fits = [v for v in fits if "future_cos_edge" in v]
+    assert fits, "no learner metrics message carried the prediction-vs-future fit"
+    last = fits[-1]
+    for name in ("future_cos_edge", "future_cos_mid", "future_cos_row0", "future_cos"):
+        assert -1.0 <= last[name] <= 1.0, (name, last)
+    assert last["future_mag_ratio"] > 0.0
+    png = tmp_path / "fit.png"
+    out = subprocess.run([sys.executable, "-m", "services.cli", "plot", "curves", str(mcap_path), "--metric",
+                          "future_cos_edge", "-o", str(png)], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert png.stat().st_size > 10_000
+
+
 def test_actor_with_4_envs_reaches_the_exact_budget_with_per_env_seqs(tmp_path):
     """One actor process, 4 envs in one batched forward, PPO: each env is its own stream `0-<k>`."""
     steps, run_id = 1200, "e2e-envs"
@@ -119,7 +138,7 @@ def test_actor_with_4_envs_reaches_the_exact_budget_with_per_env_seqs(tmp_path):
     base = tmp_path / run_id
     logs = {p.name: p.read_text()[-1500:] for p in (base / "logs").glob("*.log")}
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:] + str(logs)
-    extra = load_checkpoint(base / "checkpoints" / run_id / "latest.pt")["extra"]
+    extra = load_checkpoint(base / "checkpoints" / "latest.pt")["extra"]
     assert extra["env_steps"] == steps
     streams = [f"0-{k}" for k in range(4)]
     per_env = {actor: (received, next_seq) for actor, (_, received, next_seq) in extra["actors"].items()}

@@ -221,7 +221,9 @@ class Actor:
                     started = self.streams.start_granted()
                 for k, first_seq in started:  # a stream's seqs start where the learner's count of it ends
                     senders[k] = BatchSender(self, streams[k], transitions[k], first_seq)
-                self.resync_if_new_learner()
+                for k in self.resync_if_new_learner():  # continue at the new learner's seq: what it never got
+                    senders[k].stamp = wire.Stamper(run, streams[k].id,  # is lost, not a gap
+                                                    start_seq=streams[k].credits.received_seq + 1)
                 if self.weights_pending():
                     for k in self.streams.with_rows():
                         senders[k].flush(runners[k].steps)  # a batch is collected by one policy version (PPO)
@@ -252,17 +254,20 @@ class Actor:
                         self.wait_for_credit()
                 metrics.maybe_send(env_steps)
         finally:
+            metrics.maybe_send(env_steps, final=True)  # its own count of what it sent, for the recording
             for r in runners:
                 r.close()
             log.info("actor %s: stopped after %d env steps in %d envs, %d sent", self.id, env_steps,
                      len(runners), self.sent_steps)
 
-    def resync_if_new_learner(self) -> None:
+    def resync_if_new_learner(self) -> bool:
+        """True if a new learner took over: its counts of our steps and seqs are the truth from now on."""
         with self.changed:
             resynced = self.streams.resync()
-        for stream, lost, held, seq in resynced:  # the learner's count of our steps is the truth; the rest is a gap
+        for k, lost, held, seq in resynced:
             log.info("actor %s: learner (re)joined holding %d of our steps up to seq %d; %d sent steps lost",
-                     stream, held, seq, lost)
+                     self.stream_ids[k], held, seq, lost)
+        return [k for k, *_ in resynced]
 
     def wait_for_credit(self, timeout: float = 0.2) -> None:
         with self.changed:
@@ -299,12 +304,12 @@ class ActorMetrics:
         self.stamp = wire.Stamper(actor.run_id, actor.id)
         self.t_last, self.steps_at_last = time.monotonic(), 0
 
-    def maybe_send(self, env_steps: int) -> None:
+    def maybe_send(self, env_steps: int, final: bool = False) -> None:
         now = time.monotonic()
-        if now - self.t_last < 1.0:
+        if now - self.t_last < 1.0 and not final:
             return
         a = self.actor
-        rate = (env_steps - self.steps_at_last) / (now - self.t_last)
+        rate = (env_steps - self.steps_at_last) / max(now - self.t_last, 1e-6)
         self.publisher.put(wire.encode(wire.Metrics(self.stamp(), values={
             "env_steps": env_steps, "sent_steps": a.sent_steps, "steps_per_s": rate,
             "policy_version": a.version, "rejected": a.rejects.total, "envs": len(a.stream_ids)})))

@@ -81,14 +81,14 @@ class Streams:
                 out.append((i, s.credits.start()))
         return out
 
-    def resync(self) -> list[tuple[str, int, int, int]]:
-        """After a change of learner: [(stream, lost steps, steps the learner holds, its last seq)] resynced now."""
+    def resync(self) -> list[tuple[int, int, int, int]]:
+        """After a change of learner: [(index, lost steps, steps the learner holds, its last seq)] resynced now."""
         out = []
-        for s in self.list:
+        for i, s in enumerate(self.list):
             if s.started:
                 lost = s.credits.resync()
                 if lost is not None:
-                    out.append((s.id, lost, s.credits.sent_steps, s.credits.received_seq))
+                    out.append((i, lost, s.credits.sent_steps, s.credits.received_seq))
         return out
 
     # weights: one policy for all streams

@@ -3,6 +3,7 @@
     spf local    single-process reference loop (env + agent, no transport)
     spf up       the whole topology on one machine: Zenoh router, recorder, learner, N actors
     spf learner | actor | recorder | router    one service each (what docker compose runs)
+    spf credentials --actors N          the credentials file and per-identity ACL router config for N actors
 
 Heavy imports (torch, zenoh) happen inside the commands, so `spf --help` stays fast.
 """
@@ -32,9 +33,22 @@ def build_run_config(env: str, algo: str, aux: str, preset: str, steps: Optional
     for text in sets:
         overrides = deep_merge(overrides, parse_override(text))
     try:
-        return make_config(env, algo, aux, preset, tuple(ablations), overrides)
+        cfg = make_config(env, algo, aux, preset, tuple(ablations), overrides)
     except ValueError as exc:  # pydantic's ValidationError is a ValueError and names the field
         raise typer.BadParameter(str(exc)) from exc
+    check_env_or_exit(cfg.train.env_id)
+    return cfg
+
+
+def check_env_or_exit(env_id: str) -> None:
+    """The recipe's task must exist and have Box actions; else one line on stderr, exit 2, nothing started."""
+    from spf_core.envs import check_env
+
+    try:
+        check_env(env_id)
+    except ValueError as exc:
+        typer.echo(f"spf: {exc}; nothing was started", err=True)
+        raise typer.Exit(ExitCode.BAD_CONFIG) from exc
 
 
 @app.command()
@@ -88,10 +102,12 @@ def settings_or_exit(config: Optional[str], flags: dict):
     from services.settings import ConfigError, load_settings
 
     try:
-        return load_settings(config, flags)
+        cfg = load_settings(config, flags)
     except ConfigError as exc:
         typer.echo(f"spf: {exc}", err=True)
         raise typer.Exit(ExitCode.BAD_CONFIG) from exc
+    check_env_or_exit(cfg.agent.env)
+    return cfg
 
 
 def run_service(start) -> None:
@@ -180,6 +196,41 @@ def router(listen: list[str] = typer.Option([], "--listen", help="Endpoints to l
 
 
 @app.command()
+def credentials(actors: int = typer.Option(0, "--actors", min=0, help="Actor ids 0 .. N-1 (what `spf up` uses)."),
+                ids: list[str] = typer.Option([], "--id", help="An actor id (repeatable), in addition to --actors."),
+                out: str = typer.Option("deploy", "--out", help="Folder for credentials.txt and zenoh-router-auth.json5."),
+                listen: str = typer.Option("tcp/0.0.0.0:7447", "--listen", help="The router's listen endpoint."),
+                force: bool = typer.Option(False, "--force", help="Overwrite an existing credentials.txt.")) -> None:
+    """Write <out>/credentials.txt (fresh random passwords, mode 600) and <out>/zenoh-router-auth.json5 (one
+    user and ACL rule set per actor id: `actor-<id>` may put only on its own keys)."""
+    import os
+    from pathlib import Path
+
+    from services.protocol import acl
+
+    actor_ids = [str(i) for i in range(actors)] + ids
+    if not actor_ids:
+        raise typer.BadParameter("give --actors N and/or --id ID")
+    folder = Path(out)
+    folder.mkdir(parents=True, exist_ok=True)
+    creds = folder / "credentials.txt"
+    if creds.exists() and not force:
+        typer.echo(f"{creds} exists; pass --force to replace it (every service then needs its new password)", err=True)
+        raise typer.Exit(ExitCode.BAD_CONFIG)
+    try:
+        text = acl.credentials(actor_ids)
+        acl_text = acl.router_config(actor_ids, listen, dictionary_file=str(creds))
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc)) from exc
+    fd = os.open(creds, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+    (folder / "zenoh-router-auth.json5").write_text(acl_text)
+    typer.echo(f"wrote {creds} (mode 600) and {folder / 'zenoh-router-auth.json5'} for learner, recorder and "
+               f"{len(actor_ids)} actors ({', '.join(acl.actor_user(a) for a in actor_ids)})")
+
+
+@app.command()
 def up(config: Optional[str] = ConfigOpt, run_id: Optional[str] = RunIdOpt, env: Optional[str] = SvcEnvOpt,
        algo: Optional[str] = SvcAlgoOpt, aux: Optional[str] = SvcAuxOpt, preset: Optional[str] = SvcPresetOpt,
        steps: Optional[int] = StepsOpt, seed: Optional[int] = SvcSeedOpt, device: Optional[str] = SvcDeviceOpt,
@@ -187,7 +238,14 @@ def up(config: Optional[str] = ConfigOpt, run_id: Optional[str] = RunIdOpt, env:
        actors: int = typer.Option(2, "--actors", min=1, help="Number of actor processes."),
        envs_per_actor: Optional[int] = typer.Option(None, "--envs-per-actor", min=1,
                                                     help="Envs per actor process, one batched forward per step."),
-       run_dir: str = typer.Option("runs", "--run-dir", help="Logs, MCAP files and checkpoints go under <run-dir>/<run-id>/.")) -> None:
+       run_dir: str = typer.Option("runs", "--run-dir", help="Logs, MCAP files and checkpoints go under <run-dir>/<run-id>/."),
+       resume: bool = typer.Option(False, "--resume", help="The learner continues from <run-dir>/<run-id>/checkpoints/latest.pt."),
+       router: Optional[str] = typer.Option(None, "--router", help="Join this running Zenoh router (e.g. tcp/127.0.0.1:7447) "
+                                            "instead of starting one; spf sweep shares one router between its runs."),
+       listen: Optional[str] = typer.Option(None, "--listen", help="Endpoint of the router spf up starts, e.g. "
+                                            "tcp/0.0.0.0:7447 to let other machines join (default: a free loopback port)."),
+       tensorboard: Optional[str] = typer.Option(None, "--tensorboard", help="Also write TensorBoard event files to "
+                                                 "DIR/<run-id>/, live from the bus (a subscriber process).")) -> None:
     """The whole topology on this machine: Zenoh router on loopback, recorder, learner, N actors."""
     from pathlib import Path
 
@@ -199,12 +257,29 @@ def up(config: Optional[str] = ConfigOpt, run_id: Optional[str] = RunIdOpt, env:
     if envs_per_actor is not None:
         flags["actor"] = {"envs": envs_per_actor}
     cfg = settings_or_exit(config, flags)
+    if tensorboard:
+        from services.experiments.export import require_tensorboard
+
+        try:
+            require_tensorboard()
+        except RuntimeError as exc:
+            typer.echo(f"spf: {exc}; nothing was started", err=True)
+            raise typer.Exit(ExitCode.BAD_CONFIG) from exc
     base = place_run(cfg, Path(run_dir))
+    cfg.learner.resume = cfg.learner.resume or resume
     console = Console()
     rc = cfg.agent.resolve()
     console.print(f"[bold]spf up[/] run {cfg.run_id}: {rc.train.env_id} {rc.algo}-{rc.aux.kind} preset={rc.preset} "
                   f"steps={rc.train.total_steps} actors={actors}x{cfg.actor.envs} envs")
-    code = Topology(cfg, actors, base, console).run()
+    if listen is not None:
+        from services.protocol.bus import BusConfig
+
+        try:
+            BusConfig(listen=[listen])
+            int(listen.rpartition(":")[2])
+        except ValueError as exc:
+            raise typer.BadParameter(f"--listen {listen!r} should look like tcp/0.0.0.0:7447") from exc
+    code = Topology(cfg, actors, base, console, router=router, tensorboard=tensorboard, listen=listen).run()
     mcaps = sorted(base.glob("*.mcap"))
-    console.print(f"recording: {mcaps[-1] if mcaps else 'none'}; checkpoint: {base / 'checkpoints' / cfg.run_id / 'latest.pt'}")
+    console.print(f"recording: {mcaps[-1] if mcaps else 'none'}; checkpoint: {base / 'checkpoints' / 'latest.pt'}")
     raise typer.Exit(code)

@@ -21,10 +21,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from spf_core.checkpoint import load_checkpoint, restore, save_checkpoint, state_hash
 from spf_core.envs import env_dims
+from spf_core.prediction_quality import RecentEpisodes, predictor_fit
+from spf_core.runtime import apply_threads
 from services.protocol import bus, wire
 from services.protocol.policy_sync import weights_message
 from services.settings import ServiceConfig
@@ -53,7 +54,7 @@ class Learner:
     def __init__(self, cfg: ServiceConfig):
         self.cfg = cfg
         self.rc = rc = cfg.agent.resolve()
-        torch.set_num_threads(rc.train.torch_threads)
+        apply_threads(rc.train)
         self.run_id = cfg.run_id
         self.obs_dim, self.act_dim = env_dims(rc.train.env_id)
         self.core = TrainingCore(rc, self.obs_dim, self.act_dim)
@@ -62,7 +63,8 @@ class Learner:
             total_steps=rc.train.total_steps, warmup=min(rc.train.warmup_steps, rc.train.total_steps), algo=rc.algo,
             utd=rc.sac.utd, credit_window=cfg.learner.credit_window, free_running=cfg.learner.free_running,
             rollout_steps=rc.ppo.rollout_steps)
-        self.ledger = CreditLedger()
+        self.ledger = CreditLedger(first_grant=cfg.learner.first_grant, lease_s=cfg.learner.lease_s,
+                                   budget=self.credit_policy.total_steps)
         self.evaluator = Evaluator(rc, self.obs_dim, self.act_dim, next_at=rc.train.eval_interval)
         self.rejects = wire.RejectCounter(log)
         self.stale = 0
@@ -73,13 +75,16 @@ class Learner:
         self.epoch_start = 0
         self.rollout: list[wire.TransitionBatch] = []
         self.aux_debt = 0
+        self.recent_episodes = RecentEpisodes(keep=4)  # for measuring how well SPF predicts the real future
+        self.future_fit: dict[str, float] = {}
         self.stop = threading.Event()
         self.last_update_rate = 0.0
         self.out: Outbox | None = None  # the bus side, while run() holds a session
         self.marks: LoopMarks | None = None
         self._alive_lock = threading.Lock()
         self._alive_events: list[tuple[str, bool]] = []
-        self.ckpt_path = Path(cfg.learner.checkpoint_dir) / self.run_id / "latest.pt"
+        ckpt_dir = Path(cfg.learner.checkpoint_dir)
+        self.ckpt_path = (ckpt_dir / self.run_id if cfg.learner.checkpoint_per_run else ckpt_dir) / "latest.pt"
         if cfg.learner.resume:
             self.resume()
 
@@ -123,11 +128,14 @@ class Learner:
             return
         if msg.header.sender == actor:
             self.core.stream(actor)  # replay stream numbers follow the order actors are first seen
-        if self.ledger.admit(actor, msg) is Admission.ACCEPTED:
+        if self.ledger.admit(actor, msg, time.monotonic()) is Admission.ACCEPTED:
             self.store(msg)
 
     def store(self, msg: wire.TransitionBatch) -> None:
         self.core.store(msg)
+        if self.rc.aux.kind == "spf":
+            self.recent_episodes.add(msg.header.sender, msg.obs, msg.act, msg.next_obs, msg.terminated, msg.truncated,
+                                     msg.episode)
         if self.rc.algo == "ppo" and self.pretrained:
             if self.policy_lag(msg.policy_version) > self.rc.ppo.max_policy_lag or msg.logp is None:
                 self.stale += 1
@@ -140,6 +148,13 @@ class Learner:
         if version not in self.version_updates:
             return float("inf")
         return int(self.agent.rl_updates) - self.version_updates[version]
+
+    def on_control(self, key: str, payload: bytes) -> None:
+        """A stop on ``control`` (under the auth config only the learner's own credential may send one)."""
+        msg = self.rejects.decode(key, payload, wire.Control, self.run_id)
+        if msg is not None and msg.command == "stop" and not self.stop.is_set():
+            log.info("learner: stop requested on control (%s)", msg.reason)
+            self.stop.set()
 
     def on_alive(self, key: str, alive: bool) -> None:
         with self._alive_lock:
@@ -204,7 +219,7 @@ class Learner:
     def credit_limit(self) -> int:
         return self.credit_policy.limit(pretrained=self.pretrained, env_steps=self.env_steps,
                                         rl_updates=int(self.agent.rl_updates), epoch_start=self.epoch_start,
-                                        alive=self.ledger.alive)
+                                        alive=self.ledger.delivering(time.monotonic()))
 
     # evaluation
     def maybe_evaluate(self, final: bool = False) -> None:
@@ -213,6 +228,16 @@ class Learner:
         if self.evaluator.ready:
             self.publish_weights()
             self.evaluator.start(self.agent.policy, self.version, self.out.eval)
+            self.measure_future_fit()
+
+    def measure_future_fit(self) -> None:
+        """SPF's prediction vs the empirical discounted DTFT of the last completed episodes (read-only)."""
+        if self.rc.aux.kind != "spf" or not self.recent_episodes.completed:
+            return
+        fit = predictor_fit(self.agent.aux, self.recent_episodes.completed, self.rc.aux.edge_rows,
+                            normalize=self.agent.obs_norm if self.rc.algo == "ppo" and self.rc.ppo.obs_norm else None)
+        if fit is not None:
+            self.future_fit = fit.metrics()
 
     def finish_evals(self) -> None:
         self.maybe_evaluate(final=True)
@@ -237,9 +262,11 @@ class Learner:
     def _run(self, session) -> int:
         inbox = bus.Inbox(session, wire.transitions_wildcard(self.run_id), capacity=8192)
         alive_sub = bus.watch_alive(session, wire.alive_wildcard(self.run_id, "actor"), self.on_alive)
+        control = bus.subscribe(session, wire.control_key(self.run_id), self.on_control)
         token = bus.declare_alive(session, wire.alive_key(self.run_id, "learner", "learner"))
         self.out = Outbox(session, self.run_id)
         try:
+            self.out.run_config(self.cfg.recorded())
             if self.pretrained:
                 self.publish_policy()  # resumed: actors get the restored policy at once
             updates = int(self.agent.rl_updates)
@@ -252,6 +279,7 @@ class Learner:
             self.finish(inbox)
         finally:
             inbox.close()
+            control.undeclare()
             alive_sub.undeclare()
             self.out.close()
             token.undeclare()
@@ -288,7 +316,7 @@ class Learner:
 
     def grant_and_send(self, now: float) -> None:
         """New grants go out at once; unchanged ones are repeated every half second (a lost put is harmless)."""
-        changed = self.ledger.grant(self.credit_limit())
+        changed = self.ledger.grant(self.credit_limit(), now)
         if changed or now - self.marks.t_credits > 0.5:
             self.out.credits(self.ledger.credits(self.out.credit_header, self.rollout_version))
             self.marks.t_credits = now
@@ -309,12 +337,14 @@ class Learner:
         self.out.trace(self.core.take_trace())
         self.out.metrics(self.metric_values(self.last_update_rate, inbox))
         reason = "interrupted" if self.stop.is_set() else "step budget reached"
+        self.stop.set()  # our own stop, heard back on control, is not a request
         self.out.stop(reason)
         time.sleep(0.5)  # let the stop message leave before the session closes
         log.info("learner: %s at %d env steps, %d updates; checkpoint %s; seq gaps %d, duplicates %d, "
-                 "rejected %d, over credit %d, stale %d", reason, self.env_steps, int(self.agent.rl_updates),
-                 self.ckpt_path, self.ledger.gaps, self.ledger.duplicates, self.rejects.total,
-                 self.ledger.over_credit, self.stale)
+                 "rejected %d, over credit %d, implausible seq %d, lapsed grants %d, stale %d", reason, self.env_steps,
+                 int(self.agent.rl_updates), self.ckpt_path, self.ledger.gaps, self.ledger.duplicates,
+                 self.rejects.total, self.ledger.over_credit, self.ledger.implausible_seq, self.ledger.lapsed,
+                 self.stale)
 
     # publishing
     def publish_weights(self) -> None:
@@ -331,12 +361,14 @@ class Learner:
     def metric_values(self, updates_per_s: float, inbox: bus.Inbox) -> dict[str, float]:
         values: dict[str, float] = {k: float(v) for k, v in self.core.metrics.items() if np.isfinite(v)}
         values.update(self.evaluator.metrics())
+        values.update(self.future_fit)
         ledger = self.ledger
         values.update({"env_steps": self.env_steps, "rl_updates": int(self.agent.rl_updates),
                        "aux_updates": int(self.agent.aux.updates), "updates_per_s": updates_per_s,
                        "policy_version": self.version, "replay_size": len(self.buffer), "inbox": inbox.qsize(),
                        "inbox_dropped": inbox.dropped, "gaps": ledger.gaps, "duplicates": ledger.duplicates,
                        "over_credit": ledger.over_credit, "stale": self.stale, "wrong_sender": ledger.wrong_sender,
+                       "implausible_seq": ledger.implausible_seq, "lapsed": ledger.lapsed,
                        "actors_alive": ledger.alive})
         values.update({f"rejected_{k}": v for k, v in self.rejects.counts().items()})
         return values
