@@ -104,14 +104,16 @@ def test_an_actor_identity_can_put_only_on_its_own_keys(router):
               (f"spf/{RUN}/metrics/actor-1", b"forged-actor-metrics"), (f"spf/{RUN}/metrics/learner", b"forged-lm"),
               (f"spf/{RUN}/credits/1", b"forged-credits"), (f"spf/{RUN}/weights", b"forged-weights"),
               (f"spf/{RUN}/control", b"forged-stop"), (f"spf/{RUN}/trace", b"forged-trace"),
-              (f"spf/{RUN}/config", b"forged-config")]
+              (f"spf/{RUN}/config", b"forged-config"), (f"spf/{RUN}/transitions/1-0", b"forged-env-stream")]
     for key, payload in forged:
         put_after_match(attacker, key, payload, must_match=False)
     put_after_match(attacker, f"spf/{RUN}/transitions/0", b"own-transitions")
     put_after_match(attacker, f"spf/{RUN}/metrics/actor-0", b"own-metrics")
+    put_after_match(attacker, f"spf/{RUN}/transitions/0-3", b"own-env-stream")  # env 3 of a K-env actor
     put_after_match(learner, f"spf/{RUN}/credits/1", b"learner-credits")
     put_after_match(learner, f"spf/{RUN}/control", b"learner-stop")
     assert at_learner.wait_for(b"own-transitions") and at_recorder.wait_for(b"own-metrics")
+    assert at_learner.wait_for(b"own-env-stream")
     assert at_other.wait_for(b"learner-credits") and at_learner.wait_for(b"learner-stop")
     seen = at_learner.payloads() | at_recorder.payloads() | at_other.payloads()
     assert not seen & {p for _, p in forged}, "a forged message was forwarded"

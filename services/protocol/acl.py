@@ -65,11 +65,16 @@ def recorder_rules() -> list[dict]:
 
 def actor_rules(actor_id: str) -> list[dict]:
     k = wire.any_run_key
+
+    def own(*stream: str) -> list[str]:
+        """The actor's key and its env streams' keys (``<id>-<k>`` with `actor.envs` > 1)."""
+        key = k(*stream, actor_id)
+        return [key, key + "-$*"]
+
     return [
-        _ingress("put", ["put"], [k("transitions", actor_id), k("episodes", actor_id),
-                                  k("metrics", ACTOR_USER_PREFIX + actor_id)]),
-        _ingress("alive", ["liveliness_token"], [k("alive", "actor", actor_id)]),
-        _ingress("subscribe", ["declare_subscriber"], [k("credits", actor_id), k("weights"), k("control")]),
+        _ingress("put", ["put"], [*own("transitions"), *own("episodes"), k("metrics", ACTOR_USER_PREFIX + actor_id)]),
+        _ingress("alive", ["liveliness_token"], own("alive", "actor")),
+        _ingress("subscribe", ["declare_subscriber"], [*own("credits"), k("weights"), k("control")]),
         _ingress("query", ["query"], [k("weights")]),
         _ingress("watch", ["declare_liveliness_subscriber", "liveliness_query"], [k("alive", "learner", "learner")]),
     ]
@@ -77,6 +82,10 @@ def actor_rules(actor_id: str) -> list[dict]:
 
 def access_control(actor_ids: list[str]) -> dict:
     """The ``access_control`` section for the learner, the recorder and these actor ids."""
+    for a in actor_ids:  # an actor's env streams are <id>-<k>: another id must not look like one of them
+        clash = [b for b in actor_ids if b != a and b.startswith(a + "-")]
+        if clash:
+            raise ValueError(f"actor ids {clash} look like env streams of actor {a!r}; rename one")
     rules = [{"id": "deliver", "messages": list(ALL_MESSAGES), "flows": ["egress"], "permission": "allow",
               "key_exprs": [f"{wire.KEY_ROOT}/**"]}]
     subjects, policies = [], []
