@@ -21,10 +21,7 @@ import torch
 
 from services.offline.plots import dtft_figure, recovered_figure, save_figure
 from spf_core.analysis import SpectrumComparison
-from spf_core.analytic import LinearSystem, closed_form_dtft
-from spf_core.auxiliary import make_auxiliary
-from spf_core.buffers import ReplayBuffer
-from spf_core.config import make_config
+from spf_core.analytic import LinearSystem, closed_form_dtft, train_spf_on_system
 from spf_core.fixed_dataset import collect, train_fixed
 from spf_core.fourier import recover_states
 from spf_core.prediction_quality import compare_spectra, empirical_dtft
@@ -62,19 +59,9 @@ def recovery_errors(true: np.ndarray, rec: dict[int, np.ndarray], std: float) ->
 
 
 def oscillator_case(distance: str, projection: bool, updates: int) -> dict:
-    torch.manual_seed(0)
     gamma, L = 0.9, 64
     system = LinearSystem()
-    cfg = make_config("Linear-v0", "sac", "spf", "small", overrides={"aux": {
-        "L": L, "gamma": gamma, "distance": distance, "projection": projection, "edge_rows": 8,
-        "target_interval": 1, "tau": 0.05, "lr": 1e-3, "batch_size": 128}})
-    aux = make_auxiliary("spf", 2, 1, cfg.aux, cfg.encoder)
-    rng = np.random.default_rng(0)
-    buffer = ReplayBuffer(20_000, 2, 1)
-    system.fill_replay(buffer, 100, 100, rng)
-    zero = lambda s: torch.zeros(s.shape[0], 1)  # noqa: E731
-    for _ in range(updates):
-        aux.update(buffer.gather(buffer.sample_indices(128, rng)), zero)
+    aux, _ = train_spf_on_system(system, distance, projection, updates, seed=0, gamma=gamma, L=L, edge_rows=8)
     states = system.episode(np.array([1.5, 0.0]), 60)
     actions = np.zeros((60, 1), np.float32)
     rec = recoveries(aux, states, actions)

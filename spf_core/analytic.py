@@ -68,3 +68,28 @@ def closed_form_dtft(A: np.ndarray, states: np.ndarray, gamma: float, L: int) ->
         rows.append(states @ M.T)
     F = np.stack(rows, 1)
     return F.real, F.imag
+
+
+def train_spf_on_system(system: LinearSystem, distance: str, projection: bool, updates: int, seed: int = 0,
+                        gamma: float = 0.9, L: int = 64, edge_rows: int = 8):
+    """An SPF aux task (small preset) trained on episodes of `system` through the real replay ring, TD
+    target, batch-statistics targets with EMA every update (tau 0.05) and Adam; a_{t+1} is the system's
+    zero action. Returns (aux, last minibatch loss)."""
+    import torch
+
+    from .auxiliary import make_auxiliary
+    from .config import make_config
+
+    torch.manual_seed(seed)
+    cfg = make_config("Linear-v0", "sac", "spf", "small", overrides={"aux": {
+        "L": L, "gamma": gamma, "distance": distance, "projection": projection, "edge_rows": edge_rows,
+        "target_interval": 1, "tau": 0.05, "lr": 1e-3, "batch_size": 128}})
+    aux = make_auxiliary("spf", system.obs_dim, system.act_dim, cfg.aux, cfg.encoder)
+    rng = np.random.default_rng(seed)
+    buffer = ReplayBuffer(20_000, system.obs_dim, system.act_dim)
+    system.fill_replay(buffer, episodes=100, length=100, rng=rng)
+    zero_action = lambda s: torch.zeros(s.shape[0], system.act_dim)  # noqa: E731  the system's policy
+    metrics = {}
+    for _ in range(updates):
+        metrics = aux.update(buffer.gather(buffer.sample_indices(128, rng)), zero_action)
+    return aux, metrics.get("aux_loss", float("nan"))

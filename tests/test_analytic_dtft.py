@@ -23,10 +23,7 @@ import numpy as np
 import pytest
 import torch
 
-from spf_core.analytic import LinearSystem, closed_form_dtft
-from spf_core.auxiliary import make_auxiliary
-from spf_core.buffers import ReplayBuffer
-from spf_core.config import make_config
+from spf_core.analytic import LinearSystem, closed_form_dtft, train_spf_on_system
 from spf_core.fourier import recover_states
 from spf_core.prediction_quality import compare_spectra
 
@@ -36,26 +33,15 @@ GAMMA, L, EDGE = 0.9, 64, 8
 
 
 def train_on_oscillator(distance: str, projection: bool, updates: int, seed: int = 0):
-    """Train an SPF aux task on the system's episodes; return (loss, prediction, truth, test states)."""
+    """Train an SPF aux task on the system's episodes; return (loss, prediction, truth, test states, system)."""
     torch.set_num_threads(1)  # tiny networks: a second thread only adds contention
-    torch.manual_seed(seed)
     system = LinearSystem()
-    cfg = make_config("Linear-v0", "sac", "spf", "small", overrides={"aux": {
-        "L": L, "gamma": GAMMA, "distance": distance, "projection": projection, "edge_rows": EDGE,
-        "target_interval": 1, "tau": 0.05, "lr": 1e-3, "batch_size": 128}})
-    aux = make_auxiliary("spf", system.obs_dim, system.act_dim, cfg.aux, cfg.encoder)
-    rng = np.random.default_rng(seed)
-    buffer = ReplayBuffer(20_000, system.obs_dim, system.act_dim)
-    system.fill_replay(buffer, episodes=100, length=100, rng=rng)
-    zero_action = lambda s: torch.zeros(s.shape[0], system.act_dim)  # noqa: E731  the system's policy
-    for _ in range(updates):
-        metrics = aux.update(buffer.gather(buffer.sample_indices(128, rng)), zero_action)
+    aux, loss = train_spf_on_system(system, distance, projection, updates, seed, GAMMA, L, EDGE)
     states = system.initial_states(256, np.random.default_rng(99))
     aux.eval()
     with torch.no_grad():
         re, im = aux.predict(torch.tensor(states, dtype=torch.float32), torch.zeros(len(states), system.act_dim))
-    return metrics["aux_loss"], (re.double().numpy(), im.double().numpy()), \
-        closed_form_dtft(system.A, states, GAMMA, L), states, system
+    return loss, (re.double().numpy(), im.double().numpy()), closed_form_dtft(system.A, states, GAMMA, L), states, system
 
 
 def relative_error(pred, true) -> float:
