@@ -83,7 +83,6 @@ services:
     command: ["actor"]
     environment:
       <<: *spf-env
-      SPF_ACTOR__ENVS: "${SPF_ACTOR__ENVS:-1}"   # envs per actor, one batched forward per step
     restart: on-failure
 
   recorder:

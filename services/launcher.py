@@ -179,18 +179,12 @@ class Dashboard:
                 values = wire.decode(payload, wire.Metrics, None).values
                 (self.learner.update(values) if who == "learner" else self.actors.setdefault(who, {}).update(values))
             elif stream == "episodes":
-                self.episodes.pop(who, None)  # re-inserted last: the newest episode comes last
                 self.episodes[who] = wire.decode(payload, wire.Episode, None).ret
             elif stream == "eval":
                 msg = wire.decode(payload, wire.Eval, None)
                 self.eval_return, self.eval_steps = sum(msg.returns) / len(msg.returns), msg.env_steps
         except wire.WireError:
             pass  # the services count bad messages; the display just skips them
-
-    def latest_episode(self, actor: str) -> float | None:
-        """The last episode of an actor's envs (streams `<actor>` or `<actor>-<k>`)."""
-        returns = [r for who, r in self.episodes.items() if who == actor or who.startswith(f"{actor}-")]
-        return returns[-1] if returns else None
 
     def table(self, total_steps: int, services: list[Service]) -> Table:
         t = Table(title="spf up", show_header=False, expand=False)
@@ -204,7 +198,7 @@ class Dashboard:
                                        f"|pred|/|true| {L['future_mag_ratio']:.2f}  loss {L.get('aux_loss', 0):.3f}")
         by_name = {s.name: s for s in services}
         for actor, values in sorted(self.actors.items()):
-            ep = self.latest_episode(actor.removeprefix("actor-"))
+            ep = self.episodes.get(actor.removeprefix("actor-"))
             service = by_name.get(actor)
             if service is not None and not service.up:  # its last metrics are stale: say so instead
                 t.add_row(actor, service.state())

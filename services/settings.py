@@ -72,8 +72,6 @@ class ActorSettings(Section):
 
     id: str = Field("", description="Actor id (letters, digits, - and _); default: the host name.")
     batch: int = Field(64, ge=1, le=4096, description="Transitions per message.")
-    envs: int = Field(1, ge=1, le=256, description="Envs per actor process, stepped with one batched policy forward; "
-                                                   "env k is the wire stream <id>-<k> (just <id> for 1).")
     first_credit_timeout_s: float = Field(120.0, gt=0, description="Give up if no learner grants credit within this time.")
 
 

@@ -101,11 +101,8 @@ class EnvRunner:
         self.obs = np.asarray(obs, np.float32)
 
     def step(self, act_fn: ActFn) -> Step:
-        return self.step_action(*act_fn(self.obs))
-
-    def step_action(self, act: np.ndarray, logp: float) -> Step:
-        """Step with an action already chosen for `self.obs` (actors choose it for K envs in one batched forward)."""
         obs = self.obs
+        act, logp = act_fn(obs)
         next_obs, rew, terminated, truncated, _ = self.env.step(clip_action(act))
         next_obs = np.asarray(next_obs, np.float32)
         self._ret += float(rew)

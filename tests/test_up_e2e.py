@@ -135,37 +135,3 @@ def test_learner_reports_how_well_spf_predicts_the_real_future(run, tmp_path):
                           "future_cos_edge", "-o", str(png)], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert png.stat().st_size > 10_000
-
-
-def test_actor_with_4_envs_reaches_the_exact_budget_with_per_env_seqs(tmp_path):
-    """One actor process, 4 envs in one batched forward, PPO: each env is its own stream `0-<k>`."""
-    steps, run_id = 1200, "e2e-envs"
-    cmd = [sys.executable, "-m", "services.cli", "up", "--env", "Pendulum-v1", "--algo", "ppo", "--aux", "raw",
-           "--preset", "small", "--steps", str(steps), "--actors", "1", "--envs-per-actor", "4", "--run-id", run_id,
-           "--run-dir", str(tmp_path), "--set", "ppo.rollout_steps=400", "--set", "train.warmup_steps=0",
-           "--set", "train.eval_interval=100000", "--set", "train.eval_episodes=1"]
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
-    base = tmp_path / run_id
-    logs = {p.name: p.read_text()[-1500:] for p in (base / "logs").glob("*.log")}
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:] + str(logs)
-    extra = load_checkpoint(base / "checkpoints" / "latest.pt")["extra"]
-    assert extra["env_steps"] == steps
-    streams = [f"0-{k}" for k in range(4)]
-    per_env = {actor: (received, next_seq) for actor, (_, received, next_seq) in extra["actors"].items()}
-    assert set(per_env) == set(streams)
-    seqs: dict[str, list[int]] = {s: [] for s in streams}
-    rows: dict[str, int] = {s: 0 for s in streams}
-    episodes: dict[str, list[int]] = {s: [] for s in streams}
-    for channel, message in read_messages(next(base.glob("*.mcap"))):
-        _, stream, who = wire.parse_key(channel.topic)
-        if stream == "transitions":
-            batch = wire.decode(message.data, wire.TransitionBatch, run_id)
-            assert batch.header.sender == who
-            seqs[who].append(batch.header.seq)
-            rows[who] += batch.n
-            episodes[who] += batch.episode.tolist()
-    for s in streams:
-        assert sorted(seqs[s]) == list(range(len(seqs[s]))), f"gap or duplicate in env stream {s}'s seqs"
-        assert per_env[s] == (rows[s], len(seqs[s]))
-        assert episodes[s] == sorted(episodes[s]) and rows[s] > 200  # each env's own episodes, in order; all stepped
-    assert sum(rows.values()) == steps

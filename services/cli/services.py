@@ -155,13 +155,11 @@ def actor(config: Optional[str] = ConfigOpt, run_id: Optional[str] = RunIdOpt, c
           listen: list[str] = ListenOpt, mode: Optional[str] = ModeOpt, env: Optional[str] = SvcEnvOpt,
           algo: Optional[str] = SvcAlgoOpt, aux: Optional[str] = SvcAuxOpt, preset: Optional[str] = SvcPresetOpt,
           steps: Optional[int] = StepsOpt, seed: Optional[int] = SvcSeedOpt, ablation: list[str] = AblationOpt,
-          set_: list[str] = SetOpt, id: Optional[str] = typer.Option(None, "--id", help="Actor id (default: host name)."),
-          envs: Optional[int] = typer.Option(None, "--envs", min=1, help="Envs stepped together (one batched forward).")) -> None:
-    """An actor: steps its envs with the latest weights and streams transitions to the learner."""
+          set_: list[str] = SetOpt, id: Optional[str] = typer.Option(None, "--id", help="Actor id (default: host name).")) -> None:
+    """An actor: steps one env with the latest weights and streams transitions to the learner."""
     flags = service_flags(run_id, connect, listen, mode, env, algo, aux, preset, steps, seed, None, ablation, set_)
-    actor_flags = {k: v for k, v in {"id": id, "envs": envs}.items() if v is not None}
-    if actor_flags:
-        flags["actor"] = actor_flags
+    if id is not None:
+        flags["actor"] = {"id": id}
     cfg = settings_or_exit(config, flags)
     setup_logging()
     from services.actor.process import Actor
@@ -236,8 +234,6 @@ def up(config: Optional[str] = ConfigOpt, run_id: Optional[str] = RunIdOpt, env:
        steps: Optional[int] = StepsOpt, seed: Optional[int] = SvcSeedOpt, device: Optional[str] = SvcDeviceOpt,
        ablation: list[str] = AblationOpt, set_: list[str] = SetOpt,
        actors: int = typer.Option(2, "--actors", min=1, help="Number of actor processes."),
-       envs_per_actor: Optional[int] = typer.Option(None, "--envs-per-actor", min=1,
-                                                    help="Envs per actor process, one batched forward per step."),
        run_dir: str = typer.Option("runs", "--run-dir", help="Logs, MCAP files and checkpoints go under <run-dir>/<run-id>/."),
        resume: bool = typer.Option(False, "--resume", help="The learner continues from <run-dir>/<run-id>/checkpoints/latest.pt."),
        router: Optional[str] = typer.Option(None, "--router", help="Join this running Zenoh router (e.g. tcp/127.0.0.1:7447) "
@@ -254,8 +250,6 @@ def up(config: Optional[str] = ConfigOpt, run_id: Optional[str] = RunIdOpt, env:
     from services.launcher import Topology, place_run
 
     flags = service_flags(run_id, [], [], None, env, algo, aux, preset, steps, seed, device, ablation, set_)
-    if envs_per_actor is not None:
-        flags["actor"] = {"envs": envs_per_actor}
     cfg = settings_or_exit(config, flags)
     if tensorboard:
         from services.experiments.export import require_tensorboard
@@ -270,7 +264,7 @@ def up(config: Optional[str] = ConfigOpt, run_id: Optional[str] = RunIdOpt, env:
     console = Console()
     rc = cfg.agent.resolve()
     console.print(f"[bold]spf up[/] run {cfg.run_id}: {rc.train.env_id} {rc.algo}-{rc.aux.kind} preset={rc.preset} "
-                  f"steps={rc.train.total_steps} actors={actors}x{cfg.actor.envs} envs")
+                  f"steps={rc.train.total_steps} actors={actors}")
     if listen is not None:
         from services.protocol.bus import BusConfig
 
