@@ -67,7 +67,7 @@ def actor_rules(actor_id: str) -> list[dict]:
     k = wire.any_run_key
 
     def own(*stream: str) -> list[str]:
-        """The actor's key and its env streams' keys (``<id>-<k>`` with `actor.envs` > 1)."""
+        """The actor's key and the keys of env streams named ``<id>-<k>`` (an actor stepping several envs)."""
         key = k(*stream, actor_id)
         return [key, key + "-$*"]
 
