@@ -474,3 +474,16 @@ def test_first_grant_sets_the_first_seq_and_sent_steps(held):
     state.on_credits(credits_msg(3, 100, received_seq=held - 1, received_steps=held * 10))
     assert state.start() == held and state.sent_steps == held * 10
     assert state.resync() is None
+
+
+def test_publishing_epoch_weights_restarts_the_leases_so_waiting_for_them_never_lapses_a_grant():
+    ledger = CreditLedger(lease_s=10.0, budget=1000)
+    ledger.set_alive("a", True)
+    ledger.grant(100, now=0.0)
+    ledger.admit("a", batch("a", 0, 10), now=1.0)
+    ledger.grant(500, now=1.0)  # more than it has spent: outstanding
+    ledger.restart_leases(now=9.0)  # new PPO weights at t = 9: the actor waits for them until about then
+    ledger.grant(500, now=15.0)
+    assert ledger.lapsed == 0 and ledger.actors["a"].lapsed_grant is None
+    ledger.grant(500, now=20.0)  # 11 s after the restart, still nothing delivered: now it lapses
+    assert ledger.lapsed == 1

@@ -324,10 +324,10 @@ def test_soak_with_periodic_actor_kills(topology):
     print(f"soak: {duration:.0f} s, {kills} actor kills, {extra['env_steps']} env steps, "
           f"peak learner RSS {peak_rss:.0f} MB, duplicates {m.value('duplicates'):.0f}, gaps {m.value('gaps'):.0f}")
     assert kills >= 3
-    # Counted independently: the rows of every batch the test saw on the bus up to the learner's seqs are
-    # the steps it took plus those it refused (a killed actor's last batch can arrive after its credit was
-    # voided: refused and counted).
-    assert extra["env_steps"] + m.value("over_credit_steps") == tap.below(extra["actors"])
+    # Counted independently: the rows of every batch the test saw on the bus below the learner's expected
+    # seqs are exactly the steps it took (a refused batch - a killed actor's last one, arriving after its
+    # credit was voided - never moves the expected seq, so it is not below it).
+    assert extra["env_steps"] == tap.below(extra["actors"])
     assert m.value("duplicates") == 0 and m.value("gaps") == 0
     assert peak_rss < 1500, f"learner RSS {peak_rss:.0f} MB"
     from spf_core.agent import Agent

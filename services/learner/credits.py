@@ -180,6 +180,13 @@ class CreditLedger:
             return True
         return b.accepted_at is not None and now - b.accepted_at <= self.lease_s
 
+    def restart_leases(self, now: float) -> None:
+        """Every outstanding grant's lease runs from ``now`` (PPO: new epoch weights were just published,
+        and actors may not spend their grant before those arrive)."""
+        for b in self.actors.values():
+            if b.granted_at is not None and b.lapsed_grant is None:
+                b.granted_at = now
+
     def expire_leases(self, now: float) -> list[str]:
         """Void the grants sat on for ``lease_s`` without an accepted batch; returns those actors."""
         lapsed = []

@@ -349,6 +349,8 @@ class Learner:
         self.publish_weights()
         if self.rc.algo == "ppo":
             self.rollout_version = self.version
+            # A PPO grant is spent only with these weights: the wait for them is not sitting on credit.
+            self.ledger.restart_leases(time.monotonic())
 
     def metric_values(self, updates_per_s: float, inbox: bus.Inbox) -> dict[str, float]:
         values: dict[str, float] = {k: float(v) for k, v in self.core.metrics.items() if np.isfinite(v)}

@@ -111,6 +111,11 @@ def credits_key(run: str, actor: str) -> str:
     return f"{run_prefix(run)}/credits/{validate_id(actor, 'actor')}"
 
 
+def credits_wildcard(run: str) -> str:
+    """``spf/<run>/credits/*``: every actor's grants (a test's view of the learner's decisions)."""
+    return f"{run_prefix(run)}/credits/*"
+
+
 def episodes_key(run: str, actor: str) -> str:
     """``spf/<run>/episodes/<actor>``: one actor's finished episodes."""
     return f"{run_prefix(run)}/episodes/{validate_id(actor, 'actor')}"
