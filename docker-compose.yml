@@ -83,6 +83,8 @@ services:
     command: ["actor"]
     environment:
       <<: *spf-env
+      # Envs each replica steps together (one batched policy forward per step); each env streams as <id>-<k>.
+      SPF_ACTOR__ENVS: "${SPF_ACTOR__ENVS:-1}"
     restart: on-failure
 
   recorder:

@@ -1,11 +1,14 @@
-"""Actor env steps/s while publishing to a learner, against a bare loop with the same env and policy.
+"""One actor process's env steps/s for K envs per actor (`actor.envs`), against bare loops, in one run.
 
-The bare loop is `EnvRunner.step(policy.act)` in one process: no transport, no learning. The
-actor is a real `spf actor` process publishing to a real `spf learner` (ingesting, a credit
-window large enough never to throttle) through a Zenoh router; its rate is read from its own
-metrics messages once it acts with learned weights. Both run in this one invocation.
+The actor is a real `spf actor --envs K` process publishing to a real `spf learner` (ingesting, a
+credit window large enough never to throttle) through a Zenoh router; its rate is read from its own
+metrics messages once it acts with learned weights. Beside it, for the same K, in this process:
+  * the bare env loop: the K envs stepped with fixed random actions, no policy, no transport (the
+    ceiling the actor's batched policy forward and transport are measured against);
+  * the policy loop: `EnvRunner.step(policy.act)` on one env, one forward per step (what K = 1 pays).
+Targets (issue 10): K = 16 at least 3x the K = 1 actor, and at least 0.6x the bare loop of 16 envs.
 
-    python bench/actor.py [--env HalfCheetah-v5] [--aux spf] [--preset small] [--seconds 20]
+    python bench/actor.py [--env HalfCheetah-v5] [--aux spf] [--preset small] [--envs 1,4,16] [--seconds 20]
 """
 from __future__ import annotations
 
@@ -15,12 +18,13 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from services.protocol import bus, wire
 from services.settings import AgentRecipe
 from spf_core.agent import make_policy
-from spf_core.envs import EnvRunner, env_dims
+from spf_core.envs import EnvRunner, env_dims, make_env
 
 from topology import BenchTopology
 
@@ -40,7 +44,26 @@ def bare_loop_rate(recipe: AgentRecipe, seconds: float) -> float:
     return n / (time.perf_counter() - t0)
 
 
-def actor_rate(recipe: AgentRecipe, seconds: float, workdir: Path) -> float:
+def bare_envs_rate(env_id: str, k: int, seconds: float) -> float:
+    """Env steps/s of K envs stepped in turn with fixed random actions (no policy): the env's own cost."""
+    envs = [make_env(env_id) for _ in range(k)]
+    for i, e in enumerate(envs):
+        e.reset(seed=i)
+    acts = np.random.default_rng(0).uniform(-1, 1, (64, *envs[0].action_space.shape)).astype(np.float32)
+    n, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        for e in envs:
+            _, _, terminated, truncated, _ = e.step(acts[n % 64])
+            if terminated or truncated:
+                e.reset()
+            n += 1
+    rate = n / (time.perf_counter() - t0)
+    for e in envs:
+        e.close()
+    return rate
+
+
+def actor_rate(recipe: AgentRecipe, seconds: float, workdir: Path, envs: int = 1) -> float:
     env = {"SPF_AGENT__ENV": recipe.env, "SPF_AGENT__ALGO": recipe.algo, "SPF_AGENT__AUX": recipe.aux,
            "SPF_AGENT__PRESET": recipe.preset, "SPF_AGENT__STEPS": "100000000",
            # The learner ingests at a tiny update-to-data ratio: on a 2-core machine a training learner would take
@@ -61,7 +84,7 @@ def actor_rate(recipe: AgentRecipe, seconds: float, workdir: Path) -> float:
         session = topo.session()
         sub = bus.subscribe(session, wire.metrics_key("bench", "actor-0"), on_metrics)
         topo.start("learner", "learner")
-        topo.start("actor", "actor", "--id", "0")
+        topo.start("actor", "actor", "--id", "0", "--envs", str(envs))
         deadline = time.monotonic() + 120 + seconds
         while time.monotonic() < deadline:
             time.sleep(0.5)
@@ -84,18 +107,32 @@ def main() -> None:
     parser.add_argument("--algo", default="sac")
     parser.add_argument("--aux", default="spf")
     parser.add_argument("--preset", default="small")
+    parser.add_argument("--envs", default="1,4,16", help="K values (envs per actor), comma-separated")
     parser.add_argument("--seconds", type=float, default=20.0)
     args = parser.parse_args()
     recipe = AgentRecipe(env=args.env, algo=args.algo, aux=args.aux, preset=args.preset)
+    ks = [int(k) for k in args.envs.split(",")]
+    rows = []
     with tempfile.TemporaryDirectory(prefix="spf-bench-") as tmp:
-        bare_before = bare_loop_rate(recipe, args.seconds / 2)
-        actor = actor_rate(recipe, args.seconds, Path(tmp))
-        bare_after = bare_loop_rate(recipe, args.seconds / 2)
-    bare = (bare_before + bare_after) / 2
-    print(f"{args.env} {args.algo}-{args.aux} preset={args.preset}")
-    print(f"bare loop (env + policy, one process): {bare:8.0f} steps/s  (before {bare_before:.0f}, after {bare_after:.0f})")
-    print(f"spf actor publishing to a learner:      {actor:8.0f} steps/s")
-    print(f"actor / bare = {actor / bare:.3f}x")
+        policy_loop = bare_loop_rate(recipe, args.seconds / 4)
+        for k in ks:  # each actor between two bare measurements of its K, so drifting load hits both alike
+            before = bare_envs_rate(args.env, k, args.seconds / 4)
+            workdir = Path(tmp) / f"k{k}"
+            workdir.mkdir()
+            actor = actor_rate(recipe, args.seconds, workdir, envs=k)
+            after = bare_envs_rate(args.env, k, args.seconds / 4)
+            rows.append((k, actor, (before + after) / 2))
+    print(f"{args.env} {args.algo}-{args.aux} preset={args.preset}; one actor process, torch on 1 thread")
+    print(f"policy loop (1 env, one forward per step, no transport): {policy_loop:8.0f} steps/s")
+    print(f"{'K':>4} {'actor steps/s':>14} {'bare K envs':>12} {'actor/bare':>11} {'vs K=1 actor':>13}")
+    base = rows[0][1]
+    for k, actor, bare in rows:
+        print(f"{k:>4} {actor:>14.0f} {bare:>12.0f} {actor / bare:>10.2f}x {actor / base:>12.2f}x")
+    by_k = {k: (actor, bare) for k, actor, bare in rows}
+    if 1 in by_k and 16 in by_k:
+        speedup, of_bare = by_k[16][0] / by_k[1][0], by_k[16][0] / by_k[16][1]
+        print(f"targets: K=16 vs K=1 {speedup:.2f}x (>= 3x: {'met' if speedup >= 3 else 'NOT met'}); "
+              f"K=16 vs bare 16 envs {of_bare:.2f}x (>= 0.6x: {'met' if of_bare >= 0.6 else 'NOT met'})")
 
 
 if __name__ == "__main__":

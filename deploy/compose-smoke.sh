@@ -22,16 +22,19 @@
 #  6. Compose v2: `docker compose` if present, else the binary of Debian trixie's docker-compose
 #     package (apt-get download, as a CLI plugin in the cache); Compose v1: Debian 12's
 #     docker-compose, on a copy of docker-compose.yml without its top-level `name:` line (v1
-#     rejects it; `-p spf` names the project). The plain run uses v2, the auth run v1
-#     (SPF_SMOKE_COMPOSE_PLAIN / SPF_SMOKE_COMPOSE_AUTH = v2 or v1);
+#     rejects it; `-p spf` names the project). Both runs use v2 by default
+#     (SPF_SMOKE_COMPOSE_PLAIN / SPF_SMOKE_COMPOSE_AUTH = v2 or v1; the auth run needs v2, see 8.);
 #  7. run "plain": `up -d --scale actor=3`, then `--scale actor=4` while the run goes; waits for
 #     the learner to reach SPF_AGENT__STEPS and the actors and recorder to exit; checks from the
 #     host (deploy/compose_smoke_check.py) that the MCAP in ./runs holds every actor's transitions
 #     with seqs 0..n-1, that the learner's checkpoint counts the same, that the actor ids are the
 #     container host names; runs `spf inspect` and `spf reproduce` on it;
 #  8. run "auth": the same with deploy/docker-compose.auth.yml (deploy/zenoh-router-auth.json5,
-#     a credentials file made for the run, passwords from environment variables), and the
-#     services running as a non-root user (SPF_UID/SPF_GID) into a runs folder that user owns;
+#     credentials made for the run by `spf credentials --actors 4`, passwords from its env file), one
+#     service and identity per actor: `up -d` of actor-0..2, then actor-3 while the run goes; the actor
+#     ids are their logins' (0..3); the services run as a non-root user (SPF_UID/SPF_GID) into a runs
+#     folder that user owns. The override's `extends` names the base file, which Compose v1 rejects
+#     (its top-level `name:`), so this run needs Compose v2;
 #  9. on exit, success or not: `down` for its compose projects, and stops by pid what it started
 #     (the index server, dockerd and with it its containerd); prints the timings and the stand-ins.
 #
@@ -365,9 +368,12 @@ learner_log() { docker logs "$(cids learner)" 2>&1; }
 
 free_port() { python3 -c "import socket; s=socket.socket(); s.bind(('127.0.0.1', 0)); print(s.getsockname()[1])"; }
 
-# One run: $1 = name; EXTRA_FILES and the exported variables set by the caller.
+# One run: $1 = name; EXTRA_FILES and the exported variables set by the caller, and
+#   FIRST_UP / MORE_UP: the `compose up -d` arguments that start the run with 3 actors, then add a 4th while it goes;
+#   ACTOR_SERVICES: the compose services whose containers are actors;
+#   ACTOR_IDS: "hostname" (a scaled replica's id is its container's host name) or "login" (service actor-<id>).
 compose_run() {
-    local name=$1 t0 cid
+    local name=$1 t0 cid svc
     export SPF_RUN_ID="smoke-$name-$(date -u +%Y%m%d-%H%M%S)"
     export SPF_AGENT__ENV=$ENV_ID SPF_AGENT__STEPS=$STEPS SPF_AGENT__PRESET=small SPF_AGENT__SEED=0
     export SPF_ROUTER_PORT; SPF_ROUTER_PORT=$(free_port)   # host port of the router (7447 may be taken here)
@@ -375,22 +381,22 @@ compose_run() {
     compose config -q || die "compose config rejects the file"
     t0=$(date +%s)
     COMPOSE_STARTED=1
-    compose up -d --no-build --scale actor=3
-    say "[$name] up with 3 actors; waiting for the learner to see them"
+    compose up -d --no-build "${FIRST_UP[@]}"
+    say "[$name] up with 3 actors (${FIRST_UP[*]}); waiting for the learner to see them"
     for _ in $(seq 240); do
         [ "$(learner_log | grep -c 'learner: actor .* up')" -ge 3 ] && break; sleep 0.5
     done
     [ "$(learner_log | grep -c 'learner: actor .* up')" -ge 3 ] || { compose logs --tail 30; die "[$name] the learner did not see 3 actors"; }
-    say "[$name] 3 actors up after $(( $(date +%s) - t0 )) s; scaling to 4 while the run goes"
+    say "[$name] 3 actors up after $(( $(date +%s) - t0 )) s; adding a 4th while the run goes (${MORE_UP[*]})"
     local learner_before; learner_before=$(cids learner)
-    compose up -d --no-build --scale actor=4   # as deploy/README.md has it: nothing is recreated
-    [ "$(cids learner)" = "$learner_before" ] || die "[$name] scaling up recreated the learner"
+    compose up -d --no-build "${MORE_UP[@]}"   # as deploy/README.md has it: nothing is recreated
+    [ "$(cids learner)" = "$learner_before" ] || die "[$name] adding an actor recreated the learner"
     for _ in $(seq 240); do
         [ "$(learner_log | grep -c 'learner: actor .* up')" -ge 4 ] && break; sleep 0.5
     done
     say "[$name] learner saw $(learner_log | grep -c 'learner: actor .* up') actors; waiting for the budget ($STEPS steps)"
     timeout "$RUN_TIMEOUT" docker wait "$(cids learner)" >/dev/null || { compose logs --tail 30; die "[$name] learner did not finish in $RUN_TIMEOUT s"; }
-    for cid in $(cids recorder) $(cids actor); do
+    for cid in $(cids recorder) $(for svc in $ACTOR_SERVICES; do cids "$svc"; done); do
         timeout 120 docker wait "$cid" >/dev/null || { compose logs --tail 30; die "[$name] $cid did not exit after the learner's stop"; }
     done
     local elapsed=$(( $(date +%s) - t0 ))
@@ -398,13 +404,17 @@ compose_run() {
     compose logs --no-color >"$TMP/$name/compose.log" 2>&1
     cp "$TMP/$name/compose.log" "$runs/logs/$SPF_RUN_ID.compose.log"
     local bad=0 ids=()
-    for svc in learner recorder actor; do
+    for svc in learner recorder $ACTOR_SERVICES; do
         for cid in $(cids "$svc"); do
             local state
             state=$(docker inspect --format '{{.Name}} host={{.Config.Hostname}} exit={{.State.ExitCode}} restarts={{.RestartCount}}' "$cid")
             say "[$name]   $svc ${state#/}"
             case "$state" in *" exit=0 "*) ;; *) bad=1 ;; esac
-            [ "$svc" = actor ] && ids+=("$(docker inspect --format '{{.Config.Hostname}}' "$cid")")
+            case "$svc:$ACTOR_IDS" in
+                learner:*|recorder:*) ;;
+                *:hostname) ids+=("$(docker inspect --format '{{.Config.Hostname}}' "$cid")") ;;
+                *:login) ids+=("${svc#actor-}") ;;
+            esac
         done
     done
     [ "$bad" = 0 ] || { tail -60 "$TMP/$name/compose.log"; die "[$name] a service did not exit 0"; }
@@ -434,26 +444,29 @@ for run in $RUNS; do
             phase_start "compose run: plain router config"
             EXTRA_FILES=()
             unset SPF_UID SPF_GID SPF_RUNS_DIR
+            FIRST_UP=(--scale actor=3); MORE_UP=(--scale actor=4); ACTOR_SERVICES=actor; ACTOR_IDS=hostname
             use_compose "${SPF_SMOKE_COMPOSE_PLAIN:-v2}"
             compose_run plain
             phase_end ;;
         auth)
-            phase_start "compose run: auth router config, services as uid $AUTH_UID"
-            # A credentials file for this run only (never deploy/credentials.txt, which may be yours).
-            creds=$TMP/credentials.txt
-            export SPF_LEARNER_PASSWORD SPF_RECORDER_PASSWORD SPF_ACTOR_PASSWORD
-            SPF_LEARNER_PASSWORD=$(python3 -c "import secrets; print(secrets.token_hex(12))")
-            SPF_RECORDER_PASSWORD=$(python3 -c "import secrets; print(secrets.token_hex(12))")
-            SPF_ACTOR_PASSWORD=$(python3 -c "import secrets; print(secrets.token_hex(12))")
-            printf 'learner:%s\nrecorder:%s\nactor:%s\n' "$SPF_LEARNER_PASSWORD" "$SPF_RECORDER_PASSWORD" \
-                "$SPF_ACTOR_PASSWORD" >"$creds"
-            chmod 644 "$creds"   # read by the router container's user
-            export SPF_CREDENTIALS_FILE=$creds
+            phase_start "compose run: auth router config, one identity per actor, services as uid $AUTH_UID"
+            # Credentials for this run only (never deploy/credentials.txt, which may be yours), made by the
+            # command deploy/README.md gives; the override under test is the committed deploy/docker-compose.auth.yml.
+            "${SPF_CLI[@]}" credentials --actors 4 --out "$TMP/auth" >/dev/null || die "spf credentials failed"
+            cmp -s "$TMP/auth/docker-compose.auth.yml" "$REPO/deploy/docker-compose.auth.yml" \
+                || die "deploy/docker-compose.auth.yml is not what spf credentials --actors 4 writes"
+            set -a; . "$TMP/auth/credentials.env"; set +a   # SPF_<USER>_PASSWORD, as --env-file would give them
+            chmod 644 "$TMP/auth/credentials.txt"   # read by the router container's user
+            export SPF_CREDENTIALS_FILE=$TMP/auth/credentials.txt
             export SPF_UID=$AUTH_UID SPF_GID=$AUTH_UID
             export SPF_RUNS_DIR=$REPO/runs/compose-smoke-uid$AUTH_UID
             mkdir -p "$SPF_RUNS_DIR" && chown "$AUTH_UID:$AUTH_UID" "$SPF_RUNS_DIR"
             EXTRA_FILES=("$REPO/deploy/docker-compose.auth.yml")
-            use_compose "${SPF_SMOKE_COMPOSE_AUTH:-v1}"
+            FIRST_UP=(router recorder learner actor-0 actor-1 actor-2); MORE_UP=(actor-3)
+            ACTOR_SERVICES="actor-0 actor-1 actor-2 actor-3"; ACTOR_IDS=login
+            # extends.file in the override is project-relative; Compose v1 would read the base file with its
+            # top-level name: (which it rejects), so this run needs Compose v2.
+            use_compose "${SPF_SMOKE_COMPOSE_AUTH:-v2}"
             compose_run auth
             phase_end ;;
         *) die "unknown run $run (SPF_SMOKE_RUNS: plain, auth)" ;;

@@ -186,6 +186,11 @@ class Dashboard:
         except wire.WireError:
             pass  # the services count bad messages; the display just skips them
 
+    def last_episode(self, actor_id: str) -> float | None:
+        """The return of an episode this actor finished lately, on any of its envs (streams <id>-<k>)."""
+        rets = [r for who, r in self.episodes.items() if who == actor_id or who.startswith(actor_id + "-")]
+        return rets[-1] if rets else None
+
     def table(self, total_steps: int, services: list[Service]) -> Table:
         t = Table(title="spf up", show_header=False, expand=False)
         L = self.learner
@@ -198,7 +203,7 @@ class Dashboard:
                                        f"|pred|/|true| {L['future_mag_ratio']:.2f}  loss {L.get('aux_loss', 0):.3f}")
         by_name = {s.name: s for s in services}
         for actor, values in sorted(self.actors.items()):
-            ep = self.episodes.get(actor.removeprefix("actor-"))
+            ep = self.last_episode(actor.removeprefix("actor-"))
             service = by_name.get(actor)
             if service is not None and not service.up:  # its last metrics are stale: say so instead
                 t.add_row(actor, service.state())

@@ -60,7 +60,7 @@ class LearnerSettings(Section):
     checkpoint_per_run: bool = Field(True, description="Off: checkpoints go to <checkpoint_dir>/latest.pt (spf up: runs/<run>/checkpoints/).")
     resume: bool = Field(False, description="Continue from the latest checkpoint of this run id.")
     free_running: bool = Field(False, description="SAC: update as fast as possible instead of the paper's update-to-data ratio.")
-    credit_window: int = Field(256, ge=1, description="Env steps actors may run ahead of the learner's updates, per actor.")
+    credit_window: int = Field(256, ge=1, description="Env steps actors may run ahead of the learner's updates, per env stream (an actor with K envs runs K windows ahead: lower it for many envs).")
     first_grant: int = Field(64, ge=1, description="The most env steps a new actor id is granted before it delivered a batch.")
     lease_s: float = Field(10.0, gt=0, description="A grant unused this long without an accepted batch lapses (re-granted to others).")
     metrics_interval_s: float = Field(1.0, gt=0, description="Seconds between metrics messages.")
@@ -71,7 +71,9 @@ class ActorSettings(Section):
     """An actor process."""
 
     id: str = Field("", description="Actor id (letters, digits, - and _); default: the host name.")
-    batch: int = Field(64, ge=1, le=4096, description="Transitions per message.")
+    batch: int = Field(64, ge=1, le=4096, description="Transitions per message (per env).")
+    envs: int = Field(1, ge=1, le=256, description="Envs this actor steps together, one batched policy forward per "
+                                                   "step; each env streams as <id>-<k> (as <id> when 1).")
     first_credit_timeout_s: float = Field(120.0, gt=0, description="Give up if no learner grants credit within this time.")
 
 

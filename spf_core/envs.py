@@ -101,8 +101,12 @@ class EnvRunner:
         self.obs = np.asarray(obs, np.float32)
 
     def step(self, act_fn: ActFn) -> Step:
+        act, logp = act_fn(self.obs)
+        return self.step_with(act, logp)
+
+    def step_with(self, act: np.ndarray, logp: float) -> Step:
+        """Step with an action chosen for ``self.obs`` elsewhere (an actor's batched forward over its envs)."""
         obs = self.obs
-        act, logp = act_fn(obs)
         next_obs, rew, terminated, truncated, _ = self.env.step(clip_action(act))
         next_obs = np.asarray(next_obs, np.float32)
         self._ret += float(rew)

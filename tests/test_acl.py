@@ -161,3 +161,25 @@ def test_the_deploy_config_is_the_generated_one_for_the_example_credentials():
     ids = [u.removeprefix(acl.ACTOR_USER_PREFIX) for u in users if u.startswith(acl.ACTOR_USER_PREFIX)]
     assert users == ["learner", "recorder", *(acl.actor_user(a) for a in ids)]
     assert (deploy / "zenoh-router-auth.json5").read_text() == acl.router_config(ids)
+
+
+def test_the_deploy_compose_override_is_the_generated_one_for_the_example_compose_actors():
+    """deploy/docker-compose.auth.yml is `spf credentials --actors 4`' override: one service and login per actor."""
+    from pathlib import Path
+
+    from services import compose_auth
+
+    deploy = Path(__file__).resolve().parents[1] / "deploy"
+    text = (deploy / "docker-compose.auth.yml").read_text()
+    assert text == compose_auth.compose_override(["0", "1", "2", "3"])
+    for a in "0123":
+        assert f"  actor-{a}:\n" in text and f"SPF_BUS__USER: actor-{a}\n" in text and f"SPF_ACTOR_{a}_PASSWORD" in text
+
+
+def test_password_variables_name_the_user_and_refuse_a_clash():
+    from services import compose_auth
+
+    assert compose_auth.password_variable("actor-gpu-box-1") == "SPF_ACTOR_GPU_BOX_1_PASSWORD"
+    assert compose_auth.env_file("learner:a-b\nactor-0:x:y\n") == "SPF_LEARNER_PASSWORD=a-b\nSPF_ACTOR_0_PASSWORD=x:y\n"
+    with pytest.raises(ValueError, match="share the variable"):
+        compose_auth.compose_override(["a-b", "a_b"])

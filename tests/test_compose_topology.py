@@ -35,6 +35,7 @@ import pytest
 import yaml
 import zenoh
 
+from services import compose_auth
 from tests.topology import free_port
 
 REPO = Path(__file__).resolve().parents[1]
@@ -43,6 +44,7 @@ COMPOSE_FILE = REPO / "docker-compose.yml"
 GPU_OVERRIDE = REPO / "deploy" / "docker-compose.gpu.yml"
 ROUTER_CONFIG = REPO / "deploy" / "zenoh-router.json5"
 AUTH_ROUTER_CONFIG = REPO / "deploy" / "zenoh-router-auth.json5"
+AUTH_OVERRIDE = REPO / "deploy" / "docker-compose.auth.yml"
 CREDENTIALS_EXAMPLE = REPO / "deploy" / "credentials.txt.example"
 SPF_SERVICES = ("learner", "actor", "recorder")
 TEST_STEPS = 1500
@@ -59,11 +61,11 @@ def load_yaml(path: Path):
     return yaml.safe_load(path.read_text())
 
 
-_INTERPOLATION = re.compile(r"\$\$|\$\{([A-Za-z_][A-Za-z0-9_]*)(?:(:?-)([^}]*))?\}|\$([A-Za-z_][A-Za-z0-9_]*)")
+_INTERPOLATION = re.compile(r"\$\$|\$\{([A-Za-z_][A-Za-z0-9_]*)(?:(:?[-?])([^}]*))?\}|\$([A-Za-z_][A-Za-z0-9_]*)")
 
 
 def interpolate(value, variables: dict[str, str]):
-    """Compose's ${VAR}, ${VAR:-default}, ${VAR-default}, $VAR and $$, applied to every string."""
+    """Compose's ${VAR}, ${VAR:-default}, ${VAR-default}, ${VAR:?error}, $VAR and $$, applied to every string."""
     if isinstance(value, dict):
         return {k: interpolate(v, variables) for k, v in value.items()}
     if isinstance(value, list):
@@ -79,6 +81,8 @@ def interpolate(value, variables: dict[str, str]):
             return variables.get(name) or match.group(3)
         if match.group(2) == "-":
             return variables.get(name, match.group(3))
+        if match.group(2) in (":?", "?") and not variables.get(name):
+            raise KeyError(f"compose would refuse to start: {match.group(3)}")
         return variables.get(name, "")
 
     return _INTERPOLATION.sub(substitute, value)
@@ -440,18 +444,23 @@ def test_compose_topology_runs_as_local_processes(compose, tmp_path):
 @pytest.mark.slow
 @pytest.mark.timeout(240)
 def test_compose_topology_runs_under_the_auth_router_config(compose, tmp_path):
-    """deploy/zenoh-router-auth.json5: every service logs in, and the ACL lets the whole run through."""
+    """deploy/docker-compose.auth.yml over deploy/zenoh-router-auth.json5: every service logs in with the user and
+    password variable the override gives it (the passwords from `spf credentials`' env file), actor 1 as its own
+    service `actor-1` extending the base file's `actor`, and the ACL lets the whole run through."""
     port = free_port()
     runs, logs = tmp_path / "runs", tmp_path / "service-logs"
     credentials = tmp_path / "credentials.txt"
     credentials.write_text(CREDENTIALS_EXAMPLE.read_text())
-    passwords = dict(line.split(":", 1) for line in credentials.read_text().split())
+    variables = dict(line.split("=", 1) for line in compose_auth.env_file(credentials.read_text()).split())
+    override = interpolate(load_yaml(AUTH_OVERRIDE), variables)["services"]
+    with pytest.raises(KeyError, match="SPF_ACTOR_1_PASSWORD"):  # a missing password stops compose, as it should
+        interpolate(load_yaml(AUTH_OVERRIDE), {k: v for k, v in variables.items() if k != "SPF_ACTOR_1_PASSWORD"})
+    assert override["actor"]["profiles"] == ["scaled"], "the scaled actor has no login: it must not start under auth"
+    assert override["actor-1"]["extends"] == {"file": "docker-compose.yml", "service": "actor"}
+    assert (REPO / override["actor-1"]["extends"]["file"]).resolve() == COMPOSE_FILE.resolve()  # project-relative
     endpoint = f"tcp/127.0.0.1:{port}"
     config = router_config_on(tmp_path, endpoint, AUTH_ROUTER_CONFIG,
                               transport__auth__usrpwd__dictionary_file=str(credentials))
-
-    def login(user: str) -> dict[str, str]:
-        return {"SPF_BUS__USER": user, "SPF_BUS__PASSWORD": passwords[user]}
 
     services: list[Service] = []
     try:
@@ -459,12 +468,12 @@ def test_compose_topology_runs_under_the_auth_router_config(compose, tmp_path):
                                base_env(), logs)
         services.append(router)
         wait_for_port("127.0.0.1", port, 20, router)
-        for name, user, replica in (("recorder", "recorder", None), ("learner", "learner", None),
-                                    ("actor", "actor-1", 1)):
-            env = {**service_env(compose, name, port, runs, replica=replica), **login(user)}
+        for name, base, replica in (("recorder", "recorder", None), ("learner", "learner", None),
+                                    ("actor-1", "actor", 1)):
+            env = {**service_env(compose, base, port, runs, replica=replica), **environment(override[name])}
             if replica is not None:  # one identity per actor: its id is its login's (actor-<id>)
                 env.pop("SPF_ACTOR__ID")
-            services.append(start_service(name, [SPF, *compose["services"][name]["command"]], env, logs))
+            services.append(start_service(name, [SPF, *compose["services"][base]["command"]], env, logs))
         recorder, learner, actor = services[1:]
         wait_exit([learner], timeout=150)
         wait_exit([actor, recorder], timeout=30)

@@ -122,27 +122,36 @@ def topology(tmp_path, request):
 
 @pytest.mark.parametrize("topology", [5000], indirect=True)
 def test_actor_sigkill_then_restart_with_same_id(topology):
+    """Actors stepping several envs (actor 0: 2, actor 1: 3; each env streams as <id>-<k>): actor 1 is
+    SIGKILLed, actor 0 goes on alone, a new actor 1 continues every env stream's seqs and counts."""
     session = topology.session()
     try:
-        m = start_training(topology, session)
-        assert wait_until(lambda: m.reached("env_steps", 1500) and m.equals("actors_alive", 2), 120), topology.log("learner")
+        m = MetricsTap(session)
+        topology.start("learner", "learner")
+        topology.start("actor-0", "actor", "--id", "0", "--envs", "2")
+        topology.start("actor-1", "actor", "--id", "1", "--envs", "3")
+        assert wait_until(lambda: m.reached("env_steps", 1500) and m.equals("actors_alive", 5), 120), topology.log("learner")
         topology.procs["actor-1"].send_signal(signal.SIGKILL)
         topology.procs["actor-1"].wait(10)
-        assert wait_until(lambda: m.equals("actors_alive", 1), 30), "liveliness did not report the killed actor"
+        assert wait_until(lambda: m.equals("actors_alive", 2), 30), "liveliness did not report the killed actor's envs"
+        # The learner paces the actors (1:1): the dead actor's three env streams had run ahead by their credit
+        # windows (learner.credit_window per env stream), so the survivor waits for the updates to catch up first.
         at_kill = m.value("env_steps")
-        assert wait_until(lambda: m.reached("env_steps", at_kill + 300), 60), "training stopped with one actor gone"
-        topology.start("actor-1b", "actor", "--id", "1")
+        assert wait_until(lambda: m.reached("env_steps", at_kill + 300), 180), "training stopped with one actor gone"
+        topology.start("actor-1b", "actor", "--id", "1", "--envs", "3")
         assert topology.wait("learner", 240) == 0, topology.log("learner")
         assert topology.wait("actor-0", 30) == 0 and topology.wait("actor-1b", 30) == 0
-        assert "actor 1 gone" in topology.log("learner")
+        assert "actor 1-2 gone" in topology.log("learner")
         assert m.value("duplicates") == 0 and m.value("env_steps") == 5000
         extra = load_checkpoint(topology.tmp / "ckpt" / RUN / "latest.pt")["extra"]
         assert extra["env_steps"] == 5000
-        assert extra["actors"]["1"][1] > 0 and extra["actors"]["0"][1] > 0
+        lanes = {"0": ["0-0", "0-1"], "1": ["1-0", "1-1", "1-2"]}
+        assert sorted(extra["actors"]) == sorted(lanes["0"] + lanes["1"])
+        assert all(extra["actors"][lane][1] > 0 for lane in extra["actors"]), extra["actors"]
         # The actors' own counts: the survivor sent what the learner holds from it; the restarted one
-        # continued the learner's count of id 1 (its sent steps start from the learner's received steps).
-        assert sent_steps_logged(topology.log("actor-0")) == extra["actors"]["0"][1]
-        assert sent_steps_logged(topology.log("actor-1b")) == extra["actors"]["1"][1]
+        # continued the learner's count of its env streams (their sent steps start from the learner's).
+        assert sent_steps_logged(topology.log("actor-0")) == sum(extra["actors"][k][1] for k in lanes["0"])
+        assert sent_steps_logged(topology.log("actor-1b")) == sum(extra["actors"][k][1] for k in lanes["1"])
         assert "learner (re)joined" not in topology.log("actor-1b")  # a plain rejoin, not a learner restart
     finally:
         session.close()

@@ -1,9 +1,14 @@
-"""The actor process: step one env with the latest weights, send what the learner's credits allow.
+"""The actor process: step its envs with the latest weights, send what the learner's credits allow.
+
+An actor steps `actor.envs` environments together, with ONE batched policy forward per step. Each env
+is an `EnvLane` with its own stream id (the actor's id with one env, ``<id>-<k>`` with several), seed,
+credit state, transition seqs, batches and episodes: to the learner every lane is an actor of its own,
+so its exact step count, credits, episode links and reproduction do not depend on K.
 
 The decisions (what may be stepped and sent, when to wait, which weights to take, how to resync
-with a new learner) are `credits.CreditState`'s; this module holds it under a lock shared with
-Zenoh's callback thread and wires it to the env and the bus. Until the first weights arrive the
-actor samples uniformly in [-1, 1] (the warm-up policy, version -1).
+with a new learner) are `credits.CreditState`'s, one per lane; this module holds them under a lock
+shared with Zenoh's callback thread and wires them to the envs and the bus. Until the first weights
+arrive the actor samples uniformly in [-1, 1] (the warm-up policy, version -1).
 """
 from __future__ import annotations
 
@@ -31,42 +36,105 @@ FIRST_WEIGHTS_WAIT_S = 0.2   # wait this long for the grant's weights to arrive 
 FETCH_WEIGHTS_AFTER_S = 1.0  # ... and after this long without them, ask the learner's queryable (a lost put)
 
 
+def lane_ids(actor_id: str, envs: int) -> list[str]:
+    """The stream ids of an actor's envs: its own id for one env, ``<id>-0 .. <id>-<K-1>`` for several."""
+    return [actor_id] if envs == 1 else [f"{actor_id}-{k}" for k in range(envs)]
+
+
+class EnvLane:
+    """One env of an actor and everything per env: id, seed, credits, seqs, the batch being collected."""
+
+    def __init__(self, actor: "Actor", lane_id: str, seed: int):
+        self.actor, self.id, self.seed = actor, lane_id, seed
+        self.credits = CreditState()
+        self.random_policy = uniform_policy(np.random.default_rng(seed), actor.act_dim)
+        self.runner: EnvRunner | None = None
+        self.sender: BatchSender | None = None
+        self.episodes = None
+        self.stamp_ep = wire.Stamper(actor.run_id, lane_id)
+
+    @property
+    def started(self) -> bool:
+        return self.sender is not None
+
+    @property
+    def buffered(self) -> int:
+        return len(self.sender.rows) if self.sender is not None else 0
+
+    def open(self, session) -> None:
+        run = self.actor.run_id
+        self.publisher = bus.data_publisher(session, wire.transitions_key(run, self.id))
+        self.episodes = bus.data_publisher(session, wire.episodes_key(run, self.id))
+        self.runner = EnvRunner(self.actor.run_cfg.train.env_id, self.seed)
+
+    def start_if_granted(self) -> None:
+        """At this lane's first grant: continue the learner's counts of its steps and seqs."""
+        if self.started or not self.credits.has_grant:
+            return
+        self.sender = BatchSender(self, self.publisher, self.credits.start())
+
+    def resync_if_new_learner(self) -> None:
+        """A new learner took over: its counts of this lane's steps and seqs are the truth from now on
+        (continue at its seq: what it never got is lost, not a gap)."""
+        if not self.started:
+            return
+        lost = self.credits.resync()
+        if lost is None:
+            return
+        seq = self.credits.grant.received_seq
+        self.sender.stamp = wire.Stamper(self.actor.run_id, self.id, start_seq=seq + 1)
+        log.info("actor %s: learner (re)joined holding %d of our steps up to seq %d; %d sent steps lost",
+                 self.id, self.credits.sent_steps, seq, lost)
+
+    def record(self, s: Step) -> None:
+        self.sender.rows.append(s)
+        if s.episode_return is not None:
+            self.episodes.put(wire.encode(wire.Episode(self.stamp_ep(), ret=s.episode_return, length=s.episode_length,
+                                                       policy_version=self.actor.version,
+                                                       env_steps=self.runner.steps)))
+
+    def flush(self) -> None:
+        if self.buffered:
+            self.sender.flush(self.runner.steps)
+
+
 class Actor:
     def __init__(self, cfg: ServiceConfig):
         torch.set_num_threads(1)
         self.cfg = cfg
         self.run_cfg = cfg.agent.resolve()
         self.run_id, self.id = cfg.run_id, wire.validate_id(cfg.actor_id(), "actor id")
-        self.seed = cfg.actor_seed(self.id)
         self.obs_dim, self.act_dim = env_dims(self.run_cfg.train.env_id)
         self.policy = make_policy(self.run_cfg, self.obs_dim, self.act_dim).eval()
-        self.random_policy = uniform_policy(np.random.default_rng(self.seed), self.act_dim)
-        torch.manual_seed(self.seed)
+        self.lanes = [EnvLane(self, i, cfg.actor_seed(i)) for i in lane_ids(self.id, cfg.actor.envs)]
+        self.by_id = {lane.id: lane for lane in self.lanes}
+        torch.manual_seed(cfg.actor_seed(self.id))
         self.rejects = wire.RejectCounter(log)
-        self.credits = CreditState()
-        self.changed = threading.Condition()  # guards `credits`; notified on every grant, loss of learner, stop
+        self.changed = threading.Condition()  # guards every lane's credits; notified on grants, loss of learner, stop
         self.stop = threading.Event()
         self.weights = WeightsSlot(policy_shapes(self.policy), self.obs_dim, self.act_dim)
+        self.version = -1  # the weights the policy holds (-1: the uniform warm-up policy)
         self.messages_sent = 0
 
     @property
-    def version(self) -> int:
-        return self.credits.version
+    def sent_steps(self) -> int:
+        return sum(lane.credits.sent_steps for lane in self.lanes)
 
     @property
-    def sent_steps(self) -> int:
-        return self.credits.sent_steps
+    def env_steps(self) -> int:
+        return sum(lane.runner.steps for lane in self.lanes if lane.runner is not None)
 
     # bus callbacks (Zenoh's thread: keep them short)
     def on_credits(self, key: str, payload: bytes) -> None:
         msg = self.rejects.decode(key, payload, wire.Credits, self.run_id)
-        if msg is None or msg.actor != self.id:
+        lane = self.by_id.get(msg.actor) if msg is not None else None
+        if lane is None:
             return
         with self.changed:
-            new_learner = self.credits.on_credits(msg)
+            new_learner = lane.credits.on_credits(msg)
             self.changed.notify_all()
         if new_learner:
-            log.warning("actor %s: a new learner took over (its credit seq restarted); resyncing", self.id)
+            log.warning("actor %s: a new learner took over (its credit seq restarted); resyncing", lane.id)
 
     def on_weights(self, key: str, payload: bytes) -> None:
         """Every weights message is checked as it arrives (so each bad one is counted); the newest good one waits."""
@@ -82,7 +150,8 @@ class Actor:
         if not alive:
             log.warning("actor %s: the learner is gone; pausing until a learner grants credit again", self.id)
             with self.changed:
-                self.credits.learner_gone()
+                for lane in self.lanes:
+                    lane.credits.learner_gone()
                 self.changed.notify_all()
 
     def on_control(self, key: str, payload: bytes) -> None:
@@ -98,15 +167,18 @@ class Actor:
 
     # weights
     def apply_latest_weights(self) -> None:
+        """Copy the newest waiting weights if some lane takes them; every lane then holds that version (one policy)."""
         msg = self.weights.take()
         if msg is None:
             return
         with self.changed:
-            if not self.credits.accepts_weights(msg.version):
+            if not any(lane.credits.accepts_weights(msg.version) for lane in self.lanes):
                 return
         copy_weights(self.policy, msg)  # checked on arrival (on_weights)
         with self.changed:
-            self.credits.adopt_weights(msg.version)
+            for lane in self.lanes:
+                lane.credits.adopt_weights(msg.version)
+            self.version = msg.version
 
     def await_weights(self, session, since: float) -> None:
         """Wait briefly for the grant's weights; after a while, ask the learner's queryable (a lost put)."""
@@ -115,11 +187,12 @@ class Actor:
             if latest is not None:
                 self.on_weights(wire.weights_key(self.run_id), latest)
 
-    def act(self, obs: np.ndarray) -> tuple[np.ndarray, float]:
+    def act(self, lanes: list[EnvLane]) -> tuple[np.ndarray, np.ndarray]:
+        """Actions and log-probs for these lanes' observations: one batched forward (or the warm-up policy)."""
         if self.version < 0:
-            return self.random_policy(obs)
-        a, logp = self.policy.act(obs)
-        return a, float(logp)
+            drawn = [lane.random_policy(lane.runner.obs) for lane in lanes]
+            return np.stack([a for a, _ in drawn]), np.array([lp for _, lp in drawn], np.float32)
+        return self.policy.act(np.stack([lane.runner.obs for lane in lanes]))
 
     # main loop
     def run(self) -> int:
@@ -128,12 +201,12 @@ class Actor:
             return self._run(session)
 
     def _run(self, session) -> int:
-        run, me = self.run_id, self.id
-        subs = [bus.subscribe(session, wire.credits_key(run, me), self.on_credits),
-                bus.subscribe(session, wire.weights_key(run), self.on_weights),
-                bus.subscribe(session, wire.control_key(run), self.on_control),
-                bus.watch_alive(session, wire.alive_key(run, "learner", "learner"), self.on_learner_alive)]
-        token = bus.declare_alive(session, wire.alive_key(run, "actor", me))
+        run = self.run_id
+        subs = [bus.subscribe(session, wire.credits_key(run, lane.id), self.on_credits) for lane in self.lanes]
+        subs += [bus.subscribe(session, wire.weights_key(run), self.on_weights),
+                 bus.subscribe(session, wire.control_key(run), self.on_control),
+                 bus.watch_alive(session, wire.alive_key(run, "learner", "learner"), self.on_learner_alive)]
+        tokens = [bus.declare_alive(session, wire.alive_key(run, "actor", lane.id)) for lane in self.lanes]
         try:
             latest = bus.fetch_latest(session, wire.weights_key(run), timeout=2.0)
             if latest is not None:
@@ -141,14 +214,13 @@ class Actor:
             if not self.wait_first_credit():
                 if self.stop.is_set():
                     return 0
-                log.error("actor %s: no learner granted credit within %.0f s on run %s", me,
+                log.error("actor %s: no learner granted credit within %.0f s on run %s", self.id,
                           self.cfg.actor.first_credit_timeout_s, run)
                 return ExitCode.NO_CREDIT
-            with self.changed:
-                first_seq = self.credits.start()
-            self.collect(session, first_seq)
+            self.collect(session)
         finally:
-            token.undeclare()
+            for token in tokens:
+                token.undeclare()
             for sub in subs:
                 sub.undeclare()
         return 0
@@ -156,71 +228,64 @@ class Actor:
     def wait_first_credit(self) -> bool:
         deadline = time.monotonic() + self.cfg.actor.first_credit_timeout_s
         with self.changed:
-            return self.changed.wait_for(lambda: self.credits.has_grant or self.stop.is_set(),
+            return self.changed.wait_for(lambda: any(lane.credits.has_grant for lane in self.lanes) or self.stop.is_set(),
                                          timeout=max(deadline - time.monotonic(), 0.0)) and not self.stop.is_set()
 
-    def collect(self, session, first_seq: int) -> None:
-        """Step the env and send batches until stopped, as the credit state allows."""
-        run, me = self.run_id, self.id
-        sender = BatchSender(self, bus.data_publisher(session, wire.transitions_key(run, me)), first_seq)
-        episodes = bus.data_publisher(session, wire.episodes_key(run, me))
-        stamp_ep = wire.Stamper(run, me)
-        metrics = ActorMetrics(self, bus.data_publisher(session, wire.metrics_key(run, f"actor-{me}")))
-        runner = EnvRunner(self.run_cfg.train.env_id, self.seed)
+    def collect(self, session) -> None:
+        """Step the envs and send batches until stopped, as each lane's credit state allows."""
+        for lane in self.lanes:
+            lane.open(session)
+        metrics = ActorMetrics(self, bus.data_publisher(session, wire.metrics_key(self.run_id, f"actor-{self.id}")))
         waiting_since = time.monotonic()
         try:
             while not self.stop.is_set():
-                if self.resync_if_new_learner():  # continue at the new learner's seq: what it never got is lost,
-                    sender.stamp = wire.Stamper(run, me, start_seq=self.credits.grant.received_seq + 1)  # not a gap
-                if self.weights.pending and sender.rows:
-                    sender.flush(runner.steps)  # a batch is collected by one policy version (PPO's staleness check)
+                with self.changed:
+                    for lane in self.lanes:
+                        lane.start_if_granted()
+                        lane.resync_if_new_learner()
+                if self.weights.pending:
+                    for lane in self.lanes:  # a batch is collected by one policy version (PPO's staleness check)
+                        lane.flush()
                 self.apply_latest_weights()
                 with self.changed:
-                    buffered = len(sender.rows)
-                    ready = self.credits.holds_required_weights
-                    step = self.credits.may_step(buffered)
-                    out_of_credit = self.credits.out_of_credit(buffered)
-                if ready:
+                    live = [lane for lane in self.lanes if lane.started]
+                    stepping = [lane for lane in live if lane.credits.may_step(lane.buffered)]
+                    unready = [lane for lane in live if not lane.credits.holds_required_weights
+                               and not lane.credits.out_of_credit(lane.buffered)]
+                if not unready:
                     waiting_since = time.monotonic()
-                if step:
-                    s = runner.step(self.act)
-                    sender.rows.append(s)
-                    if s.episode_return is not None:
-                        episodes.put(wire.encode(wire.Episode(stamp_ep(), ret=s.episode_return, length=s.episode_length,
-                                                              policy_version=self.version, env_steps=runner.steps)))
-                with self.changed:
-                    send = self.credits.should_send(len(sender.rows), self.cfg.actor.batch)
-                if send:
-                    sender.flush(runner.steps)
-                elif out_of_credit:
-                    self.wait_for_credit()
-                elif not ready:
-                    self.await_weights(session, waiting_since)
-                metrics.maybe_send(runner.steps)
+                if stepping:
+                    self.step_lanes(stepping)
+                for lane in live:
+                    with self.changed:
+                        send = lane.credits.should_send(lane.buffered, self.cfg.actor.batch)
+                    if send:
+                        lane.flush()
+                if not stepping:
+                    if unready:
+                        self.await_weights(session, waiting_since)
+                    else:
+                        self.wait_for_credit()
+                metrics.maybe_send(self.env_steps)
         finally:
-            metrics.maybe_send(runner.steps, final=True)  # its own count of what it sent, for the recording
-            runner.close()
-            log.info("actor %s: stopped after %d env steps, %d sent", me, runner.steps, self.sent_steps)
+            metrics.maybe_send(self.env_steps, final=True)  # its own count of what it sent, for the recording
+            for lane in self.lanes:
+                if lane.runner is not None:
+                    lane.runner.close()
+            log.info("actor %s: stopped after %d env steps, %d sent", self.id, self.env_steps, self.sent_steps)
 
-    def resync_if_new_learner(self) -> bool:
-        """True if a new learner took over: its counts of our steps and seqs are the truth from now on."""
-        with self.changed:
-            lost = self.credits.resync()
-            held = self.credits.sent_steps
-            seq = self.credits.grant.received_seq if self.credits.grant is not None else -1
-        if lost is not None:
-            log.info("actor %s: learner (re)joined holding %d of our steps up to seq %d; %d sent steps lost",
-                     self.id, held, seq, lost)
-        return lost is not None
+    def step_lanes(self, lanes: list[EnvLane]) -> None:
+        acts, logps = self.act(lanes)
+        for lane, a, logp in zip(lanes, acts, logps):
+            lane.record(lane.runner.step_with(a, float(logp)))
 
     def wait_for_credit(self, timeout: float = 0.2) -> None:
+        """Until some lane is granted more than it sent (or a lane not yet started gets its first grant)."""
         with self.changed:
-            sent = self.credits.sent_steps
-            self.changed.wait_for(lambda: self.credits.granted > sent or self.stop.is_set(), timeout=timeout)
-
-    def batch_message(self, header: wire.Header, rows: list[Step], first_step: int) -> wire.TransitionBatch:
-        cols = step_columns(rows, with_logp=self.run_cfg.algo == "ppo")
-        return wire.TransitionBatch(header, policy_version=self.version, first_step=first_step, **cols)
+            sent = {lane.id: lane.credits.sent_steps for lane in self.lanes}
+            self.changed.wait_for(lambda: self.stop.is_set() or any(
+                lane.credits.granted > sent[lane.id] or (not lane.started and lane.credits.has_grant)
+                for lane in self.lanes), timeout=timeout)
 
 
 class WeightsSlot:
@@ -257,20 +322,25 @@ class WeightsSlot:
 
 
 class BatchSender:
-    """The actor's transition batches: the rows collected since the last send, and their seq stamps."""
+    """A lane's transition batches: the rows collected since the last send, and their seq stamps."""
 
-    def __init__(self, actor: Actor, publisher, first_seq: int):
-        self.actor, self.publisher = actor, publisher
-        self.stamp = wire.Stamper(actor.run_id, actor.id, start_seq=first_seq)
+    def __init__(self, lane: EnvLane, publisher, first_seq: int):
+        self.lane, self.publisher = lane, publisher
+        self.stamp = wire.Stamper(lane.actor.run_id, lane.id, start_seq=first_seq)
         self.rows: list[Step] = []
 
     def flush(self, runner_steps: int) -> None:
-        rows = self.rows
-        self.publisher.put(wire.encode(self.actor.batch_message(self.stamp(), rows, runner_steps - len(rows))))
-        with self.actor.changed:
-            self.actor.credits.sent(len(rows))
-        self.actor.messages_sent += 1
+        rows, actor = self.rows, self.lane.actor
+        self.publisher.put(wire.encode(self.batch_message(self.stamp(), rows, runner_steps - len(rows))))
+        with actor.changed:
+            self.lane.credits.sent(len(rows))
+        actor.messages_sent += 1
         self.rows = []
+
+    def batch_message(self, header: wire.Header, rows: list[Step], first_step: int) -> wire.TransitionBatch:
+        actor = self.lane.actor
+        cols = step_columns(rows, with_logp=actor.run_cfg.algo == "ppo")
+        return wire.TransitionBatch(header, policy_version=actor.version, first_step=first_step, **cols)
 
 
 class ActorMetrics:

@@ -1,11 +1,19 @@
 """The `spf` command line (typer): `services` holds the service commands, `offline` the offline ones."""
 from __future__ import annotations
 
-import typer
+import os
 
-from services.experiments.cli import register as register_experiment_commands
+# Before torch loads OpenMP (it reads this once): idle OpenMP threads sleep instead of spinning. The
+# learner's torch threads share the machine with actors, router and recorder; spinning threads that
+# wait for a descheduled peer made a 2-thread Pendulum learner 30x slower (3.8 against 122 updates/s,
+# one other busy process on 2 cores); passive, the same learner runs at 100-136 updates/s.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
-from . import offline, services
+import typer  # noqa: E402
+
+from services.experiments.cli import register as register_experiment_commands  # noqa: E402
+
+from . import offline, services  # noqa: E402
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="SPF: distributed RL with Fourier state-sequence representations.")

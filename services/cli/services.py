@@ -155,11 +155,13 @@ def actor(config: Optional[str] = ConfigOpt, run_id: Optional[str] = RunIdOpt, c
           listen: list[str] = ListenOpt, mode: Optional[str] = ModeOpt, env: Optional[str] = SvcEnvOpt,
           algo: Optional[str] = SvcAlgoOpt, aux: Optional[str] = SvcAuxOpt, preset: Optional[str] = SvcPresetOpt,
           steps: Optional[int] = StepsOpt, seed: Optional[int] = SvcSeedOpt, ablation: list[str] = AblationOpt,
-          set_: list[str] = SetOpt, id: Optional[str] = typer.Option(None, "--id", help="Actor id (default: host name).")) -> None:
-    """An actor: steps one env with the latest weights and streams transitions to the learner."""
+          set_: list[str] = SetOpt, id: Optional[str] = typer.Option(None, "--id", help="Actor id (default: host name)."),
+          envs: Optional[int] = typer.Option(None, "--envs", min=1, help="Envs stepped together (default 1).")) -> None:
+    """An actor: steps its envs with the latest weights and streams transitions to the learner."""
     flags = service_flags(run_id, connect, listen, mode, env, algo, aux, preset, steps, seed, None, ablation, set_)
-    if id is not None:
-        flags["actor"] = {"id": id}
+    actor_flags = {k: v for k, v in {"id": id, "envs": envs}.items() if v is not None}
+    if actor_flags:
+        flags["actor"] = actor_flags
     cfg = settings_or_exit(config, flags)
     setup_logging()
     from services.actor.process import Actor
@@ -194,16 +196,18 @@ def router(listen: list[str] = typer.Option([], "--listen", help="Endpoints to l
 
 
 @app.command()
-def credentials(actors: int = typer.Option(0, "--actors", min=0, help="Actor ids 0 .. N-1 (what `spf up` uses)."),
-                ids: list[str] = typer.Option([], "--id", help="An actor id (repeatable), in addition to --actors."),
-                out: str = typer.Option("deploy", "--out", help="Folder for credentials.txt and zenoh-router-auth.json5."),
+def credentials(actors: int = typer.Option(0, "--actors", min=0, help="Actor ids 0 .. N-1 (what `spf up` and compose use)."),
+                ids: list[str] = typer.Option([], "--id", help="An actor id (repeatable), in addition to --actors, "
+                                                               "e.g. an actor on another machine."),
+                out: str = typer.Option("deploy", "--out", help="Folder for the files written."),
                 listen: str = typer.Option("tcp/0.0.0.0:7447", "--listen", help="The router's listen endpoint."),
                 force: bool = typer.Option(False, "--force", help="Overwrite an existing credentials.txt.")) -> None:
-    """Write <out>/credentials.txt (fresh random passwords, mode 600) and <out>/zenoh-router-auth.json5 (one
-    user and ACL rule set per actor id: `actor-<id>` may put only on its own keys)."""
-    import os
+    """Write <out>/credentials.txt and credentials.env (fresh random passwords, mode 600), <out>/zenoh-router-auth.json5
+    (one user and ACL rule set per actor id: `actor-<id>` may put only on its own keys) and, for the --actors
+    ids, <out>/docker-compose.auth.yml (one compose service and login per actor)."""
     from pathlib import Path
 
+    from services import compose_auth
     from services.protocol import acl
 
     actor_ids = [str(i) for i in range(actors)] + ids
@@ -218,14 +222,29 @@ def credentials(actors: int = typer.Option(0, "--actors", min=0, help="Actor ids
     try:
         text = acl.credentials(actor_ids)
         acl_text = acl.router_config(actor_ids, listen, dictionary_file=str(creds))
+        compose_actors = [str(i) for i in range(actors)]
+        override = compose_auth.compose_override(compose_actors) if compose_actors else None
+        compose_auth.check_variables(actor_ids)
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from exc
-    fd = os.open(creds, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    write_private(creds, text)
+    write_private(folder / "credentials.env", compose_auth.env_file(text))
+    (folder / "zenoh-router-auth.json5").write_text(acl_text)
+    written = [f"{creds} and {folder / 'credentials.env'} (mode 600)", str(folder / "zenoh-router-auth.json5")]
+    if override is not None:
+        (folder / "docker-compose.auth.yml").write_text(override)
+        written.append(f"{folder / 'docker-compose.auth.yml'} (compose actors {', '.join(compose_actors)})")
+    typer.echo(f"wrote {', '.join(written)} for learner, recorder and {len(actor_ids)} actors "
+               f"({', '.join(acl.actor_user(a) for a in actor_ids)})")
+
+
+def write_private(path, text: str) -> None:
+    """Write a secret: created mode 600, never readable by others in between."""
+    import os
+
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
     with os.fdopen(fd, "w") as f:
         f.write(text)
-    (folder / "zenoh-router-auth.json5").write_text(acl_text)
-    typer.echo(f"wrote {creds} (mode 600) and {folder / 'zenoh-router-auth.json5'} for learner, recorder and "
-               f"{len(actor_ids)} actors ({', '.join(acl.actor_user(a) for a in actor_ids)})")
 
 
 @app.command()
@@ -234,6 +253,8 @@ def up(config: Optional[str] = ConfigOpt, run_id: Optional[str] = RunIdOpt, env:
        steps: Optional[int] = StepsOpt, seed: Optional[int] = SvcSeedOpt, device: Optional[str] = SvcDeviceOpt,
        ablation: list[str] = AblationOpt, set_: list[str] = SetOpt,
        actors: int = typer.Option(2, "--actors", min=1, help="Number of actor processes."),
+       envs_per_actor: Optional[int] = typer.Option(None, "--envs-per-actor", min=1,
+                                                    help="Envs each actor steps together (default 1)."),
        run_dir: str = typer.Option("runs", "--run-dir", help="Logs, MCAP files and checkpoints go under <run-dir>/<run-id>/."),
        resume: bool = typer.Option(False, "--resume", help="The learner continues from <run-dir>/<run-id>/checkpoints/latest.pt."),
        router: Optional[str] = typer.Option(None, "--router", help="Join this running Zenoh router (e.g. tcp/127.0.0.1:7447) "
@@ -250,6 +271,8 @@ def up(config: Optional[str] = ConfigOpt, run_id: Optional[str] = RunIdOpt, env:
     from services.launcher import Topology, place_run
 
     flags = service_flags(run_id, [], [], None, env, algo, aux, preset, steps, seed, device, ablation, set_)
+    if envs_per_actor is not None:
+        flags["actor"] = {"envs": envs_per_actor}
     cfg = settings_or_exit(config, flags)
     if tensorboard:
         from services.experiments.export import require_tensorboard
@@ -264,7 +287,7 @@ def up(config: Optional[str] = ConfigOpt, run_id: Optional[str] = RunIdOpt, env:
     console = Console()
     rc = cfg.agent.resolve()
     console.print(f"[bold]spf up[/] run {cfg.run_id}: {rc.train.env_id} {rc.algo}-{rc.aux.kind} preset={rc.preset} "
-                  f"steps={rc.train.total_steps} actors={actors}")
+                  f"steps={rc.train.total_steps} actors={actors}x{cfg.actor.envs} envs")
     if listen is not None:
         from services.protocol.bus import BusConfig
 
