@@ -8,4 +8,4 @@ if [ -n "${CI:-}" ]; then
 else
     bash scripts/setup.sh
 fi
-exec .venv/bin/python -m pytest -q "$@"
+exec .venv/bin/python -m pytest -q --durations=25 "$@"
