@@ -12,6 +12,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -97,6 +98,35 @@ def test_sweep_eta_is_the_slowest_running_run_plus_the_pending_steps_in_parallel
     assert board.eta_s(parallel=2) == pytest.approx(90.0 + 1000 / (10.0 * 2))
     board.runs["b"].samples.clear()
     assert board.eta_s(parallel=2) is None  # a run without a rate yet: no estimate
+
+
+def test_the_sweep_table_reads_a_run_s_rate_while_metrics_arrive_on_another_thread():
+    """Zenoh's callback thread records samples while the live table computes rates: once this raised
+    "deque mutated during iteration" in the table and ended a sweep after an hour of runs."""
+    board = SweepBoard({"a": 10**9})
+    progress, stop, errors = board.runs["a"], threading.Event(), []
+
+    def metrics() -> None:
+        steps = 0
+        while not stop.is_set():
+            steps += 1
+            progress.record(steps)
+
+    feeder = threading.Thread(target=metrics)
+    feeder.start()
+    try:
+        deadline = time.monotonic() + 2.0
+        while time.monotonic() < deadline:
+            try:
+                progress.sps()
+            except RuntimeError as exc:
+                errors.append(exc)
+                break
+    finally:
+        stop.set()
+        feeder.join()
+    assert not errors, errors
+    assert progress.env_steps > 0 and len(progress.samples) == progress.samples.maxlen
 
 
 # ---- spf sweep: resumable, through the real system ----------------------------------------------------------------

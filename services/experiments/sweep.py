@@ -23,6 +23,7 @@ import re
 import signal
 import subprocess
 import sys
+import threading
 import time
 from collections import deque
 from dataclasses import asdict, dataclass, field
@@ -186,13 +187,23 @@ class RunProgress:
     wall_s: float = 0.0
     note: str = ""
     samples: deque = field(default_factory=lambda: deque(maxlen=256))
+    # Zenoh's callback thread appends samples while the table reads them (iterating a deque that another
+    # thread appends to raises "deque mutated during iteration": it ended a sweep once).
+    lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+
+    def record(self, env_steps: int) -> None:
+        with self.lock:
+            self.env_steps = env_steps
+            self.samples.append((time.monotonic(), env_steps))
 
     def sps(self) -> float | None:
         """Env steps per second over the last SPS_WINDOW_S seconds of learner metrics."""
-        if len(self.samples) < 2:
+        with self.lock:
+            samples = list(self.samples)
+        if len(samples) < 2:
             return None
-        t1, s1 = self.samples[-1]
-        t0, s0 = next(((t, s) for t, s in self.samples if t1 - t <= SPS_WINDOW_S), self.samples[0])
+        t1, s1 = samples[-1]
+        t0, s0 = next(((t, s) for t, s in samples if t1 - t <= SPS_WINDOW_S), samples[0])
         return (s1 - s0) / (t1 - t0) if t1 > t0 and s1 > s0 else None
 
     def eta_s(self) -> float | None:
@@ -215,8 +226,7 @@ class SweepBoard:
             if stream == "metrics" and who == "learner":
                 steps = wire.decode(payload, wire.Metrics, run).values.get("env_steps")
                 if steps is not None:
-                    progress.env_steps = int(steps)
-                    progress.samples.append((time.monotonic(), int(steps)))
+                    progress.record(int(steps))
             elif stream == "eval":
                 msg = wire.decode(payload, wire.Eval, run)
                 if msg.returns:
