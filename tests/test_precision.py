@@ -169,3 +169,19 @@ def test_sac_learns_pendulum_in_bf16(aux):
         "total_steps": 5000, "warmup_steps": 1000, "eval_interval": 5000, "eval_episodes": 5, "seed": 0,
         "torch_threads": 1, "precision": "bf16"}})
     assert run_local(cfg).evals[-1].mean_return > -300
+
+
+@pytest.mark.parametrize("module", ["spf_core", "services.cli"])
+def test_openmp_threads_sleep_when_idle_unless_the_environment_says_otherwise(module):
+    """Spinning OpenMP threads made a 2-thread learner beside a busy process 30x slower (README): importing
+    spf_core or the `spf` command before torch sets OMP_WAIT_POLICY=PASSIVE, and leaves a user's own choice."""
+    import subprocess
+    import sys
+
+    code = f"import os, {module}, torch; print(os.environ.get('OMP_WAIT_POLICY'))"
+    env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "PASSIVE"
+    out = subprocess.run([sys.executable, "-c", code], env={**env, "OMP_WAIT_POLICY": "ACTIVE"},
+                         capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "ACTIVE"

@@ -3,7 +3,8 @@ from __future__ import annotations
 
 import os
 
-# Before torch loads OpenMP (it reads this once): idle OpenMP threads sleep instead of spinning. The
+# Before torch loads OpenMP (it reads this once): idle OpenMP threads sleep instead of spinning (as
+# spf_core/__init__.py does for any process that imports it before torch). The
 # learner's torch threads share the machine with actors, router and recorder; spinning threads that
 # wait for a descheduled peer made a 2-thread Pendulum learner 30x slower (3.8 against 122 updates/s,
 # one other busy process on 2 cores); passive, the same learner runs at 100-136 updates/s.
