@@ -27,6 +27,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+from pathlib import Path
 from typing import Callable, TypeVar
 
 import torch
@@ -60,7 +61,20 @@ def fast_bf16(device: torch.device) -> bool:
     """Whether this device has bf16 matmul hardware (CPU: AMX or AVX512-BF16; CUDA: Ampere or newer)."""
     if device.type == "cuda":
         return torch.cuda.is_bf16_supported()
-    return torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported()
+    try:
+        cpuinfo = Path("/proc/cpuinfo").read_text()
+    except OSError:  # not Linux: oneDNN's own answer (which is also yes where it only emulates bf16)
+        return torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported()
+    return cpu_flags_have_bf16_matmul(cpuinfo)
+
+
+def cpu_flags_have_bf16_matmul(cpuinfo: str) -> bool:
+    """AMX-BF16 or AVX512-BF16 among the CPU flags. oneDNN says "bf16 supported" on any AVX512 CPU, where it
+    emulates bf16: measured on such a Xeon (avx512f, no avx512_bf16/amx), a bf16 matmul ran at 30 GFLOP/s
+    against 153 for fp32, and the SPF update 2.7x slower in bf16."""
+    flags = set().union(*(line.split(":", 1)[1].split() for line in cpuinfo.splitlines()
+                          if line.startswith("flags") and ":" in line))
+    return bool(flags & {"amx_bf16", "avx512_bf16"})
 
 
 class Runtime:

@@ -185,3 +185,14 @@ def test_openmp_threads_sleep_when_idle_unless_the_environment_says_otherwise(mo
     out = subprocess.run([sys.executable, "-c", code], env={**env, "OMP_WAIT_POLICY": "ACTIVE"},
                          capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "ACTIVE"
+
+
+def test_bf16_hardware_is_read_from_the_cpu_flags_not_from_onednn():
+    """oneDNN calls bf16 supported on any AVX512 CPU, where it only emulates it (5x slower matmuls here)."""
+    from spf_core.runtime import cpu_flags_have_bf16_matmul
+
+    avx512 = "processor\t: 0\nflags\t\t: fpu sse2 avx2 avx512f avx512bw avx512_vnni\n"
+    assert not cpu_flags_have_bf16_matmul(avx512)
+    assert cpu_flags_have_bf16_matmul(avx512.replace("avx512_vnni", "avx512_vnni avx512_bf16"))
+    assert cpu_flags_have_bf16_matmul(avx512 + "flags\t\t: amx_bf16 amx_tile\n")
+    assert not cpu_flags_have_bf16_matmul("no flags here\n")
