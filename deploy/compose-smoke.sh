@@ -40,7 +40,8 @@
 #
 # Settings (environment): SPF_SMOKE_STEPS (default 3000), SPF_SMOKE_ENV (Pendulum-v1),
 # SPF_SMOKE_RUNS ("plain auth"), SPF_SMOKE_AUTH_UID (1000), SPF_SMOKE_CACHE
-# (/var/tmp/spf-compose-smoke: docker data root, torch index, kept between runs),
+# (default: spf-compose-smoke in the user cache folder, XDG_CACHE_HOME or ~/.cache: docker data root,
+# torch index, kept between runs),
 # SPF_SMOKE_PYTHON (python with spf installed, for the host checks; default .venv/bin/python),
 # SPF_SMOKE_TORCH_WHEEL, SPF_SMOKE_DEBIAN_MIRROR (default: the bookworm mirror of the host's
 # apt sources), SPF_SMOKE_INDEX_PORT, SPF_SMOKE_NO_INSTALL=1,
@@ -48,7 +49,7 @@
 set -euo pipefail
 
 REPO=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
-CACHE=${SPF_SMOKE_CACHE:-/var/tmp/spf-compose-smoke}
+CACHE=${SPF_SMOKE_CACHE:-${XDG_CACHE_HOME:-$HOME/.cache}/spf-compose-smoke}
 STEPS=${SPF_SMOKE_STEPS:-3000}
 ENV_ID=${SPF_SMOKE_ENV:-Pendulum-v1}
 RUNS=${SPF_SMOKE_RUNS:-plain auth}
@@ -75,7 +76,7 @@ TIMINGS=()       # "phase seconds"
 COMPOSE_STARTED=0
 DOCKERD_PID=""
 INDEX_PID=""
-TMP=$(mktemp -d /tmp/spf-smoke.XXXXXX)
+TMP=$(mktemp -d -t spf-smoke.XXXXXX)   # in $TMPDIR
 
 say() { printf '[compose-smoke %s] %s\n' "$(date -u +%T)" "$*"; }
 die() { say "FAILED: $*" >&2; exit 1; }

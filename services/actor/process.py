@@ -50,7 +50,7 @@ class EnvLane:
         self.random_policy = uniform_policy(np.random.default_rng(seed), actor.act_dim)
         self.runner: EnvRunner | None = None
         self.sender: BatchSender | None = None
-        self.episodes = None
+        self.publisher = self.episodes = None  # the lane's transitions and episodes publishers (open())
         self.stamp_ep = wire.Stamper(actor.run_id, lane_id)
 
     @property
@@ -256,11 +256,10 @@ class Actor:
                     waiting_since = time.monotonic()
                 if stepping:
                     self.step_lanes(stepping)
-                for lane in live:
-                    with self.changed:
-                        send = lane.credits.should_send(lane.buffered, self.cfg.actor.batch)
-                    if send:
-                        lane.flush()
+                with self.changed:  # one lock round trip for all lanes, not one per lane per step
+                    full = [lane for lane in live if lane.credits.should_send(lane.buffered, self.cfg.actor.batch)]
+                for lane in full:
+                    lane.flush()
                 if not stepping:
                     if unready:
                         self.await_weights(session, waiting_since)
