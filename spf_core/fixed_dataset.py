@@ -15,6 +15,7 @@ from .buffers import ReplayBuffer
 from .config import make_config
 from .envs import EnvRunner, env_dims, uniform_policy
 from .prediction_quality import Episode, predictor_fit
+from .runtime import Runtime
 
 
 def collect(env_id: str, episodes: int, seed: int) -> list[Episode]:
@@ -43,19 +44,24 @@ def fill(buffer: ReplayBuffer, episodes: list[Episode]) -> None:
 
 
 def train_fixed(env_id: str, preset: str, distance: str, updates: int, train: list[Episode], test: list[Episode],
-                seed: int = 0, overrides: dict | None = None, log_every: int = 0) -> dict:
-    """Train an SPF aux task on `train` only; return its fit to `test`'s empirical DTFT and its losses."""
+                seed: int = 0, overrides: dict | None = None, log_every: int = 0, precision: str = "fp32") -> dict:
+    """Train an SPF aux task on `train` only; return its fit to `test`'s empirical DTFT and its losses.
+
+    ``precision`` runs the updates as `train.precision` does in the agent (bf16: autocast, fp32 targets)."""
     torch.manual_seed(seed)
     obs_dim, act_dim = env_dims(env_id)
-    cfg = make_config(env_id, "sac", "spf", preset, overrides={"aux": {"distance": distance, **(overrides or {})}})
+    cfg = make_config(env_id, "sac", "spf", preset, overrides={"aux": {"distance": distance, **(overrides or {})},
+                                                               "train": {"precision": precision}})
     aux = make_auxiliary("spf", obs_dim, act_dim, cfg.aux, cfg.encoder)
+    runtime = Runtime(cfg.train, torch.device("cpu"))
     buffer = ReplayBuffer(sum(len(e.obs) for e in train), obs_dim, act_dim)
     fill(buffer, train)
     rng = np.random.default_rng(seed)
     behaviour = lambda s: torch.rand(s.shape[0], act_dim) * 2.0 - 1.0  # noqa: E731  the data's policy
     losses, curve = [], []
     for i in range(1, updates + 1):
-        losses.append(aux.update(buffer.gather(buffer.sample_indices(cfg.aux.batch_size, rng)), behaviour)["aux_loss"])
+        with runtime.autocast():
+            losses.append(aux.update(buffer.gather(buffer.sample_indices(cfg.aux.batch_size, rng)), behaviour)["aux_loss"])
         if log_every and i % log_every == 0:
             curve.append({"updates": i, **predictor_fit(aux, test, cfg.aux.edge_rows).metrics()})
     fit = predictor_fit(aux, test, cfg.aux.edge_rows)

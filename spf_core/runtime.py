@@ -100,7 +100,6 @@ class Runtime:
         return _Compiled(fn, what) if self.compiling else fn  # type: ignore[return-value]
 
 
-_COMPILE_ERRORS: tuple[type[BaseException], ...] = (torch._dynamo.exc.BackendCompilerFailed,)
 _probe: dict[str, bool] = {}
 
 
@@ -130,7 +129,7 @@ class _Compiled:
             return self.eager(*args, **kwargs)
         try:
             return self.compiled(*args, **kwargs)
-        except _COMPILE_ERRORS as e:  # raised while compiling, before the graph ran
+        except torch._dynamo.exc.BackendCompilerFailed as e:  # raised while compiling, before the graph ran
             log.warning("torch.compile failed for the %s (%s); it runs eagerly from now on", self.what,
                         str(e).splitlines()[0] if str(e) else type(e).__name__)
             self.compiled = None

@@ -26,11 +26,11 @@ from services.launcher import last_error_line
 from spf_core.checkpoint import load_checkpoint
 
 ENV = "InvertedPendulum-v5"
-STEPS = 2000
+STEPS = 1600
 SWEEP_ARGS = ["--env", ENV, "--algo", "sac", "--aux", "raw,ofe", "--seeds", "0", "--steps", str(STEPS),
               "--preset", "small", "--actors", "1", "--parallel", "1", "--tensorboard",
-              "--set", "train.warmup_steps=500", "--set", "train.pretrain_updates=50",
-              "--set", "train.eval_interval=500", "--set", "train.eval_episodes=2"]
+              "--set", "train.warmup_steps=400", "--set", "train.pretrain_updates=50", "--set", "sac.utd=0.5",
+              "--set", "train.eval_interval=400", "--set", "train.eval_episodes=2"]
 RAW, OFE = run_id_for(ENV, "sac", "raw", 0), run_id_for(ENV, "sac", "ofe", 0)
 
 

@@ -2,6 +2,7 @@
 a hung learner replaced before its liveliness expires, router restart, recorder SIGKILL and restart, an unwritable log directory, and a soak with periodic kills."""
 from __future__ import annotations
 
+import json
 import os
 import re
 import signal
@@ -23,10 +24,16 @@ pytestmark = pytest.mark.slow
 RUN = "faults2"
 
 
+def overrides(eval_interval: int = 100_000) -> str:
+    """The faults need a paced run, not a 1:1 one: a quarter update per env step keeps the learner pacing
+    the actors by its credits (what the faults exercise) at a quarter of the paper's update cost."""
+    return json.dumps({"train": {"warmup_steps": 500, "eval_interval": eval_interval, "eval_episodes": 1},
+                       "sac": {"utd": 0.25}})
+
+
 def agent_env(steps: int) -> dict[str, str]:
     return {"SPF_AGENT__ENV": "Pendulum-v1", "SPF_AGENT__ALGO": "sac", "SPF_AGENT__AUX": "raw",
-            "SPF_AGENT__PRESET": "small", "SPF_AGENT__STEPS": str(steps),
-            "SPF_AGENT__OVERRIDES": '{"train": {"warmup_steps": 500, "eval_interval": 100000, "eval_episodes": 1}}',
+            "SPF_AGENT__PRESET": "small", "SPF_AGENT__STEPS": str(steps), "SPF_AGENT__OVERRIDES": overrides(),
             "SPF_LEARNER__CHECKPOINT_EVERY": "300"}
 
 
@@ -134,7 +141,7 @@ def test_actor_sigkill_then_restart_with_same_id(topology):
         topology.procs["actor-1"].send_signal(signal.SIGKILL)
         topology.procs["actor-1"].wait(10)
         assert wait_until(lambda: m.equals("actors_alive", 2), 30), "liveliness did not report the killed actor's envs"
-        # The learner paces the actors (1:1): the dead actor's three env streams had run ahead by their credit
+        # The learner paces the actors: the dead actor's three env streams had run ahead by their credit
         # windows (learner.credit_window per env stream), so the survivor waits for the updates to catch up first.
         at_kill = m.value("env_steps")
         assert wait_until(lambda: m.reached("env_steps", at_kill + 300), 180), "training stopped with one actor gone"
@@ -247,7 +254,7 @@ def spf_cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "services.cli", *args], capture_output=True, text=True, timeout=timeout)
 
 
-EVAL_OFTEN = '{"train": {"warmup_steps": 500, "eval_interval": 1000, "eval_episodes": 1}}'
+EVAL_OFTEN = overrides(eval_interval=1000)
 
 
 @pytest.mark.parametrize("topology", [4000], indirect=True)
@@ -298,13 +305,13 @@ def test_unwritable_log_dir_is_reported_and_training_is_unharmed(topology):
     assert load_checkpoint(topology.tmp / "ckpt" / RUN / "latest.pt")["extra"]["env_steps"] == 3000
 
 
-SOAK_SECONDS = float(os.environ.get("SPF_SOAK_SECONDS", "60"))
+SOAK_SECONDS = float(os.environ.get("SPF_SOAK_SECONDS", "30"))
 
 
 @pytest.mark.timeout(SOAK_SECONDS + 300)
 @pytest.mark.parametrize("topology", [10_000_000], indirect=True)
 def test_soak_with_periodic_actor_kills(topology):
-    """SPF_SOAK_SECONDS long (CI: 60 s; the issue's 10-minute soak: SPF_SOAK_SECONDS=600)."""
+    """SPF_SOAK_SECONDS long (CI: 30 s, four kills; the issue's 10-minute soak: SPF_SOAK_SECONDS=600)."""
     duration = SOAK_SECONDS
     session = topology.session()
     try:

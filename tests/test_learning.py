@@ -57,14 +57,15 @@ def hopper_episodes():
     return collect("Hopper-v5", 100, seed=0), collect("Hopper-v5", 20, seed=1000)
 
 
-def fixed_dataset_fit(episodes, distance: str) -> dict:
+def fixed_dataset_fit(episodes, distance: str, precision: str = "fp32") -> dict:
     torch.set_num_threads(1)  # small networks: a second thread only adds contention (and changes the numbers)
     train, test = episodes
-    return train_fixed("Hopper-v5", "small", distance, 1000, train, test, seed=0)
+    return train_fixed("Hopper-v5", "small", distance, 1000, train, test, seed=0, precision=precision)
 
 
-def test_spf_with_mse_learns_the_future_that_the_data_shows(hopper_episodes):
-    fit = fixed_dataset_fit(hopper_episodes, "mse")
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])  # bf16 must not change what is learned (issue 10)
+def test_spf_with_mse_learns_the_future_that_the_data_shows(hopper_episodes, precision):
+    fit = fixed_dataset_fit(hopper_episodes, "mse", precision)
     assert fit["last_loss"] < fit["first_loss"] - 5.0
     assert fit["future_cos_mid"] > 0.28  # zero bootstrap 0.18, untrained -0.01
     assert fit["future_cos_edge"] > 0.32  # zero bootstrap 0.26, untrained 0.015

@@ -55,7 +55,7 @@ def record_run(tmp_path_factory, run_id: str, seed: int) -> RecordedRun:
     cmd = [sys.executable, "-m", "services.cli", "up", "--env", "Pendulum-v1", "--algo", "sac", "--aux", "spf",
            "--preset", "small", "--steps", str(RUN_STEPS), "--actors", "2", "--run-id", run_id, "--run-dir", str(base),
            "--seed", str(seed), "--set", "train.warmup_steps=400", "--set", "train.eval_interval=600",
-           "--set", "train.eval_episodes=1", "--set", "train.pretrain_updates=50"]
+           "--set", "train.eval_episodes=1", "--set", "train.pretrain_updates=50", "--set", "sac.utd=0.5"]
     done = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=180)
     logs = "\n".join(f"--- {p.name}\n{p.read_text(errors='replace')[-2000:]}" for p in (base / run_id / "logs").glob("*.log"))
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:] + logs

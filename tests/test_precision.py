@@ -162,10 +162,12 @@ print(state_hash(agent), m["aux_loss"], m["critic_loss"])
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("aux", ["raw", "spf"])
-def test_sac_learns_pendulum_in_bf16(aux):
-    """The learning tests' thresholds hold with precision=bf16 (same seeds, same budget)."""
-    cfg = make_config("Pendulum-v1", "sac", aux, "small", overrides={"train": {
+def test_sac_learns_pendulum_in_bf16():
+    """SAC's learning test's threshold holds with precision=bf16 (same seed, same budget). What SPF learns in
+    bf16 is checked on the fixed dataset (test_learning.py's mse test, parametrised by precision): it tells a
+    working SPF from a broken one, which a Pendulum return cannot, in a sixth of the time (bf16 is emulated,
+    so slow, on CPUs without bf16 hardware)."""
+    cfg = make_config("Pendulum-v1", "sac", "raw", "small", overrides={"train": {
         "total_steps": 5000, "warmup_steps": 1000, "eval_interval": 5000, "eval_episodes": 5, "seed": 0,
         "torch_threads": 1, "precision": "bf16"}})
     assert run_local(cfg).evals[-1].mean_return > -300

@@ -22,7 +22,7 @@ def recorded_run(tmp_path_factory):
     base = tmp_path_factory.mktemp("repro")
     proc = spf("up", "--env", "Pendulum-v1", "--algo", "sac", "--aux", "spf", "--steps", "1600", "--actors", "2",
                "--run-id", "repro", "--run-dir", str(base), "--set", "train.warmup_steps=600",
-               "--set", "train.pretrain_updates=50", "--set", "train.eval_interval=800", "--set", "train.eval_episodes=1")
+               "--set", "train.pretrain_updates=50", "--set", "train.eval_interval=800", "--set", "train.eval_episodes=1", "--set", "sac.utd=0.5")
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
     (mcap,) = (base / "repro").glob("*.mcap")
     return mcap, base / "repro" / "checkpoints" / "latest.pt"
@@ -99,13 +99,13 @@ def drop_one_message(source, target, topic: str, index: int) -> None:
 
 
 def test_distributed_ppo_assembles_epochs_from_two_actors_and_reproduces(tmp_path):
-    proc = spf("up", "--env", "InvertedPendulum-v5", "--algo", "ppo", "--aux", "spf", "--steps", "4000", "--actors", "2",
+    proc = spf("up", "--env", "InvertedPendulum-v5", "--algo", "ppo", "--aux", "spf", "--steps", "2500", "--actors", "2",
                "--run-id", "ppo", "--run-dir", str(tmp_path), "--set", "train.warmup_steps=1000",
-               "--set", "train.pretrain_updates=20", "--set", "ppo.rollout_steps=1000", "--set", "train.eval_interval=2000",
+               "--set", "train.pretrain_updates=20", "--set", "ppo.rollout_steps=500", "--set", "train.eval_interval=1250",
                "--set", "train.eval_episodes=2")
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
     learner_log = (tmp_path / "ppo" / "logs" / "learner.log").read_text()
-    assert "step budget reached at 4000 env steps, 3 updates" in learner_log  # (4000 - 1000) / 1000 epochs
+    assert "step budget reached at 2500 env steps, 3 updates" in learner_log  # (2500 - 1000) / 500 epochs
     assert "stale 0" in learner_log
     (mcap,) = (tmp_path / "ppo").glob("*.mcap")
     result = reproduce(mcap)

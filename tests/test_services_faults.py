@@ -17,7 +17,8 @@ pytestmark = pytest.mark.slow
 RUN = "faults"
 AGENT = {"SPF_AGENT__ENV": "Pendulum-v1", "SPF_AGENT__ALGO": "sac", "SPF_AGENT__AUX": "raw",
          "SPF_AGENT__PRESET": "small", "SPF_AGENT__STEPS": "6000",
-         "SPF_AGENT__OVERRIDES": '{"train": {"warmup_steps": 500, "eval_interval": 100000, "eval_episodes": 1}}'}
+         "SPF_AGENT__OVERRIDES": '{"train": {"warmup_steps": 500, "eval_interval": 100000, "eval_episodes": 1},'
+                                 ' "sac": {"utd": 0.25}}'}  # paced, at a quarter of the 1:1 update cost
 
 
 class Tap:

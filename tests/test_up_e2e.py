@@ -23,7 +23,7 @@ def run(tmp_path_factory):
            "--preset", "small", "--steps", str(STEPS), "--actors", "2", "--run-id", "e2e", "--run-dir", str(run_dir),
            "--set", "train.warmup_steps=800", "--set", "train.eval_interval=1200", "--set", "train.eval_episodes=2",
            # gamma 0.97: 200-step Pendulum episodes then hold rows whose future is 95% inside the episode
-           "--set", "aux.gamma=0.97"]
+           "--set", "aux.gamma=0.97", "--set", "sac.utd=0.5"]  # plumbing, not learning: half the updates
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     base = run_dir / "e2e"
     logs = {p.name: p.read_text() for p in (base / "logs").glob("*.log")}
