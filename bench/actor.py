@@ -25,6 +25,7 @@ from services.protocol import bus, wire
 from services.settings import AgentRecipe
 from spf_core.agent import make_policy
 from spf_core.envs import EnvRunner, env_dims, make_env
+from spf_core.numpy_policy import NumpyPolicy
 
 from topology import BenchTopology
 
@@ -32,9 +33,9 @@ from topology import BenchTopology
 def bare_loop_rate(recipe: AgentRecipe, seconds: float) -> float:
     torch.set_num_threads(1)
     cfg = recipe.resolve()
-    policy = make_policy(cfg, *env_dims(cfg.train.env_id)).eval()
+    policy = NumpyPolicy(make_policy(cfg, *env_dims(cfg.train.env_id)).eval(), seed=1)  # as the actors act
     runner = EnvRunner(cfg.train.env_id, 1)
-    act = lambda obs: (lambda a, lp: (a, float(lp)))(*policy.act(obs))  # noqa: E731
+    act = lambda obs: (lambda a, lp: (a[0], float(lp[0])))(*policy.act(obs[None]))  # noqa: E731
     for _ in range(200):
         runner.step(act)
     n, t0 = 0, time.perf_counter()

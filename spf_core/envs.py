@@ -23,8 +23,9 @@ def clip_action(act: np.ndarray) -> np.ndarray:
     """The action the env executes: every agent acts in [-1, 1]^A (envs are rescaled to that box).
 
     Replay buffers store this clipped action too; PPO keeps the raw sample for its log-prob.
+    (np.clip's Python wrapper costs more than the two ufuncs on an actor's per-step 6-vector.)
     """
-    return np.clip(act, ACTION_LOW, ACTION_HIGH)
+    return np.minimum(np.maximum(act, ACTION_LOW), ACTION_HIGH)
 
 
 def make_env(env_id: str, **make_kwargs) -> gym.Env:

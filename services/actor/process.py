@@ -21,6 +21,7 @@ import torch
 
 from spf_core.agent import make_policy
 from spf_core.envs import EnvRunner, Step, env_dims, step_columns, uniform_policy
+from spf_core.numpy_policy import NumpyPolicy
 from services.exit_codes import ExitCode
 
 from services.protocol import bus, wire
@@ -106,6 +107,7 @@ class Actor:
         self.run_id, self.id = cfg.run_id, wire.validate_id(cfg.actor_id(), "actor id")
         self.obs_dim, self.act_dim = env_dims(self.run_cfg.train.env_id)
         self.policy = make_policy(self.run_cfg, self.obs_dim, self.act_dim).eval()
+        self.forward = NumpyPolicy(self.policy, seed=cfg.actor_seed(self.id))  # its math, without torch's per-op cost
         self.lanes = [EnvLane(self, i, cfg.actor_seed(i)) for i in lane_ids(self.id, cfg.actor.envs)]
         self.by_id = {lane.id: lane for lane in self.lanes}
         torch.manual_seed(cfg.actor_seed(self.id))
@@ -175,6 +177,7 @@ class Actor:
             if not any(lane.credits.accepts_weights(msg.version) for lane in self.lanes):
                 return
         copy_weights(self.policy, msg)  # checked on arrival (on_weights)
+        self.forward.refresh()
         with self.changed:
             for lane in self.lanes:
                 lane.credits.adopt_weights(msg.version)
@@ -192,7 +195,7 @@ class Actor:
         if self.version < 0:
             drawn = [lane.random_policy(lane.runner.obs) for lane in lanes]
             return np.stack([a for a, _ in drawn]), np.array([lp for _, lp in drawn], np.float32)
-        return self.policy.act(np.stack([lane.runner.obs for lane in lanes]))
+        return self.forward.act(np.stack([lane.runner.obs for lane in lanes]))
 
     # main loop
     def run(self) -> int:
