@@ -5,14 +5,19 @@ Both train the same PPO for the same number of env steps: rollout 4000 steps, 10
 0.5, gradient norm 0.5, no entropy bonus, observations normalised by running statistics (spf's
 `cpu`-independent PPO defaults; SB3 with `VecNormalize(norm_reward=False)`). The figure of merit
 is env steps per second of wall time, start to finish (for spf: the whole topology, processes
-started and stopped; for SB3: model construction to the end of `learn`). spf runs `--actors`
-actor processes with `--envs-per-actor` envs each; SB3 one process with its default torch
-threads, as its users run it. The two are measured alternately (`--repeat`) so drifting load
-hits both. Target (issue 10): spf at least 1.5x SB3's env steps/s.
+started and stopped; for SB3: model construction to the end of `learn`).
+
+spf runs `--actors` actor processes with K envs each, for every K of `--envs-per-actor`; SB3 runs
+one process with its default torch threads, as its users run it, once with one env (the setting of
+rl-baselines3-zoo's MuJoCo PPO) and once with as many envs as spf's largest topology
+(`DummyVecEnv`, n_steps = rollout / envs, so the rollout size is the same). The target is judged
+against SB3 with one env; the table shows both. All runs of a round are measured back to back and
+`--repeat` rounds alternate them, so drifting load hits every variant. Target (issue 10): spf at
+least 1.5x SB3's env steps/s.
 
 Stable-Baselines3 is a bench-only dependency: `pip install -e ".[bench]"` (never a runtime one).
 
-    python bench/ppo_vs_sb3.py [--env HalfCheetah-v5] [--steps 40000] [--actors 2] [--envs-per-actor 1] [--repeat 1]
+    python bench/ppo_vs_sb3.py [--env HalfCheetah-v5] [--steps 40000] [--actors 2] [--envs-per-actor 1,4] [--repeat 1]
 """
 from __future__ import annotations
 
@@ -40,15 +45,15 @@ def spf_rate(env_id: str, steps: int, actors: int, envs: int, workdir: Path) -> 
     return steps / wall
 
 
-def sb3_rate(env_id: str, steps: int) -> float:
+def sb3_rate(env_id: str, steps: int, envs: int = 1) -> float:
     import gymnasium as gym
     import torch
     from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
     t0 = time.perf_counter()
-    venv = VecNormalize(DummyVecEnv([lambda: gym.make(env_id)]), norm_obs=True, norm_reward=False)
-    model = PPO("MlpPolicy", venv, n_steps=ROLLOUT, batch_size=MINIBATCH, n_epochs=EPOCHS, learning_rate=3e-4,
+    venv = VecNormalize(DummyVecEnv([lambda: gym.make(env_id)] * envs), norm_obs=True, norm_reward=False)
+    model = PPO("MlpPolicy", venv, n_steps=ROLLOUT // envs, batch_size=MINIBATCH, n_epochs=EPOCHS, learning_rate=3e-4,
                 gamma=0.99, gae_lambda=0.95, clip_range=0.2, ent_coef=0.0, vf_coef=0.5, max_grad_norm=0.5,
                 policy_kwargs={"net_arch": [64, 64], "activation_fn": torch.nn.Tanh}, device="cpu", seed=0, verbose=0)
     model.learn(total_timesteps=steps)
@@ -60,26 +65,37 @@ def main() -> None:
     parser.add_argument("--env", default="HalfCheetah-v5")
     parser.add_argument("--steps", type=int, default=40_000, help="env steps (a multiple of the 4000-step rollout)")
     parser.add_argument("--actors", type=int, default=2)
-    parser.add_argument("--envs-per-actor", type=int, default=1)
+    parser.add_argument("--envs-per-actor", default="1,4", help="K values (envs per actor process), comma-separated")
     parser.add_argument("--repeat", type=int, default=1)
     args = parser.parse_args()
     try:
         import stable_baselines3
     except ImportError:
         sys.exit('bench/ppo_vs_sb3.py needs Stable-Baselines3: pip install -e ".[bench]"')
-    spf, sb3 = [], []
+    ks = [int(k) for k in args.envs_per_actor.split(",")]
+    sb3_envs = sorted({1, args.actors * max(ks)})
+    rates: dict[str, list[float]] = {}
     with tempfile.TemporaryDirectory(prefix="spf-bench-ppo-") as tmp:
         for i in range(args.repeat):
-            spf.append(spf_rate(args.env, args.steps, args.actors, args.envs_per_actor, Path(tmp) / str(i)))
-            sb3.append(sb3_rate(args.env, args.steps))
-            print(f"round {i + 1}: spf {spf[-1]:.0f} env steps/s, SB3 {sb3[-1]:.0f} env steps/s", flush=True)
-    best_spf, best_sb3 = max(spf), max(sb3)
+            for k in ks:
+                workdir = Path(tmp) / f"{i}-{k}"
+                rates.setdefault(f"spf {args.actors}x{k}", []).append(spf_rate(args.env, args.steps, args.actors, k, workdir))
+            for n in sb3_envs:
+                rates.setdefault(f"SB3 {n}", []).append(sb3_rate(args.env, args.steps, n))
+            print(f"round {i + 1}: " + ", ".join(f"{name} {r[-1]:.0f}" for name, r in rates.items()), flush=True)
+    best = {name: max(r) for name, r in rates.items()}
     print(f"{args.env}, PPO, {args.steps} env steps, rollout {ROLLOUT}, {EPOCHS} epochs, minibatch {MINIBATCH}; "
-          f"spf: {args.actors} actors x {args.envs_per_actor} envs; SB3 {stable_baselines3.__version__}, one process")
-    print(f"spf up: {best_spf:8.0f} env steps/s of wall time (best of {args.repeat})")
-    print(f"SB3:    {best_sb3:8.0f} env steps/s of wall time (best of {args.repeat})")
-    ratio = best_spf / best_sb3
-    print(f"spf / SB3 = {ratio:.2f}x (target >= 1.5x: {'met' if ratio >= 1.5 else 'NOT met'})")
+          f"SB3 {stable_baselines3.__version__}; env steps/s of wall time, best of {args.repeat}")
+    print(f"{'run':<24} {'envs':>5} {'steps/s':>9} {'vs SB3 1 env':>13} {'vs SB3 same envs':>17}")
+    for k in ks:
+        name, envs = f"spf {args.actors}x{k}", args.actors * k
+        same = best.get(f"SB3 {envs}")
+        print(f"{'spf up, ' + str(args.actors) + ' actors x ' + str(k):<24} {envs:>5} {best[name]:>9.0f} "
+              f"{best[name] / best['SB3 1']:>12.2f}x {'' if same is None else f'{best[name] / same:.2f}x':>17}")
+    for n in sb3_envs:
+        print(f"{'SB3, one process':<24} {n:>5} {best[f'SB3 {n}']:>9.0f}")
+    top = max(best[f"spf {args.actors}x{k}"] for k in ks) / best["SB3 1"]
+    print(f"spf (best K) / SB3 (1 env) = {top:.2f}x (target >= 1.5x: {'met' if top >= 1.5 else 'NOT met'})")
 
 
 if __name__ == "__main__":

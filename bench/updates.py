@@ -44,7 +44,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from spf_core.agent import Agent, resolve_device  # noqa: E402
 from spf_core.buffers import ReplayBuffer  # noqa: E402
 from spf_core.config import make_config  # noqa: E402
-from spf_core.runtime import available_cores  # noqa: E402
+from spf_core.cores import available_cores  # noqa: E402
 
 OBS, ACT, BATCH = 17, 6, 256
 SETTINGS = {"fp32 eager": ("fp32", False), "bf16 eager": ("bf16", False),

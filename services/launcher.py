@@ -31,7 +31,7 @@ from rich.live import Live
 from rich.table import Table
 
 from spf_core.config import deep_merge
-from spf_core.runtime import available_cores
+from spf_core.cores import available_cores
 from services.protocol import bus, wire
 from services.settings import ServiceConfig
 from services.signals import stop_on_signals

@@ -25,7 +25,9 @@ class GaussianActor(nn.Module):
         self.log_std = nn.Parameter(torch.zeros(act_dim))
 
     def distribution(self, z_s: torch.Tensor) -> torch.distributions.Normal:
-        return torch.distributions.Normal(self.mean(z_s).float(), self.log_std.exp())  # fp32 under bf16 autocast
+        # fp32 under bf16 autocast; no argument validation: its checks cost more than the rest of a minibatch's
+        # distribution maths, and the mean and std here are finite and positive by construction.
+        return torch.distributions.Normal(self.mean(z_s).float(), self.log_std.exp(), validate_args=False)
 
     def forward(self, z_s: torch.Tensor, deterministic: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
         dist = self.distribution(z_s)
@@ -41,7 +43,8 @@ class PPO(nn.Module):
         self.cfg = cfg
         self.actor = GaussianActor(z_s_dim, act_dim, cfg.hidden)
         self.critic = mlp(z_s_dim, cfg.hidden, 1, act=nn.Tanh)
-        self.opt = adam(list(self.actor.parameters()) + list(self.critic.parameters()), lr=cfg.lr, eps=1e-5)
+        self.params = list(self.actor.parameters()) + list(self.critic.parameters())  # walked once, not per minibatch
+        self.opt = adam(self.params, lr=cfg.lr, eps=1e-5)
 
     def value(self, z_s: torch.Tensor) -> torch.Tensor:
         return self.critic(z_s).squeeze(-1).float()
@@ -79,7 +82,7 @@ class PPO(nn.Module):
         loss = policy_loss + self.cfg.vf_coef * value_loss - self.cfg.ent_coef * entropy
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
-        nn.utils.clip_grad_norm_(self.parameters(), self.cfg.max_grad_norm)
+        nn.utils.clip_grad_norm_(self.params, self.cfg.max_grad_norm, foreach=True)
         self.opt.step()
         with torch.no_grad():
             kl = ((ratio - 1) - log_ratio).mean()

@@ -26,23 +26,16 @@ from __future__ import annotations
 
 import contextlib
 import logging
-import os
 from pathlib import Path
 from typing import Callable, TypeVar
 
 import torch
 
+from .cores import available_cores
+
 log = logging.getLogger("spf.runtime")
 
 F = TypeVar("F", bound=Callable)
-
-
-def available_cores() -> int:
-    """CPU cores this process may run on (its affinity mask; cgroup-pinned containers included)."""
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not on Linux
-        return os.cpu_count() or 1
 
 
 def resolve_threads(torch_threads: int) -> int:
