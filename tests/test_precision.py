@@ -165,7 +165,7 @@ print(state_hash(agent), m["aux_loss"], m["critic_loss"])
 def test_sac_learns_pendulum_in_bf16():
     """SAC's learning test's threshold holds with precision=bf16 (same seed, same budget). What SPF learns in
     bf16 is checked on the fixed dataset (test_learning.py's mse test, parametrised by precision): it tells a
-    working SPF from a broken one, which a Pendulum return cannot, in a sixth of the time (bf16 is emulated,
+    working SPF from a broken one, which a Pendulum return cannot, in a fifth of the time (bf16 is emulated,
     so slow, on CPUs without bf16 hardware)."""
     cfg = make_config("Pendulum-v1", "sac", "raw", "small", overrides={"train": {
         "total_steps": 5000, "warmup_steps": 1000, "eval_interval": 5000, "eval_episodes": 5, "seed": 0,
