@@ -5,7 +5,8 @@ credit window large enough never to throttle) through a Zenoh router; its rate i
 metrics messages once it acts with learned weights. Beside it, for the same K, in this process:
   * the bare env loop: the K envs stepped with fixed random actions, no policy, no transport (the
     ceiling the actor's batched policy forward and transport are measured against);
-  * the policy loop: `EnvRunner.step(policy.act)` on one env, one forward per step (what K = 1 pays).
+  * the policy loop: `EnvRunner.step(policy.act)` on one env, one forward per step (what K = 1 pays);
+  * the batched forward of K observations, the torch `Policy.act` against the actors' `NumpyPolicy`.
 Targets (issue 10): K = 16 at least 3x the K = 1 actor, and at least 0.6x the bare loop of 16 envs.
 
     python bench/actor.py [--env HalfCheetah-v5] [--aux spf] [--preset small] [--envs 1,4,16] [--seconds 20]
@@ -43,6 +44,27 @@ def bare_loop_rate(recipe: AgentRecipe, seconds: float) -> float:
         runner.step(act)
         n += 1
     return n / (time.perf_counter() - t0)
+
+
+def forward_us(recipe: AgentRecipe, k: int, seconds: float) -> tuple[float, float]:
+    """Microseconds per batched forward of K observations: the torch `Policy.act` and the actors' `NumpyPolicy`,
+    measured alternately in one loop so that load drifts hit both."""
+    torch.set_num_threads(1)
+    cfg = recipe.resolve()
+    obs_dim, act_dim = env_dims(cfg.train.env_id)
+    policy = make_policy(cfg, obs_dim, act_dim).eval()
+    fast = NumpyPolicy(policy, seed=1)
+    obs = np.random.default_rng(0).normal(size=(k, obs_dim)).astype(np.float32)
+    spent = {"torch": 0.0, "numpy": 0.0}
+    calls, t_end = 0, time.perf_counter() + seconds
+    while time.perf_counter() < t_end:
+        for name, act in (("torch", policy.act), ("numpy", fast.act)):
+            t0 = time.perf_counter()
+            for _ in range(50):
+                act(obs)
+            spent[name] += time.perf_counter() - t0
+        calls += 50
+    return spent["torch"] / calls * 1e6, spent["numpy"] / calls * 1e6
 
 
 def bare_envs_rate(env_id: str, k: int, seconds: float) -> float:
@@ -122,14 +144,16 @@ def main() -> None:
             workdir.mkdir()
             actor = actor_rate(recipe, args.seconds, workdir, envs=k)
             after = bare_envs_rate(args.env, k, args.seconds / 4)
-            rows.append((k, actor, (before + after) / 2))
+            rows.append((k, actor, (before + after) / 2, forward_us(recipe, k, args.seconds / 4)))
     print(f"{args.env} {args.algo}-{args.aux} preset={args.preset}; one actor process, torch on 1 thread")
     print(f"policy loop (1 env, one forward per step, no transport): {policy_loop:8.0f} steps/s")
-    print(f"{'K':>4} {'actor steps/s':>14} {'bare K envs':>12} {'actor/bare':>11} {'vs K=1 actor':>13}")
+    print(f"{'K':>4} {'actor steps/s':>14} {'bare K envs':>12} {'actor/bare':>11} {'vs K=1 actor':>13}"
+          f" {'forward us: torch':>18} {'numpy':>7} {'ratio':>7}")
     base = rows[0][1]
-    for k, actor, bare in rows:
-        print(f"{k:>4} {actor:>14.0f} {bare:>12.0f} {actor / bare:>10.2f}x {actor / base:>12.2f}x")
-    by_k = {k: (actor, bare) for k, actor, bare in rows}
+    for k, actor, bare, (t_torch, t_numpy) in rows:
+        print(f"{k:>4} {actor:>14.0f} {bare:>12.0f} {actor / bare:>10.2f}x {actor / base:>12.2f}x"
+              f" {t_torch:>18.0f} {t_numpy:>7.0f} {t_torch / t_numpy:>6.1f}x")
+    by_k = {k: (actor, bare) for k, actor, bare, _ in rows}
     if 1 in by_k and 16 in by_k:
         speedup, of_bare = by_k[16][0] / by_k[1][0], by_k[16][0] / by_k[16][1]
         print(f"targets: K=16 vs K=1 {speedup:.2f}x (>= 3x: {'met' if speedup >= 3 else 'NOT met'}); "
