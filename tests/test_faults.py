@@ -127,7 +127,7 @@ def topology(tmp_path, request):
     topo.stop()
 
 
-@pytest.mark.parametrize("topology", [5000], indirect=True)
+@pytest.mark.parametrize("topology", [8000], indirect=True)  # room for the restarted actor to join before the end
 def test_actor_sigkill_then_restart_with_same_id(topology):
     """Actors stepping several envs (actor 0: 2, actor 1: 3; each env streams as <id>-<k>): actor 1 is
     SIGKILLed, actor 0 goes on alone, a new actor 1 continues every env stream's seqs and counts."""
@@ -149,9 +149,9 @@ def test_actor_sigkill_then_restart_with_same_id(topology):
         assert topology.wait("learner", 240) == 0, topology.log("learner")
         assert topology.wait("actor-0", 30) == 0 and topology.wait("actor-1b", 30) == 0
         assert "actor 1-2 gone" in topology.log("learner")
-        assert m.value("duplicates") == 0 and m.value("env_steps") == 5000
+        assert m.value("duplicates") == 0 and m.value("env_steps") == 8000
         extra = load_checkpoint(topology.tmp / "ckpt" / RUN / "latest.pt")["extra"]
-        assert extra["env_steps"] == 5000
+        assert extra["env_steps"] == 8000
         lanes = {"0": ["0-0", "0-1"], "1": ["1-0", "1-1", "1-2"]}
         assert sorted(extra["actors"]) == sorted(lanes["0"] + lanes["1"])
         assert all(extra["actors"][lane][1] > 0 for lane in extra["actors"]), extra["actors"]
@@ -257,7 +257,7 @@ def spf_cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
 EVAL_OFTEN = overrides(eval_interval=1000)
 
 
-@pytest.mark.parametrize("topology", [4000], indirect=True)
+@pytest.mark.parametrize("topology", [6000], indirect=True)  # room for the second recorder to come up before the end
 def test_recorder_sigkill_file_recovers_and_a_restarted_recorder_opens_a_new_file(topology):
     logs = topology.tmp / "logs"
     session = topology.session()
@@ -289,7 +289,7 @@ def test_recorder_sigkill_file_recovers_and_a_restarted_recorder_opens_a_new_fil
 
     (curve,) = learning_curves([fixed, second])
     assert curve.runs == 1  # two files of one run are one run, not two seeds
-    assert curve.steps[0] <= 2000 and curve.steps[-1] == 4000  # evaluations from both files
+    assert curve.steps[0] <= 2000 and curve.steps[-1] == 6000  # evaluations from both files
 
 
 @pytest.mark.parametrize("topology", [3000], indirect=True)
