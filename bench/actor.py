@@ -24,18 +24,25 @@ import torch
 
 from services.protocol import bus, wire
 from services.settings import AgentRecipe
-from spf_core.agent import make_policy
+from spf_core.agent import Policy, make_policy
 from spf_core.envs import EnvRunner, env_dims, make_env
 from spf_core.numpy_policy import NumpyPolicy
 
 from topology import BenchTopology
 
 
-def bare_loop_rate(recipe: AgentRecipe, seconds: float) -> float:
+def policies(recipe: AgentRecipe) -> tuple[Policy, NumpyPolicy, int]:
+    """The recipe's torch policy, the actors' numpy evaluation of it, and the env's observation size."""
     torch.set_num_threads(1)
     cfg = recipe.resolve()
-    policy = NumpyPolicy(make_policy(cfg, *env_dims(cfg.train.env_id)).eval(), seed=1)  # as the actors act
-    runner = EnvRunner(cfg.train.env_id, 1)
+    obs_dim, act_dim = env_dims(cfg.train.env_id)
+    policy = make_policy(cfg, obs_dim, act_dim).eval()
+    return policy, NumpyPolicy(policy, seed=1), obs_dim
+
+
+def bare_loop_rate(recipe: AgentRecipe, seconds: float) -> float:
+    _, policy, _ = policies(recipe)  # as the actors act
+    runner = EnvRunner(recipe.resolve().train.env_id, 1)
     act = lambda obs: (lambda a, lp: (a[0], float(lp[0])))(*policy.act(obs[None]))  # noqa: E731
     for _ in range(200):
         runner.step(act)
@@ -49,11 +56,7 @@ def bare_loop_rate(recipe: AgentRecipe, seconds: float) -> float:
 def forward_us(recipe: AgentRecipe, k: int, seconds: float) -> tuple[float, float]:
     """Microseconds per batched forward of K observations: the torch `Policy.act` and the actors' `NumpyPolicy`,
     measured alternately in one loop so that load drifts hit both."""
-    torch.set_num_threads(1)
-    cfg = recipe.resolve()
-    obs_dim, act_dim = env_dims(cfg.train.env_id)
-    policy = make_policy(cfg, obs_dim, act_dim).eval()
-    fast = NumpyPolicy(policy, seed=1)
+    policy, fast, obs_dim = policies(recipe)
     obs = np.random.default_rng(0).normal(size=(k, obs_dim)).astype(np.float32)
     spent = {"torch": 0.0, "numpy": 0.0}
     calls, t_end = 0, time.perf_counter() + seconds

@@ -87,8 +87,8 @@ def _module(m: nn.Module) -> Layer:
     if type(m) in ACTIVATIONS:
         return ACTIVATIONS[type(m)]
     if isinstance(m, DenseLayer):
-        inner = _sequence([m.linear, m.norm, nn.SiLU()])
-        return lambda x: np.concatenate([x, inner(x)], axis=-1)
+        inner = _sequence([m.linear, m.norm])
+        return lambda x: np.concatenate([x, _silu(inner(x))], axis=-1)
     if isinstance(m, MLPBlock):
         inner = _sequence(list(m.mlp))
         return (lambda x: np.concatenate([x, inner(x)], axis=-1)) if m.concat_input else inner
@@ -114,19 +114,18 @@ class NumpyPolicy:
 
     def refresh(self) -> None:
         p = self.policy
-        features = [_module(p.obs_norm), _module(p.phi_s)]
-        self.features: Layer = lambda x: features[1](features[0](x))
         if isinstance(p.actor, SquashedGaussianActor):
-            self.head, self.sample = _module(p.actor.net), self._squashed_gaussian
+            head, self.sample = p.actor.net, self._squashed_gaussian
         elif isinstance(p.actor, GaussianActor):
-            self.head, self.sample = _module(p.actor.mean), self._gaussian
+            head, self.sample = p.actor.mean, self._gaussian
             self.log_std = _array(p.actor.log_std)
         else:
             raise TypeError(f"NumpyPolicy does not know the actor {type(p.actor).__name__}")
+        self.network: Layer = _sequence([p.obs_norm, p.phi_s, head])  # obs -> the actor head's output
 
     def act(self, obs: np.ndarray, deterministic: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """[N, D] observations -> (actions [N, A], behaviour log-probs [N]), as `Policy.act` in eval mode."""
-        return self.sample(self.head(self.features(np.asarray(obs, np.float32))), deterministic)
+        return self.sample(self.network(np.asarray(obs, np.float32)), deterministic)
 
     def noise(self, shape: tuple[int, ...]) -> np.ndarray:
         return self.rng.standard_normal(shape, dtype=np.float32)

@@ -110,7 +110,6 @@ class Actor:
         self.forward = NumpyPolicy(self.policy, seed=cfg.actor_seed(self.id))  # its math, without torch's per-op cost
         self.lanes = [EnvLane(self, i, cfg.actor_seed(i)) for i in lane_ids(self.id, cfg.actor.envs)]
         self.by_id = {lane.id: lane for lane in self.lanes}
-        torch.manual_seed(cfg.actor_seed(self.id))
         self.rejects = wire.RejectCounter(log)
         self.changed = threading.Condition()  # guards every lane's credits; notified on grants, loss of learner, stop
         self.stop = threading.Event()
