@@ -61,7 +61,7 @@ def recovery_errors(true: np.ndarray, rec: dict[int, np.ndarray], std: float) ->
 def oscillator_case(distance: str, projection: bool, updates: int) -> dict:
     gamma, L = 0.9, 64
     system = LinearSystem()
-    aux, _ = train_spf_on_system(system, distance, projection, updates, seed=0, gamma=gamma, L=L, edge_rows=8)
+    aux, _, _ = train_spf_on_system(system, distance, projection, updates, seed=0, gamma=gamma, L=L, edge_rows=8)
     states = system.episode(np.array([1.5, 0.0]), 60)
     actions = np.zeros((60, 1), np.float32)
     rec = recoveries(aux, states, actions)

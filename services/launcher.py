@@ -173,8 +173,8 @@ class Dashboard:
     eval_steps: int = 0
 
     def on_message(self, key: str, payload: bytes) -> None:
-        _, stream, who = wire.parse_key(key)
         try:
+            _, stream, who = wire.parse_key(key)
             if stream == "metrics":
                 values = wire.decode(payload, wire.Metrics, None).values
                 (self.learner.update(values) if who == "learner" else self.actors.setdefault(who, {}).update(values))

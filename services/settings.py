@@ -65,6 +65,9 @@ class LearnerSettings(Section):
     lease_s: float = Field(10.0, gt=0, description="A grant unused this long without an accepted batch lapses (re-granted to others).")
     metrics_interval_s: float = Field(1.0, gt=0, description="Seconds between metrics messages.")
     max_updates_per_poll: int = Field(16, ge=1, description="Updates between two looks at the inbox (keeps ingestion live).")
+    obs_bound: float = Field(1e4, gt=0, description="Refuse a batch holding an observation entry beyond +-this (MuJoCo tasks stay within a few hundred).")
+    reward_bound: float = Field(1e4, gt=0, description="Refuse a batch holding a reward beyond +-this (MuJoCo tasks give at most tens per step).")
+    max_nonfinite_skips: int = Field(100, ge=1, description="After this many consecutive updates skipped as non-finite, restore the last checkpoint.")
 
 
 class ActorSettings(Section):

@@ -74,7 +74,7 @@ def train_spf_on_system(system: LinearSystem, distance: str, projection: bool, u
                         gamma: float = 0.9, L: int = 64, edge_rows: int = 8):
     """An SPF aux task (small preset) trained on episodes of `system` through the real replay ring, TD
     target, batch-statistics targets with EMA every update (tau 0.05) and Adam; a_{t+1} is the system's
-    zero action. Returns (aux, last minibatch loss)."""
+    zero action. Returns (aux, mean loss of the first 20 updates, mean loss of the last 100)."""
     import torch
 
     from .auxiliary import make_auxiliary
@@ -89,7 +89,6 @@ def train_spf_on_system(system: LinearSystem, distance: str, projection: bool, u
     buffer = ReplayBuffer(20_000, system.obs_dim, system.act_dim)
     system.fill_replay(buffer, episodes=100, length=100, rng=rng)
     zero_action = lambda s: torch.zeros(s.shape[0], system.act_dim)  # noqa: E731  the system's policy
-    metrics = {}
-    for _ in range(updates):
-        metrics = aux.update(buffer.gather(buffer.sample_indices(128, rng)), zero_action)
-    return aux, metrics.get("aux_loss", float("nan"))
+    losses = [aux.update(buffer.gather(buffer.sample_indices(128, rng)), zero_action)["aux_loss"]
+              for _ in range(updates)]
+    return aux, float(np.mean(losses[:20])), float(np.mean(losses[-100:]))

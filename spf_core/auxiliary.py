@@ -25,7 +25,7 @@ from .buffers import Batch
 from .config import AuxConfig, EncoderConfig
 from .encoders import Encoder, IdentityEncoder, make_norm
 from .fourier import fourier_td_target, num_rows
-from .optim import adam
+from .optim import adam, step
 
 NextAction = Callable[[torch.Tensor], torch.Tensor]
 Metrics = dict[str, float]
@@ -59,14 +59,11 @@ class Auxiliary(nn.Module):
     def update(self, batch: Batch, next_action: NextAction, pretraining: bool = False) -> Metrics:
         self.train()
         loss, metrics = self.loss(batch, next_action)
-        self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        self.optimizer.step()
+        metrics["aux_loss"] = step(self.optimizer, loss)
         self.updates += 1
         if not pretraining:
             self.main_updates += 1
             self.update_targets()
-        metrics["aux_loss"] = float(loss.detach())
         return metrics
 
     def update_targets(self) -> None:

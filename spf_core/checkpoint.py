@@ -25,7 +25,10 @@ def save_checkpoint(path: str | Path, agent: Agent, buffer: ReplayBuffer | None 
     if buffer is not None:
         state["replay"] = buffer.state_dict()
     tmp = path.with_suffix(path.suffix + ".tmp")
-    torch.save(state, tmp)
+    with open(tmp, "wb") as f:
+        torch.save(state, f)
+        f.flush()
+        os.fsync(f.fileno())  # the bytes are on disk before the name points at them
     os.replace(tmp, path)
     return path
 

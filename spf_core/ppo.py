@@ -12,7 +12,7 @@ from torch import nn
 
 from .buffers import compute_gae
 from .config import PPOConfig
-from .optim import adam
+from .optim import adam, step
 from .sac import mlp
 
 
@@ -58,7 +58,7 @@ class PPO(nn.Module):
     def update(self, z_s: torch.Tensor, act: torch.Tensor, logp_old: torch.Tensor, adv: torch.Tensor,
                ret: torch.Tensor, rng: np.random.Generator) -> dict[str, float]:
         n, mb = len(adv), min(self.cfg.minibatch, len(adv))
-        stats = {"policy_loss": 0.0, "value_loss": 0.0, "entropy": 0.0, "clip_frac": 0.0, "approx_kl": 0.0}
+        stats = {"loss": 0.0, "policy_loss": 0.0, "value_loss": 0.0, "entropy": 0.0, "clip_frac": 0.0, "approx_kl": 0.0}
         steps = 0
         for _ in range(self.cfg.epochs):
             perm = torch.from_numpy(rng.permutation(n)).to(z_s.device)
@@ -80,15 +80,12 @@ class PPO(nn.Module):
         value_loss = 0.5 * ((self.value(z_s) - ret) ** 2).mean()
         entropy = dist.entropy().sum(-1).mean()
         loss = policy_loss + self.cfg.vf_coef * value_loss - self.cfg.ent_coef * entropy
-        self.opt.zero_grad(set_to_none=True)
-        loss.backward()
-        nn.utils.clip_grad_norm_(self.params, self.cfg.max_grad_norm, foreach=True)
-        self.opt.step()
+        total = step(self.opt, loss, self.cfg.max_grad_norm)  # NaN: skipped as non-finite
         with torch.no_grad():
             kl = ((ratio - 1) - log_ratio).mean()
             clip_frac = ((ratio - 1).abs() > clip).float().mean()
-        return {"policy_loss": policy_loss.item(), "value_loss": value_loss.item(), "entropy": entropy.item(),
-                "clip_frac": float(clip_frac), "approx_kl": float(kl)}
+        return {"loss": total, "policy_loss": policy_loss.item(), "value_loss": value_loss.item(),
+                "entropy": entropy.item(), "clip_frac": float(clip_frac), "approx_kl": float(kl)}
 
     def optimizers(self) -> dict[str, torch.optim.Optimizer]:
         return {"ppo": self.opt}

@@ -20,7 +20,7 @@ from torch import nn
 
 from .buffers import Batch
 from .config import SACConfig
-from .optim import adam
+from .optim import adam, step
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 
@@ -166,10 +166,3 @@ class SAC(nn.Module):
     def optimizers(self) -> dict[str, torch.optim.Optimizer]:
         return {"actor": self.actor_opt, "critic": self.critic_opt, "alpha": self.alpha_opt}
 
-
-def step(opt: torch.optim.Optimizer, loss: torch.Tensor) -> float:
-    """One optimiser step on `loss`; returns its value."""
-    opt.zero_grad(set_to_none=True)
-    loss.backward()
-    opt.step()
-    return float(loss.detach())

@@ -33,10 +33,12 @@ GAMMA, L, EDGE = 0.9, 64, 8
 
 
 def train_on_oscillator(distance: str, projection: bool, updates: int, seed: int = 0):
-    """Train an SPF aux task on the system's episodes; return (loss, prediction, truth, test states, system)."""
+    """Train an SPF aux task on the system's episodes; return ((first, last) mean losses, prediction, truth,
+    test states, system)."""
     torch.set_num_threads(1)  # tiny networks: a second thread only adds contention
     system = LinearSystem()
-    aux, loss = train_spf_on_system(system, distance, projection, updates, seed, GAMMA, L, EDGE)
+    aux, first, last = train_spf_on_system(system, distance, projection, updates, seed, GAMMA, L, EDGE)
+    loss = (first, last)
     states = system.initial_states(256, np.random.default_rng(99))
     aux.eval()
     with torch.no_grad():
@@ -75,7 +77,14 @@ def test_mse_td_training_converges_to_closed_form():
 
 
 def test_paper_cosine_satisfies_its_loss_without_learning_the_closed_form():
-    """The documented degeneracy: near-optimal cosine loss, prediction far from the truth."""
-    loss, pred, true, _, _ = train_on_oscillator("cosine", projection=True, updates=3000)
-    assert loss < -3.5  # from about -2.4 at the start
+    """The documented degeneracy, as a property: the cosine loss falls a long way from its own start
+    while the prediction stays further from the truth than the untrained scale (relative error > 1;
+    the mse run of the test above reaches < 0.1 on the same data).
+
+    Measured on a 2-core AMD EPYC (AVX2), seeds 0-5, 3,000 updates: mean loss of the first 20 updates
+    -2.30 .. -2.73, of the last 100 -3.59 .. -4.08 (a drop of 1.16 .. 1.73); relative error 2.72 .. 3.42.
+    Asserted: a drop of at least 0.5 and an error above 1.0, each with a margin of 2x or more to the
+    worst seed. A predictor that learns nothing (lr 1e-12, seed 0) drops by 0.02."""
+    (first, last), pred, true, _, _ = train_on_oscillator("cosine", projection=True, updates=3000)
+    assert last < first - 0.5
     assert relative_error(pred, true) > 1.0

@@ -66,3 +66,42 @@ def test_wrong_dims_checkpoint_names_the_mismatch(tmp_path):
     other = Agent(make_config("Walker2d-v5", "sac", "raw", "small"), *env_dims("Walker2d-v5"), device="cpu")
     with pytest.raises(ValueError, match="obs dim 11"):
         restore(other, load_checkpoint(path))
+
+
+WRITER = """
+import sys, torch
+from spf_core.agent import Agent
+from spf_core.buffers import ReplayBuffer
+from spf_core.checkpoint import save_checkpoint
+from spf_core.config import make_config
+agent = Agent(make_config("Hopper-v5", "sac", "raw", "small"), 11, 3)
+import numpy as np
+n = 200_000  # a full-size ring: each write takes long enough to be hit
+buffer = ReplayBuffer(n, 11, 3)
+buffer.add(np.zeros((n, 11), np.float32), np.zeros((n, 3), np.float32), np.zeros(n, np.float32),
+           np.zeros((n, 11), np.float32), np.zeros(n, bool), np.zeros(n, bool), np.zeros(n, np.int64))
+version = 0
+while True:
+    version += 1
+    save_checkpoint(sys.argv[1], agent, buffer, {"version": version})
+    print(version, flush=True)
+"""
+
+
+def test_a_kill_during_a_checkpoint_write_leaves_the_previous_one_usable(tmp_path):
+    """SIGKILL a process that keeps rewriting a checkpoint, at several moments: latest.pt always loads."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    path = tmp_path / "latest.pt"
+    for delay in (0.05, 0.2, 0.45):
+        proc = subprocess.Popen([sys.executable, "-c", WRITER, str(path)], stdout=subprocess.PIPE, text=True)
+        first = proc.stdout.readline()  # one checkpoint is complete
+        assert first.strip(), "the writer died before its first checkpoint"
+        time.sleep(delay)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+        state = load_checkpoint(path)
+        assert state["extra"]["version"] >= 1 and state["replay"]["size"] == 200_000

@@ -1,14 +1,17 @@
 """Researcher tools: a fail-fast launcher, `spf sweep` (resumable, report), TensorBoard/CSV export, `spf video`.
 
 One small real sweep (InvertedPendulum, SAC-raw and SAC-OFE, one seed, one actor each, live TensorBoard) is
-run once for the module through `spf sweep`, interrupted while its second run trains, and run again: the
-finished run is skipped, the interrupted one resumes from its checkpoint. The report, the exports and a
+run once for the module through `spf sweep`, killed with all its processes (SIGKILL, as a machine stop does)
+while its second run trains, and run again: the finished run is skipped, the killed one resumes from its
+last checkpoint. The report, the exports and a
 video of the recorded policy are then checked against what the recordings hold.
 """
 from __future__ import annotations
 
 import csv
+import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -28,7 +31,7 @@ from spf_core.checkpoint import load_checkpoint
 ENV = "InvertedPendulum-v5"
 STEPS = 1600
 SWEEP_ARGS = ["--env", ENV, "--algo", "sac", "--aux", "raw,ofe", "--seeds", "0", "--steps", str(STEPS),
-              "--preset", "small", "--actors", "1", "--parallel", "1", "--tensorboard",
+              "--preset", "small", "--actors", "1", "--parallel", "1", "--tensorboard", "--checkpoint-every", "100",
               "--set", "train.warmup_steps=400", "--set", "train.pretrain_updates=50", "--set", "sac.utd=0.5",
               "--set", "train.eval_interval=400", "--set", "train.eval_episodes=2"]
 RAW, OFE = run_id_for(ENV, "sac", "raw", 0), run_id_for(ENV, "sac", "ofe", 0)
@@ -140,6 +143,32 @@ def evals_in(mcap: Path) -> list[tuple[int, list[float]]]:
     return [(msg.env_steps, list(msg.returns)) for _, msg in reader.decoded(recording, messages, wire.Eval)]
 
 
+def descendants(pid: int) -> list[int]:
+    """Every process below ``pid`` (children first found through /proc's parent links), deepest last."""
+    parents: dict[int, list[int]] = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        parents.setdefault(int(fields[1]), []).append(int(stat.parent.name))
+    found, todo = [], [pid]
+    while todo:
+        for child in parents.get(todo.pop(), []):
+            found.append(child)
+            todo.append(child)
+    return found
+
+
+def kill_like_a_machine_stop(proc: subprocess.Popen) -> None:
+    """SIGKILL to the sweep and every process under it at once: nobody gets to checkpoint or close a file."""
+    for pid in [proc.pid, *descendants(proc.pid)]:
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+
+
 @pytest.fixture(scope="module")
 def sweep(tmp_path_factory):
     out = tmp_path_factory.mktemp("sweep") / "sweep"
@@ -148,39 +177,74 @@ def sweep(tmp_path_factory):
     with open(first_log, "w") as log:
         proc = subprocess.Popen([sys.executable, "-m", "services.cli", "sweep", *SWEEP_ARGS, "--out", str(out)],
                                 stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True)
+    ckpt = out / OFE / "checkpoints" / "latest.pt"
     try:
         deadline = time.monotonic() + 300
-        while time.monotonic() < deadline and proc.poll() is None:  # interrupt the second run once it has evaluated
-            if (out / RAW / DONE_MARKER).exists() and any(evals_in(p) for p in (out / OFE).glob("*.mcap")):
+        while time.monotonic() < deadline and proc.poll() is None:  # kill mid-run once the second run checkpointed
+            if (out / RAW / DONE_MARKER).exists() and ckpt.exists() and any(evals_in(p) for p in (out / OFE).glob("*.mcap")):
                 break
             time.sleep(0.5)
-        assert proc.poll() is None, "the sweep ended before it could be interrupted: " + first_log.read_text()[-3000:]
-        proc.send_signal(signal.SIGINT)
-        first_code = proc.wait(timeout=120)
+        assert proc.poll() is None, "the sweep ended before it could be killed: " + first_log.read_text()[-3000:]
+        kill_like_a_machine_stop(proc)
+        first_code = proc.wait(timeout=60)
     finally:
         if proc.poll() is None:
             proc.kill()
-    interrupted_at = load_checkpoint(out / OFE / "checkpoints" / "latest.pt")["extra"]["env_steps"]
+    killed_at = load_checkpoint(ckpt)["extra"]["env_steps"]
     raw_files = sorted((out / RAW).glob("*.mcap"))
     second = spf_process("sweep", *SWEEP_ARGS, "--out", out, timeout=400)
-    return {"out": out, "first_code": first_code, "first_log": first_log.read_text(), "interrupted_at": interrupted_at,
+    return {"out": out, "first_code": first_code, "first_log": first_log.read_text(), "killed_at": killed_at,
             "raw_files_before": raw_files, "second": second}
 
 
+def final_learner_metrics(mcap: Path) -> dict:
+    recording = reader.open_recording(mcap)
+    topics = [t for t in reader.topics_of_stream(recording, "metrics") if t.endswith("/learner")]
+    values = [msg.values for _, msg in reader.decoded(recording, reader.iter_messages(mcap, topics), wire.Metrics)]
+    return values[-1]
+
+
 @pytest.mark.slow
-def test_an_interrupted_sweep_resumes_its_run_and_skips_the_finished_one(sweep):
+def test_a_sweep_killed_with_all_its_processes_resumes_its_run_and_skips_the_finished_one(sweep):
+    """SIGKILL to every process of the sweep mid-run (a machine stop): the next sweep resumes the run
+    from its last checkpoint (checkpoint_every 100 updates) to exactly its budget, with no seq gap or
+    duplicate in the resumed attempt, and leaves the finished run alone."""
     out, second = sweep["out"], sweep["second"]
-    assert sweep["first_code"] == 130, sweep["first_log"][-3000:]
-    assert 0 < sweep["interrupted_at"] < STEPS  # the interrupted learner checkpointed mid-run
+    assert sweep["first_code"] == -signal.SIGKILL, sweep["first_log"][-3000:]
+    assert 0 < sweep["killed_at"] < STEPS  # the killed learner had checkpointed mid-run
     assert second.returncode == 0, second.stdout[-3000:] + second.stderr[-2000:]
     assert f"resume {OFE}" in second.stdout and f"start {RAW}" not in second.stdout
     assert sorted((out / RAW).glob("*.mcap")) == sweep["raw_files_before"]  # the finished run was not touched
-    assert len(list((out / OFE).glob("*.mcap"))) == 2  # one recording per attempt
+    attempts = sorted((out / OFE).glob("*.mcap"))
+    assert len(attempts) == 2  # one recording per attempt (the first one cut off by the kill)
     assert "learner: resumed" in (out / OFE / "logs" / "learner.log").read_text()
+    resumed = final_learner_metrics(attempts[-1])
+    assert resumed["env_steps"] == STEPS and resumed["gaps"] == 0 and resumed["duplicates"] == 0, resumed
     for run in (RAW, OFE):
         assert load_checkpoint(out / run / "checkpoints" / "latest.pt")["extra"]["env_steps"] == STEPS
         assert (out / run / DONE_MARKER).exists()
     assert not (out / RAW / "checkpoints" / RAW).exists()  # runs/<run>/checkpoints/latest.pt, no run-id subfolder
+
+
+@pytest.mark.slow
+def test_sweep_status_tells_done_runs_and_the_code_they_ran(sweep):
+    status = spf_process("sweep", "status", sweep["out"])
+    assert status.returncode == 0, status.stderr
+    assert "2/2 done" in status.stdout and status.stdout.count("done") >= 3, status.stdout
+    assert f"{STEPS:,}/{STEPS:,}" in status.stdout
+
+
+@pytest.mark.slow
+def test_a_sweep_resumed_with_other_code_is_refused_naming_both(sweep, tmp_path):
+    out = tmp_path / "copy"
+    shutil.copytree(sweep["out"], out)
+    spec = json.loads((out / "sweep.json").read_text())
+    spec["code"].update(commit="0" * 40, dirty=False, diff_sha256=None)
+    (out / "sweep.json").write_text(json.dumps(spec))
+    (out / OFE / DONE_MARKER).unlink()  # a run left to resume
+    refused = spf_process("sweep", *SWEEP_ARGS, "--out", out)
+    assert refused.returncode == 2 and "started with code 000000000000, this is" in refused.stderr, refused.stderr
+    assert "--allow-code-change" in refused.stderr
 
 
 @pytest.mark.slow

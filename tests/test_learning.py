@@ -1,10 +1,17 @@
 """Learning: seeded runs on cheap tasks, and what only a working SPF does on real env data.
 
-Thresholds are set below what these exact seeds reach on a 2-core CPU. The Pendulum runs are
-sanity checks of the RL loop (measured: SAC-raw -84 at 5k steps, SAC-SPF(small) -86, PPO-raw
-InvertedPendulum 1000 at 36k; a uniform-random policy scores about -1200 and 5-10): SAC-raw
-passes the SPF threshold too, so they cannot tell a working SPF from a no-op one. That is the job
-of the fixed-dataset tests below.
+The Pendulum runs are sanity checks of the RL loop: SAC-raw passes the SPF threshold too, so they
+cannot tell a working SPF from a no-op one. That is the job of the fixed-dataset tests below.
+Each threshold sits below the worst of 5 seeds measured on a 2-core AMD EPYC (AVX2, 2026-12-18)
+with a margin, and above what a broken variant reaches; another CPU's float kernels take a seed
+elsewhere, so a threshold must hold for any seed, not for the one that was measured:
+
+  SAC-raw Pendulum, 5k steps:   seeds 0-4: -125, -122, -150, -150, -597 (one seed in five has not
+                                learned yet at 5k): asserted on the median of seeds 0-2 > -400
+  SAC-SPF(small) Pendulum, 5k:  seeds 0-4: -314, -210, -350, -234, -467: seed 0 > -700
+  broken (actor lr 1e-12):      SAC-SPF seed 0 -1071; a uniform-random policy scores about -1200
+  PPO-raw InvertedPendulum 36k: seeds 0-2: 1000, 1000, 1000 (the maximum): seed 0 > 500;
+                                a uniform-random policy scores 5-10
 
 Fixed dataset (Hopper-v5, 100 uniform-random episodes, all terminated, so the empirical
 discounted DTFT of the 20 held-out episodes is exact; small preset, 1,000 aux updates; seed 0):
@@ -20,6 +27,16 @@ discounted DTFT of the 20 held-out episodes is exact; small preset, 1,000 aux up
 With the cosine, a target that bootstraps nothing scores almost what the working one does (the
 cosine is blind to scale, so a prediction along s_{t+1} already satisfies it); the mse distance
 separates them, most clearly on the middle rows.
+
+Seed spread of the fixed-dataset statistics (2-core AMD EPYC, AVX2, 2026-12-18; seeds 0-4 of the
+predictor's init and minibatches, same episodes):
+
+  mse:    cos mid 0.337 .. 0.356, cos edge 0.352 .. 0.373, |pred|/|true| 0.299 .. 0.308,
+          loss drop 8.1 .. 8.6
+  cosine: cos edge 0.320 .. 0.344, cos row0 0.691 .. 0.769, |cos mid| <= 0.012,
+          last / first loss 4.4 .. 5.3
+
+Each threshold sits below the worst seed and above the broken variant named beside it.
 """
 import numpy as np
 import pytest
@@ -32,20 +49,21 @@ from spf_core.loop import run_local
 pytestmark = pytest.mark.slow
 
 
-def final_return(env, algo, aux, steps, warmup, **over):
+def final_return(env, algo, aux, steps, warmup, seed=0, **over):
     cfg = make_config(env, algo, aux, "small", overrides={
         "train": {"total_steps": steps, "warmup_steps": warmup, "eval_interval": steps, "eval_episodes": 5,
-                  "seed": 0, "torch_threads": 1}, **over})  # the thread count the thresholds were measured at
+                  "seed": seed, "torch_threads": 1}, **over})  # the thread count the thresholds were measured at
     result = run_local(cfg)
     return result.evals[-1].mean_return
 
 
 def test_sac_raw_learns_pendulum():
-    assert final_return("Pendulum-v1", "sac", "raw", 5000, 1000) > -300
+    returns = [final_return("Pendulum-v1", "sac", "raw", 5000, 1000, seed=seed) for seed in (0, 1, 2)]
+    assert np.median(returns) > -400, returns
 
 
 def test_sac_spf_small_learns_pendulum():
-    assert final_return("Pendulum-v1", "sac", "spf", 5000, 1000) > -300
+    assert final_return("Pendulum-v1", "sac", "spf", 5000, 1000) > -700
 
 
 def test_ppo_raw_learns_inverted_pendulum():
@@ -75,6 +93,6 @@ def test_spf_with_mse_learns_the_future_that_the_data_shows(hopper_episodes, pre
 def test_spf_paper_cosine_learns_the_low_rows_only(hopper_episodes):
     fit = fixed_dataset_fit(hopper_episodes, "cosine")
     assert fit["last_loss"] < 3.5 * fit["first_loss"]  # -1.04 -> -5.28
-    assert fit["future_cos_edge"] > 0.32  # flipped imaginary sign 0.257, untrained 0.015
+    assert fit["future_cos_edge"] > 0.30  # worst seed 0.320; flipped imaginary sign 0.257, untrained 0.015
     assert fit["future_cos_row0"] > 0.5  # untrained 0.15
     assert abs(fit["future_cos_mid"]) < 0.1  # the projected middle rows learn nothing of the future

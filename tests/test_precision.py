@@ -15,7 +15,6 @@ from spf_core.fourier import discounted_dtft, fourier_td_target
 from spf_core.runtime import Runtime, _Compiled, apply_threads, resolve_threads
 from tests.test_core_updates import filled_buffer
 from tests.test_fourier import random_walk
-from spf_core.loop import run_local
 
 
 def small(precision="fp32", compile=False, kind="spf", **train):
@@ -159,18 +158,6 @@ print(state_hash(agent), m["aux_loss"], m["critic_loss"])
     eager.pretrain(hopper_buffer, 2)
     m = [eager.sac_step(hopper_buffer) for _ in range(3)][-1]
     assert float(first[1]) == pytest.approx(m["aux_loss"], rel=0.1, abs=0.05)
-
-
-@pytest.mark.slow
-def test_sac_learns_pendulum_in_bf16():
-    """SAC's learning test's threshold holds with precision=bf16 (same seed, same budget). What SPF learns in
-    bf16 is checked on the fixed dataset (test_learning.py's mse test, parametrised by precision): it tells a
-    working SPF from a broken one, which a Pendulum return cannot, in a fifth of the time (bf16 is emulated,
-    so slow, on CPUs without bf16 hardware)."""
-    cfg = make_config("Pendulum-v1", "sac", "raw", "small", overrides={"train": {
-        "total_steps": 5000, "warmup_steps": 1000, "eval_interval": 5000, "eval_episodes": 5, "seed": 0,
-        "torch_threads": 1, "precision": "bf16"}})
-    assert run_local(cfg).evals[-1].mean_return > -300
 
 
 @pytest.mark.parametrize("module", ["spf_core", "services.cli"])

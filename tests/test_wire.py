@@ -334,6 +334,19 @@ def test_reject_counter_counts_per_kind_and_logs_each_kind_once(caplog):
     assert set(counts) == set(wire.REJECT_KINDS) and counter.total == 5
     lines = [r.getMessage() for r in caplog.records]
     assert len(lines) == 3 and all("spf/run-1/transitions/a" in line for line in lines)
+    with caplog.at_level(logging.WARNING, logger="test.rejects"):
+        assert counter.decode("spf/run-1/transitions/b", b"\xc1", wire.TransitionBatch, RUN) is None
+        assert counter.decode("spf/run-1/transitions/b-$*", good, wire.TransitionBatch, RUN) is None
+    assert counter.by_sender() == {"a": 5, "b": 1, "b-$*": 1} and counter.counts()["key"] == 1
+    assert len(caplog.records) == 5  # a new sender's first malformed is logged again, and its key refusal
+
+
+def test_reject_counter_names_at_most_max_senders():
+    counter = wire.RejectCounter(logging.getLogger("test.rejects.many"))
+    for i in range(wire.MAX_REJECT_SENDERS + 100):
+        counter.count(WireError("malformed", "x"), f"spf/run-1/transitions/s{i}")
+    senders = counter.by_sender()
+    assert len(senders) == wire.MAX_REJECT_SENDERS + 1 and senders["other"] == 100
 
 
 def test_reject_counter_is_thread_safe():

@@ -44,10 +44,15 @@ def sweep(ctx: typer.Context,
                                                          "aux+ablation for a variant of its own, e.g. spf+mse."),
           seeds: str = typer.Option("0", "--seeds", help="Seeds: 0-2, or 0,3,5-6."),
           steps: Optional[int] = typer.Option(None, "--steps", min=1, help="Env steps per run (default: the preset's)."),
-          preset: str = typer.Option("small", "--preset", help="paper or small."),
+          preset: str = typer.Option("small", "--preset", help="paper, cpu or small."),
           actors: int = typer.Option(2, "--actors", min=1, help="Actor processes per run."),
           parallel: int = typer.Option(1, "--parallel", min=1, help="Runs at once."),
-          out: Path = typer.Option(Path("runs/sweep"), "--out", help="Folder of the sweep: <out>/<run>/ per run."),
+          name: Optional[str] = typer.Option(None, "--name", help="The sweep's name: its folder is "
+                                             "$XDG_DATA_HOME/spf/sweeps/<name> (default <env>-<algo>)."),
+          out: Optional[Path] = typer.Option(None, "--out", help="Folder of the sweep instead (<out>/<run>/ per run)."),
+          nice: int = typer.Option(0, "--nice", min=0, max=19, help="Run every child process at this niceness."),
+          allow_code_change: bool = typer.Option(False, "--allow-code-change",
+                                                 help="Resume runs begun with other code (the report marks them mixed)."),
           set_: list[str] = typer.Option([], "--set", help="Override for every run: section.field=value (repeatable)."),
           ablation: list[str] = typer.Option([], "--ablation", help="Ablation for every run (repeatable)."),
           tensorboard: bool = typer.Option(False, "--tensorboard", help="Live TensorBoard event files in <out>/tensorboard/<run>/."),
@@ -64,16 +69,19 @@ def sweep(ctx: typer.Context,
     try:
         spec = sweeps.SweepSpec(env, sweeps.parse_list(algo, "algo"), sweeps.parse_list(aux, "aux"),
                                 sweeps.parse_seeds(seeds), steps, preset, actors, parallel, list(set_), list(ablation),
-                                tensorboard, checkpoint_every)
+                                tensorboard, checkpoint_every, nice)
+        name = name or (out.name if out else sweeps.default_name(spec))
+        out = out or sweeps.sweep_folder(name)
     except ValueError as error:
         raise fail(str(error)) from None
     console = Console(width=None if sys.stdout.isatty() else 120)  # a log file gets whole rows
     runs = sweeps.plan(spec)
-    console.print(f"[bold]spf sweep[/] {len(runs)} runs ({len(spec.algos) * len(spec.auxes)} variants x "
-                  f"{len(spec.seeds)} seeds) of {env}, {parallel} at once, in {out}", soft_wrap=True)
+    console.print(f"[bold]spf sweep {name}[/]: {len(runs)} runs ({len(spec.algos) * len(spec.auxes)} variants x "
+                  f"{len(spec.seeds)} seeds) of {env}, {parallel} at once, in {out}\n"
+                  f"  resume: the same command; progress: spf sweep status {out}", soft_wrap=True)
     try:
-        code = sweeps.Sweep(spec, out, console).run()
-    except ValueError as error:  # a bad recipe: nothing was started
+        code = sweeps.Sweep(spec, out, console, allow_code_change).run()
+    except ValueError as error:  # a bad recipe or other code: nothing was started
         raise fail(f"{error}; nothing was started") from None
     if code == 130:
         console.print("\ninterrupted; run the same command again to resume")
@@ -81,6 +89,36 @@ def sweep(ctx: typer.Context,
     console.print()
     _report(out, None)
     raise typer.Exit(code)
+
+
+@sweep_app.command("status")
+def sweep_status(sweep: str = typer.Argument(..., help="A sweep's name or folder.")) -> None:
+    """Per run: env steps of the budget, updates/s, ETA, last eval, and done / running / resumable / new."""
+    from rich.console import Console
+    from rich.table import Table
+
+    from . import sweep as sweeps
+
+    folder = Path(sweep)
+    if not folder.is_dir():
+        try:
+            folder = sweeps.sweep_folder(sweep)
+        except ValueError as error:
+            raise fail(str(error)) from None
+    try:
+        rows = sweeps.sweep_status(folder)
+    except ValueError as error:
+        raise fail(str(error), code=ExitCode.UNREADABLE_INPUT) from None
+    done = sum(r.state == "done" for r in rows)
+    table = Table(title=f"spf sweep {folder}: {done}/{len(rows)} done")
+    for column in ("run", "state", "env steps", "updates/s", "ETA", "last eval", "code"):
+        table.add_column(column, no_wrap=True)
+    for r in rows:
+        table.add_row(r.run, r.state, f"{r.env_steps:,}/{r.total:,} ({100 * r.env_steps / max(r.total, 1):.0f}%)",
+                      "-" if r.updates_per_s is None else f"{r.updates_per_s:.1f}", sweeps.format_s(r.eta_s),
+                      "-" if r.eval_return is None else f"{r.eval_return:.1f} @ {r.eval_steps:,}",
+                      ", ".join(r.codes) or "-")
+    Console(width=None if sys.stdout.isatty() else 160).print(table)
 
 
 @sweep_app.command("report")

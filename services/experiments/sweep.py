@@ -35,6 +35,7 @@ from rich.console import Console
 from rich.live import Live
 from rich.table import Table
 
+from services.experiments.code_identity import code_identity, describe, same_code
 from services.launcher import free_port, last_error_line, wait_port
 from services.offline.curves import variant_label
 from services.protocol import bus, wire
@@ -44,7 +45,30 @@ from services.signals import stop_on_signals
 
 DONE_MARKER = "sweep-done.json"
 SPEC_FILE = "sweep.json"
+CODE_FILE = "code.json"  # per run: the code of each attempt (more than one distinct: the run is mixed)
+PROGRESS_FILE = "progress.json"  # per run: the live table's row, rewritten every PROGRESS_EVERY_S
+PROGRESS_EVERY_S = 10.0
+PLAIN_PROGRESS_EVERY_S = 60.0  # without a terminal: one plain line per running run this often
 SPS_WINDOW_S = 15.0
+
+
+def data_home() -> Path:
+    """``$XDG_DATA_HOME`` or ``~/.local/share``: where a user's sweeps live, outside any checkout."""
+    return Path(os.environ.get("XDG_DATA_HOME") or Path.home() / ".local" / "share")
+
+
+def sweep_folder(name: str) -> Path:
+    """``<data home>/spf/sweeps/<name>``: the default folder of the sweep called ``name``."""
+    return data_home() / "spf" / "sweeps" / wire.validate_id(name, "sweep name")
+
+
+def default_name(spec: "SweepSpec") -> str:
+    """``Hopper-v5-sac``: the task and the algos, when the sweep is given no --name."""
+    return run_id_for(spec.env, "-".join(spec.algos), "", 0).removesuffix("--s0")
+
+
+class CodeChanged(ValueError):
+    """Resuming a sweep with code other than the code its runs started with."""
 
 
 # ---- the plan ------------------------------------------------------------------------------------------------
@@ -83,6 +107,7 @@ class SweepSpec:
     ablations: list[str] = field(default_factory=list)
     tensorboard: bool = False
     checkpoint_every: int | None = None
+    nice: int = 0
 
 
 @dataclass(frozen=True)
@@ -186,6 +211,7 @@ class RunProgress:
     started: float | None = None
     wall_s: float = 0.0
     note: str = ""
+    updates_per_s: float = 0.0
     samples: deque = field(default_factory=lambda: deque(maxlen=256))
     # Zenoh's callback thread appends samples while the table reads them (iterating a deque that another
     # thread appends to raises "deque mutated during iteration": it ended a sweep once).
@@ -224,9 +250,10 @@ class SweepBoard:
             if progress is None:
                 return
             if stream == "metrics" and who == "learner":
-                steps = wire.decode(payload, wire.Metrics, run).values.get("env_steps")
-                if steps is not None:
-                    progress.record(int(steps))
+                values = wire.decode(payload, wire.Metrics, run).values
+                progress.updates_per_s = float(values.get("updates_per_s", progress.updates_per_s))
+                if values.get("env_steps") is not None:
+                    progress.record(int(values["env_steps"]))
             elif stream == "eval":
                 msg = wire.decode(payload, wire.Eval, run)
                 if msg.returns:
@@ -238,8 +265,8 @@ class SweepBoard:
         """The slowest running run's ETA, plus the pending runs' steps at the mean rate, ``parallel`` at once."""
         running = [r for r in self.runs.values() if r.status in ("running", "starting")]
         pending = [r for r in self.runs.values() if r.status == "pending"]
-        if not running and not pending:
-            return 0.0
+        if not running and not pending:  # all finished, or the rest stopped (unknown until resumed)
+            return 0.0 if all(r.status in ("done", "skipped") for r in self.runs.values()) else None
         rates = [r.sps() for r in running if r.sps()]
         if not rates or len(rates) < len(running):
             return None
@@ -286,6 +313,56 @@ def signal_when_parent_dies(sig: signal.Signals):
     return preexec if sys.platform.startswith("linux") else None
 
 
+def child_setup(sig: signal.Signals, nice: int):
+    """A preexec_fn: ``sig`` when the sweep dies (signal_when_parent_dies), and niceness ``nice``."""
+    on_parent_death = signal_when_parent_dies(sig)
+
+    def preexec() -> None:
+        if on_parent_death is not None:
+            on_parent_death()
+        if nice:
+            os.nice(nice)
+
+    return preexec
+
+
+def record_code(folder: Path, identity: dict) -> None:
+    """Append this attempt's code to ``<run>/code.json`` (one entry per attempt)."""
+    path = folder / CODE_FILE
+    try:
+        attempts = json.loads(path.read_text())
+    except (OSError, ValueError):
+        attempts = []
+    attempts.append({"code": describe(identity), "identity": identity, "unix_s": time.time()})
+    path.write_text(json.dumps(attempts, indent=1))
+
+
+def run_codes(folder: Path) -> list[str]:
+    """The distinct codes a run's attempts ran (empty when unrecorded)."""
+    try:
+        return list(dict.fromkeys(a["code"] for a in json.loads((folder / CODE_FILE).read_text())))
+    except (OSError, ValueError, KeyError, TypeError):
+        return []
+
+
+def write_progress(folder: Path, progress: RunProgress) -> None:
+    row = {"status": progress.status, "env_steps": progress.env_steps, "total": progress.total,
+           "steps_per_s": progress.sps(), "updates_per_s": progress.updates_per_s, "eval_return": progress.eval_return,
+           "eval_steps": progress.eval_steps, "eta_s": progress.eta_s(), "unix_s": time.time()}
+    tmp = folder / (PROGRESS_FILE + ".tmp")
+    tmp.write_text(json.dumps(row, indent=1))
+    os.replace(tmp, folder / PROGRESS_FILE)
+
+
+def progress_line(run_id: str, p: RunProgress) -> str:
+    """``run 12,000/200,000 (6.0%) 15.2 steps/s 15.1 updates/s eval 312.4 @ 10,000 ETA 3h26m``."""
+    sps = p.sps()
+    evaluation = "-" if p.eval_return is None else f"{p.eval_return:.1f} @ {p.eval_steps:,}"
+    return (f"{run_id} {p.env_steps:,}/{p.total:,} ({100 * p.env_steps / max(p.total, 1):.1f}%) "
+            f"{'-' if sps is None else f'{sps:.1f}'} steps/s {p.updates_per_s:.1f} updates/s eval {evaluation} "
+            f"ETA {format_s(p.eta_s())}")
+
+
 @dataclass
 class Running:
     run: PlannedRun
@@ -295,18 +372,42 @@ class Running:
 
 
 class Sweep:
-    def __init__(self, spec: SweepSpec, out: Path, console: Console):
+    def __init__(self, spec: SweepSpec, out: Path, console: Console, allow_code_change: bool = False):
         self.spec, self.out, self.console = spec, out, console
         self.runs = plan(spec)
         self.stopping = False
         self.failed: dict[str, str] = {}
         self._running: dict[str, Running] = {}
+        self.allow_code_change = allow_code_change
+        self.code = code_identity()
+
+    def check_code(self) -> None:
+        """Refuse to go on with other code than the runs started with (CodeChanged names both)."""
+        started = [r.run_id for r in self.runs if run_state(self.out, r.run_id) != "new"]
+        try:
+            before = json.loads((self.out / SPEC_FILE).read_text()).get("code")
+        except (OSError, ValueError):
+            before = None
+        if started and before and not same_code(before, self.code) and not self.allow_code_change:
+            raise CodeChanged(f"{self.out} was started with code {describe(before)}, this is {describe(self.code)} "
+                              f"({len(started)} runs begun); run the sweep from a checkout of {describe(before)} "
+                              f"(git worktree add DIR {str(before.get('commit'))[:12]}), or pass --allow-code-change "
+                              f"(the report then marks those runs as mixed)")
+
+    def write_spec(self) -> None:
+        path = self.out / SPEC_FILE
+        try:
+            code = json.loads(path.read_text()).get("code") or self.code
+        except (OSError, ValueError):
+            code = self.code
+        path.write_text(json.dumps({**asdict(self.spec), "code": code}, indent=1))
 
     def run(self) -> int:
         """Run what is left of the sweep; 0 all finished, 1 a run failed, 130 interrupted."""
         totals = validate(self.spec)  # raises before anything starts
         self.out.mkdir(parents=True, exist_ok=True)
-        (self.out / SPEC_FILE).write_text(json.dumps(asdict(self.spec), indent=1))
+        self.check_code()
+        self.write_spec()
         board = SweepBoard(totals)
         pending = []
         for run in self.runs:
@@ -323,7 +424,7 @@ class Sweep:
         router_log = open(self.out / "router.log", "ab")
         router = subprocess.Popen([sys.executable, "-m", "services.cli", "router", "--listen", endpoint],
                                   stdout=router_log, stderr=subprocess.STDOUT, start_new_session=True,
-                                  preexec_fn=signal_when_parent_dies(signal.SIGTERM))
+                                  preexec_fn=child_setup(signal.SIGTERM, self.spec.nice))
         restore_signals = stop_on_signals(self.on_signal)
         try:
             if not wait_port(port, 30):
@@ -359,8 +460,11 @@ class Sweep:
 
     def loop(self, pending: list[PlannedRun], board: SweepBoard, router: str) -> None:
         title = f"spf sweep {self.out}"
-        with Live(board.table(title, self.spec.parallel), console=self.console, refresh_per_second=1) as live:
+        marks = {"progress": time.monotonic(), "plain": time.monotonic()}
+        with Live(board.table(title, self.spec.parallel), console=self.console, refresh_per_second=1,
+                  auto_refresh=self.console.is_terminal) as live:
             while (pending and not self.stopping) or self._running:
+                self.report_progress(board, marks)
                 while pending and not self.stopping and len(self._running) < self.spec.parallel:
                     run = pending.pop(0)
                     self._running[run.run_id] = self.start(run, board.runs[run.run_id], router)
@@ -376,6 +480,18 @@ class Sweep:
                 time.sleep(0.5)
             live.update(board.table(title, self.spec.parallel))
 
+    def report_progress(self, board: SweepBoard, marks: dict[str, float]) -> None:
+        """Every run's row to its progress.json; without a terminal also one plain line per running run."""
+        now = time.monotonic()
+        if now - marks["progress"] >= PROGRESS_EVERY_S:
+            marks["progress"] = now
+            for run_id in self._running:
+                write_progress(self.out / run_id, board.runs[run_id])
+        if not self.console.is_terminal and now - marks["plain"] >= PLAIN_PROGRESS_EVERY_S:
+            marks["plain"] = now
+            for run_id in self._running:
+                self.console.print(progress_line(run_id, board.runs[run_id]), soft_wrap=True)
+
     def start(self, run: PlannedRun, progress: RunProgress, router: str) -> Running:
         folder = self.out / run.run_id
         state = run_state(self.out, run.run_id)
@@ -389,13 +505,14 @@ class Sweep:
         log_path = folder / "up.log"
         with open(log_path, "ab") as log:
             log.write(f"\n==== spf sweep: {'resume' if state == 'resume' else 'start'} {time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime())}\n".encode())
+        record_code(folder, self.code)
         log = open(log_path, "ab")
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         if self.spec.checkpoint_every is not None:
             env["SPF_LEARNER__CHECKPOINT_EVERY"] = str(self.spec.checkpoint_every)
         proc = subprocess.Popen(up_command(self.spec, run, self.out, router, resume=state == "resume"),
                                 stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True,
-                                preexec_fn=signal_when_parent_dies(signal.SIGINT))  # a clean stop: it checkpoints
+                                preexec_fn=child_setup(signal.SIGINT, self.spec.nice))  # a clean stop: it checkpoints
         log.close()
         progress.status, progress.note = "starting", "resumed" if state == "resume" else ""
         self.console.print(f"{'resume' if state == 'resume' else 'start'} {run.run_id}", soft_wrap=True)
@@ -404,6 +521,7 @@ class Sweep:
     def finish(self, running: Running, progress: RunProgress) -> None:
         code = running.proc.returncode
         progress.wall_s += time.monotonic() - running.started
+        write_progress(self.out / running.run.run_id, progress)
         run_id = running.run.run_id
         if code == 0 and not self.stopping:
             (self.out / run_id / DONE_MARKER).write_text(json.dumps(
@@ -412,7 +530,8 @@ class Sweep:
             self.console.print(f"done {run_id} in {format_s(progress.wall_s)}", soft_wrap=True)
         elif self.stopping:
             progress.status = "stopped"
-            self.console.print(f"stopped {run_id} (resumes from its checkpoint next time)", soft_wrap=True)
+            resumes = "resumes from its checkpoint" if run_state(self.out, run_id) == "resume" else "had no checkpoint yet: starts afresh"
+            self.console.print(f"stopped {run_id} ({resumes} next time)", soft_wrap=True)
         else:
             reason = up_failure_line(running.log_path)
             self.failed[run_id] = reason
@@ -428,6 +547,56 @@ def up_failure_line(log_path: Path) -> str:
         return f"(see {log_path})"
     said = [line.strip() for line in lines if re.match(r"^\s*[\w-]+ exited -?\d+: ", line)]
     return said[-1] if said else last_error_line(log_path)
+
+
+# ---- status of a sweep on disk -------------------------------------------------------------------------------------
+@dataclass
+class RunStatus:
+    run: str
+    state: str  # done, running, resumable, new
+    env_steps: int  # of the checkpoint (what a resume continues from), or the live count while running
+    total: int
+    updates_per_s: float | None
+    eta_s: float | None
+    eval_return: float | None
+    eval_steps: int
+    codes: list[str]
+
+
+def load_spec(folder: Path) -> tuple[SweepSpec, dict | None]:
+    """The spec a sweep folder was started with and its code; ValueError if it is not a sweep folder."""
+    try:
+        raw = json.loads((folder / SPEC_FILE).read_text())
+    except (OSError, ValueError) as error:
+        raise ValueError(f"{folder} is not a sweep folder (no readable {SPEC_FILE}: {error})") from None
+    names = SweepSpec.__dataclass_fields__
+    return SweepSpec(**{k: v for k, v in raw.items() if k in names}), raw.get("code")
+
+
+def sweep_status(folder: Path) -> list[RunStatus]:
+    """Per planned run: done / running (progress written in the last 30 s) / resumable / new, with its numbers."""
+    from spf_core.checkpoint import load_checkpoint
+
+    spec, _ = load_spec(folder)
+    totals = validate(spec)
+    rows = []
+    for run in plan(spec):
+        run_folder, total = folder / run.run_id, totals[run.run_id]
+        try:
+            live = json.loads((run_folder / PROGRESS_FILE).read_text())
+        except (OSError, ValueError):
+            live = {}
+        state = {"done": "done", "resume": "resumable", "new": "new"}[run_state(folder, run.run_id)]
+        steps = total if state == "done" else 0
+        if state == "resumable":
+            steps = int(load_checkpoint(run_folder / "checkpoints" / "latest.pt")["extra"]["env_steps"])
+        if state != "done" and live and time.time() - live.get("unix_s", 0) < 3 * PROGRESS_EVERY_S:
+            state, steps = "running", int(live.get("env_steps", steps))
+        rate = live.get("steps_per_s")
+        rows.append(RunStatus(run.run_id, state, steps, total, live.get("updates_per_s"),
+                              (total - steps) / rate if rate and state != "done" else (0.0 if state == "done" else None),
+                              live.get("eval_return"), int(live.get("eval_steps", 0)), run_codes(run_folder)))
+    return rows
 
 
 # ---- the report ----------------------------------------------------------------------------------------------------
@@ -450,6 +619,7 @@ class RunResult:
     files: list[Path]
     evals: list[EvalPoint]
     wall_s: float
+    codes: list[str] = field(default_factory=list)  # the code of each attempt (sweep runs); two or more: mixed
 
     @property
     def final(self) -> EvalPoint | None:
@@ -483,7 +653,7 @@ def collect_results(paths: Iterable[Path]) -> list[RunResult]:
         cfg = first.run_config()
         results.append(RunResult(run, cfg.train.env_id, variant_label(first), cfg.train.seed,
                                  [r.path for r, _ in files], [points[s] for s in sorted(points)],
-                                 sum(info["duration_s"] for _, info in files)))
+                                 sum(info["duration_s"] for _, info in files), run_codes(first.path.parent)))
     return results
 
 
@@ -580,11 +750,13 @@ def results_markdown(folder: Path, summaries: list[VariantSummary], results: lis
         walls = ", ".join(format_s(w) for w in s.wall_s)
         lines.append(f"| {s.env_id} | {s.variant} | {s.runs} | {s.final_step:,} | {s.mean:.1f} | {s.low:.1f} | "
                      f"{s.high:.1f} | {walls} |")
-    lines += ["", "| run | variant | seed | final env steps | final return | wall time | files |", "|---|---|---|---|---|---|---|"]
+    lines += ["", "| run | variant | seed | final env steps | final return | wall time | files | code |",
+              "|---|---|---|---|---|---|---|---|"]
     for r in results:
         final = r.final
+        code = "-" if not r.codes else (r.codes[0] if len(r.codes) == 1 else "mixed: " + ", ".join(r.codes))
         lines.append(f"| {r.run} | {r.variant} | {r.seed} | {f'{final.env_steps:,}' if final else '-'} | "
-                     f"{f'{final.mean_return:.1f}' if final else '-'} | {format_s(r.wall_s)} | {len(r.files)} |")
+                     f"{f'{final.mean_return:.1f}' if final else '-'} | {format_s(r.wall_s)} | {len(r.files)} | {code} |")
     if figure is not None:
         lines += ["", f"![learning curves]({os.path.relpath(figure, dest)})"]
     return "\n".join(lines) + "\n"

@@ -30,6 +30,7 @@ from services.protocol.policy_sync import weights_message
 from services.settings import ServiceConfig
 from services.signals import stop_on_signals
 
+from .bounds import ValueBounds
 from .credits import Admission, CreditLedger, CreditPolicy
 from .evaluator import Evaluator
 from .outbox import Outbox
@@ -72,6 +73,7 @@ class Learner:
                                max_policy_lag=rc.ppo.max_policy_lag)
         self.evaluator = Evaluator(rc, self.obs_dim, self.act_dim, next_at=rc.train.eval_interval)
         self.rejects = wire.RejectCounter(log)
+        self.bounds = ValueBounds(obs=cfg.learner.obs_bound, reward=cfg.learner.reward_bound)
         self.version = 0
         self.rollout_version = -1  # PPO: the weights this epoch's credits must be spent with (Credits.min_version)
         self.pretrained = False
@@ -81,6 +83,8 @@ class Learner:
         self.future_fit: dict[str, float] = {}
         self.stop = threading.Event()
         self.last_update_rate = 0.0
+        self.unpublishable = 0  # weights versions refused by the wire's checks
+        self.restores = 0  # agent reloads from the checkpoint after repeated non-finite updates
         self.out: Outbox | None = None  # the bus side, while run() holds a session
         self.marks: LoopMarks | None = None
         self.actors_up: bus.Presence | None = None
@@ -123,18 +127,26 @@ class Learner:
 
     # ingestion
     def ingest(self, key: str, payload: bytes) -> None:
+        """Admit one transition batch, or refuse and count it (a bad key, payload, shape or value)."""
         msg = self.rejects.decode(key, payload, wire.TransitionBatch, self.run_id)
         if msg is None:
             return
-        _, _, actor = wire.parse_key(key)
-        if msg.header.sender == actor and (msg.obs.shape[1] != self.obs_dim or msg.act.shape[1] != self.act_dim):
-            self.rejects.count(wire.WireError("shape", f"transitions of obs dim {msg.obs.shape[1]} / act dim "
-                                                       f"{msg.act.shape[1]}, env has {self.obs_dim} / {self.act_dim}"), key)
-            return
+        _, _, actor = wire.parse_key(key)  # decode checked the key
         if msg.header.sender == actor:
+            try:
+                self.check_values(msg)
+            except wire.WireError as error:
+                self.rejects.count(error, key)
+                return
             self.core.stream(actor)  # replay stream numbers follow the order actors are first seen
         if self.ledger.admit(actor, msg, time.monotonic()) is Admission.ACCEPTED:
             self.store(msg)
+
+    def check_values(self, msg: wire.TransitionBatch) -> None:
+        if msg.obs.shape[1] != self.obs_dim or msg.act.shape[1] != self.act_dim:
+            raise wire.WireError("shape", f"transitions of obs dim {msg.obs.shape[1]} / act dim {msg.act.shape[1]}, "
+                                          f"env has {self.obs_dim} / {self.act_dim}")
+        self.bounds.check(msg)
 
     def store(self, msg: wire.TransitionBatch) -> None:
         self.core.store(msg)
@@ -159,7 +171,11 @@ class Learner:
         with self._alive_lock:
             events, self._alive_events = self._alive_events, []
         for key, alive in events:
-            actor = key.rsplit("/", 1)[-1]
+            try:
+                actor = wire.alive_id(key, "actor")
+            except wire.WireError as error:  # a token such as alive/actor/1-$* names no actor
+                self.rejects.count(error, key)
+                continue
             self.core.stream(actor)
             self.ledger.set_alive(actor, alive)
             if alive:
@@ -206,6 +222,21 @@ class Learner:
             self.epoch_start = self.env_steps
             return True
         return blocks > 0
+
+    def recover_from_nonfinite(self) -> None:
+        """After max_nonfinite_skips updates in a row were skipped as non-finite, reload the last checkpoint's agent."""
+        if self.core.consecutive_nonfinite < self.cfg.learner.max_nonfinite_skips:
+            return
+        self.core.consecutive_nonfinite = 0
+        if not self.ckpt_path.exists():
+            log.error("learner: %d updates in a row were non-finite and skipped; no checkpoint to restore yet",
+                      self.cfg.learner.max_nonfinite_skips)
+            return
+        restore(self.agent, load_checkpoint(self.ckpt_path))  # the agent only: the replay data stays
+        self.restores += 1
+        self.core.trace.append(["restore", state_hash(self.agent)])
+        log.error("learner: %d updates in a row were non-finite and skipped; restored the agent of %s (%d updates)",
+                  self.cfg.learner.max_nonfinite_skips, self.ckpt_path, int(self.agent.rl_updates))
 
     def credit_limit(self) -> int:
         return self.credit_policy.limit(pretrained=self.pretrained, env_steps=self.env_steps,
@@ -294,6 +325,7 @@ class Learner:
         """Train what is due, then publish the trace, the weights and a checkpoint when they are due."""
         was_pretrained, updates_before = self.pretrained, int(self.agent.rl_updates)
         worked = self.train()
+        self.recover_from_nonfinite()
         self.out.trace(self.core.take_trace())
         updates, marks = int(self.agent.rl_updates), self.marks
         if (self.pretrained and not was_pretrained) or (self.rc.algo == "ppo" and updates > updates_before) or \
@@ -340,9 +372,16 @@ class Learner:
 
     # publishing
     def publish_weights(self) -> None:
+        """Publish the next weights version; weights that fail the wire's checks (NaN) are refused, not sent."""
+        try:
+            msg = weights_message(self.agent, self.out.stamp("weights"), self.version + 1, self.env_steps)
+        except wire.WireError as error:
+            self.unpublishable += 1
+            log.error("learner: not publishing weights v%d: %s", self.version + 1, error)
+            return
         self.version += 1
         self.ppo.published(self.version, int(self.agent.rl_updates))
-        self.out.weights(weights_message(self.agent, self.out.stamp("weights"), self.version, self.env_steps))
+        self.out.weights(msg)
 
     def publish_policy(self) -> None:
         """Weights after pre-training or an RL update (evaluations republish without one)."""
@@ -364,6 +403,7 @@ class Learner:
                        "over_credit": ledger.over_credit, "over_credit_steps": ledger.over_credit_steps,
                        "stale": self.ppo.stale, "wrong_sender": ledger.wrong_sender,
                        "implausible_seq": ledger.implausible_seq, "lapsed": ledger.lapsed,
-                       "actors_alive": ledger.alive})
+                       "actors_alive": ledger.alive, "nonfinite_updates": self.core.nonfinite_updates,
+                       "restores": self.restores, "weights_refused": self.unpublishable})
         values.update({f"rejected_{k}": v for k, v in self.rejects.counts().items()})
         return values

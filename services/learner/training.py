@@ -8,6 +8,8 @@ same torch build and thread count).
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from spf_core.agent import Agent
@@ -25,6 +27,8 @@ class TrainingCore:
         self.streams: dict[str, int] = {}
         self.trace: list[list] = []
         self.metrics: dict[str, float] = {}
+        self.nonfinite_updates = 0  # updates with a step skipped as non-finite (spf_core.optim.step)
+        self.consecutive_nonfinite = 0
 
     def stream(self, actor: str) -> int:
         """A stable replay stream index per actor id (keeps each actor's episodes linked)."""
@@ -43,23 +47,30 @@ class TrainingCore:
         """`n` aux updates on the warm-up data (default: the config's, none without warm-up data)."""
         if n is None:
             n = self.rc.train.pretrain_updates if len(self.buffer) else 0
-        self.metrics.update(self.agent.pretrain(self.buffer, n))
+        self.record(self.agent.pretrain(self.buffer, n))
         self.trace.append(["pretrain", n])
 
     def sac(self, n: int) -> None:
         for _ in range(n):
-            self.metrics.update(self.agent.sac_step(self.buffer))
+            self.record(self.agent.sac_step(self.buffer))
         self.trace.append(["sac", n])
 
     def aux(self, n: int, recent: int | None = None) -> None:
         """`n` aux updates; PPO samples them from the `recent` rows of its current rollout."""
         for _ in range(n):
-            self.metrics.update(self.agent.aux_step(self.buffer, recent))
+            self.record(self.agent.aux_step(self.buffer, recent))
         self.trace.append(["aux", n] if recent is None else ["aux", n, recent])
 
     def ppo(self, batches: list[wire.TransitionBatch]) -> None:
-        self.metrics.update(self.agent.ppo_update(rollout_segments(batches)))
+        self.record(self.agent.ppo_update(rollout_segments(batches)))
         self.trace.append(["ppo", [[m.header.sender, m.header.seq] for m in batches]])
+
+    def record(self, metrics: dict[str, float]) -> None:
+        """Keep an update's metrics; a NaN loss means one of its optimiser steps was skipped as non-finite."""
+        skipped = any(not math.isfinite(v) for k, v in metrics.items() if k.endswith("loss"))
+        self.nonfinite_updates += skipped
+        self.consecutive_nonfinite = self.consecutive_nonfinite + 1 if skipped else 0
+        self.metrics.update(metrics)
 
     def take_trace(self) -> list[list]:
         ops, self.trace = self.trace, []

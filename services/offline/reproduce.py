@@ -13,6 +13,7 @@ learner ran on a GPU with non-deterministic kernels.
 """
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -26,6 +27,8 @@ from spf_core.runtime import apply_threads
 from services.learner.training import TrainingCore
 from services.protocol import wire
 from services.recording.reader import RecordingError, iter_messages, open_recording, topics_of_stream
+
+logger = logging.getLogger("spf.reproduce")
 
 
 class ReproduceError(RuntimeError):
@@ -60,10 +63,16 @@ def read_recording(path: str | Path) -> tuple[RunConfig, str, dict[tuple[str, in
     batches: dict[tuple[str, int], bytes] = {}
     traces: list[wire.Trace] = []
     topics = topics_of_stream(recording, "transitions") + topics_of_stream(recording, "trace")
+    rejects = wire.RejectCounter(logger)
     for message in iter_messages(recording.path, topics):
-        if wire.parse_key(message.topic)[1] == "transitions":
-            header = wire.decode(message.data, wire.TransitionBatch, run).header
-            batches[(header.sender, header.seq)] = message.data
+        _, stream, actor = wire.parse_key(message.topic)
+        if stream == "transitions":
+            # Keyed by the arrival key and the seq, first valid one wins, as the learner's ledger takes them
+            # (a later copy of a seq is a duplicate it dropped); what the learner refused (malformed, another
+            # sender named in the header) never enters the trace, so it never enters the replay.
+            msg = rejects.decode(message.topic, message.data, wire.TransitionBatch, run)
+            if msg is not None and msg.header.sender == actor:
+                batches.setdefault((actor, msg.header.seq), message.data)
         else:
             traces.append(wire.decode(message.data, wire.Trace, run))
     traces.sort(key=lambda t: t.header.seq)
@@ -103,6 +112,9 @@ def reproduce(path: str | Path) -> Reproduction:
                 core.aux(*args)
             elif name == "ppo":
                 core.ppo([batch(actor, seq) for actor, seq in args[0]])
+            elif name == "restore":
+                raise ReproduceError(f"the learner reloaded its checkpoint (state {args[0][:12]}) after repeated "
+                                     f"non-finite updates at trace op {n_ops}: the recording cannot be replayed past it")
             elif name == "final":
                 recorded_hash = args[0]
     return Reproduction(run, n_ops, state_hash(core.agent), recorded_hash, core)

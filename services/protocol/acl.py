@@ -60,6 +60,8 @@ def recorder_rules() -> list[dict]:
         _ingress("put", ["put"], [k("metrics", "recorder")]),
         _ingress("alive", ["liveliness_token"], [k("alive", "recorder", "*")]),
         _ingress("query", ["query"], [k("config"), k("weights")]),
+        # It waits for the others' tokens to go before closing its file, so their last messages are kept.
+        _ingress("watch", ["declare_liveliness_subscriber", "liveliness_query"], [f"{wire.KEY_ROOT}/*/alive/**"]),
     ]
 
 

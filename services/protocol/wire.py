@@ -34,7 +34,11 @@ MAX_ID_LEN = 64
 MAX_NAME_LEN = 256
 MAX_TEXT_LEN = 4096
 
-REJECT_KINDS = ("malformed", "truncated", "version", "run", "shape", "nonfinite", "too_large")
+REJECT_KINDS = ("malformed", "truncated", "version", "run", "shape", "nonfinite", "too_large", "key", "out_of_range")
+"""Why a message was refused. ``key``: the key (or liveliness token) is not a concrete spf key of this
+run, e.g. it carries a wildcard chunk such as ``$*``; ``out_of_range``: finite values outside the
+bounds the receiver accepts (the learner's observation, reward and action bounds)."""
+MAX_REJECT_SENDERS = 256  # senders counted by name; the rest share one bucket, so 5,000 fake ids cost nothing
 
 WIRE_DTYPES: dict[str, np.dtype] = {s: np.dtype(s) for s in ("<f4", "<f8", "|b1", "|u1", "<i4", "<i8")}
 F32 = WIRE_DTYPES["<f4"]
@@ -179,20 +183,41 @@ def parse_key(key: str) -> tuple[str, str, str | None]:
     """Split a concrete spf key into ``(run, stream, id_or_None)``.
 
     The id is the actor or service for per-sender streams, None for ``weights``/``eval``/
-    ``control``, and ``"<role>/<id>"`` for ``alive``. Raises ValueError for anything else.
+    ``control``, and ``"<role>/<id>"`` for ``alive``. Raises :class:`WireError` of kind ``key`` for
+    anything else, wildcard chunks (``*``, ``**``, ``$*``: Zenoh delivers a put on such a key) included.
     """
     parts = str(key).split("/")
     if len(parts) < 3 or parts[0] != KEY_ROOT:
-        raise ValueError(f"not an spf key: {key!r} (expected {KEY_ROOT}/<run>/<stream>[/<id>])")
+        raise WireError("key", f"not an spf key: {key!r:.120} (expected {KEY_ROOT}/<run>/<stream>[/<id>])")
     run, stream, rest = parts[1], parts[2], parts[3:]
-    validate_id(run, "run")
-    if stream in STREAMS_WITHOUT_ID and not rest:
-        return run, stream, None
-    if stream in STREAMS_WITH_ID and len(rest) == 1:
-        return run, stream, validate_id(rest[0], "id")
-    if stream == ALIVE_STREAM and len(rest) == 2:
-        return run, stream, f"{validate_id(rest[0], 'role')}/{validate_id(rest[1], 'id')}"
-    raise ValueError(f"not an spf key: {key!r} (unknown stream {stream!r} or wrong number of parts)")
+    try:
+        validate_id(run, "run")
+        if stream in STREAMS_WITHOUT_ID and not rest:
+            return run, stream, None
+        if stream in STREAMS_WITH_ID and len(rest) == 1:
+            return run, stream, validate_id(rest[0], "id")
+        if stream == ALIVE_STREAM and len(rest) == 2:
+            return run, stream, f"{validate_id(rest[0], 'role')}/{validate_id(rest[1], 'id')}"
+    except ValueError as error:
+        raise WireError("key", f"key {key!r:.120}: {error}") from None
+    raise WireError("key", f"not an spf key: {key!r:.120} (unknown stream {stream!r:.40} or wrong number of parts)")
+
+
+def alive_id(key: str, role: str) -> str:
+    """The id of the liveliness token ``spf/<run>/alive/<role>/<id>``; WireError(``key``) for any other key."""
+    _, stream, who = parse_key(key)
+    if stream != ALIVE_STREAM or who.split("/", 1)[0] != role:
+        raise WireError("key", f"{key!r:.120} is not a liveliness token of role {role!r}")
+    return who.split("/", 1)[1]
+
+
+def sender_of_key(key: str) -> str:
+    """The id a key names (``<actor>``, ``<role>/<id>``), for counting refusals: for a key that does not
+    parse, its chunks after the stream as they are (at most MAX_ID_LEN characters); ``?`` if none."""
+    try:
+        return parse_key(key)[2] or "?"
+    except WireError:
+        return "/".join(str(key).split("/")[3:])[:MAX_ID_LEN] or "?"
 
 
 @dataclass(frozen=True, slots=True)
@@ -539,7 +564,7 @@ def _check_json_value(value: Any, name: str, depth: int) -> None:
         raise WireError("malformed", f"{name} is a {type(value).__name__}, not JSON data")
 
 
-TRACE_OPS = ("ingest", "pretrain", "sac", "aux", "ppo", "final")
+TRACE_OPS = ("ingest", "pretrain", "sac", "aux", "ppo", "restore", "final")
 
 
 @dataclass(frozen=True, slots=True)
@@ -549,7 +574,9 @@ class Trace:
     ``ops`` is a list of ``["ingest", actor, seq]`` (that transition batch entered the replay),
     ``["pretrain", n]`` / ``["sac", n]`` / ``["aux", n]`` (n updates of that kind),
     ``["ppo", [[actor, seq], ...]]`` (one PPO update on exactly those batches) and
-    ``["final", sha256]`` (hash of the final agent state). With the recorded transitions this
+    ``["restore", sha256]`` (after repeated non-finite updates the agent was reloaded from its last
+    checkpoint, of that hash: a reproduction cannot go past it) and ``["final", sha256]`` (hash of
+    the final agent state). With the recorded transitions this
     is everything needed to re-run the learner offline to bit-identical weights.
     """
 
@@ -579,7 +606,7 @@ def _check_trace_op(op: Any) -> None:
     elif name == "ppo" and len(args) == 1 and type(args[0]) is list:
         for pair in args[0]:
             _check_trace_op(["ingest", *pair] if type(pair) is list else pair)
-    elif name == "final" and len(args) == 1:
+    elif name in ("restore", "final") and len(args) == 1:
         _require_text(args[0], "trace hash", MAX_ID_LEN, allow_empty=False)
     else:
         raise WireError("malformed", f"trace op {op!r:.60} has the wrong arguments")
@@ -858,41 +885,56 @@ def _decode_header(wire: dict, run: str | None) -> Header:
 
 
 class RejectCounter:
-    """Counts rejected payloads per kind (thread-safe) and logs the first of each kind.
+    """Counts refused messages per kind and per sender (thread-safe); logs the first of each (sender, kind).
 
-    One log line per kind keeps a flood of bad messages from flooding the log; ``counts()``
-    feeds the metrics stream so the rest stay visible.
+    The sender is the id the key names (not the header, which a peer writes). One log line per sender
+    and kind keeps a flood from flooding the log; ``counts()`` and ``by_sender()`` feed the metrics
+    stream so the rest stay visible. Senders beyond ``MAX_REJECT_SENDERS`` share the ``other`` bucket.
     """
 
     def __init__(self, logger: logging.Logger | None = None):
         self._logger = logger or logging.getLogger(__name__)
         self._lock = threading.Lock()
         self._counts = dict.fromkeys(REJECT_KINDS, 0)
+        self._senders: dict[str, int] = {}
+        self._logged: set[tuple[str, str]] = set()
 
     def count(self, error: WireError, key: str) -> None:
-        """Record one rejection of a payload received on ``key``."""
+        """Record one refusal of a message received on ``key``."""
+        sender = sender_of_key(key)
         with self._lock:
             self._counts[error.kind] += 1
-            first = self._counts[error.kind] == 1
+            if sender not in self._senders and len(self._senders) >= MAX_REJECT_SENDERS:
+                sender = "other"
+            self._senders[sender] = self._senders.get(sender, 0) + 1
+            first = (sender, error.kind) not in self._logged
+            if first:
+                self._logged.add((sender, error.kind))
         if first:
-            self._logger.warning("rejected a message on %s (%s); further %r rejections are only counted",
-                                 key, error, error.kind)
+            self._logger.warning("refused a message from %r on %.160s (%s); further %r refusals from it are only "
+                                 "counted", sender, key, error, error.kind)
 
     def decode(self, key: str, payload: bytes, expected_type: type[M], run: str | None) -> M | None:
-        """:func:`decode`, counting and returning None instead of raising on a bad payload."""
+        """:func:`decode`, counting and returning None instead of raising on a bad key or payload."""
         try:
+            parse_key(key)
             return decode(payload, expected_type, run)
         except WireError as error:
             self.count(error, key)
             return None
 
     def counts(self) -> dict[str, int]:
-        """Rejections so far, per kind (every kind present, zeros included)."""
+        """Refusals so far, per kind (every kind present, zeros included)."""
         with self._lock:
             return dict(self._counts)
 
+    def by_sender(self) -> dict[str, int]:
+        """Refusals so far, per sender id named by the key (``?``: the key named none)."""
+        with self._lock:
+            return dict(self._senders)
+
     @property
     def total(self) -> int:
-        """Rejections so far, all kinds together."""
+        """Refusals so far, all kinds together."""
         with self._lock:
             return sum(self._counts.values())
