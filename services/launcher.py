@@ -96,13 +96,30 @@ class Service:
         return str(self.proc.returncode)
 
 
+PROGRESS_WINDOW_S = 30.0  # the rate and ETA are over this much of the past
+PLAIN_PROGRESS_EVERY_S = 30.0  # without a terminal: one progress line this often
+
+
+def format_duration(seconds: float | None) -> str:
+    """``3h26m`` / ``4m05s`` / ``12s``; ``-`` when unknown."""
+    if seconds is None:
+        return "-"
+    seconds = int(seconds)
+    return f"{seconds // 3600}h{seconds % 3600 // 60:02d}m" if seconds >= 3600 else (
+        f"{seconds // 60}m{seconds % 60:02d}s" if seconds >= 60 else f"{seconds}s")
+
+
 def spf_command(*args: str) -> list[str]:
     return [sys.executable, "-m", "services.cli", *args]
 
 
 def start(name: str, args: list[str], log_dir: Path) -> Service:
+    """Start one service; its output is appended to ``<log_dir>/<name>.log`` after a line naming the start,
+    so a restart or a resumed run keeps what the earlier attempts said."""
     log_path = log_dir / f"{name}.log"
-    log = open(log_path, "wb")
+    log = open(log_path, "ab")
+    log.write(f"==== spf up: start {name} {time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime())}\n".encode())
+    log.flush()
     # Plain tracebacks in service logs: the exception is then one line that `last_error_line` can report.
     env = dict(os.environ, PYTHONUNBUFFERED="1", TYPER_STANDARD_TRACEBACK="1")
     proc = subprocess.Popen(spf_command(*args), stdout=log, stderr=subprocess.STDOUT, env=env,
@@ -171,6 +188,7 @@ class Dashboard:
     episodes: dict = field(default_factory=dict)
     eval_return: float | None = None
     eval_steps: int = 0
+    samples: list = field(default_factory=list)  # (monotonic s, env steps) of the last PROGRESS_WINDOW_S
 
     def on_message(self, key: str, payload: bytes) -> None:
         try:
@@ -191,16 +209,43 @@ class Dashboard:
         rets = [r for who, r in self.episodes.items() if who == actor_id or who.startswith(actor_id + "-")]
         return rets[-1] if rets else None
 
+    def record_rate(self) -> None:
+        """Remember (time, env steps) for the rate and ETA (a window of the last PROGRESS_WINDOW_S)."""
+        now, steps = time.monotonic(), int(self.learner.get("env_steps", 0))
+        self.samples.append((now, steps))
+        while len(self.samples) > 2 and now - self.samples[0][0] > PROGRESS_WINDOW_S:
+            self.samples.pop(0)
+
+    def steps_per_s(self) -> float | None:
+        if len(self.samples) < 2 or self.samples[-1][0] - self.samples[0][0] < 1.0:
+            return None
+        (t0, s0), (t1, s1) = self.samples[0], self.samples[-1]
+        return (s1 - s0) / (t1 - t0)
+
+    def progress_line(self, total_steps: int) -> str:
+        """``env steps 12,000/200,000 (6.0%)  15.2 steps/s  15.1 updates/s  eval 312.4 @ 10,000  ETA 3h26m``."""
+        steps, rate = int(self.learner.get("env_steps", 0)), self.steps_per_s()
+        eta = (total_steps - steps) / rate if rate else None
+        evaluation = "-" if self.eval_return is None else f"{self.eval_return:.1f} @ {self.eval_steps:,}"
+        return (f"env steps {steps:,}/{total_steps:,} ({100 * steps / max(total_steps, 1):.1f}%)  "
+                f"{'-' if rate is None else f'{rate:.1f}'} steps/s  {self.learner.get('updates_per_s', 0):.1f} updates/s  "
+                f"eval {evaluation}  ETA {format_duration(eta)}")
+
     def table(self, total_steps: int, services: list[Service]) -> Table:
         t = Table(title="spf up", show_header=False, expand=False)
         L = self.learner
-        t.add_row("env steps", f"{int(L.get('env_steps', 0)):,} / {total_steps:,}")
+        steps, rate = int(L.get("env_steps", 0)), self.steps_per_s()
+        t.add_row("env steps", f"{steps:,} / {total_steps:,} ({100 * steps / max(total_steps, 1):.0f}%)  ETA "
+                               f"{format_duration((total_steps - steps) / rate if rate else None)}")
         t.add_row("updates", f"{int(L.get('rl_updates', 0)):,}  ({L.get('updates_per_s', 0):.1f}/s)")
         t.add_row("policy version", str(int(L.get("policy_version", 0))))
         t.add_row("eval return", "-" if self.eval_return is None else f"{self.eval_return:.1f} @ {self.eval_steps:,}")
         if "future_cos_edge" in L:  # is SPF learning the future, or only satisfying its loss?
             t.add_row("spf vs future", f"row cosine edge {L['future_cos_edge']:.2f} mid {L['future_cos_mid']:.2f}  "
                                        f"|pred|/|true| {L['future_mag_ratio']:.2f}  loss {L.get('aux_loss', 0):.3f}")
+        elif "future_needs_steps" in L:
+            t.add_row("spf vs future", f"not measured: no episode long enough (needs {int(L['future_needs_steps'])} "
+                                       f"steps after a state, longest {int(L['future_longest_episode'])})")
         by_name = {s.name: s for s in services}
         for actor, values in sorted(self.actors.items()):
             ep = self.last_episode(actor.removeprefix("actor-"))
@@ -290,9 +335,15 @@ class Topology:
         total = self.cfg.agent.resolve().train.total_steps
         failed = False
         try:
-            with Live(self.dashboard.table(total, self.services), console=self.console, refresh_per_second=2) as live:
+            plain_at = time.monotonic()
+            with Live(self.dashboard.table(total, self.services), console=self.console, refresh_per_second=2,
+                      auto_refresh=self.console.is_terminal) as live:
                 while learner.proc.poll() is None:
                     time.sleep(0.5)
+                    self.dashboard.record_rate()
+                    if not self.console.is_terminal and time.monotonic() - plain_at >= PLAIN_PROGRESS_EVERY_S:
+                        plain_at = time.monotonic()  # a log file gets a line now and then, not a redrawn table
+                        live.console.print(self.dashboard.progress_line(total), soft_wrap=True, markup=False)
                     for s in self.services:  # crashed actors and the recorder come back, up to a limit
                         if s.name.startswith("actor-") or s.name == "recorder":
                             event = supervise(s, time.monotonic(), logs)

@@ -50,6 +50,9 @@ class FutureFit:
                 f"{prefix}mag_ratio": self.magnitude_ratio}
 
 
+FUTURE_TAIL = 0.05  # a truncated episode's row is compared when at most this share of its discount mass is missing
+
+
 def horizon_for(gamma: float, tail: float) -> int:
     """Steps after which the discount mass left out is at most `tail` (gamma^h <= tail)."""
     return int(math.ceil(math.log(tail) / math.log(gamma)))
@@ -102,7 +105,7 @@ def compare_spectra(pred_re: np.ndarray, pred_im: np.ndarray, true_re: np.ndarra
                      cos_all=mean_over(np.ones(K, bool)), magnitude_ratio=ratio, rows=int(len(true_re)))
 
 
-def episode_truth(episodes: list[Episode], gamma: float, L: int, tail: float = 0.05,
+def episode_truth(episodes: list[Episode], gamma: float, L: int, tail: float = FUTURE_TAIL,
                   max_rows: int | None = None, rng: np.random.Generator | None = None):
     """(obs, act, true_re, true_im) of the comparable rows of `episodes`, subsampled to `max_rows`."""
     obs, act, re, im = [], [], [], []
@@ -122,7 +125,7 @@ def episode_truth(episodes: list[Episode], gamma: float, L: int, tail: float = 0
 
 
 @torch.no_grad()
-def predictor_fit(aux, episodes: list[Episode], edge: int, normalize=None, tail: float = 0.05,
+def predictor_fit(aux, episodes: list[Episode], edge: int, normalize=None, tail: float = FUTURE_TAIL,
                   max_rows: int = 1024) -> FutureFit | None:
     """Fit of a Fourier aux task's online prediction (eval mode) to the episodes' empirical DTFT.
 

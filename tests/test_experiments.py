@@ -32,6 +32,7 @@ ENV = "InvertedPendulum-v5"
 STEPS = 1600
 SWEEP_ARGS = ["--env", ENV, "--algo", "sac", "--aux", "raw,ofe", "--seeds", "0", "--steps", str(STEPS),
               "--preset", "small", "--actors", "1", "--parallel", "1", "--tensorboard", "--checkpoint-every", "100",
+              "--progress-every", "2",
               "--set", "train.warmup_steps=400", "--set", "train.pretrain_updates=50", "--set", "sac.utd=0.5",
               "--set", "train.eval_interval=400", "--set", "train.eval_episodes=2"]
 RAW, OFE = run_id_for(ENV, "sac", "raw", 0), run_id_for(ENV, "sac", "ofe", 0)
@@ -224,6 +225,34 @@ def test_a_sweep_killed_with_all_its_processes_resumes_its_run_and_skips_the_fin
         assert load_checkpoint(out / run / "checkpoints" / "latest.pt")["extra"]["env_steps"] == STEPS
         assert (out / run / DONE_MARKER).exists()
     assert not (out / RAW / "checkpoints" / RAW).exists()  # runs/<run>/checkpoints/latest.pt, no run-id subfolder
+
+
+@pytest.mark.slow
+def test_a_sweep_without_a_terminal_prints_progress_lines_and_resumed_logs_keep_the_first_attempt(sweep):
+    lines = [line for line in sweep["first_log"].splitlines() if " updates/s eval " in line]
+    assert any(line.startswith(OFE) and "/1,600 (" in line and "ETA" in line for line in lines), sweep["first_log"][-3000:]
+    learner_log = (sweep["out"] / OFE / "logs" / "learner.log").read_text()
+    assert learner_log.count("==== spf up: start learner") == 2, learner_log[:2000]  # the killed attempt's log is kept
+    assert "learner: resumed" in learner_log.split("==== spf up: start learner")[2]
+
+
+@pytest.mark.slow
+def test_reproducing_the_second_file_of_a_resumed_run_says_why_it_cannot(sweep):
+    second_file = sorted((sweep["out"] / OFE).glob("*.mcap"))[-1]
+    out = spf_process("reproduce", second_file)
+    assert out.returncode == 6, out.stdout + out.stderr[-2000:]
+    assert "resumed from a checkpoint" in out.stderr and "Traceback" not in out.stderr, out.stderr[-2000:]
+
+
+def test_spf_up_progress_line_has_steps_rate_and_eta():
+    from services.launcher import Dashboard
+
+    board = Dashboard()
+    board.learner.update(env_steps=1000, updates_per_s=12.5)
+    board.samples = [(0.0, 0), (10.0, 1000)]
+    board.eval_return, board.eval_steps = 312.4, 1000
+    assert board.progress_line(5000) == ("env steps 1,000/5,000 (20.0%)  100.0 steps/s  12.5 updates/s  "
+                                         "eval 312.4 @ 1,000  ETA 40s")
 
 
 @pytest.mark.slow

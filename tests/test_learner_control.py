@@ -38,3 +38,33 @@ def test_a_stop_on_control_ends_the_learner_loop(tmp_path):
         loop.join(30)
         if sender is not None:
             sender.close()
+
+
+def test_the_future_fit_says_why_it_is_missing_on_time_limited_short_episodes(tmp_path, caplog):
+    """Pendulum's 200-step episodes end by time limit before the 299 steps a state needs at gamma 0.99:
+    the learner reports that (metrics and one log line) instead of staying silent."""
+    import logging
+
+    import numpy as np
+
+    cfg = ServiceConfig(run_id=RUN, learner={"checkpoint_dir": str(tmp_path)},
+                        agent={"env": "Pendulum-v1", "aux": "spf", "steps": 1000})
+    learner = Learner(cfg)
+    n = 200
+    truncated = np.zeros(n, bool)
+    truncated[-1] = True
+    for stream in ("0", "1"):
+        learner.recent_episodes.add(stream, np.zeros((n, 3), np.float32), np.zeros((n, 1), np.float32),
+                                    np.ones((n, 3), np.float32), np.zeros(n, bool), truncated, np.zeros(n, np.int64))
+    with caplog.at_level(logging.INFO, logger="spf.learner"):
+        learner.measure_future_fit()
+        learner.measure_future_fit()
+    assert learner.future_fit == {"future_needs_steps": 299.0, "future_longest_episode": 200.0}
+    said = [r.getMessage() for r in caplog.records if "spf vs future not measured" in r.getMessage()]
+    assert len(said) == 1 and "needs 299 steps" in said[0] and "longest episode so far has 200" in said[0], said
+    # a terminated episode counts whole, however short: then the metric is there
+    learner.recent_episodes.add("2", np.zeros((50, 3), np.float32), np.zeros((50, 1), np.float32),
+                                np.ones((50, 3), np.float32), np.arange(50) == 49, np.zeros(50, bool),
+                                np.zeros(50, np.int64))
+    learner.measure_future_fit()
+    assert "future_cos_edge" in learner.future_fit and "future_needs_steps" not in learner.future_fit

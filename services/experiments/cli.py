@@ -53,6 +53,8 @@ def sweep(ctx: typer.Context,
           nice: int = typer.Option(0, "--nice", min=0, max=19, help="Run every child process at this niceness."),
           allow_code_change: bool = typer.Option(False, "--allow-code-change",
                                                  help="Resume runs begun with other code (the report marks them mixed)."),
+          progress_every: float = typer.Option(30.0, "--progress-every", min=0.5,
+                                               help="Without a terminal: a progress line per running run this often (s)."),
           set_: list[str] = typer.Option([], "--set", help="Override for every run: section.field=value (repeatable)."),
           ablation: list[str] = typer.Option([], "--ablation", help="Ablation for every run (repeatable)."),
           tensorboard: bool = typer.Option(False, "--tensorboard", help="Live TensorBoard event files in <out>/tensorboard/<run>/."),
@@ -80,7 +82,7 @@ def sweep(ctx: typer.Context,
                   f"{len(spec.seeds)} seeds) of {env}, {parallel} at once, in {out}\n"
                   f"  resume: the same command; progress: spf sweep status {out}", soft_wrap=True)
     try:
-        code = sweeps.Sweep(spec, out, console, allow_code_change).run()
+        code = sweeps.Sweep(spec, out, console, allow_code_change, progress_every).run()
     except ValueError as error:  # a bad recipe or other code: nothing was started
         raise fail(f"{error}; nothing was started") from None
     if code == 130:

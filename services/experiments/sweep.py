@@ -36,7 +36,7 @@ from rich.live import Live
 from rich.table import Table
 
 from services.experiments.code_identity import code_identity, describe, same_code
-from services.launcher import free_port, last_error_line, wait_port
+from services.launcher import format_duration, free_port, last_error_line, wait_port
 from services.offline.curves import variant_label
 from services.protocol import bus, wire
 from services.recording import reader
@@ -48,7 +48,7 @@ SPEC_FILE = "sweep.json"
 CODE_FILE = "code.json"  # per run: the code of each attempt (more than one distinct: the run is mixed)
 PROGRESS_FILE = "progress.json"  # per run: the live table's row, rewritten every PROGRESS_EVERY_S
 PROGRESS_EVERY_S = 10.0
-PLAIN_PROGRESS_EVERY_S = 60.0  # without a terminal: one plain line per running run this often
+PLAIN_PROGRESS_EVERY_S = 30.0  # without a terminal: one plain line per running run this often
 SPS_WINDOW_S = 15.0
 
 
@@ -289,12 +289,7 @@ class SweepBoard:
         return t
 
 
-def format_s(seconds: float | None) -> str:
-    if seconds is None:
-        return "-"
-    seconds = int(seconds)
-    return f"{seconds // 3600}h{seconds % 3600 // 60:02d}m" if seconds >= 3600 else (
-        f"{seconds // 60}m{seconds % 60:02d}s" if seconds >= 60 else f"{seconds}s")
+format_s = format_duration
 
 
 # ---- running -----------------------------------------------------------------------------------------------------
@@ -372,13 +367,15 @@ class Running:
 
 
 class Sweep:
-    def __init__(self, spec: SweepSpec, out: Path, console: Console, allow_code_change: bool = False):
+    def __init__(self, spec: SweepSpec, out: Path, console: Console, allow_code_change: bool = False,
+                 progress_every_s: float = PLAIN_PROGRESS_EVERY_S):
         self.spec, self.out, self.console = spec, out, console
         self.runs = plan(spec)
         self.stopping = False
         self.failed: dict[str, str] = {}
         self._running: dict[str, Running] = {}
         self.allow_code_change = allow_code_change
+        self.progress_every_s = progress_every_s
         self.code = code_identity()
 
     def check_code(self) -> None:
@@ -487,7 +484,7 @@ class Sweep:
             marks["progress"] = now
             for run_id in self._running:
                 write_progress(self.out / run_id, board.runs[run_id])
-        if not self.console.is_terminal and now - marks["plain"] >= PLAIN_PROGRESS_EVERY_S:
+        if not self.console.is_terminal and now - marks["plain"] >= self.progress_every_s:
             marks["plain"] = now
             for run_id in self._running:
                 self.console.print(progress_line(run_id, board.runs[run_id]), soft_wrap=True)

@@ -23,7 +23,7 @@ import numpy as np
 
 from spf_core.checkpoint import load_checkpoint, restore, save_checkpoint, state_hash
 from spf_core.envs import env_dims
-from spf_core.prediction_quality import RecentEpisodes, predictor_fit
+from spf_core.prediction_quality import FUTURE_TAIL, RecentEpisodes, horizon_for, predictor_fit
 from spf_core.runtime import apply_threads
 from services.protocol import bus, wire
 from services.protocol.policy_sync import weights_message
@@ -115,6 +115,7 @@ class Learner:
             self.core.streams[actor] = int(stream)
             books[actor] = (int(received), int(next_seq))
         self.ledger.restore(int(extra["env_steps"]), books)
+        self.core.trace.append(["resumed", state_hash(self.agent)])  # a reproduction of this recording stops here
         log.info("learner: resumed %s at %d env steps, %d updates, weights v%d", self.ckpt_path, self.env_steps,
                  int(self.agent.rl_updates), self.version)
 
@@ -260,6 +261,18 @@ class Learner:
                             normalize=self.agent.obs_norm if self.rc.algo == "ppo" and self.rc.ppo.obs_norm else None)
         if fit is not None:
             self.future_fit = fit.metrics()
+        elif not self.future_fit or "future_needs_steps" in self.future_fit:
+            self.future_fit = self.future_fit_unavailable()
+
+    def future_fit_unavailable(self) -> dict[str, float]:
+        """Why the future-fit metrics are missing, once in the log and on the metrics stream (spf up's table)."""
+        needs = horizon_for(self.rc.aux.gamma, FUTURE_TAIL)
+        longest = max(len(ep.next_obs) for ep in self.recent_episodes.completed)
+        if not self.future_fit:
+            log.info("learner: spf vs future not measured: no episode long enough (a state needs %d steps after it "
+                     "at gamma %g for 95%% of its discounted future; the longest episode so far has %d, and only "
+                     "terminated episodes count whole)", needs, self.rc.aux.gamma, longest)
+        return {"future_needs_steps": float(needs), "future_longest_episode": float(longest)}
 
     def finish_evals(self) -> None:
         self.maybe_evaluate(final=True)

@@ -120,6 +120,7 @@ def learning_curves(paths: Iterable[str | Path], label_by: str = "variant",
 
     Files of the same run id are one run, not seeds: their evaluations are merged first.
     """
+    paths = list(paths)
     by_run: dict[str, list[RunCurve]] = {}
     for path in dict.fromkeys(Path(p).resolve() for p in paths):  # a file named twice is still one run
         recording = open_recording(path)
@@ -133,5 +134,12 @@ def learning_curves(paths: Iterable[str | Path], label_by: str = "variant",
         groups.setdefault((curve.env_id, curve.label), []).append(curve)
     if not groups:
         what = "an evaluation (spf/<run>/eval)" if metric is None else f"a learner metric {metric!r}"
-        raise RecordingError(f"none of the recordings holds {what}")
+        why = ""
+        if metric is not None and metric.startswith("future_"):
+            needs = max((learner_metric_by_step(open_recording(p), "future_needs_steps") for p in paths), key=len)
+            longest = max((learner_metric_by_step(open_recording(p), "future_longest_episode") for p in paths), key=len)
+            if needs:
+                why = (f": the learner never measured it, no episode was long enough (a state needs "
+                       f"{int(max(needs.values()))} steps after it; the longest had {int(max(longest.values()))})")
+        raise RecordingError(f"none of the recordings holds {what}{why}")
     return [aggregate_seeds(runs) for _, runs in sorted(groups.items())]

@@ -112,6 +112,11 @@ def reproduce(path: str | Path) -> Reproduction:
                 core.aux(*args)
             elif name == "ppo":
                 core.ppo([batch(actor, seq) for actor, seq in args[0]])
+            elif name == "resumed":
+                raise ReproduceError(f"{path} is the recording of a learner resumed from a checkpoint (state "
+                                     f"{args[0][:12]}): its earlier history is in the run's first recording; "
+                                     f"reproduce that file (a resumed run is reproducible attempt by attempt only "
+                                     f"from its first file)")
             elif name == "restore":
                 raise ReproduceError(f"the learner reloaded its checkpoint (state {args[0][:12]}) after repeated "
                                      f"non-finite updates at trace op {n_ops}: the recording cannot be replayed past it")

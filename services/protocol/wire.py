@@ -564,7 +564,7 @@ def _check_json_value(value: Any, name: str, depth: int) -> None:
         raise WireError("malformed", f"{name} is a {type(value).__name__}, not JSON data")
 
 
-TRACE_OPS = ("ingest", "pretrain", "sac", "aux", "ppo", "restore", "final")
+TRACE_OPS = ("resumed", "ingest", "pretrain", "sac", "aux", "ppo", "restore", "final")
 
 
 @dataclass(frozen=True, slots=True)
@@ -574,7 +574,8 @@ class Trace:
     ``ops`` is a list of ``["ingest", actor, seq]`` (that transition batch entered the replay),
     ``["pretrain", n]`` / ``["sac", n]`` / ``["aux", n]`` (n updates of that kind),
     ``["ppo", [[actor, seq], ...]]`` (one PPO update on exactly those batches) and
-    ``["restore", sha256]`` (after repeated non-finite updates the agent was reloaded from its last
+    ``["resumed", sha256]`` (the learner started from a checkpoint of that state hash: the history
+    before it is in an earlier recording), ``["restore", sha256]`` (after repeated non-finite updates the agent was reloaded from its last
     checkpoint, of that hash: a reproduction cannot go past it) and ``["final", sha256]`` (hash of
     the final agent state). With the recorded transitions this
     is everything needed to re-run the learner offline to bit-identical weights.
@@ -606,7 +607,7 @@ def _check_trace_op(op: Any) -> None:
     elif name == "ppo" and len(args) == 1 and type(args[0]) is list:
         for pair in args[0]:
             _check_trace_op(["ingest", *pair] if type(pair) is list else pair)
-    elif name in ("restore", "final") and len(args) == 1:
+    elif name in ("resumed", "restore", "final") and len(args) == 1:
         _require_text(args[0], "trace hash", MAX_ID_LEN, allow_empty=False)
     else:
         raise WireError("malformed", f"trace op {op!r:.60} has the wrong arguments")
