@@ -443,3 +443,13 @@ def test_a_variant_with_its_own_ablation_is_its_own_run():
     assert [r.run_id for r in runs] == ["Hopper-v5-sac-spf-s0", "Hopper-v5-sac-spf-mse-s0"]
     assert "ablations" not in recipe_flags(spec, runs[0])["agent"]
     assert recipe_flags(spec, runs[1])["agent"]["ablations"] == ["mse"]
+
+
+def test_sweep_names_are_folder_names_in_the_user_data_folder(monkeypatch, tmp_path):
+    from services.experiments.sweep import sweep_folder
+
+    monkeypatch.setenv("XDG_DATA_HOME", str(tmp_path))
+    assert sweep_folder("hopper-0.2m") == tmp_path / "spf" / "sweeps" / "hopper-0.2m"
+    for bad in ("../up", ".hidden", "a/b", "", "x" * 65):
+        with pytest.raises(ValueError, match="invalid sweep name"):
+            sweep_folder(bad)

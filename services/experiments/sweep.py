@@ -57,9 +57,15 @@ def data_home() -> Path:
     return Path(os.environ.get("XDG_DATA_HOME") or Path.home() / ".local" / "share")
 
 
+SWEEP_NAME = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9._-]{0,63}\Z")  # a folder name: no separator, not hidden
+
+
 def sweep_folder(name: str) -> Path:
-    """``<data home>/spf/sweeps/<name>``: the default folder of the sweep called ``name``."""
-    return data_home() / "spf" / "sweeps" / wire.validate_id(name, "sweep name")
+    """``<data home>/spf/sweeps/<name>``: the default folder of the sweep called ``name`` (e.g. ``hopper-0.2m``)."""
+    if not SWEEP_NAME.match(name):
+        raise ValueError(f"invalid sweep name {name!r}: use 1-64 letters, digits, '.', '-' or '_', not starting "
+                         f"with '.' (for example 'hopper-0.2m')")
+    return data_home() / "spf" / "sweeps" / name
 
 
 def default_name(spec: "SweepSpec") -> str:
