@@ -290,17 +290,20 @@ def test_the_sweep_report_is_made_from_the_recordings(sweep):
     assert runs[OFE]["files"] == "2" and runs[RAW]["files"] == "1"
     for run, label in ((RAW, "SAC-RAW"), (OFE, "SAC-OFE")):
         evals = sorted(e for p in (out / run).glob("*.mcap") for e in evals_in(p))
-        final_steps, final_returns = evals[-1]
-        assert final_steps == STEPS
-        assert float(runs[run]["final_return"]) == pytest.approx(np.mean(final_returns), abs=1e-3)
-        assert float(variants[label]["final_return_mean"]) == pytest.approx(np.mean(final_returns), abs=1e-3)
+        assert evals[-1][0] == STEPS
+        by_step = dict((step, np.mean(returns)) for step, returns in evals)
+        final = np.mean([by_step[step] for step in sorted(by_step)[-3:]])  # the last 3 evaluations
+        assert float(runs[run]["final_return"]) == pytest.approx(final, abs=1e-3)
+        assert float(variants[label]["final_return_mean"]) == pytest.approx(final, abs=1e-3)
+        assert float(variants[label]["mean_ci_low"]) == float(variants[label]["mean_ci_high"]) == pytest.approx(final, abs=1e-3)
         assert float(runs[run]["wall_s"]) > 0
         with open(dest / "curves" / f"{run}.csv") as f:
             curve = [(int(row["env_steps"]), float(row["mean_return"])) for row in csv.DictReader(f)]
         assert [s for s, _ in curve] == sorted({s for s, _ in evals})
     markdown = (dest / "results.md").read_text()
     assert "| InvertedPendulum-v5 | SAC-OFE | 1 |" in markdown and "![learning curves](curves.png)" in markdown
-    assert (dest / "curves.png").stat().st_size > 10_000
+    assert "IQM [95% CI]" in markdown and "| InvertedPendulum-v5 | SAC-OFE | SAC-RAW |" in markdown, markdown
+    assert (dest / "curves.png").stat().st_size > 10_000 and (dest / "improvement.png").stat().st_size > 5_000
     assert (out / "results.md").exists()  # the sweep itself wrote one at the end
 
 

@@ -35,6 +35,7 @@ from rich.console import Console
 from rich.live import Live
 from rich.table import Table
 
+from services.experiments import stats
 from services.experiments.code_identity import code_identity, describe, same_code
 from services.launcher import format_duration, free_port, last_error_line, wait_port
 from services.offline.curves import variant_label
@@ -50,6 +51,8 @@ PROGRESS_FILE = "progress.json"  # per run: the live table's row, rewritten ever
 PROGRESS_EVERY_S = 10.0
 PLAIN_PROGRESS_EVERY_S = 30.0  # without a terminal: one plain line per running run this often
 SPS_WINDOW_S = 15.0
+FINAL_EVALS = 3  # a run's final return: the mean of its last 3 evaluations (each over train.eval_episodes episodes)
+BASELINES = ("SAC-RAW", "SAC-OFE")  # the report's probability of improvement is of every variant over these
 
 
 def data_home() -> Path:
@@ -628,6 +631,11 @@ class RunResult:
     def final(self) -> EvalPoint | None:
         return self.evals[-1] if self.evals else None
 
+    @property
+    def final_return(self) -> float | None:
+        """The run's score: the mean of its last FINAL_EVALS evaluations' mean returns (fewer if it has fewer)."""
+        return float(np.mean([p.mean_return for p in self.evals[-FINAL_EVALS:]])) if self.evals else None
+
 
 def sweep_recordings(folder: Path) -> list[Path]:
     """``<folder>/<run>/*.mcap`` (not abandoned attempts), or the .mcap files in ``folder`` itself."""
@@ -670,6 +678,8 @@ class VariantSummary:
     low: float
     high: float
     wall_s: list[float]
+    finals: list[float] = field(default_factory=list)
+    stats: object | None = None  # stats.VariantStats when rliable is installed
 
 
 def summarise(results: list[RunResult]) -> list[VariantSummary]:
@@ -679,9 +689,25 @@ def summarise(results: list[RunResult]) -> list[VariantSummary]:
             groups.setdefault((r.env_id, r.variant), []).append(r)
     out = []
     for (env_id, variant), runs in sorted(groups.items()):
-        finals = np.array([r.final.mean_return for r in runs])
+        finals = np.array([r.final_return for r in runs])
         out.append(VariantSummary(env_id, variant, len(runs), min(r.final.env_steps for r in runs), float(finals.mean()),
-                                  float(finals.min()), float(finals.max()), [r.wall_s for r in runs]))
+                                  float(finals.min()), float(finals.max()), [r.wall_s for r in runs], finals.tolist()))
+    if stats.available():
+        for env_id in {s.env_id for s in out}:
+            mine = [s for s in out if s.env_id == env_id]
+            for s, v in zip(mine, stats.variant_stats({s.variant: s.finals for s in mine}).values()):
+                s.stats = v
+    return out
+
+
+def improvements(summaries: list[VariantSummary]) -> dict[tuple[str, str, str], "stats.Interval"]:
+    """(env, X, Y) -> P(X > Y) with its CI, for Y in BASELINES (rliable; empty without it)."""
+    if not stats.available():
+        return {}
+    out = {}
+    for env_id in sorted({s.env_id for s in summaries}):
+        finals = {s.variant: s.finals for s in summaries if s.env_id == env_id}
+        out.update({(env_id, x, y): p for (x, y), p in stats.probability_of_improvement(finals, list(BASELINES)).items()})
     return out
 
 
@@ -723,43 +749,65 @@ def write_report(folder: str | Path, dest: str | Path | None = None) -> Report:
     with open(variants_csv, "w", newline="") as f:
         table = csv.writer(f)
         table.writerow(["env", "variant", "runs", "final_env_steps", "final_return_mean", "final_return_min",
-                        "final_return_max", "wall_s_mean"])
+                        "final_return_max", "wall_s_mean", "mean_ci_low", "mean_ci_high", "iqm", "iqm_ci_low",
+                        "iqm_ci_high"])
         for s in summaries:
+            ci = ([f"{x:.3f}" for x in (s.stats.mean.low, s.stats.mean.high, s.stats.iqm.point, s.stats.iqm.low,
+                                        s.stats.iqm.high)] if s.stats is not None else [""] * 5)
             table.writerow([s.env_id, s.variant, s.runs, s.final_step, f"{s.mean:.3f}", f"{s.low:.3f}", f"{s.high:.3f}",
-                            f"{np.mean(s.wall_s):.1f}"])
+                            f"{np.mean(s.wall_s):.1f}", *ci])
     with open(runs_csv, "w", newline="") as f:
         table = csv.writer(f)
         table.writerow(["run", "env", "variant", "seed", "final_env_steps", "final_return", "wall_s", "files"])
         for r in results:
             table.writerow([r.run, r.env_id, r.variant, r.seed, r.final.env_steps if r.final else "",
-                            f"{r.final.mean_return:.3f}" if r.final else "", f"{r.wall_s:.1f}", len(r.files)])
+                            f"{r.final_return:.3f}" if r.final else "", f"{r.wall_s:.1f}", len(r.files)])
     figure = None
     if summaries:
         figure = dest / "curves.png"
         plots.plot_curves(paths, figure, "variant")
+    better = improvements(summaries)
+    if better:
+        plots.plot_improvements(better, dest / "improvement.png")
     markdown = dest / "results.md"
-    markdown.write_text(results_markdown(folder, summaries, results, figure, dest))
+    markdown.write_text(results_markdown(folder, summaries, results, figure, dest, better))
     return Report(markdown, variants_csv, runs_csv, figure, curve_files, summaries, results)
 
 
 def results_markdown(folder: Path, summaries: list[VariantSummary], results: list[RunResult], figure: Path | None,
-                     dest: Path) -> str:
-    lines = [f"Generated by `spf sweep report {folder.name}` from the recordings of {len(results)} runs. "
-             "Final return: each run's last deterministic-policy evaluation by the learner (mean over its episodes); "
-             "mean and min-max over seeds. Wall time: the time each run's recordings span.", "",
-             "| env | variant | seeds | final env steps | final return mean | min | max | wall time per run |",
-             "|---|---|---|---|---|---|---|---|"]
+                     dest: Path, better: dict | None = None) -> str:
+    with_stats = all(s.stats is not None for s in summaries)
+    lines = [f"Generated by `spf sweep report` from the recordings of {len(results)} runs in `{folder.name}`. "
+             f"Final return of a run: the mean of its last {FINAL_EVALS} deterministic-policy evaluations by the "
+             "learner (each the mean over its episodes); per variant the mean and min-max over seeds"
+             + ("; mean and interquartile mean (IQM) with 95% stratified-bootstrap confidence intervals (rliable, "
+                f"{stats.BOOTSTRAP_REPS} resamples): with a handful of seeds these intervals are wide, and two "
+                "variants whose intervals overlap are not told apart" if with_stats else
+                "; `pip install -e \".[stats]\"` adds rliable's confidence intervals and probabilities of improvement")
+             + ". Wall time: the time each run's recordings span.", ""]
+    head = "| env | variant | seeds | final env steps | final return mean | min | max |"
+    rule = "|---|---|---|---|---|---|---|"
+    if with_stats:
+        head, rule = head + " mean [95% CI] | IQM [95% CI] |", rule + "---|---|"
+    lines += [head + " wall time per run |", rule + "---|"]
     for s in summaries:
         walls = ", ".join(format_s(w) for w in s.wall_s)
+        cis = f" {s.stats.mean} | {s.stats.iqm} |" if with_stats else ""
         lines.append(f"| {s.env_id} | {s.variant} | {s.runs} | {s.final_step:,} | {s.mean:.1f} | {s.low:.1f} | "
-                     f"{s.high:.1f} | {walls} |")
+                     f"{s.high:.1f} |{cis} {walls} |")
+    if better:
+        lines += ["", "Probability of improvement P(X > Y) over seeds (Mann-Whitney), with its 95% CI:", "",
+                  "| env | X | Y | P(X > Y) [95% CI] |", "|---|---|---|---|"]
+        for (env_id, x, y), p in sorted(better.items()):
+            lines.append(f"| {env_id} | {x} | {y} | {p.point:.2f} [{p.low:.2f}, {p.high:.2f}] |")
+        lines += ["", "![probability of improvement](improvement.png)"]
     lines += ["", "| run | variant | seed | final env steps | final return | wall time | files | code |",
               "|---|---|---|---|---|---|---|---|"]
     for r in results:
         final = r.final
         code = "-" if not r.codes else (r.codes[0] if len(r.codes) == 1 else "mixed: " + ", ".join(r.codes))
         lines.append(f"| {r.run} | {r.variant} | {r.seed} | {f'{final.env_steps:,}' if final else '-'} | "
-                     f"{f'{final.mean_return:.1f}' if final else '-'} | {format_s(r.wall_s)} | {len(r.files)} | {code} |")
+                     f"{f'{r.final_return:.1f}' if final else '-'} | {format_s(r.wall_s)} | {len(r.files)} | {code} |")
     if figure is not None:
         lines += ["", f"![learning curves]({os.path.relpath(figure, dest)})"]
     return "\n".join(lines) + "\n"

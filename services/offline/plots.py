@@ -3,6 +3,7 @@
     plot_curves(paths, "curves.png")            eval return vs env steps, mean over seeds, min-max band (paper Fig. 3)
     plot_recovered(ckpt, "recovered.png")       s_t recovered from F(s_{t-k}, a_{t-k}), k = 1..5, vs the true states
     plot_dtft(ckpt, "dtft.png")                 |true discounted DTFT| of an episode's last states vs |prediction|
+    plot_improvements(p, "improvement.png")     P(X > Y) with its 95% CI per pair of variants (the sweep report)
 
 Each ``plot_*`` writes a PNG and returns the matplotlib Figure, so callers (and tests) can check its axes,
 lines and legends. The ``*_figure`` functions only draw data they are given. Figures are built with the
@@ -181,5 +182,28 @@ def plot_dtft(checkpoint: str | Path, out: str | Path, episode_steps: int = 1000
     title = (f"Discounted DTFT of $s_{{t+1..t+{comparison.window}}}$ vs SPF prediction at t={comparison.t} "
              f"({cfg.train.env_id}, gamma={cfg.aux.gamma}, L={cfg.aux.L})")
     fig = dtft_figure(comparison, dims, title)
+    save_figure(fig, out)
+    return fig
+
+
+def improvements_figure(improvements: dict[tuple[str, str, str], object]) -> Figure:
+    """One row per (env, X, Y): the probability of improvement P(X > Y) and its CI; 0.5 is no difference."""
+    rows = sorted(improvements.items())
+    fig = new_figure(7.0, 0.5 + 0.4 * len(rows))
+    ax = fig.add_subplot()
+    for i, ((env_id, x, y), p) in enumerate(rows):
+        ax.plot([p.low, p.high], [i, i], color="tab:blue", linewidth=6, alpha=0.5, solid_capstyle="butt")
+        ax.plot([p.point], [i], "o", color="tab:blue")
+    ax.axvline(0.5, color="gray", linestyle="--", linewidth=1)
+    ax.set_yticks(range(len(rows)), [f"{x} > {y}" + (f" ({env_id})" if len({r[0][0] for r in rows}) > 1 else "")
+                                     for (env_id, x, y), _ in rows])
+    ax.set_xlim(0, 1)
+    ax.set_ylim(-0.5, len(rows) - 0.5)
+    ax.set_xlabel("probability of improvement (95% CI)")
+    return fig
+
+
+def plot_improvements(improvements: dict[tuple[str, str, str], object], out: str | Path) -> Figure:
+    fig = improvements_figure(improvements)
     save_figure(fig, out)
     return fig

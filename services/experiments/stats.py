@@ -1,0 +1,88 @@
+"""The sweep report's statistics, with rliable (Agarwal et al. 2021, the field's standard for few runs).
+
+Per variant: the mean and the interquartile mean (IQM) of the runs' final returns with 95%
+stratified-bootstrap confidence intervals; between variants: the probability of improvement
+P(X > Y) (Mann-Whitney over runs) with its interval. One task per sweep, so each score matrix is
+[runs, 1]. With 3 seeds the intervals are wide: they say how little 3 seeds can tell apart.
+
+rliable comes with the ``stats`` extra (``pip install -e ".[stats]"``); without it the report
+leaves these columns out and says how to get them.
+"""
+from __future__ import annotations
+
+import contextlib
+from dataclasses import dataclass
+
+import numpy as np
+
+BOOTSTRAP_REPS = 2000  # rliable's default is 50,000: 2,000 keep a report under a few seconds, CIs to ~0.01 of their width
+CONFIDENCE = 0.95
+SEED = 0  # the bootstrap's random state: the same recordings give the same report
+
+
+@dataclass
+class Interval:
+    point: float
+    low: float
+    high: float
+
+    def __str__(self) -> str:
+        return f"{self.point:.1f} [{self.low:.1f}, {self.high:.1f}]"
+
+
+@dataclass
+class VariantStats:
+    mean: Interval
+    iqm: Interval
+
+
+def available() -> bool:
+    try:
+        import rliable  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def _library():
+    from rliable import library, metrics
+
+    return library, metrics
+
+
+@contextlib.contextmanager
+def _seeded():
+    """rliable draws its resamples from numpy's global generator: seed it for the report, then put it back."""
+    saved = np.random.get_state()
+    np.random.seed(SEED)
+    try:
+        yield np.random.RandomState(SEED)
+    finally:
+        np.random.set_state(saved)
+
+
+def variant_stats(finals: dict[str, list[float]]) -> dict[str, VariantStats]:
+    """Mean and IQM of each variant's final returns, each with its 95% stratified-bootstrap CI."""
+    library, metrics = _library()
+    scores = {v: np.asarray(x, dtype=np.float64).reshape(-1, 1) for v, x in finals.items()}
+    aggregate = lambda x: np.array([metrics.aggregate_mean(x), metrics.aggregate_iqm(x)])  # noqa: E731
+    with _seeded() as rng:
+        points, intervals = library.get_interval_estimates(scores, aggregate, reps=BOOTSTRAP_REPS,
+                                                           confidence_interval_size=CONFIDENCE, random_state=rng)
+    return {v: VariantStats(Interval(points[v][0], intervals[v][0][0], intervals[v][1][0]),
+                            Interval(points[v][1], intervals[v][0][1], intervals[v][1][1])) for v in scores}
+
+
+def probability_of_improvement(finals: dict[str, list[float]], baselines: list[str]) -> dict[tuple[str, str], Interval]:
+    """P(X > Y) with its 95% CI for every variant X over each baseline Y present (X != Y)."""
+    library, metrics = _library()
+    pairs = {f"{x}|{y}": (np.asarray(finals[x], np.float64).reshape(-1, 1), np.asarray(finals[y], np.float64).reshape(-1, 1))
+             for y in baselines if y in finals for x in finals if x != y}
+    if not pairs:
+        return {}
+    with _seeded() as rng:
+        points, intervals = library.get_interval_estimates(pairs, metrics.probability_of_improvement,
+                                                           reps=BOOTSTRAP_REPS, confidence_interval_size=CONFIDENCE,
+                                                           random_state=rng)
+    return {tuple(k.split("|")): Interval(float(points[k]), *(float(x) for x in np.ravel(intervals[k])))
+            for k in pairs}

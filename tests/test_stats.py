@@ -1,0 +1,28 @@
+"""The sweep report's statistics against what they are defined to be (rliable underneath)."""
+import numpy as np
+import pytest
+from scipy import stats as scipy_stats
+
+from services.experiments import stats
+
+
+def test_mean_and_iqm_with_bootstrap_intervals_that_contain_them():
+    rng = np.random.default_rng(0)
+    finals = {"A": rng.normal(1000, 200, 8).tolist(), "B": [5.0, 5.0, 5.0]}
+    out = stats.variant_stats(finals)
+    a = out["A"]
+    assert a.mean.point == pytest.approx(np.mean(finals["A"]))
+    assert a.iqm.point == pytest.approx(scipy_stats.trim_mean(finals["A"], 0.25))
+    assert a.mean.low < a.mean.point < a.mean.high and a.iqm.low < a.iqm.point < a.iqm.high
+    assert out["B"].mean.low == out["B"].mean.high == 5.0  # no spread, no interval
+    assert stats.variant_stats(finals)["A"].mean.low == a.mean.low  # seeded: the same report twice
+
+
+def test_probability_of_improvement_counts_pairs_of_runs():
+    finals = {"SAC-SPF": [3.0, 4.0, 5.0], "SAC-RAW": [1.0, 2.0, 4.5], "SAC-OFE": [10.0, 11.0, 12.0]}
+    p = stats.probability_of_improvement(finals, ["SAC-RAW", "SAC-OFE"])
+    # SPF > RAW in 7 of the 9 pairs (3>1, 3>2, 4>1, 4>2, 5>1, 5>2, 5>4.5); SPF > OFE in none
+    assert p[("SAC-SPF", "SAC-RAW")].point == pytest.approx(7 / 9)
+    assert p[("SAC-SPF", "SAC-OFE")].point == 0.0
+    assert ("SAC-RAW", "SAC-RAW") not in p and p[("SAC-OFE", "SAC-RAW")].point == 1.0
+    assert p[("SAC-SPF", "SAC-RAW")].low < 7 / 9 < p[("SAC-SPF", "SAC-RAW")].high
