@@ -188,3 +188,17 @@ def _can_open(config: bus.BusConfig) -> bool:
         return True
     except bus.BusError:
         return False
+
+
+def test_tls_settings_go_to_zenoh_link_config_and_need_certificate_and_key_together():
+    import pytest
+    from pydantic import ValidationError
+
+    cfg = bus.BusConfig(mode="client", connect=["tls/127.0.0.1:7447"], tls_root_ca="ca.pem", tls_certificate="a.pem",
+                        tls_private_key="a-key.pem", tls_mtls=True)
+    over = bus._config_overrides(cfg)
+    assert over["transport/link/tls/root_ca_certificate"] == "ca.pem" and over["transport/link/tls/enable_mtls"] is True
+    assert over["transport/link/tls/connect_certificate"] == "a.pem" == over["transport/link/tls/listen_certificate"]
+    for bad in ({"tls_certificate": "a.pem"}, {"tls_private_key": "k.pem"}, {"tls_mtls": True}):
+        with pytest.raises(ValidationError, match="tls_"):
+            bus.BusConfig(**bad)

@@ -201,7 +201,12 @@ def credentials(actors: int = typer.Option(0, "--actors", min=0, help="Actor ids
                                                                "e.g. an actor on another machine."),
                 out: str = typer.Option("deploy", "--out", help="Folder for the files written."),
                 listen: str = typer.Option("tcp/0.0.0.0:7447", "--listen", help="The router's listen endpoint."),
-                force: bool = typer.Option(False, "--force", help="Overwrite an existing credentials.txt.")) -> None:
+                force: bool = typer.Option(False, "--force", help="Overwrite an existing credentials.txt."),
+                tls: bool = typer.Option(False, "--tls", help="Also a CA and TLS certificates for the router and every "
+                                                             "identity in <out>/tls/, and <out>/zenoh-router-tls.json5 "
+                                                             "(mutual TLS on tls/0.0.0.0:7447)."),
+                host: list[str] = typer.Option(["localhost", "127.0.0.1"], "--host",
+                                               help="With --tls: a name or address actors dial the router by (repeatable).")) -> None:
     """Write <out>/credentials.txt and credentials.env (fresh random passwords, mode 600), <out>/zenoh-router-auth.json5
     (one user and ACL rule set per actor id: `actor-<id>` may put only on its own keys) and, for the --actors
     ids, <out>/docker-compose.auth.yml (one compose service and login per actor)."""
@@ -234,6 +239,14 @@ def credentials(actors: int = typer.Option(0, "--actors", min=0, help="Actor ids
     if override is not None:
         (folder / "docker-compose.auth.yml").write_text(override)
         written.append(f"{folder / 'docker-compose.auth.yml'} (compose actors {', '.join(compose_actors)})")
+    if tls:
+        from services.protocol import tls as tls_files
+
+        users = ["learner", "recorder", *(acl.actor_user(a) for a in actor_ids)]
+        tls_files.write_tls(folder / "tls", users, host)
+        (folder / "zenoh-router-tls.json5").write_text(tls_files.router_config("tls/0.0.0.0:7447", folder / "tls"))
+        written.append(f"{folder / 'tls'}/ (CA, router for {', '.join(host)}, one certificate per identity; keep "
+                       f"ca-key.pem off the machines) and {folder / 'zenoh-router-tls.json5'}")
     typer.echo(f"wrote {', '.join(written)} for learner, recorder and {len(actor_ids)} actors "
                f"({', '.join(acl.actor_user(a) for a in actor_ids)})")
 

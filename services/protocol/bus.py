@@ -51,6 +51,15 @@ class BusConfig(BaseModel):
         60.0, ge=0, description="Client mode: keep retrying the router this long at start (services may start first).")
     user: str | None = Field(None, description="Zenoh usrpwd authentication user name (needs password).")
     password: str | None = Field(None, description="Zenoh usrpwd authentication password (needs user).")
+    tls_root_ca: str | None = Field(
+        None, description="TLS (tls/ endpoints): the CA certificate (PEM) the other side's certificate must chain to.")
+    tls_certificate: str | None = Field(
+        None, description="TLS: this process's certificate (PEM): presented when it listens, and under mutual TLS "
+                          "when it connects (needs tls_private_key).")
+    tls_private_key: str | None = Field(None, description="TLS: the private key (PEM) of tls_certificate.")
+    tls_mtls: bool = Field(
+        False, description="Mutual TLS: a listener refuses clients without a certificate signed by tls_root_ca; "
+                           "a client presents tls_certificate.")
 
     @field_validator("connect", "listen")
     @classmethod
@@ -65,6 +74,10 @@ class BusConfig(BaseModel):
     def _user_and_password_together(self) -> "BusConfig":
         if (self.user is None) != (self.password is None):
             raise ValueError("set both user and password for Zenoh usrpwd authentication, or neither")
+        if (self.tls_certificate is None) != (self.tls_private_key is None):
+            raise ValueError("set both tls_certificate and tls_private_key, or neither")
+        if self.tls_mtls and self.tls_certificate is None:
+            raise ValueError("tls_mtls needs tls_certificate and tls_private_key (the certificate this side presents)")
         return self
 
 
@@ -108,7 +121,22 @@ def _config_overrides(cfg: BusConfig) -> dict[str, object]:
     if cfg.user is not None:
         overrides["transport/auth/usrpwd/user"] = cfg.user
         overrides["transport/auth/usrpwd/password"] = cfg.password
+    overrides.update(_tls_overrides(cfg))
     return overrides
+
+
+def _tls_overrides(cfg: BusConfig) -> dict[str, object]:
+    """Zenoh's TLS link settings (transport/link/tls) from the tls_* fields: the same certificate serves
+    listening and, under mutual TLS, connecting, since a peer does both."""
+    tls: dict[str, object] = {}
+    if cfg.tls_root_ca is not None:
+        tls["root_ca_certificate"] = cfg.tls_root_ca
+    if cfg.tls_certificate is not None:
+        tls.update(listen_certificate=cfg.tls_certificate, listen_private_key=cfg.tls_private_key,
+                   connect_certificate=cfg.tls_certificate, connect_private_key=cfg.tls_private_key)
+    if cfg.tls_mtls:
+        tls["enable_mtls"] = True
+    return {f"transport/link/tls/{k}": v for k, v in tls.items()}
 
 
 def open_session(cfg: BusConfig) -> zenoh.Session:
