@@ -49,14 +49,16 @@ class Seen:
 
 
 @pytest.fixture
-def router(tmp_path):
-    """A router with the generated config for actors 0 and 1; yields a login function."""
+def router(tmp_path, request):
+    """A router with the generated config for actors 0 and 1 (envs per actor: the test's `envs` param, default 1);
+    yields a login function."""
+    envs = getattr(request, "param", 1)
     port = free_port()
     creds = tmp_path / "credentials.txt"
     creds.write_text(acl.credentials(["0", "1"]))
     passwords = dict(line.split(":", 1) for line in creds.read_text().split())
     path = tmp_path / "router.json5"
-    path.write_text(acl.router_config(["0", "1"], f"tcp/127.0.0.1:{port}", dictionary_file=str(creds)))
+    path.write_text(acl.router_config(["0", "1"], f"tcp/127.0.0.1:{port}", dictionary_file=str(creds), envs=envs))
     sessions: list[zenoh.Session] = []
 
     def login(user: str) -> zenoh.Session:
@@ -104,16 +106,15 @@ def test_an_actor_identity_can_put_only_on_its_own_keys(router):
               (f"spf/{RUN}/metrics/actor-1", b"forged-actor-metrics"), (f"spf/{RUN}/metrics/learner", b"forged-lm"),
               (f"spf/{RUN}/credits/1", b"forged-credits"), (f"spf/{RUN}/weights", b"forged-weights"),
               (f"spf/{RUN}/control", b"forged-stop"), (f"spf/{RUN}/trace", b"forged-trace"),
-              (f"spf/{RUN}/config", b"forged-config"), (f"spf/{RUN}/transitions/1-0", b"forged-env-stream")]
+              (f"spf/{RUN}/config", b"forged-config"), (f"spf/{RUN}/transitions/1-0", b"forged-env-stream"),
+              (f"spf/{RUN}/transitions/0-3", b"undeclared-env-stream"), (f"spf/{RUN}/transitions/0-$*", b"wildcard")]
     for key, payload in forged:
         put_after_match(attacker, key, payload, must_match=False)
     put_after_match(attacker, f"spf/{RUN}/transitions/0", b"own-transitions")
     put_after_match(attacker, f"spf/{RUN}/metrics/actor-0", b"own-metrics")
-    put_after_match(attacker, f"spf/{RUN}/transitions/0-3", b"own-env-stream")  # env 3 of a K-env actor
     put_after_match(learner, f"spf/{RUN}/credits/1", b"learner-credits")
     put_after_match(learner, f"spf/{RUN}/control", b"learner-stop")
     assert at_learner.wait_for(b"own-transitions") and at_recorder.wait_for(b"own-metrics")
-    assert at_learner.wait_for(b"own-env-stream")
     assert at_other.wait_for(b"learner-credits") and at_learner.wait_for(b"learner-stop")
     seen = at_learner.payloads() | at_recorder.payloads() | at_other.payloads()
     assert not seen & {p for _, p in forged}, "a forged message was forwarded"
@@ -183,3 +184,35 @@ def test_password_variables_name_the_user_and_refuse_a_clash():
     assert compose_auth.env_file("learner:a-b\nactor-0:x:y\n") == "SPF_LEARNER_PASSWORD=a-b\nSPF_ACTOR_0_PASSWORD=x:y\n"
     with pytest.raises(ValueError, match="share the variable"):
         compose_auth.compose_override(["a-b", "a_b"])
+
+
+@pytest.mark.parametrize("router", [4], indirect=True)
+def test_an_identity_with_k_envs_gets_exactly_k_streams_however_many_it_declares(router):
+    """spf credentials --envs-per-actor 4: actor-0 may use 0-0 .. 0-3; its 20 tokens and puts beyond them
+    (0-4 .., 0-p, the plain 0, a wildcard) never reach the learner, so it cannot take more than 4 windows."""
+    learner, attacker = router("learner"), router("actor-0")
+    at_learner = Seen()
+    sub = learner.declare_subscriber(f"spf/{RUN}/transitions/*", at_learner)
+    for key in ("0-4", "0-19", "0-p", "0", "0-$*"):
+        put_after_match(attacker, f"spf/{RUN}/transitions/{key}", f"beyond-{key}".encode(), must_match=False)
+    put_after_match(attacker, f"spf/{RUN}/transitions/0-3", b"own-env-3")
+    assert at_learner.wait_for(b"own-env-3")
+    assert at_learner.payloads() == {b"own-env-3"}, at_learner.payloads()
+
+    alive: list[str] = []
+    cond = threading.Condition()
+
+    def on_alive(key: str, up: bool) -> None:
+        with cond:
+            alive.append(key)
+            cond.notify_all()
+
+    watch = bus.watch_alive(learner, f"spf/{RUN}/alive/actor/*", on_alive)
+    tokens = [bus.declare_alive(attacker, f"spf/{RUN}/alive/actor/0-{i}") for i in range(4, 20)]
+    tokens.append(attacker.liveliness().declare_token(f"spf/{RUN}/alive/actor/0-$*"))
+    tokens += [bus.declare_alive(attacker, f"spf/{RUN}/alive/actor/0-{i}") for i in range(4)]  # the last: a fence
+    with cond:
+        assert cond.wait_for(lambda: f"spf/{RUN}/alive/actor/0-3" in alive, 10.0)
+        assert sorted(set(alive)) == [f"spf/{RUN}/alive/actor/0-{i}" for i in range(4)], alive
+    for entity in (sub, watch, *tokens):
+        entity.undeclare()

@@ -1,13 +1,14 @@
 """One valid actor credential against the per-identity auth router cannot take the learner down.
 
-The attacker logs in as ``actor-1`` (its ACL allows ``transitions/1``, ``transitions/1-$*`` and the
-matching liveliness tokens) while the honest ``actor-0`` trains SAC. Each recipe below once made
-the learner exit 1 within a second (main at 5931d3e); now each is refused and counted, and the
-run reaches its budget with the honest actor:
+The attacker logs in as ``actor-1`` (credentials for 2 envs per actor: its ACL allows the streams
+``1-0`` and ``1-1``, their transitions keys and liveliness tokens) while the honest ``actor-0`` trains SAC. Each recipe below once made
+the learner exit 1 within a second (main at 5931d3e); now the router's ACL drops the first two
+(it allows exactly the declared streams) and the learner refuses and counts the third, and the run
+reaches its budget with the honest actor:
 
   - a transition batch put on the key ``transitions/1-$*`` (Zenoh delivers a put on a wildcard chunk)
   - a liveliness token ``alive/actor/1-$*``
-  - a well-formed batch within its credit on its own env stream ``1-p`` with a reward of 3e38
+  - a well-formed batch within its credit on its own env stream ``1-0`` with a reward of 3e38
 """
 from __future__ import annotations
 
@@ -53,7 +54,8 @@ def test_one_actor_credential_cannot_kill_the_learner(tmp_path):
     creds.write_text(acl.credentials(["0", "1"]))
     passwords = dict(line.split(":", 1) for line in creds.read_text().split())
     topo = Topology(tmp_path, RUN, {})
-    (tmp_path / "router.json5").write_text(acl.router_config(["0", "1"], topo.endpoint, dictionary_file=str(creds)))
+    (tmp_path / "router.json5").write_text(acl.router_config(["0", "1"], topo.endpoint, dictionary_file=str(creds),
+                                                             envs=2))
 
     def login(user: str) -> bus.BusConfig:
         return bus.BusConfig(mode="client", connect=[topo.endpoint], user=user, password=passwords[user])
@@ -66,22 +68,22 @@ def test_one_actor_credential_cannot_kill_the_learner(tmp_path):
         topo.start("router", "router", "--config", str(tmp_path / "router.json5"))
         assert wait_until(lambda: _port_open(topo.port), 30), topo.log("router")
         sessions.append(watcher := bus.open_session(login("recorder")))
-        tap = LearnerMetrics(watcher, "1-p")
+        tap = LearnerMetrics(watcher, "1-0")
         topo.start("learner", "learner", **RECIPE, **env_login("learner"))
-        topo.start("actor", "actor", **RECIPE, **env_login("actor-0"))
+        topo.start("actor", "actor", "--envs", "2", **RECIPE, **env_login("actor-0"))
         assert wait_until(lambda: tap.values.get("env_steps", 0) >= 400, 120), topo.log("learner")
 
         sessions.append(attacker := bus.open_session(login("actor-1")))
         batch = valid_batch("1", 0, run=RUN)
         attacker.put(f"{wire.run_prefix(RUN)}/transitions/1-$*", wire.encode(batch))
         wildcard_token = attacker.liveliness().declare_token(f"{wire.run_prefix(RUN)}/alive/actor/1-$*")
-        stream_token = bus.declare_alive(attacker, wire.alive_key(RUN, "actor", "1-p"))
+        stream_token = bus.declare_alive(attacker, wire.alive_key(RUN, "actor", "1-0"))
         assert wait_until(lambda: tap.granted >= 4, 30), (tap.granted, topo.log("learner")[-2000:])
-        huge = valid_batch("1-p", 0, run=RUN)
+        huge = valid_batch("1-0", 0, run=RUN)
         huge = wire.TransitionBatch(huge.header, policy_version=0, first_step=0, obs=huge.obs, act=huge.act,
                                     rew=np.full(4, 3e38), next_obs=huge.next_obs, terminated=huge.terminated,
                                     truncated=huge.truncated, episode=huge.episode)
-        attacker.put(wire.transitions_key(RUN, "1-p"), wire.encode(huge))
+        attacker.put(wire.transitions_key(RUN, "1-0"), wire.encode(huge))
 
         assert topo.wait("learner", 240) == 0, topo.log("learner")[-3000:]
         assert topo.wait("actor", 60) == 0, topo.log("actor")[-2000:]
@@ -93,9 +95,9 @@ def test_one_actor_credential_cannot_kill_the_learner(tmp_path):
     log = topo.log("learner")
     assert f"step budget reached at {STEPS} env steps" in log, log[-2000:]
     m = tap.values
-    assert m["rejected_key"] >= 2, m  # the wildcard put and the wildcard token
+    # The ACL allows exactly the declared streams 1-0 and 1-1, so the router drops the wildcard put and token
+    # before any service sees them; without auth the learner refuses them itself (test_services_faults.py).
+    assert m["rejected_key"] == 0, m
     assert m["rejected_out_of_range"] == 1, m
     assert m["nonfinite_updates"] == 0 and m["weights_refused"] == 0, m
-    assert "refused a message from '1-$*' on spf/attacked/transitions/1-$*" in log, log[-3000:]
-    assert "refused a message from 'actor/1-$*' on spf/attacked/alive/actor/1-$*" in log, log[-3000:]
-    assert "refused a message from '1-p'" in log and "out_of_range: rew reaches 3e+38" in log, log[-3000:]
+    assert "refused a message from '1-0'" in log and "out_of_range: rew reaches 3e+38" in log, log[-3000:]

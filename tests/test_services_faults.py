@@ -97,15 +97,20 @@ def test_late_actor_gets_weights_at_once_and_bad_input_is_counted_not_fatal(topo
         for kind, payload in bad_payloads().items():
             session.put(wire.transitions_key(RUN, "intruder"), payload)
         session.put(wire.transitions_key(RUN, "stranger"), wire.encode(valid_batch("stranger", 0)))  # no credit
+        # Keys with wildcard chunks: Zenoh delivers both to the learner, which must refuse them, not die.
+        session.put(f"{wire.run_prefix(RUN)}/transitions/1-$*", wire.encode(valid_batch("1", 0)))
+        wildcard_token = session.liveliness().declare_token(f"{wire.run_prefix(RUN)}/alive/actor/1-$*")
 
         assert topology.wait("learner", 180) == 0, topology.log("learner")
         assert topology.wait("actor-0", 30) == 0
         assert topology.wait("actor-late", 30) == 0
         log = topology.log("actor-0")
         assert "weights v10000 for obs dim 11 / act dim 3, env has 3 / 1" in log, log[-2000:]
+        wildcard_token.undeclare()
         m = tap.learner_metrics
         for kind in bad_payloads():
             assert m[f"rejected_{kind}"] >= 1, (kind, m)
+        assert m["rejected_key"] >= 2, m  # the wildcard put and the wildcard token
         assert m["over_credit"] == 1
         assert m["env_steps"] == 6000 and m["gaps"] == 0 and m["duplicates"] == 0
         state = load_checkpoint(topology.tmp / "ckpt" / RUN / "latest.pt")

@@ -202,6 +202,9 @@ def credentials(actors: int = typer.Option(0, "--actors", min=0, help="Actor ids
                 out: str = typer.Option("deploy", "--out", help="Folder for the files written."),
                 listen: str = typer.Option("tcp/0.0.0.0:7447", "--listen", help="The router's listen endpoint."),
                 force: bool = typer.Option(False, "--force", help="Overwrite an existing credentials.txt."),
+                envs_per_actor: int = typer.Option(1, "--envs-per-actor", min=1, max=256,
+                                                   help="Envs each actor steps (actor.envs): the ACL allows exactly "
+                                                        "these streams per identity, <id> for 1, <id>-0..<id>-(K-1) for K."),
                 tls: bool = typer.Option(False, "--tls", help="Also a CA and TLS certificates for the router and every "
                                                              "identity in <out>/tls/, and <out>/zenoh-router-tls.json5 "
                                                              "(mutual TLS on tls/0.0.0.0:7447)."),
@@ -226,7 +229,7 @@ def credentials(actors: int = typer.Option(0, "--actors", min=0, help="Actor ids
         raise typer.Exit(ExitCode.BAD_CONFIG)
     try:
         text = acl.credentials(actor_ids)
-        acl_text = acl.router_config(actor_ids, listen, dictionary_file=str(creds))
+        acl_text = acl.router_config(actor_ids, listen, dictionary_file=str(creds), envs=envs_per_actor)
         compose_actors = [str(i) for i in range(actors)]
         override = compose_auth.compose_override(compose_actors) if compose_actors else None
         compose_auth.check_variables(actor_ids)

@@ -5,7 +5,8 @@
 Zenoh's ACL cannot bind a key expression to the login (no `${username}`), so every actor id gets
 its own user (``actor-<id>``), its own rules and its own policy, and may only put on its own keys:
 ``transitions/<id>``, ``episodes/<id>``, ``metrics/actor-<id>`` and the liveliness token
-``alive/actor/<id>``. Only the learner may put weights, credits, eval, control, trace and config,
+``alive/actor/<id>`` (with K envs per actor, ``spf credentials --envs-per-actor K``: exactly the K streams
+``<id>-0 .. <id>-(K-1)``, so an identity's share is K env streams however many it declares). Only the learner may put weights, credits, eval, control, trace and config,
 and answer weights and config queries; only the recorder may subscribe to everything. What a client
 is sent (egress) is what it subscribed to or asked for, so egress is open within ``spf/**``;
 everything else is denied. Zenoh allows a message when any subject matching the sender allows it,
@@ -19,6 +20,7 @@ import secrets
 from . import wire
 
 ACTOR_USER_PREFIX = "actor-"
+MAX_ENVS = 256  # actor.envs' bound
 ALL_MESSAGES = ("put", "delete", "declare_subscriber", "declare_queryable", "query", "reply",
                 "liveliness_token", "declare_liveliness_subscriber", "liveliness_query")
 
@@ -65,13 +67,18 @@ def recorder_rules() -> list[dict]:
     ]
 
 
-def actor_rules(actor_id: str) -> list[dict]:
+def env_streams(actor_id: str, envs: int = 1) -> list[str]:
+    """The stream ids an actor stepping ``envs`` envs uses: ``<id>`` for one, ``<id>-0 .. <id>-(K-1)`` for K."""
+    return [actor_id] if envs == 1 else [f"{actor_id}-{i}" for i in range(envs)]
+
+
+def actor_rules(actor_id: str, envs: int = 1) -> list[dict]:
     k = wire.any_run_key
 
     def own(*stream: str) -> list[str]:
-        """The actor's key and the keys of env streams named ``<id>-<k>`` (an actor stepping several envs)."""
-        key = k(*stream, actor_id)
-        return [key, key + "-$*"]
+        """The keys of exactly the actor's declared env streams: one identity gets K streams, never more
+        (a wildcard such as ``<id>-$*`` would let it declare any number and take the others' credit)."""
+        return [k(*stream, s) for s in env_streams(actor_id, envs)]
 
     return [
         _ingress("put", ["put"], [*own("transitions"), *own("episodes"), k("metrics", ACTOR_USER_PREFIX + actor_id)]),
@@ -82,8 +89,10 @@ def actor_rules(actor_id: str) -> list[dict]:
     ]
 
 
-def access_control(actor_ids: list[str]) -> dict:
-    """The ``access_control`` section for the learner, the recorder and these actor ids."""
+def access_control(actor_ids: list[str], envs: int = 1) -> dict:
+    """The ``access_control`` section for the learner, the recorder and these actor ids, each with ``envs`` envs."""
+    if not 1 <= envs <= MAX_ENVS:
+        raise ValueError(f"envs per actor must be 1..{MAX_ENVS}, got {envs}")
     for a in actor_ids:  # an actor's env streams are <id>-<k>: another id must not look like one of them
         clash = [b for b in actor_ids if b != a and b.startswith(a + "-")]
         if clash:
@@ -92,7 +101,7 @@ def access_control(actor_ids: list[str]) -> dict:
               "key_exprs": [f"{wire.KEY_ROOT}/**"]}]
     subjects, policies = [], []
     identities = [("learner", learner_rules()), ("recorder", recorder_rules())]
-    identities += [(actor_user(a), actor_rules(a)) for a in actor_ids]
+    identities += [(actor_user(a), actor_rules(a, envs)) for a in actor_ids]
     for name, own in identities:
         own_rules, subject, policy = _identity(name, own)
         rules += own_rules
@@ -102,7 +111,7 @@ def access_control(actor_ids: list[str]) -> dict:
 
 
 def router_config(actor_ids: list[str], listen: str = "tcp/0.0.0.0:7447",
-                  dictionary_file: str = "deploy/credentials.txt") -> str:
+                  dictionary_file: str = "deploy/credentials.txt", envs: int = 1) -> str:
     """The whole router config (JSON5): router mode, no multicast, user/password login, the ACL."""
     config = {
         "mode": "router",
@@ -110,7 +119,7 @@ def router_config(actor_ids: list[str], listen: str = "tcp/0.0.0.0:7447",
         "scouting": {"multicast": {"enabled": False}},
         "transport": {"auth": {"usrpwd": {"user": "router", "password": "change-me-router",
                                           "dictionary_file": dictionary_file}}},
-        "access_control": access_control(actor_ids),
+        "access_control": access_control(actor_ids, envs),
     }
     header = (
         "/// Zenoh router with user/password login and a per-identity access-control list.\n"
