@@ -91,8 +91,8 @@ def test_grants_share_the_free_steps_among_live_actors_only_and_never_exceed_the
     ledger.admit("b", batch("b", 0, 1))
     assert ledger.grant(103) is True
     assert {a: b.granted for a, b in ledger.actors.items()} == {"a": 52, "b": 51, "c": 0}
-    assert ledger.grant(104) is True  # a single free step is granted too
-    assert {a: b.granted for a, b in ledger.actors.items()} == {"a": 53, "b": 51, "c": 0}
+    assert ledger.grant(104) is True  # a single free step is granted too, to the other one this time (in turn)
+    assert {a: b.granted for a, b in ledger.actors.items()} == {"a": 52, "b": 52, "c": 0}
 
 
 def test_no_live_actor_gets_nothing():
@@ -487,3 +487,23 @@ def test_publishing_epoch_weights_restarts_the_leases_so_waiting_for_them_never_
     assert ledger.lapsed == 0 and ledger.actors["a"].lapsed_grant is None
     ledger.grant(500, now=20.0)  # 11 s after the restart, still nothing delivered: now it lapses
     assert ledger.lapsed == 1
+
+
+def test_leftover_credit_goes_round_robin_not_by_sort_order():
+    """22 live ids pacing at 1 step of credit per update: with the remainder always given to the first ids in
+    sort order, 'z9' (sorting last) got nothing for as long as the others kept taking every freed step."""
+    ledger = CreditLedger(first_grant=1, lease_s=1e9, budget=10_000)
+    ids = [f"a{i:02d}" for i in range(21)] + ["z9"]
+    for actor in ids:
+        ledger.set_alive(actor, True)
+    ledger.grant(len(ids), now=0.0)  # first grants
+    seq = dict.fromkeys(ids, 0)
+    for step in range(1, 200):
+        for actor in ids:  # each delivers what it holds
+            b = ledger.actors[actor]
+            if b.outstanding:
+                assert ledger.admit(actor, batch(actor, seq[actor], b.outstanding), now=step) is Admission.ACCEPTED
+                seq[actor] += 1
+        ledger.grant(len(ids) + step * 3, now=step)  # 3 new steps per round for 22 ids: a remainder every time
+    got = {a: ledger.actors[a].received for a in ids}
+    assert max(got.values()) - min(got.values()) <= 2, got  # everyone within one round of the others

@@ -21,6 +21,8 @@ the `wire.Credits` it returns. The rules:
   grants of ids that have not delivered yet do not count against the pace limit, so ghosts do not
   slow the actors that deliver (only near the end of the budget can they hold it back, by at most
   `first_grant` each, for at most `lease_s`);
+- free steps are split evenly; the remainder of a split goes round robin (the next split starts after
+  the ids that got it), never by sort order, so no id is always the one left out;
 - a dead actor's unused grant is void (granted = received) and so is re-granted to the living;
 - a restarted actor with the same id continues the seqs and step count the ledger holds for it
   (its grants carry `received_seq` and `received_steps`).
@@ -122,6 +124,7 @@ class CreditLedger:
         self.implausible_seq = 0
         self.lapsed = 0
         self.limit = 0  # the last limit grant() was given
+        self.turn = 0  # who gets the first (larger) share of a split next: a rotation, so no id is always last
 
     def book(self, actor: str) -> ActorBook:
         if actor not in self.actors:
@@ -200,8 +203,8 @@ class CreditLedger:
         return lapsed
 
     def grant(self, limit: int, now: float = 0.0) -> bool:
-        """Share what is left below ``limit`` among the actors the lease allows (the first ones get the
-        remainder; a new id at most ``first_grant``). Lapses expired leases first.
+        """Share what is left below ``limit`` among the actors the lease allows (the remainder goes round
+        robin; a new id at most ``first_grant``). Lapses expired leases first.
 
         Returns True if any grant changed.
         """
@@ -210,6 +213,7 @@ class CreditLedger:
         eligible = sorted(a for a, b in self.actors.items() if self.may_get_credit(b, now))
         if not eligible:
             return False
+
         new = [a for a in eligible if self.actors[a].granted_at is None]
         changed = False
         if self.budget is not None:  # first grants come out of the budget, not out of the others' pace
@@ -223,6 +227,11 @@ class CreditLedger:
         free = self.room(limit) - sum(b.granted for b in self.actors.values())
         if free <= 0 or not eligible:
             return changed
+        # A split's remainder goes to the first ids: the next split starts after them (round robin), so that no id
+        # (a late-sorting one beside many others) is always the one left without the leftover steps.
+        start = self.turn % len(eligible)
+        eligible = eligible[start:] + eligible[:start]
+        self.turn = start + free % len(eligible)
         shares = dict(zip(eligible, _split(free, len(eligible))))
         for actor in new:  # a new id gets at most first_grant; what it leaves goes to the others
             shares[actor] = min(shares[actor], self.first_grant)
