@@ -5,7 +5,7 @@
 #   docker compose wait learner recorder              # returns when the run is over
 #   docker compose down
 #
-# GPU learner: add `-f deploy/docker-compose.gpu.yml`. Actors on other machines: deploy/README.md.
+# GPU learner: add `-f deploy/docker-compose.gpu.yml`. Actors on other machines: docs/deploy.md.
 # Every spf service is configured by SPF_* environment variables (see services/settings.py);
 # the ${VAR:-default} values below can be set in the shell or in a .env file beside this one.
 # The commands are the CLI's own subcommands, so tests/test_compose_topology.py runs this very

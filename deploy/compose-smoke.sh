@@ -390,7 +390,7 @@ compose_run() {
     [ "$(learner_log | grep -c 'learner: actor .* up')" -ge 3 ] || { compose logs --tail 30; die "[$name] the learner did not see 3 actors"; }
     say "[$name] 3 actors up after $(( $(date +%s) - t0 )) s; adding a 4th while the run goes (${MORE_UP[*]})"
     local learner_before; learner_before=$(cids learner)
-    compose up -d --no-build "${MORE_UP[@]}"   # as deploy/README.md has it: nothing is recreated
+    compose up -d --no-build "${MORE_UP[@]}"   # as docs/deploy.md has it: nothing is recreated
     [ "$(cids learner)" = "$learner_before" ] || die "[$name] adding an actor recreated the learner"
     for _ in $(seq 240); do
         [ "$(learner_log | grep -c 'learner: actor .* up')" -ge 4 ] && break; sleep 0.5
@@ -452,7 +452,7 @@ for run in $RUNS; do
         auth)
             phase_start "compose run: auth router config, one identity per actor, services as uid $AUTH_UID"
             # Credentials for this run only (never deploy/credentials.txt, which may be yours), made by the
-            # command deploy/README.md gives; the override under test is the committed deploy/docker-compose.auth.yml.
+            # command docs/deploy.md gives; the override under test is the committed deploy/docker-compose.auth.yml.
             "${SPF_CLI[@]}" credentials --actors 4 --out "$TMP/auth" >/dev/null || die "spf credentials failed"
             cmp -s "$TMP/auth/docker-compose.auth.yml" "$REPO/deploy/docker-compose.auth.yml" \
                 || die "deploy/docker-compose.auth.yml is not what spf credentials --actors 4 writes"

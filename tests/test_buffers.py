@@ -1,4 +1,5 @@
 """Replay ring: one copy per transition, StaN windows across interleaved actors, GAE."""
+import pytest
 import numpy as np
 import torch
 
@@ -52,3 +53,6 @@ def test_gae_matches_hand_computation_with_truncation_bootstrap():
     d0, d1, d2 = 1 + 0.9 * 0.5 - 0.5, 1 + 0.9 * 2.0 - 0.5, 1 - 0.5
     torch.testing.assert_close(adv, torch.tensor([d0 + 0.45 * d1, d1, d2]))
     torch.testing.assert_close(ret, adv + v)
+
+
+pytestmark = pytest.mark.quick  # sub-second unit tests: bash scripts/test.sh -m quick

@@ -7,12 +7,12 @@ as a non-root user), and checks the MCAP, the learner's checkpoint,
 `spf inspect` and `spf reproduce` from the host. It installs what it needs with apt-get and
 starts its own dockerd, so it needs root, as CI here is. Where Docker Hub and the PyTorch index
 cannot be reached (here) it uses stand-ins for python:3.11-slim, eclipse/zenoh and the torch
-index, and says so in its output (deploy/README.md).
+index, and says so in its output (docs/deploy.md).
 
 It takes 8-12 minutes on a fresh 2-core machine (12 min 16 s in the last run, 2026-12-17) (most of it the first image build, which later
 runs take from the layer cache, SPF_SMOKE_CACHE): more than the whole rest of the suite, so CI
 does not run it; `SPF_COMPOSE_DOCKER=1` does, and then it fails on anything missing (it never
-skips once asked for). deploy/README.md has the output of the last real run.
+skips once asked for). docs/deploy.md has the output of the last real run.
 """
 from __future__ import annotations
 

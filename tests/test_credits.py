@@ -507,3 +507,74 @@ def test_leftover_credit_goes_round_robin_not_by_sort_order():
         ledger.grant(len(ids) + step * 3, now=step)  # 3 new steps per round for 22 ids: a remainder every time
     got = {a: ledger.actors[a].received for a in ids}
     assert max(got.values()) - min(got.values()) <= 2, got  # everyone within one round of the others
+
+
+def sac_limit(ledger: CreditLedger, rl_updates: int, now: float, window: int = 256) -> int:
+    policy = CreditPolicy(total_steps=1_000_000, warmup=0, algo="sac", utd=1.0, credit_window=window,
+                          free_running=False, rollout_steps=0)
+    return policy.limit(pretrained=True, env_steps=ledger.env_steps, rl_updates=rl_updates, epoch_start=0,
+                        alive=ledger.delivering(now))
+
+
+def deliver_all(ledger: CreditLedger, ids, seq: dict, now: float) -> None:
+    for actor in ids:
+        b = ledger.actors[actor]
+        if b.outstanding:
+            assert ledger.admit(actor, batch(actor, seq.setdefault(actor, 0), b.outstanding), now) is Admission.ACCEPTED
+            seq[actor] += 1
+
+
+def test_silent_tokens_widen_no_window_and_the_delivering_actors_do_not_run_ahead():
+    """100 tokens that never deliver appear beside 2 honest actors: the honest ones may still run at most their
+    own two windows ahead of the updates (the tokens once widened the limit by 100 windows at once, which
+    the honest actors took: 23.5k steps ahead, then nothing accepted for 114 s)."""
+    ledger = CreditLedger(first_grant=64, lease_s=10.0, budget=1_000_000)
+    honest, seq = ["0", "10"], {}
+    for actor in honest:
+        ledger.set_alive(actor, True)
+    updates = 0
+    for t in range(40):
+        now = float(t)
+        if t == 10:
+            for i in range(100):
+                ledger.set_alive(f"ghost-{i}", True, now)
+        ledger.grant(sac_limit(ledger, updates, now), now)
+        ahead = sum(ledger.actors[a].granted for a in honest) - updates
+        assert ahead <= 2 * 256 + 2 * 64, (t, ahead)
+        deliver_all(ledger, honest, seq, now)
+        updates = ledger.env_steps - sum(ledger.actors[a].received for a in ledger.actors if a.startswith("ghost"))
+    assert sum(ledger.actors[a].received for a in honest) > 20 * 256  # and they kept going at their pace
+
+
+def test_five_thousand_one_shot_ids_are_retired_and_cost_no_credit_messages():
+    ledger = CreditLedger(first_grant=1, lease_s=10.0, budget=1_000_000)
+    ledger.set_alive("0", True)
+    seq: dict = {}
+    for i in range(5000):
+        actor, now = f"x{i}", i * 0.01
+        ledger.set_alive(actor, True, now)
+        ledger.grant(10_000 + i, now)
+        assert ledger.admit(actor, batch(actor, 0, 1), now) is Admission.ACCEPTED  # one 1-row batch ...
+        ledger.set_alive(actor, False, now)  # ... and gone
+        deliver_all(ledger, ["0"], seq, now)
+    ledger.grant(20_000, now=100.0)
+    assert set(ledger.actors) == {"0"} and len(ledger.retired) == 5000
+    assert [c.actor for c in ledger.credits(lambda a: wire.Header("r", "learner", 0, 0.0))] == ["0"]
+    assert len(ledger.positions()) == 5001 and ledger.env_steps == sum(r for r, _ in ledger.positions().values())
+
+
+def test_a_retired_id_that_comes_back_continues_its_seqs():
+    ledger = CreditLedger(first_grant=8, lease_s=1.0, budget=1000)
+    ledger.set_alive("a", True, 0.0)
+    ledger.grant(100, 0.0)
+    assert ledger.admit("a", batch("a", 0, 8), 0.0) is Admission.ACCEPTED
+    ledger.set_alive("a", False, 1.0)
+    ledger.grant(100, 5.0)
+    assert "a" not in ledger.actors and ledger.retired["a"][:2] == (8, 1)
+    ledger.set_alive("a", True, 6.0)  # a restarted actor with the same id
+    assert ledger.admit("a", batch("a", 0, 1), 6.0) is Admission.DUPLICATE  # seq 0 was received before it left
+    ledger.grant(100, 6.0)
+    assert ledger.admit("a", batch("a", 1, 1), 6.0) is Admission.ACCEPTED and ledger.actors["a"].received == 9
+
+
+pytestmark = pytest.mark.quick  # sub-second unit tests: bash scripts/test.sh -m quick

@@ -77,3 +77,6 @@ def test_recover_states_inverts_discounted_dtft(L, T):
     np.testing.assert_allclose(rec[:T], seq, atol=1e-8)
     rec_t = recover_states(torch.from_numpy(F.real), torch.from_numpy(F.imag), 0.97, L)
     np.testing.assert_allclose(rec_t.numpy(), rec, atol=1e-9)
+
+
+pytestmark = pytest.mark.quick  # sub-second unit tests: bash scripts/test.sh -m quick

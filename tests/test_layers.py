@@ -1,4 +1,5 @@
 """Architecture: spf_core is pure algorithm; importing all of it loads no transport or recording code."""
+import pytest
 import subprocess
 import sys
 
@@ -10,3 +11,6 @@ def test_spf_core_imports_no_zenoh_mcap_or_services():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "[]"
+
+
+pytestmark = pytest.mark.quick  # sub-second unit tests: bash scripts/test.sh -m quick

@@ -1,6 +1,7 @@
 """The learner's training schedule as specifications (pure: no bus, no agent)."""
 from __future__ import annotations
 
+import pytest
 import numpy as np
 
 from services.learner.schedule import PpoSchedule, SacSchedule
@@ -57,3 +58,6 @@ def test_ppo_rollout_completes_when_full_or_when_the_epochs_credit_is_all_in():
     assert ppo.rollout_complete(env_steps=50, limit=60, outstanding=10, epoch_start=0)  # full
     assert [m.n for m in ppo.take_rollout()] == [30, 20] and ppo.rollout == []
     assert ppo.policy_lag(1, rl_updates=3) == 3
+
+
+pytestmark = pytest.mark.quick  # sub-second unit tests: bash scripts/test.sh -m quick

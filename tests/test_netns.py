@@ -8,7 +8,7 @@ by its own veth pair and subnet, with no route between learner and actor:
 
 The services run with `ip netns exec NS spf ...` exactly as on separate hosts: learner and actor
 are Zenoh clients that connect only to the router's address on their own link (the one command
-of deploy/README.md for a remote actor). The router loads deploy/zenoh-router.json5 unchanged.
+of docs/deploy.md for a remote actor). The router loads deploy/zenoh-router.json5 unchanged.
 The 10.200.x.y addresses exist only inside these namespaces, which are always deleted at the end.
 
 Needs root and iproute2 (`ip netns add` must work); skipped otherwise, except under CI (the `CI`

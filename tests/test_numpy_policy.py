@@ -83,3 +83,6 @@ def test_an_unknown_module_is_refused_not_guessed():
     policy.phi_s[0].norm = torch.nn.GroupNorm(1, policy.phi_s[0].linear.out_features)
     with pytest.raises(TypeError, match="GroupNorm"):
         NumpyPolicy(policy, seed=0)
+
+
+pytestmark = pytest.mark.quick  # sub-second unit tests: bash scripts/test.sh -m quick

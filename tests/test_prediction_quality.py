@@ -1,4 +1,5 @@
 """The yardstick of SPF's predictions: the empirical discounted DTFT of recorded episodes."""
+import pytest
 import numpy as np
 
 from spf_core.fourier import discounted_dtft
@@ -54,3 +55,6 @@ def test_recent_episodes_assembles_interleaved_streams_and_keeps_the_last():
     np.testing.assert_array_equal(eps.completed[1].obs[:, 0], np.arange(5))
     eps.add("b", *rows(4, 200, 1, "term"))
     assert [len(e.obs) for e in eps.completed] == [5, 4]
+
+
+pytestmark = pytest.mark.quick  # sub-second unit tests: bash scripts/test.sh -m quick

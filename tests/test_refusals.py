@@ -149,3 +149,6 @@ def test_weights_that_fail_the_wire_checks_are_refused_not_fatal(learner):
         next(learner.agent.rl.actor.parameters()).fill_(float("nan"))
     learner.publish_weights()
     assert learner.version == version and learner.unpublishable == 1 and Out.sent == []
+
+
+pytestmark = pytest.mark.quick  # sub-second unit tests: bash scripts/test.sh -m quick

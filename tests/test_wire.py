@@ -436,3 +436,6 @@ def test_truncated_or_bit_flipped_messages_raise_only_wire_error(payload, cut, f
             assert error.kind in possible_kinds(bytes(data), expected_type, None), (error, bytes(data)[:80])
     else:
         assert type(msg) is expected_type
+
+
+pytestmark = pytest.mark.quick  # sub-second unit tests: bash scripts/test.sh -m quick

@@ -23,7 +23,10 @@ the `wire.Credits` it returns. The rules:
   `first_grant` each, for at most `lease_s`);
 - free steps are split evenly; the remainder of a split goes round robin (the next split starts after
   the ids that got it), never by sort order, so no id is always the one left out;
-- a dead actor's unused grant is void (granted = received) and so is re-granted to the living;
+- a dead actor's unused grant is void (granted = received) and so is re-granted to the living; an id
+  gone for ``lease_s`` is retired from the books (only its received steps, next seq and counts are
+  kept, for a comeback), so the work of every loop and the credit messages scale with the live ids;
+- only ids that delivered count for the pace window: new tokens widen nothing until they deliver;
 - a restarted actor with the same id continues the seqs and step count the ledger holds for it
   (its grants carry `received_seq` and `received_steps`).
 """
@@ -60,6 +63,7 @@ class ActorBook:
     granted_at: float | None = None  # when its current outstanding grant was last raised
     accepted_at: float | None = None  # when a batch of it was last accepted
     lapsed_grant: int | None = None  # the grant that lapsed (None: not lapsed)
+    gone_at: float | None = None  # when its liveliness token went (None: up, or never seen)
 
     @property
     def outstanding(self) -> int:
@@ -117,6 +121,7 @@ class CreditLedger:
             raise ValueError(f"first_grant must be >= 1 and lease_s > 0, got {first_grant}, {lease_s}")
         self.first_grant, self.lease_s, self.budget = first_grant, lease_s, budget
         self.actors: dict[str, ActorBook] = {}
+        self.retired: dict[str, tuple[int, int, int, int]] = {}  # id -> (received, next_seq, gaps, duplicates)
         self.env_steps = 0
         self.over_credit = 0        # batches refused beyond their actor's grant ...
         self.over_credit_steps = 0  # ... and the env steps they held
@@ -128,8 +133,27 @@ class CreditLedger:
 
     def book(self, actor: str) -> ActorBook:
         if actor not in self.actors:
-            self.actors[actor] = ActorBook()
+            received, next_seq, gaps, duplicates = self.retired.pop(actor, (0, 0, 0, 0))
+            self.actors[actor] = ActorBook(received=received, granted=received, next_seq=next_seq, gaps=gaps,
+                                           duplicates=duplicates)
         return self.actors[actor]
+
+    def retire_idle(self, now: float) -> list[str]:
+        """Move the ids gone for ``lease_s`` (token gone, nothing outstanding) out of the books walked every
+        loop into ``retired``, which keeps only what a comeback needs (steps received, next seq, counts):
+        ledger work and credit messages then scale with the live streams, not with every id ever seen."""
+        idle = [a for a, b in self.actors.items()
+                if not b.alive and b.outstanding == 0 and b.gone_at is not None and now - b.gone_at > self.lease_s]
+        for actor in idle:
+            b = self.actors.pop(actor)
+            self.retired[actor] = (b.received, b.next_seq, b.gaps, b.duplicates)
+        return idle
+
+    def positions(self) -> dict[str, tuple[int, int]]:
+        """(steps received, next seq) of every id ever seen, retired ones included (what a checkpoint keeps)."""
+        out = {a: (r, n) for a, (r, n, _, _) in self.retired.items()}
+        out.update({a: (b.received, b.next_seq) for a, b in self.actors.items()})
+        return out
 
     def admit(self, actor: str, msg: wire.TransitionBatch, now: float = 0.0) -> Admission:
         """Check a batch that arrived on ``actor``'s key; on ACCEPTED its steps are counted.
@@ -168,10 +192,11 @@ class CreditLedger:
         self.env_steps += msg.n
         return Admission.ACCEPTED
 
-    def set_alive(self, actor: str, alive: bool) -> None:
+    def set_alive(self, actor: str, alive: bool, now: float = 0.0) -> None:
         """An actor's liveliness token appeared or went; a gone actor's unused grant is void."""
         b = self.book(actor)
         b.alive = alive
+        b.gone_at = None if alive else now
         if not alive:
             b.granted = b.received
 
@@ -210,6 +235,7 @@ class CreditLedger:
         """
         self.limit = limit
         self.expire_leases(now)
+        self.retire_idle(now)
         eligible = sorted(a for a, b in self.actors.items() if self.may_get_credit(b, now))
         if not eligible:
             return False
@@ -258,7 +284,8 @@ class CreditLedger:
         b.granted += n
 
     def credits(self, stamp: Callable[[str], wire.Header], min_version: int = -1) -> list[wire.Credits]:
-        """The grant message of every known actor; ``stamp(actor)`` gives the header of its credits key."""
+        """The grant message of every id in the books (retired ones get none); ``stamp(actor)`` gives the header
+        of its credits key."""
         return [wire.Credits(stamp(actor), actor=actor, granted=b.granted, received_seq=b.next_seq - 1,
                              received_steps=b.received, min_version=min_version)
                 for actor, b in self.actors.items()]
@@ -273,16 +300,18 @@ class CreditLedger:
         return sum(b.alive for b in self.actors.values())
 
     def delivering(self, now: float = 0.0) -> int:
-        """Live actors the lease allows credit (a ghost stops counting once it holds its first grant)."""
-        return sum(self.may_get_credit(b, now) for b in self.actors.values())
+        """Live actors that delivered and that the lease allows credit: what the pace window counts. An id that
+        never delivered earns no window (a burst of new tokens would otherwise widen the limit at once, and the
+        actors already delivering would take it)."""
+        return sum(b.accepted_at is not None and self.may_get_credit(b, now) for b in self.actors.values())
 
     @property
     def gaps(self) -> int:
-        return sum(b.gaps for b in self.actors.values())
+        return sum(b.gaps for b in self.actors.values()) + sum(r[2] for r in self.retired.values())
 
     @property
     def duplicates(self) -> int:
-        return sum(b.duplicates for b in self.actors.values())
+        return sum(b.duplicates for b in self.actors.values()) + sum(r[3] for r in self.retired.values())
 
     def restore(self, env_steps: int, actors: dict[str, tuple[int, int]]) -> None:
         """After a restart from a checkpoint: per actor (received, next_seq). Grants not received are void."""

@@ -123,7 +123,8 @@ class Learner:
         extra = {"env_steps": self.env_steps, "version": self.version, "pretrained": self.pretrained,
                  "pretrain_done": self.pretrain_done,
                  "epoch_start": self.epoch_start, "next_eval": self.evaluator.next_at,
-                 "actors": {a: [self.core.stream(a), b.received, b.next_seq] for a, b in self.ledger.actors.items()}}
+                 "actors": {a: [self.core.stream(a), received, next_seq]
+                            for a, (received, next_seq) in self.ledger.positions().items()}}
         save_checkpoint(self.ckpt_path, self.agent, self.buffer, extra)
 
     # ingestion
@@ -178,7 +179,7 @@ class Learner:
                 self.rejects.count(error, key)
                 continue
             self.core.stream(actor)
-            self.ledger.set_alive(actor, alive)
+            self.ledger.set_alive(actor, alive, time.monotonic())
             if alive:
                 log.info("learner: actor %s up", actor)
             else:  # its unused credit is void, so it is re-granted to the living
