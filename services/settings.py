@@ -12,6 +12,7 @@ from the same recipe build networks of the same shapes.
 """
 from __future__ import annotations
 
+import difflib
 import json
 import os
 import socket
@@ -149,6 +150,48 @@ def load_settings(config_file: str | None = None, flags: dict[str, Any] | None =
         merged = deep_merge(deep_merge(file_values, env_values), flags or {})
         cfg = ServiceConfig(**merged)
         cfg.agent.resolve()
-    except (ValidationError, ValueError) as exc:
+    except ValidationError as exc:
+        raise ConfigError(plain_config_error(exc)) from exc
+    except ValueError as exc:
         raise ConfigError(f"bad configuration: {exc}") from exc
     return cfg
+
+
+UP_FLAGS = ("env", "algo", "aux", "preset", "steps", "seed", "device")  # agent fields with a flag of their own
+
+
+def plain_config_error(exc: ValidationError) -> str:
+    """One plain sentence per bad value (the field, what is allowed, what was given, how to change it),
+    then pydantic's own text for the details."""
+    recipe = exc.title == RunConfig.__name__  # raised by the resolved recipe: set through --set / overrides
+    model = RunConfig if recipe else ServiceConfig
+    sentences = [_plain(error, model, recipe) for error in exc.errors()]
+    return "bad configuration: " + "; ".join(sentences) + f"\n  ({exc})"
+
+
+def _plain(error: dict, model: type[BaseModel], recipe: bool) -> str:
+    loc = [str(p) for p in error["loc"]]
+    path = ".".join(loc)
+    if error["type"] == "extra_forbidden":
+        known = _fields_at(model, loc[:-1])
+        close = difflib.get_close_matches(loc[-1], known, n=1)
+        return f"{path} is not a setting" + (f" (did you mean {'.'.join([*loc[:-1], close[0]])}?)" if close else "")
+    sentence = f"{path} {error['msg'].replace('Input should be', 'must be')}, got {error.get('input')!r}"
+    if recipe:
+        how = f"--set {path}=VALUE"
+    elif loc[0] == "agent" and len(loc) == 2 and loc[1] in UP_FLAGS:
+        how = f"--{loc[1]} or SPF_AGENT__{loc[1].upper()}"
+    else:
+        how = "SPF_" + "__".join(p.upper() for p in loc)
+    return f"{sentence} (change it with {how})"
+
+
+def _fields_at(model: type[BaseModel], loc: list[str]) -> list[str]:
+    """The field names of the nested model at ``loc`` (empty if the path leaves the models)."""
+    for name in loc:
+        field = model.model_fields.get(name)
+        annotation = getattr(field, "annotation", None)
+        if not (isinstance(annotation, type) and issubclass(annotation, BaseModel)):
+            return []
+        model = annotation
+    return list(model.model_fields)

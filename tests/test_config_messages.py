@@ -1,0 +1,27 @@
+"""A bad value fails at start with one plain sentence first: the field, what is allowed, what was given, how to
+change it; pydantic's own text follows for the details."""
+import pytest
+
+from services.settings import ConfigError, load_settings
+
+pytestmark = pytest.mark.quick
+
+
+@pytest.mark.parametrize("flags,first_line", [
+    ({"agent": {"preset": "huge"}},
+     "bad configuration: agent.preset must be 'paper', 'cpu' or 'small', got 'huge' (change it with --preset or "
+     "SPF_AGENT__PRESET)"),
+    ({"learner": {"credit_window": 0}},
+     "bad configuration: learner.credit_window must be greater than or equal to 1, got 0 (change it with "
+     "SPF_LEARNER__CREDIT_WINDOW)"),
+    ({"agent": {"overrides": {"sac": {"actor_lr": -1}}}},
+     "bad configuration: sac.actor_lr must be greater than 0, got -1 (change it with --set sac.actor_lr=VALUE)"),
+    ({"agent": {"overrides": {"sac": {"actr_lr": 1}}}},
+     "bad configuration: sac.actr_lr is not a setting (did you mean sac.actor_lr?)"),
+])
+def test_a_bad_value_leads_with_a_plain_sentence(flags, first_line):
+    with pytest.raises(ConfigError) as info:
+        load_settings(None, flags)
+    lines = str(info.value).splitlines()
+    assert lines[0] == first_line
+    assert "validation error" in lines[1]  # pydantic's details follow
