@@ -456,3 +456,17 @@ def test_sweep_names_are_folder_names_in_the_user_data_folder(monkeypatch, tmp_p
     for bad in ("../up", ".hidden", "a/b", "", "x" * 65):
         with pytest.raises(ValueError, match="invalid sweep name"):
             sweep_folder(bad)
+
+
+def test_video_of_a_classic_control_task_renders_through_pygame(tmp_path):
+    """Pendulum-v1 has no MuJoCo scene: gymnasium draws it with pygame, which the video extra brings."""
+    from spf_core.agent import Agent
+    from spf_core.checkpoint import save_checkpoint
+    from spf_core.config import make_config
+
+    save_checkpoint(tmp_path / "pendulum.pt", Agent(make_config("Pendulum-v1", "sac", "raw", "small"), 3, 1, device="cpu"))
+    proc = render_or_skip("--checkpoint", tmp_path / "pendulum.pt", "--episodes", "1", "--max-steps", "3",
+                          "-o", tmp_path / "pendulum.mp4")
+    frames = video_frames(tmp_path / "pendulum.mp4")
+    assert "4 frames" in proc.stdout and len(frames) == 4
+    assert all(frame.std() > 10 for frame in frames)

@@ -300,3 +300,12 @@ def test_plot_recovered_refuses_an_agent_without_spf(ofe_checkpoint, tmp_path):
     path, _ = ofe_checkpoint
     result = CliRunner().invoke(app, ["plot", "recovered", "--checkpoint", str(path), "-o", str(tmp_path / "x.png")])
     assert result.exit_code == 1 and "needs an SPF agent" in result.output and "sac-ofe" in result.output
+
+
+def test_replay_of_a_torn_recording_says_it_ends_early(run, tmp_path):
+    broken = tmp_path / "broken.mcap"
+    cut_inside_last_chunk(run.mcap, broken)
+    done = subprocess.run([sys.executable, "-m", "services.cli", "replay", str(broken), "--speed", "max"],
+                          cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    assert "ends early" in done.stderr and "spf recover" in done.stderr, done.stderr

@@ -121,6 +121,10 @@ def replay(ctx: typer.Context,
                   f"(run {recording.run}, speed {speed})", soft_wrap=True)
     for topic in stats.unmatched:
         console.print(f"[yellow]no subscriber matched {topic} within {wait_timeout:.1f} s")
+    if not recording.complete:
+        console.print(f"[yellow]{path} ends early (its writer stopped before closing it): replayed its "
+                      f"{stats.sent} messages up to the last complete chunk; `spf recover` rewrites it as a "
+                      f"valid file", soft_wrap=True)
     if stats.interrupted:
         raise typer.Exit(ExitCode.INTERRUPTED)
 
