@@ -115,7 +115,6 @@ class Actor:
         self.stop = threading.Event()
         self.weights = WeightsSlot(policy_shapes(self.policy), self.obs_dim, self.act_dim)
         self.version = -1  # the weights the policy holds (-1: the uniform warm-up policy)
-        self.messages_sent = 0
 
     @property
     def sent_steps(self) -> int:
@@ -335,7 +334,6 @@ class BatchSender:
         self.publisher.put(wire.encode(self.batch_message(self.stamp(), rows, runner_steps - len(rows))))
         with actor.changed:
             self.lane.credits.sent(len(rows))
-        actor.messages_sent += 1
         self.rows = []
 
     def batch_message(self, header: wire.Header, rows: list[Step], first_step: int) -> wire.TransitionBatch:

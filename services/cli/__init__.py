@@ -12,9 +12,8 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import typer  # noqa: E402
 
-from services.experiments.cli import register as register_experiment_commands  # noqa: E402
-
 from . import offline, services  # noqa: E402
+from .experiments import register as register_experiment_commands  # noqa: E402
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="SPF: distributed RL with Fourier state-sequence representations.")

@@ -437,8 +437,8 @@ class Sweep:
                 raise RuntimeError(f"the sweep's Zenoh router did not start; see {self.out / 'router.log'}")
             session = bus.open_session(bus.BusConfig(mode="client", connect=[endpoint], listen=[]))
             try:
-                subs = [bus.subscribe(session, f"{wire.KEY_ROOT}/*/{stream}", board.on_message)
-                        for stream in ("metrics/learner", "eval")]
+                subs = [bus.subscribe(session, key, board.on_message)
+                        for key in (wire.any_run_key("metrics", "learner"), wire.any_run_key("eval"))]
                 self.loop(pending, board, endpoint)
                 for sub in subs:
                     sub.undeclare()

@@ -176,10 +176,6 @@ class Recorder:
             self._learner_config = msg.config
             self._writer.add_metadata(CONFIG_METADATA, config_metadata({**msg.config, "config_source": "learner"}))
 
-    @property
-    def has_learner_config(self) -> bool:
-        return self._learner_config is not None
-
     def offer(self, key: str, payload: bytes) -> None:
         """Record a payload fetched rather than received (the learner's config from its queryable)."""
         self._on_message(key, payload)

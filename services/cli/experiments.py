@@ -18,6 +18,8 @@ import typer
 
 from services.exit_codes import ExitCode
 
+from .options import fail
+
 sweep_app = typer.Typer(help="Variants x seeds through `spf up`, resumable, with a live table; `report` for the results.")
 export_app = typer.Typer(no_args_is_help=True, help="Recordings to TensorBoard event files or CSV tables.")
 
@@ -28,11 +30,6 @@ def register(app: typer.Typer) -> None:
     app.add_typer(export_app, name="export")
     app.command("video")(video)
     app.command("tensorboard-writer", hidden=True)(tensorboard_writer)
-
-
-def fail(message: str, code: int = ExitCode.BAD_CONFIG) -> typer.Exit:
-    typer.echo(f"spf: {message}", err=True)
-    return typer.Exit(code)
 
 
 # ---- sweep -------------------------------------------------------------------------------------------------------
@@ -66,7 +63,7 @@ def sweep(ctx: typer.Context,
         return
     from rich.console import Console
 
-    from . import sweep as sweeps
+    from services.experiments import sweep as sweeps
 
     try:
         spec = sweeps.SweepSpec(env, sweeps.parse_list(algo, "algo"), sweeps.parse_list(aux, "aux"),
@@ -99,7 +96,7 @@ def sweep_status(sweep: str = typer.Argument(..., help="A sweep's name or folder
     from rich.console import Console
     from rich.table import Table
 
-    from . import sweep as sweeps
+    from services.experiments import sweep as sweeps
 
     folder = Path(sweep)
     if not folder.is_dir():
@@ -131,7 +128,7 @@ def sweep_report(folder: Path = typer.Argument(..., help="A sweep's --out folder
 
 
 def _report(folder: Path, dest: Optional[Path]) -> None:
-    from . import sweep as sweeps
+    from services.experiments import sweep as sweeps
 
     try:
         report = sweeps.write_report(folder, dest)
@@ -147,7 +144,7 @@ def _report(folder: Path, dest: Optional[Path]) -> None:
 def export_tensorboard(paths: list[Path] = typer.Argument(..., help="Recordings (files of one run are merged)."),
                        logdir: Path = typer.Option(..., "--logdir", help="TensorBoard log dir: <logdir>/<run>/ per run.")) -> None:
     """Every metrics, episode and eval stream as TensorBoard scalars (<service>/<name>, step = global env steps)."""
-    from . import export
+    from services.experiments import export
 
     try:
         counts = export.export_tensorboard(paths, logdir)
@@ -162,7 +159,7 @@ def export_tensorboard(paths: list[Path] = typer.Argument(..., help="Recordings 
 def export_csv(paths: list[Path] = typer.Argument(..., help="Recordings (files of one run are merged)."),
                out: Path = typer.Option(..., "--out", "-o", help="Folder: <out>/<run>/<group>.csv per run.")) -> None:
     """Every metrics, episode and eval stream as CSV: one file per service, columns wall_s, global_env_steps, values."""
-    from . import export
+    from services.experiments import export
 
     try:
         written = export.export_csv(paths, out)
@@ -185,15 +182,15 @@ def video(path: Optional[Path] = typer.Argument(None, help="A recording holding 
           height: int = typer.Option(320, "--height", min=16, help="Frame height (pixels)."),
           still: Optional[Path] = typer.Option(None, "--still", help="Also save the first episode's last frame as PNG.")) -> None:
     """Render deterministic episodes of a policy headless (MuJoCo offscreen) to an MP4 with the return drawn on it."""
-    from .video import use_offscreen_gl
+    from services.experiments.video import use_offscreen_gl
 
     use_offscreen_gl()  # before anything imports mujoco
     from spf_core.analysis import EVAL_SEED_OFFSET, agent_from_checkpoint, deterministic
-    from services.cli.offline import require_policy_source
+    from .offline import require_policy_source
     from services.offline.evaluate import policy_from_recording
     from services.recording.reader import open_recording
 
-    from .video import VideoError, render_video
+    from services.experiments.video import VideoError, render_video
 
     require_policy_source(path, checkpoint, version)
     try:
@@ -224,7 +221,7 @@ def tensorboard_writer(config: Optional[str] = typer.Option(None, "--config", he
     from services.protocol.bus import BusError
     from services.settings import ConfigError, load_settings
 
-    from .live import run_tensorboard_writer
+    from services.experiments.live import run_tensorboard_writer
 
     flags: dict = {}
     if run_id is not None:
