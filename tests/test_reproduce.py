@@ -70,6 +70,14 @@ def test_a_recording_missing_an_ingested_batch_is_refused(recorded_run, tmp_path
 
 def drop_one_message(source, target, topic: str, index: int) -> None:
     """Copy a recording without the ``index``-th message (in log-time order) on ``topic``."""
+    seen = copy_recording(source, target, skip=lambda t, i: t == topic and i == index)
+    assert seen.get(topic, 0) > index, f"{topic} has only {seen.get(topic, 0)} messages"
+
+
+def copy_recording(source, target, skip=lambda topic, i: False, after=lambda topic, i, data: []) -> dict[str, int]:
+    """Copy a recording message by message (log-time order): ``skip(topic, i)`` drops the i-th message of a topic,
+    ``after(topic, i, data)`` returns (topic, data) pairs to record right after it (on the topic's channel).
+    Returns how many messages each topic had."""
     from mcap.writer import Writer
 
     with open(source, "rb") as f:
@@ -78,24 +86,51 @@ def drop_one_message(source, target, topic: str, index: int) -> None:
         with open(target, "wb") as out:
             writer = Writer(out)
             writer.start()
-            ids = {}
+            ids, by_topic = {}, {}
             for schema in summary.schemas.values():
                 ids[("s", schema.id)] = writer.register_schema(schema.name, schema.encoding, schema.data)
             for channel in summary.channels.values():
-                ids[channel.id] = writer.register_channel(channel.topic, channel.message_encoding,
-                                                          ids.get(("s", channel.schema_id), 0), dict(channel.metadata))
+                ids[channel.id] = by_topic[channel.topic] = writer.register_channel(
+                    channel.topic, channel.message_encoding, ids.get(("s", channel.schema_id), 0), dict(channel.metadata))
             for record in reader.iter_metadata():
                 writer.add_metadata(record.name, dict(record.metadata))
-            seen = 0
+            seen: dict[str, int] = {}
             for _, channel, message in reader.iter_messages(log_time_order=True):
-                if channel.topic == topic:
-                    seen += 1
-                    if seen - 1 == index:
-                        continue
-                writer.add_message(ids[channel.id], message.log_time, message.data, message.publish_time,
-                                   message.sequence)
+                i = seen[channel.topic] = seen.get(channel.topic, -1) + 1
+                if not skip(channel.topic, i):
+                    writer.add_message(ids[channel.id], message.log_time, message.data, message.publish_time,
+                                       message.sequence)
+                for topic, data in after(channel.topic, i, message.data):
+                    writer.add_message(by_topic[topic], message.log_time + 1, data, message.log_time + 1, 0)
             writer.finish()
-    assert seen > index, f"{topic} has only {seen} messages"
+    return {t: n + 1 for t, n in seen.items()}
+
+
+def test_a_recording_with_refused_and_spoofed_batches_reproduces_identically(recorded_run, tmp_path):
+    """What an attacked run's recording holds beside the genuine batches: a malformed payload, a second copy of a
+    seq with other data (a duplicate the learner dropped), and actor 1 naming sender 0 in the header on its own key
+    (refused as wrong sender). The recorder keeps them all; the replay takes each batch by the key it came on and
+    the first valid copy, as the learner did, so the run reproduces to the same weights (a header-keyed, last-one-
+    wins replay came out DIFFERENT, and the malformed payload crashed it)."""
+    import msgpack
+
+    mcap, checkpoint = recorded_run
+
+    def attack(topic: str, i: int, data: bytes) -> list[tuple[str, bytes]]:
+        if topic == "spf/repro/transitions/0" and i == 3:
+            genuine = msgpack.unpackb(data)
+            other = dict(genuine, rew={**genuine["rew"], "data": bytes(len(genuine["rew"]["data"]))})
+            spoof = dict(other, sender="0")
+            return [(topic, b"\x00not msgpack"), (topic, msgpack.packb(other)),
+                    ("spf/repro/transitions/1", msgpack.packb(spoof))]
+        return []
+
+    attacked = tmp_path / "attacked.mcap"
+    copy_recording(mcap, attacked, after=attack)
+    result = reproduce(attacked)
+    assert result.identical, (result.final_hash, result.recorded_hash)
+    out = spf("reproduce", str(attacked), "--checkpoint", str(checkpoint))
+    assert out.returncode == 0 and "identical" in out.stdout, out.stdout + out.stderr
 
 
 def test_distributed_ppo_assembles_epochs_from_two_actors_and_reproduces(tmp_path):
