@@ -25,3 +25,26 @@ def test_a_bad_value_leads_with_a_plain_sentence(flags, first_line):
     lines = str(info.value).splitlines()
     assert lines[0] == first_line
     assert "validation error" in lines[1]  # pydantic's details follow
+
+
+def test_spf_version():
+    import subprocess
+    import sys
+    from importlib.metadata import version
+
+    out = subprocess.run([sys.executable, "-m", "services.cli", "--version"], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0 and out.stdout.strip() == f"spf {version('spf')}", out.stdout + out.stderr
+
+
+def test_spf_up_help_shows_the_recipe_defaults():
+    import os
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-m", "services.cli", "up", "--help"], capture_output=True, text=True,
+                         timeout=60, env={**os.environ, "COLUMNS": "250", "TERM": "dumb"})
+    assert out.returncode == 0, out.stderr
+    for flag, default in (("env", "HalfCheetah-v5"), ("algo", "sac"), ("aux", "spf"), ("preset", "small"),
+                          ("seed", "0"), ("device", "auto")):
+        line = next(line for line in out.stdout.splitlines() if f"--{flag} " in line)
+        assert f"[default: ({default}, unless --config or SPF_AGENT__{flag.upper()} sets it)]" in line, line

@@ -19,8 +19,17 @@ app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="SPF: distributed RL with Fourier state-sequence representations.")
 
 
+def _print_version(value: bool) -> None:
+    if value:
+        from importlib.metadata import version
+
+        typer.echo(f"spf {version('spf')}")
+        raise typer.Exit()
+
+
 @app.callback()
-def spf() -> None:
+def spf(show_version: bool = typer.Option(False, "--version", callback=_print_version, is_eager=True,
+                                          help="Print spf's version and exit.")) -> None:
     """SPF: distributed RL with Fourier state-sequence representations."""
 
 

@@ -29,12 +29,22 @@ RunIdOpt = typer.Option(None, "--run-id", help="Run id: every key lives under sp
 ConnectOpt = typer.Option([], "--connect", help="Zenoh endpoint to connect to, e.g. tcp/10.0.0.5:7447 (repeatable).")
 ListenOpt = typer.Option([], "--listen", help="Zenoh endpoint to listen on (repeatable).")
 ModeOpt = typer.Option(None, "--mode", help="Zenoh mode: peer, client or router.")
-SvcEnvOpt = typer.Option(None, "--env", help="gymnasium task id.")
-SvcAlgoOpt = typer.Option(None, "--algo", help=ALGO_HELP)
-SvcAuxOpt = typer.Option(None, "--aux", help=AUX_HELP)
-SvcPresetOpt = typer.Option(None, "--preset", help=PRESET_HELP)
-SvcSeedOpt = typer.Option(None, "--seed", help="Run seed.")
-SvcDeviceOpt = typer.Option(None, "--device", help="Learner device: auto, cpu, cuda, cuda:N.")
+
+
+def recipe_default(name: str) -> str:
+    """The help's default of a recipe flag that defaults to the config: the recipe's own default, and who wins."""
+    from services.settings import AgentRecipe
+
+    return f"{AgentRecipe.model_fields[name].default}, unless --config or SPF_AGENT__{name.upper()} sets it"
+
+
+SvcEnvOpt = typer.Option(None, "--env", help="gymnasium task id.", show_default=recipe_default("env"))
+SvcAlgoOpt = typer.Option(None, "--algo", help=ALGO_HELP, show_default=recipe_default("algo"))
+SvcAuxOpt = typer.Option(None, "--aux", help=AUX_HELP, show_default=recipe_default("aux"))
+SvcPresetOpt = typer.Option(None, "--preset", help=PRESET_HELP, show_default=recipe_default("preset"))
+SvcSeedOpt = typer.Option(None, "--seed", help="Run seed.", show_default=recipe_default("seed"))
+SvcDeviceOpt = typer.Option(None, "--device", help="Learner device: auto, cpu, cuda, cuda:N.",
+                            show_default=recipe_default("device"))
 
 
 def fail(message: str, code: int = ExitCode.BAD_CONFIG) -> typer.Exit:
