@@ -211,8 +211,9 @@ def test_an_identity_with_k_envs_gets_exactly_k_streams_however_many_it_declares
     tokens = [bus.declare_alive(attacker, f"spf/{RUN}/alive/actor/0-{i}") for i in range(4, 20)]
     tokens.append(attacker.liveliness().declare_token(f"spf/{RUN}/alive/actor/0-$*"))
     tokens += [bus.declare_alive(attacker, f"spf/{RUN}/alive/actor/0-{i}") for i in range(4)]  # the last: a fence
-    with cond:
-        assert cond.wait_for(lambda: f"spf/{RUN}/alive/actor/0-3" in alive, 10.0)
-        assert sorted(set(alive)) == [f"spf/{RUN}/alive/actor/0-{i}" for i in range(4)], alive
+    allowed = {f"spf/{RUN}/alive/actor/0-{i}" for i in range(4)}
+    with cond:  # the live tokens may come as liveliness history, in any order: wait for all four allowed ones
+        assert cond.wait_for(lambda: allowed <= set(alive), 10.0), alive
+        assert set(alive) == allowed, alive
     for entity in (sub, watch, *tokens):
         entity.undeclare()
