@@ -68,3 +68,16 @@ def test_the_future_fit_says_why_it_is_missing_on_time_limited_short_episodes(tm
                                 np.zeros(50, np.int64))
     learner.measure_future_fit()
     assert "future_cos_edge" in learner.future_fit and "future_needs_steps" not in learner.future_fit
+
+
+def test_an_interrupted_learner_adds_no_evaluation_off_the_grid(tmp_path):
+    cfg = ServiceConfig(run_id=RUN, learner={"checkpoint_dir": str(tmp_path)},
+                        agent={"env": "Pendulum-v1", "aux": "raw", "steps": 10_000,
+                               "overrides": {"train": {"eval_interval": 2000}}})
+    learner = Learner(cfg)
+    learner.pretrained, learner.ledger.env_steps = True, 1234
+    learner.stop.set()
+    learner.finish_evals(final=not learner.stop.is_set())  # what finish() asks for after an interrupt
+    assert not learner.evaluator.ready and not learner.evaluator.pending  # (an evaluation would need the bus)
+    learner.evaluator.schedule(learner.env_steps, learner.pretrained, final=True)  # the budget's end does evaluate
+    assert learner.evaluator.ready

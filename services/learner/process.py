@@ -275,8 +275,10 @@ class Learner:
                      "terminated episodes count whole)", needs, self.rc.aux.gamma, longest)
         return {"future_needs_steps": float(needs), "future_longest_episode": float(longest)}
 
-    def finish_evals(self) -> None:
-        self.maybe_evaluate(final=True)
+    def finish_evals(self, final: bool = True) -> None:
+        """The evaluations still due, and (``final``) one at the last step: not after an interrupt, whose
+        step is off the evaluation grid (a resumed run evaluates there anyway at its next grid point)."""
+        self.maybe_evaluate(final=final)
         while self.evaluator.pending:
             self.evaluator.join()
             self.maybe_evaluate()
@@ -367,7 +369,7 @@ class Learner:
 
     def finish(self, inbox: bus.Inbox) -> None:
         """Last evaluations, final weights and checkpoint, the final hash in the trace, then stop everyone."""
-        self.finish_evals()
+        self.finish_evals(final=not self.stop.is_set())
         self.publish_weights()
         self.checkpoint()
         self.core.trace.append(["final", state_hash(self.agent)])
