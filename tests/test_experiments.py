@@ -274,6 +274,11 @@ def test_a_sweep_resumed_with_other_code_is_refused_naming_both(sweep, tmp_path)
     refused = spf_process("sweep", *SWEEP_ARGS, "--out", out)
     assert refused.returncode == 2 and "started with code 000000000000, this is" in refused.stderr, refused.stderr
     assert "--allow-code-change" in refused.stderr
+    report = spf_process("sweep", "report", out, "-o", out / "report")  # the unfinished run is no variant result
+    assert report.returncode == 0, report.stderr
+    with open(out / "report" / "results.csv") as f:
+        assert {row["variant"] for row in csv.DictReader(f)} == {"SAC-RAW"}
+    assert f"| {OFE} |" in report.stdout and "(in progress: not in the variant table)" in report.stdout
 
 
 @pytest.mark.slow

@@ -626,6 +626,7 @@ class RunResult:
     evals: list[EvalPoint]
     wall_s: float
     codes: list[str] = field(default_factory=list)  # the code of each attempt (sweep runs); two or more: mixed
+    finished: bool = True  # False: a sweep run without its done marker (still running or to be resumed)
 
     @property
     def final(self) -> EvalPoint | None:
@@ -685,7 +686,7 @@ class VariantSummary:
 def summarise(results: list[RunResult]) -> list[VariantSummary]:
     groups: dict[tuple[str, str], list[RunResult]] = {}
     for r in results:
-        if r.final is not None:
+        if r.final is not None and r.finished:
             groups.setdefault((r.env_id, r.variant), []).append(r)
     out = []
     for (env_id, variant), runs in sorted(groups.items()):
@@ -732,6 +733,9 @@ def write_report(folder: str | Path, dest: str | Path | None = None) -> Report:
     if not paths:
         raise reader.RecordingError(f"no recordings under {folder} (expected <run>/<run>-<time>.mcap)")
     results = collect_results(paths)
+    if (folder / SPEC_FILE).exists():  # a sweep: only runs that finished count for the variants
+        for r in results:
+            r.finished = (folder / r.run / DONE_MARKER).exists()
     summaries = summarise(results)
     dest.mkdir(parents=True, exist_ok=True)
     curve_files = []
@@ -806,6 +810,7 @@ def results_markdown(folder: Path, summaries: list[VariantSummary], results: lis
     for r in results:
         final = r.final
         code = "-" if not r.codes else (r.codes[0] if len(r.codes) == 1 else "mixed: " + ", ".join(r.codes))
+        code += "" if r.finished else " (in progress: not in the variant table)"
         lines.append(f"| {r.run} | {r.variant} | {r.seed} | {f'{final.env_steps:,}' if final else '-'} | "
                      f"{f'{r.final_return:.1f}' if final else '-'} | {format_s(r.wall_s)} | {len(r.files)} | {code} |")
     if figure is not None:
