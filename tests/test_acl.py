@@ -21,6 +21,19 @@ from services.protocol import acl, bus
 RUN = "acl"
 
 
+class TokensSeen:
+    """Liveliness keys reported to one watcher (a callback for bus.watch_alive), with a condition to wait on."""
+
+    def __init__(self) -> None:
+        self.keys: list[str] = []
+        self.cond = threading.Condition()
+
+    def __call__(self, key: str, up: bool) -> None:
+        with self.cond:
+            self.keys.append(key)
+            self.cond.notify_all()
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -134,15 +147,9 @@ def test_an_actor_identity_cannot_subscribe_to_others_or_declare_their_tokens(ro
     assert mine.wait_for(b"credits-for-0")  # ... before this, on the attacker's one link
     assert spy.payloads() <= {b"credits-for-0"}, spy.payloads()  # only what its own subscription may see
 
-    alive: list[str] = []
-    cond = threading.Condition()
-
-    def on_alive(key: str, up: bool) -> None:
-        with cond:
-            alive.append(key)
-            cond.notify_all()
-
-    watch = bus.watch_alive(learner, f"spf/{RUN}/alive/actor/*", on_alive)
+    tokens_seen = TokensSeen()
+    watch = bus.watch_alive(learner, f"spf/{RUN}/alive/actor/*", tokens_seen)
+    alive, cond = tokens_seen.keys, tokens_seen.cond
     ghosts = [bus.declare_alive(attacker, f"spf/{RUN}/alive/actor/ghost-{i}") for i in range(20)]
     ghosts.append(bus.declare_alive(attacker, f"spf/{RUN}/alive/actor/1"))
     fence = bus.declare_alive(attacker, f"spf/{RUN}/alive/actor/0")
@@ -199,15 +206,9 @@ def test_an_identity_with_k_envs_gets_exactly_k_streams_however_many_it_declares
     assert at_learner.wait_for(b"own-env-3")
     assert at_learner.payloads() == {b"own-env-3"}, at_learner.payloads()
 
-    alive: list[str] = []
-    cond = threading.Condition()
-
-    def on_alive(key: str, up: bool) -> None:
-        with cond:
-            alive.append(key)
-            cond.notify_all()
-
-    watch = bus.watch_alive(learner, f"spf/{RUN}/alive/actor/*", on_alive)
+    tokens_seen = TokensSeen()
+    watch = bus.watch_alive(learner, f"spf/{RUN}/alive/actor/*", tokens_seen)
+    alive, cond = tokens_seen.keys, tokens_seen.cond
     tokens = [bus.declare_alive(attacker, f"spf/{RUN}/alive/actor/0-{i}") for i in range(4, 20)]
     tokens.append(attacker.liveliness().declare_token(f"spf/{RUN}/alive/actor/0-$*"))
     tokens += [bus.declare_alive(attacker, f"spf/{RUN}/alive/actor/0-{i}") for i in range(4)]  # the last: a fence
