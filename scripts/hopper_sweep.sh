@@ -6,8 +6,10 @@
 #                                           continue from their checkpoints), in the background
 #   bash scripts/hopper_sweep.sh status     where each run stands
 #
-# It runs from a pinned copy of the code, a `git worktree` of PIN in the user's data folder with a
-# .venv of its own, so work on main goes on beside it; the sweep refuses to resume with other code.
+# It runs from a pinned copy of the code: a clone of PIN in the user's data folder with a .venv of its
+# own, so work on main goes on beside it; the sweep refuses to resume with other code. A clone rather
+# than a `git worktree`: a worktree's .git points into this checkout's .git, and a re-cloned checkout
+# would leave it pointing nowhere (git, and so the sweep's code check, would then fail).
 # Every child runs at nice 19. Its output goes to <sweep folder>/sweep.log.
 set -euo pipefail
 PIN="${SPF_HOPPER_PIN:-e0a9c0bd070e6e6bf797b01f3d47c118833c7318}"  # the code every run of the sweep runs (docs/results.md)
@@ -16,8 +18,10 @@ CODE="$DATA/code/hopper-0.2m-${PIN:0:12}"
 NAME=hopper-0.2m
 REPO="$(cd "$(dirname "$0")/.." && pwd)"
 if [ ! -d "$CODE" ]; then
-    mkdir -p "$DATA/code"
-    git -C "$REPO" worktree add --detach "$CODE" "$PIN"
+    mkdir -p "$CODE"
+    git -C "$CODE" init -q
+    git -C "$CODE" fetch -q "$REPO" "$PIN"
+    git -C "$CODE" checkout -q --detach "$PIN"
 fi
 if [ ! -x "$CODE/.venv/bin/spf" ]; then
     (cd "$CODE" && bash scripts/setup.sh)
