@@ -25,16 +25,18 @@ def adam(params: Iterable[torch.nn.Parameter], lr: float, **kwargs) -> torch.opt
     return torch.optim.Adam(params, lr=lr, fused=True, **kwargs)
 
 
-def step(opt: torch.optim.Optimizer, loss: torch.Tensor, max_grad_norm: float | None = None) -> float:
-    """One optimiser step on `loss` (gradients clipped to `max_grad_norm` if given); returns the loss,
-    or NaN when the step was skipped because the loss (or the clipped gradient norm) is not finite."""
+def step(opt: torch.optim.Optimizer, loss: torch.Tensor, max_grad_norm: float | None = None,
+         params: list[torch.nn.Parameter] | None = None) -> float:
+    """One optimiser step on `loss` (gradients of `params`, the optimiser's by default, clipped to
+    `max_grad_norm` if given); returns the loss, or NaN when the step was skipped because the loss (or the
+    clipped gradient norm) is not finite. A caller stepping often passes `params` walked once."""
     value = float(loss.detach())
     opt.zero_grad(set_to_none=True)
     if not math.isfinite(value):
         return math.nan
     loss.backward()
     if max_grad_norm is not None:
-        params = [p for group in opt.param_groups for p in group["params"]]
+        params = params if params is not None else [p for group in opt.param_groups for p in group["params"]]
         if not math.isfinite(float(nn.utils.clip_grad_norm_(params, max_grad_norm, foreach=True))):
             opt.zero_grad(set_to_none=True)
             return math.nan

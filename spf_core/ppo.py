@@ -80,7 +80,7 @@ class PPO(nn.Module):
         value_loss = 0.5 * ((self.value(z_s) - ret) ** 2).mean()
         entropy = dist.entropy().sum(-1).mean()
         loss = policy_loss + self.cfg.vf_coef * value_loss - self.cfg.ent_coef * entropy
-        total = step(self.opt, loss, self.cfg.max_grad_norm)  # NaN: skipped as non-finite
+        total = step(self.opt, loss, self.cfg.max_grad_norm, self.params)  # NaN: skipped as non-finite
         with torch.no_grad():
             kl = ((ratio - 1) - log_ratio).mean()
             clip_frac = ((ratio - 1).abs() > clip).float().mean()

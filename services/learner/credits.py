@@ -239,7 +239,6 @@ class CreditLedger:
         eligible = sorted(a for a, b in self.actors.items() if self.may_get_credit(b, now))
         if not eligible:
             return False
-
         new = [a for a in eligible if self.actors[a].granted_at is None]
         changed = False
         if self.budget is not None:  # first grants come out of the budget, not out of the others' pace
