@@ -21,7 +21,6 @@ import shlex
 import signal
 import socket
 import subprocess
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -32,6 +31,7 @@ from rich.table import Table
 
 from spf_core.config import deep_merge
 from spf_core.cores import available_cores
+from services.processes import child_setup, spf_command
 from services.protocol import bus, wire
 from services.settings import ServiceConfig
 from services.signals import stop_on_signals
@@ -109,10 +109,6 @@ def format_duration(seconds: float | None) -> str:
         f"{seconds // 60}m{seconds % 60:02d}s" if seconds >= 60 else f"{seconds}s")
 
 
-def spf_command(*args: str) -> list[str]:
-    return [sys.executable, "-m", "services.cli", *args]
-
-
 def start(name: str, args: list[str], log_dir: Path) -> Service:
     """Start one service; its output is appended to ``<log_dir>/<name>.log`` after a line naming the start,
     so a restart or a resumed run keeps what the earlier attempts said."""
@@ -123,7 +119,8 @@ def start(name: str, args: list[str], log_dir: Path) -> Service:
     # Plain tracebacks in service logs: the exception is then one line that `last_error_line` can report.
     env = dict(os.environ, PYTHONUNBUFFERED="1", TYPER_STANDARD_TRACEBACK="1")
     proc = subprocess.Popen(spf_command(*args), stdout=log, stderr=subprocess.STDOUT, env=env,
-                            start_new_session=True)  # Ctrl-C reaches the launcher only; it stops the rest in order
+                            start_new_session=True,  # Ctrl-C reaches the launcher only; it stops the rest in order
+                            preexec_fn=child_setup())
     return Service(name, proc, log_path, args)
 
 

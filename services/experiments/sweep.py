@@ -22,7 +22,6 @@ import os
 import re
 import signal
 import subprocess
-import sys
 import threading
 import time
 from collections import deque
@@ -39,6 +38,7 @@ from services.experiments import stats
 from services.experiments.code_identity import code_identity, describe, same_code
 from services.launcher import format_duration, free_port, last_error_line, wait_port
 from services.offline.curves import variant_label
+from services.processes import child_setup, spf_command
 from services.protocol import bus, wire
 from services.recording import reader
 from services.recording.reader import inspect_mcap
@@ -193,7 +193,7 @@ def run_state(out: Path, run_id: str) -> str:
 
 
 def up_command(spec: SweepSpec, run: PlannedRun, out: Path, router: str, resume: bool) -> list[str]:
-    cmd = [sys.executable, "-m", "services.cli", "up", "--env", spec.env, "--algo", run.algo, "--aux", run.aux,
+    cmd = [*spf_command("up"), "--env", spec.env, "--algo", run.algo, "--aux", run.aux,
            "--preset", spec.preset, "--seed", str(run.seed), "--actors", str(spec.actors), "--run-id", run.run_id,
            "--run-dir", str(out), "--router", router]
     if spec.steps is not None:
@@ -302,34 +302,6 @@ format_s = format_duration
 
 
 # ---- running -----------------------------------------------------------------------------------------------------
-def signal_when_parent_dies(sig: signal.Signals):
-    """A preexec_fn: the child gets ``sig`` if the sweep dies (even by SIGKILL), so no router or run is orphaned.
-
-    Linux's PR_SET_PDEATHSIG; elsewhere nothing (a killed sweep then leaves its children running)."""
-    def preexec() -> None:
-        try:
-            import ctypes
-
-            ctypes.CDLL(None, use_errno=True).prctl(1, int(sig))  # 1 = PR_SET_PDEATHSIG
-        except (OSError, AttributeError):
-            pass
-
-    return preexec if sys.platform.startswith("linux") else None
-
-
-def child_setup(sig: signal.Signals, nice: int):
-    """A preexec_fn: ``sig`` when the sweep dies (signal_when_parent_dies), and niceness ``nice``."""
-    on_parent_death = signal_when_parent_dies(sig)
-
-    def preexec() -> None:
-        if on_parent_death is not None:
-            on_parent_death()
-        if nice:
-            os.nice(nice)
-
-    return preexec
-
-
 def record_code(folder: Path, identity: dict) -> None:
     """Append this attempt's code to ``<run>/code.json`` (one entry per attempt)."""
     path = folder / CODE_FILE
@@ -428,9 +400,9 @@ class Sweep:
         port = free_port()
         endpoint = f"tcp/127.0.0.1:{port}"
         router_log = open(self.out / "router.log", "ab")
-        router = subprocess.Popen([sys.executable, "-m", "services.cli", "router", "--listen", endpoint],
+        router = subprocess.Popen(spf_command("router", "--listen", endpoint),
                                   stdout=router_log, stderr=subprocess.STDOUT, start_new_session=True,
-                                  preexec_fn=child_setup(signal.SIGTERM, self.spec.nice))
+                                  preexec_fn=child_setup(self.spec.nice, signal.SIGTERM))
         restore_signals = stop_on_signals(self.on_signal)
         try:
             if not wait_port(port, 30):
@@ -518,7 +490,7 @@ class Sweep:
             env["SPF_LEARNER__CHECKPOINT_EVERY"] = str(self.spec.checkpoint_every)
         proc = subprocess.Popen(up_command(self.spec, run, self.out, router, resume=state == "resume"),
                                 stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True,
-                                preexec_fn=child_setup(signal.SIGINT, self.spec.nice))  # a clean stop: it checkpoints
+                                preexec_fn=child_setup(self.spec.nice, signal.SIGINT))  # a clean stop: it checkpoints
         log.close()
         progress.status, progress.note = "starting", "resumed" if state == "resume" else ""
         self.console.print(f"{'resume' if state == 'resume' else 'start'} {run.run_id}", soft_wrap=True)
