@@ -1,10 +1,11 @@
 """The single-process reference loop: one env, one agent, no transport.
 
 It is the paper's protocol read top to bottom, and the baseline the distributed system is
-measured against. SAC: `warmup_steps` uniform-random steps, `pretrain_updates` aux updates on
-them, then per env step one aux update and one SAC update (each on its own minibatch). PPO:
-random warm-up and pre-training the same way (so every variant spends the same env steps), then
-rollouts of `rollout_steps`, with K2 aux updates every K2 env steps while collecting.
+measured against. The updates are the ones `schedule.TrainingSchedule` says are due after each env
+step, the same schedule the distributed learner drives: `warmup_steps` uniform-random steps,
+`pretrain_updates` aux updates on them, then SAC: per env step one aux update and one SAC update (each
+on its own minibatch); PPO: rollouts of `rollout_steps`, with K2 aux updates every K2 env steps while
+collecting (the remainder carries over to the next rollout).
 """
 from __future__ import annotations
 
@@ -20,6 +21,7 @@ from .config import RunConfig
 from .analysis import evaluate_policy
 from .envs import EnvRunner, Step, clip_action, env_dims, step_columns, uniform_policy
 from .runtime import apply_threads
+from .schedule import Aux, Op, Ppo, Pretrain, Sac, TrainingSchedule
 
 
 @dataclass
@@ -38,6 +40,20 @@ class LocalResult:
 
 
 Progress = Callable[[dict], None]
+ALL_AT_ONCE = 1 << 62  # a single process does every due update at once (a learner slices them to stay live)
+
+
+@dataclass
+class Collected:
+    """A step as the schedule's PPO batch: one row, taken with the weights of `policy_version` PPO updates."""
+
+    step: Step
+    policy_version: int
+    n: int = 1
+
+    @property
+    def logp(self) -> float:
+        return self.step.logp
 
 
 def store(buffer: ReplayBuffer, s: Step) -> None:
@@ -60,6 +76,9 @@ class LocalTrainer:
         self.result = LocalResult(self.agent)
         self.progress = progress or (lambda info: None)
         self.metrics: dict[str, float] = {}
+        self.schedule = TrainingSchedule.for_run(cfg)
+        self.schedule.published(0, 0)
+        self.trace: list[tuple[int, Op]] = []  # the updates done, in order, with the env steps taken by then
         self._t0 = time.perf_counter()
 
     def policy(self, obs: np.ndarray) -> tuple[np.ndarray, float]:
@@ -86,39 +105,36 @@ class LocalTrainer:
         self.progress({"env_steps": step, "eval_return": point.mean_return, "rl_updates": int(self.agent.rl_updates),
                        "elapsed": time.perf_counter() - self._t0, **self.metrics})
 
-    def warmup(self) -> None:
-        """Uniform-random collection, then encoder pre-training on it."""
-        for _ in range(min(self.cfg.train.warmup_steps, self.cfg.train.total_steps)):
-            self.env_step(self.random_policy)
-        if len(self.buffer):
-            self.metrics.update(self.agent.pretrain(self.buffer, self.cfg.train.pretrain_updates))
-
-    def run_sac(self) -> None:
-        debt = 0.0
-        while int(self.agent.env_steps) < self.cfg.train.total_steps:
-            self.env_step(self.policy)
-            debt += self.cfg.sac.utd
-            while debt >= 1.0:
-                self.metrics.update(self.agent.sac_step(self.buffer))
-                debt -= 1.0
-
-    def run_ppo(self) -> None:
-        cfg = self.cfg.ppo
-        while int(self.agent.env_steps) < self.cfg.train.total_steps:
-            rows: list[Step] = []
-            for _ in range(min(cfg.rollout_steps, self.cfg.train.total_steps - int(self.agent.env_steps))):
-                rows.append(self.env_step(self.policy))
-                if len(rows) % cfg.aux_interval == 0:
-                    for _ in range(cfg.aux_interval):
-                        self.metrics.update(self.agent.aux_step(self.buffer, recent=len(rows)))
-            self.metrics.update(self.agent.ppo_update([rollout_segment(rows)]))
-
     def run(self) -> LocalResult:
-        self.warmup()
-        self.run_sac() if self.cfg.algo == "sac" else self.run_ppo()
+        self.train_due()  # without warm-up the schedule starts pre-trained
+        while int(self.agent.env_steps) < self.cfg.train.total_steps:
+            s = self.env_step(self.policy if self.schedule.pretrained else self.random_policy)
+            if self.cfg.algo == "ppo" and self.schedule.pretrained:
+                self.schedule.collected(Collected(s, int(self.agent.rl_updates)), int(self.agent.rl_updates))
+            self.train_due()
         self.result.seconds = time.perf_counter() - self._t0
         self.runner.close()
         return self.result
+
+    def train_due(self) -> None:
+        for op in self.schedule.due(int(self.agent.env_steps), int(self.agent.rl_updates), len(self.buffer),
+                                    ALL_AT_ONCE):
+            self.trace.append((int(self.agent.env_steps), op))
+            self.do(op)
+
+    def do(self, op: Op) -> None:
+        match op:
+            case Pretrain(n):
+                self.metrics.update(self.agent.pretrain(self.buffer, n))
+            case Sac(n):
+                for _ in range(n):
+                    self.metrics.update(self.agent.sac_step(self.buffer))
+            case Aux(n, recent):
+                for _ in range(n):
+                    self.metrics.update(self.agent.aux_step(self.buffer, recent=recent))
+            case Ppo(batches):
+                self.metrics.update(self.agent.ppo_update([rollout_segment([b.step for b in batches])]))
+                self.schedule.published(int(self.agent.rl_updates), int(self.agent.rl_updates))
 
 
 def rollout_segment(rows: list[Step]) -> dict[str, np.ndarray]:

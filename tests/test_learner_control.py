@@ -75,7 +75,7 @@ def test_an_interrupted_learner_adds_no_evaluation_off_the_grid(tmp_path):
                         agent={"env": "Pendulum-v1", "aux": "raw", "steps": 10_000,
                                "overrides": {"train": {"eval_interval": 2000}}})
     learner = Learner(cfg)
-    learner.pretrained, learner.ledger.env_steps = True, 1234
+    learner.schedule.pretrained, learner.ledger.env_steps = True, 1234
     learner.stop.set()
     learner.finish_evals(final=not learner.stop.is_set())  # what finish() asks for after an interrupt
     assert not learner.evaluator.ready and not learner.evaluator.pending  # (an evaluation would need the bus)

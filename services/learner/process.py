@@ -3,11 +3,12 @@
 One thread runs the loop below; Zenoh's threads only enqueue (bus.Inbox) or set flags.
 
     drain inbox -> strict decode, shape check, credit ledger (seq, credit) -> replay (and PPO rollout)
-    SAC / PPO: the updates `schedule` says are due (the paper's 1:1 for SAC; epochs for PPO)
+    SAC / PPO: the updates `spf_core.schedule` says are due (the paper's 1:1 for SAC; epochs for PPO)
     grant credits so actors run at most `credit_window` steps ahead of the updates
     weights every N updates, metrics every second, evaluation every E env steps, checkpoints
 
-The decisions about credit live in `credits` (a pure ledger), when to train in `schedule`, every change to the training state in
+The decisions about credit live in `credits` (a pure ledger), when to train in
+`spf_core.schedule` (shared with the single-process loop), every change to the training state in
 `training` (traced ops), evaluations in `evaluator`, the publishers in `outbox`; this module wires
 them to the bus and the clock.
 """
@@ -25,6 +26,7 @@ from spf_core.checkpoint import load_checkpoint, restore, save_checkpoint, state
 from spf_core.envs import env_dims
 from spf_core.prediction_quality import FUTURE_TAIL, RecentEpisodes, horizon_for, predictor_fit
 from spf_core.runtime import apply_threads
+from spf_core.schedule import Aux, Op, Ppo, Pretrain, Sac, TrainingSchedule
 from services.protocol import bus, wire
 from services.protocol.policy_sync import weights_message
 from services.settings import ServiceConfig
@@ -34,7 +36,6 @@ from .bounds import ValueBounds
 from .credits import Admission, CreditLedger, CreditPolicy
 from .evaluator import Evaluator
 from .outbox import Outbox
-from .schedule import PpoSchedule, SacSchedule
 from .training import TrainingCore
 
 log = logging.getLogger("spf.learner")
@@ -68,17 +69,12 @@ class Learner:
             rollout_steps=rc.ppo.rollout_steps)
         self.ledger = CreditLedger(first_grant=cfg.learner.first_grant, lease_s=cfg.learner.lease_s,
                                    budget=self.credit_policy.total_steps)
-        self.sac = SacSchedule(warmup=self.credit_policy.warmup, utd=rc.sac.utd, free_running=cfg.learner.free_running)
-        self.ppo = PpoSchedule(rollout_steps=rc.ppo.rollout_steps, aux_interval=rc.ppo.aux_interval,
-                               max_policy_lag=rc.ppo.max_policy_lag)
+        self.schedule = TrainingSchedule.for_run(rc, free_running=cfg.learner.free_running)
         self.evaluator = Evaluator(rc, self.obs_dim, self.act_dim, next_at=rc.train.eval_interval)
         self.rejects = wire.RejectCounter(log)
         self.bounds = ValueBounds(obs=cfg.learner.obs_bound, reward=cfg.learner.reward_bound)
         self.version = 0
         self.rollout_version = -1  # PPO: the weights this epoch's credits must be spent with (Credits.min_version)
-        self.pretrained = False
-        self.pretrain_done = 0  # encoder pre-training updates so far (they run in slices)
-        self.epoch_start = 0
         self.recent_episodes = RecentEpisodes(keep=4)  # for measuring how well SPF predicts the real future
         self.future_fit: dict[str, float] = {}
         self.stop = threading.Event()
@@ -107,8 +103,7 @@ class Learner:
             return
         extra = restore(self.agent, load_checkpoint(self.ckpt_path), self.buffer)
         self.version = int(extra["version"])
-        self.pretrained, self.epoch_start = bool(extra["pretrained"]), int(extra["epoch_start"])
-        self.pretrain_done = int(extra.get("pretrain_done", 0))
+        self.schedule.restore(extra)
         self.evaluator.next_at = int(extra["next_eval"])
         books = {}
         for actor, (stream, received, next_seq) in extra["actors"].items():
@@ -120,9 +115,8 @@ class Learner:
                  int(self.agent.rl_updates), self.version)
 
     def checkpoint(self) -> None:
-        extra = {"env_steps": self.env_steps, "version": self.version, "pretrained": self.pretrained,
-                 "pretrain_done": self.pretrain_done,
-                 "epoch_start": self.epoch_start, "next_eval": self.evaluator.next_at,
+        extra = {"env_steps": self.env_steps, "version": self.version, **self.schedule.position(),
+                 "next_eval": self.evaluator.next_at,
                  "actors": {a: [self.core.stream(a), received, next_seq]
                             for a, (received, next_seq) in self.ledger.positions().items()}}
         save_checkpoint(self.ckpt_path, self.agent, self.buffer, extra)
@@ -156,7 +150,7 @@ class Learner:
             self.recent_episodes.add(msg.header.sender, msg.obs, msg.act, msg.next_obs, msg.terminated, msg.truncated,
                                      msg.episode)
         if self.rc.algo == "ppo" and self.pretrained:
-            self.ppo.add(msg, int(self.agent.rl_updates))
+            self.schedule.collected(msg, int(self.agent.rl_updates))
 
     def on_control(self, key: str, payload: bytes) -> None:
         """A stop on ``control`` (under the auth config only the learner's own credential may send one)."""
@@ -186,44 +180,29 @@ class Learner:
                 log.info("learner: actor %s gone (%d steps received)", actor, self.ledger.actors[actor].received)
 
     # training
-    def sac_updates_due(self) -> int:
-        return self.sac.updates_due(self.env_steps, int(self.agent.rl_updates), len(self.buffer))
+    @property
+    def pretrained(self) -> bool:
+        return self.schedule.pretrained
 
     def train(self) -> bool:
-        """Do up to max_updates_per_poll updates; True if any work was done."""
-        if not self.pretrained:
-            if self.env_steps < self.credit_policy.warmup:
-                return False
-            # In slices, like every other update, so metrics, liveliness and credits stay live through
-            # the paper's 10,000 pre-training updates (20 minutes on a CPU at the paper's sizes).
-            todo = (self.rc.train.pretrain_updates if len(self.buffer) else 0) - self.pretrain_done
-            n = min(todo, self.cfg.learner.max_updates_per_poll)
-            if n > 0:
+        """Do the updates the schedule says are due (at most max_updates_per_poll); True if anything changed."""
+        before = (self.schedule.pretrained, self.schedule.epoch_start)
+        ops = self.schedule.due(self.env_steps, int(self.agent.rl_updates), len(self.buffer),
+                                self.cfg.learner.max_updates_per_poll, self.ledger.outstanding)
+        for op in ops:
+            self.do(op)
+        return bool(ops) or before != (self.schedule.pretrained, self.schedule.epoch_start)
+
+    def do(self, op: Op) -> None:
+        match op:
+            case Pretrain(n):
                 self.core.pretrain(n)
-                self.pretrain_done += n
-            if n == todo:
-                self.pretrained = True
-                self.epoch_start = self.env_steps
-            return True
-        return self.train_sac() if self.rc.algo == "sac" else self.train_ppo()
-
-    def train_sac(self) -> bool:
-        n = min(self.sac_updates_due(), self.cfg.learner.max_updates_per_poll)
-        if n > 0:
-            self.core.sac(n)
-        return n > 0
-
-    def train_ppo(self) -> bool:
-        blocks = self.ppo.aux_blocks_due()
-        for _ in range(blocks):  # sampled from the rows of the current rollout, as the authors do
-            self.core.aux(self.ppo.aux_interval, recent=self.env_steps - self.epoch_start)
-        if self.ppo.rollout_complete(self.env_steps, self.credit_limit(), self.ledger.outstanding, self.epoch_start):
-            rollout = self.ppo.take_rollout()
-            if rollout:
-                self.core.ppo(rollout)
-            self.epoch_start = self.env_steps
-            return True
-        return blocks > 0
+            case Sac(n):
+                self.core.sac(n)
+            case Aux(n, recent):
+                self.core.aux(n, recent=recent)
+            case Ppo(batches):
+                self.core.ppo(batches)
 
     def recover_from_nonfinite(self) -> None:
         """After max_nonfinite_skips updates in a row were skipped as non-finite, reload the last checkpoint's agent."""
@@ -242,7 +221,7 @@ class Learner:
 
     def credit_limit(self) -> int:
         return self.credit_policy.limit(pretrained=self.pretrained, env_steps=self.env_steps,
-                                        rl_updates=int(self.agent.rl_updates), epoch_start=self.epoch_start,
+                                        rl_updates=int(self.agent.rl_updates), epoch_start=self.schedule.epoch_start,
                                         alive=self.ledger.delivering(time.monotonic()))
 
     # evaluation
@@ -289,8 +268,9 @@ class Learner:
         if self.env_steps < self.rc.train.total_steps:
             return False
         if self.rc.algo == "sac":
-            return self.cfg.learner.free_running or self.sac_updates_due() <= 0
-        return not self.ppo.rollout
+            return self.cfg.learner.free_running or \
+                self.schedule.sac_updates_due(self.env_steps, int(self.agent.rl_updates), len(self.buffer)) <= 0
+        return not self.schedule.rollout
 
     def run(self) -> int:
         stop_on_signals(self.stop.set)
@@ -384,7 +364,7 @@ class Learner:
                  "rejected %d, over credit %d, implausible seq %d, lapsed grants %d, stale %d", reason, self.env_steps,
                  int(self.agent.rl_updates), self.ckpt_path, self.ledger.gaps, self.ledger.duplicates,
                  self.rejects.total, self.ledger.over_credit, self.ledger.implausible_seq, self.ledger.lapsed,
-                 self.ppo.stale)
+                 self.schedule.stale)
 
     # publishing
     def publish_weights(self) -> None:
@@ -396,7 +376,7 @@ class Learner:
             log.error("learner: not publishing weights v%d: %s", self.version + 1, error)
             return
         self.version += 1
-        self.ppo.published(self.version, int(self.agent.rl_updates))
+        self.schedule.published(self.version, int(self.agent.rl_updates))
         self.out.weights(msg)
 
     def publish_policy(self) -> None:
@@ -417,7 +397,7 @@ class Learner:
                        "policy_version": self.version, "replay_size": len(self.buffer), "inbox": inbox.qsize(),
                        "inbox_dropped": inbox.dropped, "gaps": ledger.gaps, "duplicates": ledger.duplicates,
                        "over_credit": ledger.over_credit, "over_credit_steps": ledger.over_credit_steps,
-                       "stale": self.ppo.stale, "wrong_sender": ledger.wrong_sender,
+                       "stale": self.schedule.stale, "wrong_sender": ledger.wrong_sender,
                        "implausible_seq": ledger.implausible_seq, "lapsed": ledger.lapsed,
                        "actors_alive": ledger.alive, "nonfinite_updates": self.core.nonfinite_updates,
                        "restores": self.restores, "weights_refused": self.unpublishable})

@@ -1,0 +1,155 @@
+"""The paper's training schedule, pure: which updates are due after the env steps taken so far.
+
+One `TrainingSchedule` drives both the single-process loop (`spf_core.loop`) and the distributed learner
+(`services.learner.process`); the two differ only in where transitions come from and where weights go.
+Each asks `due(...)` after new steps arrived and carries out the ops it returns, in order:
+
+    warm-up    `warmup` env steps of the uniform policy, no updates
+    pre-train  `pretrain_updates` aux updates on the warm-up data, in slices of at most `max_updates`
+               (a learner stays live through the paper's 10,000)
+    SAC        RL updates until rl_updates == (env steps - warmup) * utd (the paper's 1:1), or one update per
+               call when free-running; each SAC update does its aux update too (Agent.sac_step)
+    PPO        `aux_interval` aux updates per `aux_interval` steps collected, sampled from the current
+               rollout; a PPO update once the epoch's rollout is complete (`rollout_steps` rows, or the
+               epoch's whole credit received: the last, shorter epoch); batches collected with weights more
+               than `max_policy_lag` PPO updates old, or without behaviour log-probs, are dropped and counted
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+from .config import RunConfig
+
+
+@dataclass(frozen=True)
+class Pretrain:
+    n: int
+
+
+@dataclass(frozen=True)
+class Sac:
+    n: int
+
+
+@dataclass(frozen=True)
+class Aux:
+    n: int
+    recent: int  # sampled from the last `recent` rows (the current rollout)
+
+
+@dataclass(frozen=True)
+class Ppo:
+    batches: list  # the rollout's batches, in arrival order
+
+
+Op = Pretrain | Sac | Aux | Ppo
+
+
+class Batch(Protocol):
+    """What the PPO side reads of a collected batch (wire.TransitionBatch, or the loop's steps)."""
+
+    n: int
+    logp: Any
+    policy_version: int
+
+
+@dataclass
+class TrainingSchedule:
+    algo: str
+    total_steps: int
+    warmup: int
+    pretrain_updates: int
+    utd: float
+    rollout_steps: int
+    aux_interval: int
+    max_policy_lag: int
+    free_running: bool = False
+    pretrained: bool = False
+    pretrain_done: int = 0        # pre-training updates so far
+    epoch_start: int = 0          # PPO: the env steps when the current rollout began
+    rollout: list = field(default_factory=list)
+    aux_debt: int = 0             # PPO: collected steps not yet paid for with aux updates
+    stale: int = 0                # PPO: batches dropped (weights too old, or no behaviour log-probs)
+    version_updates: dict[int, int] = field(default_factory=dict)  # weights version -> RL updates at publication
+
+    @classmethod
+    def for_run(cls, rc: RunConfig, free_running: bool = False) -> "TrainingSchedule":
+        return cls(algo=rc.algo, total_steps=rc.train.total_steps,
+                   warmup=min(rc.train.warmup_steps, rc.train.total_steps), pretrain_updates=rc.train.pretrain_updates,
+                   utd=rc.sac.utd, rollout_steps=rc.ppo.rollout_steps, aux_interval=rc.ppo.aux_interval,
+                   max_policy_lag=rc.ppo.max_policy_lag, free_running=free_running)
+
+    # what is due
+    def due(self, env_steps: int, rl_updates: int, buffered: int, max_updates: int, outstanding: int = 0) -> list[Op]:
+        """The ops to do now, given the env steps received, the RL updates done, the replay rows and the
+        credit granted but not yet received (``outstanding``; 0 in a single process)."""
+        if not self.pretrained:
+            return self.pretrain_due(env_steps, buffered, max_updates)
+        if self.algo == "sac":
+            n = min(self.sac_updates_due(env_steps, rl_updates, buffered), max_updates)
+            return [Sac(n)] if n > 0 else []
+        return self.ppo_due(env_steps, outstanding)
+
+    def pretrain_due(self, env_steps: int, buffered: int, max_updates: int) -> list[Op]:
+        if env_steps < self.warmup:
+            return []
+        todo = (self.pretrain_updates if buffered else 0) - self.pretrain_done
+        n = min(todo, max_updates)
+        self.pretrain_done += max(n, 0)
+        if n == todo:
+            self.pretrained = True
+            self.epoch_start = env_steps
+        return [Pretrain(n)] if n > 0 else []
+
+    def sac_updates_due(self, env_steps: int, rl_updates: int, buffered: int) -> int:
+        """RL updates owed to the received env steps (free-running: one whenever there is data)."""
+        if self.free_running:
+            return 1 if buffered else 0
+        return int((env_steps - self.warmup) * self.utd) - rl_updates
+
+    def ppo_due(self, env_steps: int, outstanding: int) -> list[Op]:
+        blocks, self.aux_debt = divmod(self.aux_debt, self.aux_interval)
+        ops: list[Op] = [Aux(self.aux_interval, env_steps - self.epoch_start) for _ in range(blocks)]
+        if self.rollout_complete(env_steps, outstanding):
+            if self.rollout:
+                ops.append(Ppo(self.rollout))
+            self.rollout = []
+            self.epoch_start = env_steps
+        return ops
+
+    def epoch_limit(self) -> int:
+        """PPO: the most global env steps this epoch's rollout may reach."""
+        return min(self.epoch_start + self.rollout_steps, self.total_steps)
+
+    def rollout_complete(self, env_steps: int, outstanding: int) -> bool:
+        """A full rollout, or the epoch's whole credit received (the last, shorter epoch)."""
+        rows = sum(m.n for m in self.rollout)
+        return rows >= self.rollout_steps or (
+            env_steps >= self.epoch_limit() and outstanding == 0 and env_steps > self.epoch_start)
+
+    # PPO's rollout
+    def collected(self, batch: Batch, rl_updates: int) -> None:
+        """A PPO batch received after pre-training: into the rollout, or counted stale."""
+        if batch.logp is None or self.policy_lag(batch.policy_version, rl_updates) > self.max_policy_lag:
+            self.stale += 1
+        else:
+            self.rollout.append(batch)
+        self.aux_debt += batch.n
+
+    def published(self, version: int, rl_updates: int) -> None:
+        self.version_updates[version] = rl_updates
+
+    def policy_lag(self, version: int, rl_updates: int) -> float:
+        """PPO updates since weights ``version`` were published (unknown versions are infinitely old)."""
+        if version not in self.version_updates:
+            return float("inf")
+        return rl_updates - self.version_updates[version]
+
+    # checkpoints
+    def position(self) -> dict[str, int | bool]:
+        return {"pretrained": self.pretrained, "pretrain_done": self.pretrain_done, "epoch_start": self.epoch_start}
+
+    def restore(self, extra: dict) -> None:
+        self.pretrained, self.epoch_start = bool(extra["pretrained"]), int(extra["epoch_start"])
+        self.pretrain_done = int(extra.get("pretrain_done", 0))

@@ -1,0 +1,112 @@
+"""The single-process loop and the distributed learner do the same updates, in the same order, for the
+same transitions: both drive `spf_core.schedule.TrainingSchedule`; they differ only in where transitions
+come from and where weights go.
+
+The loop runs a seeded task and keeps what it did; its transitions are then fed one by one, as actor "0"'s
+batches through the learner's own ingest (decode, ledger, replay), and the learner trains after each
+until nothing is due, in-process, no bus. Each side's ops are expanded to single updates stamped with the
+env steps received when they ran.
+"""
+from __future__ import annotations
+
+import pytest
+
+from spf_core.envs import step_columns
+from spf_core.loop import LocalTrainer
+from spf_core.schedule import Aux, Ppo, Pretrain, Sac
+from services.learner.process import Learner
+from services.protocol import wire
+from services.settings import ServiceConfig
+
+RUN = "one-schedule"
+RECIPES = {
+    "sac": {"steps": 150, "overrides": {"train": {"warmup_steps": 60, "pretrain_updates": 20, "eval_interval": 10**6},
+                                        "sac": {"batch_size": 16}, "aux": {"batch_size": 16}}},
+    # a rollout that is no multiple of the aux block: the remainder carries over in both
+    "ppo": {"steps": 150, "overrides": {"train": {"warmup_steps": 40, "pretrain_updates": 10, "eval_interval": 10**6},
+                                        "ppo": {"rollout_steps": 48, "aux_interval": 10, "epochs": 1,
+                                                "minibatch": 16}, "aux": {"batch_size": 16}}},
+}
+
+
+def loop_units(trace, steps) -> list[tuple]:
+    """The loop's (env steps, op) list as single updates (a PPO update names its rows by step index)."""
+    index = {id(s): i for i, s in enumerate(steps)}
+    units = []
+    for env_steps, op in trace:
+        match op:
+            case Pretrain(n):
+                units += [(env_steps, "pretrain")] * n
+            case Sac(n):
+                units += [(env_steps, "sac")] * n
+            case Aux(n, recent):
+                units += [(env_steps, "aux", recent)] * n
+            case Ppo(batches):
+                units.append((env_steps, "ppo", [index[id(b.step)] for b in batches]))
+    return units
+
+
+def learner_units(trace) -> list[tuple]:
+    """The learner's traced ops as the same single updates (ingests move the env-step count)."""
+    units, env_steps = [], 0
+    for op in trace:
+        kind = op[0]
+        if kind == "ingest":
+            env_steps += 1
+        elif kind in ("pretrain", "sac"):
+            units += [(env_steps, kind)] * op[1]
+        elif kind == "aux":
+            units += [(env_steps, "aux", op[2])] * op[1]
+        elif kind == "ppo":
+            units.append((env_steps, "ppo", [seq for _, seq in op[1]]))
+    return units
+
+
+def batch(step, seq: int, version: int) -> wire.TransitionBatch:
+    c = step_columns([step])
+    return wire.TransitionBatch(wire.Header(RUN, "0", seq, 0.0), policy_version=version, first_step=seq,
+                                obs=c["obs"], act=c["act"], rew=c["rew"], next_obs=c["next_obs"],
+                                terminated=c["terminated"], truncated=c["truncated"], episode=c["episode"],
+                                logp=c["logp"])
+
+
+class RecordingLoop(LocalTrainer):
+    """The reference loop, keeping each step it took."""
+
+    def __init__(self, cfg):
+        super().__init__(cfg)
+        self.steps = []
+
+    def env_step(self, act_fn):
+        s = super().env_step(act_fn)
+        self.steps.append(s)
+        return s
+
+
+def drive_learner(learner: Learner, steps, algo: str) -> None:
+    """Feed ``steps`` (seq = step index) through ingest, training until nothing is due after each."""
+    learner.ledger.set_alive("0", True)
+    ppo_updates = 0
+    learner.schedule.published(0, 0)  # the first weights (the learner's publish, without the bus)
+    for seq, step in enumerate(steps):
+        learner.ledger.grant(learner.credit_limit())
+        assert learner.ledger.actors["0"].outstanding > 0, f"no credit for step {seq}: the learner is behind"
+        learner.ingest(wire.transitions_key(RUN, "0"), wire.encode(batch(step, seq, ppo_updates)))
+        while learner.train():
+            if algo == "ppo" and int(learner.agent.rl_updates) > ppo_updates:
+                ppo_updates = int(learner.agent.rl_updates)
+                learner.schedule.published(ppo_updates, ppo_updates)
+
+
+@pytest.mark.parametrize("algo", ["sac", "ppo"])
+def test_the_loop_and_the_learner_do_the_same_updates_in_the_same_order(algo, tmp_path):
+    cfg = ServiceConfig(run_id=RUN, agent={"env": "Pendulum-v1", "algo": algo, "aux": "spf", **RECIPES[algo]},
+                        learner={"checkpoint_dir": str(tmp_path), "max_updates_per_poll": 8})
+    loop = RecordingLoop(cfg.agent.resolve())
+    loop.run()
+    learner = Learner(cfg)
+    drive_learner(learner, loop.steps, algo)
+    expected = loop_units(loop.trace, loop.steps)
+    assert learner.env_steps == len(loop.steps) == cfg.agent.steps
+    assert {u[1] for u in expected} >= ({"pretrain", "sac"} if algo == "sac" else {"pretrain", "aux", "ppo"})
+    assert learner_units(learner.core.trace) == expected

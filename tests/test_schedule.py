@@ -1,0 +1,103 @@
+"""The training schedule as specifications (pure: no bus, no agent)."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import pytest
+
+from spf_core.schedule import Aux, Ppo, Pretrain, Sac, TrainingSchedule
+
+pytestmark = pytest.mark.quick  # sub-second unit tests: bash scripts/test.sh -m quick
+
+
+@dataclass
+class Rows:
+    """A collected batch as the schedule sees one."""
+
+    seq: int
+    n: int
+    policy_version: int
+    logp: object = True
+
+
+def schedule(algo="sac", total=1000, warmup=100, pretrain=0, utd=1.0, rollout=100, aux=10, lag=1, free=False):
+    return TrainingSchedule(algo=algo, total_steps=total, warmup=warmup, pretrain_updates=pretrain, utd=utd,
+                            rollout_steps=rollout, aux_interval=aux, max_policy_lag=lag, free_running=free)
+
+
+def test_nothing_is_due_during_warmup_then_pretraining_runs_in_slices():
+    s = schedule(pretrain=25)
+    assert s.due(env_steps=99, rl_updates=0, buffered=99, max_updates=10) == []
+    assert [s.due(100, 0, 100, 10) for _ in range(3)] == [[Pretrain(10)], [Pretrain(10)], [Pretrain(5)]]
+    assert s.pretrained and s.epoch_start == 100
+    assert s.due(100, 0, 100, 10) == []  # warm-up steps owe no SAC updates
+
+
+def test_without_warmup_data_pretraining_is_skipped():
+    s = schedule(warmup=0, pretrain=25)
+    assert s.due(0, 0, 0, 10) == [] and s.pretrained
+
+
+def test_sac_updates_keep_the_update_to_data_ratio_after_warmup():
+    s = schedule()
+    s.due(100, 0, 100, 10)
+    assert s.due(env_steps=164, rl_updates=0, buffered=164, max_updates=1000) == [Sac(64)]
+    assert s.due(env_steps=164, rl_updates=60, buffered=164, max_updates=1000) == [Sac(4)]
+    assert s.due(env_steps=164, rl_updates=0, buffered=164, max_updates=16) == [Sac(16)]  # at most a slice
+    assert schedule(utd=0.5).sac_updates_due(300, 50, 300) == 50
+    free = schedule(free=True)
+    assert free.sac_updates_due(env_steps=0, rl_updates=10, buffered=5) == 1
+    assert free.sac_updates_due(env_steps=0, rl_updates=10, buffered=0) == 0
+
+
+def test_ppo_keeps_fresh_batches_and_counts_stale_or_unknown_ones():
+    s = schedule("ppo")
+    s.published(version=3, rl_updates=5)
+    s.collected(Rows(0, 20, 3), rl_updates=5)  # lag 0
+    s.collected(Rows(1, 20, 3), rl_updates=6)  # lag 1: still fresh
+    s.collected(Rows(2, 20, 3), rl_updates=7)  # lag 2: stale
+    s.collected(Rows(3, 20, 9), rl_updates=7)  # never published by this learner: stale
+    s.collected(Rows(4, 20, 3, logp=None), rl_updates=5)  # no behaviour log-probs: stale
+    assert [m.seq for m in s.rollout] == [0, 1] and s.stale == 3
+    assert s.aux_debt == 100  # every collected step owes aux updates, stale ones included
+    assert s.policy_lag(3, rl_updates=8) == 3
+
+
+def test_ppo_aux_updates_are_due_per_full_block_from_the_current_rollout_and_the_rest_carries_over():
+    s = schedule("ppo", warmup=0, aux=16)
+    s.due(0, 0, 0, 10)
+    s.published(0, 0)
+    s.collected(Rows(0, 40, 0), 0)
+    assert s.due(40, 0, 40, 10) == [Aux(16, 40), Aux(16, 40)] and s.aux_debt == 8
+    assert s.due(40, 0, 40, 10) == []
+
+
+def test_ppo_rollout_completes_when_full_or_when_the_epochs_credit_is_all_in():
+    s = schedule("ppo", total=50, warmup=0, rollout=50, aux=1000, lag=0)
+    s.due(0, 0, 0, 10)
+    s.published(1, 0)
+    first = Rows(0, 30, 1)
+    s.collected(first, 0)
+    assert s.due(env_steps=30, rl_updates=0, buffered=30, max_updates=10, outstanding=20) == []
+    assert s.due(env_steps=50, rl_updates=0, buffered=50, max_updates=10, outstanding=20) == []  # credit still out
+    assert s.due(env_steps=50, rl_updates=0, buffered=50, max_updates=10, outstanding=0) == [Ppo([first])]
+    assert s.epoch_start == 50 and s.rollout == []
+    assert s.due(50, 1, 50, 10) == []  # nothing this epoch: no empty update
+
+
+def test_a_full_rollout_completes_however_much_credit_is_out():
+    s = schedule("ppo", warmup=0, rollout=50, aux=1000, lag=0)
+    s.due(0, 0, 0, 10)
+    s.published(1, 0)
+    batches = [Rows(0, 30, 1), Rows(1, 20, 1)]
+    for b in batches:
+        s.collected(b, 0)
+    assert s.due(env_steps=50, rl_updates=0, buffered=50, max_updates=10, outstanding=10) == [Ppo(batches)]
+
+
+def test_a_checkpointed_position_restores_the_phase():
+    s = schedule(pretrain=25)
+    s.due(100, 0, 100, 10)
+    again = schedule(pretrain=25)
+    again.restore(s.position())
+    assert again.due(100, 0, 100, 100) == [Pretrain(15)]
