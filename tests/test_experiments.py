@@ -391,6 +391,9 @@ def test_export_csv_has_one_table_per_service(sweep, tmp_path):
             rows = [(int(r["global_env_steps"]), float(r[column])) for r in csv.DictReader(f) if r[column]]
         assert [s for s, _ in rows] == [s for s, _ in recorded[tag]], tag
         np.testing.assert_allclose([v for _, v in rows], [v for _, v in recorded[tag]], rtol=1e-12, err_msg=tag)
+    with open(folder / "episodes-0.csv") as f:  # one actor: the global step an episode ended at is the actor's own
+        episodes = [(int(r["global_env_steps"]), int(float(r["actor_env_steps"]))) for r in csv.DictReader(f)]
+    assert len(episodes) > 3 and all(g == local for g, local in episodes), episodes
 
 
 # ---- videos ------------------------------------------------------------------------------------------------------

@@ -19,7 +19,7 @@ from typing import Iterable, Iterator
 from services.protocol import wire
 from services.recording import reader
 
-from .scalars import SCALAR_STREAMS, GlobalSteps, Row, row_of
+from .scalars import SCALAR_STREAMS, EpisodeClock, GlobalSteps, Row, row_of
 
 logger = logging.getLogger(__name__)
 
@@ -32,22 +32,26 @@ def recorded_rows(paths: Iterable[str | Path]) -> dict[str, list[Row]]:
         by_run.setdefault(recording.run, []).append(recording)
     out: dict[str, list[Row]] = {}
     for run, recordings in by_run.items():
-        steps = GlobalSteps()
+        steps, clock = GlobalSteps(), EpisodeClock()
         rejects = wire.RejectCounter(logger)
         streams = [_scalar_messages(r) for r in recordings]
         rows = []
         for message in heapq.merge(*streams, key=lambda m: m.log_time):
             expected = wire.message_type_for_key(message.topic)
             msg = rejects.decode(message.topic, message.data, expected, run) if expected else None
+            if isinstance(msg, wire.TransitionBatch):
+                rows += clock.batch(run, msg)
+                continue
             row = row_of(message.topic, msg, steps, message.log_time / 1e9) if msg is not None else None
             if row is not None:
-                rows.append(row)
-        out[run] = rows
+                rows += clock.episode(row) if row.group.startswith("episodes/") else [row]
+        out[run] = rows + clock.rest()
     return out
 
 
 def _scalar_messages(recording: reader.Recording) -> Iterator[reader.RecordedMessage]:
-    topics = [t for stream in SCALAR_STREAMS for t in reader.topics_of_stream(recording, stream)]
+    """The scalar streams, and the transitions that episodes are stepped by."""
+    topics = [t for stream in (*SCALAR_STREAMS, "transitions") for t in reader.topics_of_stream(recording, stream)]
     return reader.iter_messages(recording.path, topics)
 
 
