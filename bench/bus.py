@@ -157,7 +157,7 @@ def main() -> None:
         plain_paced = publish(endpoint, args.seconds, args.batch, args.paced_rate)
         with tempfile.TemporaryDirectory() as logs:
             recorder = subprocess.Popen([sys.executable, "-m", "services.cli", "recorder", "--run-id", RUN, "--mode", "client",
-                                         "--connect", endpoint, "--log-dir", logs],
+                                         "--connect", endpoint, "--out", logs],
                                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
             time.sleep(3.0)
             recorded = publish(endpoint, args.seconds, args.batch)

@@ -34,7 +34,7 @@ ROLLOUT, EPOCHS, MINIBATCH = 4000, 10, 64
 def spf_rate(env_id: str, steps: int, actors: int, envs: int, workdir: Path) -> float:
     cmd = [sys.executable, "-m", "services.cli", "up", "--env", env_id, "--algo", "ppo", "--aux", "raw",
            "--preset", "small", "--steps", str(steps), "--actors", str(actors), "--envs-per-actor", str(envs),
-           "--run-id", f"bench-ppo-{int(time.time())}", "--run-dir", str(workdir),
+           "--run-id", f"bench-ppo-{int(time.time())}", "--out", str(workdir),
            "--set", f"ppo.rollout_steps={ROLLOUT}", "--set", f"ppo.epochs={EPOCHS}",
            "--set", f"ppo.minibatch={MINIBATCH}", "--set", "train.eval_interval=100000000"]
     t0 = time.perf_counter()

@@ -31,7 +31,7 @@ from rich.table import Table
 
 from spf_core.config import deep_merge
 from spf_core.cores import available_cores
-from services.processes import child_setup, spf_command
+from services.processes import start_child, stop_child
 from services.protocol import bus, wire
 from services.settings import ServiceConfig
 from services.signals import stop_on_signals
@@ -110,18 +110,9 @@ def format_duration(seconds: float | None) -> str:
 
 
 def start(name: str, args: list[str], log_dir: Path) -> Service:
-    """Start one service; its output is appended to ``<log_dir>/<name>.log`` after a line naming the start,
-    so a restart or a resumed run keeps what the earlier attempts said."""
+    """Start one service, its output appended to ``<log_dir>/<name>.log``."""
     log_path = log_dir / f"{name}.log"
-    log = open(log_path, "ab")
-    log.write(f"==== spf up: start {name} {time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime())}\n".encode())
-    log.flush()
-    # Plain tracebacks in service logs: the exception is then one line that `last_error_line` can report.
-    env = dict(os.environ, PYTHONUNBUFFERED="1", TYPER_STANDARD_TRACEBACK="1")
-    proc = subprocess.Popen(spf_command(*args), stdout=log, stderr=subprocess.STDOUT, env=env,
-                            start_new_session=True,  # Ctrl-C reaches the launcher only; it stops the rest in order
-                            preexec_fn=child_setup())
-    return Service(name, proc, log_path, args)
+    return Service(name, start_child(name, args, log_path), log_path, args)
 
 
 def supervise(s: Service, now: float, log_dir: Path) -> str | None:
@@ -245,7 +236,7 @@ class Dashboard:
                                        f"steps after a state, longest {int(L['future_longest_episode'])})")
         by_name = {s.name: s for s in services}
         for actor, values in sorted(self.actors.items()):
-            ep = self.last_episode(actor.removeprefix("actor-"))
+            ep = self.last_episode(wire.actor_of_service(actor) or actor)
             service = by_name.get(actor)
             if service is not None and not service.up:  # its last metrics are stale: say so instead
                 t.add_row(actor, service.state())
@@ -315,19 +306,19 @@ class Topology:
         subs = [bus.subscribe(session, key, self.dashboard.on_message)
                 for key in (wire.metrics_wildcard(run), wire.episodes_wildcard(run), wire.eval_key(run))]
         self.services.append(start("recorder", ["recorder", "--config", config], logs))
-        if not self.wait_alive(up, wire.alive_key(run, "recorder", "0"), 60):
+        if not self.wait_alive(up, wire.alive_key(run, *wire.RECORDER), 60):
             self.console.print("[red]recorder did not come up; see its log")
             return self.shutdown(failed=True)
         if self.tensorboard:
-            self.services.append(start("tensorboard", ["tensorboard-writer", "--config", config, "--logdir",
+            self.services.append(start("tensorboard", ["tensorboard-writer", "--config", config, "--out",
                                                        str(Path(self.tensorboard) / run)], logs))
-            if not self.wait_alive(up, wire.alive_key(run, "tensorboard", "0"), 60):
+            if not self.wait_alive(up, wire.alive_key(run, *wire.TENSORBOARD_WRITER), 60):
                 self.console.print("[red]the TensorBoard writer did not come up; see its log")
                 return self.shutdown(failed=True)
         learner = start("learner", ["learner", "--config", config], logs)
         self.services.append(learner)
         for i in range(self.n_actors):
-            self.services.append(start(f"actor-{i}", ["actor", "--config", config, "--id", str(i)], logs))
+            self.services.append(start(wire.actor_service(str(i)), ["actor", "--config", config, "--id", str(i)], logs))
         restore_signals = stop_on_signals(self.on_interrupt)  # Ctrl-C or SIGTERM: the learner stops the run
         total = self.cfg.agent.resolve().train.total_steps
         failed = False
@@ -342,13 +333,13 @@ class Topology:
                         plain_at = time.monotonic()  # a log file gets a line now and then, not a redrawn table
                         live.console.print(self.dashboard.progress_line(total), soft_wrap=True, markup=False)
                     for s in self.services:  # crashed actors and the recorder come back, up to a limit
-                        if s.name.startswith("actor-") or s.name == "recorder":
+                        if wire.actor_of_service(s.name) is not None or s.name == "recorder":
                             event = supervise(s, time.monotonic(), logs)
                             if event:
                                 live.console.print(event)
                     live.update(self.dashboard.table(total, self.services))
                     # With no actor able to come back, or no router, training cannot go on: everything stops.
-                    actors = [s for s in self.services if s.name.startswith("actor-")]
+                    actors = [s for s in self.services if wire.actor_of_service(s.name) is not None]
                     router_down = any(s.name == "router" and s.proc.poll() is not None for s in self.services)
                     if router_down or all(s.dead for s in actors):
                         failed = True
@@ -392,13 +383,13 @@ class Topology:
         for s in others:
             if s.restart_at is not None or s.dead:
                 continue  # died, and its restart was never due: nothing left to stop
-            self.stop(s, grace=60)
+            stop_child(s.proc, grace_s=60)
         bad = {s.name: s.proc.returncode for s in others
                if s.proc.returncode != 0 and s.restart_at is None and not s.dead}
         for s in router:
             if s.proc.poll() is not None:
                 bad["router"] = s.proc.returncode  # it died before we stopped it
-            self.stop(s, grace=0)
+            stop_child(s.proc)
         restarted = {s.name: s.restarts for s in others if s.restarts}
         exits = {s.name: s.exits for s in others if s.exits}
         dead = [s.name for s in others if s.dead]
@@ -418,19 +409,6 @@ class Topology:
             return 1
         return 0
 
-    @staticmethod
-    def stop(s: Service, grace: float) -> None:
-        """Wait `grace` seconds for a clean exit, then SIGTERM, then SIGKILL."""
-        try:
-            s.proc.wait(timeout=grace) if grace else s.proc.send_signal(signal.SIGTERM)
-            s.proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            s.proc.send_signal(signal.SIGTERM)
-            try:
-                s.proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                s.proc.kill()
-                s.proc.wait()
 
 
 _EXCEPTION_LINE = re.compile(r"^([A-Za-z_][\w.]*(Error|Exception|Exit|Interrupt|Warning)|spf)\b:")

@@ -1,4 +1,5 @@
-"""How spf starts its child processes: in a session of their own, at a niceness, tied to their parent.
+"""How spf starts and stops its child processes (`spf up`'s services, `spf sweep`'s router and runs):
+in a session of their own, at a niceness, tied to their parent, their output appended to a log.
 
 Every service and sweep run is started with ``start_new_session=True`` so a Ctrl-C reaches only the
 supervisor, which then stops the rest in order. On Linux with scheduler autogroups
@@ -11,7 +12,9 @@ from __future__ import annotations
 
 import os
 import signal
+import subprocess
 import sys
+import time
 from pathlib import Path
 
 AUTOGROUP = Path("/proc/self/autogroup")
@@ -61,3 +64,31 @@ def child_setup(nice: int = 0, on_parent_death: signal.Signals | None = None):
         give_autogroup_my_niceness()
 
     return preexec
+
+
+def start_child(name: str, args: list[str], log_path: Path, *, env: dict[str, str] | None = None, nice: int = 0,
+                on_parent_death: signal.Signals | None = None) -> subprocess.Popen:
+    """Start ``spf <args>`` in a session of its own (a Ctrl-C reaches only the supervisor, which stops the rest
+    in order); its output is appended to ``log_path`` after a line naming the start, so a restart or a resumed
+    run keeps what the earlier attempts said. Plain tracebacks, so a death is one line `last_error_line` reads."""
+    with open(log_path, "ab") as log:
+        log.write(f"==== spf: start {name} {time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime())}\n".encode())
+        log.flush()
+        child_env = dict(os.environ if env is None else env, PYTHONUNBUFFERED="1", TYPER_STANDARD_TRACEBACK="1")
+        return subprocess.Popen(spf_command(*args), stdout=log, stderr=subprocess.STDOUT, env=child_env,
+                                start_new_session=True, preexec_fn=child_setup(nice, on_parent_death))
+
+
+def stop_child(proc: subprocess.Popen, grace_s: float = 0.0, term_s: float = 10.0) -> int:
+    """Wait ``grace_s`` for a clean exit (0: none), then SIGTERM and ``term_s``, then SIGKILL; the exit status."""
+    try:
+        if grace_s:
+            return proc.wait(timeout=grace_s)
+    except subprocess.TimeoutExpired:
+        pass
+    proc.send_signal(signal.SIGTERM)
+    try:
+        return proc.wait(timeout=term_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        return proc.wait()

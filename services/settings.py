@@ -26,6 +26,7 @@ from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, Settings
 from spf_core.config import Ablation, Algo, AuxKind, Preset, RunConfig, choices, deep_merge, make_config
 
 from services.protocol.bus import BusConfig
+from services.protocol.wire import actor_of_service
 
 
 class Section(BaseModel):
@@ -115,8 +116,8 @@ class ServiceConfig(BaseSettings):
 
     def actor_id(self) -> str:
         """The actor id: set, else taken from an ``actor-<id>`` login (one identity per actor), else the host name."""
-        if not self.actor.id and self.bus.user and self.bus.user.startswith("actor-"):
-            return self.bus.user.removeprefix("actor-")
+        if not self.actor.id and self.bus.user and actor_of_service(self.bus.user):
+            return actor_of_service(self.bus.user)
         return self.actor.id or "".join(c if c.isalnum() or c in "-_" else "-" for c in socket.gethostname())
 
     def actor_seed(self, actor_id: str) -> int:

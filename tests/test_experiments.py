@@ -31,11 +31,16 @@ from spf_core.checkpoint import load_checkpoint
 ENV = "InvertedPendulum-v5"
 STEPS = 1600
 SWEEP_ARGS = ["--env", ENV, "--algo", "sac", "--aux", "raw,ofe", "--seeds", "0", "--steps", str(STEPS),
-              "--preset", "small", "--actors", "1", "--parallel", "1", "--tensorboard", "--checkpoint-every", "100",
+              "--preset", "small", "--actors", "1", "--parallel", "1", "--checkpoint-every", "100",
               "--progress-every", "2",
               "--set", "train.warmup_steps=400", "--set", "train.pretrain_updates=50", "--set", "sac.utd=0.5",
               "--set", "train.eval_interval=400", "--set", "train.eval_episodes=2"]
 RAW, OFE = run_id_for(ENV, "sac", "raw", 0), run_id_for(ENV, "sac", "ofe", 0)
+
+
+def sweep_args(out: Path) -> list[str]:
+    """The test sweep's flags: in ``out``, with live TensorBoard files in <out>/tensorboard/<run>/."""
+    return [*SWEEP_ARGS, "--out", str(out), "--tensorboard", str(out / "tensorboard")]
 
 
 def spf_process(*args: str, timeout: float = 120, **kwargs) -> subprocess.CompletedProcess:
@@ -46,7 +51,7 @@ def spf_process(*args: str, timeout: float = 120, **kwargs) -> subprocess.Comple
 
 # ---- a launcher that fails fast and says why ------------------------------------------------------------------
 def test_unknown_env_id_names_the_closest_registered_ids_and_starts_nothing(tmp_path):
-    proc = spf_process("up", "--env", "Hoper-v5", "--run-dir", tmp_path / "runs", "--run-id", "typo")
+    proc = spf_process("up", "--env", "Hoper-v5", "--out", tmp_path / "runs", "--run-id", "typo")
     assert proc.returncode == 2
     assert "unknown env id 'Hoper-v5'; closest registered ids: Hopper-v5" in proc.stderr
     assert "nothing was started" in proc.stderr
@@ -78,7 +83,7 @@ def test_up_prints_a_failed_services_reason_beside_its_exit_code(tmp_path):
     checkpoint.parent.mkdir(parents=True)
     checkpoint.write_bytes(b"not a checkpoint")
     proc = spf_process("up", "--env", "Pendulum-v1", "--algo", "sac", "--aux", "raw", "--steps", "600", "--actors", "1",
-                       "--run-id", "broken", "--run-dir", tmp_path, "--resume", timeout=180)
+                       "--run-id", "broken", "--out", tmp_path, "--resume", timeout=180)
     assert proc.returncode == 1
     out = " ".join(proc.stdout.split())  # rich wraps long lines
     assert "learner exited 1: ValueError: refusing checkpoint" in out, proc.stdout
@@ -176,7 +181,7 @@ def sweep(tmp_path_factory):
     env = {k: v for k, v in os.environ.items() if not k.startswith("SPF_")}
     first_log = out.parent / "first.log"
     with open(first_log, "w") as log:
-        proc = subprocess.Popen([sys.executable, "-m", "services.cli", "sweep", *SWEEP_ARGS, "--out", str(out)],
+        proc = subprocess.Popen([sys.executable, "-m", "services.cli", "sweep", *sweep_args(out)],
                                 stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True)
     ckpt = out / OFE / "checkpoints" / "latest.pt"
     try:
@@ -193,7 +198,7 @@ def sweep(tmp_path_factory):
             proc.kill()
     killed_at = load_checkpoint(ckpt)["extra"]["env_steps"]
     raw_files = sorted((out / RAW).glob("*.mcap"))
-    second = spf_process("sweep", *SWEEP_ARGS, "--out", out, timeout=400)
+    second = spf_process("sweep", *sweep_args(out), timeout=400)
     return {"out": out, "first_code": first_code, "first_log": first_log.read_text(), "killed_at": killed_at,
             "raw_files_before": raw_files, "second": second}
 
@@ -232,8 +237,8 @@ def test_a_sweep_without_a_terminal_prints_progress_lines_and_resumed_logs_keep_
     lines = [line for line in sweep["first_log"].splitlines() if " updates/s eval " in line]
     assert any(line.startswith(OFE) and "/1,600 (" in line and "ETA" in line for line in lines), sweep["first_log"][-3000:]
     learner_log = (sweep["out"] / OFE / "logs" / "learner.log").read_text()
-    assert learner_log.count("==== spf up: start learner") == 2, learner_log[:2000]  # the killed attempt's log is kept
-    assert "learner: resumed" in learner_log.split("==== spf up: start learner")[2]
+    assert learner_log.count("==== spf: start learner") == 2, learner_log[:2000]  # the killed attempt's log is kept
+    assert "learner: resumed" in learner_log.split("==== spf: start learner")[2]
 
 
 @pytest.mark.slow
@@ -271,7 +276,7 @@ def test_a_sweep_resumed_with_other_code_is_refused_naming_both(sweep, tmp_path)
     spec["code"].update(commit="0" * 40, dirty=False, diff_sha256=None)
     (out / "sweep.json").write_text(json.dumps(spec))
     (out / OFE / DONE_MARKER).unlink()  # a run left to resume
-    refused = spf_process("sweep", *SWEEP_ARGS, "--out", out)
+    refused = spf_process("sweep", *sweep_args(out))
     assert refused.returncode == 2 and "started with code 000000000000, this is" in refused.stderr, refused.stderr
     assert "--allow-code-change" in refused.stderr
     report = spf_process("sweep", "report", out, "-o", out / "report")  # the unfinished run is no variant result
@@ -296,7 +301,9 @@ def test_the_sweep_report_is_made_from_the_recordings(sweep):
     for run, label in ((RAW, "SAC-RAW"), (OFE, "SAC-OFE")):
         evals = sorted(e for p in (out / run).glob("*.mcap") for e in evals_in(p))
         assert evals[-1][0] == STEPS
-        by_step = dict((step, np.mean(returns)) for step, returns in evals)
+        by_step = {}  # a step evaluated before a kill and again after the resume: the later file's counts
+        for path in sorted((out / run).glob("*.mcap")):  # <run>-<start time>.mcap: in start order
+            by_step.update((step, np.mean(returns)) for step, returns in evals_in(path))
         final = np.mean([by_step[step] for step in sorted(by_step)[-3:]])  # the last 3 evaluations
         assert float(runs[run]["final_return"]) == pytest.approx(final, abs=1e-3)
         assert float(variants[label]["final_return_mean"]) == pytest.approx(final, abs=1e-3)
@@ -361,7 +368,7 @@ def assert_same_scalars(tb: dict, recorded: dict, *, unstepped_order_free: bool 
 @pytest.mark.slow
 def test_export_tensorboard_holds_every_recorded_scalar_at_its_global_step(sweep, tmp_path):
     mcaps = sorted((sweep["out"] / OFE).glob("*.mcap"))  # two files of one run: merged
-    proc = spf_process("export", "tensorboard", *mcaps, "--logdir", tmp_path)
+    proc = spf_process("export", "tensorboard", *mcaps, "--out", tmp_path)
     assert proc.returncode == 0, proc.stderr
     tb = tensorboard_scalars(tmp_path / OFE)
     assert {"learner/critic_loss", "actor-0/steps_per_s", "episodes/0/return", "eval/mean_return"} <= set(tb)

@@ -53,7 +53,7 @@ def record_run(tmp_path_factory, run_id: str, seed: int) -> RecordedRun:
     base = tmp_path_factory.mktemp("offline-run")
     env = {k: v for k, v in os.environ.items() if not k.startswith("SPF_")}
     cmd = [sys.executable, "-m", "services.cli", "up", "--env", "Pendulum-v1", "--algo", "sac", "--aux", "spf",
-           "--preset", "small", "--steps", str(RUN_STEPS), "--actors", "2", "--run-id", run_id, "--run-dir", str(base),
+           "--preset", "small", "--steps", str(RUN_STEPS), "--actors", "2", "--run-id", run_id, "--out", str(base),
            "--seed", str(seed), "--set", "train.warmup_steps=400", "--set", "train.eval_interval=600",
            "--set", "train.eval_episodes=1", "--set", "train.pretrain_updates=50", "--set", "sac.utd=0.5"]
     done = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=180)

@@ -21,7 +21,7 @@ def spf(*args, timeout=300):
 def recorded_run(tmp_path_factory):
     base = tmp_path_factory.mktemp("repro")
     proc = spf("up", "--env", "Pendulum-v1", "--algo", "sac", "--aux", "spf", "--steps", "1600", "--actors", "2",
-               "--run-id", "repro", "--run-dir", str(base), "--set", "train.warmup_steps=600",
+               "--run-id", "repro", "--out", str(base), "--set", "train.warmup_steps=600",
                "--set", "train.pretrain_updates=50", "--set", "train.eval_interval=800", "--set", "train.eval_episodes=1", "--set", "sac.utd=0.5")
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
     (mcap,) = (base / "repro").glob("*.mcap")
@@ -135,7 +135,7 @@ def test_a_recording_with_refused_and_spoofed_batches_reproduces_identically(rec
 
 def test_distributed_ppo_assembles_epochs_from_two_actors_and_reproduces(tmp_path):
     proc = spf("up", "--env", "InvertedPendulum-v5", "--algo", "ppo", "--aux", "spf", "--steps", "2500", "--actors", "2",
-               "--run-id", "ppo", "--run-dir", str(tmp_path), "--set", "train.warmup_steps=1000",
+               "--run-id", "ppo", "--out", str(tmp_path), "--set", "train.warmup_steps=1000",
                "--set", "train.pretrain_updates=20", "--set", "ppo.rollout_steps=500", "--set", "train.eval_interval=1250",
                "--set", "train.eval_episodes=2")
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]

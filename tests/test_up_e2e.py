@@ -20,7 +20,7 @@ STEPS = 2400
 def run(tmp_path_factory):
     run_dir = tmp_path_factory.mktemp("up")
     cmd = [sys.executable, "-m", "services.cli", "up", "--env", "Pendulum-v1", "--algo", "sac", "--aux", "spf",
-           "--preset", "small", "--steps", str(STEPS), "--actors", "2", "--run-id", "e2e", "--run-dir", str(run_dir),
+           "--preset", "small", "--steps", str(STEPS), "--actors", "2", "--run-id", "e2e", "--out", str(run_dir),
            "--set", "train.warmup_steps=800", "--set", "train.eval_interval=1200", "--set", "train.eval_episodes=2",
            # gamma 0.97: 200-step Pendulum episodes then hold rows whose future is 95% inside the episode
            "--set", "aux.gamma=0.97", "--set", "sac.utd=0.5"]  # plumbing, not learning: half the updates

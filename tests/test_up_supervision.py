@@ -39,7 +39,7 @@ class SpfUp:
         self.run_dir, self.run_id = run_dir, run_id
         cmd = [sys.executable, "-m", "services.cli", "up", "--env", "Pendulum-v1", "--algo", "sac", "--aux", "raw",
                "--preset", "small", "--steps", str(steps), "--actors", str(actors), "--run-id", run_id,
-               "--run-dir", str(run_dir), "--set", f"train.warmup_steps={steps // 5}", "--set",
+               "--out", str(run_dir), "--set", f"train.warmup_steps={steps // 5}", "--set",
                f"train.eval_interval={steps}", "--set", "train.eval_episodes=1", *extra]
         env = dict(os.environ, OMP_NUM_THREADS="1", COLUMNS="200")
         self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)

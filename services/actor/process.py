@@ -206,8 +206,8 @@ class Actor:
         subs = [bus.subscribe(session, wire.credits_key(run, lane.id), self.on_credits) for lane in self.lanes]
         subs += [bus.subscribe(session, wire.weights_key(run), self.on_weights),
                  bus.subscribe(session, wire.control_key(run), self.on_control),
-                 bus.watch_alive(session, wire.alive_key(run, "learner", "learner"), self.on_learner_alive)]
-        tokens = [bus.declare_alive(session, wire.alive_key(run, "actor", lane.id)) for lane in self.lanes]
+                 bus.watch_alive(session, wire.alive_key(run, *wire.LEARNER), self.on_learner_alive)]
+        tokens = [bus.declare_alive(session, wire.alive_key(run, wire.ACTOR_ROLE, lane.id)) for lane in self.lanes]
         try:
             latest = bus.fetch_latest(session, wire.weights_key(run), timeout=2.0)
             if latest is not None:
@@ -236,7 +236,7 @@ class Actor:
         """Step the envs and send batches until stopped, as each lane's credit state allows."""
         for lane in self.lanes:
             lane.open(session)
-        metrics = ActorMetrics(self, bus.data_publisher(session, wire.metrics_key(self.run_id, f"actor-{self.id}")))
+        metrics = ActorMetrics(self, bus.data_publisher(session, wire.metrics_key(self.run_id, wire.actor_service(self.id))))
         waiting_since = time.monotonic()
         try:
             while not self.stop.is_set():

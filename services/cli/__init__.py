@@ -15,6 +15,16 @@ import typer  # noqa: E402
 from . import offline, services  # noqa: E402
 from .experiments import register as register_experiment_commands  # noqa: E402
 
+_value_placeholder = typer.core.TyperOption.display_type_rich
+
+
+def _no_placeholder_for_switches(self, ctx):
+    """typer labels every switch ``<bool>`` in --help, as if it took a value; a switch takes none."""
+    return None if self.is_flag else _value_placeholder(self, ctx)
+
+
+typer.core.TyperOption.display_type_rich = _no_placeholder_for_switches
+
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="SPF: distributed RL with Fourier state-sequence representations.")
 

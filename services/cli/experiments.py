@@ -2,13 +2,15 @@
 
     spf sweep --env Hopper-v5 --algo sac --aux raw,ofe,spf --seeds 0-2 --steps 200000 --parallel 2 --out runs/hopper
     spf sweep report runs/hopper [-o docs/results]
-    spf export tensorboard RUN.mcap... --logdir tb/        spf export csv RUN.mcap... -o csv/
+    spf export tensorboard RUN.mcap... -o tb/              spf export csv RUN.mcap... -o csv/
     spf video --checkpoint latest.pt -o hopper.mp4          spf video RUN.mcap --version latest -o hopper.mp4
-    spf tensorboard-writer --config service.json --logdir DIR     (what `spf up --tensorboard DIR` starts)
+    spf tensorboard-writer --config service.json -o DIR          (what `spf up --tensorboard DIR` starts)
 
 `register(app)` adds them to the main app; heavy imports happen inside the commands.
 """
 from __future__ import annotations
+
+import os
 
 import sys
 from pathlib import Path
@@ -18,7 +20,7 @@ import typer
 
 from services.exit_codes import ExitCode
 
-from .options import fail
+from .options import fail, require_inputs
 
 sweep_app = typer.Typer(help="Variants x seeds through `spf up`, resumable, with a live table; `report` for the results.")
 export_app = typer.Typer(no_args_is_help=True, help="Recordings to TensorBoard event files or CSV tables.")
@@ -46,7 +48,7 @@ def sweep(ctx: typer.Context,
           parallel: int = typer.Option(1, "--parallel", min=1, help="Runs at once."),
           name: Optional[str] = typer.Option(None, "--name", help="The sweep's name: its folder is "
                                              "$XDG_DATA_HOME/spf/sweeps/<name> (default <env>-<algo>)."),
-          out: Optional[Path] = typer.Option(None, "--out", help="Folder of the sweep instead (<out>/<run>/ per run)."),
+          out: Optional[Path] = typer.Option(None, "--out", "-o", help="Folder of the sweep instead (<out>/<run>/ per run)."),
           nice: int = typer.Option(0, "--nice", min=0, max=19, help="Run every child process at this niceness."),
           allow_code_change: bool = typer.Option(False, "--allow-code-change",
                                                  help="Resume runs begun with other code (the report marks them mixed)."),
@@ -54,7 +56,7 @@ def sweep(ctx: typer.Context,
                                                help="Without a terminal: a progress line per running run this often (s)."),
           set_: list[str] = typer.Option([], "--set", help="Override for every run: section.field=value (repeatable)."),
           ablation: list[str] = typer.Option([], "--ablation", help="Ablation for every run (repeatable)."),
-          tensorboard: bool = typer.Option(False, "--tensorboard", help="Live TensorBoard event files in <out>/tensorboard/<run>/."),
+          tensorboard: Optional[Path] = typer.Option(None, "--tensorboard", help="Also write every run's TensorBoard event files to DIR/<run-id>/, live (as spf up --tensorboard DIR)."),
           checkpoint_every: Optional[int] = typer.Option(None, "--checkpoint-every", min=1,
                                                          help="Learner checkpoints every this many updates (default 5000): "
                                                               "how much an interrupted run can lose.")) -> None:
@@ -68,7 +70,7 @@ def sweep(ctx: typer.Context,
     try:
         spec = sweeps.SweepSpec(env, sweeps.parse_list(algo, "algo"), sweeps.parse_list(aux, "aux"),
                                 sweeps.parse_seeds(seeds), steps, preset, actors, parallel, list(set_), list(ablation),
-                                tensorboard, checkpoint_every, nice)
+                                str(tensorboard.resolve()) if tensorboard else None, checkpoint_every, nice)
         name = name or (out.name if out else sweeps.default_name(spec))
         out = out or sweeps.sweep_folder(name)
     except ValueError as error:
@@ -100,6 +102,8 @@ def sweep_status(sweep: str = typer.Argument(..., help="A sweep's name or folder
 
     folder = Path(sweep)
     if not folder.is_dir():
+        if os.sep in sweep:  # a folder, not a name
+            require_inputs(folder)
         try:
             folder = sweeps.sweep_folder(sweep)
         except ValueError as error:
@@ -124,6 +128,7 @@ def sweep_status(sweep: str = typer.Argument(..., help="A sweep's name or folder
 def sweep_report(folder: Path = typer.Argument(..., help="A sweep's --out folder (or a folder of recordings)."),
                  dest: Optional[Path] = typer.Option(None, "--out", "-o", help="Where to write (default: the folder).")) -> None:
     """results.md + results.csv (per variant), runs.csv, curves/<run>.csv and curves.png, from the recordings alone."""
+    require_inputs(folder)
     _report(folder, dest)
 
 
@@ -142,8 +147,9 @@ def _report(folder: Path, dest: Optional[Path]) -> None:
 # ---- export ------------------------------------------------------------------------------------------------------
 @export_app.command("tensorboard")
 def export_tensorboard(paths: list[Path] = typer.Argument(..., help="Recordings (files of one run are merged)."),
-                       logdir: Path = typer.Option(..., "--logdir", help="TensorBoard log dir: <logdir>/<run>/ per run.")) -> None:
+                       logdir: Path = typer.Option(..., "--out", "-o", help="Folder (TensorBoard's log dir): <out>/<run>/ per run.")) -> None:
     """Every metrics, episode and eval stream as TensorBoard scalars (<service>/<name>, step = global env steps)."""
+    require_inputs(paths)
     from services.experiments import export
 
     try:
@@ -159,6 +165,7 @@ def export_tensorboard(paths: list[Path] = typer.Argument(..., help="Recordings 
 def export_csv(paths: list[Path] = typer.Argument(..., help="Recordings (files of one run are merged)."),
                out: Path = typer.Option(..., "--out", "-o", help="Folder: <out>/<run>/<group>.csv per run.")) -> None:
     """Every metrics, episode and eval stream as CSV: one file per service, columns wall_s, global_env_steps, values."""
+    require_inputs(paths)
     from services.experiments import export
 
     try:
@@ -182,6 +189,7 @@ def video(path: Optional[Path] = typer.Argument(None, help="A recording holding 
           height: int = typer.Option(320, "--height", min=16, help="Frame height (pixels)."),
           still: Optional[Path] = typer.Option(None, "--still", help="Also save the first episode's last frame as PNG.")) -> None:
     """Render deterministic episodes of a policy headless (MuJoCo offscreen) to an MP4 with the return drawn on it."""
+    require_inputs(path, checkpoint)
     from services.experiments.video import use_offscreen_gl
 
     use_offscreen_gl()  # before anything imports mujoco
@@ -214,7 +222,7 @@ def video(path: Optional[Path] = typer.Argument(None, help="A recording holding 
 def tensorboard_writer(config: Optional[str] = typer.Option(None, "--config", help="Service config file (as spf up writes)."),
                        run_id: Optional[str] = typer.Option(None, "--run-id", help="Run id."),
                        connect: list[str] = typer.Option([], "--connect", help="Zenoh endpoint to connect to (repeatable)."),
-                       logdir: Path = typer.Option(..., "--logdir", help="Event files go here.")) -> None:
+                       logdir: Path = typer.Option(..., "--out", "-o", help="Folder: event files go here.")) -> None:
     """Write a live run's metrics, episodes and evaluations as TensorBoard scalars until the run stops."""
     import logging
 

@@ -22,7 +22,7 @@ import typer
 
 from services.exit_codes import ExitCode
 
-from .options import AUX_HELP, SET_HELP, fail
+from .options import AUX_HELP, SET_HELP, fail, require_inputs
 
 # Options that take several values (`--dims 0 1 2 3`, `--topics a b`) collect the values that follow them;
 # click only knows fixed arity, so the extra tokens are picked up from the context.
@@ -79,6 +79,7 @@ def replay(ctx: typer.Context,
            wait_subscriber: bool = typer.Option(False, "--wait-subscriber", help="Before a key's first message, wait for a subscriber to match it."),
            wait_timeout: float = typer.Option(5.0, "--wait-timeout", help="Seconds --wait-subscriber waits per key.")) -> None:
     """Re-publish a recording's wire messages on the Zenoh bus: same keys, identical bytes, log-time order."""
+    require_inputs(path)
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
@@ -144,6 +145,7 @@ def learn_offline(path: Path = typer.Argument(..., help="A recording with transi
                   eval_episodes: int = typer.Option(0, "--eval-episodes", min=0, help="Evaluate the result on this many episodes."),
                   seed: Optional[int] = typer.Option(None, "--seed", help="Evaluation env seed (default: the learner's).")) -> None:
     """Train a fresh agent in-process on a recording's transitions (no env stepping), save a checkpoint."""
+    require_inputs(path)
     from rich.console import Console
 
     from services.offline import evaluate, learn
@@ -185,6 +187,7 @@ def eval_policy(path: Optional[Path] = typer.Argument(None, help="A recording ho
                 episodes: int = typer.Option(10, "--episodes", min=1, help="Episodes to run."),
                 seed: Optional[int] = typer.Option(None, "--seed", help="First env seed (default: the learner's evaluation seed, run seed + EVAL_SEED_OFFSET).")) -> None:
     """Evaluate a recorded policy version or a checkpoint with the deterministic policy."""
+    require_inputs(path, checkpoint)
     from services.offline import evaluate
     from services.recording.reader import open_recording
 
@@ -218,6 +221,7 @@ def _format_eval(summary) -> str:
 def recover(broken: Path = typer.Argument(..., help="An MCAP file whose writer was killed."),
             out: Optional[Path] = typer.Option(None, "--out", "-o", help="Output file (default: BROKEN.recovered.mcap).")) -> None:
     """Rewrite a torn recording into a valid MCAP file with every complete chunk."""
+    require_inputs(broken)
     from rich.console import Console
     from rich.table import Table
 
@@ -250,6 +254,7 @@ def plot_curves(paths: list[Path] = typer.Argument(..., help="Recordings; runs o
                                                      "evaluation return, e.g. future_cos_edge, future_mag_ratio, "
                                                      "aux_loss.")) -> None:
     """Learning curves: evaluation return vs global env steps, mean over seeds with a min-max band."""
+    require_inputs(paths)
     from services.offline import plots
 
     try:
@@ -268,6 +273,7 @@ def plot_recovered(ctx: typer.Context,
                    seed: Optional[int] = typer.Option(None, "--seed", help="Env seed (default: the learner's evaluation seed)."),
                    out: Path = typer.Option(Path("recovered.png"), "--out", "-o", help="PNG to write.")) -> None:
     """True states vs states recovered from the SPF prediction k = 1..5 steps earlier (inverse DTFT)."""
+    require_inputs(checkpoint)
     from services.offline import plots
 
     dims = extra_values(ctx, dims, int, "--dims")
@@ -287,6 +293,7 @@ def plot_dtft(ctx: typer.Context,
               seed: Optional[int] = typer.Option(None, "--seed", help="Env seed (default: the learner's evaluation seed)."),
               out: Path = typer.Option(Path("dtft.png"), "--out", "-o", help="PNG to write.")) -> None:
     """True discounted DTFT of an episode's last states vs the SPF prediction at that step (magnitudes)."""
+    require_inputs(checkpoint)
     from services.offline import plots
 
     dims = extra_values(ctx, dims, int, "--dims")
@@ -300,8 +307,9 @@ def plot_dtft(ctx: typer.Context,
 @app.command("reproduce")
 def reproduce(path: str = typer.Argument(..., help="An MCAP file of a whole run (recorder started before the learner)."),
               checkpoint: Optional[str] = typer.Option(None, "--checkpoint", help="Also compare with this checkpoint's agent."),
-              out: Optional[str] = typer.Option(None, "--out", help="Save the reproduced agent as a checkpoint.")) -> None:
+              out: Optional[str] = typer.Option(None, "--out", "-o", help="Save the reproduced agent as a checkpoint (file).")) -> None:
     """Re-run the recorded learner offline from its trace; exit 0 only if the final weights are identical."""
+    require_inputs(path, checkpoint)
     from spf_core.checkpoint import save_checkpoint
 
     from services.offline.reproduce import ReproduceError, checkpoint_hash

@@ -1,6 +1,8 @@
 """Options shared by several `spf` commands; the lists of choices come from the config's Literal types."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import typer
 
 from spf_core.config import Ablation, Algo, AuxKind, Preset, choices
@@ -52,3 +54,12 @@ def fail(message: str, code: int = ExitCode.BAD_CONFIG) -> typer.Exit:
     typer.echo(f"spf: {message}", err=True)
     return typer.Exit(int(code))
 
+
+
+def require_inputs(*paths: str | Path | list | None) -> None:
+    """Exit UNREADABLE_INPUT (6), naming it, if an input file or folder given does not exist: every command
+    that reads files says so the same way (None: the input was not given)."""
+    for path in paths:
+        for p in path if isinstance(path, list) else [path]:
+            if p is not None and not Path(p).exists():
+                raise fail(f"{p} does not exist", code=ExitCode.UNREADABLE_INPUT)

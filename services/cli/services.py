@@ -55,7 +55,7 @@ def check_env_or_exit(env_id: str) -> None:
 def local(env: str = EnvOpt, algo: str = AlgoOpt, aux: str = AuxOpt, preset: str = PresetOpt,
           steps: Optional[int] = StepsOpt, seed: int = SeedOpt, device: str = DeviceOpt,
           ablation: list[str] = AblationOpt, set_: list[str] = SetOpt,
-          json_out: Optional[str] = typer.Option(None, "--json", help="Write the evaluation history to this file.")) -> None:
+          json_out: Optional[str] = typer.Option(None, "--out", "-o", help="Write the evaluation history to this JSON file.")) -> None:
     """Train in one process (no transport): the reference the distributed system is measured against."""
     from rich.console import Console
 
@@ -172,7 +172,7 @@ def actor(config: Optional[str] = ConfigOpt, run_id: Optional[str] = RunIdOpt, c
 @app.command()
 def recorder(config: Optional[str] = ConfigOpt, run_id: Optional[str] = RunIdOpt, connect: list[str] = ConnectOpt,
              listen: list[str] = ListenOpt, mode: Optional[str] = ModeOpt,
-             log_dir: Optional[str] = typer.Option(None, "--log-dir", help="Directory for the MCAP files.")) -> None:
+             log_dir: Optional[str] = typer.Option(None, "--out", "-o", help="Folder for the MCAP files.")) -> None:
     """The recorder: writes every stream of the run to one MCAP file."""
     flags = service_flags(run_id, connect, listen, mode, None, None, None, None, None, None, None, [], [])
     if log_dir is not None:
@@ -199,7 +199,7 @@ def router(listen: list[str] = typer.Option([], "--listen", help="Endpoints to l
 def credentials(actors: int = typer.Option(0, "--actors", min=0, help="Actor ids 0 .. N-1 (what `spf up` and compose use)."),
                 ids: list[str] = typer.Option([], "--id", help="An actor id (repeatable), in addition to --actors, "
                                                                "e.g. an actor on another machine."),
-                out: str = typer.Option("deploy", "--out", help="Folder for the files written."),
+                out: str = typer.Option("deploy", "--out", "-o", help="Folder for the files written."),
                 listen: str = typer.Option("tcp/0.0.0.0:7447", "--listen", help="The router's listen endpoint."),
                 force: bool = typer.Option(False, "--force", help="Overwrite an existing credentials.txt."),
                 envs_per_actor: int = typer.Option(1, "--envs-per-actor", min=1, max=256,
@@ -271,8 +271,8 @@ def up(config: Optional[str] = ConfigOpt, run_id: Optional[str] = RunIdOpt, env:
        actors: int = typer.Option(2, "--actors", min=1, help="Number of actor processes."),
        envs_per_actor: Optional[int] = typer.Option(None, "--envs-per-actor", min=1,
                                                     help="Envs each actor steps together (default 1)."),
-       run_dir: str = typer.Option("runs", "--run-dir", help="Logs, MCAP files and checkpoints go under <run-dir>/<run-id>/."),
-       resume: bool = typer.Option(False, "--resume", help="The learner continues from <run-dir>/<run-id>/checkpoints/latest.pt."),
+       run_dir: str = typer.Option("runs", "--out", "-o", help="Folder: logs, MCAP files and checkpoints go under <out>/<run-id>/."),
+       resume: bool = typer.Option(False, "--resume", help="The learner continues from <out>/<run-id>/checkpoints/latest.pt."),
        router: Optional[str] = typer.Option(None, "--router", help="Join this running Zenoh router (e.g. tcp/127.0.0.1:7447) "
                                             "instead of starting one; spf sweep shares one router between its runs."),
        listen: Optional[str] = typer.Option(None, "--listen", help="Endpoint of the router spf up starts, e.g. "

@@ -38,7 +38,7 @@ from services.experiments import stats
 from services.experiments.code_identity import code_identity, describe, same_code
 from services.launcher import format_duration, free_port, last_error_line, wait_port
 from services.offline.curves import variant_label
-from services.processes import child_setup, spf_command
+from services.processes import start_child, stop_child
 from services.protocol import bus, wire
 from services.recording import reader
 from services.recording.reader import inspect_mcap
@@ -114,7 +114,7 @@ class SweepSpec:
     parallel: int = 1
     sets: list[str] = field(default_factory=list)
     ablations: list[str] = field(default_factory=list)
-    tensorboard: bool = False
+    tensorboard: str | None = None  # live event files go to <tensorboard>/<run-id>/
     checkpoint_every: int | None = None
     nice: int = 0
 
@@ -193,9 +193,10 @@ def run_state(out: Path, run_id: str) -> str:
 
 
 def up_command(spec: SweepSpec, run: PlannedRun, out: Path, router: str, resume: bool) -> list[str]:
-    cmd = [*spf_command("up"), "--env", spec.env, "--algo", run.algo, "--aux", run.aux,
+    """The `spf` arguments of one run."""
+    cmd = ["up", "--env", spec.env, "--algo", run.algo, "--aux", run.aux,
            "--preset", spec.preset, "--seed", str(run.seed), "--actors", str(spec.actors), "--run-id", run.run_id,
-           "--run-dir", str(out), "--router", router]
+           "--out", str(out), "--router", router]
     if spec.steps is not None:
         cmd += ["--steps", str(spec.steps)]
     for text in spec.sets:
@@ -205,7 +206,7 @@ def up_command(spec: SweepSpec, run: PlannedRun, out: Path, router: str, resume:
     if resume:
         cmd.append("--resume")
     if spec.tensorboard:
-        cmd += ["--tensorboard", str(out / "tensorboard")]
+        cmd += ["--tensorboard", spec.tensorboard]
     return cmd
 
 
@@ -399,10 +400,8 @@ class Sweep:
             return 0
         port = free_port()
         endpoint = f"tcp/127.0.0.1:{port}"
-        router_log = open(self.out / "router.log", "ab")
-        router = subprocess.Popen(spf_command("router", "--listen", endpoint),
-                                  stdout=router_log, stderr=subprocess.STDOUT, start_new_session=True,
-                                  preexec_fn=child_setup(self.spec.nice, signal.SIGTERM))
+        router = start_child("router", ["router", "--listen", endpoint], self.out / "router.log", nice=self.spec.nice,
+                             on_parent_death=signal.SIGTERM)
         restore_signals = stop_on_signals(self.on_signal)
         try:
             if not wait_port(port, 30):
@@ -418,13 +417,7 @@ class Sweep:
                 session.close()
         finally:
             restore_signals()
-            router.send_signal(signal.SIGTERM)
-            try:
-                router.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                router.kill()
-                router.wait()
-            router_log.close()
+            stop_child(router)
         if self.stopping:
             return 130
         return 1 if self.failed else 0
@@ -481,17 +474,12 @@ class Sweep:
                     path.rename(folder / "abandoned" / path.name)
         folder.mkdir(parents=True, exist_ok=True)
         log_path = folder / "up.log"
-        with open(log_path, "ab") as log:
-            log.write(f"\n==== spf sweep: {'resume' if state == 'resume' else 'start'} {time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime())}\n".encode())
         record_code(folder, self.code)
-        log = open(log_path, "ab")
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        env = dict(os.environ)
         if self.spec.checkpoint_every is not None:
             env["SPF_LEARNER__CHECKPOINT_EVERY"] = str(self.spec.checkpoint_every)
-        proc = subprocess.Popen(up_command(self.spec, run, self.out, router, resume=state == "resume"),
-                                stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True,
-                                preexec_fn=child_setup(self.spec.nice, signal.SIGINT))  # a clean stop: it checkpoints
-        log.close()
+        proc = start_child(f"{run.run_id} ({state})", up_command(self.spec, run, self.out, router, resume=state == "resume"), log_path, env=env,
+                           nice=self.spec.nice, on_parent_death=signal.SIGINT)  # SIGINT: a clean stop, it checkpoints
         progress.status, progress.note = "starting", "resumed" if state == "resume" else ""
         self.console.print(f"{'resume' if state == 'resume' else 'start'} {run.run_id}", soft_wrap=True)
         return Running(run, proc, log_path, time.monotonic())
@@ -753,7 +741,7 @@ def write_report(folder: str | Path, dest: str | Path | None = None) -> Report:
 def results_markdown(folder: Path, summaries: list[VariantSummary], results: list[RunResult], figure: Path | None,
                      dest: Path, better: dict | None = None) -> str:
     with_stats = all(s.stats is not None for s in summaries)
-    lines = [f"Generated by `spf sweep report` from the recordings of {len(results)} runs in `{folder.name}`. "
+    lines = [f"Generated by `spf sweep report` from the recordings of {len(results)} runs in `{folder.resolve().name}`. "
              f"Final return of a run: the mean of its last {FINAL_EVALS} deterministic-policy evaluations by the "
              "learner (each the mean over its episodes); per variant the mean and min-max over seeds"
              + ("; mean and interquartile mean (IQM) with 95% stratified-bootstrap confidence intervals (rliable, "

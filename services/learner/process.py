@@ -168,7 +168,7 @@ class Learner:
             events, self._alive_events = self._alive_events, []
         for key, alive in events:
             try:
-                actor = wire.alive_id(key, "actor")
+                actor = wire.alive_id(key, wire.ACTOR_ROLE)
             except wire.WireError as error:  # a token such as alive/actor/1-$* names no actor
                 self.rejects.count(error, key)
                 continue
@@ -279,9 +279,9 @@ class Learner:
 
     def _run(self, session) -> int:
         inbox = bus.Inbox(session, wire.transitions_wildcard(self.run_id), capacity=8192)
-        self.actors_up = bus.Presence(session, wire.alive_wildcard(self.run_id, "actor"), self.on_alive)
+        self.actors_up = bus.Presence(session, wire.alive_wildcard(self.run_id, wire.ACTOR_ROLE), self.on_alive)
         control = bus.subscribe(session, wire.control_key(self.run_id), self.on_control)
-        token = bus.declare_alive(session, wire.alive_key(self.run_id, "learner", "learner"))
+        token = bus.declare_alive(session, wire.alive_key(self.run_id, *wire.LEARNER))
         self.out = Outbox(session, self.run_id)
         try:
             self.out.run_config(self.cfg.recorded())

@@ -19,7 +19,6 @@ import secrets
 
 from . import wire
 
-ACTOR_USER_PREFIX = "actor-"
 MAX_ENVS = 256  # actor.envs' bound
 ALL_MESSAGES = ("put", "delete", "declare_subscriber", "declare_queryable", "query", "reply",
                 "liveliness_token", "declare_liveliness_subscriber", "liveliness_query")
@@ -27,7 +26,7 @@ ALL_MESSAGES = ("put", "delete", "declare_subscriber", "declare_queryable", "que
 
 def actor_user(actor_id: str) -> str:
     """The login of actor ``actor_id`` (an actor started with only this user takes the id from it)."""
-    return ACTOR_USER_PREFIX + wire.validate_id(actor_id, "actor id")
+    return wire.actor_service(actor_id)
 
 
 def _ingress(rule_id: str, messages: list[str], keys: list[str]) -> dict:
@@ -50,8 +49,8 @@ def learner_rules() -> list[dict]:
                                   k("trace"), k("config")]),
         _ingress("subscribe", ["declare_subscriber"], [k("transitions", "*"), k("control")]),
         _ingress("answer", ["declare_queryable", "reply"], [k("weights"), k("config")]),
-        _ingress("alive", ["liveliness_token"], [k("alive", "learner", "learner")]),
-        _ingress("watch", ["declare_liveliness_subscriber", "liveliness_query"], [k("alive", "actor", "*")]),
+        _ingress("alive", ["liveliness_token"], [k("alive", *wire.LEARNER)]),
+        _ingress("watch", ["declare_liveliness_subscriber", "liveliness_query"], [k("alive", wire.ACTOR_ROLE, "*")]),
     ]
 
 
@@ -60,7 +59,7 @@ def recorder_rules() -> list[dict]:
     return [
         _ingress("subscribe", ["declare_subscriber"], [f"{wire.KEY_ROOT}/**"]),  # the only one that sees everything
         _ingress("put", ["put"], [k("metrics", "recorder")]),
-        _ingress("alive", ["liveliness_token"], [k("alive", "recorder", "*")]),
+        _ingress("alive", ["liveliness_token"], [k("alive", wire.RECORDER[0], "*")]),
         _ingress("query", ["query"], [k("config"), k("weights")]),
         # It waits for the others' tokens to go before closing its file, so their last messages are kept.
         _ingress("watch", ["declare_liveliness_subscriber", "liveliness_query"], [f"{wire.KEY_ROOT}/*/alive/**"]),
@@ -81,11 +80,11 @@ def actor_rules(actor_id: str, envs: int = 1) -> list[dict]:
         return [k(*stream, s) for s in env_streams(actor_id, envs)]
 
     return [
-        _ingress("put", ["put"], [*own("transitions"), *own("episodes"), k("metrics", ACTOR_USER_PREFIX + actor_id)]),
-        _ingress("alive", ["liveliness_token"], own("alive", "actor")),
+        _ingress("put", ["put"], [*own("transitions"), *own("episodes"), k("metrics", wire.actor_service(actor_id))]),
+        _ingress("alive", ["liveliness_token"], own("alive", wire.ACTOR_ROLE)),
         _ingress("subscribe", ["declare_subscriber"], [*own("credits"), k("weights"), k("control")]),
         _ingress("query", ["query"], [k("weights")]),
-        _ingress("watch", ["declare_liveliness_subscriber", "liveliness_query"], [k("alive", "learner", "learner")]),
+        _ingress("watch", ["declare_liveliness_subscriber", "liveliness_query"], [k("alive", *wire.LEARNER)]),
     ]
 
 

@@ -165,6 +165,25 @@ def alive_key(run: str, role: str, id: str) -> str:
     return f"{run_prefix(run)}/alive/{validate_id(role, 'role')}/{validate_id(id, 'id')}"
 
 
+# Who holds a liveliness token, as (role, id): one learner, one recorder and one TensorBoard writer per run;
+# actors as ("actor", <stream id>).
+LEARNER = ("learner", "learner")
+RECORDER = ("recorder", "0")
+TENSORBOARD_WRITER = ("tensorboard", "0")
+ACTOR_ROLE = "actor"
+ACTOR_SERVICE_PREFIX = "actor-"
+
+
+def actor_service(actor_id: str) -> str:
+    """``actor-<id>``: an actor as a service (its metrics key, its log file, its login)."""
+    return ACTOR_SERVICE_PREFIX + validate_id(actor_id, "actor id")
+
+
+def actor_of_service(name: str) -> str | None:
+    """The actor id of a service name ``actor-<id>`` (None for any other service)."""
+    return name.removeprefix(ACTOR_SERVICE_PREFIX) if name.startswith(ACTOR_SERVICE_PREFIX) else None
+
+
 def alive_wildcard(run: str, role: str | None = None) -> str:
     """``spf/<run>/alive/**`` (every service) or ``spf/<run>/alive/<role>/*`` (one role)."""
     if role is None:

@@ -55,7 +55,7 @@ def run_recorder(cfg: ServiceConfig) -> int:
             log.error("recorder: cannot record run %s: %s", run, exc)
             return ExitCode.RECORDING_UNWRITABLE
         control = bus.subscribe(session, wire.control_key(run), on_control)
-        own_key = wire.alive_key(run, "recorder", "0")
+        own_key = wire.alive_key(run, *wire.RECORDER)
         others = bus.Presence(session, wire.alive_wildcard(run))
         token = bus.declare_alive(session, own_key)
         config = bus.fetch_latest(session, wire.config_key(run), timeout=2.0)  # a learner already running
