@@ -45,6 +45,8 @@ GPU_OVERRIDE = REPO / "deploy" / "docker-compose.gpu.yml"
 ROUTER_CONFIG = REPO / "deploy" / "zenoh-router.json5"
 AUTH_ROUTER_CONFIG = REPO / "deploy" / "zenoh-router-auth.json5"
 AUTH_OVERRIDE = REPO / "deploy" / "docker-compose.auth.yml"
+TLS_ROUTER_CONFIG = REPO / "deploy" / "zenoh-router-tls.json5"
+TLS_OVERRIDE = REPO / "deploy" / "docker-compose.tls.yml"
 CREDENTIALS_EXAMPLE = REPO / "deploy" / "credentials.txt.example"
 SPF_SERVICES = ("learner", "actor", "recorder")
 TEST_STEPS = 1500
@@ -355,10 +357,16 @@ def report(services: list[Service]) -> str:
 # ---------------------------------------------------------------------------------------------
 
 
-def service_env(compose: dict, name: str, port: int, runs: Path, replica: int | None = None) -> dict[str, str]:
-    """The compose environment of `name`, as it would be inside its container, mapped onto this host."""
-    service = compose["services"][name]
-    env = environment(service)
+def service_env(compose: dict, name: str, port: int, runs: Path, replica: int | None = None,
+                override: dict | None = None, mounts: dict[str, Path] | None = None) -> dict[str, str]:
+    """The compose environment of `name` (with an override file's service merged over it, as compose merges
+    environments and volume lists), as it would be inside its container, mapped onto this host: /runs to
+    ``runs``, and each container path of ``mounts`` to its host folder."""
+    service = dict(compose["services"][name])
+    extra = (override or {}).get(name, {})
+    env = {**environment(service), **environment(extra)}
+    service["volumes"] = [*(service.get("volumes") or []), *(extra.get("volumes") or [])]
+    mounts = {"/runs": runs, **(mounts or {})}
     endpoints = []
     for endpoint in json.loads(env["SPF_BUS__CONNECT"]):
         protocol, host_port = endpoint.split("/", 1)
@@ -366,8 +374,9 @@ def service_env(compose: dict, name: str, port: int, runs: Path, replica: int | 
         endpoints.append(f"{protocol}/127.0.0.1:{port}")
     env["SPF_BUS__CONNECT"] = json.dumps(endpoints)
     for container, host in volumes(service).items():
-        assert Path(host) == Path("./runs") and container == "/runs", f"unexpected volume {host}:{container}"
-        env = {k: str(runs) + v[len(container):] if v == container or v.startswith(container + "/") else v
+        assert container in mounts, f"unexpected volume {host}:{container}"
+        assert container != "/runs" or Path(host) == Path("./runs"), f"unexpected volume {host}:{container}"
+        env = {k: str(mounts[container]) + v[len(container):] if v == container or v.startswith(container + "/") else v
                for k, v in env.items()}
     assert env["SPF_AGENT__ENV"] in TEST_ENVS, f"a test-sized run needs one of {TEST_ENVS}"
     env["SPF_AGENT__STEPS"] = str(TEST_STEPS)
@@ -484,3 +493,41 @@ def test_compose_topology_runs_under_the_auth_router_config(compose, tmp_path):
     run_id = environment(compose["services"]["learner"])["SPF_RUN_ID"]
     assert (runs / "checkpoints" / run_id / "latest.pt").is_file()
     assert "step budget reached at 1500 env steps" in learner.log.read_text()
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(240)
+def test_compose_topology_runs_over_mutual_tls(compose, tmp_path):
+    """deploy/docker-compose.tls.yml over deploy/zenoh-router-tls.json5: the router on tls/ requiring client
+    certificates, every service dialling tls/router:7447 with the certificate the override names, made here by
+    `spf credentials --tls`' own code for the host names compose uses; the run reaches its budget."""
+    from services.protocol import tls
+
+    port = free_port()
+    runs, logs, certs = tmp_path / "runs", tmp_path / "service-logs", tmp_path / "deploy-tls"
+    tls.write_tls(certs, ["learner", "recorder", "actor-0"], ["router", "127.0.0.1"])
+    override = load_compose(TLS_OVERRIDE)["services"]
+    assert volumes(override["router"])["/deploy/tls"] == "./deploy/tls"
+    router_tls = config_value(zenoh.Config.from_file(str(TLS_ROUTER_CONFIG)), "transport/link/tls")
+    assert router_tls["enable_mtls"] is True and router_tls["root_ca_certificate"] == "deploy/tls/ca.pem"
+    endpoint = f"tls/127.0.0.1:{port}"
+    config = router_config_on(tmp_path, endpoint, TLS_ROUTER_CONFIG, **{  # the container's /deploy/tls, here
+        f"transport__link__tls__{key}": str(certs / Path(value).name) for key, value in router_tls.items()
+        if isinstance(value, str)})
+    services: list[Service] = []
+    try:
+        router = start_service("router", [SPF, "router", "--listen", endpoint, "--config", str(config)], base_env(), logs)
+        services.append(router)
+        wait_for_port("127.0.0.1", port, 20, router)
+        for name, replica in (("recorder", None), ("learner", None), ("actor", 0)):
+            env = service_env(compose, name, port, runs, replica=replica, override=override, mounts={"/deploy/tls": certs})
+            assert json.loads(env["SPF_BUS__CONNECT"]) == [endpoint] and env["SPF_BUS__TLS_MTLS"] == "true"
+            services.append(start_service(name, [SPF, *compose["services"][name]["command"]], env, logs))
+        recorder, learner, actor = services[1:]
+        wait_exit([learner], timeout=150)
+        wait_exit([actor, recorder], timeout=30)
+        for service in (learner, actor, recorder):
+            assert service.proc.returncode == 0, f"{service.name} did not exit 0\n{report(services)}"
+    finally:
+        stop_all(services)
+    assert f"step budget reached at {TEST_STEPS} env steps" in learner.log.read_text()
