@@ -386,6 +386,16 @@ def service_env(compose: dict, name: str, port: int, runs: Path, replica: int | 
     return {**base_env(), **env}
 
 
+def run_to_the_end(services: list[Service]) -> Service:
+    """Wait for the learner of [router, recorder, learner, actor] to end the run, then the others; all exit 0."""
+    recorder, learner, actor = services[1:]
+    wait_exit([learner], timeout=150)
+    wait_exit([actor, recorder], timeout=30)
+    for service in (learner, actor, recorder):
+        assert service.proc.returncode == 0, f"{service.name} did not exit 0\n{report(services)}"
+    return learner
+
+
 def router_config_on(tmp_path: Path, endpoint: str, source: Path = ROUTER_CONFIG, **settings) -> Path:
     """A copy of a deploy/ router config with its listen endpoint (and `settings`) replaced."""
     config = zenoh.Config.from_file(str(source))
@@ -483,11 +493,7 @@ def test_compose_topology_runs_under_the_auth_router_config(compose, tmp_path):
             if replica is not None:  # one identity per actor: its id is its login's (actor-<id>)
                 env.pop("SPF_ACTOR__ID")
             services.append(start_service(name, [SPF, *compose["services"][base]["command"]], env, logs))
-        recorder, learner, actor = services[1:]
-        wait_exit([learner], timeout=150)
-        wait_exit([actor, recorder], timeout=30)
-        for service in (learner, actor, recorder):
-            assert service.proc.returncode == 0, f"{service.name} did not exit 0\n{report(services)}"
+        learner = run_to_the_end(services)
     finally:
         stop_all(services)
     run_id = environment(compose["services"]["learner"])["SPF_RUN_ID"]
@@ -523,11 +529,7 @@ def test_compose_topology_runs_over_mutual_tls(compose, tmp_path):
             env = service_env(compose, name, port, runs, replica=replica, override=override, mounts={"/deploy/tls": certs})
             assert json.loads(env["SPF_BUS__CONNECT"]) == [endpoint] and env["SPF_BUS__TLS_MTLS"] == "true"
             services.append(start_service(name, [SPF, *compose["services"][name]["command"]], env, logs))
-        recorder, learner, actor = services[1:]
-        wait_exit([learner], timeout=150)
-        wait_exit([actor, recorder], timeout=30)
-        for service in (learner, actor, recorder):
-            assert service.proc.returncode == 0, f"{service.name} did not exit 0\n{report(services)}"
+        learner = run_to_the_end(services)
     finally:
         stop_all(services)
     assert f"step budget reached at {TEST_STEPS} env steps" in learner.log.read_text()
