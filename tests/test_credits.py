@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from services.actor.credits import NO_GRANT, CreditState
-from services.learner.credits import Admission, CreditLedger, CreditPolicy
+from services.learner.credits import PROBATION_S, Admission, CreditLedger, CreditPolicy
 from services.protocol import wire
 
 RUN = "credits"
@@ -578,3 +578,31 @@ def test_a_retired_id_that_comes_back_continues_its_seqs():
 
 
 pytestmark = pytest.mark.quick  # sub-second unit tests: bash scripts/test.sh -m quick
+
+
+def test_at_the_budgets_end_a_ghosts_first_grant_lapses_soon_when_a_delivering_actor_waits():
+    """Silent tokens held the run's last steps for the whole lease (bench/attacks.py: a 3,000-step run stalled
+    10 s at 2,872 steps); at the end of the budget they now hold them for PROBATION_S only."""
+    ledger = CreditLedger(first_grant=64, lease_s=10.0, budget=1000)
+    ledger.set_alive("real", True)
+    ledger.grant(1000, now=0.0)
+    ledger.admit("real", batch("real", 0, 64), now=0.1)
+    ledger.set_alive("ghost", True)
+    ledger.grant(1000, now=0.2)  # the ghost's first grant; the real actor gets the rest of the budget
+    assert ledger.actors["ghost"].granted == 64 and ledger.actors["real"].granted == 936
+    ledger.admit("real", batch("real", 1, 872), now=0.5)  # the real actor spent all it holds and waits
+    ledger.grant(1000, now=0.5 + PROBATION_S / 2)
+    assert ledger.actors["ghost"].granted == 64  # within the probation: still held
+    ledger.grant(1000, now=0.2 + PROBATION_S + 0.1)
+    assert ledger.actors["ghost"].granted == 0 and ledger.actors["real"].granted == 1000 and ledger.lapsed == 1
+
+
+def test_a_first_grant_is_not_reclaimed_while_the_budget_has_room_or_nobody_waits():
+    ledger = CreditLedger(first_grant=64, lease_s=10.0, budget=10_000)
+    ledger.set_alive("real", True)
+    ledger.grant(1000, now=0.0)
+    ledger.admit("real", batch("real", 0, 64), now=0.1)
+    ledger.set_alive("slow-starter", True)
+    ledger.grant(1000, now=0.2)
+    ledger.grant(1000, now=5.0)  # budget has room: the new id keeps its first grant for the lease
+    assert ledger.actors["slow-starter"].granted == 64 and ledger.lapsed == 0

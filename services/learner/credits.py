@@ -19,8 +19,10 @@ the `wire.Credits` it returns. The rules:
   while the budget has room). A liveliness token that never delivers (a ghost) so costs at most
   one `first_grant`, for at most `lease_s`; and while the step `budget` has room, the unspent first
   grants of ids that have not delivered yet do not count against the pace limit, so ghosts do not
-  slow the actors that deliver (only near the end of the budget can they hold it back, by at most
-  `first_grant` each, for at most `lease_s`);
+  slow the actors that deliver; once every step of the budget is granted and an actor that delivers
+  waits for credit, the first grants of ids that never delivered lapse after `PROBATION_S` instead of
+  `lease_s` (they were all that held the run's last steps back; a late batch within one is still taken
+  while the budget has room);
 - free steps are split evenly; the remainder of a split goes round robin (the next split starts after
   the ids that got it), never by sort order, so no id is always the one left out;
 - a dead actor's unused grant is void (granted = received) and so is re-granted to the living; an id
@@ -68,6 +70,9 @@ class ActorBook:
     @property
     def outstanding(self) -> int:
         return self.granted - self.received
+
+
+PROBATION_S = 2.0  # at the budget's end: how long an id that never delivered may hold its first grant
 
 
 @dataclass(frozen=True)
@@ -227,6 +232,22 @@ class CreditLedger:
                     lapsed.append(actor)
         return lapsed
 
+    def reclaim_probation(self, now: float) -> list[str]:
+        """At the budget's end (all of it granted) with an actor that delivers waiting for credit, void the first
+        grants that ids which never delivered have held for ``PROBATION_S``; returns those ids."""
+        books = self.actors.values()
+        if self.budget is None or sum(b.granted for b in books) < self.budget:
+            return []
+        if not any(b.alive and b.accepted_at is not None and b.outstanding == 0 for b in books):
+            return []
+        lapsed = [a for a, b in self.actors.items() if b.accepted_at is None and b.outstanding > 0
+                  and b.lapsed_grant is None and b.granted_at is not None and now - b.granted_at > PROBATION_S]
+        for actor in lapsed:
+            b = self.actors[actor]
+            b.lapsed_grant, b.granted = b.granted, b.received
+            self.lapsed += 1
+        return lapsed
+
     def grant(self, limit: int, now: float = 0.0) -> bool:
         """Share what is left below ``limit`` among the actors the lease allows (the remainder goes round
         robin; a new id at most ``first_grant``). Lapses expired leases first.
@@ -235,6 +256,7 @@ class CreditLedger:
         """
         self.limit = limit
         self.expire_leases(now)
+        self.reclaim_probation(now)
         self.retire_idle(now)
         eligible = sorted(a for a, b in self.actors.items() if self.may_get_credit(b, now))
         if not eligible:
