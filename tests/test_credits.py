@@ -606,3 +606,20 @@ def test_a_first_grant_is_not_reclaimed_while_the_budget_has_room_or_nobody_wait
     ledger.grant(1000, now=0.2)
     ledger.grant(1000, now=5.0)  # budget has room: the new id keeps its first grant for the lease
     assert ledger.actors["slow-starter"].granted == 64 and ledger.lapsed == 0
+
+
+def test_a_starved_actors_late_batch_is_taken_though_its_lapsed_grant_went_to_the_others():
+    """Two nice-19 Hopper runs stalled for good: each actor held 8 steps through a lease (starved), its grant
+    lapsed and went to the other actor, and its late batch was refused because the pace window was full; the
+    actor, having sent all it held, then waited for credit that a lapsed id never gets."""
+    ledger = CreditLedger(first_grant=64, lease_s=10.0, budget=10_000)
+    for actor in ("a", "b"):
+        ledger.set_alive(actor, True)
+    ledger.grant(128, now=0.0)
+    ledger.admit("b", batch("b", 0, 64), now=1.0)
+    ledger.grant(128, now=11.0)  # a's grant lapses; its 64 steps go to b
+    assert ledger.actors["a"].lapsed_grant == 64 and ledger.actors["b"].granted == 128
+    assert ledger.admit("a", batch("a", 0, 64), now=12.0) is Admission.ACCEPTED  # late, within its old grant
+    ledger.admit("b", batch("b", 1, 64), now=12.0)
+    ledger.grant(256, now=12.0)
+    assert ledger.actors["a"].outstanding > 0  # credit again: the actor goes on

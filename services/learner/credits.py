@@ -184,7 +184,10 @@ class CreditLedger:
             self.implausible_seq += 1
             return Admission.IMPLAUSIBLE_SEQ
         if b.lapsed_grant is not None:  # a late batch within the lapsed grant: reinstated if the budget has room
-            if self.room(self.limit) - sum(o.granted for o in self.actors.values()) < b.lapsed_grant - b.granted:
+            # The budget, not the pace limit: the lapsed grant went to the others, so the pace window is full when
+            # a starved actor's late batch comes, and refusing it left that actor waiting for credit forever.
+            cap = self.budget if self.budget is not None else self.room(self.limit)
+            if cap - sum(o.granted for o in self.actors.values()) < b.lapsed_grant - b.granted:
                 b.rejected += 1
                 self.over_credit += 1
                 self.over_credit_steps += msg.n
