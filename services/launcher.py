@@ -410,7 +410,6 @@ class Topology:
         return 0
 
 
-
 _EXCEPTION_LINE = re.compile(r"^([A-Za-z_][\w.]*(Error|Exception|Exit|Interrupt|Warning)|spf)\b:")
 
 

@@ -116,8 +116,8 @@ class ServiceConfig(BaseSettings):
 
     def actor_id(self) -> str:
         """The actor id: set, else taken from an ``actor-<id>`` login (one identity per actor), else the host name."""
-        if not self.actor.id and self.bus.user and actor_of_service(self.bus.user):
-            return actor_of_service(self.bus.user)
+        if not self.actor.id and self.bus.user and (actor := actor_of_service(self.bus.user)):
+            return actor
         return self.actor.id or "".join(c if c.isalnum() or c in "-_" else "-" for c in socket.gethostname())
 
     def actor_seed(self, actor_id: str) -> int:

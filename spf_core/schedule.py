@@ -138,7 +138,11 @@ class TrainingSchedule:
         self.aux_debt += batch.n
 
     def published(self, version: int, rl_updates: int) -> None:
+        """Weights ``version`` went out after ``rl_updates``; versions already too old to train on are forgotten
+        (an unknown version counts as too old), so the table stays as small as the versions still young enough."""
         self.version_updates[version] = rl_updates
+        self.version_updates = {v: u for v, u in self.version_updates.items()
+                                if rl_updates - u <= self.max_policy_lag}
 
     def policy_lag(self, version: int, rl_updates: int) -> float:
         """PPO updates since weights ``version`` were published (unknown versions are infinitely old)."""

@@ -63,6 +63,17 @@ def test_ppo_keeps_fresh_batches_and_counts_stale_or_unknown_ones():
     assert s.policy_lag(3, rl_updates=8) == 3
 
 
+def test_the_version_table_forgets_versions_too_old_to_train_on():
+    """A run publishes weights thousands of times: the table keeps only versions a batch may still use."""
+    s = schedule("ppo", lag=2)
+    for version in range(1, 5001):
+        s.published(version, rl_updates=version)
+    assert sorted(s.version_updates) == [4998, 4999, 5000]
+    s.collected(Rows(0, 20, 4998), rl_updates=5000)  # lag 2: fresh
+    s.collected(Rows(1, 20, 4997), rl_updates=5000)  # lag 3, forgotten: stale as before
+    assert [m.seq for m in s.rollout] == [0] and s.stale == 1
+
+
 def test_ppo_aux_updates_are_due_per_full_block_from_the_current_rollout_and_the_rest_carries_over():
     s = schedule("ppo", warmup=0, aux=16)
     s.due(0, 0, 0, 10)

@@ -55,7 +55,6 @@ def fail(message: str, code: int = ExitCode.BAD_CONFIG) -> typer.Exit:
     return typer.Exit(int(code))
 
 
-
 def require_inputs(*paths: str | Path | list | None) -> None:
     """Exit UNREADABLE_INPUT (6), naming it, if an input file or folder given does not exist: every command
     that reads files says so the same way (None: the input was not given)."""

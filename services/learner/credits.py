@@ -71,6 +71,15 @@ class ActorBook:
     def outstanding(self) -> int:
         return self.granted - self.received
 
+    @property
+    def holds_grant(self) -> bool:
+        """Granted steps it has not sent yet, under a grant that has not lapsed."""
+        return self.outstanding > 0 and self.lapsed_grant is None and self.granted_at is not None
+
+    def lapse(self) -> None:
+        """Void the unspent grant (kept in ``lapsed_grant``, so a late batch within it can still be taken)."""
+        self.lapsed_grant, self.granted = self.granted, self.received
+
 
 PROBATION_S = 2.0  # at the budget's end: how long an id that never delivered may hold its first grant
 
@@ -227,10 +236,10 @@ class CreditLedger:
         """Void the grants sat on for ``lease_s`` without an accepted batch; returns those actors."""
         lapsed = []
         for actor, b in self.actors.items():
-            if b.outstanding > 0 and b.lapsed_grant is None and b.granted_at is not None:
+            if b.holds_grant:
                 since = max(b.granted_at, b.accepted_at if b.accepted_at is not None else b.granted_at)
                 if now - since > self.lease_s:
-                    b.lapsed_grant, b.granted = b.granted, b.received
+                    b.lapse()
                     self.lapsed += 1
                     lapsed.append(actor)
         return lapsed
@@ -243,11 +252,10 @@ class CreditLedger:
             return []
         if not any(b.alive and b.accepted_at is not None and b.outstanding == 0 for b in books):
             return []
-        lapsed = [a for a, b in self.actors.items() if b.accepted_at is None and b.outstanding > 0
-                  and b.lapsed_grant is None and b.granted_at is not None and now - b.granted_at > PROBATION_S]
+        lapsed = [a for a, b in self.actors.items()
+                  if b.accepted_at is None and b.holds_grant and now - b.granted_at > PROBATION_S]
         for actor in lapsed:
-            b = self.actors[actor]
-            b.lapsed_grant, b.granted = b.granted, b.received
+            self.actors[actor].lapse()
             self.lapsed += 1
         return lapsed
 
