@@ -1,14 +1,15 @@
 """One learner update (aux + SAC, the per-env-step unit) of this tree against another commit, side by side.
 
     python bench/learner_step.py --against 5931d3e [--env Hopper-v5] [--preset cpu] [--aux ofe,spf,spf+mse]
-                                 [--threads 1,2] [--rounds 5] [--seconds 3]
+                                 [--threads 1,2] [--rounds 5] [--seconds 3] [--compile]
 
 The other commit is checked out in a temporary `git worktree`. For every (aux, threads) setting one
 child process per tree times `Agent.sac_step` on the same seeded replay ring (batch 256), in
 alternating rounds (old, new, old, new, ...), so a machine whose speed drifts hits both alike; each
 tree keeps its best round. Printed per setting: updates/s of both, the ratio new/old, and the time
 per update that is not matmul (total minus the FLOPs of one update, counted by torch's
-FlopCounterMode, at the sgemm rate measured in the same child).
+FlopCounterMode, at the sgemm rate measured in the same child). ``--compile``: this tree's updates run
+with ``train.compile`` (torch.compile, compiled before timing), the other commit's eagerly.
 """
 from __future__ import annotations
 
@@ -36,7 +37,7 @@ from spf_core.envs import env_dims
 env, preset, variant, threads, seconds = sys.argv[2], sys.argv[3], sys.argv[4], int(sys.argv[5]), float(sys.argv[6])
 torch.set_num_threads(threads)
 aux, *ablations = variant.split("+")
-over = {"train": {"torch_threads": threads}}
+over = {"train": {"torch_threads": threads, **({"compile": True} if sys.argv[7] == "1" else {})}}
 if "mse" in ablations:
     over["aux"] = {"distance": "mse"}
 cfg = make_config(env, "sac", aux, preset, overrides=over)
@@ -70,8 +71,9 @@ print(json.dumps({"ups": best, "flops": flops, "gemm": gemm}))
 """
 
 
-def measure(tree: Path, env: str, preset: str, variant: str, threads: int, seconds: float) -> dict:
-    out = subprocess.run([sys.executable, "-c", CHILD, str(tree), env, preset, variant, str(threads), str(seconds)],
+def measure(tree: Path, env: str, preset: str, variant: str, threads: int, seconds: float, compile: bool) -> dict:
+    out = subprocess.run([sys.executable, "-c", CHILD, str(tree), env, preset, variant, str(threads), str(seconds),
+                          "1" if compile else "0"],
                          capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": str(threads)})
     if out.returncode != 0:
         raise SystemExit(f"child for {tree} failed:\n{out.stderr[-3000:]}")
@@ -87,6 +89,7 @@ def main() -> None:
     p.add_argument("--threads", default="1,2")
     p.add_argument("--rounds", type=int, default=5)
     p.add_argument("--seconds", type=float, default=3.0)
+    p.add_argument("--compile", action="store_true", help="this tree's updates with train.compile (the other's eager)")
     args = p.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         old = Path(tmp) / "old"
@@ -94,7 +97,8 @@ def main() -> None:
                        capture_output=True)
         try:
             print(f"{args.env}, preset {args.preset}, batch 256, one aux + one SAC update; "
-                  f"old = {args.against}, new = this tree; best of {args.rounds} alternating rounds")
+                  f"old = {args.against}, new = this tree{' compiled' if args.compile else ''}; "
+                  f"best of {args.rounds} alternating rounds")
             print(f"{'variant':<10} {'thr':>3} {'old upd/s':>10} {'new upd/s':>10} {'new/old':>8} "
                   f"{'old non-matmul ms':>18} {'new non-matmul ms':>18}")
             for variant in args.aux.split(","):
@@ -102,7 +106,8 @@ def main() -> None:
                     best = {"old": None, "new": None}
                     for _ in range(args.rounds):
                         for name, tree in (("old", old), ("new", ROOT)):
-                            r = measure(tree, args.env, args.preset, variant, threads, args.seconds)
+                            r = measure(tree, args.env, args.preset, variant, threads, args.seconds,
+                                        args.compile and name == "new")
                             if best[name] is None or r["ups"] > best[name]["ups"]:
                                 best[name] = r
                     o, n = best["old"], best["new"]

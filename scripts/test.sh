@@ -8,4 +8,4 @@ if [ -n "${CI:-}" ]; then
 else
     bash scripts/setup.sh
 fi
-exec .venv/bin/python -m pytest -q -n 2 --durations=25 "$@"  # two workers: docs/testing.md
+exec .venv/bin/python -m pytest -q -n 2 --dist loadgroup --durations=25 "$@"  # two workers: docs/testing.md

@@ -53,12 +53,13 @@ class Auxiliary(nn.Module):
     def online_parameters(self):
         return (p for name, p in self.named_parameters() if not name.startswith("target_"))
 
-    def loss(self, batch: Batch, next_action: NextAction) -> tuple[torch.Tensor, Metrics]:
+    def loss(self, batch: Batch, next_action: NextAction) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         raise NotImplementedError
 
     def update(self, batch: Batch, next_action: NextAction, pretraining: bool = False) -> Metrics:
         self.train()
-        loss, metrics = self.loss(batch, next_action)
+        loss, parts = self.loss(batch, next_action)
+        metrics = {name: float(value) for name, value in parts.items()}
         metrics["aux_loss"] = step(self.optimizer, loss)
         self.updates += 1
         if not pretraining:
@@ -106,7 +107,7 @@ class NextStateRegression(Auxiliary):
     def n_future(self) -> int:
         return self.cfg.n_future if self.cfg.kind == "stan" else 0
 
-    def loss(self, batch: Batch, next_action: NextAction) -> tuple[torch.Tensor, Metrics]:
+    def loss(self, batch: Batch, next_action: NextAction) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         pred = self.head(state_action_features(self.encoder, batch.obs, batch.act))
         if self.cfg.kind == "rew1":
             return F.mse_loss(pred.squeeze(-1), batch.rew), {}
@@ -207,11 +208,12 @@ class FourierSequence(Auxiliary):
         """The online prediction (Re, Im) [B, K, D] at (s, a); used by the loss and by visualisation."""
         return self.predictor(state_action_features(self.encoder, obs, act))
 
-    def loss(self, batch: Batch, next_action: NextAction) -> tuple[torch.Tensor, Metrics]:
+    def loss(self, batch: Batch, next_action: NextAction) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         pred_re, pred_im = self.predict(batch.obs, batch.act)
         y_re, y_im = self.td_target(batch, next_action)
         l_re, l_im = self.part_loss(y_re, pred_re), self.part_loss(y_im, pred_im)
-        return l_re + l_im, {"aux_loss_re": float(l_re.detach()), "aux_loss_im": float(l_im.detach())}
+        # tensors, made floats by `update` after the step: a float() here would break a compiled loss in two
+        return l_re + l_im, {"aux_loss_re": l_re.detach(), "aux_loss_im": l_im.detach()}
 
     def part_loss(self, y: torch.Tensor, f: torch.Tensor) -> torch.Tensor:
         """freqloss for one of Re / Im; reduces to plain projection (nofreqloss) or raw rows (noproj).

@@ -17,6 +17,7 @@ from services.learner.credits import PROBATION_S, Admission, CreditLedger, Credi
 from services.protocol import wire
 
 RUN = "credits"
+BUDGET = 1_000_000  # the run's step budget, well beyond the limits these tests grant up to
 
 
 def batch(actor: str, seq: int, n: int, sender: str | None = None) -> wire.TransitionBatch:
@@ -51,7 +52,7 @@ def grants_of(ledger: CreditLedger, min_version: int = -1, stamps: Stamps | None
 # ---- the learner's ledger -------------------------------------------------------------------------------------
 def test_global_step_budget_is_exact_with_three_actors_sending_all_they_may():
     policy = sac_policy(total=1003, warmup=100, window=37)
-    ledger = CreditLedger()
+    ledger = CreditLedger(BUDGET)
     for actor in ("a", "b", "c"):
         ledger.set_alive(actor, True)
     seqs = dict.fromkeys("abc", 0)
@@ -78,17 +79,17 @@ def test_global_step_budget_is_exact_with_three_actors_sending_all_they_may():
 
 
 def test_grants_share_the_free_steps_among_live_actors_only_and_never_exceed_the_limit():
-    ledger = CreditLedger()
+    ledger = CreditLedger(BUDGET, first_grant=1)
     ledger.set_alive("a", True)
     ledger.set_alive("b", True)
     ledger.book("c")  # known but not alive
+    assert ledger.grant(101) is True  # first grants, out of the budget
+    ledger.admit("a", batch("a", 0, 1))
+    ledger.admit("b", batch("b", 0, 1))
     assert ledger.grant(101) is True
     assert {a: b.granted for a, b in ledger.actors.items()} == {"a": 51, "b": 50, "c": 0}
     assert ledger.grant(101) is False  # nothing free: no change
     assert ledger.grant(90) is False  # a lower limit takes nothing back
-    assert ledger.grant(103) is False  # nothing more before they delivered (the lease)
-    ledger.admit("a", batch("a", 0, 1))
-    ledger.admit("b", batch("b", 0, 1))
     assert ledger.grant(103) is True
     assert {a: b.granted for a, b in ledger.actors.items()} == {"a": 52, "b": 51, "c": 0}
     assert ledger.grant(104) is True  # a single free step is granted too, to the other one this time (in turn)
@@ -96,13 +97,34 @@ def test_grants_share_the_free_steps_among_live_actors_only_and_never_exceed_the
 
 
 def test_no_live_actor_gets_nothing():
-    ledger = CreditLedger()
+    ledger = CreditLedger(BUDGET)
     ledger.book("a")
     assert ledger.grant(100) is False and ledger.actors["a"].granted == 0
 
 
+def test_a_new_id_gets_its_first_grant_and_no_more_before_it_delivered():
+    ledger = CreditLedger(BUDGET, first_grant=16)
+    ledger.set_alive("a", True)
+    assert ledger.grant(1000) is True and ledger.actors["a"].granted == 16
+    assert ledger.grant(1000) is False and ledger.actors["a"].granted == 16  # the lease: deliver first
+    ledger.admit("a", batch("a", 0, 16))
+    assert ledger.grant(1000) is True and ledger.actors["a"].granted == 1000
+
+
+def test_new_ids_split_only_what_is_left_of_the_budget():
+    ledger = CreditLedger(100, first_grant=64)
+    ledger.set_alive("a", True)
+    ledger.grant(90)
+    ledger.admit("a", batch("a", 0, 64))
+    ledger.grant(90)
+    ledger.set_alive("b", True)
+    ledger.set_alive("c", True)
+    assert ledger.grant(90) is True
+    assert {a: b.granted for a, b in ledger.actors.items()} == {"a": 90, "b": 5, "c": 5}  # 10 left, split
+
+
 def test_batch_beyond_credit_is_refused_counted_and_not_counted_as_steps():
-    ledger = CreditLedger()
+    ledger = CreditLedger(10)  # the budget, all of it granted (a run's end)
     ledger.set_alive("a", True)
     ledger.grant(10)
     assert ledger.admit("a", batch("a", 0, 8)) is Admission.ACCEPTED
@@ -117,7 +139,7 @@ def test_batch_beyond_credit_is_refused_counted_and_not_counted_as_steps():
 
 
 def test_a_dead_actors_unused_credit_is_regranted_to_the_living():
-    ledger = CreditLedger()
+    ledger = CreditLedger(100)  # the budget, all of it granted (a run's end)
     ledger.set_alive("a", True)
     ledger.set_alive("b", True)
     ledger.grant(100)  # 50 each
@@ -132,7 +154,7 @@ def test_a_dead_actors_unused_credit_is_regranted_to_the_living():
 
 
 def test_a_restarted_actor_with_the_same_id_continues_the_seqs_and_steps():
-    ledger = CreditLedger()
+    ledger = CreditLedger(BUDGET)
     ledger.set_alive("a", True)
     ledger.grant(100)
     for seq in range(3):
@@ -151,7 +173,7 @@ def test_a_restarted_actor_with_the_same_id_continues_the_seqs_and_steps():
 
 
 def test_duplicates_are_dropped_and_gaps_counted_with_the_batch_kept():
-    ledger = CreditLedger()
+    ledger = CreditLedger(BUDGET)
     ledger.set_alive("a", True)
     ledger.grant(1000)
     assert ledger.admit("a", batch("a", 0, 5)) is Admission.ACCEPTED
@@ -166,7 +188,7 @@ def test_duplicates_are_dropped_and_gaps_counted_with_the_batch_kept():
 
 
 def test_a_batch_whose_sender_is_not_its_keys_actor_is_refused():
-    ledger = CreditLedger()
+    ledger = CreditLedger(BUDGET)
     ledger.set_alive("a", True)
     ledger.grant(100)
     assert ledger.admit("a", batch("a", 0, 5, sender="b")) is Admission.WRONG_SENDER
@@ -177,7 +199,7 @@ def test_a_batch_whose_sender_is_not_its_keys_actor_is_refused():
 
 
 def test_credit_messages_carry_the_learner_counts_and_the_weights_version():
-    ledger = CreditLedger()
+    ledger = CreditLedger(40)  # the budget, all of it granted (a run's end)
     ledger.set_alive("a", True)
     ledger.grant(40)
     ledger.admit("a", batch("a", 0, 16))
@@ -217,7 +239,7 @@ def test_ppo_limit_is_one_rollout_per_epoch():
 
 
 def test_restore_voids_grants_not_received():
-    ledger = CreditLedger()
+    ledger = CreditLedger(BUDGET)
     ledger.restore(70, {"a": (50, 4), "b": (20, 2)})
     assert ledger.env_steps == 70 and ledger.outstanding == 0
     assert (ledger.actors["a"].granted, ledger.actors["a"].next_seq) == (50, 4)
@@ -225,7 +247,7 @@ def test_restore_voids_grants_not_received():
 
 
 def test_a_seq_the_sender_could_not_have_reached_is_refused_and_never_moves_the_expected_seq():
-    ledger = CreditLedger(first_grant=100)
+    ledger = CreditLedger(BUDGET, first_grant=100)
     ledger.set_alive("a", True)
     ledger.grant(100)
     assert ledger.admit("a", batch("a", 0, 10)) is Admission.ACCEPTED
@@ -240,7 +262,7 @@ def test_a_seq_the_sender_could_not_have_reached_is_refused_and_never_moves_the_
 
 
 def test_a_new_id_gets_one_small_grant_and_more_only_once_it_delivers():
-    ledger = CreditLedger(first_grant=16, lease_s=10.0)
+    ledger = CreditLedger(BUDGET, first_grant=16, lease_s=10.0)
     ledger.set_alive("a", True)
     assert ledger.grant(1000, now=0.0) and ledger.actors["a"].granted == 16
     assert ledger.grant(1000, now=1.0) is False  # nothing delivered yet: no more
@@ -287,7 +309,7 @@ def test_ghost_grants_never_take_the_total_beyond_the_budget():
 
 
 def test_an_id_whose_batches_are_all_rejected_gets_no_more_credit():
-    ledger = CreditLedger(first_grant=16, lease_s=10.0)
+    ledger = CreditLedger(BUDGET, first_grant=16, lease_s=10.0)
     ledger.set_alive("bad", True)
     ledger.grant(1000, now=0.0)
     for seq in range(50):
@@ -299,7 +321,7 @@ def test_an_id_whose_batches_are_all_rejected_gets_no_more_credit():
 
 
 def test_a_slow_actors_late_batch_within_its_lapsed_grant_is_still_taken():
-    ledger = CreditLedger(first_grant=16, lease_s=10.0)
+    ledger = CreditLedger(BUDGET, first_grant=16, lease_s=10.0)
     ledger.set_alive("slow", True)
     ledger.grant(1000, now=0.0)
     ledger.grant(1000, now=11.0)  # lapsed
@@ -309,7 +331,7 @@ def test_a_slow_actors_late_batch_within_its_lapsed_grant_is_still_taken():
 
 
 def test_a_lapsed_batch_is_refused_when_the_others_took_the_budget():
-    ledger = CreditLedger(first_grant=16, lease_s=10.0)
+    ledger = CreditLedger(32, first_grant=16, lease_s=10.0)
     ledger.set_alive("slow", True)
     ledger.grant(32, now=0.0)
     ledger.grant(32, now=11.0)  # slow lapses ...

@@ -36,6 +36,7 @@ SWEEP_ARGS = ["--env", ENV, "--algo", "sac", "--aux", "raw,ofe", "--seeds", "0",
               "--set", "train.warmup_steps=400", "--set", "train.pretrain_updates=50", "--set", "sac.utd=0.5",
               "--set", "train.eval_interval=400", "--set", "train.eval_episodes=2"]
 RAW, OFE = run_id_for(ENV, "sac", "raw", 0), run_id_for(ENV, "sac", "ofe", 0)
+pytestmark = pytest.mark.xdist_group("sweep")  # most of its tests share the one sweep (pytest -n: one worker)
 
 
 def sweep_args(out: Path) -> list[str]:
@@ -454,13 +455,42 @@ def test_video_of_a_recorded_policy_version(sweep, tmp_path):
 
 
 def test_a_variant_with_its_own_ablation_is_its_own_run():
-    from services.experiments.sweep import SweepSpec, plan, recipe_flags
+    from services.experiments.sweep import SweepSpec, plan, recipe
 
     spec = SweepSpec(env="Hopper-v5", algos=["sac"], auxes=["spf", "spf+mse"], seeds=[0])
     runs = plan(spec)
     assert [r.run_id for r in runs] == ["Hopper-v5-sac-spf-s0", "Hopper-v5-sac-spf-mse-s0"]
-    assert "ablations" not in recipe_flags(spec, runs[0])["agent"]
-    assert recipe_flags(spec, runs[1])["agent"]["ablations"] == ["mse"]
+    assert "ablations" not in recipe(spec, runs[0])["agent"]
+    assert recipe(spec, runs[1])["agent"]["ablations"] == ["mse"]
+
+
+def test_a_run_starts_from_the_recipe_file_the_sweep_validated(tmp_path):
+    """One translation: the recipe `validate` checks is written as the config file `spf up --config` reads,
+    the checkpoint interval included (no environment variable beside it)."""
+    from services.experiments.sweep import SweepSpec, plan, recipe, up_command, write_recipe
+    from services.settings import load_settings
+
+    spec = SweepSpec(env="Hopper-v5", algos=["sac"], auxes=["ofe"], seeds=[3], steps=5000, preset="cpu",
+                     sets=["sac.utd=0.5"], checkpoint_every=250)
+    (run,) = plan(spec)
+    path = write_recipe(tmp_path, spec, run)
+    command = up_command(spec, path, tmp_path, "tcp/127.0.0.1:1", resume=False)
+    assert command[:3] == ["up", "--config", str(path)] and "--set" not in command and "--env" not in command
+    ran, validated = load_settings(str(path)), load_settings(None, recipe(spec, run))
+    assert ran == validated
+    assert ran.learner.checkpoint_every == 250 and ran.run_id == run.run_id
+    resolved = ran.agent.resolve()
+    assert (resolved.aux.kind, resolved.train.seed, resolved.train.total_steps, resolved.sac.utd) == ("ofe", 3, 5000, 0.5)
+
+
+def test_a_step_evaluated_before_a_kill_and_after_the_resume_counts_once_the_later_one():
+    from services.experiments.sweep import EvalPoint, merge_evals
+
+    def point(step, ret):
+        return EvalPoint(step, 0, ret, ret, ret, 10)
+
+    first, second = [point(10, 1.0), point(20, 2.0)], [point(20, 5.0), point(30, 3.0)]
+    assert [(p.env_steps, p.mean_return) for p in merge_evals([first, second])] == [(10, 1.0), (20, 5.0), (30, 3.0)]
 
 
 def test_sweep_names_are_folder_names_in_the_user_data_folder(monkeypatch, tmp_path):

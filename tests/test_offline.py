@@ -1,6 +1,6 @@
 """Offline tools work on a real recording: replay, recover, eval, learn-offline and the plots.
 
-One small real run (`spf up`, Pendulum, SAC-SPF, two actors) is recorded once for the whole module;
+One small real run (`spf up`, Pendulum, SAC-SPF, two actors) is recorded once (tests/recorded_run.py);
 replays go over real Zenoh sessions on loopback, and every file is a real MCAP file.
 """
 from __future__ import annotations
@@ -8,14 +8,12 @@ from __future__ import annotations
 import collections
 import json
 import math
-import os
 import re
 import shutil
 import subprocess
 import sys
 import threading
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -32,15 +30,9 @@ from tests.topology import free_port
 from services.cli import app
 from spf_core.checkpoint import load_checkpoint
 
-REPO = Path(__file__).resolve().parents[1]
-RUN = "offline-test"
-RUN_STEPS = 1200
+from tests.recorded_run import REPO, RUN, RUN_STEPS, SHARED_RUN_GROUP, RecordedRun, record_run
 
-
-@dataclass(frozen=True)
-class RecordedRun:
-    mcap: Path
-    checkpoint: Path
+pytestmark = pytest.mark.xdist_group(SHARED_RUN_GROUP)
 
 
 def spf(*args: str):
@@ -48,26 +40,9 @@ def spf(*args: str):
     return CliRunner().invoke(app, [str(a) for a in args], catch_exceptions=False)
 
 
-def record_run(tmp_path_factory, run_id: str, seed: int) -> RecordedRun:
-    """A real ~15 s SAC-SPF run on Pendulum: recording and final checkpoint."""
-    base = tmp_path_factory.mktemp("offline-run")
-    env = {k: v for k, v in os.environ.items() if not k.startswith("SPF_")}
-    cmd = [sys.executable, "-m", "services.cli", "up", "--env", "Pendulum-v1", "--algo", "sac", "--aux", "spf",
-           "--preset", "small", "--steps", str(RUN_STEPS), "--actors", "2", "--run-id", run_id, "--out", str(base),
-           "--seed", str(seed), "--set", "train.warmup_steps=400", "--set", "train.eval_interval=600",
-           "--set", "train.eval_episodes=1", "--set", "train.pretrain_updates=50", "--set", "sac.utd=0.5"]
-    done = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=180)
-    logs = "\n".join(f"--- {p.name}\n{p.read_text(errors='replace')[-2000:]}" for p in (base / run_id / "logs").glob("*.log"))
-    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:] + logs
-    mcaps = sorted((base / run_id).glob("*.mcap"))
-    checkpoint = base / run_id / "checkpoints" / "latest.pt"
-    assert mcaps and checkpoint.exists(), logs
-    return RecordedRun(mcaps[-1], checkpoint)
-
-
 @pytest.fixture(scope="module")
-def run(tmp_path_factory) -> RecordedRun:
-    return record_run(tmp_path_factory, RUN, seed=0)
+def run(recorded_run) -> RecordedRun:
+    return recorded_run
 
 
 @pytest.fixture(scope="module")
@@ -144,7 +119,7 @@ def test_replay_keeps_recorded_pace_and_only_selected_topics(run):
     span_s = (log_times[-1] - log_times[0]) / 1e9
     assert stats.sent == len(log_times) and not stats.unmatched
     assert stats.seconds >= 0.9 * span_s / speed, (stats.seconds, span_s)
-    assert received == collections.Counter({t: recording.channels[t]["count"] for t in topics})
+    assert received == collections.Counter({t: recording.channels[t].count for t in topics})
 
 
 # ---- recover --------------------------------------------------------------------------------------------
@@ -181,7 +156,7 @@ def test_recover_keeps_every_message_of_the_complete_chunks(run, tmp_path):
 def test_recover_of_a_complete_file_loses_nothing(run, tmp_path):
     report = recover.recover(run.mcap, tmp_path / "copy.mcap")
     assert report.input_complete and report.bytes_lost == 0
-    assert report.messages == sum(c["count"] for c in reader.open_recording(run.mcap).channels.values())
+    assert report.messages == reader.open_recording(run.mcap).inspection.message_count
 
 
 # ---- eval -----------------------------------------------------------------------------------------------

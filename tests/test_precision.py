@@ -185,3 +185,16 @@ def test_bf16_hardware_is_read_from_the_cpu_flags_not_from_onednn():
     assert cpu_flags_have_bf16_matmul(avx512.replace("avx512_vnni", "avx512_vnni avx512_bf16"))
     assert cpu_flags_have_bf16_matmul(avx512 + "flags\t\t: amx_bf16 amx_tile\n")
     assert not cpu_flags_have_bf16_matmul("no flags here\n")
+
+
+def test_each_compiled_loss_is_one_graph_without_breaks(hopper_buffer):
+    """What `train.compile` compiles (the aux loss, SAC's critic and actor losses) traces as one graph each:
+    a graph break (a float() of a tensor inside a loss) splits it, compiling twice and syncing mid-update."""
+    agent = Agent(small("bf16"), 11, 3)
+    batch = agent.sample(hopper_buffer, 64, agent.n_future)
+    with agent.runtime.autocast():
+        z_s = agent.aux.encoder.state(batch.obs)
+        for fn, args in ((agent.aux.loss, (batch, agent.next_action)), (agent.rl.critic_loss, (batch, agent.aux.encoder)),
+                         (agent.rl.actor_loss, (z_s, agent.aux.encoder))):
+            explained = torch._dynamo.explain(fn)(*args)
+            assert (explained.graph_count, explained.graph_break_count) == (1, 0), explained.break_reasons

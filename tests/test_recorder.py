@@ -129,14 +129,14 @@ def test_scalar_streams_also_get_a_json_channel_with_a_schema(tmp_path, sessions
 def test_inspect_mcap_reports_channels_counts_span_and_config(tmp_path, sessions):
     path, sent, _, _ = recorded_stream(tmp_path, sessions)
     info = inspect_mcap(path)
-    counts = {c["topic"]: c["count"] for c in info["channels"]}
-    assert info["complete"]
+    counts = {c.topic: c.count for c in info.channels}
+    assert info.complete
     for key, payloads in sent.items():
         assert counts[key] == len(payloads)
     assert counts[wire.episodes_key(RUN, "actor-0") + "/json"] == 1
-    assert info["message_count"] == sum(counts.values())
-    assert info["config"] == CONFIG
-    assert 0 <= info["duration_s"] < 10 and info["end_ns"] >= info["start_ns"] > 0
+    assert info.message_count == sum(counts.values())
+    assert info.config == CONFIG
+    assert 0 <= info.duration_s < 10 and info.end_ns >= info.start_ns > 0
     report = format_inspection(info)
     assert wire.transitions_key(RUN, "actor-0") in report and "50" in report and "complete" in report
 
@@ -149,9 +149,9 @@ def test_inspect_mcap_reads_the_complete_chunks_of_a_file_torn_inside_a_chunk(tm
     expected = messages_in_complete_chunks(path, cut, topic)
     assert 0 < expected < len(sent[topic])  # the cut lost the torn chunk's messages, and only those
     info = inspect_mcap(torn)
-    assert not info["complete"]
-    assert info["config"] == CONFIG
-    assert {c["topic"]: c["count"] for c in info["channels"]}[topic] == expected
+    assert not info.complete
+    assert info.config == CONFIG
+    assert {c.topic: c.count for c in info.channels}[topic] == expected
 
 
 def test_inspect_mcap_of_a_file_without_summary_still_counts_everything(tmp_path, sessions):
@@ -161,8 +161,8 @@ def test_inspect_mcap_of_a_file_without_summary_still_counts_everything(tmp_path
     with open(torn, "r+b") as stream:
         stream.truncate(os.path.getsize(torn) - 200)  # the footer and part of the summary: no chunk lost
     info = inspect_mcap(torn)
-    assert not info["complete"]
-    assert {c["topic"]: c["count"] for c in info["channels"]}[wire.transitions_key(RUN, "actor-0")] == 50
+    assert not info.complete
+    assert {c.topic: c.count for c in info.channels}[wire.transitions_key(RUN, "actor-0")] == 50
 
 
 def test_inspect_mcap_refuses_a_file_that_is_not_mcap(tmp_path):
@@ -209,7 +209,7 @@ class RecorderProcess:
 def complete_messages_on_disk(path) -> int:
     """What a reader gets from the file as it is on disk now (complete chunks only)."""
     try:
-        return inspect_mcap(path)["message_count"]
+        return inspect_mcap(path).message_count
     except (OSError, RecordingError):
         return 0
 
@@ -231,8 +231,8 @@ def test_killed_recorder_loses_at_most_the_chunk_in_progress(tmp_path):
         with pytest.raises(McapError):
             make_reader(stream).get_summary()
     info = inspect_mcap(recorder.path)
-    assert not info["complete"] and info["config"] == {"seed": 1}
-    kept = {c["topic"]: c["count"] for c in info["channels"]}.get(wire.transitions_key(RUN, "actor-0"), 0)
+    assert not info.complete and info.config == {"seed": 1}
+    kept = {c.topic: c.count for c in info.channels}.get(wire.transitions_key(RUN, "actor-0"), 0)
     lost = len(sent) - kept
     assert kept >= len(sent) - 5, f"only {kept} of {len(sent)} kept: more than the chunk in progress was lost"
     assert lost > 0, "nothing was in progress: the test did not kill the writer mid-chunk"
@@ -251,7 +251,7 @@ def test_killed_recorder_keeps_what_its_timed_flush_wrote(tmp_path):
     finally:
         recorder.kill()
     info = inspect_mcap(recorder.path)
-    assert {c["topic"]: c["count"] for c in info["channels"]} == {wire.transitions_key(RUN, "actor-0"): 20}
+    assert {c.topic: c.count for c in info.channels} == {wire.transitions_key(RUN, "actor-0"): 20}
 
 
 def test_unwritable_directory_raises_a_clear_recorder_error(tmp_path, lone_session):

@@ -9,27 +9,18 @@ from mcap.reader import make_reader
 
 from services.exit_codes import ExitCode
 from services.offline.reproduce import ReproduceError, read_recording, reproduce
+from services.protocol import wire
+from tests.recorded_run import RUN, SHARED_RUN_GROUP
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group(SHARED_RUN_GROUP)]  # the shared recorded run
 
 
 def spf(*args, timeout=300):
     return subprocess.run([sys.executable, "-m", "services.cli", *args], capture_output=True, text=True, timeout=timeout)
 
 
-@pytest.fixture(scope="module")
-def recorded_run(tmp_path_factory):
-    base = tmp_path_factory.mktemp("repro")
-    proc = spf("up", "--env", "Pendulum-v1", "--algo", "sac", "--aux", "spf", "--steps", "1600", "--actors", "2",
-               "--run-id", "repro", "--out", str(base), "--set", "train.warmup_steps=600",
-               "--set", "train.pretrain_updates=50", "--set", "train.eval_interval=800", "--set", "train.eval_episodes=1", "--set", "sac.utd=0.5")
-    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
-    (mcap,) = (base / "repro").glob("*.mcap")
-    return mcap, base / "repro" / "checkpoints" / "latest.pt"
-
-
 def test_reproduce_gives_identical_final_weights(recorded_run):
-    mcap, checkpoint = recorded_run
+    mcap, checkpoint = recorded_run.mcap, recorded_run.checkpoint
     out = spf("reproduce", str(mcap), "--checkpoint", str(checkpoint))
     assert out.returncode == 0, out.stdout + out.stderr
     assert "identical" in out.stdout
@@ -38,7 +29,7 @@ def test_reproduce_gives_identical_final_weights(recorded_run):
 
 
 def test_a_truncated_recording_is_reported_as_truncated_torn_or_recovered(recorded_run, tmp_path):
-    mcap, _ = recorded_run
+    mcap = recorded_run.mcap
     broken = tmp_path / "broken.mcap"
     shutil.copy(mcap, broken)
     with open(broken, "r+b") as f:  # a recorder killed mid-run: the tail and the footer are gone
@@ -53,17 +44,17 @@ def test_a_truncated_recording_is_reported_as_truncated_torn_or_recovered(record
 
 
 def test_a_recording_missing_a_trace_message_in_the_middle_is_refused(recorded_run, tmp_path):
-    mcap, _ = recorded_run
+    mcap = recorded_run.mcap
     holed = tmp_path / "holed.mcap"
-    drop_one_message(mcap, holed, topic="spf/repro/trace", index=1)
+    drop_one_message(mcap, holed, topic=wire.trace_key(RUN), index=1)
     with pytest.raises(ReproduceError, match=r"misses trace messages \[1\]"):
         reproduce(holed)
 
 
 def test_a_recording_missing_an_ingested_batch_is_refused(recorded_run, tmp_path):
-    mcap, _ = recorded_run
+    mcap = recorded_run.mcap
     holed = tmp_path / "holed.mcap"
-    drop_one_message(mcap, holed, topic="spf/repro/transitions/0", index=3)
+    drop_one_message(mcap, holed, topic=wire.transitions_key(RUN, "0"), index=3)
     with pytest.raises(ReproduceError, match="seq 3 of actor 0 was ingested online but is not recorded"):
         reproduce(holed)
 
@@ -114,15 +105,15 @@ def test_a_recording_with_refused_and_spoofed_batches_reproduces_identically(rec
     wins replay came out DIFFERENT, and the malformed payload crashed it)."""
     import msgpack
 
-    mcap, checkpoint = recorded_run
+    mcap, checkpoint = recorded_run.mcap, recorded_run.checkpoint
 
     def attack(topic: str, i: int, data: bytes) -> list[tuple[str, bytes]]:
-        if topic == "spf/repro/transitions/0" and i == 3:
+        if topic == wire.transitions_key(RUN, "0") and i == 3:
             genuine = msgpack.unpackb(data)
             other = dict(genuine, rew={**genuine["rew"], "data": bytes(len(genuine["rew"]["data"]))})
             spoof = dict(other, sender="0")
             return [(topic, b"\x00not msgpack"), (topic, msgpack.packb(other)),
-                    ("spf/repro/transitions/1", msgpack.packb(spoof))]
+                    (wire.transitions_key(RUN, "1"), msgpack.packb(spoof))]
         return []
 
     attacked = tmp_path / "attacked.mcap"

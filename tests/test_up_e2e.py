@@ -12,7 +12,7 @@ from services.protocol import wire
 from services.recording.reader import open_recording
 from spf_core.checkpoint import load_checkpoint
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("up-e2e")]  # its tests share one run (pytest -n)
 STEPS = 2400
 
 

@@ -98,7 +98,7 @@ def replay(ctx: typer.Context,
         raise fail(str(error)) from None
     if not selected:
         raise fail(f"no wire channel of {path} matches {topics}; it has {recording.msgpack_topics}")
-    total = sum(recording.channels[t]["count"] for t in selected)
+    total = sum(recording.channels[t].count for t in selected)
     console = Console(stderr=True)
     try:
         session = bus.open_session(cfg)

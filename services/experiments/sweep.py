@@ -3,7 +3,8 @@
     spf sweep --env Hopper-v5 --algo sac --aux raw,ofe,spf --seeds 0-2 --steps 200000 --parallel 2 --out runs/hopper
     spf sweep report runs/hopper
 
-Each run is an `spf up` subprocess with its own run id (``<env>-<algo>-<aux>-s<seed>``) and its own folder
+Each run is an `spf up --config <out>/<run>/recipe.json` subprocess (the recipe the sweep validated, written as
+the config file that runs) with its own run id (``<env>-<algo>-<aux>-s<seed>``) and its own folder
 ``<out>/<run>/`` (logs, MCAP recording, checkpoints), all joining one Zenoh router that the sweep starts
 (run ids keep their key spaces apart: ``spf/<run>/**``). The sweep watches every run's learner metrics
 and evaluations on that router for one live table. It is resumable: a run that finished has
@@ -41,11 +42,11 @@ from services.offline.curves import variant_label
 from services.processes import start_child, stop_child
 from services.protocol import bus, wire
 from services.recording import reader
-from services.recording.reader import inspect_mcap
 from services.signals import stop_on_signals
 
 DONE_MARKER = "sweep-done.json"
 SPEC_FILE = "sweep.json"
+RECIPE_FILE = "recipe.json"  # <run>/recipe.json: the config its `spf up --config` runs
 CODE_FILE = "code.json"  # per run: the code of each attempt (more than one distinct: the run is mixed)
 PROGRESS_FILE = "progress.json"  # per run: the live table's row, rewritten every PROGRESS_EVERY_S
 PROGRESS_EVERY_S = 10.0
@@ -150,8 +151,9 @@ def planned_run(env: str, algo: str, token: str, seed: int) -> PlannedRun:
     return PlannedRun(run_id_for(env, algo, "-".join((aux, *ablations)), seed), algo, aux, seed, ablations)
 
 
-def recipe_flags(spec: SweepSpec, run: PlannedRun) -> dict:
-    """The run's agent recipe as ServiceConfig flags (what `spf up` builds from its command line)."""
+def recipe(spec: SweepSpec, run: PlannedRun) -> dict:
+    """The run's recipe as a service config (the run id, the agent, the learner's checkpoint interval): what
+    `validate` checks is the file `spf up --config` runs (`write_recipe`), nothing translated twice."""
     from spf_core.config import deep_merge, parse_override
 
     agent: dict = {"env": spec.env, "algo": run.algo, "aux": run.aux, "preset": spec.preset, "seed": run.seed}
@@ -161,7 +163,17 @@ def recipe_flags(spec: SweepSpec, run: PlannedRun) -> dict:
         agent["ablations"] = [*spec.ablations, *run.ablations]
     for text in spec.sets:
         agent["overrides"] = deep_merge(agent.get("overrides", {}), parse_override(text))
-    return {"run_id": run.run_id, "agent": agent}
+    config: dict = {"run_id": run.run_id, "agent": agent}
+    if spec.checkpoint_every is not None:
+        config["learner"] = {"checkpoint_every": spec.checkpoint_every}
+    return config
+
+
+def write_recipe(folder: Path, spec: SweepSpec, run: PlannedRun) -> Path:
+    """``<run>/recipe.json``: the config file the run's `spf up` starts from."""
+    path = folder / RECIPE_FILE
+    path.write_text(json.dumps(recipe(spec, run), indent=1))
+    return path
 
 
 def validate(spec: SweepSpec) -> dict[str, int]:
@@ -176,7 +188,7 @@ def validate(spec: SweepSpec) -> dict[str, int]:
     totals = {}
     for run in plan(spec):
         try:
-            totals[run.run_id] = load_settings(None, recipe_flags(spec, run)).agent.resolve().train.total_steps
+            totals[run.run_id] = load_settings(None, recipe(spec, run)).agent.resolve().train.total_steps
         except ConfigError as exc:
             raise ValueError(f"run {run.run_id}: {exc}") from exc
     return totals
@@ -192,17 +204,9 @@ def run_state(out: Path, run_id: str) -> str:
     return "new"
 
 
-def up_command(spec: SweepSpec, run: PlannedRun, out: Path, router: str, resume: bool) -> list[str]:
-    """The `spf` arguments of one run."""
-    cmd = ["up", "--env", spec.env, "--algo", run.algo, "--aux", run.aux,
-           "--preset", spec.preset, "--seed", str(run.seed), "--actors", str(spec.actors), "--run-id", run.run_id,
-           "--out", str(out), "--router", router]
-    if spec.steps is not None:
-        cmd += ["--steps", str(spec.steps)]
-    for text in spec.sets:
-        cmd += ["--set", text]
-    for name in [*spec.ablations, *run.ablations]:
-        cmd += ["--ablation", name]
+def up_command(spec: SweepSpec, recipe_file: Path, out: Path, router: str, resume: bool) -> list[str]:
+    """The `spf` arguments of one run: its recipe file, and where and how it runs."""
+    cmd = ["up", "--config", str(recipe_file), "--actors", str(spec.actors), "--out", str(out), "--router", router]
     if resume:
         cmd.append("--resume")
     if spec.tensorboard:
@@ -475,11 +479,9 @@ class Sweep:
         folder.mkdir(parents=True, exist_ok=True)
         log_path = folder / "up.log"
         record_code(folder, self.code)
-        env = dict(os.environ)
-        if self.spec.checkpoint_every is not None:
-            env["SPF_LEARNER__CHECKPOINT_EVERY"] = str(self.spec.checkpoint_every)
-        proc = start_child(f"{run.run_id} ({state})", up_command(self.spec, run, self.out, router, resume=state == "resume"), log_path, env=env,
-                           nice=self.spec.nice, on_parent_death=signal.SIGINT)  # SIGINT: a clean stop, it checkpoints
+        command = up_command(self.spec, write_recipe(folder, self.spec, run), self.out, router, resume=state == "resume")
+        proc = start_child(f"{run.run_id} ({state})", command, log_path, nice=self.spec.nice,
+                           on_parent_death=signal.SIGINT)  # SIGINT: a clean stop, it checkpoints
         progress.status, progress.note = "starting", "resumed" if state == "resume" else ""
         self.console.print(f"{'resume' if state == 'resume' else 'start'} {run.run_id}", soft_wrap=True)
         return Running(run, proc, log_path, time.monotonic())
@@ -603,29 +605,36 @@ def sweep_recordings(folder: Path) -> list[Path]:
     return sorted(folder.glob("*/*.mcap")) or sorted(folder.glob("*.mcap"))
 
 
+def evals_of(recording: reader.Recording) -> list[EvalPoint]:
+    """The evaluations (with episodes) one recording holds, in file order."""
+    messages = reader.iter_messages(recording.path, reader.topics_of_stream(recording, "eval"))
+    return [EvalPoint(msg.env_steps, msg.policy_version, float(np.mean(msg.returns)), float(np.min(msg.returns)),
+                      float(np.max(msg.returns)), len(msg.returns))
+            for _, msg in reader.decoded(recording, messages, wire.Eval) if msg.returns]
+
+
+def merge_evals(files: list[list[EvalPoint]]) -> list[EvalPoint]:
+    """One run's evaluations over its files in start order, by env step: where a step was evaluated in two
+    files (before a kill and again after the resume), the later file's evaluation counts."""
+    points = {p.env_steps: p for points in files for p in points}
+    return [points[step] for step in sorted(points)]
+
+
 def collect_results(paths: Iterable[Path]) -> list[RunResult]:
     """One result per run id: its evaluations over all its files (a later file wins at the same step), the
     wall time the recordings span (summed over files: a resumed run's pause does not count)."""
-    by_run: dict[str, list[tuple[reader.Recording, dict]]] = {}
+    by_run: dict[str, list[reader.Recording]] = {}
     for path in dict.fromkeys(Path(p) for p in paths):
         recording = reader.open_recording(path)
-        by_run.setdefault(recording.run, []).append((recording, inspect_mcap(path)))
+        by_run.setdefault(recording.run, []).append(recording)
     results = []
     for run, files in sorted(by_run.items()):
-        files.sort(key=lambda f: f[1]["start_ns"])
-        points: dict[int, EvalPoint] = {}
-        for recording, _ in files:
-            messages = reader.iter_messages(recording.path, reader.topics_of_stream(recording, "eval"))
-            for _, msg in reader.decoded(recording, messages, wire.Eval):
-                if msg.returns:
-                    points[msg.env_steps] = EvalPoint(msg.env_steps, msg.policy_version, float(np.mean(msg.returns)),
-                                                      float(np.min(msg.returns)), float(np.max(msg.returns)),
-                                                      len(msg.returns))
-        first = files[0][0]
+        files.sort(key=lambda r: r.inspection.start_ns)
+        first = files[0]
         cfg = first.run_config()
         results.append(RunResult(run, cfg.train.env_id, variant_label(first), cfg.train.seed,
-                                 [r.path for r, _ in files], [points[s] for s in sorted(points)],
-                                 sum(info["duration_s"] for _, info in files), run_codes(first.path.parent)))
+                                 [r.path for r in files], merge_evals([evals_of(r) for r in files]),
+                                 sum(r.inspection.duration_s for r in files), run_codes(first.path.parent)))
     return results
 
 

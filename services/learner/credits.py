@@ -124,15 +124,15 @@ def _split(n: int, parts: int) -> list[int]:
 class CreditLedger:
     """Per-actor books, the global received-step count, and the grant decisions.
 
-    ``first_grant``: the most a new id is granted before it delivered; ``lease_s``: how long a grant
-    may sit without an accepted batch before it lapses; ``budget``: the run's step budget, which all
-    grants together never exceed (None: the limit given to `grant` is the only bound). Times are the
-    caller's clock (``now``).
+    ``budget``: the run's step budget, which all grants together never exceed; ``first_grant``: the most a
+    new id is granted before it delivered; ``lease_s``: how long a grant may sit without an accepted batch
+    before it lapses. Times are the caller's clock (``now``).
     """
 
-    def __init__(self, first_grant: int = 64, lease_s: float = 10.0, budget: int | None = None) -> None:
-        if first_grant < 1 or lease_s <= 0:
-            raise ValueError(f"first_grant must be >= 1 and lease_s > 0, got {first_grant}, {lease_s}")
+    def __init__(self, budget: int, first_grant: int = 64, lease_s: float = 10.0) -> None:
+        if budget < 0 or first_grant < 1 or lease_s <= 0:
+            raise ValueError(f"budget must be >= 0, first_grant >= 1 and lease_s > 0, got {budget}, {first_grant}, "
+                             f"{lease_s}")
         self.first_grant, self.lease_s, self.budget = first_grant, lease_s, budget
         self.actors: dict[str, ActorBook] = {}
         self.retired: dict[str, tuple[int, int, int, int]] = {}  # id -> (received, next_seq, gaps, duplicates)
@@ -195,8 +195,7 @@ class CreditLedger:
         if b.lapsed_grant is not None:  # a late batch within the lapsed grant: reinstated if the budget has room
             # The budget, not the pace limit: the lapsed grant went to the others, so the pace window is full when
             # a starved actor's late batch comes, and refusing it left that actor waiting for credit forever.
-            cap = self.budget if self.budget is not None else self.room(self.limit)
-            if cap - sum(o.granted for o in self.actors.values()) < b.lapsed_grant - b.granted:
+            if self.budget - sum(o.granted for o in self.actors.values()) < b.lapsed_grant - b.granted:
                 b.rejected += 1
                 self.over_credit += 1
                 self.over_credit_steps += msg.n
@@ -248,7 +247,7 @@ class CreditLedger:
         """At the budget's end (all of it granted) with an actor that delivers waiting for credit, void the first
         grants that ids which never delivered have held for ``PROBATION_S``; returns those ids."""
         books = self.actors.values()
-        if self.budget is None or sum(b.granted for b in books) < self.budget:
+        if sum(b.granted for b in books) < self.budget:
             return []
         if not any(b.alive and b.accepted_at is not None and b.outstanding == 0 for b in books):
             return []
@@ -272,16 +271,15 @@ class CreditLedger:
         eligible = sorted(a for a, b in self.actors.items() if self.may_get_credit(b, now))
         if not eligible:
             return False
+        # First grants come out of the budget, not out of the others' pace; many new ids split what is left.
         new = [a for a in eligible if self.actors[a].granted_at is None]
+        left = self.budget - sum(b.granted for b in self.actors.values())
         changed = False
-        if self.budget is not None:  # first grants come out of the budget, not out of the others' pace
-            left = self.budget - sum(b.granted for b in self.actors.values())
-            for actor, n in zip(new, _split(max(left, 0), len(new))):  # many new ids split what is left
-                if min(n, self.first_grant) > 0:
-                    self._raise(actor, min(n, self.first_grant), now)
-                    changed = True
-            eligible = [a for a in eligible if a not in new]
-            new = []
+        for actor, n in zip(new, _split(max(left, 0), len(new))):
+            if min(n, self.first_grant) > 0:
+                self._raise(actor, min(n, self.first_grant), now)
+                changed = True
+        eligible = [a for a in eligible if a not in new]
         free = self.room(limit) - sum(b.granted for b in self.actors.values())
         if free <= 0 or not eligible:
             return changed
@@ -290,22 +288,14 @@ class CreditLedger:
         start = self.turn % len(eligible)
         eligible = eligible[start:] + eligible[:start]
         self.turn = start + free % len(eligible)
-        shares = dict(zip(eligible, _split(free, len(eligible))))
-        for actor in new:  # a new id gets at most first_grant; what it leaves goes to the others
-            shares[actor] = min(shares[actor], self.first_grant)
-        rest = [a for a in eligible if a not in new]
-        for actor, n in zip(rest, _split(free - sum(shares.values()), len(rest))):
-            shares[actor] += n
-        for actor, n in shares.items():
+        for actor, n in zip(eligible, _split(free, len(eligible))):
             if n > 0:
                 self._raise(actor, n, now)
-        return changed or any(n > 0 for n in shares.values())
+        return True
 
     def room(self, limit: int) -> int:
         """What all grants together may reach: ``limit``, plus (within the budget) the unspent first grants
         of ids that never delivered, so that ghosts holding them do not hold back the others."""
-        if self.budget is None:
-            return limit
         probation = sum(b.outstanding for b in self.actors.values() if b.accepted_at is None)
         return min(limit + probation, self.budget)
 

@@ -1,7 +1,7 @@
 """The one MCAP reader: describe, iterate and salvage recordings, whole or torn.
 
-    inspect_mcap(path)          channels, counts, time span, metadata (summary, else a linear read)
-    open_recording(path)        a Recording: run id, channels, the recorded config
+    inspect_mcap(path)          an Inspection: channels, counts, time span, metadata (summary, else a linear read)
+    open_recording(path)        a Recording: run id and its file's Inspection (channels, the recorded config)
     iter_messages(path, topics) messages in log-time order (chunk index, else salvaged chunks)
     salvage_records(stream)     the records of every complete chunk of a torn file, in file order
 
@@ -50,20 +50,64 @@ class RecordedMessage:
     data: bytes
 
 
+@dataclass(frozen=True)
+class ChannelInfo:
+    """One channel of a recording: its topic (a Zenoh key, or its ``/json`` twin), encodings and message count."""
+
+    id: int
+    topic: str
+    message_encoding: str
+    schema_name: str
+    schema_encoding: str
+    count: int
+
+
+@dataclass
+class Inspection:
+    """What `inspect_mcap` read of a file: channels (by topic), time span, metadata and the recorded config;
+    ``complete`` is False for a file without a summary (its complete chunks were read linearly)."""
+
+    path: str
+    complete: bool
+    channels: list[ChannelInfo]  # sorted by topic
+    start_ns: int
+    end_ns: int
+    metadata: dict[str, dict[str, str]]
+    config: dict[str, Any]
+
+    @property
+    def message_count(self) -> int:
+        return sum(c.count for c in self.channels)
+
+    @property
+    def duration_s(self) -> float:
+        return (self.end_ns - self.start_ns) / 1e9
+
+
 @dataclass
 class Recording:
     """What a recording is about: its run id, channels (topic -> encoding, count) and recorded config."""
 
     path: Path
     run: str
-    complete: bool
-    channels: dict[str, dict[str, Any]]
-    config: dict[str, Any]
+    inspection: Inspection
+
+    @property
+    def complete(self) -> bool:
+        return self.inspection.complete
+
+    @property
+    def channels(self) -> dict[str, ChannelInfo]:
+        return {c.topic: c for c in self.inspection.channels}
+
+    @property
+    def config(self) -> dict[str, Any]:
+        return self.inspection.config
 
     @property
     def msgpack_topics(self) -> list[str]:
         """The wire channels (not the ``/json`` twins), sorted."""
-        return sorted(t for t, c in self.channels.items() if c["message_encoding"] == MSGPACK)
+        return [c.topic for c in self.inspection.channels if c.message_encoding == MSGPACK]
 
     def run_config(self) -> RunConfig:
         """The resolved spf_core RunConfig the run trained with."""
@@ -80,23 +124,22 @@ def open_recording(path: str | Path) -> Recording:
     if not path.is_file():
         raise RecordingError(f"recording {path} does not exist")
     info = inspect_mcap(path)
-    if not info["channels"] and not info["metadata"]:
+    if not info.channels and not info.metadata:
         raise RecordingError(f"{path} holds no MCAP records; is it an MCAP file?")
-    channels = {c["topic"]: c for c in info["channels"]}
-    return Recording(path, _run_id(info, channels), info["complete"], channels, info["config"])
+    return Recording(path, _run_id(info), info)
 
 
-def _run_id(info: dict[str, Any], channels: dict[str, Any]) -> str:
+def _run_id(info: Inspection) -> str:
     """The run id from metadata ``spf.recording``, else from the config, else from the first spf key."""
-    run = info["metadata"].get(RECORDING_METADATA, {}).get("run") or info["config"].get("run_id")
+    run = info.metadata.get(RECORDING_METADATA, {}).get("run") or info.config.get("run_id")
     if isinstance(run, str) and run:
         return run
-    for topic in channels:
+    for channel in info.channels:
         try:
-            return wire.parse_key(topic.removesuffix(JSON_SUFFIX))[0]
+            return wire.parse_key(channel.topic.removesuffix(JSON_SUFFIX))[0]
         except ValueError:
             continue
-    raise RecordingError(f"{info['path']}: cannot tell the run id (no {RECORDING_METADATA} metadata, no spf keys)")
+    raise RecordingError(f"{info.path}: cannot tell the run id (no {RECORDING_METADATA} metadata, no spf keys)")
 
 
 def iter_messages(path: str | Path, topics: Iterable[str] | None = None) -> Iterator[RecordedMessage]:
@@ -163,14 +206,12 @@ def topics_of_stream(recording: Recording, stream: str) -> list[str]:
     return out
 
 
-def inspect_mcap(path: str | Path) -> dict[str, Any]:
-    """Summarise an MCAP file: channels (topic, encodings, message count), time span, metadata.
+def inspect_mcap(path: str | Path) -> Inspection:
+    """Summarise an MCAP file: channels (topic, encodings, message count), time span, metadata, config.
 
     Uses the summary section when the file is complete; a file whose writer died has none, so its
     complete chunks are read linearly (``complete`` is False). This only reads: ``recording.recover``
-    writes a repaired file. Returns ``{"path", "complete", "message_count", "channels": [...],
-    "start_ns", "end_ns", "duration_s", "metadata": {name: {key: value}}, "config": {key: parsed JSON}}``.
-    Raises RecordingError for a file that is not MCAP.
+    writes a repaired file. Raises RecordingError for a file that is not MCAP.
     """
     with open(path, "rb") as stream:
         if stream.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
@@ -178,26 +219,30 @@ def inspect_mcap(path: str | Path) -> dict[str, Any]:
         stream.seek(0)
         reader, summary = _indexed_reader(stream)
         if summary is not None and summary.statistics is not None:
-            info = _inspect_with_summary(reader, summary)
+            channels, start, end, metadata = _inspect_with_summary(reader, summary)
+            complete = True
         else:
             stream.seek(0)
-            info = _inspect_linearly(stream)
-    info["path"] = str(path)
-    info["config"] = _parse_config(info["metadata"].get(CONFIG_METADATA, {}))
-    return info
+            channels, start, end, metadata = _inspect_linearly(stream)
+            complete = False
+    return Inspection(str(path), complete, sorted(channels, key=lambda c: c.topic), start, end, metadata,
+                      _parse_config(metadata.get(CONFIG_METADATA, {})))
 
 
-def _inspect_with_summary(reader: Any, summary: Summary) -> dict[str, Any]:
+Inspected = tuple[list[ChannelInfo], int, int, dict[str, dict[str, str]]]  # channels, start, end (ns), metadata
+
+
+def _inspect_with_summary(reader: Any, summary: Summary) -> Inspected:
     metadata = {record.name: dict(record.metadata) for record in reader.iter_metadata()}
     stats = summary.statistics
     counts = dict(stats.channel_message_counts)
     channels = [_channel_info(channel, summary.schemas.get(channel.schema_id), counts.get(channel.id, 0))
                 for channel in summary.channels.values()]
     start, end = (stats.message_start_time, stats.message_end_time) if stats.message_count else (0, 0)
-    return _inspection(True, channels, start, end, metadata)
+    return channels, start, end, metadata
 
 
-def _inspect_linearly(stream: BinaryIO) -> dict[str, Any]:
+def _inspect_linearly(stream: BinaryIO) -> Inspected:
     schemas: dict[int, Schema] = {}
     channels: dict[int, Channel] = {}
     counts: Counter[int] = Counter()
@@ -219,7 +264,7 @@ def _inspect_linearly(stream: BinaryIO) -> dict[str, Any]:
         logger.info("MCAP file ends in an incomplete record (%s)", state.stop_reason)
     infos = [_channel_info(channel, schemas.get(channel.schema_id), counts[channel.id])
              for channel in channels.values()]
-    return _inspection(False, infos, start or 0, end or 0, metadata)
+    return infos, start or 0, end or 0, metadata
 
 
 @dataclass
@@ -263,29 +308,9 @@ def salvage_records(stream: BinaryIO, state: SalvageState) -> Iterator[Header | 
         state.stop_reason = f"{type(error).__name__}: {error}" if str(error) else type(error).__name__
 
 
-def _channel_info(channel: Channel, schema: Schema | None, count: int) -> dict[str, Any]:
-    return {
-        "id": channel.id,
-        "topic": channel.topic,
-        "message_encoding": channel.message_encoding,
-        "schema_name": schema.name if schema else "",
-        "schema_encoding": schema.encoding if schema else "",
-        "count": count,
-    }
-
-
-def _inspection(complete: bool, channels: list[dict[str, Any]], start: int, end: int,
-                metadata: dict[str, dict[str, str]]) -> dict[str, Any]:
-    channels = sorted(channels, key=lambda c: c["topic"])
-    return {
-        "complete": complete,
-        "message_count": sum(c["count"] for c in channels),
-        "channels": channels,
-        "start_ns": start,
-        "end_ns": end,
-        "duration_s": (end - start) / 1e9,
-        "metadata": metadata,
-    }
+def _channel_info(channel: Channel, schema: Schema | None, count: int) -> ChannelInfo:
+    return ChannelInfo(channel.id, channel.topic, channel.message_encoding, schema.name if schema else "",
+                       schema.encoding if schema else "", count)
 
 
 def _parse_config(entries: dict[str, str]) -> dict[str, Any]:
@@ -299,20 +324,20 @@ def _parse_config(entries: dict[str, str]) -> dict[str, Any]:
     return config
 
 
-def format_inspection(info: dict[str, Any]) -> str:
+def format_inspection(info: Inspection) -> str:
     """A human-readable report of :func:`inspect_mcap`'s result."""
-    state = "complete" if info["complete"] else "INCOMPLETE (no summary; complete chunks read)"
+    state = "complete" if info.complete else "INCOMPLETE (no summary; complete chunks read)"
     lines = [
-        f"{info['path']}: {state}",
-        f"  {info['message_count']} messages on {len(info['channels'])} channels, "
-        f"{info['duration_s']:.3f} s ({_format_ns(info['start_ns'])} .. {_format_ns(info['end_ns'])})",
+        f"{info.path}: {state}",
+        f"  {info.message_count} messages on {len(info.channels)} channels, "
+        f"{info.duration_s:.3f} s ({_format_ns(info.start_ns)} .. {_format_ns(info.end_ns)})",
         "  channels:",
     ]
-    width = max((len(c["topic"]) for c in info["channels"]), default=0)
-    for channel in info["channels"]:
-        schema = f"  schema {channel['schema_name']} ({channel['schema_encoding']})" if channel["schema_name"] else ""
-        lines.append(f"    {channel['topic']:<{width}}  {channel['count']:>9}  {channel['message_encoding']}{schema}")
-    for name, entries in sorted(info["metadata"].items()):
+    width = max((len(c.topic) for c in info.channels), default=0)
+    for channel in info.channels:
+        schema = f"  schema {channel.schema_name} ({channel.schema_encoding})" if channel.schema_name else ""
+        lines.append(f"    {channel.topic:<{width}}  {channel.count:>9}  {channel.message_encoding}{schema}")
+    for name, entries in sorted(info.metadata.items()):
         lines.append(f"  metadata {name}:")
         lines.extend(f"    {key} = {value}" for key, value in sorted(entries.items()))
     return "\n".join(lines)
@@ -324,13 +349,13 @@ def _format_ns(ns: int) -> str:
     return time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime(ns / 1e9)) + f".{ns % 10**9 // 10**6:03d}Z"
 
 
-def inspection_totals(infos: list[dict[str, Any]]) -> str:
+def inspection_totals(infos: list[Inspection]) -> str:
     """Totals over several files of one run (a restarted recorder opens a new file): messages per topic, span."""
     totals: Counter[str] = Counter()
     for info in infos:
-        for channel in info["channels"]:
-            totals[channel["topic"]] += channel["count"]
-    spans = [(i["start_ns"], i["end_ns"]) for i in infos if i["message_count"]]
+        for channel in info.channels:
+            totals[channel.topic] += channel.count
+    spans = [(i.start_ns, i.end_ns) for i in infos if i.message_count]
     seconds = (max(e for _, e in spans) - min(s for s, _ in spans)) / 1e9 if spans else 0.0
     lines = [f"== {len(infos)} files: {sum(totals.values())} messages over {seconds:.1f} s"]
     lines.extend(f"  {topic:48s} {count:>9}" for topic, count in sorted(totals.items()))
