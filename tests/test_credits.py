@@ -258,6 +258,7 @@ def test_a_seq_the_sender_could_not_have_reached_is_refused_and_never_moves_the_
     assert ledger.admit("a", batch("a", 5, 10)) is Admission.ACCEPTED  # 3 lost batches + 10 steps fit the 80 left
     assert (book.gaps, book.next_seq, ledger.env_steps) == (3, 6, 30)
     assert ledger.admit("a", batch("a", 6 + 70, 1)) is Admission.IMPLAUSIBLE_SEQ  # 70 lost + 1 > 70 left
+    assert ledger.implausible_seq == 2
     assert ledger.admit("a", batch("a", 6 + 69, 1)) is Admission.ACCEPTED  # 69 lost batches of 1 + 1: possible
 
 
@@ -341,6 +342,19 @@ def test_a_lapsed_batch_is_refused_when_the_others_took_the_budget():
     ledger.grant(32, now=12.0)  # ... and fast holds all 32
     assert ledger.admit("slow", batch("slow", 0, 16), now=13.0) is Admission.OVER_CREDIT
     assert ledger.env_steps == 16 and sum(b.granted for b in ledger.actors.values()) == 32
+    assert ledger.actors["slow"].rejected == 1 and ledger.over_credit == 1 and ledger.over_credit_steps == 16
+
+
+def test_a_lapsed_batch_that_fits_the_budget_exactly_is_taken():
+    ledger = CreditLedger(32, first_grant=16, lease_s=10.0)
+    ledger.set_alive("slow", True)
+    ledger.grant(16, now=0.0)
+    ledger.grant(16, now=11.0)  # slow lapses
+    ledger.set_alive("fast", True)
+    ledger.grant(16, now=11.0)
+    ledger.admit("fast", batch("fast", 0, 16), now=11.5)  # 16 of the budget's 32 granted: 16 left
+    assert ledger.admit("slow", batch("slow", 0, 16), now=13.0) is Admission.ACCEPTED
+    assert ledger.env_steps == 32 and ledger.actors["slow"].rejected == 0
 
 
 def test_a_resumed_learner_takes_the_next_batch_of_an_actor_that_sent_batches_it_never_got():
@@ -645,3 +659,12 @@ def test_a_starved_actors_late_batch_is_taken_though_its_lapsed_grant_went_to_th
     ledger.admit("b", batch("b", 1, 64), now=12.0)
     ledger.grant(256, now=12.0)
     assert ledger.actors["a"].outstanding > 0  # credit again: the actor goes on
+
+
+def test_an_actor_restored_from_a_checkpoint_is_not_on_probation():
+    """It delivered before the restart: its outstanding grant counts against the pace limit like any other's."""
+    ledger = CreditLedger(BUDGET)
+    ledger.restore(100, {"a": (100, 4)})
+    ledger.set_alive("a", True)
+    assert ledger.grant(150, now=1.0) and ledger.actors["a"].granted == 150
+    assert ledger.room(150) == 150

@@ -112,3 +112,48 @@ def test_a_checkpointed_position_restores_the_phase():
     again = schedule(pretrain=25)
     again.restore(s.position())
     assert again.due(100, 0, 100, 100) == [Pretrain(15)]
+
+
+def test_a_restored_position_keeps_the_phase_and_an_older_checkpoint_without_pretrain_done_starts_it_at_zero():
+    s = schedule(warmup=100, pretrain=10)
+    s.due(120, 0, 120, 100)
+    again = schedule(warmup=100, pretrain=10)
+    again.restore(s.position())
+    assert (again.pretrained, again.epoch_start, again.pretrain_done) == (True, 120, 10)
+    older = schedule(pretrain=25)
+    older.restore({"pretrained": False, "epoch_start": 0})
+    assert older.pretrain_done == 0 and older.due(100, 0, 100, 100) == [Pretrain(25)]
+
+
+def test_one_due_update_or_pretraining_step_is_still_due():
+    s = schedule(pretrain=1)
+    assert s.due(100, 0, 100, 10) == [Pretrain(1)]
+    assert s.due(101, 0, 101, 10) == [Sac(1)]
+    free = schedule(warmup=0, free=True)
+    free.due(0, 0, 0, 10)
+    assert free.due(0, 0, buffered=5, max_updates=10) == [Sac(1)] and free.due(0, 0, 0, 10) == []
+
+
+def test_skipped_pretraining_counts_no_updates():
+    s = schedule(warmup=0, pretrain=25)
+    s.due(0, 0, 0, 10)
+    assert s.position() == {"pretrained": True, "pretrain_done": 0, "epoch_start": 0}
+
+
+def test_aux_updates_sample_the_rows_of_the_current_rollout_only():
+    s = schedule("ppo", warmup=100, aux=10)
+    s.due(100, 0, 100, 10)  # pre-trained (nothing to do): the first rollout starts at 100
+    s.published(0, 0)
+    s.collected(Rows(0, 10, 0), 0)
+    assert s.due(110, 0, 110, 10) == [Aux(10, 10)]
+
+
+def test_a_single_process_completes_the_last_shorter_epoch_without_naming_outstanding_credit():
+    s = schedule("ppo", total=150, warmup=0, rollout=100, aux=1000, lag=5)
+    s.due(0, 0, 0, 10)
+    s.published(0, 0)
+    s.collected(Rows(0, 100, 0), 0)
+    assert len(s.due(100, 0, 100, 10)) == 1
+    last = Rows(1, 50, 0)
+    s.collected(last, 1)
+    assert s.due(150, 1, 150, 10) == [Ppo([last])]
