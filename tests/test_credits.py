@@ -668,3 +668,22 @@ def test_an_actor_restored_from_a_checkpoint_is_not_on_probation():
     ledger.set_alive("a", True)
     assert ledger.grant(150, now=1.0) and ledger.actors["a"].granted == 150
     assert ledger.room(150) == 150
+
+
+@pytest.mark.parametrize("args", [dict(budget=-1), dict(budget=10, first_grant=0), dict(budget=10, lease_s=0.0)])
+def test_a_ledger_with_an_impossible_setting_is_refused_naming_it(args):
+    with pytest.raises(ValueError, match="budget must be >= 0, first_grant >= 1 and lease_s > 0"):
+        CreditLedger(**args)
+
+
+def test_a_zero_budget_is_a_ledger_that_grants_nothing():
+    ledger = CreditLedger(0)
+    ledger.set_alive("a", True)
+    assert ledger.grant(100) is False and ledger.actors["a"].granted == 0
+
+
+def test_an_id_retires_only_a_whole_lease_after_its_token_went():
+    ledger = CreditLedger(BUDGET, lease_s=10.0)
+    ledger.set_alive("a", True, now=100.0)
+    ledger.set_alive("a", False, now=100.0)
+    assert ledger.retire_idle(110.0) == [] and ledger.retire_idle(110.5) == ["a"]

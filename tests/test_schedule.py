@@ -157,3 +157,14 @@ def test_a_single_process_completes_the_last_shorter_epoch_without_naming_outsta
     last = Rows(1, 50, 0)
     s.collected(last, 1)
     assert s.due(150, 1, 150, 10) == [Ppo([last])]
+
+
+def test_a_runs_schedule_is_read_from_its_config():
+    from spf_core.config import make_config
+
+    cfg = make_config("Hopper-v5", "ppo", "spf", "small", overrides={"train": {"total_steps": 500, "warmup_steps": 800}})
+    s = TrainingSchedule.for_run(cfg, free_running=True)
+    assert (s.algo, s.total_steps, s.warmup, s.pretrain_updates) == ("ppo", 500, 500, cfg.train.pretrain_updates)
+    assert (s.utd, s.rollout_steps, s.aux_interval, s.max_policy_lag, s.free_running) == (
+        cfg.sac.utd, cfg.ppo.rollout_steps, cfg.ppo.aux_interval, cfg.ppo.max_policy_lag, True)
+    assert not TrainingSchedule.for_run(cfg).free_running and not s.pretrained
