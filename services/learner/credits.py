@@ -142,7 +142,6 @@ class CreditLedger:
         self.wrong_sender = 0
         self.implausible_seq = 0
         self.lapsed = 0
-        self.limit = 0  # the last limit grant() was given
         self.turn = 0  # who gets the first (larger) share of a split next: a rotation, so no id is always last
 
     def book(self, actor: str) -> ActorBook:
@@ -264,7 +263,6 @@ class CreditLedger:
 
         Returns True if any grant changed.
         """
-        self.limit = limit
         self.expire_leases(now)
         self.reclaim_probation(now)
         self.retire_idle(now)
