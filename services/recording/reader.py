@@ -19,6 +19,7 @@ import logging
 import time
 from collections import Counter
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 from typing import Any, BinaryIO, Iterable, Iterator
 
@@ -96,8 +97,9 @@ class Recording:
     def complete(self) -> bool:
         return self.inspection.complete
 
-    @property
+    @cached_property
     def channels(self) -> dict[str, ChannelInfo]:
+        """By topic (built once: callers look channels up in loops)."""
         return {c.topic: c for c in self.inspection.channels}
 
     @property
