@@ -108,6 +108,15 @@ class TrainingSchedule:
             return 1 if buffered else 0
         return int((env_steps - self.warmup) * self.utd) - rl_updates
 
+    def finished(self, env_steps: int, rl_updates: int, buffered: int) -> bool:
+        """The budget is received and nothing more is owed to it: SAC's updates for its last steps, PPO's
+        last rollout (free-running SAC owes nothing at the end)."""
+        if env_steps < self.total_steps:
+            return False
+        if self.algo == "sac":
+            return self.free_running or self.sac_updates_due(env_steps, rl_updates, buffered) <= 0
+        return not self.rollout
+
     def ppo_due(self, env_steps: int, outstanding: int) -> list[Op]:
         blocks, self.aux_debt = divmod(self.aux_debt, self.aux_interval)
         ops: list[Op] = [Aux(self.aux_interval, env_steps - self.epoch_start) for _ in range(blocks)]

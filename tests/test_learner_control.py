@@ -3,7 +3,8 @@ from __future__ import annotations
 
 import threading
 
-from services.learner.process import Learner
+from services.learner.process import zenoh_ports
+from services.learner.role import Learner
 from services.protocol import bus, wire
 from services.settings import ServiceConfig
 from tests.topology import free_port
@@ -20,7 +21,8 @@ def test_a_stop_on_control_ends_the_learner_loop(tmp_path):
 
     def run() -> None:  # Learner.run without its signal handlers (those need the main thread)
         with bus.session_for(cfg.bus) as session:
-            result.append(learner._run(session))
+            with zenoh_ports(session, learner) as ports:
+                result.append(learner.run(ports))
 
     loop = threading.Thread(target=run)
     sender = None
@@ -54,20 +56,20 @@ def test_the_future_fit_says_why_it_is_missing_on_time_limited_short_episodes(tm
     truncated = np.zeros(n, bool)
     truncated[-1] = True
     for stream in ("0", "1"):
-        learner.recent_episodes.add(stream, np.zeros((n, 3), np.float32), np.zeros((n, 1), np.float32),
+        learner.future_fit.recent.add(stream, np.zeros((n, 3), np.float32), np.zeros((n, 1), np.float32),
                                     np.ones((n, 3), np.float32), np.zeros(n, bool), truncated, np.zeros(n, np.int64))
     with caplog.at_level(logging.INFO, logger="spf.learner"):
-        learner.measure_future_fit()
-        learner.measure_future_fit()
-    assert learner.future_fit == {"future_needs_steps": 299.0, "future_longest_episode": 200.0}
+        learner.future_fit.measure(learner.agent)
+        learner.future_fit.measure(learner.agent)
+    assert learner.future_fit.values == {"future_needs_steps": 299.0, "future_longest_episode": 200.0}
     said = [r.getMessage() for r in caplog.records if "spf vs future not measured" in r.getMessage()]
     assert len(said) == 1 and "needs 299 steps" in said[0] and "longest episode so far has 200" in said[0], said
     # a terminated episode counts whole, however short: then the metric is there
-    learner.recent_episodes.add("2", np.zeros((50, 3), np.float32), np.zeros((50, 1), np.float32),
+    learner.future_fit.recent.add("2", np.zeros((50, 3), np.float32), np.zeros((50, 1), np.float32),
                                 np.ones((50, 3), np.float32), np.arange(50) == 49, np.zeros(50, bool),
                                 np.zeros(50, np.int64))
-    learner.measure_future_fit()
-    assert "future_cos_edge" in learner.future_fit and "future_needs_steps" not in learner.future_fit
+    learner.future_fit.measure(learner.agent)
+    assert "future_cos_edge" in learner.future_fit.values and "future_needs_steps" not in learner.future_fit.values
 
 
 def test_an_interrupted_learner_adds_no_evaluation_off_the_grid(tmp_path):
@@ -79,5 +81,5 @@ def test_an_interrupted_learner_adds_no_evaluation_off_the_grid(tmp_path):
     learner.stop.set()
     learner.finish_evals(final=not learner.stop.is_set())  # what finish() asks for after an interrupt
     assert not learner.evaluator.ready and not learner.evaluator.pending  # (an evaluation would need the bus)
-    learner.evaluator.schedule(learner.env_steps, learner.pretrained, final=True)  # the budget's end does evaluate
+    learner.evaluator.schedule(learner.env_steps, learner.schedule.pretrained, final=True)  # the budget's end does evaluate
     assert learner.evaluator.ready

@@ -14,7 +14,7 @@ import pytest
 from spf_core.envs import step_columns
 from spf_core.loop import LocalTrainer
 from spf_core.schedule import Aux, Ppo, Pretrain, Sac
-from services.learner.process import Learner
+from services.learner.role import Learner
 from services.protocol import wire
 from services.settings import ServiceConfig
 
@@ -89,9 +89,9 @@ def drive_learner(learner: Learner, steps, algo: str) -> None:
     ppo_updates = 0
     learner.schedule.published(0, 0)  # the first weights (the learner's publish, without the bus)
     for seq, step in enumerate(steps):
-        learner.ledger.grant(learner.credit_limit())
+        learner.ledger.grant(learner.credit_limit(1.0), 1.0)
         assert learner.ledger.actors["0"].outstanding > 0, f"no credit for step {seq}: the learner is behind"
-        learner.ingest(wire.transitions_key(RUN, "0"), wire.encode(batch(step, seq, ppo_updates)))
+        learner.ingest(wire.transitions_key(RUN, "0"), wire.encode(batch(step, seq, ppo_updates)), 1.0)
         while learner.train():
             if algo == "ppo" and int(learner.agent.rl_updates) > ppo_updates:
                 ppo_updates = int(learner.agent.rl_updates)

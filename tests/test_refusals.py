@@ -12,7 +12,9 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from services.learner.process import Learner
+from services.learner.checkpoints import recover_from_nonfinite
+from services.learner.ports import LearnerPorts
+from services.learner.role import Learner
 from services.protocol import wire
 from services.settings import ServiceConfig
 from spf_core.agent import Agent
@@ -43,10 +45,10 @@ def batch(sender: str, seq: int = 0, **values) -> wire.TransitionBatch:
 @given(stream=st.sampled_from(["transitions", "alive/actor", "alive", "credits", "weights"]), chunk=CHUNK)
 def test_any_key_or_token_is_parsed_or_refused_as_key(learner, stream, chunk):
     key = f"spf/{RUN}/{stream}/{chunk}"
-    before = learner.rejects.counts()["key"]
-    learner.ingest(key, wire.encode(batch("1")))  # never raises
-    learner.on_alive(key, True)
-    learner.apply_alive_events()
+    before = learner.intake.rejects.counts()["key"]
+    learner.ingest(key, wire.encode(batch("1")), time.monotonic())  # never raises
+    learner.intake.on_alive(key, True)
+    learner.intake.apply_alive_events(time.monotonic())
     try:
         wire.parse_key(key)
         parsed = True
@@ -54,19 +56,19 @@ def test_any_key_or_token_is_parsed_or_refused_as_key(learner, stream, chunk):
         assert error.kind == "key"
         parsed = False
     if not parsed:
-        assert learner.rejects.counts()["key"] >= before + 2  # the put and the token
+        assert learner.intake.rejects.counts()["key"] >= before + 2  # the put and the token
 
 
 @pytest.mark.parametrize("key", [f"spf/{RUN}/transitions/1-$*", f"spf/{RUN}/transitions/*", f"spf/{RUN}/transitions/**",
                                  f"spf/{RUN}/alive/actor/1-$*", f"spf/{RUN}/alive/actor/**"])
 def test_wildcard_chunks_are_refused_wherever_an_id_is_read(learner, key):
-    learner.rejects = wire.RejectCounter()  # the fuzz above filled the named-sender slots
-    before = learner.rejects.by_sender()
-    learner.ingest(key, wire.encode(batch("1")))
-    learner.on_alive(key, True)
-    learner.apply_alive_events()
+    learner.intake.rejects = wire.RejectCounter()  # the fuzz above filled the named-sender slots
+    before = learner.intake.rejects.by_sender()
+    learner.ingest(key, wire.encode(batch("1")), time.monotonic())
+    learner.intake.on_alive(key, True)
+    learner.intake.apply_alive_events(time.monotonic())
     sender = wire.sender_of_key(key)
-    assert learner.rejects.by_sender()[sender] == before.get(sender, 0) + 2
+    assert learner.intake.rejects.by_sender()[sender] == before.get(sender, 0) + 2
     assert not any("$" in a or "*" in a for a in learner.ledger.actors)
 
 
@@ -75,21 +77,23 @@ def test_wildcard_chunks_are_refused_wherever_an_id_is_read(learner, key):
                                          ("next_obs", np.full((4, 3), -1e5, np.float32)),
                                          ("act", np.full((4, 1), 1e3, np.float32))])
 def test_finite_values_beyond_the_bounds_are_refused_before_the_replay(learner, field, value):
-    before, stored = learner.rejects.counts()["out_of_range"], len(learner.buffer)
-    learner.on_alive(wire.alive_key(RUN, "actor", "bounds"), True)
-    learner.apply_alive_events()
-    learner.ingest(wire.transitions_key(RUN, "bounds"), wire.encode(batch("bounds", **{field: value})))
-    assert learner.rejects.counts()["out_of_range"] == before + 1
+    before, stored = learner.intake.rejects.counts()["out_of_range"], len(learner.buffer)
+    learner.intake.on_alive(wire.alive_key(RUN, "actor", "bounds"), True)
+    learner.intake.apply_alive_events(time.monotonic())
+    learner.ingest(wire.transitions_key(RUN, "bounds"), wire.encode(batch("bounds", **{field: value})),
+                   time.monotonic())
+    assert learner.intake.rejects.counts()["out_of_range"] == before + 1
     assert len(learner.buffer) == stored
 
 
 def test_values_within_the_bounds_are_admitted(learner):
     stored = len(learner.buffer)
-    learner.on_alive(wire.alive_key(RUN, "actor", "honest"), True)
-    learner.apply_alive_events()
-    learner.ledger.grant(learner.credit_limit(), time.monotonic())
+    learner.intake.on_alive(wire.alive_key(RUN, "actor", "honest"), True)
+    learner.intake.apply_alive_events(time.monotonic())
+    learner.ledger.grant(learner.credit_limit(time.monotonic()), time.monotonic())
     assert learner.ledger.actors["honest"].granted >= 4
-    learner.ingest(wire.transitions_key(RUN, "honest"), wire.encode(batch("honest", rew=np.full(4, -16.0))))
+    learner.ingest(wire.transitions_key(RUN, "honest"), wire.encode(batch("honest", rew=np.full(4, -16.0))),
+                   time.monotonic())
     assert len(learner.buffer) == stored + 4
 
 
@@ -126,10 +130,10 @@ def test_repeated_non_finite_updates_restore_the_last_checkpoint(learner):
             p.add_(1.0)
     assert state_hash(learner.agent) != saved
     learner.core.consecutive_nonfinite = learner.cfg.learner.max_nonfinite_skips - 1
-    learner.recover_from_nonfinite()
+    recover_from_nonfinite(learner)
     assert state_hash(learner.agent) != saved and learner.restores == 0  # not yet
     learner.core.consecutive_nonfinite += 1
-    learner.recover_from_nonfinite()
+    recover_from_nonfinite(learner)
     assert state_hash(learner.agent) == saved and learner.restores == 1
     assert learner.core.take_trace()[-1] == ["restore", saved]
 
@@ -144,7 +148,7 @@ def test_weights_that_fail_the_wire_checks_are_refused_not_fatal(learner):
         def weights(self, msg):
             self.sent.append(msg)
 
-    learner.out, version = Out(), learner.version
+    learner.ports, version = LearnerPorts(inbox=None, out=Out(), actors=None), learner.version
     with torch.no_grad():
         next(learner.agent.rl.actor.parameters()).fill_(float("nan"))
     learner.publish_weights()

@@ -168,3 +168,16 @@ def test_a_runs_schedule_is_read_from_its_config():
     assert (s.utd, s.rollout_steps, s.aux_interval, s.max_policy_lag, s.free_running) == (
         cfg.sac.utd, cfg.ppo.rollout_steps, cfg.ppo.aux_interval, cfg.ppo.max_policy_lag, True)
     assert not TrainingSchedule.for_run(cfg).free_running and not s.pretrained
+
+
+def test_a_run_is_finished_when_the_budget_is_in_and_nothing_is_owed_to_it():
+    sac = schedule(total=1000, warmup=100, utd=1.0)
+    assert not sac.finished(env_steps=999, rl_updates=899, buffered=999)  # budget not in yet
+    assert not sac.finished(1000, 899, 1000)  # one update still owed to the last step
+    assert sac.finished(1000, 900, 1000)
+    assert schedule(free=True).finished(1000, 0, 1000)  # free-running owes nothing at the end
+    ppo = schedule(algo="ppo", total=1000)
+    ppo.rollout = [Rows(0, 50, 1)]
+    assert not ppo.finished(1000, 3, 1000)  # the last rollout still to train on
+    ppo.rollout = []
+    assert ppo.finished(1000, 3, 1000)

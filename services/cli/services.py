@@ -145,9 +145,9 @@ def learner(config: Optional[str] = ConfigOpt, run_id: Optional[str] = RunIdOpt,
         flags["learner"] = learner_flags
     cfg = settings_or_exit(config, flags)
     setup_logging()
-    from services.learner.process import Learner
+    from services.learner.process import run_learner
 
-    run_service(lambda: Learner(cfg).run())
+    run_service(lambda: run_learner(cfg))
 
 
 @app.command()

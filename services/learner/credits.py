@@ -38,6 +38,7 @@ from dataclasses import dataclass
 from enum import Enum
 from typing import Callable
 
+from spf_core.config import RunConfig
 from services.protocol import wire
 
 
@@ -95,6 +96,13 @@ class CreditPolicy:
     credit_window: int
     free_running: bool
     rollout_steps: int
+
+    @classmethod
+    def for_run(cls, rc: RunConfig, credit_window: int, free_running: bool) -> "CreditPolicy":
+        train = rc.train
+        return cls(total_steps=train.total_steps, warmup=min(train.warmup_steps, train.total_steps), algo=rc.algo,
+                   utd=rc.sac.utd, credit_window=credit_window, free_running=free_running,
+                   rollout_steps=rc.ppo.rollout_steps)
 
     def limit(self, *, pretrained: bool, env_steps: int, rl_updates: int, epoch_start: int, alive: int) -> int:
         """The most global env steps the actors may have taken by now.

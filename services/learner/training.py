@@ -16,6 +16,7 @@ from spf_core.agent import Agent
 from spf_core.buffers import ReplayBuffer
 from spf_core.config import RunConfig
 from spf_core.envs import clip_action
+from spf_core.schedule import Aux, Op, Ppo, Pretrain, Sac
 from services.protocol import wire
 
 
@@ -42,6 +43,18 @@ class TrainingCore:
         self.agent.observe(msg.obs)
         self.agent.env_steps += msg.n
         self.trace.append(["ingest", actor, msg.header.seq])
+
+    def apply(self, op: Op) -> None:
+        """Do one of the schedule's ops."""
+        match op:
+            case Pretrain(n):
+                self.pretrain(n)
+            case Sac(n):
+                self.sac(n)
+            case Aux(n, recent):
+                self.aux(n, recent=recent)
+            case Ppo(batches):
+                self.ppo(batches)
 
     def pretrain(self, n: int | None = None) -> None:
         """`n` aux updates on the warm-up data (default: the config's, none without warm-up data)."""

@@ -1,0 +1,68 @@
+"""What a learner checkpoint holds beside the agent and the replay buffer: the positions that let a
+resumed run go on exactly where it stopped (env steps and each actor's seq and stream, the weights
+version, the schedule's clocks, the next evaluation)."""
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from spf_core.checkpoint import load_checkpoint, restore, state_hash
+
+if TYPE_CHECKING:
+    from services.settings import ServiceConfig
+
+    from .role import Learner
+
+log = logging.getLogger("spf.learner")
+
+
+def checkpoint_path(cfg: "ServiceConfig") -> Path:
+    """``latest.pt`` in the checkpoint folder (in the run's own subfolder with ``checkpoint_per_run``)."""
+    folder = Path(cfg.learner.checkpoint_dir)
+    return (folder / cfg.run_id if cfg.learner.checkpoint_per_run else folder) / "latest.pt"
+
+
+def positions(learner: "Learner") -> dict:
+    return {"env_steps": learner.env_steps, "version": learner.version, **learner.schedule.position(),
+            "next_eval": learner.evaluator.next_at,
+            "actors": {a: [learner.core.stream(a), received, next_seq]
+                       for a, (received, next_seq) in learner.ledger.positions().items()}}
+
+
+def resume(learner: "Learner") -> None:
+    """The agent, the replay buffer and the positions of the last checkpoint (none yet: start fresh)."""
+    if not learner.ckpt_path.exists():
+        log.warning("learner: --resume but no checkpoint at %s; starting fresh", learner.ckpt_path)
+        return
+    restore_positions(learner, restore(learner.agent, load_checkpoint(learner.ckpt_path), learner.buffer))
+    learner.core.trace.append(["resumed", state_hash(learner.agent)])  # a reproduction of this recording stops here
+    log.info("learner: resumed %s at %d env steps, %d updates, weights v%d", learner.ckpt_path, learner.env_steps,
+             int(learner.agent.rl_updates), learner.version)
+
+
+def restore_positions(learner: "Learner", extra: dict) -> None:
+    learner.version = int(extra["version"])
+    learner.schedule.restore(extra)
+    learner.evaluator.next_at = int(extra["next_eval"])
+    books = {}
+    for actor, (stream, received, next_seq) in extra["actors"].items():
+        learner.core.streams[actor] = int(stream)
+        books[actor] = (int(received), int(next_seq))
+    learner.ledger.restore(int(extra["env_steps"]), books)
+
+
+def recover_from_nonfinite(learner: "Learner") -> None:
+    """After max_nonfinite_skips updates in a row were skipped as non-finite, reload the last checkpoint's agent."""
+    if learner.core.consecutive_nonfinite < learner.cfg.learner.max_nonfinite_skips:
+        return
+    learner.core.consecutive_nonfinite = 0
+    if not learner.ckpt_path.exists():
+        log.error("learner: %d updates in a row were non-finite and skipped; no checkpoint to restore yet",
+                  learner.cfg.learner.max_nonfinite_skips)
+        return
+    restore(learner.agent, load_checkpoint(learner.ckpt_path))  # the agent only: the replay data stays
+    learner.restores += 1
+    learner.core.trace.append(["restore", state_hash(learner.agent)])
+    log.error("learner: %d updates in a row were non-finite and skipped; restored the agent of %s (%d updates)",
+              learner.cfg.learner.max_nonfinite_skips, learner.ckpt_path, int(learner.agent.rl_updates))

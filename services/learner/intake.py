@@ -1,0 +1,72 @@
+"""The learner's intake: every transition batch and liveliness change from outside passes here.
+
+A batch is decoded strictly (key, payload, header), checked against the env's shapes and the value
+bounds, then admitted or refused by the credit ledger (seq, credit, lease); a refusal is counted by
+kind and sender, never raised, so no input can stop the learner. Liveliness changes arrive on
+Zenoh's threads and are applied on the loop's, so the ledger has one writer.
+"""
+from __future__ import annotations
+
+import logging
+import threading
+from typing import Callable
+
+from services.protocol import wire
+
+from .bounds import ValueBounds
+from .credits import Admission, CreditLedger
+
+log = logging.getLogger("spf.learner")
+
+
+class Intake:
+    def __init__(self, run_id: str, dims: tuple[int, int], bounds: ValueBounds, ledger: CreditLedger,
+                 seen: Callable[[str], object]):
+        self.run_id, self.dims, self.bounds, self.ledger = run_id, dims, bounds, ledger
+        self.seen = seen  # told each actor id in the order they are first seen (replay stream numbers)
+        self.rejects = wire.RejectCounter(log)
+        self._alive_lock = threading.Lock()
+        self._alive_events: list[tuple[str, bool]] = []
+
+    def batch(self, key: str, payload: bytes, now: float) -> wire.TransitionBatch | None:
+        """The batch if the ledger accepts it; None if it is refused (and counted)."""
+        msg = self.rejects.decode(key, payload, wire.TransitionBatch, self.run_id)
+        if msg is None:
+            return None
+        _, _, actor = wire.parse_key(key)  # decode checked the key
+        if msg.header.sender == actor:
+            try:
+                self.check_values(msg)
+            except wire.WireError as error:
+                self.rejects.count(error, key)
+                return None
+            self.seen(actor)
+        return msg if self.ledger.admit(actor, msg, now) is Admission.ACCEPTED else None
+
+    def check_values(self, msg: wire.TransitionBatch) -> None:
+        obs_dim, act_dim = self.dims
+        if msg.obs.shape[1] != obs_dim or msg.act.shape[1] != act_dim:
+            raise wire.WireError("shape", f"transitions of obs dim {msg.obs.shape[1]} / act dim {msg.act.shape[1]}, "
+                                          f"env has {obs_dim} / {act_dim}")
+        self.bounds.check(msg)
+
+    def on_alive(self, key: str, alive: bool) -> None:
+        """An actor's liveliness token appeared or went (called on Zenoh's threads)."""
+        with self._alive_lock:
+            self._alive_events.append((key, alive))
+
+    def apply_alive_events(self, now: float) -> None:
+        with self._alive_lock:
+            events, self._alive_events = self._alive_events, []
+        for key, alive in events:
+            try:
+                actor = wire.alive_id(key, wire.ACTOR_ROLE)
+            except wire.WireError as error:  # a token such as alive/actor/1-$* names no actor
+                self.rejects.count(error, key)
+                continue
+            self.seen(actor)
+            self.ledger.set_alive(actor, alive, now)
+            if alive:
+                log.info("learner: actor %s up", actor)
+            else:  # its unused credit is void, so it is re-granted to the living
+                log.info("learner: actor %s gone (%d steps received)", actor, self.ledger.actors[actor].received)

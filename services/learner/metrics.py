@@ -1,0 +1,40 @@
+"""What the learner reports on its metrics stream each second: the training's losses, the latest
+evaluation and future fit, and every counter of refused or lost input (what `spf up`'s table and
+TensorBoard show)."""
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from .role import Learner
+
+
+def learner_metrics(learner: "Learner") -> dict[str, float]:
+    values: dict[str, float] = {k: float(v) for k, v in learner.core.metrics.items() if np.isfinite(v)}
+    values.update(learner.evaluator.metrics())
+    values.update(learner.future_fit.values)
+    values.update(progress(learner))
+    values.update(refusals(learner))
+    return values
+
+
+def progress(learner: "Learner") -> dict[str, float]:
+    inbox = learner.ports.inbox
+    return {"env_steps": learner.env_steps, "rl_updates": int(learner.agent.rl_updates),
+            "aux_updates": int(learner.agent.aux.updates), "updates_per_s": learner.last_update_rate,
+            "policy_version": learner.version, "replay_size": len(learner.buffer), "inbox": inbox.qsize(),
+            "actors_alive": learner.ledger.alive}
+
+
+def refusals(learner: "Learner") -> dict[str, float]:
+    ledger = learner.ledger
+    values = {"inbox_dropped": learner.ports.inbox.dropped, "gaps": ledger.gaps, "duplicates": ledger.duplicates,
+              "over_credit": ledger.over_credit, "over_credit_steps": ledger.over_credit_steps,
+              "stale": learner.schedule.stale, "wrong_sender": ledger.wrong_sender,
+              "implausible_seq": ledger.implausible_seq, "lapsed": ledger.lapsed,
+              "nonfinite_updates": learner.core.nonfinite_updates, "restores": learner.restores,
+              "weights_refused": learner.unpublishable}
+    values.update({f"rejected_{k}": v for k, v in learner.intake.rejects.counts().items()})
+    return values
