@@ -24,7 +24,8 @@ import pytest
 
 from services.protocol import wire
 from services.recording import reader
-from services.experiments.sweep import DONE_MARKER, SweepBoard, parse_seeds, run_id_for
+from services.experiments.sweep_plan import DONE_MARKER, parse_seeds, run_id_for
+from services.experiments.sweep_progress import SweepBoard
 from services.launcher import last_error_line
 from spf_core.checkpoint import load_checkpoint
 
@@ -455,7 +456,7 @@ def test_video_of_a_recorded_policy_version(sweep, tmp_path):
 
 
 def test_a_variant_with_its_own_ablation_is_its_own_run():
-    from services.experiments.sweep import SweepSpec, plan, recipe
+    from services.experiments.sweep_plan import SweepSpec, plan, recipe
 
     spec = SweepSpec(env="Hopper-v5", algos=["sac"], auxes=["spf", "spf+mse"], seeds=[0])
     runs = plan(spec)
@@ -467,7 +468,8 @@ def test_a_variant_with_its_own_ablation_is_its_own_run():
 def test_a_run_starts_from_the_recipe_file_the_sweep_validated(tmp_path):
     """One translation: the recipe `validate` checks is written as the config file `spf up --config` reads,
     the checkpoint interval included (no environment variable beside it)."""
-    from services.experiments.sweep import SweepSpec, plan, recipe, up_command, write_recipe
+    from services.experiments.sweep import up_command
+    from services.experiments.sweep_plan import SweepSpec, plan, recipe, write_recipe
     from services.settings import load_settings
 
     spec = SweepSpec(env="Hopper-v5", algos=["sac"], auxes=["ofe"], seeds=[3], steps=5000, preset="cpu",
@@ -484,7 +486,7 @@ def test_a_run_starts_from_the_recipe_file_the_sweep_validated(tmp_path):
 
 
 def test_a_step_evaluated_before_a_kill_and_after_the_resume_counts_once_the_later_one():
-    from services.experiments.sweep import EvalPoint, merge_evals
+    from services.experiments.sweep_report import EvalPoint, merge_evals
 
     def point(step, ret):
         return EvalPoint(step, 0, ret, ret, ret, 10)
@@ -494,7 +496,7 @@ def test_a_step_evaluated_before_a_kill_and_after_the_resume_counts_once_the_lat
 
 
 def test_sweep_names_are_folder_names_in_the_user_data_folder(monkeypatch, tmp_path):
-    from services.experiments.sweep import sweep_folder
+    from services.experiments.sweep_plan import sweep_folder
 
     monkeypatch.setenv("XDG_DATA_HOME", str(tmp_path))
     assert sweep_folder("hopper-0.2m") == tmp_path / "spf" / "sweeps" / "hopper-0.2m"

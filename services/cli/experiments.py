@@ -64,23 +64,23 @@ def sweep(ctx: typer.Context,
         return
     from rich.console import Console
 
-    from services.experiments import sweep as sweeps
+    from services.experiments.sweep import Sweep
+    from services.experiments.sweep_plan import SweepSpec, default_name, parse_list, parse_seeds, plan, sweep_folder
 
     try:
-        spec = sweeps.SweepSpec(env, sweeps.parse_list(algo, "algo"), sweeps.parse_list(aux, "aux"),
-                                sweeps.parse_seeds(seeds), steps, preset, actors, parallel, list(set_), list(ablation),
-                                str(tensorboard.resolve()) if tensorboard else None, checkpoint_every, nice)
-        name = name or (out.name if out else sweeps.default_name(spec))
-        out = out or sweeps.sweep_folder(name)
+        spec = SweepSpec(env, parse_list(algo, "algo"), parse_list(aux, "aux"), parse_seeds(seeds), steps, preset,
+                         actors, parallel, list(set_), list(ablation),
+                         str(tensorboard.resolve()) if tensorboard else None, checkpoint_every, nice)
+        name = name or (out.name if out else default_name(spec))
+        out = out or sweep_folder(name)
     except ValueError as error:
         raise fail(str(error)) from None
     console = Console(width=None if sys.stdout.isatty() else 120)  # a log file gets whole rows
-    runs = sweeps.plan(spec)
-    console.print(f"[bold]spf sweep {name}[/]: {len(runs)} runs ({len(spec.algos) * len(spec.auxes)} variants x "
+    console.print(f"[bold]spf sweep {name}[/]: {len(plan(spec))} runs ({len(spec.algos) * len(spec.auxes)} variants x "
                   f"{len(spec.seeds)} seeds) of {env}, {parallel} at once, in {out}\n"
                   f"  resume: the same command; progress: spf sweep status {out}", soft_wrap=True)
     try:
-        code = sweeps.Sweep(spec, out, console, allow_code_change, progress_every).run()
+        code = Sweep(spec, out, console, allow_code_change, progress_every).run()
     except ValueError as error:  # a bad recipe or other code: nothing was started
         raise fail(f"{error}; nothing was started") from None
     if code == 130:
@@ -97,18 +97,20 @@ def sweep_status(sweep: str = typer.Argument(..., help="A sweep's name or folder
     from rich.console import Console
     from rich.table import Table
 
-    from services.experiments import sweep as sweeps
+    from services.experiments import sweep_status as status
+    from services.experiments.sweep_plan import sweep_folder
+    from services.launcher import format_duration
 
     folder = Path(sweep)
     if not folder.is_dir():
         if os.sep in sweep:  # a folder, not a name
             require_inputs(folder)
         try:
-            folder = sweeps.sweep_folder(sweep)
+            folder = sweep_folder(sweep)
         except ValueError as error:
             raise fail(str(error)) from None
     try:
-        rows = sweeps.sweep_status(folder)
+        rows = status.sweep_status(folder)
     except ValueError as error:
         raise fail(str(error), code=ExitCode.UNREADABLE_INPUT) from None
     done = sum(r.state == "done" for r in rows)
@@ -117,7 +119,7 @@ def sweep_status(sweep: str = typer.Argument(..., help="A sweep's name or folder
         table.add_column(column, no_wrap=True)
     for r in rows:
         table.add_row(r.run, r.state, f"{r.env_steps:,}/{r.total:,} ({100 * r.env_steps / max(r.total, 1):.0f}%)",
-                      "-" if r.updates_per_s is None else f"{r.updates_per_s:.1f}", sweeps.format_s(r.eta_s),
+                      "-" if r.updates_per_s is None else f"{r.updates_per_s:.1f}", format_duration(r.eta_s),
                       "-" if r.eval_return is None else f"{r.eval_return:.1f} @ {r.eval_steps:,}",
                       ", ".join(r.codes) or "-")
     Console(width=None if sys.stdout.isatty() else 160).print(table)
@@ -132,10 +134,10 @@ def sweep_report(folder: Path = typer.Argument(..., help="A sweep's --out folder
 
 
 def _report(folder: Path, dest: Optional[Path]) -> None:
-    from services.experiments import sweep as sweeps
+    from services.experiments.sweep_report import write_report
 
     try:
-        report = sweeps.write_report(folder, dest)
+        report = write_report(folder, dest)
     except ValueError as error:
         raise fail(str(error), code=ExitCode.FAILED) from None
     typer.echo(report.markdown.read_text())

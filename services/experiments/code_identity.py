@@ -1,17 +1,21 @@
 """Which code a sweep runs: the git commit of the spf checkout, whether its tree was dirty, the packages.
 
 A sweep records this in its spec when it starts and resumes a run only with the same code, so a
-results table never silently mixes two versions of the learner.
+results table never silently mixes two versions of the learner. Each run also keeps the code of every
+attempt in ``<run>/code.json``: a run resumed with --allow-code-change shows in the report as mixed.
 """
 from __future__ import annotations
 
 import hashlib
+import json
 import subprocess
+import time
 from importlib import metadata
 from pathlib import Path
 
 PACKAGES = ("torch", "numpy", "mujoco", "gymnasium", "eclipse-zenoh", "mcap", "pydantic")
 CHECKOUT = Path(__file__).resolve().parents[2]
+CODE_FILE = "code.json"  # per run: the code of each attempt (more than one distinct: the run is mixed)
 
 
 def _git(*args: str) -> str | None:
@@ -50,3 +54,22 @@ def same_code(a: dict | None, b: dict | None) -> bool:
     """Same commit, same uncommitted changes to spf_core/ and services/, same package versions."""
     keys = ("commit", "dirty", "diff_sha256", "packages")
     return bool(a and b) and all(a.get(k) == b.get(k) for k in keys)
+
+
+def record_code(folder: Path, identity: dict) -> None:
+    """Append this attempt's code to ``<run>/code.json`` (one entry per attempt)."""
+    path = folder / CODE_FILE
+    try:
+        attempts = json.loads(path.read_text())
+    except (OSError, ValueError):
+        attempts = []
+    attempts.append({"code": describe(identity), "identity": identity, "unix_s": time.time()})
+    path.write_text(json.dumps(attempts, indent=1))
+
+
+def run_codes(folder: Path) -> list[str]:
+    """The distinct codes a run's attempts ran (empty when unrecorded)."""
+    try:
+        return list(dict.fromkeys(a["code"] for a in json.loads((folder / CODE_FILE).read_text())))
+    except (OSError, ValueError, KeyError, TypeError):
+        return []

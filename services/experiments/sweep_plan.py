@@ -1,0 +1,161 @@
+"""What a sweep runs and where: the spec (algos x auxes x seeds on one task), its runs and their ids, each
+run's recipe (the config file its `spf up --config` runs) checked before anything starts, and the folders.
+
+A sweep lives in ``<data home>/spf/sweeps/<name>`` (or its --out): ``sweep.json`` (the spec and the code it
+started with) and one folder per run, ``<run>/`` with its recipe, recordings, checkpoints and logs, and
+``sweep-done.json`` once it finished (a finished run is skipped on resume; one with a checkpoint resumes).
+"""
+from __future__ import annotations
+
+import json
+import os
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+DONE_MARKER = "sweep-done.json"
+SPEC_FILE = "sweep.json"
+RECIPE_FILE = "recipe.json"  # <run>/recipe.json: the config its `spf up --config` runs
+
+
+def data_home() -> Path:
+    """``$XDG_DATA_HOME`` or ``~/.local/share``: where a user's sweeps live, outside any checkout."""
+    return Path(os.environ.get("XDG_DATA_HOME") or Path.home() / ".local" / "share")
+
+
+SWEEP_NAME = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9._-]{0,63}\Z")  # a folder name: no separator, not hidden
+
+
+def sweep_folder(name: str) -> Path:
+    """``<data home>/spf/sweeps/<name>``: the default folder of the sweep called ``name`` (e.g. ``hopper-0.2m``)."""
+    if not SWEEP_NAME.match(name):
+        raise ValueError(f"invalid sweep name {name!r}: use 1-64 letters, digits, '.', '-' or '_', not starting "
+                         f"with '.' (for example 'hopper-0.2m')")
+    return data_home() / "spf" / "sweeps" / name
+
+
+def default_name(spec: SweepSpec) -> str:
+    """``Hopper-v5-sac``: the task and the algos, when the sweep is given no --name."""
+    return run_id_for(spec.env, "-".join(spec.algos), "", 0).removesuffix("--s0")
+
+
+def parse_seeds(text: str) -> list[int]:
+    """``"0-2"`` -> [0, 1, 2]; ``"0,3,5-6"`` -> [0, 3, 5, 6]."""
+    seeds: list[int] = []
+    for part in text.split(","):
+        part = part.strip()
+        m = re.fullmatch(r"(\d+)(?:-(\d+))?", part)
+        if not m or (m.group(2) is not None and int(m.group(2)) < int(m.group(1))):
+            raise ValueError(f"--seeds {text!r}: use numbers and ranges such as 0-2 or 0,3,5-6")
+        seeds.extend(range(int(m.group(1)), int(m.group(2) or m.group(1)) + 1))
+    return list(dict.fromkeys(seeds))
+
+
+def parse_list(text: str, what: str) -> list[str]:
+    items = [x.strip() for x in text.split(",") if x.strip()]
+    if not items:
+        raise ValueError(f"--{what} {text!r} names nothing")
+    return items
+
+
+@dataclass
+class SweepSpec:
+    """What to run: the product algos x auxes x seeds on one task, and how."""
+
+    env: str
+    algos: list[str]
+    auxes: list[str]
+    seeds: list[int]
+    steps: int | None = None
+    preset: str = "small"
+    actors: int = 2
+    parallel: int = 1
+    sets: list[str] = field(default_factory=list)
+    ablations: list[str] = field(default_factory=list)
+    tensorboard: str | None = None  # live event files go to <tensorboard>/<run-id>/
+    checkpoint_every: int | None = None
+    nice: int = 0
+
+
+@dataclass(frozen=True)
+class PlannedRun:
+    run_id: str
+    algo: str
+    aux: str
+    seed: int
+    ablations: tuple[str, ...] = ()
+
+
+def split_variant(token: str) -> tuple[str, tuple[str, ...]]:
+    """``spf+mse`` -> (``spf``, (``mse``,)): an aux kind with this variant's own ablations."""
+    aux, *ablations = token.split("+")
+    return aux, tuple(ablations)
+
+
+def run_id_for(env: str, algo: str, aux: str, seed: int) -> str:
+    """``Hopper-v5-sac-spf-s0``: letters, digits, '-' and '_' only (it is a key-expression chunk)."""
+    return re.sub(r"[^A-Za-z0-9_-]", "-", f"{env}-{algo}-{aux}-s{seed}")
+
+
+def plan(spec: SweepSpec) -> list[PlannedRun]:
+    """Seeds outermost, so that with --parallel 1 every variant has a first seed early."""
+    return [planned_run(spec.env, algo, token, seed) for seed in spec.seeds for algo in spec.algos
+            for token in spec.auxes]
+
+
+def planned_run(env: str, algo: str, token: str, seed: int) -> PlannedRun:
+    aux, ablations = split_variant(token)
+    return PlannedRun(run_id_for(env, algo, "-".join((aux, *ablations)), seed), algo, aux, seed, ablations)
+
+
+def recipe(spec: SweepSpec, run: PlannedRun) -> dict:
+    """The run's recipe as a service config (the run id, the agent, the learner's checkpoint interval): what
+    `validate` checks is the file `spf up --config` runs (`write_recipe`), nothing translated twice."""
+    from spf_core.config import deep_merge, parse_override
+
+    agent: dict = {"env": spec.env, "algo": run.algo, "aux": run.aux, "preset": spec.preset, "seed": run.seed}
+    if spec.steps is not None:
+        agent["steps"] = spec.steps
+    if spec.ablations or run.ablations:
+        agent["ablations"] = [*spec.ablations, *run.ablations]
+    for text in spec.sets:
+        agent["overrides"] = deep_merge(agent.get("overrides", {}), parse_override(text))
+    config: dict = {"run_id": run.run_id, "agent": agent}
+    if spec.checkpoint_every is not None:
+        config["learner"] = {"checkpoint_every": spec.checkpoint_every}
+    return config
+
+
+def write_recipe(folder: Path, spec: SweepSpec, run: PlannedRun) -> Path:
+    """``<run>/recipe.json``: the config file the run's `spf up` starts from."""
+    path = folder / RECIPE_FILE
+    path.write_text(json.dumps(recipe(spec, run), indent=1))
+    return path
+
+
+def validate(spec: SweepSpec) -> dict[str, int]:
+    """Resolve every run's recipe and check the task before anything starts; {run: total steps}.
+
+    Raises ValueError naming the run and the problem."""
+    from spf_core.envs import check_env
+
+    from services.settings import ConfigError, load_settings
+
+    check_env(spec.env)
+    totals = {}
+    for run in plan(spec):
+        try:
+            totals[run.run_id] = load_settings(None, recipe(spec, run)).agent.resolve().train.total_steps
+        except ConfigError as exc:
+            raise ValueError(f"run {run.run_id}: {exc}") from exc
+    return totals
+
+
+def run_state(out: Path, run_id: str) -> str:
+    """``done`` (finished in an earlier sweep), ``resume`` (has a checkpoint) or ``new``."""
+    folder = out / run_id
+    if (folder / DONE_MARKER).exists():
+        return "done"
+    if (folder / "checkpoints" / "latest.pt").exists():
+        return "resume"
+    return "new"

@@ -1,0 +1,272 @@
+"""`spf sweep report`: results.md, the per-variant and per-run tables and the learning curves of a sweep,
+made from its recordings alone (``<out>/*/*.mcap``, read through ``services.recording.reader``).
+
+A run's score is the mean of its last FINAL_EVALS evaluations; a variant's is over its seeds' scores, with
+rliable's confidence intervals and probabilities of improvement over BASELINES when it is installed. In a
+sweep's folder only runs that finished count for the variants; the others are listed as in progress.
+"""
+from __future__ import annotations
+
+import csv
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterable
+
+import numpy as np
+
+from services.experiments import stats
+from services.experiments.code_identity import run_codes
+from services.experiments.sweep_plan import DONE_MARKER, SPEC_FILE
+from services.launcher import format_duration
+from services.offline.curves import variant_label
+from services.protocol import wire
+from services.recording import reader
+
+FINAL_EVALS = 3  # a run's final return: the mean of its last 3 evaluations (each over train.eval_episodes episodes)
+BASELINES = ("SAC-RAW", "SAC-OFE")  # the report's probability of improvement is of every variant over these
+
+
+@dataclass
+class EvalPoint:
+    env_steps: int
+    policy_version: int
+    mean_return: float
+    min_return: float
+    max_return: float
+    episodes: int
+
+
+@dataclass
+class RunResult:
+    run: str
+    env_id: str
+    variant: str
+    seed: int
+    files: list[Path]
+    evals: list[EvalPoint]
+    wall_s: float
+    codes: list[str] = field(default_factory=list)  # the code of each attempt (sweep runs); two or more: mixed
+    finished: bool = True  # False: a sweep run without its done marker (still running or to be resumed)
+
+    @property
+    def final(self) -> EvalPoint | None:
+        return self.evals[-1] if self.evals else None
+
+    @property
+    def final_return(self) -> float | None:
+        """The run's score: the mean of its last FINAL_EVALS evaluations' mean returns (fewer if it has fewer)."""
+        return float(np.mean([p.mean_return for p in self.evals[-FINAL_EVALS:]])) if self.evals else None
+
+
+def sweep_recordings(folder: Path) -> list[Path]:
+    """``<folder>/<run>/*.mcap`` (not abandoned attempts), or the .mcap files in ``folder`` itself."""
+    return sorted(folder.glob("*/*.mcap")) or sorted(folder.glob("*.mcap"))
+
+
+def evals_of(recording: reader.Recording) -> list[EvalPoint]:
+    """The evaluations (with episodes) one recording holds, in file order."""
+    messages = reader.iter_messages(recording.path, reader.topics_of_stream(recording, "eval"))
+    return [EvalPoint(msg.env_steps, msg.policy_version, float(np.mean(msg.returns)), float(np.min(msg.returns)),
+                      float(np.max(msg.returns)), len(msg.returns))
+            for _, msg in reader.decoded(recording, messages, wire.Eval) if msg.returns]
+
+
+def merge_evals(files: list[list[EvalPoint]]) -> list[EvalPoint]:
+    """One run's evaluations over its files in start order, by env step: where a step was evaluated in two
+    files (before a kill and again after the resume), the later file's evaluation counts."""
+    points = {p.env_steps: p for points in files for p in points}
+    return [points[step] for step in sorted(points)]
+
+
+def collect_results(paths: Iterable[Path]) -> list[RunResult]:
+    """One result per run id: its evaluations over all its files (a later file wins at the same step), the
+    wall time the recordings span (summed over files: a resumed run's pause does not count)."""
+    by_run: dict[str, list[reader.Recording]] = {}
+    for path in dict.fromkeys(Path(p) for p in paths):
+        recording = reader.open_recording(path)
+        by_run.setdefault(recording.run, []).append(recording)
+    results = []
+    for run, files in sorted(by_run.items()):
+        files.sort(key=lambda r: r.inspection.start_ns)
+        first = files[0]
+        cfg = first.run_config()
+        results.append(RunResult(run, cfg.train.env_id, variant_label(first), cfg.train.seed,
+                                 [r.path for r in files], merge_evals([evals_of(r) for r in files]),
+                                 sum(r.inspection.duration_s for r in files), run_codes(first.path.parent)))
+    return results
+
+
+@dataclass
+class VariantSummary:
+    env_id: str
+    variant: str
+    runs: int
+    final_step: int
+    mean: float
+    low: float
+    high: float
+    wall_s: list[float]
+    finals: list[float] = field(default_factory=list)
+    stats: object | None = None  # stats.VariantStats when rliable is installed
+
+
+def summarise(results: list[RunResult]) -> list[VariantSummary]:
+    groups: dict[tuple[str, str], list[RunResult]] = {}
+    for r in results:
+        if r.final is not None and r.finished:
+            groups.setdefault((r.env_id, r.variant), []).append(r)
+    out = []
+    for (env_id, variant), runs in sorted(groups.items()):
+        finals = np.array([r.final_return for r in runs])
+        out.append(VariantSummary(env_id, variant, len(runs), min(r.final.env_steps for r in runs), float(finals.mean()),
+                                  float(finals.min()), float(finals.max()), [r.wall_s for r in runs], finals.tolist()))
+    if stats.available():
+        for env_id in {s.env_id for s in out}:
+            mine = [s for s in out if s.env_id == env_id]
+            for s, v in zip(mine, stats.variant_stats({s.variant: s.finals for s in mine}).values()):
+                s.stats = v
+    return out
+
+
+def improvements(summaries: list[VariantSummary]) -> dict[tuple[str, str, str], "stats.Interval"]:
+    """(env, X, Y) -> P(X > Y) with its CI, for Y in BASELINES (rliable; empty without it)."""
+    if not stats.available():
+        return {}
+    out = {}
+    for env_id in sorted({s.env_id for s in summaries}):
+        finals = {s.variant: s.finals for s in summaries if s.env_id == env_id}
+        out.update({(env_id, x, y): p for (x, y), p in stats.probability_of_improvement(finals, list(BASELINES)).items()})
+    return out
+
+
+@dataclass
+class Report:
+    markdown: Path
+    variants_csv: Path
+    runs_csv: Path
+    figure: Path | None
+    curves: list[Path]
+    summaries: list[VariantSummary]
+    results: list[RunResult]
+
+
+def write_report(folder: str | Path, dest: str | Path | None = None) -> Report:
+    """results.md, results.csv (per variant), runs.csv (per run), curves/<run>.csv, curves.png in ``dest``."""
+    folder = Path(folder)
+    dest = Path(dest) if dest is not None else folder
+    paths = sweep_recordings(folder)
+    if not paths:
+        raise reader.RecordingError(f"no recordings under {folder} (expected <run>/<run>-<time>.mcap)")
+    results = collect_results(paths)
+    mark_finished(folder, results)
+    summaries = summarise(results)
+    dest.mkdir(parents=True, exist_ok=True)
+    curve_files = [write_curve(dest / "curves" / f"{r.run}.csv", r) for r in results]
+    variants_csv = write_variants_csv(dest / "results.csv", summaries)
+    runs_csv = write_runs_csv(dest / "runs.csv", results)
+    figure, better = draw_figures(paths, summaries, dest)
+    markdown = dest / "results.md"
+    markdown.write_text(results_markdown(folder, summaries, results, figure, dest, better))
+    return Report(markdown, variants_csv, runs_csv, figure, curve_files, summaries, results)
+
+
+def mark_finished(folder: Path, results: list[RunResult]) -> None:
+    """In a sweep's folder a run without its done marker is still running or to be resumed: its numbers so far
+    stay out of the variant table. A folder of recordings alone has no markers, and every run counts."""
+    if (folder / SPEC_FILE).exists():
+        for r in results:
+            r.finished = (folder / r.run / DONE_MARKER).exists()
+
+
+def write_csv(path: Path, header: list[str], rows: Iterable[list]) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w", newline="") as f:
+        table = csv.writer(f)
+        table.writerow(header)
+        table.writerows(rows)
+    return path
+
+
+def write_curve(path: Path, result: RunResult) -> Path:
+    """``curves/<run>.csv``: every evaluation of one run, by env step (what curves.png draws, as numbers)."""
+    return write_csv(path, ["env_steps", "policy_version", "mean_return", "min_return", "max_return", "episodes"],
+                     ([p.env_steps, p.policy_version, f"{p.mean_return:.3f}", f"{p.min_return:.3f}",
+                       f"{p.max_return:.3f}", p.episodes] for p in result.evals))
+
+
+def write_variants_csv(path: Path, summaries: list[VariantSummary]) -> Path:
+    """``results.csv``: a row per variant; the confidence-interval columns are empty without rliable."""
+    return write_csv(path, ["env", "variant", "runs", "final_env_steps", "final_return_mean", "final_return_min",
+                            "final_return_max", "wall_s_mean", "mean_ci_low", "mean_ci_high", "iqm", "iqm_ci_low",
+                            "iqm_ci_high"], (variant_row(s) for s in summaries))
+
+
+def variant_row(s: VariantSummary) -> list:
+    ci = ([f"{x:.3f}" for x in (s.stats.mean.low, s.stats.mean.high, s.stats.iqm.point, s.stats.iqm.low,
+                                s.stats.iqm.high)] if s.stats is not None else [""] * 5)
+    return [s.env_id, s.variant, s.runs, s.final_step, f"{s.mean:.3f}", f"{s.low:.3f}", f"{s.high:.3f}",
+            f"{np.mean(s.wall_s):.1f}", *ci]
+
+
+def write_runs_csv(path: Path, results: list[RunResult]) -> Path:
+    """``runs.csv``: a row per run, finished or not (a run with no evaluation yet has empty finals)."""
+    return write_csv(path, ["run", "env", "variant", "seed", "final_env_steps", "final_return", "wall_s", "files"],
+                     ([r.run, r.env_id, r.variant, r.seed, r.final.env_steps if r.final else "",
+                       f"{r.final_return:.3f}" if r.final else "", f"{r.wall_s:.1f}", len(r.files)] for r in results))
+
+
+def draw_figures(paths: list[Path], summaries: list[VariantSummary], dest: Path) -> tuple[Path | None, dict]:
+    """curves.png once a variant has a final return, improvement.png when rliable gives P(X > Y); the curves'
+    path (None: not drawn) and those probabilities, for results.md."""
+    from services.offline import plots
+
+    figure = None
+    if summaries:
+        figure = dest / "curves.png"
+        plots.plot_curves(paths, figure, "variant")
+    better = improvements(summaries)
+    if better:
+        plots.plot_improvements(better, dest / "improvement.png")
+    return figure, better
+
+
+def results_markdown(folder: Path, summaries: list[VariantSummary], results: list[RunResult], figure: Path | None,
+                     dest: Path, better: dict | None = None) -> str:
+    with_stats = all(s.stats is not None for s in summaries)
+    lines = [f"Generated by `spf sweep report` from the recordings of {len(results)} runs in `{folder.resolve().name}`. "
+             f"Final return of a run: the mean of its last {FINAL_EVALS} deterministic-policy evaluations by the "
+             "learner (each the mean over its episodes); per variant the mean and min-max over seeds"
+             + ("; mean and interquartile mean (IQM) with 95% stratified-bootstrap confidence intervals (rliable, "
+                f"{stats.BOOTSTRAP_REPS} resamples): with a handful of seeds these intervals are wide, and two "
+                "variants whose intervals overlap are not told apart" if with_stats else
+                "; `pip install -e \".[stats]\"` adds rliable's confidence intervals and probabilities of improvement")
+             + ". Wall time: the time each run's recordings span.", ""]
+    head = "| env | variant | seeds | final env steps | final return mean | min | max |"
+    rule = "|---|---|---|---|---|---|---|"
+    if with_stats:
+        head, rule = head + " mean [95% CI] | IQM [95% CI] |", rule + "---|---|"
+    lines += [head + " wall time per run |", rule + "---|"]
+    for s in summaries:
+        walls = ", ".join(format_duration(w) for w in s.wall_s)
+        cis = f" {s.stats.mean} | {s.stats.iqm} |" if with_stats else ""
+        lines.append(f"| {s.env_id} | {s.variant} | {s.runs} | {s.final_step:,} | {s.mean:.1f} | {s.low:.1f} | "
+                     f"{s.high:.1f} |{cis} {walls} |")
+    if better:
+        lines += ["", "Probability of improvement P(X > Y) over seeds (Mann-Whitney), with its 95% CI:", "",
+                  "| env | X | Y | P(X > Y) [95% CI] |", "|---|---|---|---|"]
+        for (env_id, x, y), p in sorted(better.items()):
+            lines.append(f"| {env_id} | {x} | {y} | {p.point:.2f} [{p.low:.2f}, {p.high:.2f}] |")
+        lines += ["", "![probability of improvement](improvement.png)"]
+    lines += ["", "| run | variant | seed | final env steps | final return | wall time | files | code |",
+              "|---|---|---|---|---|---|---|---|"]
+    for r in results:
+        final = r.final
+        code = "-" if not r.codes else (r.codes[0] if len(r.codes) == 1 else "mixed: " + ", ".join(r.codes))
+        code += "" if r.finished else " (in progress: not in the variant table)"
+        lines.append(f"| {r.run} | {r.variant} | {r.seed} | {f'{final.env_steps:,}' if final else '-'} | "
+                     f"{f'{r.final_return:.1f}' if final else '-'} | {format_duration(r.wall_s)} | {len(r.files)} | "
+                     f"{code} |")
+    if figure is not None:
+        lines += ["", f"![learning curves]({os.path.relpath(figure, dest)})"]
+    return "\n".join(lines) + "\n"
