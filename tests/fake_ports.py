@@ -127,3 +127,31 @@ def rows(run: str, sender: str, seq: int, n: int, first_step: int = 0, version: 
                                 obs=obs[:-1], act=rng.uniform(-1, 1, (n, act_dim)), rew=rng.uniform(-1, 0, n),
                                 next_obs=obs[1:], terminated=np.zeros(n, bool), truncated=np.zeros(n, bool),
                                 episode=np.zeros(n, np.int64), logp=rng.uniform(-2, 0, n) if logp else None)
+
+
+class FakeActorOutbox:
+    """Keeps an actor's batches (per stream), episodes and metrics; serves ``served`` as the latest weights."""
+
+    def __init__(self) -> None:
+        self.batches: dict[str, list[wire.TransitionBatch]] = {}
+        self.episodes: list[wire.Episode] = []
+        self.metrics_sent: list[dict[str, float]] = []
+        self.served: bytes | None = None
+
+    def transitions(self, msg: wire.TransitionBatch) -> None:
+        self.batches.setdefault(msg.header.sender, []).append(msg)
+
+    def episode(self, msg: wire.Episode) -> None:
+        self.episodes.append(msg)
+
+    def metrics(self, msg: wire.Metrics) -> None:
+        self.metrics_sent.append(msg.values)
+
+    def latest_weights(self, timeout: float) -> bytes | None:
+        return self.served
+
+    def sizes(self, stream: str) -> list[int]:
+        return [b.n for b in self.batches.get(stream, [])]
+
+    def seqs(self, stream: str) -> list[int]:
+        return [b.header.seq for b in self.batches.get(stream, [])]

@@ -164,9 +164,9 @@ def actor(config: Optional[str] = ConfigOpt, run_id: Optional[str] = RunIdOpt, c
         flags["actor"] = actor_flags
     cfg = settings_or_exit(config, flags)
     setup_logging()
-    from services.actor.process import Actor
+    from services.actor.process import run_actor
 
-    run_service(lambda: Actor(cfg).run())
+    run_service(lambda: run_actor(cfg))
 
 
 @app.command()
