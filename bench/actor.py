@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from services.protocol import bus, wire
+from services.protocol import bus, codec, keys, messages
 from services.settings import AgentRecipe
 from spf_core.agent import Policy, make_policy
 from spf_core.envs import EnvRunner, env_dims, make_env
@@ -101,14 +101,14 @@ def actor_rate(recipe: AgentRecipe, seconds: float, workdir: Path, envs: int = 1
     lock = threading.Lock()
 
     def on_metrics(key: str, payload: bytes) -> None:
-        values = wire.decode(payload, wire.Metrics, "bench").values
+        values = codec.decode(payload, messages.Metrics, "bench").values
         if values.get("policy_version", -1) >= 1:
             with lock:
                 samples.append((time.monotonic(), values["env_steps"]))
 
     with BenchTopology(workdir, "bench", env) as topo:
         session = topo.session()
-        sub = bus.subscribe(session, wire.metrics_key("bench", "actor-0"), on_metrics)
+        sub = bus.subscribe(session, keys.metrics_key("bench", "actor-0"), on_metrics)
         topo.start("learner", "learner")
         topo.start("actor", "actor", "--id", "0", "--envs", str(envs))
         deadline = time.monotonic() + 120 + seconds

@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from services.launcher import wait_port
-from services.protocol import acl, bus, wire
+from services.protocol import acl, bus, codec, keys, messages
 
 from topology import BenchTopology
 
@@ -45,8 +45,8 @@ def recipe(steps: int) -> dict[str, str]:
 
 def batch(stream: str, seq: int, n: int) -> bytes:
     obs = np.zeros((n, 3), np.float32)
-    return wire.encode(wire.TransitionBatch(
-        wire.Header(RUN, stream, seq, 0.0), policy_version=0, first_step=seq * n, obs=obs,
+    return codec.encode(messages.TransitionBatch(
+        messages.Header(RUN, stream, seq, 0.0), policy_version=0, first_step=seq * n, obs=obs,
         act=np.zeros((n, 1), np.float32), rew=np.zeros(n), next_obs=obs, terminated=np.zeros(n, bool),
         truncated=np.zeros(n, bool), episode=np.zeros(n, np.int64)))
 
@@ -59,15 +59,15 @@ class Tap:
         self.samples: list[tuple[float, dict]] = []
         self.granted = {"1-0": 0, "1-1": 0}
         self.received = {"1-0": 0, "1-1": 0}  # the attacker's rows the learner accepted
-        self.subs = [bus.subscribe(session, wire.metrics_key(RUN, "learner"), self.on_metrics),
-                     *(bus.subscribe(session, wire.credits_key(RUN, s), self.on_credits) for s in self.granted)]
+        self.subs = [bus.subscribe(session, keys.metrics_key(RUN, "learner"), self.on_metrics),
+                     *(bus.subscribe(session, keys.credits_key(RUN, s), self.on_credits) for s in self.granted)]
 
     def on_metrics(self, key: str, payload: bytes) -> None:
         with self.lock:
-            self.samples.append((time.monotonic(), wire.decode(payload, wire.Metrics, RUN).values))
+            self.samples.append((time.monotonic(), codec.decode(payload, messages.Metrics, RUN).values))
 
     def on_credits(self, key: str, payload: bytes) -> None:
-        msg = wire.decode(payload, wire.Credits, RUN)
+        msg = codec.decode(payload, messages.Credits, RUN)
         with self.lock:
             self.granted[msg.actor] = max(self.granted[msg.actor], msg.granted)
             self.received[msg.actor] = max(self.received[msg.actor], msg.received_steps)
@@ -78,7 +78,7 @@ class Tap:
 
 
 def attack(scenario: str, attacker, tap: Tap, done: threading.Event) -> None:
-    prefix = wire.run_prefix(RUN)
+    prefix = keys.run_prefix(RUN)
     tokens = []
     if scenario in ("grab", "silent"):
         for k in range(20 if scenario == "grab" else 100):
@@ -91,7 +91,7 @@ def attack(scenario: str, attacker, tap: Tap, done: threading.Event) -> None:
                 with tap.lock:
                     room = tap.granted[stream] - sent[stream] * 4
                 if room >= 4:
-                    attacker.put(wire.transitions_key(RUN, stream), batch(stream, sent[stream], 4))
+                    attacker.put(keys.transitions_key(RUN, stream), batch(stream, sent[stream], 4))
                     sent[stream] += 1
             time.sleep(0.005)
         elif scenario == "many-keys" and key < 5000:

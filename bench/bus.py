@@ -22,7 +22,7 @@ import time
 
 import numpy as np
 
-from services.protocol import bus, wire
+from services.protocol import bus, codec, keys, messages
 from services.launcher import free_port, wait_port
 
 RUN = "bench"
@@ -34,23 +34,23 @@ WINDOW = 32_768  # transitions a publisher may run ahead of the sink, as the lea
 def sink(endpoint: str, duration: float, out: mp.Queue) -> None:
     """Strictly decode and count transitions, granting credits as the learner does."""
     session = bus.open_session(bus.BusConfig(mode="client", connect=[endpoint]))
-    inbox = bus.Inbox(session, wire.transitions_wildcard(RUN), capacity=65536)
-    credits = bus.data_publisher(session, wire.credits_key(RUN, "0"))
-    stamp = wire.Stamper(RUN, "learner")
+    inbox = bus.Inbox(session, keys.transitions_wildcard(RUN), capacity=65536)
+    credits = bus.data_publisher(session, keys.credits_key(RUN, "0"))
+    stamp = messages.Stamper(RUN, "learner")
     rows, msgs, gaps, expected, t0 = 0, 0, 0, 0, None
     granted = WINDOW
     while not bus.wait_for_subscriber(credits, 1.0):
         pass
-    credits.put(wire.encode(wire.Credits(stamp(), actor="0", granted=granted, received_seq=-1)))
+    credits.put(codec.encode(messages.Credits(stamp(), actor="0", granted=granted, received_seq=-1)))
     while True:
         if rows + WINDOW // 2 >= granted:
             granted = rows + WINDOW
-            credits.put(wire.encode(wire.Credits(stamp(), actor="0", granted=granted, received_seq=expected - 1,
+            credits.put(codec.encode(messages.Credits(stamp(), actor="0", granted=granted, received_seq=expected - 1,
                                                  received_steps=rows)))
         item = inbox.get(timeout=5.0)
         if item is None:
             break
-        msg = wire.decode(item[1], wire.TransitionBatch, RUN)
+        msg = codec.decode(item[1], messages.TransitionBatch, RUN)
         t0 = t0 or time.perf_counter()
         gaps += msg.header.seq - expected
         expected = msg.header.seq + 1
@@ -74,13 +74,13 @@ def publish(endpoint: str, seconds: float, batch: int, target_rate: float | None
 
     def on_credit(key: str, payload: bytes) -> None:
         with cond:
-            granted[0] = max(granted[0], wire.decode(payload, wire.Credits, RUN).granted)
+            granted[0] = max(granted[0], codec.decode(payload, messages.Credits, RUN).granted)
             cond.notify_all()
 
-    credit_sub = bus.subscribe(session, wire.credits_key(RUN, "0"), on_credit)
-    pub = bus.data_publisher(session, wire.transitions_key(RUN, "0"))
+    credit_sub = bus.subscribe(session, keys.credits_key(RUN, "0"), on_credit)
+    pub = bus.data_publisher(session, keys.transitions_key(RUN, "0"))
     assert bus.wait_for_subscriber(pub, 30), "sink never subscribed"
-    stamp = wire.Stamper(RUN, "0")
+    stamp = messages.Stamper(RUN, "0")
     obs = np.random.default_rng(0).normal(size=(batch, 17)).astype(np.float32)
     act = np.zeros((batch, 6), np.float32)
     zeros = np.zeros(batch, np.float32)
@@ -95,9 +95,9 @@ def publish(endpoint: str, seconds: float, batch: int, target_rate: float | None
         with cond:
             while granted[0] < sent + batch:
                 cond.wait(1.0)
-        msg = wire.TransitionBatch(stamp(), policy_version=0, first_step=sent, obs=obs, act=act, rew=zeros,
+        msg = messages.TransitionBatch(stamp(), policy_version=0, first_step=sent, obs=obs, act=act, rew=zeros,
                                    next_obs=obs, terminated=flags, truncated=flags, episode=ep)
-        pub.put(wire.encode(msg))
+        pub.put(codec.encode(msg))
         sent += batch
     elapsed = time.perf_counter() - t0
     result = ready.get(timeout=60)
@@ -121,16 +121,16 @@ def weights_latency(endpoint: str, samples: int) -> tuple[float, float]:
     latencies: list[float] = []
 
     def on_weights(key: str, payload: bytes) -> None:
-        msg = wire.decode(payload, wire.Weights, RUN)
+        msg = codec.decode(payload, messages.Weights, RUN)
         load_weights(policy, msg, 17, 6)
         latencies.append(time.time() - msg.header.t)
 
-    sub = bus.subscribe(session_b, wire.weights_key(RUN), on_weights)
-    pub = bus.data_publisher(session_a, wire.weights_key(RUN))
+    sub = bus.subscribe(session_b, keys.weights_key(RUN), on_weights)
+    pub = bus.data_publisher(session_a, keys.weights_key(RUN))
     bus.wait_for_subscriber(pub, 30)
-    stamp = wire.Stamper(RUN, "learner")
+    stamp = messages.Stamper(RUN, "learner")
     for v in range(samples):
-        pub.put(wire.encode(weights_message(agent, stamp(), v + 1, 0)))
+        pub.put(codec.encode(weights_message(agent, stamp(), v + 1, 0)))
         time.sleep(0.05)
     time.sleep(1.0)
     sub.undeclare()

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from services.protocol import bus, wire
+from services.protocol import bus, codec, keys, messages
 from services.settings import AgentRecipe
 from spf_core.agent import Agent
 from spf_core.buffers import ReplayBuffer
@@ -60,14 +60,14 @@ def distributed_rate(recipe: AgentRecipe, seconds: float, workdir: Path) -> tupl
     lock = threading.Lock()
 
     def on_metrics(key: str, payload: bytes) -> None:
-        values = wire.decode(payload, wire.Metrics, "bench").values
+        values = codec.decode(payload, messages.Metrics, "bench").values
         if values["rl_updates"] > 0:
             with lock:
                 samples.append((time.monotonic(), values["rl_updates"], values))
 
     with BenchTopology(workdir, "bench", env) as topo:
         session = topo.session()
-        sub = bus.subscribe(session, wire.metrics_key("bench", "learner"), on_metrics)
+        sub = bus.subscribe(session, keys.metrics_key("bench", "learner"), on_metrics)
         topo.start("learner", "learner")
         topo.start("actor-0", "actor", "--id", "0")
         topo.start("actor-1", "actor", "--id", "1")

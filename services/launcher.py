@@ -32,7 +32,7 @@ from rich.table import Table
 from spf_core.config import deep_merge
 from spf_core.cores import available_cores
 from services.processes import start_child, stop_child
-from services.protocol import bus, wire
+from services.protocol import bus, codec, errors, keys, messages
 from services.settings import ServiceConfig
 from services.signals import stop_on_signals
 
@@ -180,16 +180,16 @@ class Dashboard:
 
     def on_message(self, key: str, payload: bytes) -> None:
         try:
-            _, stream, who = wire.parse_key(key)
+            _, stream, who = keys.parse_key(key)
             if stream == "metrics":
-                values = wire.decode(payload, wire.Metrics, None).values
+                values = codec.decode(payload, messages.Metrics, None).values
                 (self.learner.update(values) if who == "learner" else self.actors.setdefault(who, {}).update(values))
             elif stream == "episodes":
-                self.episodes[who] = wire.decode(payload, wire.Episode, None).ret
+                self.episodes[who] = codec.decode(payload, messages.Episode, None).ret
             elif stream == "eval":
-                msg = wire.decode(payload, wire.Eval, None)
+                msg = codec.decode(payload, messages.Eval, None)
                 self.eval_return, self.eval_steps = sum(msg.returns) / len(msg.returns), msg.env_steps
-        except wire.WireError:
+        except errors.WireError:
             pass  # the services count bad messages; the display just skips them
 
     def last_episode(self, actor_id: str) -> float | None:
@@ -236,7 +236,7 @@ class Dashboard:
                                        f"steps after a state, longest {int(L['future_longest_episode'])})")
         by_name = {s.name: s for s in services}
         for actor, values in sorted(self.actors.items()):
-            ep = self.last_episode(wire.actor_of_service(actor) or actor)
+            ep = self.last_episode(keys.actor_of_service(actor) or actor)
             service = by_name.get(actor)
             if service is not None and not service.up:  # its last metrics are stale: say so instead
                 t.add_row(actor, service.state())
@@ -302,23 +302,23 @@ class Topology:
     def _run(self, session, config: str, logs: Path) -> int:
         run = self.cfg.run_id
         up: set[str] = set()
-        watcher = bus.watch_alive(session, wire.alive_wildcard(run), lambda key, alive: (up.add if alive else up.discard)(key))
+        watcher = bus.watch_alive(session, keys.alive_wildcard(run), lambda key, alive: (up.add if alive else up.discard)(key))
         subs = [bus.subscribe(session, key, self.dashboard.on_message)
-                for key in (wire.metrics_wildcard(run), wire.episodes_wildcard(run), wire.eval_key(run))]
+                for key in (keys.metrics_wildcard(run), keys.episodes_wildcard(run), keys.eval_key(run))]
         self.services.append(start("recorder", ["recorder", "--config", config], logs))
-        if not self.wait_alive(up, wire.alive_key(run, *wire.RECORDER), 60):
+        if not self.wait_alive(up, keys.alive_key(run, *keys.RECORDER), 60):
             self.console.print("[red]recorder did not come up; see its log")
             return self.shutdown(failed=True)
         if self.tensorboard:
             self.services.append(start("tensorboard", ["tensorboard-writer", "--config", config, "--out",
                                                        str(Path(self.tensorboard) / run)], logs))
-            if not self.wait_alive(up, wire.alive_key(run, *wire.TENSORBOARD_WRITER), 60):
+            if not self.wait_alive(up, keys.alive_key(run, *keys.TENSORBOARD_WRITER), 60):
                 self.console.print("[red]the TensorBoard writer did not come up; see its log")
                 return self.shutdown(failed=True)
         learner = start("learner", ["learner", "--config", config], logs)
         self.services.append(learner)
         for i in range(self.n_actors):
-            self.services.append(start(wire.actor_service(str(i)), ["actor", "--config", config, "--id", str(i)], logs))
+            self.services.append(start(keys.actor_service(str(i)), ["actor", "--config", config, "--id", str(i)], logs))
         restore_signals = stop_on_signals(self.on_interrupt)  # Ctrl-C or SIGTERM: the learner stops the run
         total = self.cfg.agent.resolve().train.total_steps
         failed = False
@@ -333,13 +333,13 @@ class Topology:
                         plain_at = time.monotonic()  # a log file gets a line now and then, not a redrawn table
                         live.console.print(self.dashboard.progress_line(total), soft_wrap=True, markup=False)
                     for s in self.services:  # crashed actors and the recorder come back, up to a limit
-                        if wire.actor_of_service(s.name) is not None or s.name == "recorder":
+                        if keys.actor_of_service(s.name) is not None or s.name == "recorder":
                             event = supervise(s, time.monotonic(), logs)
                             if event:
                                 live.console.print(event)
                     live.update(self.dashboard.table(total, self.services))
                     # With no actor able to come back, or no router, training cannot go on: everything stops.
-                    actors = [s for s in self.services if wire.actor_of_service(s.name) is not None]
+                    actors = [s for s in self.services if keys.actor_of_service(s.name) is not None]
                     router_down = any(s.name == "router" and s.proc.poll() is not None for s in self.services)
                     if router_down or all(s.dead for s in actors):
                         failed = True

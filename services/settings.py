@@ -26,7 +26,7 @@ from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, Settings
 from spf_core.config import Ablation, Algo, AuxKind, Preset, RunConfig, choices, deep_merge, make_config
 
 from services.protocol.bus import BusConfig
-from services.protocol.wire import actor_of_service
+from services.protocol.keys import actor_of_service
 
 
 class Section(BaseModel):

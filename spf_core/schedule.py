@@ -47,7 +47,7 @@ Op = Pretrain | Sac | Aux | Ppo
 
 
 class Batch(Protocol):
-    """What the PPO side reads of a collected batch (wire.TransitionBatch, or the loop's steps)."""
+    """What the PPO side reads of a collected batch (messages.TransitionBatch, or the loop's steps)."""
 
     n: int
     logp: Any

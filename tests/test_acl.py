@@ -16,7 +16,7 @@ import threading
 import pytest
 import zenoh
 
-from services.protocol import acl, bus, wire
+from services.protocol import acl, bus, keys
 
 RUN = "acl"
 
@@ -166,7 +166,7 @@ def test_the_deploy_config_is_the_generated_one_for_the_example_credentials():
 
     deploy = Path(__file__).resolve().parents[1] / "deploy"
     users = [line.split(":", 1)[0] for line in (deploy / "credentials.txt.example").read_text().split()]
-    ids = [wire.actor_of_service(u) for u in users if wire.actor_of_service(u)]
+    ids = [keys.actor_of_service(u) for u in users if keys.actor_of_service(u)]
     assert users == ["learner", "recorder", *(acl.actor_user(a) for a in ids)]
     assert (deploy / "zenoh-router-auth.json5").read_text() == acl.router_config(ids)
 

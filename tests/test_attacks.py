@@ -17,7 +17,7 @@ import threading
 import numpy as np
 import pytest
 
-from services.protocol import acl, bus, wire
+from services.protocol import acl, bus, codec, keys, messages
 from tests.test_services_faults import valid_batch
 from tests.topology import Topology, _port_open, wait_until
 
@@ -37,16 +37,16 @@ class LearnerMetrics:
         self.lock = threading.Lock()
         self.values: dict = {}
         self.granted = 0
-        self.subs = [bus.subscribe(session, wire.metrics_key(RUN, "learner"), self.on_metrics),
-                     bus.subscribe(session, wire.credits_key(RUN, stream), self.on_credits)]
+        self.subs = [bus.subscribe(session, keys.metrics_key(RUN, "learner"), self.on_metrics),
+                     bus.subscribe(session, keys.credits_key(RUN, stream), self.on_credits)]
 
     def on_metrics(self, key: str, payload: bytes) -> None:
         with self.lock:
-            self.values = wire.decode(payload, wire.Metrics, RUN).values
+            self.values = codec.decode(payload, messages.Metrics, RUN).values
 
     def on_credits(self, key: str, payload: bytes) -> None:
         with self.lock:
-            self.granted = max(self.granted, wire.decode(payload, wire.Credits, RUN).granted)
+            self.granted = max(self.granted, codec.decode(payload, messages.Credits, RUN).granted)
 
 
 def test_one_actor_credential_cannot_kill_the_learner(tmp_path):
@@ -75,15 +75,15 @@ def test_one_actor_credential_cannot_kill_the_learner(tmp_path):
 
         sessions.append(attacker := bus.open_session(login("actor-1")))
         batch = valid_batch("1", 0, run=RUN)
-        attacker.put(f"{wire.run_prefix(RUN)}/transitions/1-$*", wire.encode(batch))
-        wildcard_token = attacker.liveliness().declare_token(f"{wire.run_prefix(RUN)}/alive/actor/1-$*")
-        stream_token = bus.declare_alive(attacker, wire.alive_key(RUN, "actor", "1-0"))
+        attacker.put(f"{keys.run_prefix(RUN)}/transitions/1-$*", codec.encode(batch))
+        wildcard_token = attacker.liveliness().declare_token(f"{keys.run_prefix(RUN)}/alive/actor/1-$*")
+        stream_token = bus.declare_alive(attacker, keys.alive_key(RUN, "actor", "1-0"))
         assert wait_until(lambda: tap.granted >= 4, 30), (tap.granted, topo.log("learner")[-2000:])
         huge = valid_batch("1-0", 0, run=RUN)
-        huge = wire.TransitionBatch(huge.header, policy_version=0, first_step=0, obs=huge.obs, act=huge.act,
+        huge = messages.TransitionBatch(huge.header, policy_version=0, first_step=0, obs=huge.obs, act=huge.act,
                                     rew=np.full(4, 3e38), next_obs=huge.next_obs, terminated=huge.terminated,
                                     truncated=huge.truncated, episode=huge.episode)
-        attacker.put(wire.transitions_key(RUN, "1-0"), wire.encode(huge))
+        attacker.put(keys.transitions_key(RUN, "1-0"), codec.encode(huge))
 
         assert topo.wait("learner", 240) == 0, topo.log("learner")[-3000:]
         assert topo.wait("actor", 60) == 0, topo.log("actor")[-2000:]

@@ -8,7 +8,7 @@ import time
 import numpy as np
 import pytest
 
-from services.protocol import bus, wire
+from services.protocol import bus, codec, keys, messages
 from tests.topology import free_port, wait_until
 
 RUN = "bus-test"
@@ -33,9 +33,9 @@ def connector(listener, endpoint):
     session.close()
 
 
-def batch(stamp: wire.Stamper, first_step: int, n: int = 64) -> wire.TransitionBatch:
+def batch(stamp: messages.Stamper, first_step: int, n: int = 64) -> messages.TransitionBatch:
     obs = np.full((n, 3), first_step, np.float32)
-    return wire.TransitionBatch(
+    return messages.TransitionBatch(
         stamp(), policy_version=0, first_step=first_step, obs=obs, act=np.zeros((n, 1)), rew=np.zeros(n),
         next_obs=obs, terminated=np.zeros(n, bool), truncated=np.zeros(n, bool), episode=np.zeros(n, np.int64))
 
@@ -88,21 +88,21 @@ def test_client_without_router_fails_naming_the_endpoint():
 
 
 def test_20k_transitions_in_batches_of_64_all_arrive_in_order(listener, connector):
-    key = wire.transitions_key(RUN, "actor-0")
-    inbox = bus.Inbox(connector, wire.transitions_wildcard(RUN), capacity=1024)
+    key = keys.transitions_key(RUN, "actor-0")
+    inbox = bus.Inbox(connector, keys.transitions_wildcard(RUN), capacity=1024)
     publisher = bus.data_publisher(listener, key)
     assert bus.wait_for_subscriber(publisher, timeout=5.0)
-    stamp = wire.Stamper(RUN, "actor-0")
+    stamp = messages.Stamper(RUN, "actor-0")
     total, n = 20_000, 64
     start = time.perf_counter()
     for first_step in range(0, total, n):
-        publisher.put(wire.encode(batch(stamp, first_step, min(n, total - first_step))))
-    received: list[wire.TransitionBatch] = []
+        publisher.put(codec.encode(batch(stamp, first_step, min(n, total - first_step))))
+    received: list[messages.TransitionBatch] = []
     while sum(b.n for b in received) < total:
         item = inbox.get(timeout=10.0)
         assert item is not None, f"only {sum(b.n for b in received)} of {total} transitions arrived"
         assert item[0] == key
-        received.append(wire.decode(item[1], wire.TransitionBatch, RUN))
+        received.append(codec.decode(item[1], messages.TransitionBatch, RUN))
     elapsed = time.perf_counter() - start
     assert [b.header.seq for b in received] == list(range(len(received)))
     assert [b.first_step for b in received] == list(range(0, total, n))
@@ -112,7 +112,7 @@ def test_20k_transitions_in_batches_of_64_all_arrive_in_order(listener, connecto
 
 
 def test_inbox_drops_and_counts_instead_of_blocking_zenoh_forever(listener, connector):
-    key = wire.metrics_key(RUN, "learner")
+    key = keys.metrics_key(RUN, "learner")
     inbox = bus.Inbox(connector, key, capacity=2, full_wait_s=0.05)
     publisher = bus.data_publisher(listener, key)
     assert bus.wait_for_subscriber(publisher, timeout=5.0)
@@ -132,9 +132,9 @@ def test_liveliness_token_is_seen_then_gone_when_its_session_closes(listener, en
             events.append((key, alive))
 
     actor = bus.open_session(bus.BusConfig(connect=[endpoint]))
-    key = wire.alive_key(RUN, "actor", "0")
+    key = keys.alive_key(RUN, "actor", "0")
     token = bus.declare_alive(actor, key)
-    watcher = bus.watch_alive(listener, wire.alive_wildcard(RUN), on_change)
+    watcher = bus.watch_alive(listener, keys.alive_wildcard(RUN), on_change)
     assert wait_until(lambda: (key, True) in events), "existing token not reported (history)"
     actor.close()
     del token
@@ -143,7 +143,7 @@ def test_liveliness_token_is_seen_then_gone_when_its_session_closes(listener, en
 
 
 def test_late_subscriber_fetches_the_latest_value_at_once(listener, endpoint):
-    key = wire.weights_key(RUN)
+    key = keys.weights_key(RUN)
     latest = bus.LatestValue(listener, key)
     for version in range(3):
         latest.put(b"weights v%d" % version)
@@ -156,7 +156,7 @@ def test_late_subscriber_fetches_the_latest_value_at_once(listener, endpoint):
 
 
 def test_fetch_latest_is_none_when_nobody_serves_the_key(connector):
-    assert bus.fetch_latest(connector, wire.weights_key("nobody-home"), timeout=0.3) is None
+    assert bus.fetch_latest(connector, keys.weights_key("nobody-home"), timeout=0.3) is None
 
 
 def test_in_process_router_relays_between_clients():
@@ -169,8 +169,8 @@ def test_in_process_router_relays_between_clients():
         assert wait_until(lambda: _can_open(config))
         sender, receiver = bus.open_session(config), bus.open_session(config)
         got: list[bytes] = []
-        bus.subscribe(receiver, wire.control_key(RUN), lambda key, payload: got.append(payload))
-        publisher = bus.data_publisher(sender, wire.control_key(RUN))
+        bus.subscribe(receiver, keys.control_key(RUN), lambda key, payload: got.append(payload))
+        publisher = bus.data_publisher(sender, keys.control_key(RUN))
         assert bus.wait_for_subscriber(publisher, timeout=5.0)
         publisher.put(b"stop")
         assert wait_until(lambda: got == [b"stop"])

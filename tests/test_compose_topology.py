@@ -413,7 +413,7 @@ def router_config_on(tmp_path: Path, endpoint: str, source: Path = ROUTER_CONFIG
 def test_compose_topology_runs_as_local_processes(compose, tmp_path):
     from mcap.reader import make_reader
 
-    from services.protocol import wire
+    from services.protocol import keys
 
     port = free_port()
     runs = tmp_path / "runs"
@@ -455,7 +455,7 @@ def test_compose_topology_runs_as_local_processes(compose, tmp_path):
     counts = summary.statistics.channel_message_counts
     per_topic = {ch.topic: counts.get(ch_id, 0) for ch_id, ch in summary.channels.items()}
     for k in (1, 2):
-        topic = wire.transitions_key(run_id, f"actor-{k}")
+        topic = keys.transitions_key(run_id, f"actor-{k}")
         assert per_topic.get(topic, 0) > 0, f"no transitions from actor-{k} in {mcaps[0]}: {sorted(per_topic)}"
     print(f"compose topology: {TEST_STEPS} steps, 2 actors, all exited 0 in {elapsed:.1f}s")
 

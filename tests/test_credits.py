@@ -1,9 +1,9 @@
 """The credit decisions as specifications, driven in-process in milliseconds (no bus, no env).
 
 The learner's ledger (`services.learner.credits`) and the actor's credit state
-(`services.actor.credits`) take and return `wire` messages; here several actors, deaths, restarts,
-duplicates, gaps, PPO versions and a replaced learner are played against them directly. The
-subprocess tests (test_faults, test_netns, test_up_e2e) check the same rules end to end.
+(`services.actor.credits`) take and return wire messages (`services.protocol.messages`); here several
+actors, deaths, restarts, duplicates, gaps, PPO versions and a replaced learner are played against them
+directly. The subprocess tests (test_faults, test_netns, test_up_e2e) check the same rules end to end.
 """
 from __future__ import annotations
 
@@ -14,15 +14,15 @@ import pytest
 
 from services.actor.credits import NO_GRANT, CreditState
 from services.learner.credits import PROBATION_S, Admission, CreditLedger, CreditPolicy
-from services.protocol import wire
+from services.protocol import codec, messages
 
 RUN = "credits"
 BUDGET = 1_000_000  # the run's step budget, well beyond the limits these tests grant up to
 
 
-def batch(actor: str, seq: int, n: int, sender: str | None = None) -> wire.TransitionBatch:
-    return wire.TransitionBatch(
-        wire.Header(RUN, sender or actor, seq, 0.0), policy_version=-1, first_step=0,
+def batch(actor: str, seq: int, n: int, sender: str | None = None) -> messages.TransitionBatch:
+    return messages.TransitionBatch(
+        messages.Header(RUN, sender or actor, seq, 0.0), policy_version=-1, first_step=0,
         obs=np.zeros((n, 2), np.float32), act=np.zeros((n, 1), np.float32), rew=np.zeros(n, np.float32),
         next_obs=np.zeros((n, 2), np.float32), terminated=np.zeros(n, bool), truncated=np.zeros(n, bool),
         episode=np.zeros(n, np.int64))
@@ -40,12 +40,12 @@ class Stamps:
         self.seqs: dict[str, itertools.count] = {}
         self.start = start
 
-    def __call__(self, actor: str) -> wire.Header:
+    def __call__(self, actor: str) -> messages.Header:
         seq = self.seqs.setdefault(actor, itertools.count(self.start))
-        return wire.Header(RUN, "learner", next(seq), 0.0)
+        return messages.Header(RUN, "learner", next(seq), 0.0)
 
 
-def grants_of(ledger: CreditLedger, min_version: int = -1, stamps: Stamps | None = None) -> dict[str, wire.Credits]:
+def grants_of(ledger: CreditLedger, min_version: int = -1, stamps: Stamps | None = None) -> dict[str, messages.Credits]:
     return {c.actor: c for c in ledger.credits(stamps or Stamps(), min_version)}
 
 
@@ -206,7 +206,7 @@ def test_credit_messages_carry_the_learner_counts_and_the_weights_version():
     (credit,) = ledger.credits(Stamps(), min_version=7)
     assert (credit.actor, credit.granted, credit.received_seq, credit.received_steps, credit.min_version) == \
         ("a", 40, 0, 16, 7)
-    assert wire.decode(wire.encode(credit), wire.Credits, RUN).granted == 40
+    assert codec.decode(codec.encode(credit), messages.Credits, RUN).granted == 40
     ledger.set_alive("b", True)
     stamps = Stamps()
     ledger.credits(stamps)
@@ -378,8 +378,8 @@ def test_a_resumed_learner_takes_the_next_batch_of_an_actor_that_sent_batches_it
 
 # ---- the actor's credit state ---------------------------------------------------------------------------------
 def credits_msg(seq: int, granted: int, received_seq: int = -1, received_steps: int = 0,
-                min_version: int = -1) -> wire.Credits:
-    return wire.Credits(wire.Header(RUN, "learner", seq, 0.0), actor="a", granted=granted, received_seq=received_seq,
+                min_version: int = -1) -> messages.Credits:
+    return messages.Credits(messages.Header(RUN, "learner", seq, 0.0), actor="a", granted=granted, received_seq=received_seq,
                         received_steps=received_steps, min_version=min_version)
 
 
@@ -595,7 +595,7 @@ def test_five_thousand_one_shot_ids_are_retired_and_cost_no_credit_messages():
         deliver_all(ledger, ["0"], seq, now)
     ledger.grant(20_000, now=100.0)
     assert set(ledger.actors) == {"0"} and len(ledger.retired) == 5000
-    assert [c.actor for c in ledger.credits(lambda a: wire.Header("r", "learner", 0, 0.0))] == ["0"]
+    assert [c.actor for c in ledger.credits(lambda a: messages.Header("r", "learner", 0, 0.0))] == ["0"]
     assert len(ledger.positions()) == 5001 and ledger.env_steps == sum(r for r, _ in ledger.positions().values())
 
 

@@ -3,15 +3,15 @@ import numpy as np
 import pytest
 
 from services.experiments.scalars import EpisodeClock, Row
-from services.protocol import wire
+from services.protocol import messages
 
 pytestmark = pytest.mark.quick
 RUN = "clock"
 
 
-def batch(actor: str, seq: int, first_step: int, n: int) -> wire.TransitionBatch:
+def batch(actor: str, seq: int, first_step: int, n: int) -> messages.TransitionBatch:
     z = np.zeros((n, 1), np.float32)
-    return wire.TransitionBatch(wire.Header(RUN, actor, seq, 0.0), policy_version=0, first_step=first_step, obs=z,
+    return messages.TransitionBatch(messages.Header(RUN, actor, seq, 0.0), policy_version=0, first_step=first_step, obs=z,
                                 act=z, rew=z[:, 0], next_obs=z, terminated=np.zeros(n, bool),
                                 truncated=np.zeros(n, bool), episode=np.zeros(n, np.int64))
 

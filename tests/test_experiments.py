@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services.protocol import wire
+from services.protocol import codec, keys, messages
 from services.recording import reader
 from services.experiments.sweep import DONE_MARKER, SweepBoard, parse_seeds, run_id_for
 from services.launcher import last_error_line
@@ -146,8 +146,8 @@ def evals_in(mcap: Path) -> list[tuple[int, list[float]]]:
         recording = reader.open_recording(mcap)
     except ValueError:
         return []
-    messages = reader.iter_messages(mcap, reader.topics_of_stream(recording, "eval"))
-    return [(msg.env_steps, list(msg.returns)) for _, msg in reader.decoded(recording, messages, wire.Eval)]
+    recorded = reader.iter_messages(mcap, reader.topics_of_stream(recording, "eval"))
+    return [(msg.env_steps, list(msg.returns)) for _, msg in reader.decoded(recording, recorded, messages.Eval)]
 
 
 def descendants(pid: int) -> list[int]:
@@ -207,7 +207,7 @@ def sweep(tmp_path_factory):
 def final_learner_metrics(mcap: Path) -> dict:
     recording = reader.open_recording(mcap)
     topics = [t for t in reader.topics_of_stream(recording, "metrics") if t.endswith("/learner")]
-    values = [msg.values for _, msg in reader.decoded(recording, reader.iter_messages(mcap, topics), wire.Metrics)]
+    values = [msg.values for _, msg in reader.decoded(recording, reader.iter_messages(mcap, topics), messages.Metrics)]
     return values[-1]
 
 
@@ -328,17 +328,17 @@ def recorded_scalars(mcaps: list[Path]) -> dict[str, list[tuple[int | None, floa
     for mcap in mcaps:
         recording = reader.open_recording(mcap)
         for message in reader.iter_messages(mcap, recording.msgpack_topics):
-            _, stream, who = wire.parse_key(message.topic)
+            _, stream, who = keys.parse_key(message.topic)
             if stream == "metrics" and who == "learner":
-                values = wire.decode(message.data, wire.Metrics, recording.run).values
+                values = codec.decode(message.data, messages.Metrics, recording.run).values
                 for name in ("critic_loss", "rl_updates", "env_steps"):
                     if name in values:
                         out.setdefault(f"learner/{name}", []).append((int(values["env_steps"]), values[name]))
             elif stream == "eval":
-                msg = wire.decode(message.data, wire.Eval, recording.run)
+                msg = codec.decode(message.data, messages.Eval, recording.run)
                 out.setdefault("eval/mean_return", []).append((msg.env_steps, float(np.mean(msg.returns))))
             elif stream == "episodes":
-                msg = wire.decode(message.data, wire.Episode, recording.run)
+                msg = codec.decode(message.data, messages.Episode, recording.run)
                 out.setdefault(f"episodes/{who}/return", []).append((None, msg.ret))
     return out
 

@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 from services.exit_codes import ExitCode
-from services.protocol import bus, wire
+from services.protocol import bus, codec, keys, messages
 from spf_core.checkpoint import load_checkpoint
 from tests.topology import Topology, wait_until
 
@@ -44,11 +44,11 @@ class MetricsTap:
         self.lock = threading.Lock()
         self.values: dict[str, dict] = {}
         self.messages: Counter = Counter()
-        self.sub = bus.subscribe(session, wire.metrics_wildcard(RUN), self.on_message)
+        self.sub = bus.subscribe(session, keys.metrics_wildcard(RUN), self.on_message)
 
     def on_message(self, key: str, payload: bytes) -> None:
-        service = wire.parse_key(key)[2]
-        values = wire.decode(payload, wire.Metrics, RUN).values
+        service = keys.parse_key(key)[2]
+        values = codec.decode(payload, messages.Metrics, RUN).values
         with self.lock:
             self.values[service] = values
             self.messages[service] += 1
@@ -79,10 +79,10 @@ class TransitionTap:
     def __init__(self, session):
         self.lock = threading.Lock()
         self.rows: dict[tuple[str, int], int] = {}
-        self.sub = bus.subscribe(session, wire.transitions_wildcard(RUN), self.on_message)
+        self.sub = bus.subscribe(session, keys.transitions_wildcard(RUN), self.on_message)
 
     def on_message(self, key: str, payload: bytes) -> None:
-        msg = wire.decode(payload, wire.TransitionBatch, RUN)
+        msg = codec.decode(payload, messages.TransitionBatch, RUN)
         with self.lock:
             self.rows[(msg.header.sender, msg.header.seq)] = msg.n
 
@@ -205,7 +205,7 @@ def test_hung_learner_replaced_before_its_liveliness_expires(topology):
     token still stands, so the actors never see the learner go: Zenoh merges the two tokens of one
     key. The actors must notice the new learner by its credits (their seq restarts) and resync."""
     session = topology.session()
-    learner_key = wire.alive_key(RUN, "learner", "learner")
+    learner_key = keys.alive_key(RUN, "learner", "learner")
     events: list[bool] = []
     watcher = bus.watch_alive(session, learner_key, lambda key, alive: events.append(alive))
     try:

@@ -4,7 +4,7 @@ from __future__ import annotations
 import threading
 
 from services.learner.process import Learner
-from services.protocol import bus, wire
+from services.protocol import bus, codec, keys, messages
 from services.settings import ServiceConfig
 from tests.topology import free_port
 
@@ -27,9 +27,9 @@ def test_a_stop_on_control_ends_the_learner_loop(tmp_path):
     try:
         loop.start()
         sender = bus.open_session(bus.BusConfig(connect=[endpoint]))
-        publisher = bus.data_publisher(sender, wire.control_key(RUN))
+        publisher = bus.data_publisher(sender, keys.control_key(RUN))
         assert bus.wait_for_subscriber(publisher, 30)
-        publisher.put(wire.encode(wire.Control(wire.Stamper(RUN, "operator")(), command="stop", reason="test")))
+        publisher.put(codec.encode(messages.Control(messages.Stamper(RUN, "operator")(), command="stop", reason="test")))
         loop.join(120)
         assert not loop.is_alive(), "the learner kept running after a stop on control"
         assert result == [0] and learner.env_steps == 0

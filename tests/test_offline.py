@@ -23,7 +23,7 @@ from PIL import Image
 from typer.testing import CliRunner
 
 from services.offline import curves, evaluate, learn, plots, replay
-from services.protocol import bus, wire
+from services.protocol import bus, codec, keys, messages
 from services.recording import reader, recover
 from tests.mcap_cuts import cut_inside_last_chunk, messages_in_complete_chunks
 from tests.topology import free_port
@@ -78,7 +78,7 @@ def test_replay_delivers_every_wire_message_in_order_with_identical_bytes(run):
     total = sum(map(len, expected.values()))
     session = bus.open_session(bus.BusConfig(listen=[endpoint]))
     try:
-        subscriber = bus.subscribe(session, wire.run_wildcard(RUN), on_message)
+        subscriber = bus.subscribe(session, keys.run_wildcard(RUN), on_message)
         done = subprocess.run([sys.executable, "-m", "services.cli", "replay", str(run.mcap), "--speed", "max",
                                "--connect", endpoint, "--wait-subscriber"],
                               cwd=REPO, capture_output=True, text=True, timeout=60)
@@ -98,7 +98,7 @@ def test_replay_delivers_every_wire_message_in_order_with_identical_bytes(run):
 def test_replay_keeps_recorded_pace_and_only_selected_topics(run):
     recording = reader.open_recording(run.mcap)
     topics = replay.select_topics(recording, ["weights", "eval"])
-    assert topics == [wire.eval_key(RUN), wire.weights_key(RUN)]
+    assert topics == [keys.eval_key(RUN), keys.weights_key(RUN)]
     log_times = [m.log_time for m in reader.iter_messages(run.mcap, topics)]
     assert log_times == sorted(log_times)
     speed = 20.0
@@ -107,7 +107,7 @@ def test_replay_keeps_recorded_pace_and_only_selected_topics(run):
     listener = bus.open_session(bus.BusConfig(listen=[endpoint]))
     sender = bus.open_session(bus.BusConfig(connect=[endpoint], listen=["tcp/127.0.0.1:0"]))
     try:
-        subscriber = bus.subscribe(listener, wire.run_wildcard(RUN), lambda key, _: received.update([key]))
+        subscriber = bus.subscribe(listener, keys.run_wildcard(RUN), lambda key, _: received.update([key]))
         stats = replay.replay(recording, sender, speed=speed, topics=topics, wait_subscriber_s=5.0)
         deadline = time.monotonic() + 5
         while sum(received.values()) < stats.sent and time.monotonic() < deadline:
@@ -140,7 +140,7 @@ def test_recover_keeps_every_message_of_the_complete_chunks(run, tmp_path):
         decoded = 0
         for _, channel, message in indexed.iter_messages(log_time_order=False):
             if channel.message_encoding == "msgpack":
-                wire.decode(message.data, wire.message_type_for_key(channel.topic), RUN)
+                codec.decode(message.data, codec.message_type_for_key(channel.topic), RUN)
             else:
                 json.loads(message.data)
             decoded += 1
@@ -181,7 +181,7 @@ def test_eval_names_the_missing_version(run):
 # ---- learn-offline -------------------------------------------------------------------------------------
 def test_replay_buffer_holds_every_recorded_transition(run):
     recording = reader.open_recording(run.mcap)
-    rows = sum(wire.decode(m.data, wire.TransitionBatch, RUN).n
+    rows = sum(codec.decode(m.data, messages.TransitionBatch, RUN).n
                for m in reader.iter_messages(run.mcap, reader.topics_of_stream(recording, "transitions")))
     buffer = learn.build_replay_buffer(learn.load_transitions(recording))
     assert len(buffer) == rows == RUN_STEPS

@@ -15,7 +15,7 @@ from spf_core.envs import step_columns
 from spf_core.loop import LocalTrainer
 from spf_core.schedule import Aux, Ppo, Pretrain, Sac
 from services.learner.process import Learner
-from services.protocol import wire
+from services.protocol import codec, keys, messages
 from services.settings import ServiceConfig
 
 RUN = "one-schedule"
@@ -62,9 +62,9 @@ def learner_units(trace) -> list[tuple]:
     return units
 
 
-def batch(step, seq: int, version: int) -> wire.TransitionBatch:
+def batch(step, seq: int, version: int) -> messages.TransitionBatch:
     c = step_columns([step])
-    return wire.TransitionBatch(wire.Header(RUN, "0", seq, 0.0), policy_version=version, first_step=seq,
+    return messages.TransitionBatch(messages.Header(RUN, "0", seq, 0.0), policy_version=version, first_step=seq,
                                 obs=c["obs"], act=c["act"], rew=c["rew"], next_obs=c["next_obs"],
                                 terminated=c["terminated"], truncated=c["truncated"], episode=c["episode"],
                                 logp=c["logp"])
@@ -91,7 +91,7 @@ def drive_learner(learner: Learner, steps, algo: str) -> None:
     for seq, step in enumerate(steps):
         learner.ledger.grant(learner.credit_limit())
         assert learner.ledger.actors["0"].outstanding > 0, f"no credit for step {seq}: the learner is behind"
-        learner.ingest(wire.transitions_key(RUN, "0"), wire.encode(batch(step, seq, ppo_updates)))
+        learner.ingest(keys.transitions_key(RUN, "0"), codec.encode(batch(step, seq, ppo_updates)))
         while learner.train():
             if algo == "ppo" and int(learner.agent.rl_updates) > ppo_updates:
                 ppo_updates = int(learner.agent.rl_updates)

@@ -14,7 +14,7 @@ import pytest
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
 
-from services.protocol import bus, wire
+from services.protocol import bus, codec, keys, messages
 from services.recording.format import CONFIG_METADATA
 from services.recording.reader import RecordingError, format_inspection, inspect_mcap
 from services.recording.writer import Recorder, RecorderError
@@ -42,9 +42,9 @@ def sessions():
     recorder_side.close()
 
 
-def transition_payload(stamp: wire.Stamper, first_step: int, n: int = 64) -> bytes:
+def transition_payload(stamp: messages.Stamper, first_step: int, n: int = 64) -> bytes:
     rng = np.random.default_rng(first_step)
-    return wire.encode(wire.TransitionBatch(
+    return codec.encode(messages.TransitionBatch(
         stamp(), policy_version=1, first_step=first_step, obs=rng.normal(size=(n, 5)), act=rng.normal(size=(n, 2)),
         rew=rng.normal(size=n), next_obs=rng.normal(size=(n, 5)), terminated=np.zeros(n, bool),
         truncated=np.zeros(n, bool), episode=np.zeros(n, np.int64)))
@@ -63,14 +63,14 @@ def publish_all(session, streams: dict[str, list[bytes]]) -> None:
 def recorded_stream(tmp_path, sessions, **recorder_options):
     """Record transitions, metrics, an episode and one malformed payload; return (path, sent)."""
     recorder_side, sender_side = sessions
-    actor, learner = wire.Stamper(RUN, "actor-0"), wire.Stamper(RUN, "learner")
+    actor, learner = messages.Stamper(RUN, "actor-0"), messages.Stamper(RUN, "learner")
     sent = {
-        wire.transitions_key(RUN, "actor-0"): [transition_payload(actor, 64 * i) for i in range(50)],
-        wire.metrics_key(RUN, "learner"): [
-            wire.encode(wire.Metrics(learner(), values={"loss": 0.5 / (i + 1), "updates": i})) for i in range(5)],
-        wire.episodes_key(RUN, "actor-0"): [wire.encode(wire.Episode(
-            wire.Stamper(RUN, "actor-0")(), ret=-3.5, length=1000, policy_version=1, env_steps=1000))],
-        wire.metrics_key(RUN, "broken"): [b"\xc1 definitely not msgpack"],
+        keys.transitions_key(RUN, "actor-0"): [transition_payload(actor, 64 * i) for i in range(50)],
+        keys.metrics_key(RUN, "learner"): [
+            codec.encode(messages.Metrics(learner(), values={"loss": 0.5 / (i + 1), "updates": i})) for i in range(5)],
+        keys.episodes_key(RUN, "actor-0"): [codec.encode(messages.Episode(
+            messages.Stamper(RUN, "actor-0")(), ret=-3.5, length=1000, policy_version=1, env_steps=1000))],
+        keys.metrics_key(RUN, "broken"): [b"\xc1 definitely not msgpack"],
     }
     path = tmp_path / "logs" / f"{RUN}.mcap"
     recorder = Recorder(recorder_side, RUN, path, CONFIG, **recorder_options)
@@ -105,8 +105,8 @@ def test_recording_keeps_one_channel_per_key_with_identical_bytes(tmp_path, sess
 def test_publish_time_is_the_header_time_and_log_time_the_receive_time(tmp_path, sessions):
     path, sent, _, _ = recorded_stream(tmp_path, sessions)
     with open(path, "rb") as stream:
-        for _, channel, message in make_reader(stream).iter_messages(topics=[wire.transitions_key(RUN, "actor-0")]):
-            batch = wire.decode(message.data, wire.TransitionBatch, RUN)
+        for _, channel, message in make_reader(stream).iter_messages(topics=[keys.transitions_key(RUN, "actor-0")]):
+            batch = codec.decode(message.data, messages.TransitionBatch, RUN)
             assert message.publish_time == int(batch.header.t * 1e9)
             assert message.sequence == batch.header.seq
             assert 0 <= message.log_time - message.publish_time < 10e9
@@ -114,7 +114,7 @@ def test_publish_time_is_the_header_time_and_log_time_the_receive_time(tmp_path,
 
 def test_scalar_streams_also_get_a_json_channel_with_a_schema(tmp_path, sessions):
     path, _, counts, _ = recorded_stream(tmp_path, sessions)
-    json_topic = wire.metrics_key(RUN, "learner") + "/json"
+    json_topic = keys.metrics_key(RUN, "learner") + "/json"
     with open(path, "rb") as stream:
         decoded = [(schema, channel, json.loads(message.data))
                    for schema, channel, message in make_reader(stream).iter_messages(topics=[json_topic])]
@@ -123,7 +123,7 @@ def test_scalar_streams_also_get_a_json_channel_with_a_schema(tmp_path, sessions
     assert channel.message_encoding == "json" and schema.encoding == "jsonschema"
     assert json.loads(schema.data)["properties"]["values"]["type"] == "object"
     assert first["values"] == {"loss": 0.5, "updates": 0} and first["sender"] == "learner"
-    assert wire.metrics_key(RUN, "broken") + "/json" not in counts
+    assert keys.metrics_key(RUN, "broken") + "/json" not in counts
 
 
 def test_inspect_mcap_reports_channels_counts_span_and_config(tmp_path, sessions):
@@ -133,19 +133,19 @@ def test_inspect_mcap_reports_channels_counts_span_and_config(tmp_path, sessions
     assert info.complete
     for key, payloads in sent.items():
         assert counts[key] == len(payloads)
-    assert counts[wire.episodes_key(RUN, "actor-0") + "/json"] == 1
+    assert counts[keys.episodes_key(RUN, "actor-0") + "/json"] == 1
     assert info.message_count == sum(counts.values())
     assert info.config == CONFIG
     assert 0 <= info.duration_s < 10 and info.end_ns >= info.start_ns > 0
     report = format_inspection(info)
-    assert wire.transitions_key(RUN, "actor-0") in report and "50" in report and "complete" in report
+    assert keys.transitions_key(RUN, "actor-0") in report and "50" in report and "complete" in report
 
 
 def test_inspect_mcap_reads_the_complete_chunks_of_a_file_torn_inside_a_chunk(tmp_path, sessions):
     path, sent, _, _ = recorded_stream(tmp_path, sessions, chunk_size=16 * 1024)  # several chunks
     torn = tmp_path / "torn.mcap"
     cut, _ = cut_inside_last_chunk(path, torn)
-    topic = wire.transitions_key(RUN, "actor-0")
+    topic = keys.transitions_key(RUN, "actor-0")
     expected = messages_in_complete_chunks(path, cut, topic)
     assert 0 < expected < len(sent[topic])  # the cut lost the torn chunk's messages, and only those
     info = inspect_mcap(torn)
@@ -162,7 +162,7 @@ def test_inspect_mcap_of_a_file_without_summary_still_counts_everything(tmp_path
         stream.truncate(os.path.getsize(torn) - 200)  # the footer and part of the summary: no chunk lost
     info = inspect_mcap(torn)
     assert not info.complete
-    assert {c.topic: c.count for c in info.channels}[wire.transitions_key(RUN, "actor-0")] == 50
+    assert {c.topic: c.count for c in info.channels}[keys.transitions_key(RUN, "actor-0")] == 50
 
 
 def test_inspect_mcap_refuses_a_file_that_is_not_mcap(tmp_path):
@@ -215,14 +215,14 @@ def complete_messages_on_disk(path) -> int:
 
 
 def test_killed_recorder_loses_at_most_the_chunk_in_progress(tmp_path):
-    message_bytes = len(transition_payload(wire.Stamper(RUN, "x"), 0))
+    message_bytes = len(transition_payload(messages.Stamper(RUN, "x"), 0))
     chunk_size = 4 * message_bytes  # a chunk is cut after about 4 messages; no time-based cut
     recorder = RecorderProcess(tmp_path, chunk_size, flush_interval_s=3600.0)
     try:
         sender = bus.open_session(bus.BusConfig(connect=[recorder.endpoint]))
-        actor = wire.Stamper(RUN, "actor-0")
+        actor = messages.Stamper(RUN, "actor-0")
         sent = [transition_payload(actor, 64 * i) for i in range(22)]
-        publish_all(sender, {wire.transitions_key(RUN, "actor-0"): sent})
+        publish_all(sender, {keys.transitions_key(RUN, "actor-0"): sent})
         assert wait_until(lambda: recorder.written() == len(sent), 30)
         sender.close()
     finally:
@@ -232,7 +232,7 @@ def test_killed_recorder_loses_at_most_the_chunk_in_progress(tmp_path):
             make_reader(stream).get_summary()
     info = inspect_mcap(recorder.path)
     assert not info.complete and info.config == {"seed": 1}
-    kept = {c.topic: c.count for c in info.channels}.get(wire.transitions_key(RUN, "actor-0"), 0)
+    kept = {c.topic: c.count for c in info.channels}.get(keys.transitions_key(RUN, "actor-0"), 0)
     lost = len(sent) - kept
     assert kept >= len(sent) - 5, f"only {kept} of {len(sent)} kept: more than the chunk in progress was lost"
     assert lost > 0, "nothing was in progress: the test did not kill the writer mid-chunk"
@@ -242,16 +242,16 @@ def test_killed_recorder_keeps_what_its_timed_flush_wrote(tmp_path):
     recorder = RecorderProcess(tmp_path, chunk_size=256 * 1024, flush_interval_s=0.2)
     try:
         sender = bus.open_session(bus.BusConfig(connect=[recorder.endpoint]))
-        actor = wire.Stamper(RUN, "actor-0")
+        actor = messages.Stamper(RUN, "actor-0")
         sent = [transition_payload(actor, 64 * i) for i in range(20)]
-        publish_all(sender, {wire.transitions_key(RUN, "actor-0"): sent})
+        publish_all(sender, {keys.transitions_key(RUN, "actor-0"): sent})
         # One chunk holds them all: only the flush interval puts them on disk before the kill.
         assert wait_until(lambda: complete_messages_on_disk(recorder.path) == len(sent), 30)
         sender.close()
     finally:
         recorder.kill()
     info = inspect_mcap(recorder.path)
-    assert {c.topic: c.count for c in info.channels} == {wire.transitions_key(RUN, "actor-0"): 20}
+    assert {c.topic: c.count for c in info.channels} == {keys.transitions_key(RUN, "actor-0"): 20}
 
 
 def test_unwritable_directory_raises_a_clear_recorder_error(tmp_path, lone_session):

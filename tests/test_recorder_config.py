@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import pytest
 
-from services.protocol import bus, wire
+from services.protocol import bus, codec, errors, keys, messages
 from services.recording.reader import open_recording
 from services.recording.writer import Recorder
 from services.settings import ServiceConfig
@@ -19,10 +19,10 @@ def test_the_learners_config_replaces_the_recorders_own_in_the_recording(tmp_pat
     learners = ServiceConfig(run_id=RUN, agent={"env": "Pendulum-v1", "aux": "raw", "steps": 500}).recorded()
     path = tmp_path / f"{RUN}.mcap"
     recorder = Recorder(recorder_side, RUN, path, own)
-    publisher = bus.data_publisher(sender_side, wire.config_key(RUN))
+    publisher = bus.data_publisher(sender_side, keys.config_key(RUN))
     assert bus.wait_for_subscriber(publisher, 5.0)
-    publisher.put(wire.encode(wire.RunConfigMessage(wire.Stamper(RUN, "learner")(), config=learners)))
-    assert wait_until(lambda: recorder.counts().get(wire.config_key(RUN), 0) == 1, 10)
+    publisher.put(codec.encode(messages.RunConfigMessage(messages.Stamper(RUN, "learner")(), config=learners)))
+    assert wait_until(lambda: recorder.counts().get(keys.config_key(RUN), 0) == 1, 10)
     recorder.close()
     recording = open_recording(path)
     assert recording.config["config_source"] == "learner"
@@ -31,10 +31,10 @@ def test_the_learners_config_replaces_the_recorders_own_in_the_recording(tmp_pat
 
 
 def test_a_run_config_message_must_hold_json_data_and_the_resolved_config():
-    stamp = wire.Stamper(RUN, "learner")
-    with pytest.raises(wire.WireError):
-        wire.RunConfigMessage(stamp(), config={"no": "resolved"})
-    with pytest.raises(wire.WireError):
-        wire.RunConfigMessage(stamp(), config={"resolved": {"x": float("nan")}})
-    msg = wire.RunConfigMessage(stamp(), config={"resolved": {"train": {"env_id": "Pendulum-v1"}}, "run_id": RUN})
-    assert wire.decode(wire.encode(msg), wire.RunConfigMessage, RUN).config == msg.config
+    stamp = messages.Stamper(RUN, "learner")
+    with pytest.raises(errors.WireError):
+        messages.RunConfigMessage(stamp(), config={"no": "resolved"})
+    with pytest.raises(errors.WireError):
+        messages.RunConfigMessage(stamp(), config={"resolved": {"x": float("nan")}})
+    msg = messages.RunConfigMessage(stamp(), config={"resolved": {"train": {"env_id": "Pendulum-v1"}}, "run_id": RUN})
+    assert codec.decode(codec.encode(msg), messages.RunConfigMessage, RUN).config == msg.config

@@ -13,7 +13,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from services.learner.process import Learner
-from services.protocol import wire
+from services.protocol import codec, errors, keys, messages, refusals
 from services.settings import ServiceConfig
 from spf_core.agent import Agent
 from spf_core.checkpoint import state_hash
@@ -32,11 +32,11 @@ def learner(tmp_path_factory):
     return Learner(cfg)
 
 
-def batch(sender: str, seq: int = 0, **values) -> wire.TransitionBatch:
+def batch(sender: str, seq: int = 0, **values) -> messages.TransitionBatch:
     b = valid_batch(sender, seq, run=RUN)
     fields = {n: getattr(b, n) for n in ("obs", "act", "rew", "next_obs", "terminated", "truncated", "episode")}
     fields.update(values)
-    return wire.TransitionBatch(b.header, policy_version=0, first_step=0, **fields)
+    return messages.TransitionBatch(b.header, policy_version=0, first_step=0, **fields)
 
 
 @settings(max_examples=300, deadline=None)
@@ -44,13 +44,13 @@ def batch(sender: str, seq: int = 0, **values) -> wire.TransitionBatch:
 def test_any_key_or_token_is_parsed_or_refused_as_key(learner, stream, chunk):
     key = f"spf/{RUN}/{stream}/{chunk}"
     before = learner.rejects.counts()["key"]
-    learner.ingest(key, wire.encode(batch("1")))  # never raises
+    learner.ingest(key, codec.encode(batch("1")))  # never raises
     learner.on_alive(key, True)
     learner.apply_alive_events()
     try:
-        wire.parse_key(key)
+        keys.parse_key(key)
         parsed = True
-    except wire.WireError as error:
+    except errors.WireError as error:
         assert error.kind == "key"
         parsed = False
     if not parsed:
@@ -60,12 +60,12 @@ def test_any_key_or_token_is_parsed_or_refused_as_key(learner, stream, chunk):
 @pytest.mark.parametrize("key", [f"spf/{RUN}/transitions/1-$*", f"spf/{RUN}/transitions/*", f"spf/{RUN}/transitions/**",
                                  f"spf/{RUN}/alive/actor/1-$*", f"spf/{RUN}/alive/actor/**"])
 def test_wildcard_chunks_are_refused_wherever_an_id_is_read(learner, key):
-    learner.rejects = wire.RejectCounter()  # the fuzz above filled the named-sender slots
+    learner.rejects = refusals.RejectCounter()  # the fuzz above filled the named-sender slots
     before = learner.rejects.by_sender()
-    learner.ingest(key, wire.encode(batch("1")))
+    learner.ingest(key, codec.encode(batch("1")))
     learner.on_alive(key, True)
     learner.apply_alive_events()
-    sender = wire.sender_of_key(key)
+    sender = keys.sender_of_key(key)
     assert learner.rejects.by_sender()[sender] == before.get(sender, 0) + 2
     assert not any("$" in a or "*" in a for a in learner.ledger.actors)
 
@@ -76,20 +76,20 @@ def test_wildcard_chunks_are_refused_wherever_an_id_is_read(learner, key):
                                          ("act", np.full((4, 1), 1e3, np.float32))])
 def test_finite_values_beyond_the_bounds_are_refused_before_the_replay(learner, field, value):
     before, stored = learner.rejects.counts()["out_of_range"], len(learner.buffer)
-    learner.on_alive(wire.alive_key(RUN, "actor", "bounds"), True)
+    learner.on_alive(keys.alive_key(RUN, "actor", "bounds"), True)
     learner.apply_alive_events()
-    learner.ingest(wire.transitions_key(RUN, "bounds"), wire.encode(batch("bounds", **{field: value})))
+    learner.ingest(keys.transitions_key(RUN, "bounds"), codec.encode(batch("bounds", **{field: value})))
     assert learner.rejects.counts()["out_of_range"] == before + 1
     assert len(learner.buffer) == stored
 
 
 def test_values_within_the_bounds_are_admitted(learner):
     stored = len(learner.buffer)
-    learner.on_alive(wire.alive_key(RUN, "actor", "honest"), True)
+    learner.on_alive(keys.alive_key(RUN, "actor", "honest"), True)
     learner.apply_alive_events()
     learner.ledger.grant(learner.credit_limit(), time.monotonic())
     assert learner.ledger.actors["honest"].granted >= 4
-    learner.ingest(wire.transitions_key(RUN, "honest"), wire.encode(batch("honest", rew=np.full(4, -16.0))))
+    learner.ingest(keys.transitions_key(RUN, "honest"), codec.encode(batch("honest", rew=np.full(4, -16.0))))
     assert len(learner.buffer) == stored + 4
 
 
@@ -139,7 +139,7 @@ def test_weights_that_fail_the_wire_checks_are_refused_not_fatal(learner):
         sent: list = []
 
         def stamp(self, stream):
-            return wire.Header(RUN, "learner", 0, 0.0)
+            return messages.Header(RUN, "learner", 0, 0.0)
 
         def weights(self, msg):
             self.sent.append(msg)

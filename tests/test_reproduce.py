@@ -9,7 +9,7 @@ from mcap.reader import make_reader
 
 from services.exit_codes import ExitCode
 from services.offline.reproduce import ReproduceError, read_recording, reproduce
-from services.protocol import wire
+from services.protocol import keys
 from tests.recorded_run import RUN, SHARED_RUN_GROUP
 
 pytestmark = [pytest.mark.slow, pytest.mark.xdist_group(SHARED_RUN_GROUP)]  # the shared recorded run
@@ -46,7 +46,7 @@ def test_a_truncated_recording_is_reported_as_truncated_torn_or_recovered(record
 def test_a_recording_missing_a_trace_message_in_the_middle_is_refused(recorded_run, tmp_path):
     mcap = recorded_run.mcap
     holed = tmp_path / "holed.mcap"
-    drop_one_message(mcap, holed, topic=wire.trace_key(RUN), index=1)
+    drop_one_message(mcap, holed, topic=keys.trace_key(RUN), index=1)
     with pytest.raises(ReproduceError, match=r"misses trace messages \[1\]"):
         reproduce(holed)
 
@@ -54,7 +54,7 @@ def test_a_recording_missing_a_trace_message_in_the_middle_is_refused(recorded_r
 def test_a_recording_missing_an_ingested_batch_is_refused(recorded_run, tmp_path):
     mcap = recorded_run.mcap
     holed = tmp_path / "holed.mcap"
-    drop_one_message(mcap, holed, topic=wire.transitions_key(RUN, "0"), index=3)
+    drop_one_message(mcap, holed, topic=keys.transitions_key(RUN, "0"), index=3)
     with pytest.raises(ReproduceError, match="seq 3 of actor 0 was ingested online but is not recorded"):
         reproduce(holed)
 
@@ -108,12 +108,12 @@ def test_a_recording_with_refused_and_spoofed_batches_reproduces_identically(rec
     mcap, checkpoint = recorded_run.mcap, recorded_run.checkpoint
 
     def attack(topic: str, i: int, data: bytes) -> list[tuple[str, bytes]]:
-        if topic == wire.transitions_key(RUN, "0") and i == 3:
+        if topic == keys.transitions_key(RUN, "0") and i == 3:
             genuine = msgpack.unpackb(data)
             other = dict(genuine, rew={**genuine["rew"], "data": bytes(len(genuine["rew"]["data"]))})
             spoof = dict(other, sender="0")
             return [(topic, b"\x00not msgpack"), (topic, msgpack.packb(other)),
-                    (wire.transitions_key(RUN, "1"), msgpack.packb(spoof))]
+                    (keys.transitions_key(RUN, "1"), msgpack.packb(spoof))]
         return []
 
     attacked = tmp_path / "attacked.mcap"

@@ -7,7 +7,7 @@ import msgpack
 import numpy as np
 import pytest
 
-from services.protocol import bus, wire
+from services.protocol import bus, codec, errors, keys, messages
 from spf_core.agent import make_policy, policy_tensors
 from spf_core.checkpoint import load_checkpoint
 from spf_core.config import make_config
@@ -30,42 +30,42 @@ class Tap:
         self.actor_metrics: dict[str, dict] = {}
         self.learner_metrics: dict = {}
         self.weights_version = 0
-        self.subs = [bus.subscribe(session, wire.run_wildcard(RUN), self.on_message)]
+        self.subs = [bus.subscribe(session, keys.run_wildcard(RUN), self.on_message)]
 
     def on_message(self, key: str, payload: bytes) -> None:
         try:
-            _, stream, who = wire.parse_key(key)
+            _, stream, who = keys.parse_key(key)
         except ValueError:
             return
         with self.lock:
             try:
                 if stream == "transitions":
-                    self.first_version.setdefault(who, wire.decode(payload, wire.TransitionBatch, RUN).policy_version)
+                    self.first_version.setdefault(who, codec.decode(payload, messages.TransitionBatch, RUN).policy_version)
                 elif stream == "metrics" and who == "learner":
-                    self.learner_metrics = wire.decode(payload, wire.Metrics, RUN).values
+                    self.learner_metrics = codec.decode(payload, messages.Metrics, RUN).values
                 elif stream == "metrics":
-                    self.actor_metrics[who] = wire.decode(payload, wire.Metrics, RUN).values
+                    self.actor_metrics[who] = codec.decode(payload, messages.Metrics, RUN).values
                 elif stream == "weights":
-                    self.weights_version = wire.decode(payload, wire.Weights, RUN).version
-            except wire.WireError:
+                    self.weights_version = codec.decode(payload, messages.Weights, RUN).version
+            except errors.WireError:
                 pass  # the tests' own bad messages
 
 
-def valid_batch(sender: str, seq: int, obs_dim: int = 3, run: str = RUN, n: int = 4) -> wire.TransitionBatch:
+def valid_batch(sender: str, seq: int, obs_dim: int = 3, run: str = RUN, n: int = 4) -> messages.TransitionBatch:
     obs = np.zeros((n, obs_dim), np.float32)
-    return wire.TransitionBatch(wire.Header(run, sender, seq, 0.0), policy_version=0, first_step=0, obs=obs,
+    return messages.TransitionBatch(messages.Header(run, sender, seq, 0.0), policy_version=0, first_step=0, obs=obs,
                                 act=np.zeros((n, 1), np.float32), rew=np.zeros(n), next_obs=obs,
                                 terminated=np.zeros(n, bool), truncated=np.zeros(n, bool), episode=np.zeros(n, np.int64))
 
 
 def bad_payloads() -> dict[str, bytes]:
-    good = wire.encode(valid_batch("intruder", 0))
+    good = codec.encode(valid_batch("intruder", 0))
     wire_map = msgpack.unpackb(good)
     nan = dict(wire_map, rew={"dtype": "<f4", "shape": [4], "data": np.full(4, np.nan, np.float32).tobytes()})
     bomb = dict(wire_map, obs={"dtype": "<f4", "shape": [2**40, 3], "data": b""})
     return {"malformed": b"\x00not msgpack at all", "truncated": good[: len(good) // 2],
-            "version": msgpack.packb(dict(wire_map, v=99)), "run": wire.encode(valid_batch("intruder", 1, run="other")),
-            "shape": wire.encode(valid_batch("intruder", 2, obs_dim=5)), "nonfinite": msgpack.packb(nan),
+            "version": msgpack.packb(dict(wire_map, v=99)), "run": codec.encode(valid_batch("intruder", 1, run="other")),
+            "shape": codec.encode(valid_batch("intruder", 2, obs_dim=5)), "nonfinite": msgpack.packb(nan),
             "too_large": msgpack.packb(bomb)}
 
 
@@ -91,15 +91,15 @@ def test_late_actor_gets_weights_at_once_and_bad_input_is_counted_not_fatal(topo
         assert tap.first_version["0"] == -1
 
         # Weights of another shape (an 11-dim task) on the weights key: the actors refuse them, clearly.
-        bad = wire.Weights(wire.Header(RUN, "learner", 0, 0.0), version=10_000, updates=0, env_steps=0, obs_dim=11,
+        bad = messages.Weights(messages.Header(RUN, "learner", 0, 0.0), version=10_000, updates=0, env_steps=0, obs_dim=11,
                            act_dim=3, algo="sac", aux="raw", tensors={"actor.net.0.weight": np.zeros((64, 11))})
-        session.put(wire.weights_key(RUN), wire.encode(bad))
+        session.put(keys.weights_key(RUN), codec.encode(bad))
         for kind, payload in bad_payloads().items():
-            session.put(wire.transitions_key(RUN, "intruder"), payload)
-        session.put(wire.transitions_key(RUN, "stranger"), wire.encode(valid_batch("stranger", 0)))  # no credit
+            session.put(keys.transitions_key(RUN, "intruder"), payload)
+        session.put(keys.transitions_key(RUN, "stranger"), codec.encode(valid_batch("stranger", 0)))  # no credit
         # Keys with wildcard chunks: Zenoh delivers both to the learner, which must refuse them, not die.
-        session.put(f"{wire.run_prefix(RUN)}/transitions/1-$*", wire.encode(valid_batch("1", 0)))
-        wildcard_token = session.liveliness().declare_token(f"{wire.run_prefix(RUN)}/alive/actor/1-$*")
+        session.put(f"{keys.run_prefix(RUN)}/transitions/1-$*", codec.encode(valid_batch("1", 0)))
+        wildcard_token = session.liveliness().declare_token(f"{keys.run_prefix(RUN)}/alive/actor/1-$*")
 
         assert topology.wait("learner", 180) == 0, topology.log("learner")
         assert topology.wait("actor-0", 30) == 0
@@ -121,10 +121,10 @@ def test_late_actor_gets_weights_at_once_and_bad_input_is_counted_not_fatal(topo
         session.close()
 
 
-def pendulum_weights(version: int) -> wire.Weights:
+def pendulum_weights(version: int) -> messages.Weights:
     """Valid weights for the actors of AGENT (SAC, raw states, small preset, Pendulum: obs 3, act 1)."""
     policy = make_policy(make_config("Pendulum-v1", "sac", "raw", "small"), 3, 1)
-    return wire.Weights(wire.Header(RUN, "learner", version, 0.0), version=version, updates=0, env_steps=0, obs_dim=3,
+    return messages.Weights(messages.Header(RUN, "learner", version, 0.0), version=version, updates=0, env_steps=0, obs_dim=3,
                         act_dim=1, algo="sac", aux="raw",
                         tensors={k: v.numpy() for k, v in policy_tensors(policy).items()})
 
@@ -136,9 +136,9 @@ def test_actor_spends_a_credit_only_with_the_weights_it_names(topology):
     stop = threading.Event()
 
     def grant() -> None:  # this test plays the learner: 200 steps, to be spent with weights v1 or newer
-        stamp = wire.Stamper(RUN, "learner")
+        stamp = messages.Stamper(RUN, "learner")
         while not stop.is_set():
-            session.put(wire.credits_key(RUN, "0"), wire.encode(wire.Credits(
+            session.put(keys.credits_key(RUN, "0"), codec.encode(messages.Credits(
                 stamp(), actor="0", granted=200, received_seq=-1, received_steps=0, min_version=1)))
             stop.wait(0.2)
 
@@ -150,17 +150,17 @@ def test_actor_spends_a_credit_only_with_the_weights_it_names(topology):
         assert wait_until(lambda: "actor-0" in tap.actor_metrics, 60), topology.log("actor-0")
         assert not wait_until(lambda: "0" in tap.first_version, 2.0), "the actor stepped without the weights v1"
         assert tap.actor_metrics["actor-0"]["sent_steps"] == 0
-        payload = wire.encode(pendulum_weights(1))
+        payload = codec.encode(pendulum_weights(1))
 
         def answer(query) -> None:
             with query:
-                query.reply(wire.weights_key(RUN), payload)
+                query.reply(keys.weights_key(RUN), payload)
 
-        queryable = session.declare_queryable(wire.weights_key(RUN), answer)
+        queryable = session.declare_queryable(keys.weights_key(RUN), answer)
         assert wait_until(lambda: tap.actor_metrics.get("actor-0", {}).get("sent_steps") == 200, 60), \
             (tap.actor_metrics, topology.log("actor-0"))
         assert tap.first_version["0"] == 1
-        session.put(wire.control_key(RUN), wire.encode(wire.Control(wire.Header(RUN, "learner", 0, 0.0), command="stop",
+        session.put(keys.control_key(RUN), codec.encode(messages.Control(messages.Header(RUN, "learner", 0, 0.0), command="stop",
                                                                     reason="test over")))
         assert topology.wait("actor-0", 30) == 0, topology.log("actor-0")
         queryable.undeclare()

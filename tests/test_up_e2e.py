@@ -8,7 +8,7 @@ import pytest
 from mcap.reader import make_reader
 
 from services.offline.evaluate import evaluate_recorded
-from services.protocol import wire
+from services.protocol import codec, keys, messages
 from services.recording.reader import open_recording
 from spf_core.checkpoint import load_checkpoint
 
@@ -50,9 +50,9 @@ def test_every_transition_sent_was_received_exactly_once(run):
     seqs: dict[str, list[int]] = {"0": [], "1": []}
     rows: dict[str, int] = {"0": 0, "1": 0}
     for channel, message in read_messages(mcap_path):
-        run_id, stream, who = wire.parse_key(channel.topic)
+        run_id, stream, who = keys.parse_key(channel.topic)
         if stream == "transitions":
-            batch = wire.decode(message.data, wire.TransitionBatch, "e2e")
+            batch = codec.decode(message.data, messages.TransitionBatch, "e2e")
             seqs[who].append(batch.header.seq)
             rows[who] += batch.n
     for actor in ("0", "1"):
@@ -66,9 +66,9 @@ def test_actors_policy_version_advanced(run):
     versions: dict[str, list[int]] = {"0": [], "1": []}
     warmup_rows = 0
     for channel, message in read_messages(mcap_path):
-        _, stream, who = wire.parse_key(channel.topic)
+        _, stream, who = keys.parse_key(channel.topic)
         if stream == "transitions":
-            batch = wire.decode(message.data, wire.TransitionBatch, "e2e")
+            batch = codec.decode(message.data, messages.TransitionBatch, "e2e")
             versions[who].append(batch.policy_version)
             warmup_rows += batch.n if batch.policy_version == -1 else 0
     # No weights exist before the learner has pre-trained on the global warm-up (800 steps), so at
@@ -86,9 +86,9 @@ def test_mcap_holds_every_stream_and_decodes(run):
     for channel, message in read_messages(mcap_path, encoding=None):
         counts[channel.topic] = counts.get(channel.topic, 0) + 1
         if channel.message_encoding == "msgpack":
-            msg_type = wire.message_type_for_key(channel.topic)
+            msg_type = codec.message_type_for_key(channel.topic)
             assert msg_type is not None, channel.topic
-            wire.decode(message.data, msg_type, "e2e")
+            codec.decode(message.data, msg_type, "e2e")
     for topic in ("spf/e2e/transitions/0", "spf/e2e/transitions/1", "spf/e2e/weights", "spf/e2e/credits/0",
                   "spf/e2e/credits/1", "spf/e2e/metrics/learner", "spf/e2e/eval", "spf/e2e/control",
                   "spf/e2e/episodes/0", "spf/e2e/metrics/learner/json", "spf/e2e/eval/json"):
@@ -109,7 +109,7 @@ def test_online_evaluations_are_reproduced_offline_from_the_recorded_weights(run
     """2400 steps are too few for SAC to beat random on Pendulum reliably (test_learning checks learning);
     what must hold is that each evaluation ran the recorded weights of its version on the evaluation seeds."""
     _, mcap_path, _ = run
-    evals = [wire.decode(m.data, wire.Eval, "e2e") for c, m in read_messages(mcap_path) if c.topic == "spf/e2e/eval"]
+    evals = [codec.decode(m.data, messages.Eval, "e2e") for c, m in read_messages(mcap_path) if c.topic == "spf/e2e/eval"]
     assert [e.env_steps for e in evals] == [1200, 2400]
     assert all(np.isfinite(e.returns).all() for e in evals)
     assert [e.lengths for e in evals] == [[200, 200], [200, 200]]  # Pendulum episodes are truncated at 200
@@ -122,7 +122,7 @@ def test_online_evaluations_are_reproduced_offline_from_the_recorded_weights(run
 
 def test_learner_reports_how_well_spf_predicts_the_real_future(run, tmp_path):
     _, mcap_path, _ = run
-    fits = [wire.decode(m.data, wire.Metrics, "e2e").values for c, m in read_messages(mcap_path)
+    fits = [codec.decode(m.data, messages.Metrics, "e2e").values for c, m in read_messages(mcap_path)
             if c.topic == "spf/e2e/metrics/learner"]
     fits = [v for v in fits if "future_cos_edge" in v]
     assert fits, "no learner metrics message carried the prediction-vs-future fit"

@@ -24,7 +24,7 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from services.protocol import bus, wire
+from services.protocol import bus, codec, keys, messages
 from spf_core.checkpoint import load_checkpoint
 
 pytestmark = pytest.mark.slow
@@ -106,7 +106,7 @@ def actor_pid(config_path: str, actor_id: str) -> int:
     raise AssertionError(f"no actor {actor_id} process with config {config_path}")
 
 
-def messages(mcap: Path):
+def recorded_messages(mcap: Path):
     with open(mcap, "rb") as f:
         for _, channel, message in make_reader(f).iter_messages(log_time_order=True):
             if channel.message_encoding == "msgpack":
@@ -119,7 +119,7 @@ def test_an_actor_killed_mid_run_restarts_the_run_reaches_its_budget_and_three_c
     endpoint = up.join_args()["--connect"]
     session = client(endpoint)
     batches = threading.Semaphore(0)
-    sub = bus.subscribe(session, wire.transitions_key(run, "0"), lambda key, payload: batches.release())
+    sub = bus.subscribe(session, keys.transitions_key(run, "0"), lambda key, payload: batches.release())
     try:
         for _ in range(2):  # actor 0 is delivering: the run is under way
             assert batches.acquire(timeout=240), up.output()
@@ -135,13 +135,13 @@ def test_an_actor_killed_mid_run_restarts_the_run_reaches_its_budget_and_three_c
     (mcap,) = up.base.glob("*.mcap")
     rows: dict[tuple[str, int], int] = {}
     last_metrics: dict[str, dict] = {}
-    for topic, message in messages(mcap):
-        _, stream, who = wire.parse_key(topic)
+    for topic, message in recorded_messages(mcap):
+        _, stream, who = keys.parse_key(topic)
         if stream == "transitions":
-            batch = wire.decode(message.data, wire.TransitionBatch, run)
+            batch = codec.decode(message.data, messages.TransitionBatch, run)
             rows[(who, batch.header.seq)] = batch.n
         elif stream == "metrics" and who.startswith("actor-"):
-            last_metrics[who] = wire.decode(message.data, wire.Metrics, run).values
+            last_metrics[who] = codec.decode(message.data, messages.Metrics, run).values
     from_mcap = sum(rows.values())
     from_actors = sum(int(v["sent_steps"]) for v in last_metrics.values())
     assert set(last_metrics) == {"actor-0", "actor-1"}
@@ -169,23 +169,23 @@ def test_a_docs_only_actor_joins_while_ghosts_and_a_seq_jump_cannot_stall_the_ru
     evil_granted = threading.Event()
 
     def on_credits(key: str, payload: bytes) -> None:
-        msg = wire.decode(payload, wire.Credits, run)
+        msg = codec.decode(payload, messages.Credits, run)
         with lock:
             most_granted[msg.actor] = max(most_granted.get(msg.actor, 0), msg.granted)
         if msg.actor == "evil" and msg.granted > 0:
             evil_granted.set()
 
-    credits = bus.subscribe(session, wire.credits_wildcard(run), on_credits)
-    tokens = [bus.declare_alive(session, wire.alive_key(run, "actor", f"ghost-{i}")) for i in range(20)]
-    tokens.append(bus.declare_alive(session, wire.alive_key(run, "actor", "evil")))
-    evil = bus.data_publisher(session, wire.transitions_key(run, "evil"))
+    credits = bus.subscribe(session, keys.credits_wildcard(run), on_credits)
+    tokens = [bus.declare_alive(session, keys.alive_key(run, "actor", f"ghost-{i}")) for i in range(20)]
+    tokens.append(bus.declare_alive(session, keys.alive_key(run, "actor", "evil")))
+    evil = bus.data_publisher(session, keys.transitions_key(run, "evil"))
     try:
         assert evil_granted.wait(240), up.output()
         assert bus.wait_for_subscriber(evil, 30)
 
         def batch(seq: int) -> bytes:
-            return wire.encode(wire.TransitionBatch(
-                wire.Header(run, "evil", seq, time.time()), policy_version=-1, first_step=0,
+            return codec.encode(messages.TransitionBatch(
+                messages.Header(run, "evil", seq, time.time()), policy_version=-1, first_step=0,
                 obs=np.zeros((1, 3)), act=np.zeros((1, 1)), rew=np.zeros(1), next_obs=np.zeros((1, 3)),
                 terminated=np.zeros(1, bool), truncated=np.zeros(1, bool), episode=np.zeros(1, np.int64)))
 
@@ -210,8 +210,8 @@ def test_a_docs_only_actor_joins_while_ghosts_and_a_seq_jump_cannot_stall_the_ru
     ghosts = {a: g for a, g in most_granted.items() if a.startswith("ghost-")}
     assert len(ghosts) == 20 and all(g <= FIRST_GRANT for g in ghosts.values()), ghosts
     (mcap,) = up.base.glob("*.mcap")
-    final = [wire.decode(m.data, wire.Metrics, run).values for t, m in messages(mcap)
-             if t == wire.metrics_key(run, "learner")][-1]
+    final = [codec.decode(m.data, messages.Metrics, run).values for t, m in recorded_messages(mcap)
+             if t == keys.metrics_key(run, "learner")][-1]
     assert final["implausible_seq"] >= 1 and final["env_steps"] == steps
     print(f"strangers: ghosts' most credit {max(ghosts.values())}, evil {learner['actors']['evil']}, outside "
           f"{learner['actors']['outside']}, learner counts " + str({k: final[k] for k in (

@@ -12,20 +12,20 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from services.protocol import wire
-from services.protocol.wire import WireError
+from services.protocol import codec, errors, keys, messages, refusals
+from services.protocol.errors import WireError
 
 RUN = "run-1"
 
 
-def header(seq: int = 0, run: str = RUN, sender: str = "actor-0") -> wire.Header:
-    return wire.Header(run=run, sender=sender, seq=seq, t=1700000000.25)
+def header(seq: int = 0, run: str = RUN, sender: str = "actor-0") -> messages.Header:
+    return messages.Header(run=run, sender=sender, seq=seq, t=1700000000.25)
 
 
 def transition_batch(n: int = 64, obs_dim: int = 17, act_dim: int = 6, logp: bool = False,
-                     seq: int = 0) -> wire.TransitionBatch:
+                     seq: int = 0) -> messages.TransitionBatch:
     rng = np.random.default_rng(seq)
-    return wire.TransitionBatch(
+    return messages.TransitionBatch(
         header=header(seq),
         policy_version=3,
         first_step=seq * n,
@@ -40,8 +40,8 @@ def transition_batch(n: int = 64, obs_dim: int = 17, act_dim: int = 6, logp: boo
     )
 
 
-def weights() -> wire.Weights:
-    return wire.Weights(
+def weights() -> messages.Weights:
+    return messages.Weights(
         header=header(sender="learner"), version=7, updates=700, env_steps=7000, obs_dim=17, act_dim=6,
         algo="sac", aux="spf",
         tensors={"actor.0.weight": np.ones((256, 17), np.float32), "actor.0.bias": np.zeros(256, np.float32)},
@@ -53,35 +53,35 @@ def every_message() -> list:
         transition_batch(),
         transition_batch(logp=True),
         weights(),
-        wire.Credits(header(sender="learner"), actor="actor-0", granted=1024, received_seq=-1,
+        messages.Credits(header(sender="learner"), actor="actor-0", granted=1024, received_seq=-1,
                      received_steps=128, min_version=3),
-        wire.Episode(header(), ret=-12.5, length=1000, policy_version=-1, env_steps=1000),
-        wire.Metrics(header(sender="learner"), values={"loss/critic": 0.25, "updates": 10}),
-        wire.Eval(header(sender="evaluator"), env_steps=5000, policy_version=4, returns=[1.0, 2.5],
+        messages.Episode(header(), ret=-12.5, length=1000, policy_version=-1, env_steps=1000),
+        messages.Metrics(header(sender="learner"), values={"loss/critic": 0.25, "updates": 10}),
+        messages.Eval(header(sender="evaluator"), env_steps=5000, policy_version=4, returns=[1.0, 2.5],
                   lengths=[1000, 1000]),
-        wire.Control(header(sender="launcher"), command="stop", reason="user pressed Ctrl-C"),
+        messages.Control(header(sender="launcher"), command="stop", reason="user pressed Ctrl-C"),
         trace(),
     ]
 
 
-def trace() -> wire.Trace:
-    return wire.Trace(header(sender="learner"), ops=[
+def trace() -> messages.Trace:
+    return messages.Trace(header(sender="learner"), ops=[
         ["ingest", "actor-0", 3], ["pretrain", 5], ["sac", 2], ["aux", 1],
         ["ppo", [["actor-0", 3], ["actor-1", 4]]], ["final", "ab" * 32]])
 
 
 def raw(msg) -> dict:
     """The msgpack map of a message, to be tampered with."""
-    return msgpack.unpackb(wire.encode(msg), raw=False)
+    return msgpack.unpackb(codec.encode(msg), raw=False)
 
 
 def pack(value) -> bytes:
     return msgpack.packb(value, use_bin_type=True)
 
 
-def rejection_kind(payload: bytes, expected_type=wire.TransitionBatch, run: str | None = RUN) -> str:
+def rejection_kind(payload: bytes, expected_type=messages.TransitionBatch, run: str | None = RUN) -> str:
     with pytest.raises(WireError) as info:
-        wire.decode(payload, expected_type, run)
+        codec.decode(payload, expected_type, run)
     return info.value.kind
 
 
@@ -100,53 +100,61 @@ def assert_same_message(a, b) -> None:
 
 
 def test_keys_follow_the_documented_key_space():
-    assert wire.transitions_key(RUN, "actor-0") == "spf/run-1/transitions/actor-0"
-    assert wire.weights_key(RUN) == "spf/run-1/weights"
-    assert wire.credits_key(RUN, "a_1") == "spf/run-1/credits/a_1"
-    assert wire.episodes_key(RUN, "a") == "spf/run-1/episodes/a"
-    assert wire.metrics_key(RUN, "learner") == "spf/run-1/metrics/learner"
-    assert wire.eval_key(RUN) == "spf/run-1/eval"
-    assert wire.control_key(RUN) == "spf/run-1/control"
-    assert wire.alive_key(RUN, "actor", "0") == "spf/run-1/alive/actor/0"
-    assert wire.run_wildcard(RUN) == "spf/run-1/**"
-    assert wire.transitions_wildcard(RUN) == "spf/run-1/transitions/*"
-    assert wire.alive_wildcard(RUN, "actor") == "spf/run-1/alive/actor/*"
+    assert keys.transitions_key(RUN, "actor-0") == "spf/run-1/transitions/actor-0"
+    assert keys.weights_key(RUN) == "spf/run-1/weights"
+    assert keys.credits_key(RUN, "a_1") == "spf/run-1/credits/a_1"
+    assert keys.episodes_key(RUN, "a") == "spf/run-1/episodes/a"
+    assert keys.metrics_key(RUN, "learner") == "spf/run-1/metrics/learner"
+    assert keys.eval_key(RUN) == "spf/run-1/eval"
+    assert keys.control_key(RUN) == "spf/run-1/control"
+    assert keys.alive_key(RUN, "actor", "0") == "spf/run-1/alive/actor/0"
+    assert keys.run_wildcard(RUN) == "spf/run-1/**"
+    assert keys.transitions_wildcard(RUN) == "spf/run-1/transitions/*"
+    assert keys.alive_wildcard(RUN, "actor") == "spf/run-1/alive/actor/*"
 
 
 def test_parse_key_inverts_every_key_function():
-    assert wire.parse_key(wire.transitions_key(RUN, "actor-0")) == (RUN, "transitions", "actor-0")
-    assert wire.parse_key(wire.weights_key(RUN)) == (RUN, "weights", None)
-    assert wire.parse_key(wire.metrics_key(RUN, "learner")) == (RUN, "metrics", "learner")
-    assert wire.parse_key(wire.control_key(RUN)) == (RUN, "control", None)
-    assert wire.parse_key(wire.alive_key(RUN, "actor", "3")) == (RUN, "alive", "actor/3")
-    assert wire.message_type_for_key(wire.episodes_key(RUN, "a")) is wire.Episode
-    assert wire.message_type_for_key("spf/run-1/unknown") is None
+    assert keys.parse_key(keys.transitions_key(RUN, "actor-0")) == (RUN, "transitions", "actor-0")
+    assert keys.parse_key(keys.weights_key(RUN)) == (RUN, "weights", None)
+    assert keys.parse_key(keys.metrics_key(RUN, "learner")) == (RUN, "metrics", "learner")
+    assert keys.parse_key(keys.control_key(RUN)) == (RUN, "control", None)
+    assert keys.parse_key(keys.alive_key(RUN, "actor", "3")) == (RUN, "alive", "actor/3")
+    assert codec.message_type_for_key(keys.episodes_key(RUN, "a")) is messages.Episode
+    assert codec.message_type_for_key("spf/run-1/unknown") is None
+
+
+def test_every_stream_of_the_key_grammar_carries_exactly_one_registered_message_type():
+    """keys.py alone says which streams exist and which end in an id; the codec's registry must give
+    each of them one message type, and no other stream."""
+    streams = keys.STREAMS_WITH_ID + keys.STREAMS_WITHOUT_ID
+    assert sorted(spec.stream for spec in codec.REGISTRY) == sorted(streams) and len(set(streams)) == len(streams)
+    assert keys.ALIVE_STREAM not in codec.STREAM_TYPES  # liveliness tokens carry no message
 
 
 @pytest.mark.parametrize("bad", ["", "a/b", "a*", "**", "run 1", "é", "x" * 65, "$*"])
 def test_invalid_names_are_refused_with_a_clear_error(bad):
     with pytest.raises(ValueError, match="letters, digits"):
-        wire.transitions_key(RUN, bad)
+        keys.transitions_key(RUN, bad)
     with pytest.raises(ValueError):
-        wire.run_prefix(bad)
+        keys.run_prefix(bad)
 
 
 @pytest.mark.parametrize("key", ["spf", "spf/run-1", "other/run-1/weights", "spf/run-1/weights/x",
                                  "spf/run-1/transitions", "spf/run-1/alive/actor", "spf/r*/eval"])
 def test_parse_key_refuses_what_is_not_an_spf_key(key):
     with pytest.raises(ValueError):
-        wire.parse_key(key)
+        keys.parse_key(key)
 
 
 @pytest.mark.parametrize("msg", every_message(), ids=lambda m: type(m).__name__)
 def test_every_message_type_round_trips(msg):
-    decoded = wire.decode(wire.encode(msg), type(msg), RUN)
+    decoded = codec.decode(codec.encode(msg), type(msg), RUN)
     assert_same_message(msg, decoded)
-    assert decoded.header.v == wire.SCHEMA_VERSION
+    assert decoded.header.v == messages.SCHEMA_VERSION
 
 
 def test_decoded_arrays_view_the_payload_and_are_read_only():
-    batch = wire.decode(wire.encode(transition_batch()), wire.TransitionBatch, RUN)
+    batch = codec.decode(codec.encode(transition_batch()), messages.TransitionBatch, RUN)
     assert batch.obs.dtype == np.float32 and batch.episode.dtype == np.int64 and batch.terminated.dtype == bool
     assert not batch.obs.flags.writeable and not batch.obs.flags.owndata
 
@@ -157,43 +165,43 @@ def test_construction_coerces_float64_observations_to_float32():
 
 
 def test_decode_with_run_none_accepts_any_run():
-    msg = wire.Episode(header(run="other"), ret=1.0, length=1, policy_version=0, env_steps=1)
-    assert wire.decode(wire.encode(msg), wire.Episode, None).header.run == "other"
+    msg = messages.Episode(header(run="other"), ret=1.0, length=1, policy_version=0, env_steps=1)
+    assert codec.decode(codec.encode(msg), messages.Episode, None).header.run == "other"
 
 
 def test_stamper_counts_seq_from_zero_per_stream():
-    stamp = wire.Stamper(RUN, "actor-0")
+    stamp = messages.Stamper(RUN, "actor-0")
     seqs = [stamp().seq for _ in range(3)]
     assert seqs == [0, 1, 2]
-    assert wire.Stamper(RUN, "actor-0", start_seq=10)().seq == 10
+    assert messages.Stamper(RUN, "actor-0", start_seq=10)().seq == 10
 
 
 @pytest.mark.parametrize("payload", [b"\xc1", b"hello world", pack(42), pack([1, 2]), pack("x"),
-                                     wire.encode(transition_batch()) + b"\x00"])
+                                     codec.encode(transition_batch()) + b"\x00"])
 def test_not_a_msgpack_map_is_malformed(payload):
     assert rejection_kind(payload) == "malformed"
 
 
 def test_every_proper_prefix_of_a_message_is_truncated():
-    payload = wire.encode(wire.Credits(header(), actor="actor-0", granted=5, received_seq=2))
+    payload = codec.encode(messages.Credits(header(), actor="actor-0", granted=5, received_seq=2))
     for cut in range(len(payload)):
-        assert rejection_kind(payload[:cut], wire.Credits) == "truncated", cut
+        assert rejection_kind(payload[:cut], messages.Credits) == "truncated", cut
 
 
 def test_a_batch_cut_inside_its_array_data_is_truncated():
-    payload = wire.encode(transition_batch())
+    payload = codec.encode(transition_batch())
     for cut in (len(payload) // 3, len(payload) // 2, len(payload) - 1):
         assert rejection_kind(payload[:cut]) == "truncated"
 
 
 def test_another_schema_version_is_rejected_as_version():
     m = raw(transition_batch())
-    m["v"] = wire.SCHEMA_VERSION + 1
+    m["v"] = messages.SCHEMA_VERSION + 1
     assert rejection_kind(pack(m)) == "version"
 
 
 def test_another_run_is_rejected_as_run():
-    assert rejection_kind(wire.encode(transition_batch()), run="run-2") == "run"
+    assert rejection_kind(codec.encode(transition_batch()), run="run-2") == "run"
 
 
 @pytest.mark.parametrize("tamper", [
@@ -232,13 +240,13 @@ def test_missing_extra_or_wrong_typed_fields_are_malformed(tamper):
 def test_trace_ops_with_wrong_names_or_arguments_are_malformed(ops):
     m = raw(trace())
     m["ops"] = ops
-    assert rejection_kind(pack(m), wire.Trace) == "malformed"
+    assert rejection_kind(pack(m), messages.Trace) == "malformed"
 
 
 def test_unknown_control_command_is_malformed():
-    m = raw(wire.Control(header(), command="stop"))
+    m = raw(messages.Control(header(), command="stop"))
     m["command"] = "reboot"
-    assert rejection_kind(pack(m), wire.Control) == "malformed"
+    assert rejection_kind(pack(m), messages.Control) == "malformed"
 
 
 @pytest.mark.parametrize("tamper", [
@@ -256,9 +264,9 @@ def test_inconsistent_shapes_are_rejected_as_shape(tamper):
 
 
 def test_eval_with_more_returns_than_lengths_is_shape():
-    m = raw(wire.Eval(header(), env_steps=1, policy_version=0, returns=[1.0], lengths=[5]))
+    m = raw(messages.Eval(header(), env_steps=1, policy_version=0, returns=[1.0], lengths=[5]))
     m["returns"] = [1.0, 2.0]
-    assert rejection_kind(pack(m), wire.Eval) == "shape"
+    assert rejection_kind(pack(m), messages.Eval) == "shape"
 
 
 @pytest.mark.parametrize("value", [np.nan, np.inf, -np.inf])
@@ -271,10 +279,10 @@ def test_nan_or_inf_in_an_array_is_nonfinite(value):
 
 
 @pytest.mark.parametrize("msg, field, value", [
-    (wire.Episode(header(), ret=1.0, length=1, policy_version=0, env_steps=1), "ret", float("nan")),
-    (wire.Metrics(header(), values={"loss": 1.0}), "values", {"loss": float("inf")}),
-    (wire.Eval(header(), env_steps=1, policy_version=0, returns=[1.0], lengths=[1]), "returns", [float("-inf")]),
-    (wire.Credits(header(), actor="a", granted=1, received_seq=0), "t", float("nan")),
+    (messages.Episode(header(), ret=1.0, length=1, policy_version=0, env_steps=1), "ret", float("nan")),
+    (messages.Metrics(header(), values={"loss": 1.0}), "values", {"loss": float("inf")}),
+    (messages.Eval(header(), env_steps=1, policy_version=0, returns=[1.0], lengths=[1]), "returns", [float("-inf")]),
+    (messages.Credits(header(), actor="a", granted=1, received_seq=0), "t", float("nan")),
 ])
 def test_nan_or_inf_in_a_scalar_is_nonfinite(msg, field, value):
     m = raw(msg)
@@ -287,7 +295,7 @@ def test_nonfinite_weights_are_nonfinite():
     tensor = np.frombuffer(m["tensors"]["actor.0.bias"]["data"], np.float32).copy()
     tensor[0] = np.nan
     m["tensors"]["actor.0.bias"]["data"] = tensor.tobytes()
-    assert rejection_kind(pack(m), wire.Weights) == "nonfinite"
+    assert rejection_kind(pack(m), messages.Weights) == "nonfinite"
 
 
 @pytest.mark.parametrize("shape", [[2**40], [2**20, 2**20], [2**13] * 8, [0, 2**63], [2**26 + 1]])
@@ -305,52 +313,52 @@ def test_huge_declared_shape_without_data_is_too_large_without_allocating(shape)
 
 
 def test_payload_above_the_size_limit_is_too_large_before_parsing(monkeypatch):
-    monkeypatch.setattr(wire, "MAX_PAYLOAD_BYTES", 1000)
-    payload = wire.encode(wire.Control(header(), command="stop")) + b"\x00" * 1000
-    assert rejection_kind(payload, wire.Control) == "too_large"
+    monkeypatch.setattr(codec, "MAX_PAYLOAD_BYTES", 1000)
+    payload = codec.encode(messages.Control(header(), command="stop")) + b"\x00" * 1000
+    assert rejection_kind(payload, messages.Control) == "too_large"
 
 
 def test_building_an_invalid_message_fails_like_decoding_it():
     with pytest.raises(WireError) as info:
-        wire.Episode(header(), ret=float("nan"), length=1, policy_version=0, env_steps=1)
+        messages.Episode(header(), ret=float("nan"), length=1, policy_version=0, env_steps=1)
     assert info.value.kind == "nonfinite"
     with pytest.raises(WireError) as info:
-        wire.TransitionBatch(header(), 0, 0, np.zeros((4, 3)), np.zeros((5, 1)), np.zeros(4), np.zeros((4, 3)),
+        messages.TransitionBatch(header(), 0, 0, np.zeros((4, 3)), np.zeros((5, 1)), np.zeros(4), np.zeros((4, 3)),
                              np.zeros(4, bool), np.zeros(4, bool), np.zeros(4, np.int64))
     assert info.value.kind == "shape"
 
 
 def test_reject_counter_counts_per_kind_and_logs_each_kind_once(caplog):
-    counter = wire.RejectCounter(logging.getLogger("test.rejects"))
-    good = wire.encode(transition_batch())
+    counter = refusals.RejectCounter(logging.getLogger("test.rejects"))
+    good = codec.encode(transition_batch())
     with caplog.at_level(logging.WARNING, logger="test.rejects"):
         for _ in range(3):
-            assert counter.decode("spf/run-1/transitions/a", b"\xc1", wire.TransitionBatch, RUN) is None
-        assert counter.decode("spf/run-1/transitions/a", good[:10], wire.TransitionBatch, RUN) is None
-        assert counter.decode("spf/run-1/transitions/a", good, wire.TransitionBatch, "run-2") is None
-        assert counter.decode("spf/run-1/transitions/a", good, wire.TransitionBatch, RUN) is not None
+            assert counter.decode("spf/run-1/transitions/a", b"\xc1", messages.TransitionBatch, RUN) is None
+        assert counter.decode("spf/run-1/transitions/a", good[:10], messages.TransitionBatch, RUN) is None
+        assert counter.decode("spf/run-1/transitions/a", good, messages.TransitionBatch, "run-2") is None
+        assert counter.decode("spf/run-1/transitions/a", good, messages.TransitionBatch, RUN) is not None
     counts = counter.counts()
     assert counts["malformed"] == 3 and counts["truncated"] == 1 and counts["run"] == 1
-    assert set(counts) == set(wire.REJECT_KINDS) and counter.total == 5
+    assert set(counts) == set(errors.REJECT_KINDS) and counter.total == 5
     lines = [r.getMessage() for r in caplog.records]
     assert len(lines) == 3 and all("spf/run-1/transitions/a" in line for line in lines)
     with caplog.at_level(logging.WARNING, logger="test.rejects"):
-        assert counter.decode("spf/run-1/transitions/b", b"\xc1", wire.TransitionBatch, RUN) is None
-        assert counter.decode("spf/run-1/transitions/b-$*", good, wire.TransitionBatch, RUN) is None
+        assert counter.decode("spf/run-1/transitions/b", b"\xc1", messages.TransitionBatch, RUN) is None
+        assert counter.decode("spf/run-1/transitions/b-$*", good, messages.TransitionBatch, RUN) is None
     assert counter.by_sender() == {"a": 5, "b": 1, "b-$*": 1} and counter.counts()["key"] == 1
     assert len(caplog.records) == 5  # a new sender's first malformed is logged again, and its key refusal
 
 
 def test_reject_counter_names_at_most_max_senders():
-    counter = wire.RejectCounter(logging.getLogger("test.rejects.many"))
-    for i in range(wire.MAX_REJECT_SENDERS + 100):
+    counter = refusals.RejectCounter(logging.getLogger("test.rejects.many"))
+    for i in range(refusals.MAX_REJECT_SENDERS + 100):
         counter.count(WireError("malformed", "x"), f"spf/run-1/transitions/s{i}")
     senders = counter.by_sender()
-    assert len(senders) == wire.MAX_REJECT_SENDERS + 1 and senders["other"] == 100
+    assert len(senders) == refusals.MAX_REJECT_SENDERS + 1 and senders["other"] == 100
 
 
 def test_reject_counter_is_thread_safe():
-    counter = wire.RejectCounter(logging.getLogger("test.rejects.threads"))
+    counter = refusals.RejectCounter(logging.getLogger("test.rejects.threads"))
     error = WireError("shape", "test")
 
     def hammer():
@@ -376,11 +384,11 @@ def possible_kinds(payload: bytes, expected_type: type, run: str | None) -> set[
         return {"malformed"}
     if type(top) is not dict or type(top.get("v")) is not int:
         return {"malformed"}
-    if top["v"] != wire.SCHEMA_VERSION:
+    if top["v"] != messages.SCHEMA_VERSION:
         return {"version"}
-    if top.get("type") != expected_type.TYPE or top.keys() != wire.SPECS[expected_type].wire_keys:
+    if top.get("type") != expected_type.TYPE or top.keys() != codec.SPECS[expected_type].wire_keys:
         return {"malformed"}
-    if run is not None and type(top["run"]) is str and top["run"] != run and wire._ID_PATTERN.match(top["run"]):
+    if run is not None and type(top["run"]) is str and top["run"] != run and keys.ID_PATTERN.match(top["run"]):
         return {"run"}
     return {"malformed", "shape", "nonfinite", "too_large"}
 
@@ -399,10 +407,10 @@ _payloads = st.one_of(st.binary(max_size=256), _value.map(pack), _near_miss)
 
 
 @settings(max_examples=400, deadline=None)
-@given(payload=_payloads, expected_type=st.sampled_from(list(wire.STREAM_TYPES.values())))
+@given(payload=_payloads, expected_type=st.sampled_from(list(codec.STREAM_TYPES.values())))
 def test_decoding_arbitrary_bytes_raises_only_wire_error(payload, expected_type):
     try:
-        wire.decode(payload, expected_type, RUN)
+        codec.decode(payload, expected_type, RUN)
     except WireError as error:
         assert error.kind in possible_kinds(payload, expected_type, RUN), (error, payload[:80])
 
@@ -410,17 +418,17 @@ def test_decoding_arbitrary_bytes_raises_only_wire_error(payload, expected_type)
 def test_zero_dim_tensors_keep_their_shape():
     import numpy as np
 
-    msg = wire.Weights(wire.Header("r", "learner", 0, 0.0), version=1, updates=0, env_steps=0, obs_dim=3, act_dim=1,
+    msg = messages.Weights(messages.Header("r", "learner", 0, 0.0), version=1, updates=0, env_steps=0, obs_dim=3, act_dim=1,
                        algo="sac", aux="spf", tensors={"scalar": np.ones((), np.float32)})
-    assert wire.decode(wire.encode(msg), wire.Weights, "r").tensors["scalar"].shape == ()
+    assert codec.decode(codec.encode(msg), messages.Weights, "r").tensors["scalar"].shape == ()
 
 
-_valid = st.sampled_from([wire.encode(m) for m in every_message()])
+_valid = st.sampled_from([codec.encode(m) for m in every_message()])
 
 
 @settings(max_examples=1000, deadline=None)
 @given(payload=_valid, cut=st.floats(0, 1), flips=st.lists(st.tuples(st.floats(0, 1), st.integers(1, 255)), max_size=4),
-       expected_type=st.sampled_from(list(wire.STREAM_TYPES.values())))
+       expected_type=st.sampled_from(list(codec.STREAM_TYPES.values())))
 def test_truncated_or_bit_flipped_messages_raise_only_wire_error(payload, cut, flips, expected_type):
     """Corrupting a valid encoding anywhere never escapes as anything but WireError, and whatever
     still decodes is a valid message (finite, consistent shapes: construction re-checks it)."""
@@ -428,7 +436,7 @@ def test_truncated_or_bit_flipped_messages_raise_only_wire_error(payload, cut, f
     for where, mask in flips:
         data[int(where * (len(data) - 1))] ^= mask
     try:
-        msg = wire.decode(bytes(data), expected_type, None)
+        msg = codec.decode(bytes(data), expected_type, None)
     except WireError as error:
         if not flips and len(data) < len(payload):
             assert error.kind == "truncated", error  # a proper prefix of a valid message, nothing else wrong

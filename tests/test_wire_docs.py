@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from services.protocol import bus, wire
+from services.protocol import bus, codec, keys, messages
 from tests.topology import Topology, wait_until
 
 DOC = Path(__file__).resolve().parents[1] / "docs" / "wire.md"
@@ -23,12 +23,12 @@ def test_documented_plain_decoder_reads_transitions_from_the_bus(tmp_path):
     reader = subprocess.Popen([sys.executable, "-u", "-c", script], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     session = topo.session()
     try:
-        pub = bus.data_publisher(session, wire.transitions_key("docs-run", "7"))
+        pub = bus.data_publisher(session, keys.transitions_key("docs-run", "7"))
         assert wait_until(lambda: bus.wait_for_subscriber(pub, 0.5), 20), "the documented subscriber never matched"
-        stamp = wire.Stamper("docs-run", "7")
+        stamp = messages.Stamper("docs-run", "7")
         obs = np.ones((64, 17), np.float32)
         for i in range(3):
-            pub.put(wire.encode(wire.TransitionBatch(stamp(), policy_version=0, first_step=64 * i, obs=obs,
+            pub.put(codec.encode(messages.TransitionBatch(stamp(), policy_version=0, first_step=64 * i, obs=obs,
                                                      act=np.zeros((64, 6)), rew=np.zeros(64), next_obs=obs,
                                                      terminated=np.zeros(64, bool), truncated=np.zeros(64, bool),
                                                      episode=np.zeros(64, np.int64))))

@@ -1,6 +1,6 @@
 """An actor's credit state: what it may step and send, and when it must wait. Pure, no bus, no threads.
 
-The learner grants a cumulative number of env steps per actor (`wire.Credits`); the actor never steps
+The learner grants a cumulative number of env steps per actor (`messages.Credits`); the actor never steps
 beyond it, so a slow or dead learner makes actors pause instead of filling Zenoh's queues.
 
 - Grants only grow while one learner lives. When the learner goes (its liveliness token vanishes) the
@@ -20,14 +20,14 @@ beyond it, so a slow or dead learner makes actors pause instead of filling Zenoh
 """
 from __future__ import annotations
 
-from services.protocol import wire
+from services.protocol import messages
 
 NO_GRANT = -1
 
 
 class CreditState:
     def __init__(self) -> None:
-        self.grant: wire.Credits | None = None  # the latest grant of the current learner (None: none yet, or void)
+        self.grant: messages.Credits | None = None  # the latest grant of the current learner (None: none yet, or void)
         self.last_credit_seq: int | None = None  # seq of the latest grant message: a new learner starts again from 0
         self.resync_pending = False  # the learner changed: adopt the next one's count of our steps
         self.sent_steps = 0          # env steps sent (or taken from the learner's count at a resync)
@@ -49,7 +49,7 @@ class CreditState:
         return self.grant is not None
 
     # from the learner
-    def on_credits(self, msg: wire.Credits) -> bool:
+    def on_credits(self, msg: messages.Credits) -> bool:
         """Take a grant; True if it comes from a new learner (its credit seq went back)."""
         new_learner = self.last_credit_seq is not None and msg.header.seq < self.last_credit_seq
         if new_learner:

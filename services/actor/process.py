@@ -24,7 +24,7 @@ from spf_core.envs import EnvRunner, Step, env_dims, step_columns, uniform_polic
 from spf_core.numpy_policy import NumpyPolicy
 from services.exit_codes import ExitCode
 
-from services.protocol import bus, wire
+from services.protocol import bus, codec, errors, keys, messages, refusals
 from services.protocol.policy_sync import WeightsMismatch, check_weights, copy_weights, policy_shapes
 from services.settings import ServiceConfig
 from services.signals import stop_on_signals
@@ -52,7 +52,7 @@ class EnvLane:
         self.runner: EnvRunner | None = None
         self.sender: BatchSender | None = None
         self.publisher = self.episodes = None  # the lane's transitions and episodes publishers (open())
-        self.stamp_ep = wire.Stamper(actor.run_id, lane_id)
+        self.stamp_ep = messages.Stamper(actor.run_id, lane_id)
 
     @property
     def started(self) -> bool:
@@ -64,8 +64,8 @@ class EnvLane:
 
     def open(self, session) -> None:
         run = self.actor.run_id
-        self.publisher = bus.data_publisher(session, wire.transitions_key(run, self.id))
-        self.episodes = bus.data_publisher(session, wire.episodes_key(run, self.id))
+        self.publisher = bus.data_publisher(session, keys.transitions_key(run, self.id))
+        self.episodes = bus.data_publisher(session, keys.episodes_key(run, self.id))
         self.runner = EnvRunner(self.actor.run_cfg.train.env_id, self.seed)
 
     def start_if_granted(self) -> None:
@@ -83,14 +83,14 @@ class EnvLane:
         if lost is None:
             return
         seq = self.credits.grant.received_seq
-        self.sender.stamp = wire.Stamper(self.actor.run_id, self.id, start_seq=seq + 1)
+        self.sender.stamp = messages.Stamper(self.actor.run_id, self.id, start_seq=seq + 1)
         log.info("actor %s: learner (re)joined holding %d of our steps up to seq %d; %d sent steps lost",
                  self.id, self.credits.sent_steps, seq, lost)
 
     def record(self, s: Step) -> None:
         self.sender.rows.append(s)
         if s.episode_return is not None:
-            self.episodes.put(wire.encode(wire.Episode(self.stamp_ep(), ret=s.episode_return, length=s.episode_length,
+            self.episodes.put(codec.encode(messages.Episode(self.stamp_ep(), ret=s.episode_return, length=s.episode_length,
                                                        policy_version=self.actor.version,
                                                        env_steps=self.runner.steps)))
 
@@ -104,13 +104,13 @@ class Actor:
         torch.set_num_threads(1)
         self.cfg = cfg
         self.run_cfg = cfg.agent.resolve()
-        self.run_id, self.id = cfg.run_id, wire.validate_id(cfg.actor_id(), "actor id")
+        self.run_id, self.id = cfg.run_id, keys.validate_id(cfg.actor_id(), "actor id")
         self.obs_dim, self.act_dim = env_dims(self.run_cfg.train.env_id)
         self.policy = make_policy(self.run_cfg, self.obs_dim, self.act_dim).eval()
         self.forward = NumpyPolicy(self.policy, seed=cfg.actor_seed(self.id))  # its math, without torch's per-op cost
         self.lanes = [EnvLane(self, i, cfg.actor_seed(i)) for i in lane_ids(self.id, cfg.actor.envs)]
         self.by_id = {lane.id: lane for lane in self.lanes}
-        self.rejects = wire.RejectCounter(log)
+        self.rejects = refusals.RejectCounter(log)
         self.changed = threading.Condition()  # guards every lane's credits; notified on grants, loss of learner, stop
         self.stop = threading.Event()
         self.weights = WeightsSlot(policy_shapes(self.policy), self.obs_dim, self.act_dim)
@@ -126,7 +126,7 @@ class Actor:
 
     # bus callbacks (Zenoh's thread: keep them short)
     def on_credits(self, key: str, payload: bytes) -> None:
-        msg = self.rejects.decode(key, payload, wire.Credits, self.run_id)
+        msg = self.rejects.decode(key, payload, messages.Credits, self.run_id)
         lane = self.by_id.get(msg.actor) if msg is not None else None
         if lane is None:
             return
@@ -138,13 +138,13 @@ class Actor:
 
     def on_weights(self, key: str, payload: bytes) -> None:
         """Every weights message is checked as it arrives (so each bad one is counted); the newest good one waits."""
-        msg = self.rejects.decode(key, payload, wire.Weights, self.run_id)
+        msg = self.rejects.decode(key, payload, messages.Weights, self.run_id)
         if msg is None:
             return
         try:
             self.weights.offer(msg)
         except WeightsMismatch as exc:
-            self.rejects.count(wire.WireError("shape", str(exc)), key)
+            self.rejects.count(errors.WireError("shape", str(exc)), key)
 
     def on_learner_alive(self, key: str, alive: bool) -> None:
         if not alive:
@@ -155,7 +155,7 @@ class Actor:
                 self.changed.notify_all()
 
     def on_control(self, key: str, payload: bytes) -> None:
-        msg = self.rejects.decode(key, payload, wire.Control, self.run_id)
+        msg = self.rejects.decode(key, payload, messages.Control, self.run_id)
         if msg is not None and msg.command == "stop":
             log.info("actor %s: stop requested (%s)", self.id, msg.reason)
             self.on_stop_signal()
@@ -184,9 +184,9 @@ class Actor:
     def await_weights(self, session, since: float) -> None:
         """Wait briefly for the grant's weights; after a while, ask the learner's queryable (a lost put)."""
         if not self.weights.wait(FIRST_WEIGHTS_WAIT_S) and time.monotonic() - since > FETCH_WEIGHTS_AFTER_S:
-            latest = bus.fetch_latest(session, wire.weights_key(self.run_id), timeout=1.0)
+            latest = bus.fetch_latest(session, keys.weights_key(self.run_id), timeout=1.0)
             if latest is not None:
-                self.on_weights(wire.weights_key(self.run_id), latest)
+                self.on_weights(keys.weights_key(self.run_id), latest)
 
     def act(self, lanes: list[EnvLane]) -> tuple[np.ndarray, np.ndarray]:
         """Actions and log-probs for these lanes' observations: one batched forward (or the warm-up policy)."""
@@ -203,15 +203,15 @@ class Actor:
 
     def _run(self, session) -> int:
         run = self.run_id
-        subs = [bus.subscribe(session, wire.credits_key(run, lane.id), self.on_credits) for lane in self.lanes]
-        subs += [bus.subscribe(session, wire.weights_key(run), self.on_weights),
-                 bus.subscribe(session, wire.control_key(run), self.on_control),
-                 bus.watch_alive(session, wire.alive_key(run, *wire.LEARNER), self.on_learner_alive)]
-        tokens = [bus.declare_alive(session, wire.alive_key(run, wire.ACTOR_ROLE, lane.id)) for lane in self.lanes]
+        subs = [bus.subscribe(session, keys.credits_key(run, lane.id), self.on_credits) for lane in self.lanes]
+        subs += [bus.subscribe(session, keys.weights_key(run), self.on_weights),
+                 bus.subscribe(session, keys.control_key(run), self.on_control),
+                 bus.watch_alive(session, keys.alive_key(run, *keys.LEARNER), self.on_learner_alive)]
+        tokens = [bus.declare_alive(session, keys.alive_key(run, keys.ACTOR_ROLE, lane.id)) for lane in self.lanes]
         try:
-            latest = bus.fetch_latest(session, wire.weights_key(run), timeout=2.0)
+            latest = bus.fetch_latest(session, keys.weights_key(run), timeout=2.0)
             if latest is not None:
-                self.on_weights(wire.weights_key(run), latest)
+                self.on_weights(keys.weights_key(run), latest)
             if not self.wait_first_credit():
                 if self.stop.is_set():
                     return 0
@@ -236,7 +236,7 @@ class Actor:
         """Step the envs and send batches until stopped, as each lane's credit state allows."""
         for lane in self.lanes:
             lane.open(session)
-        metrics = ActorMetrics(self, bus.data_publisher(session, wire.metrics_key(self.run_id, wire.actor_service(self.id))))
+        metrics = ActorMetrics(self, bus.data_publisher(session, keys.metrics_key(self.run_id, keys.actor_service(self.id))))
         waiting_since = time.monotonic()
         try:
             while not self.stop.is_set():
@@ -294,10 +294,10 @@ class WeightsSlot:
     def __init__(self, shapes: dict[str, tuple[int, ...]], obs_dim: int, act_dim: int):
         self.shapes, self.obs_dim, self.act_dim = shapes, obs_dim, act_dim
         self._lock = threading.Lock()
-        self._latest: wire.Weights | None = None
+        self._latest: messages.Weights | None = None
         self._arrived = threading.Event()
 
-    def offer(self, msg: wire.Weights) -> None:
+    def offer(self, msg: messages.Weights) -> None:
         """Keep ``msg`` if it fits this policy and is newer than what waits; raise WeightsMismatch if it does not fit."""
         check_weights(self.shapes, msg, self.obs_dim, self.act_dim)
         with self._lock:
@@ -310,7 +310,7 @@ class WeightsSlot:
         with self._lock:
             return self._latest is not None
 
-    def take(self) -> wire.Weights | None:
+    def take(self) -> messages.Weights | None:
         with self._lock:
             msg, self._latest = self._latest, None
             self._arrived.clear()
@@ -326,20 +326,20 @@ class BatchSender:
 
     def __init__(self, lane: EnvLane, publisher, first_seq: int):
         self.lane, self.publisher = lane, publisher
-        self.stamp = wire.Stamper(lane.actor.run_id, lane.id, start_seq=first_seq)
+        self.stamp = messages.Stamper(lane.actor.run_id, lane.id, start_seq=first_seq)
         self.rows: list[Step] = []
 
     def flush(self, runner_steps: int) -> None:
         rows, actor = self.rows, self.lane.actor
-        self.publisher.put(wire.encode(self.batch_message(self.stamp(), rows, runner_steps - len(rows))))
+        self.publisher.put(codec.encode(self.batch_message(self.stamp(), rows, runner_steps - len(rows))))
         with actor.changed:
             self.lane.credits.sent(len(rows))
         self.rows = []
 
-    def batch_message(self, header: wire.Header, rows: list[Step], first_step: int) -> wire.TransitionBatch:
+    def batch_message(self, header: messages.Header, rows: list[Step], first_step: int) -> messages.TransitionBatch:
         actor = self.lane.actor
         cols = step_columns(rows, with_logp=actor.run_cfg.algo == "ppo")
-        return wire.TransitionBatch(header, policy_version=actor.version, first_step=first_step, **cols)
+        return messages.TransitionBatch(header, policy_version=actor.version, first_step=first_step, **cols)
 
 
 class ActorMetrics:
@@ -348,7 +348,7 @@ class ActorMetrics:
 
     def __init__(self, actor: Actor, publisher):
         self.actor, self.publisher = actor, publisher
-        self.stamp = wire.Stamper(actor.run_id, actor.id)
+        self.stamp = messages.Stamper(actor.run_id, actor.id)
         self.t_last, self.steps_at_last = time.monotonic(), 0
 
     def maybe_send(self, env_steps: int, final: bool = False) -> None:
@@ -357,7 +357,7 @@ class ActorMetrics:
             return
         a = self.actor
         rate = (env_steps - self.steps_at_last) / max(now - self.t_last, 1e-6)
-        self.publisher.put(wire.encode(wire.Metrics(self.stamp(), values={
+        self.publisher.put(codec.encode(messages.Metrics(self.stamp(), values={
             "env_steps": env_steps, "sent_steps": a.sent_steps, "steps_per_s": rate,
             "policy_version": a.version, "rejected": a.rejects.total})))
         self.t_last, self.steps_at_last = now, env_steps

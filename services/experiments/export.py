@@ -16,7 +16,7 @@ import logging
 from pathlib import Path
 from typing import Iterable, Iterator
 
-from services.protocol import wire
+from services.protocol import codec, messages, refusals
 from services.recording import reader
 
 from .scalars import SCALAR_STREAMS, EpisodeClock, GlobalSteps, Row, row_of
@@ -33,13 +33,13 @@ def recorded_rows(paths: Iterable[str | Path]) -> dict[str, list[Row]]:
     out: dict[str, list[Row]] = {}
     for run, recordings in by_run.items():
         steps, clock = GlobalSteps(), EpisodeClock()
-        rejects = wire.RejectCounter(logger)
+        rejects = refusals.RejectCounter(logger)
         streams = [_scalar_messages(r) for r in recordings]
         rows = []
         for message in heapq.merge(*streams, key=lambda m: m.log_time):
-            expected = wire.message_type_for_key(message.topic)
+            expected = codec.message_type_for_key(message.topic)
             msg = rejects.decode(message.topic, message.data, expected, run) if expected else None
-            if isinstance(msg, wire.TransitionBatch):
+            if isinstance(msg, messages.TransitionBatch):
                 rows += clock.batch(run, msg)
                 continue
             row = row_of(message.topic, msg, steps, message.log_time / 1e9) if msg is not None else None

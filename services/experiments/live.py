@@ -12,7 +12,7 @@ import queue
 import threading
 import time
 
-from services.protocol import bus, wire
+from services.protocol import bus, codec, keys, messages, refusals
 from services.settings import ServiceConfig
 from services.signals import stop_on_signals
 
@@ -30,13 +30,13 @@ def run_tensorboard_writer(cfg: ServiceConfig, logdir: str) -> int:
     stop_on_signals(stop.set)
     run = cfg.run_id
     inbox: queue.Queue = queue.Queue()
-    rejects = wire.RejectCounter(log)
+    rejects = refusals.RejectCounter(log)
 
     def on_data(key: str, payload: bytes) -> None:  # Zenoh's thread: stamp and enqueue only
         inbox.put((key, payload, time.time()))
 
     def on_control(key: str, payload: bytes) -> None:
-        msg = rejects.decode(key, payload, wire.Control, run)
+        msg = rejects.decode(key, payload, messages.Control, run)
         if msg is not None and msg.command == "stop":
             stop.set()
 
@@ -46,9 +46,9 @@ def run_tensorboard_writer(cfg: ServiceConfig, logdir: str) -> int:
     session = bus.open_session(cfg.bus)
     try:
         subs = [bus.subscribe(session, key, on_data)
-                for key in (wire.metrics_wildcard(run), wire.episodes_wildcard(run), wire.eval_key(run))]
-        subs.append(bus.subscribe(session, wire.control_key(run), on_control))
-        token = bus.declare_alive(session, wire.alive_key(run, ROLE, "0"))
+                for key in (keys.metrics_wildcard(run), keys.episodes_wildcard(run), keys.eval_key(run))]
+        subs.append(bus.subscribe(session, keys.control_key(run), on_control))
+        token = bus.declare_alive(session, keys.alive_key(run, ROLE, "0"))
         log.info("tensorboard: run %s -> %s", run, logdir)
 
         def drain(timeout: float) -> int:
@@ -56,7 +56,7 @@ def run_tensorboard_writer(cfg: ServiceConfig, logdir: str) -> int:
             try:
                 key, payload, wall = inbox.get(timeout=timeout)
                 while True:
-                    msg = rejects.decode(key, payload, wire.message_type_for_key(key), run)
+                    msg = rejects.decode(key, payload, codec.message_type_for_key(key), run)
                     row = row_of(key, msg, steps, wall) if msg is not None else None
                     if row is not None:
                         n += write_rows(writer, [row])

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from services.protocol import wire
+from services.protocol import keys, messages
 
 SCALAR_STREAMS = ("metrics", "episodes", "eval")
 
@@ -61,7 +61,7 @@ class EpisodeClock:
     last: dict[tuple[str, str], tuple[int, int, int]] = field(default_factory=dict)  # (run, actor) -> first, end, global end
     waiting: dict[tuple[str, str], list[Row]] = field(default_factory=dict)
 
-    def batch(self, run: str, msg: wire.TransitionBatch) -> list[Row]:
+    def batch(self, run: str, msg: messages.TransitionBatch) -> list[Row]:
         """Count one batch; returns the waiting episode rows it settles, stepped."""
         actor = msg.header.sender
         if (run, actor, msg.header.seq) in self.seen:
@@ -98,18 +98,18 @@ def actor_of(row: Row) -> str:
     return row.group.removeprefix("episodes/")
 
 
-def row_of(key: str, msg: wire.Metrics | wire.Episode | wire.Eval, steps: GlobalSteps, wall_s: float) -> Row | None:
+def row_of(key: str, msg: messages.Metrics | messages.Episode | messages.Eval, steps: GlobalSteps, wall_s: float) -> Row | None:
     """The row of one decoded message on ``key`` (None for an evaluation without episodes)."""
-    run, stream, who = wire.parse_key(key)
-    if isinstance(msg, wire.Metrics):
+    run, stream, who = keys.parse_key(key)
+    if isinstance(msg, messages.Metrics):
         values = {k: float(v) for k, v in msg.values.items() if np.isfinite(v)}
         step = steps.see(run, values["env_steps"]) if who == "learner" and "env_steps" in values else steps.now(run)
         return Row(run, str(who), step, wall_s, values)
-    if isinstance(msg, wire.Episode):
+    if isinstance(msg, messages.Episode):
         return Row(run, f"episodes/{who}", steps.now(run), wall_s,
                    {"return": float(msg.ret), "length": float(msg.length), "policy_version": float(msg.policy_version),
                     "actor_env_steps": float(msg.env_steps)})
-    if isinstance(msg, wire.Eval):
+    if isinstance(msg, messages.Eval):
         if not msg.returns:
             return None
         returns = np.asarray(msg.returns, np.float64)

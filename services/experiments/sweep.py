@@ -40,7 +40,7 @@ from services.experiments.code_identity import code_identity, describe, same_cod
 from services.launcher import format_duration, free_port, last_error_line, wait_port
 from services.offline.curves import variant_label
 from services.processes import start_child, stop_child
-from services.protocol import bus, wire
+from services.protocol import bus, codec, errors, keys, messages
 from services.recording import reader
 from services.signals import stop_on_signals
 
@@ -259,20 +259,20 @@ class SweepBoard:
 
     def on_message(self, key: str, payload: bytes) -> None:
         try:
-            run, stream, who = wire.parse_key(key)
+            run, stream, who = keys.parse_key(key)
             progress = self.runs.get(run)
             if progress is None:
                 return
             if stream == "metrics" and who == "learner":
-                values = wire.decode(payload, wire.Metrics, run).values
+                values = codec.decode(payload, messages.Metrics, run).values
                 progress.updates_per_s = float(values.get("updates_per_s", progress.updates_per_s))
                 if values.get("env_steps") is not None:
                     progress.record(int(values["env_steps"]))
             elif stream == "eval":
-                msg = wire.decode(payload, wire.Eval, run)
+                msg = codec.decode(payload, messages.Eval, run)
                 if msg.returns:
                     progress.eval_return, progress.eval_steps = float(np.mean(msg.returns)), msg.env_steps
-        except (ValueError, wire.WireError):
+        except (ValueError, errors.WireError):
             pass  # the services count bad messages; the table skips them
 
     def eta_s(self, parallel: int) -> float | None:
@@ -413,7 +413,7 @@ class Sweep:
             session = bus.open_session(bus.BusConfig(mode="client", connect=[endpoint], listen=[]))
             try:
                 subs = [bus.subscribe(session, key, board.on_message)
-                        for key in (wire.any_run_key("metrics", "learner"), wire.any_run_key("eval"))]
+                        for key in (keys.any_run_key("metrics", "learner"), keys.any_run_key("eval"))]
                 self.loop(pending, board, endpoint)
                 for sub in subs:
                     sub.undeclare()
@@ -607,10 +607,10 @@ def sweep_recordings(folder: Path) -> list[Path]:
 
 def evals_of(recording: reader.Recording) -> list[EvalPoint]:
     """The evaluations (with episodes) one recording holds, in file order."""
-    messages = reader.iter_messages(recording.path, reader.topics_of_stream(recording, "eval"))
+    recorded = reader.iter_messages(recording.path, reader.topics_of_stream(recording, "eval"))
     return [EvalPoint(msg.env_steps, msg.policy_version, float(np.mean(msg.returns)), float(np.min(msg.returns)),
                       float(np.max(msg.returns)), len(msg.returns))
-            for _, msg in reader.decoded(recording, messages, wire.Eval) if msg.returns]
+            for _, msg in reader.decoded(recording, recorded, messages.Eval) if msg.returns]
 
 
 def merge_evals(files: list[list[EvalPoint]]) -> list[EvalPoint]:

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from services.protocol import wire
+from services.protocol import errors, messages
 
 # Actions: SAC's are tanh-squashed into [-1, 1] and the learner clips before storing; PPO stores the raw
 # Gaussian sample for its log-prob, a few standard deviations around a mean in [-1, 1].
@@ -24,11 +24,11 @@ class ValueBounds:
     obs: float
     reward: float
 
-    def check(self, msg: wire.TransitionBatch) -> None:
+    def check(self, msg: messages.TransitionBatch) -> None:
         """Raise WireError(``out_of_range``) naming the first field beyond its bound."""
         for name, bound in (("obs", self.obs), ("next_obs", self.obs), ("rew", self.reward),
                             ("act", ACTION_BOUND), ("logp", LOGP_BOUND)):
             values = getattr(msg, name)
             if values is not None and values.size and np.abs(values).max() > bound:
-                raise wire.WireError("out_of_range", f"{name} reaches {float(np.abs(values).max()):.3g}, "
+                raise errors.WireError("out_of_range", f"{name} reaches {float(np.abs(values).max()):.3g}, "
                                                      f"beyond the bound {bound:g}")

@@ -1,7 +1,7 @@
 """The learner's credit ledger: what each actor may send, what it sent, and whether a batch is taken.
 
 Pure state, no bus: the learner process feeds it wire messages and liveliness changes and publishes
-the `wire.Credits` it returns. The rules:
+the `messages.Credits` it returns. The rules:
 
 - global env steps are counted from what was *received* (`env_steps`), so they are exact;
 - grants are cumulative per actor and never let all actors together exceed the limit
@@ -38,7 +38,7 @@ from dataclasses import dataclass
 from enum import Enum
 from typing import Callable
 
-from services.protocol import wire
+from services.protocol import messages
 
 
 class Admission(Enum):
@@ -168,7 +168,7 @@ class CreditLedger:
         out.update({a: (b.received, b.next_seq) for a, b in self.actors.items()})
         return out
 
-    def admit(self, actor: str, msg: wire.TransitionBatch, now: float = 0.0) -> Admission:
+    def admit(self, actor: str, msg: messages.TransitionBatch, now: float = 0.0) -> Admission:
         """Check a batch that arrived on ``actor``'s key; on ACCEPTED its steps are counted.
 
         Only an accepted batch moves the actor's expected seq.
@@ -303,10 +303,10 @@ class CreditLedger:
             b.granted_at = now  # the lease runs from the grant it has not started spending
         b.granted += n
 
-    def credits(self, stamp: Callable[[str], wire.Header], min_version: int = -1) -> list[wire.Credits]:
+    def credits(self, stamp: Callable[[str], messages.Header], min_version: int = -1) -> list[messages.Credits]:
         """The grant message of every id in the books (retired ones get none); ``stamp(actor)`` gives the header
         of its credits key."""
-        return [wire.Credits(stamp(actor), actor=actor, granted=b.granted, received_seq=b.next_seq - 1,
+        return [messages.Credits(stamp(actor), actor=actor, granted=b.granted, received_seq=b.next_seq - 1,
                              received_steps=b.received, min_version=min_version)
                 for actor, b in self.actors.items()]
 

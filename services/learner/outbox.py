@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import threading
 
-from services.protocol import bus, wire
+from services.protocol import bus, codec, keys, messages
 
 
 class Outbox:
@@ -11,53 +11,53 @@ class Outbox:
 
     def __init__(self, session, run: str):
         self.session, self.run = session, run
-        self._weights = bus.LatestValue(session, wire.weights_key(run))
-        self._config = bus.LatestValue(session, wire.config_key(run))
-        self._metrics = bus.data_publisher(session, wire.metrics_key(run, "learner"))
-        self._eval = bus.data_publisher(session, wire.eval_key(run))
-        self._control = bus.data_publisher(session, wire.control_key(run))
-        self._trace = bus.data_publisher(session, wire.trace_key(run))
+        self._weights = bus.LatestValue(session, keys.weights_key(run))
+        self._config = bus.LatestValue(session, keys.config_key(run))
+        self._metrics = bus.data_publisher(session, keys.metrics_key(run, "learner"))
+        self._eval = bus.data_publisher(session, keys.eval_key(run))
+        self._control = bus.data_publisher(session, keys.control_key(run))
+        self._trace = bus.data_publisher(session, keys.trace_key(run))
         self._credits: dict[str, object] = {}
         self._lock = threading.Lock()  # the evaluator thread stamps "eval" while the loop stamps the rest
-        self._stamps: dict[str, wire.Stamper] = {}
+        self._stamps: dict[str, messages.Stamper] = {}
 
-    def stamp(self, stream: str) -> wire.Header:
+    def stamp(self, stream: str) -> messages.Header:
         """The next header on one of the learner's keys (``"credits/<actor>"`` for a credits key)."""
         with self._lock:
             stamper = self._stamps.get(stream)
             if stamper is None:
-                stamper = self._stamps[stream] = wire.Stamper(self.run, "learner")
+                stamper = self._stamps[stream] = messages.Stamper(self.run, "learner")
         return stamper()
 
-    def weights(self, msg: wire.Weights) -> None:
-        self._weights.put(wire.encode(msg))
+    def weights(self, msg: messages.Weights) -> None:
+        self._weights.put(codec.encode(msg))
 
     def run_config(self, config: dict) -> None:
         """The resolved run config, published once and served to late joiners (the recorder)."""
-        self._config.put(wire.encode(wire.RunConfigMessage(self.stamp("config"), config=config)))
+        self._config.put(codec.encode(messages.RunConfigMessage(self.stamp("config"), config=config)))
 
     def metrics(self, values: dict[str, float]) -> None:
-        self._metrics.put(wire.encode(wire.Metrics(self.stamp("metrics"), values=values)))
+        self._metrics.put(codec.encode(messages.Metrics(self.stamp("metrics"), values=values)))
 
     def eval(self, at: int, version: int, returns: list[float], lengths: list[int]) -> None:
-        self._eval.put(wire.encode(wire.Eval(self.stamp("eval"), env_steps=at, policy_version=version,
+        self._eval.put(codec.encode(messages.Eval(self.stamp("eval"), env_steps=at, policy_version=version,
                                              returns=[float(r) for r in returns], lengths=[int(x) for x in lengths])))
 
     def trace(self, ops: list) -> None:
         if ops:
-            self._trace.put(wire.encode(wire.Trace(self.stamp("trace"), ops=ops)))
+            self._trace.put(codec.encode(messages.Trace(self.stamp("trace"), ops=ops)))
 
-    def credits(self, grants: list[wire.Credits]) -> None:
+    def credits(self, grants: list[messages.Credits]) -> None:
         for msg in grants:
             if msg.actor not in self._credits:
-                self._credits[msg.actor] = bus.data_publisher(self.session, wire.credits_key(self.run, msg.actor))
-            self._credits[msg.actor].put(wire.encode(msg))
+                self._credits[msg.actor] = bus.data_publisher(self.session, keys.credits_key(self.run, msg.actor))
+            self._credits[msg.actor].put(codec.encode(msg))
 
-    def credit_header(self, actor: str) -> wire.Header:
+    def credit_header(self, actor: str) -> messages.Header:
         return self.stamp(f"credits/{actor}")
 
     def stop(self, reason: str) -> None:
-        self._control.put(wire.encode(wire.Control(self.stamp("control"), command="stop", reason=reason)))
+        self._control.put(codec.encode(messages.Control(self.stamp("control"), command="stop", reason=reason)))
 
     def close(self) -> None:
         self._config.close()

@@ -27,7 +27,7 @@ from spf_core.envs import env_dims
 from spf_core.prediction_quality import FUTURE_TAIL, RecentEpisodes, horizon_for, predictor_fit
 from spf_core.runtime import apply_threads
 from spf_core.schedule import Aux, Op, Ppo, Pretrain, Sac, TrainingSchedule
-from services.protocol import bus, wire
+from services.protocol import bus, errors, keys, messages, refusals
 from services.protocol.policy_sync import weights_message
 from services.settings import ServiceConfig
 from services.signals import stop_on_signals
@@ -71,7 +71,7 @@ class Learner:
                                    budget=self.credit_policy.total_steps)
         self.schedule = TrainingSchedule.for_run(rc, free_running=cfg.learner.free_running)
         self.evaluator = Evaluator(rc, self.obs_dim, self.act_dim, next_at=rc.train.eval_interval)
-        self.rejects = wire.RejectCounter(log)
+        self.rejects = refusals.RejectCounter(log)
         self.bounds = ValueBounds(obs=cfg.learner.obs_bound, reward=cfg.learner.reward_bound)
         self.version = 0
         self.rollout_version = -1  # PPO: the weights this epoch's credits must be spent with (Credits.min_version)
@@ -124,27 +124,27 @@ class Learner:
     # ingestion
     def ingest(self, key: str, payload: bytes) -> None:
         """Admit one transition batch, or refuse and count it (a bad key, payload, shape or value)."""
-        msg = self.rejects.decode(key, payload, wire.TransitionBatch, self.run_id)
+        msg = self.rejects.decode(key, payload, messages.TransitionBatch, self.run_id)
         if msg is None:
             return
-        _, _, actor = wire.parse_key(key)  # decode checked the key
+        _, _, actor = keys.parse_key(key)  # decode checked the key
         if msg.header.sender == actor:
             try:
                 self.check_values(msg)
-            except wire.WireError as error:
+            except errors.WireError as error:
                 self.rejects.count(error, key)
                 return
             self.core.stream(actor)  # replay stream numbers follow the order actors are first seen
         if self.ledger.admit(actor, msg, time.monotonic()) is Admission.ACCEPTED:
             self.store(msg)
 
-    def check_values(self, msg: wire.TransitionBatch) -> None:
+    def check_values(self, msg: messages.TransitionBatch) -> None:
         if msg.obs.shape[1] != self.obs_dim or msg.act.shape[1] != self.act_dim:
-            raise wire.WireError("shape", f"transitions of obs dim {msg.obs.shape[1]} / act dim {msg.act.shape[1]}, "
+            raise errors.WireError("shape", f"transitions of obs dim {msg.obs.shape[1]} / act dim {msg.act.shape[1]}, "
                                           f"env has {self.obs_dim} / {self.act_dim}")
         self.bounds.check(msg)
 
-    def store(self, msg: wire.TransitionBatch) -> None:
+    def store(self, msg: messages.TransitionBatch) -> None:
         self.core.store(msg)
         if self.rc.aux.kind == "spf":
             self.recent_episodes.add(msg.header.sender, msg.obs, msg.act, msg.next_obs, msg.terminated, msg.truncated,
@@ -154,7 +154,7 @@ class Learner:
 
     def on_control(self, key: str, payload: bytes) -> None:
         """A stop on ``control`` (under the auth config only the learner's own credential may send one)."""
-        msg = self.rejects.decode(key, payload, wire.Control, self.run_id)
+        msg = self.rejects.decode(key, payload, messages.Control, self.run_id)
         if msg is not None and msg.command == "stop" and not self.stop.is_set():
             log.info("learner: stop requested on control (%s)", msg.reason)
             self.stop.set()
@@ -168,8 +168,8 @@ class Learner:
             events, self._alive_events = self._alive_events, []
         for key, alive in events:
             try:
-                actor = wire.alive_id(key, wire.ACTOR_ROLE)
-            except wire.WireError as error:  # a token such as alive/actor/1-$* names no actor
+                actor = keys.alive_id(key, keys.ACTOR_ROLE)
+            except errors.WireError as error:  # a token such as alive/actor/1-$* names no actor
                 self.rejects.count(error, key)
                 continue
             self.core.stream(actor)
@@ -278,10 +278,10 @@ class Learner:
             return self._run(session)
 
     def _run(self, session) -> int:
-        inbox = bus.Inbox(session, wire.transitions_wildcard(self.run_id), capacity=8192)
-        self.actors_up = bus.Presence(session, wire.alive_wildcard(self.run_id, wire.ACTOR_ROLE), self.on_alive)
-        control = bus.subscribe(session, wire.control_key(self.run_id), self.on_control)
-        token = bus.declare_alive(session, wire.alive_key(self.run_id, *wire.LEARNER))
+        inbox = bus.Inbox(session, keys.transitions_wildcard(self.run_id), capacity=8192)
+        self.actors_up = bus.Presence(session, keys.alive_wildcard(self.run_id, keys.ACTOR_ROLE), self.on_alive)
+        control = bus.subscribe(session, keys.control_key(self.run_id), self.on_control)
+        token = bus.declare_alive(session, keys.alive_key(self.run_id, *keys.LEARNER))
         self.out = Outbox(session, self.run_id)
         try:
             self.out.run_config(self.cfg.recorded())
@@ -371,7 +371,7 @@ class Learner:
         """Publish the next weights version; weights that fail the wire's checks (NaN) are refused, not sent."""
         try:
             msg = weights_message(self.agent, self.out.stamp("weights"), self.version + 1, self.env_steps)
-        except wire.WireError as error:
+        except errors.WireError as error:
             self.unpublishable += 1
             log.error("learner: not publishing weights v%d: %s", self.version + 1, error)
             return

@@ -16,7 +16,7 @@ from spf_core.agent import Agent
 from spf_core.buffers import ReplayBuffer
 from spf_core.config import RunConfig
 from spf_core.envs import clip_action
-from services.protocol import wire
+from services.protocol import messages
 
 
 class TrainingCore:
@@ -34,7 +34,7 @@ class TrainingCore:
         """A stable replay stream index per actor id (keeps each actor's episodes linked)."""
         return self.streams.setdefault(actor, len(self.streams))
 
-    def store(self, msg: wire.TransitionBatch) -> None:
+    def store(self, msg: messages.TransitionBatch) -> None:
         actor = msg.header.sender
         act = clip_action(msg.act)  # the env saw the clipped action; PPO keeps the raw one for logp
         self.buffer.add(msg.obs, act, msg.rew, msg.next_obs, msg.terminated, msg.truncated, msg.episode,
@@ -61,7 +61,7 @@ class TrainingCore:
             self.record(self.agent.aux_step(self.buffer, recent))
         self.trace.append(["aux", n] if recent is None else ["aux", n, recent])
 
-    def ppo(self, batches: list[wire.TransitionBatch]) -> None:
+    def ppo(self, batches: list[messages.TransitionBatch]) -> None:
         self.record(self.agent.ppo_update(rollout_segments(batches)))
         self.trace.append(["ppo", [[m.header.sender, m.header.seq] for m in batches]])
 
@@ -77,15 +77,15 @@ class TrainingCore:
         return ops
 
 
-def rollout_segments(batches: list[wire.TransitionBatch]) -> list[dict[str, np.ndarray]]:
+def rollout_segments(batches: list[messages.TransitionBatch]) -> list[dict[str, np.ndarray]]:
     """Concatenate each actor's consecutive batches (by seq) into time-ordered GAE segments."""
-    by_actor: dict[str, list[wire.TransitionBatch]] = {}
+    by_actor: dict[str, list[messages.TransitionBatch]] = {}
     for m in batches:
         by_actor.setdefault(m.header.sender, []).append(m)
     segments = []
     for msgs in by_actor.values():
         msgs.sort(key=lambda m: m.header.seq)
-        run: list[wire.TransitionBatch] = []
+        run: list[messages.TransitionBatch] = []
         for m in msgs:
             if run and m.header.seq != run[-1].header.seq + 1:
                 segments.append(_concat(run))
@@ -95,6 +95,6 @@ def rollout_segments(batches: list[wire.TransitionBatch]) -> list[dict[str, np.n
     return segments
 
 
-def _concat(msgs: list[wire.TransitionBatch]) -> dict[str, np.ndarray]:
+def _concat(msgs: list[messages.TransitionBatch]) -> dict[str, np.ndarray]:
     names = ("obs", "act", "logp", "rew", "next_obs", "terminated", "truncated")
     return {n: np.concatenate([getattr(m, n) for m in msgs]) for n in names}

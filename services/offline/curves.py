@@ -9,7 +9,7 @@ from typing import Any, Iterable
 
 import numpy as np
 
-from services.protocol import wire
+from services.protocol import keys, messages
 from services.recording.reader import Recording, RecordingError, decoded, iter_messages, open_recording, topics_of_stream
 
 logger = logging.getLogger(__name__)
@@ -81,16 +81,16 @@ def run_curve(recording: Recording, label_by: str = "variant", metric: str | Non
 
 def eval_by_step(recording: Recording) -> dict[int, float]:
     by_step: dict[int, float] = {}
-    for _, msg in decoded(recording, iter_messages(recording.path, topics_of_stream(recording, "eval")), wire.Eval):
+    for _, msg in decoded(recording, iter_messages(recording.path, topics_of_stream(recording, "eval")), messages.Eval):
         if msg.returns:
             by_step[msg.env_steps] = float(np.mean(msg.returns))
     return by_step
 
 
 def learner_metric_by_step(recording: Recording, metric: str) -> dict[int, float]:
-    topics = [t for t in topics_of_stream(recording, "metrics") if wire.parse_key(t)[2] == "learner"]
+    topics = [t for t in topics_of_stream(recording, "metrics") if keys.parse_key(t)[2] == "learner"]
     by_step: dict[int, float] = {}
-    for _, msg in decoded(recording, iter_messages(recording.path, topics), wire.Metrics):
+    for _, msg in decoded(recording, iter_messages(recording.path, topics), messages.Metrics):
         if metric in msg.values and "env_steps" in msg.values:
             by_step[int(msg.values["env_steps"])] = float(msg.values[metric])
     return by_step

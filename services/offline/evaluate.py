@@ -6,17 +6,17 @@ from pathlib import Path
 from spf_core.agent import Policy, make_policy
 from spf_core.analysis import EvalSummary, agent_from_checkpoint, evaluate_policy
 from spf_core.config import RunConfig
-from services.protocol import wire
+from services.protocol import messages
 from services.protocol.policy_sync import load_weights
 from services.recording.reader import Recording, RecordingError, decoded, iter_messages, topics_of_stream
 
 
-def find_weights(recording: Recording, version: int | str = "latest") -> wire.Weights:
+def find_weights(recording: Recording, version: int | str = "latest") -> messages.Weights:
     """The recorded Weights message of ``version`` (an int, or ``"latest"`` for the highest)."""
     wanted = None if version == "latest" else int(version)
-    best: wire.Weights | None = None
+    best: messages.Weights | None = None
     seen: list[int] = []
-    for _, msg in decoded(recording, iter_messages(recording.path, topics_of_stream(recording, "weights")), wire.Weights):
+    for _, msg in decoded(recording, iter_messages(recording.path, topics_of_stream(recording, "weights")), messages.Weights):
         seen.append(msg.version)
         if wanted is not None and msg.version == wanted:
             return msg
@@ -28,7 +28,7 @@ def find_weights(recording: Recording, version: int | str = "latest") -> wire.We
     return best
 
 
-def policy_from_recording(recording: Recording, version: int | str = "latest") -> tuple[Policy, RunConfig, wire.Weights]:
+def policy_from_recording(recording: Recording, version: int | str = "latest") -> tuple[Policy, RunConfig, messages.Weights]:
     """A policy loaded with a recorded Weights message, built from the recorded run config."""
     cfg = recording.run_config()
     msg = find_weights(recording, version)

@@ -16,7 +16,7 @@ from spf_core.checkpoint import save_checkpoint
 from spf_core.config import RunConfig, deep_merge, parse_override
 from spf_core.envs import clip_action
 from spf_core.runtime import apply_threads
-from services.protocol import wire
+from services.protocol import keys, messages, refusals
 from services.recording.format import CONFIG_METADATA
 from services.recording.reader import Recording, RecordingError, decoded, iter_messages, topics_of_stream
 from services.settings import AgentRecipe
@@ -55,7 +55,7 @@ def _recorded_recipe(recording: Recording, **changes: str | None) -> AgentRecipe
 class RecordedTransitions:
     """The transition batches of a recording, per actor in arrival order, duplicates dropped."""
 
-    by_actor: dict[str, list[wire.TransitionBatch]]
+    by_actor: dict[str, list[messages.TransitionBatch]]
     duplicates: int = 0
     wrong_sender: int = 0
     rejected: int = 0
@@ -73,12 +73,12 @@ class RecordedTransitions:
 
 def load_transitions(recording: Recording) -> RecordedTransitions:
     """Every TransitionBatch, checked as the learner checks them: sender = key's actor, seq not repeated."""
-    rejects = wire.RejectCounter(logger)
+    rejects = refusals.RejectCounter(logger)
     out = RecordedTransitions({})
     next_seq: dict[str, int] = {}
-    messages = iter_messages(recording.path, topics_of_stream(recording, "transitions"))
-    for message, msg in decoded(recording, messages, wire.TransitionBatch, rejects):
-        actor = wire.parse_key(message.topic)[2]
+    recorded = iter_messages(recording.path, topics_of_stream(recording, "transitions"))
+    for message, msg in decoded(recording, recorded, messages.TransitionBatch, rejects):
+        actor = keys.parse_key(message.topic)[2]
         if msg.header.sender != actor:
             out.wrong_sender += 1
             continue

@@ -11,7 +11,7 @@ from typing import Callable, Iterable
 
 import zenoh
 
-from services.protocol import bus, wire
+from services.protocol import bus, keys
 from services.recording.reader import Recording, iter_messages
 
 logger = logging.getLogger(__name__)
@@ -48,7 +48,7 @@ def select_topics(recording: Recording, patterns: Iterable[str] = ()) -> list[st
     ``spf/<run>/transitions/*``.
     """
     topics = recording.msgpack_topics
-    patterns = [p if p.startswith(wire.KEY_ROOT + "/") else f"{wire.run_prefix(recording.run)}/{p}" for p in patterns]
+    patterns = [p if p.startswith(keys.KEY_ROOT + "/") else f"{keys.run_prefix(recording.run)}/{p}" for p in patterns]
     if not patterns:
         return topics
     try:

@@ -25,7 +25,7 @@ from spf_core.config import RunConfig
 from spf_core.envs import env_dims
 from spf_core.runtime import apply_threads
 from services.learner.training import TrainingCore
-from services.protocol import wire
+from services.protocol import codec, keys, messages, refusals
 from services.recording.reader import RecordingError, iter_messages, open_recording, topics_of_stream
 
 logger = logging.getLogger("spf.reproduce")
@@ -48,7 +48,7 @@ class Reproduction:
         return self.recorded_hash is not None and self.final_hash == self.recorded_hash
 
 
-def read_recording(path: str | Path) -> tuple[RunConfig, str, dict[tuple[str, int], bytes], list[wire.Trace]]:
+def read_recording(path: str | Path) -> tuple[RunConfig, str, dict[tuple[str, int], bytes], list[messages.Trace]]:
     """The resolved config, run id, transition payloads by (actor, seq), and the traces in seq order.
 
     A torn recording (recorder killed) is read up to its last complete chunk; what is missing then shows
@@ -61,20 +61,20 @@ def read_recording(path: str | Path) -> tuple[RunConfig, str, dict[tuple[str, in
         raise ReproduceError(str(error)) from None
     run = recording.run
     batches: dict[tuple[str, int], bytes] = {}
-    traces: list[wire.Trace] = []
+    traces: list[messages.Trace] = []
     topics = topics_of_stream(recording, "transitions") + topics_of_stream(recording, "trace")
-    rejects = wire.RejectCounter(logger)
+    rejects = refusals.RejectCounter(logger)
     for message in iter_messages(recording.path, topics):
-        _, stream, actor = wire.parse_key(message.topic)
+        _, stream, actor = keys.parse_key(message.topic)
         if stream == "transitions":
             # Keyed by the arrival key and the seq, first valid one wins, as the learner's ledger takes them
             # (a later copy of a seq is a duplicate it dropped); what the learner refused (malformed, another
             # sender named in the header) never enters the trace, so it never enters the replay.
-            msg = rejects.decode(message.topic, message.data, wire.TransitionBatch, run)
+            msg = rejects.decode(message.topic, message.data, messages.TransitionBatch, run)
             if msg is not None and msg.header.sender == actor:
                 batches.setdefault((actor, msg.header.seq), message.data)
         else:
-            traces.append(wire.decode(message.data, wire.Trace, run))
+            traces.append(codec.decode(message.data, messages.Trace, run))
     traces.sort(key=lambda t: t.header.seq)
     if not traces:
         raise ReproduceError(f"{path} holds no learner trace (spf/{run}/trace)")
@@ -93,10 +93,10 @@ def reproduce(path: str | Path) -> Reproduction:
     core = TrainingCore(rc, *env_dims(rc.train.env_id), device="cpu")
     recorded_hash, n_ops = None, 0
 
-    def batch(actor: str, seq: int) -> wire.TransitionBatch:
+    def batch(actor: str, seq: int) -> messages.TransitionBatch:
         if (actor, seq) not in payloads:
             raise ReproduceError(f"transition batch seq {seq} of actor {actor} was ingested online but is not recorded")
-        return wire.decode(payloads[(actor, seq)], wire.TransitionBatch, run)
+        return codec.decode(payloads[(actor, seq)], messages.TransitionBatch, run)
 
     for trace in traces:
         for op in trace.ops:

@@ -1,1 +1,1 @@
-"""The wire (keys, messages, codecs from one registry), the Zenoh bus, and policy weights sync."""
+"""The wire (keys, messages, the codec built from one registry, refusals), the Zenoh bus, and policy weights sync."""

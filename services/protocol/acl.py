@@ -17,7 +17,7 @@ from __future__ import annotations
 import json
 import secrets
 
-from . import wire
+from . import keys
 
 MAX_ENVS = 256  # actor.envs' bound
 ALL_MESSAGES = ("put", "delete", "declare_subscriber", "declare_queryable", "query", "reply",
@@ -26,7 +26,7 @@ ALL_MESSAGES = ("put", "delete", "declare_subscriber", "declare_queryable", "que
 
 def actor_user(actor_id: str) -> str:
     """The login of actor ``actor_id`` (an actor started with only this user takes the id from it)."""
-    return wire.actor_service(actor_id)
+    return keys.actor_service(actor_id)
 
 
 def _ingress(rule_id: str, messages: list[str], keys: list[str]) -> dict:
@@ -43,26 +43,26 @@ def _identity(name: str, rules: list[dict]) -> tuple[list[dict], dict, dict]:
 
 
 def learner_rules() -> list[dict]:
-    k = wire.any_run_key
+    k = keys.any_run_key
     return [
         _ingress("put", ["put"], [k("weights"), k("credits", "*"), k("metrics", "learner"), k("eval"), k("control"),
                                   k("trace"), k("config")]),
         _ingress("subscribe", ["declare_subscriber"], [k("transitions", "*"), k("control")]),
         _ingress("answer", ["declare_queryable", "reply"], [k("weights"), k("config")]),
-        _ingress("alive", ["liveliness_token"], [k("alive", *wire.LEARNER)]),
-        _ingress("watch", ["declare_liveliness_subscriber", "liveliness_query"], [k("alive", wire.ACTOR_ROLE, "*")]),
+        _ingress("alive", ["liveliness_token"], [k("alive", *keys.LEARNER)]),
+        _ingress("watch", ["declare_liveliness_subscriber", "liveliness_query"], [k("alive", keys.ACTOR_ROLE, "*")]),
     ]
 
 
 def recorder_rules() -> list[dict]:
-    k = wire.any_run_key
+    k = keys.any_run_key
     return [
-        _ingress("subscribe", ["declare_subscriber"], [f"{wire.KEY_ROOT}/**"]),  # the only one that sees everything
+        _ingress("subscribe", ["declare_subscriber"], [f"{keys.KEY_ROOT}/**"]),  # the only one that sees everything
         _ingress("put", ["put"], [k("metrics", "recorder")]),
-        _ingress("alive", ["liveliness_token"], [k("alive", wire.RECORDER[0], "*")]),
+        _ingress("alive", ["liveliness_token"], [k("alive", keys.RECORDER[0], "*")]),
         _ingress("query", ["query"], [k("config"), k("weights")]),
         # It waits for the others' tokens to go before closing its file, so their last messages are kept.
-        _ingress("watch", ["declare_liveliness_subscriber", "liveliness_query"], [f"{wire.KEY_ROOT}/*/alive/**"]),
+        _ingress("watch", ["declare_liveliness_subscriber", "liveliness_query"], [f"{keys.KEY_ROOT}/*/alive/**"]),
     ]
 
 
@@ -72,7 +72,7 @@ def env_streams(actor_id: str, envs: int = 1) -> list[str]:
 
 
 def actor_rules(actor_id: str, envs: int = 1) -> list[dict]:
-    k = wire.any_run_key
+    k = keys.any_run_key
 
     def own(*stream: str) -> list[str]:
         """The keys of exactly the actor's declared env streams: one identity gets K streams, never more
@@ -80,11 +80,11 @@ def actor_rules(actor_id: str, envs: int = 1) -> list[dict]:
         return [k(*stream, s) for s in env_streams(actor_id, envs)]
 
     return [
-        _ingress("put", ["put"], [*own("transitions"), *own("episodes"), k("metrics", wire.actor_service(actor_id))]),
-        _ingress("alive", ["liveliness_token"], own("alive", wire.ACTOR_ROLE)),
+        _ingress("put", ["put"], [*own("transitions"), *own("episodes"), k("metrics", keys.actor_service(actor_id))]),
+        _ingress("alive", ["liveliness_token"], own("alive", keys.ACTOR_ROLE)),
         _ingress("subscribe", ["declare_subscriber"], [*own("credits"), k("weights"), k("control")]),
         _ingress("query", ["query"], [k("weights")]),
-        _ingress("watch", ["declare_liveliness_subscriber", "liveliness_query"], [k("alive", *wire.LEARNER)]),
+        _ingress("watch", ["declare_liveliness_subscriber", "liveliness_query"], [k("alive", *keys.LEARNER)]),
     ]
 
 
@@ -97,7 +97,7 @@ def access_control(actor_ids: list[str], envs: int = 1) -> dict:
         if clash:
             raise ValueError(f"actor ids {clash} look like env streams of actor {a!r}; rename one")
     rules = [{"id": "deliver", "messages": list(ALL_MESSAGES), "flows": ["egress"], "permission": "allow",
-              "key_exprs": [f"{wire.KEY_ROOT}/**"]}]
+              "key_exprs": [f"{keys.KEY_ROOT}/**"]}]
     subjects, policies = [], []
     identities = [("learner", learner_rules()), ("recorder", recorder_rules())]
     identities += [(actor_user(a), actor_rules(a, envs)) for a in actor_ids]

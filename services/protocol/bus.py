@@ -280,7 +280,7 @@ class Inbox:
 
 
 def declare_alive(session: zenoh.Session, key: str) -> zenoh.LivelinessToken:
-    """Declare a liveliness token on ``key`` (e.g. ``wire.alive_key``).
+    """Declare a liveliness token on ``key`` (e.g. ``keys.alive_key``).
 
     Keep the returned token referenced: dropping it undeclares it at once (unlike callback
     subscribers, which live on in the background). It vanishes when the session closes or dies.

@@ -10,16 +10,16 @@ import torch
 
 from spf_core.agent import Agent, Policy
 
-from . import wire
+from . import messages
 
 
 class WeightsMismatch(ValueError):
     """Weights that do not fit this actor's policy (other task, algo or network sizes)."""
 
 
-def weights_message(agent: Agent, header: wire.Header, version: int, env_steps: int) -> wire.Weights:
+def weights_message(agent: Agent, header: messages.Header, version: int, env_steps: int) -> messages.Weights:
     tensors = {k: v.numpy() for k, v in agent.policy_state().items()}
-    return wire.Weights(header, version=version, updates=int(agent.rl_updates), env_steps=env_steps,
+    return messages.Weights(header, version=version, updates=int(agent.rl_updates), env_steps=env_steps,
                         obs_dim=agent.obs_dim, act_dim=agent.act_dim, algo=agent.cfg.algo, aux=agent.cfg.aux.kind,
                         tensors=tensors)
 
@@ -29,7 +29,7 @@ def policy_shapes(policy: Policy) -> dict[str, tuple[int, ...]]:
     return {k: tuple(v.shape) for k, v in policy.state_dict().items() if v.is_floating_point()}
 
 
-def check_weights(shapes: dict[str, tuple[int, ...]], msg: wire.Weights, obs_dim: int, act_dim: int) -> None:
+def check_weights(shapes: dict[str, tuple[int, ...]], msg: messages.Weights, obs_dim: int, act_dim: int) -> None:
     """Raise WeightsMismatch saying what does not fit, before anything is copied."""
     if (msg.obs_dim, msg.act_dim) != (obs_dim, act_dim):
         raise WeightsMismatch(f"weights v{msg.version} for obs dim {msg.obs_dim} / act dim {msg.act_dim}, "
@@ -44,13 +44,13 @@ def check_weights(shapes: dict[str, tuple[int, ...]], msg: wire.Weights, obs_dim
                                   f"this policy has {shapes[name]} (different preset or task?)")
 
 
-def load_weights(policy: Policy, msg: wire.Weights, obs_dim: int, act_dim: int) -> None:
+def load_weights(policy: Policy, msg: messages.Weights, obs_dim: int, act_dim: int) -> None:
     """Copy `msg` into `policy`, or raise WeightsMismatch saying what does not fit."""
     check_weights(policy_shapes(policy), msg, obs_dim, act_dim)
     copy_weights(policy, msg)
 
 
-def copy_weights(policy: Policy, msg: wire.Weights) -> None:
+def copy_weights(policy: Policy, msg: messages.Weights) -> None:
     """Copy weights that `check_weights` already passed into `policy`."""
     own = policy.state_dict()
     with torch.no_grad():

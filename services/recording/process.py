@@ -7,7 +7,7 @@ import time
 from pathlib import Path
 
 from services.exit_codes import ExitCode
-from services.protocol import bus, wire
+from services.protocol import bus, keys, messages, refusals
 from services.settings import ServiceConfig
 from services.signals import stop_on_signals
 
@@ -40,10 +40,10 @@ def run_recorder(cfg: ServiceConfig) -> int:
     run = cfg.run_id
     path = recording_path(cfg.recorder.log_dir, run)
     session = bus.open_session(cfg.bus)
-    rejects = wire.RejectCounter(log)
+    rejects = refusals.RejectCounter(log)
 
     def on_control(key: str, payload: bytes) -> None:
-        msg = rejects.decode(key, payload, wire.Control, run)
+        msg = rejects.decode(key, payload, messages.Control, run)
         if msg is not None and msg.command == "stop":
             stop.set()
 
@@ -54,13 +54,13 @@ def run_recorder(cfg: ServiceConfig) -> int:
         except (RecorderError, OSError) as exc:
             log.error("recorder: cannot record run %s: %s", run, exc)
             return ExitCode.RECORDING_UNWRITABLE
-        control = bus.subscribe(session, wire.control_key(run), on_control)
-        own_key = wire.alive_key(run, *wire.RECORDER)
-        others = bus.Presence(session, wire.alive_wildcard(run))
+        control = bus.subscribe(session, keys.control_key(run), on_control)
+        own_key = keys.alive_key(run, *keys.RECORDER)
+        others = bus.Presence(session, keys.alive_wildcard(run))
         token = bus.declare_alive(session, own_key)
-        config = bus.fetch_latest(session, wire.config_key(run), timeout=2.0)  # a learner already running
+        config = bus.fetch_latest(session, keys.config_key(run), timeout=2.0)  # a learner already running
         if config is not None:
-            recorder.offer(wire.config_key(run), config)
+            recorder.offer(keys.config_key(run), config)
         log.info("recorder: run %s -> %s", run, path)
         while not stop.wait(0.5):
             if recorder.error is not None:
@@ -86,7 +86,7 @@ def run_recorder(cfg: ServiceConfig) -> int:
         session.close()
 
 
-def report_losses(recorder: Recorder, control_rejects: wire.RejectCounter) -> None:
+def report_losses(recorder: Recorder, control_rejects: refusals.RejectCounter) -> None:
     """Say at exit what was received but not written, and what failed strict decoding (kept in the file)."""
     rejected = {k: v for k, v in recorder.rejects.counts().items() if v}
     log.info("recorder: %d messages dropped (not written); %d rejected by strict decoding but kept as received%s; "

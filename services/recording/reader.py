@@ -29,7 +29,7 @@ from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.summary import Summary
 
 from spf_core.config import RunConfig
-from services.protocol import wire
+from services.protocol import codec, keys, refusals
 
 from .format import CONFIG_METADATA, JSON_SUFFIX, MCAP_MAGIC, MSGPACK, RECORDING_METADATA
 
@@ -138,7 +138,7 @@ def _run_id(info: Inspection) -> str:
         return run
     for channel in info.channels:
         try:
-            return wire.parse_key(channel.topic.removesuffix(JSON_SUFFIX))[0]
+            return keys.parse_key(channel.topic.removesuffix(JSON_SUFFIX))[0]
         except ValueError:
             continue
     raise RecordingError(f"{info.path}: cannot tell the run id (no {RECORDING_METADATA} metadata, no spf keys)")
@@ -186,10 +186,10 @@ def _indexed_reader(stream: BinaryIO) -> tuple[Any, Summary | None]:
     return (reader, summary) if summary is not None else (None, None)
 
 
-def decoded(recording: Recording, messages: Iterable[RecordedMessage], expected_type: type[wire.M],
-            rejects: wire.RejectCounter | None = None) -> Iterator[tuple[RecordedMessage, wire.M]]:
+def decoded(recording: Recording, messages: Iterable[RecordedMessage], expected_type: type[codec.M],
+            rejects: refusals.RejectCounter | None = None) -> Iterator[tuple[RecordedMessage, codec.M]]:
     """Strictly decode ``messages`` as ``expected_type`` of the recording's run; bad ones are counted, skipped."""
-    rejects = rejects or wire.RejectCounter(logger)
+    rejects = rejects or refusals.RejectCounter(logger)
     for message in messages:
         msg = rejects.decode(message.topic, message.data, expected_type, recording.run)
         if msg is not None:
@@ -201,7 +201,7 @@ def topics_of_stream(recording: Recording, stream: str) -> list[str]:
     out = []
     for topic in recording.msgpack_topics:
         try:
-            if wire.parse_key(topic)[1] == stream:
+            if keys.parse_key(topic)[1] == stream:
                 out.append(topic)
         except ValueError:
             continue

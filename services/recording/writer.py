@@ -27,7 +27,7 @@ from typing import Any
 import zenoh
 from mcap.writer import CompressionType, Writer
 
-from services.protocol import bus, wire
+from services.protocol import bus, codec, keys, messages, refusals
 
 from .format import CONFIG_METADATA, DEFAULT_CHUNK_SIZE, JSON_SUFFIX, MSGPACK, RECORDING_METADATA
 
@@ -85,11 +85,11 @@ class Recorder:
     def __init__(self, session: zenoh.Session, run: str, path: str | os.PathLike, config: dict[str, Any], *,
                  chunk_size: int = DEFAULT_CHUNK_SIZE, flush_interval_s: float = 1.0,
                  queue_capacity: int = 65536, full_wait_s: float = 1.0):
-        self.run = wire.validate_id(run, "run")
+        self.run = keys.validate_id(run, "run")
         if not isinstance(config, dict):
             raise TypeError(f"config must be a dict (e.g. model_dump(mode='json')), got {type(config).__name__}")
         self.path = Path(path)
-        self.rejects = wire.RejectCounter(logger)
+        self.rejects = refusals.RejectCounter(logger)
         self._flush_interval_s = flush_interval_s
         self._full_wait_s = full_wait_s
         self._queue: queue.Queue = queue.Queue(maxsize=queue_capacity)
@@ -111,7 +111,7 @@ class Recorder:
         self._last_flush = time.monotonic()
         self._thread = threading.Thread(target=self._write_loop, name=f"recorder-{run}", daemon=True)
         self._thread.start()
-        self._subscriber = bus.subscribe(session, wire.run_wildcard(run), self._on_message)
+        self._subscriber = bus.subscribe(session, keys.run_wildcard(run), self._on_message)
 
     def _on_message(self, key: str, payload: bytes) -> None:
         if self._error is not None:
@@ -134,8 +134,8 @@ class Recorder:
         self._writer.add_metadata(CONFIG_METADATA, config_metadata(config))
         self._writer.add_metadata(RECORDING_METADATA, {
             "run": self.run,
-            "schema_version": str(wire.SCHEMA_VERSION),
-            "key_expr": wire.run_wildcard(self.run),
+            "schema_version": str(messages.SCHEMA_VERSION),
+            "key_expr": keys.run_wildcard(self.run),
             "started_unix_s": f"{time.time():.6f}",
         })
 
@@ -166,13 +166,13 @@ class Recorder:
         self._writer.add_message(channel_id, log_time=receive_ns, data=payload,
                                  publish_time=publish_ns, sequence=sequence)
         self._bump(key)
-        if msg is not None and type(msg) in wire.JSON_SCHEMAS:
+        if msg is not None and type(msg) in codec.JSON_SCHEMAS:
             json_key = key + JSON_SUFFIX
             json_id = self._json_channels.get(json_key) or self._register_json_channel(json_key, type(msg))
-            self._writer.add_message(json_id, log_time=receive_ns, data=json.dumps(wire.message_json(msg)).encode(),
+            self._writer.add_message(json_id, log_time=receive_ns, data=json.dumps(codec.message_json(msg)).encode(),
                                      publish_time=publish_ns, sequence=sequence)
             self._bump(json_key)
-        if type(msg) is wire.RunConfigMessage and msg.config != self._learner_config:
+        if type(msg) is messages.RunConfigMessage and msg.config != self._learner_config:
             self._learner_config = msg.config
             self._writer.add_metadata(CONFIG_METADATA, config_metadata({**msg.config, "config_source": "learner"}))
 
@@ -180,8 +180,8 @@ class Recorder:
         """Record a payload fetched rather than received (the learner's config from its queryable)."""
         self._on_message(key, payload)
 
-    def _decode(self, key: str, payload: bytes) -> wire.Message | None:
-        expected_type = wire.message_type_for_key(key)
+    def _decode(self, key: str, payload: bytes) -> codec.Message | None:
+        expected_type = codec.message_type_for_key(key)
         if expected_type is None:
             return None
         return self.rejects.decode(key, payload, expected_type, self.run)
@@ -190,7 +190,7 @@ class Recorder:
         stream = _stream_of(key)
         channel_id = self._writer.register_channel(
             topic=key, message_encoding=MSGPACK, schema_id=0,
-            metadata={"stream": stream, "schema_version": str(wire.SCHEMA_VERSION)})
+            metadata={"stream": stream, "schema_version": str(messages.SCHEMA_VERSION)})
         self._channels[key] = channel_id
         return channel_id
 
@@ -199,7 +199,7 @@ class Recorder:
         if schema_id is None:
             schema_id = self._writer.register_schema(
                 name=f"spf.{msg_type.__name__}", encoding="jsonschema",
-                data=json.dumps(wire.JSON_SCHEMAS[msg_type]).encode())
+                data=json.dumps(codec.JSON_SCHEMAS[msg_type]).encode())
             self._json_schemas[msg_type] = schema_id
         channel_id = self._writer.register_channel(topic=json_key, message_encoding="json", schema_id=schema_id)
         self._json_channels[json_key] = channel_id
@@ -282,7 +282,7 @@ def _open_output(path: Path) -> _UnbufferedFile:
 
 def _stream_of(key: str) -> str:
     try:
-        return wire.parse_key(key)[1]
+        return keys.parse_key(key)[1]
     except ValueError:
         return "unknown"
 
