@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from services.learner.ports import LearnerPorts
-from services.protocol import wire
+from services.protocol import codec, messages
 
 
 class FakeInbox:
@@ -38,40 +38,40 @@ class FakeOutbox:
 
     def __init__(self, run: str) -> None:
         self.run = run
-        self.stamps: dict[str, wire.Stamper] = {}
-        self.weights_sent: list[wire.Weights] = []
-        self.grants: dict[str, wire.Credits] = {}  # the latest grant per actor
-        self.grant_log: list[wire.Credits] = []
+        self.stamps: dict[str, messages.Stamper] = {}
+        self.weights_sent: list[messages.Weights] = []
+        self.grants: dict[str, messages.Credits] = {}  # the latest grant per actor
+        self.grant_log: list[messages.Credits] = []
         self.metrics_sent: list[dict[str, float]] = []
         self.trace_ops: list[list] = []
         self.evals: list[tuple] = []
         self.stops: list[str] = []
         self.config: dict | None = None
 
-    def stamp(self, stream: str) -> wire.Header:
+    def stamp(self, stream: str) -> messages.Header:
         if stream not in self.stamps:
-            self.stamps[stream] = wire.Stamper(self.run, "learner")
+            self.stamps[stream] = messages.Stamper(self.run, "learner")
         return self.stamps[stream]()
 
-    def credit_header(self, actor: str) -> wire.Header:
+    def credit_header(self, actor: str) -> messages.Header:
         return self.stamp(f"credits/{actor}")
 
     def _echo(self, msg, kind: type):
-        return wire.decode(wire.encode(msg), kind, self.run)
+        return codec.decode(codec.encode(msg), kind, self.run)
 
     def run_config(self, config: dict) -> None:
         self.config = config
 
-    def weights(self, msg: wire.Weights) -> None:
-        self.weights_sent.append(self._echo(msg, wire.Weights))
+    def weights(self, msg: messages.Weights) -> None:
+        self.weights_sent.append(self._echo(msg, messages.Weights))
 
-    def credits(self, grants: list[wire.Credits]) -> None:
+    def credits(self, grants: list[messages.Credits]) -> None:
         for msg in grants:
-            self.grants[msg.actor] = self._echo(msg, wire.Credits)
+            self.grants[msg.actor] = self._echo(msg, messages.Credits)
             self.grant_log.append(self.grants[msg.actor])
 
     def metrics(self, values: dict[str, float]) -> None:
-        self.metrics_sent.append(self._echo(wire.Metrics(self.stamp("metrics"), values=values), wire.Metrics).values)
+        self.metrics_sent.append(self._echo(messages.Metrics(self.stamp("metrics"), values=values), messages.Metrics).values)
 
     def eval(self, at: int, version: int, returns: list[float], lengths: list[int]) -> None:
         self.evals.append((at, version, returns, lengths))
@@ -119,11 +119,11 @@ class FakeWorld:
 
 
 def rows(run: str, sender: str, seq: int, n: int, first_step: int = 0, version: int = 0, obs_dim: int = 3,
-         act_dim: int = 1, logp: bool = False, seed: int = 0) -> wire.TransitionBatch:
+         act_dim: int = 1, logp: bool = False, seed: int = 0) -> messages.TransitionBatch:
     """``n`` plausible transitions of Pendulum's shapes (random values inside every bound)."""
     rng = np.random.default_rng([seed, seq])
     obs = rng.uniform(-1, 1, (n + 1, obs_dim)).astype(np.float32)
-    return wire.TransitionBatch(wire.Header(run, sender, seq, 0.0), policy_version=version, first_step=first_step,
+    return messages.TransitionBatch(messages.Header(run, sender, seq, 0.0), policy_version=version, first_step=first_step,
                                 obs=obs[:-1], act=rng.uniform(-1, 1, (n, act_dim)), rew=rng.uniform(-1, 0, n),
                                 next_obs=obs[1:], terminated=np.zeros(n, bool), truncated=np.zeros(n, bool),
                                 episode=np.zeros(n, np.int64), logp=rng.uniform(-2, 0, n) if logp else None)
@@ -133,18 +133,18 @@ class FakeActorOutbox:
     """Keeps an actor's batches (per stream), episodes and metrics; serves ``served`` as the latest weights."""
 
     def __init__(self) -> None:
-        self.batches: dict[str, list[wire.TransitionBatch]] = {}
-        self.episodes: list[wire.Episode] = []
+        self.batches: dict[str, list[messages.TransitionBatch]] = {}
+        self.episodes: list[messages.Episode] = []
         self.metrics_sent: list[dict[str, float]] = []
         self.served: bytes | None = None
 
-    def transitions(self, msg: wire.TransitionBatch) -> None:
+    def transitions(self, msg: messages.TransitionBatch) -> None:
         self.batches.setdefault(msg.header.sender, []).append(msg)
 
-    def episode(self, msg: wire.Episode) -> None:
+    def episode(self, msg: messages.Episode) -> None:
         self.episodes.append(msg)
 
-    def metrics(self, msg: wire.Metrics) -> None:
+    def metrics(self, msg: messages.Metrics) -> None:
         self.metrics_sent.append(msg.values)
 
     def latest_weights(self, timeout: float) -> bytes | None:

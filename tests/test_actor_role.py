@@ -9,7 +9,7 @@ import pytest
 
 from services.actor.ports import ActorPorts
 from services.actor.role import Actor, Wait
-from services.protocol import wire
+from services.protocol import codec, keys, messages
 from services.settings import ServiceConfig
 from tests.fake_ports import FakeActorOutbox, FakeClock
 
@@ -20,21 +20,21 @@ class FakeLearner:
     """Grants and weights as a learner sends them: its credit messages stamped in order, like the real one."""
 
     def __init__(self, actor: Actor):
-        self.actor, self.stamp = actor, wire.Stamper(RUN, "learner")
+        self.actor, self.stamp = actor, messages.Stamper(RUN, "learner")
 
     def grant(self, stream: str, granted: int, received_seq: int = -1, received_steps: int = 0,
               min_version: int = -1) -> None:
-        msg = wire.Credits(self.stamp(), actor=stream, granted=granted, received_seq=received_seq,
+        msg = messages.Credits(self.stamp(), actor=stream, granted=granted, received_seq=received_seq,
                            received_steps=received_steps, min_version=min_version)
-        self.actor.on_credits(wire.credits_key(RUN, stream), wire.encode(msg))
+        self.actor.on_credits(keys.credits_key(RUN, stream), codec.encode(msg))
 
     def weights(self, version: int, scale: float = 1.0, shapes_of=None) -> None:
         state = (shapes_of or self.actor.policy).state_dict()
         tensors = {k: v.numpy() * scale for k, v in state.items() if v.is_floating_point()}
         cfg = self.actor.run_cfg
-        msg = wire.Weights(self.stamp(), version=version, updates=0, env_steps=0, obs_dim=self.actor.obs_dim,
+        msg = messages.Weights(self.stamp(), version=version, updates=0, env_steps=0, obs_dim=self.actor.obs_dim,
                            act_dim=self.actor.act_dim, algo=cfg.algo, aux=cfg.aux.kind, tensors=tensors)
-        self.actor.on_weights(wire.weights_key(RUN), wire.encode(msg))
+        self.actor.on_weights(keys.weights_key(RUN), codec.encode(msg))
 
 
 def actor_for(envs: int = 1, algo: str = "sac", batch: int = 8) -> tuple[Actor, FakeActorOutbox, FakeLearner]:
@@ -94,7 +94,7 @@ def test_when_the_learner_goes_the_actor_pauses_with_credit_left_until_a_learner
     learner.grant("w", 1000)
     for _ in range(10):
         actor.step()
-    actor.on_learner_alive(wire.alive_key(RUN, *wire.LEARNER), False)
+    actor.on_learner_alive(keys.alive_key(RUN, *keys.LEARNER), False)
     taken = actor.env_steps
     assert actor.step() is Wait.CREDIT and actor.env_steps == taken  # the old grant is void
     FakeLearner(actor).grant("w", taken + 8, received_seq=out.seqs("w")[-1], received_steps=actor.sent_steps)

@@ -7,7 +7,7 @@ from __future__ import annotations
 import pytest
 
 from services.learner.role import Learner
-from services.protocol import wire
+from services.protocol import codec, keys, messages
 from services.settings import ServiceConfig
 from tests.fake_ports import FakeWorld, rows
 
@@ -23,10 +23,10 @@ class HonestActor:
         self.seq = self.sent = 0
 
     def join(self) -> None:
-        self.learner.intake.on_alive(wire.alive_key(RUN, wire.ACTOR_ROLE, self.id), True)
+        self.learner.intake.on_alive(keys.alive_key(RUN, keys.ACTOR_ROLE, self.id), True)
 
     def leave(self) -> None:
-        self.learner.intake.on_alive(wire.alive_key(RUN, wire.ACTOR_ROLE, self.id), False)
+        self.learner.intake.on_alive(keys.alive_key(RUN, keys.ACTOR_ROLE, self.id), False)
 
     def act(self) -> None:
         grant, version = self.world.out.grants.get(self.id), self.world.out.version
@@ -38,7 +38,7 @@ class HonestActor:
 
     def send(self, n: int, version: int = 0) -> None:
         batch = rows(RUN, self.id, self.seq, n, first_step=self.sent, version=version, logp=self.ppo)
-        self.world.inbox.put(wire.transitions_key(RUN, self.id), wire.encode(batch))
+        self.world.inbox.put(keys.transitions_key(RUN, self.id), codec.encode(batch))
         self.seq, self.sent = self.seq + 1, self.sent + n
 
 
@@ -141,8 +141,8 @@ def test_a_batch_beyond_its_credit_is_refused_counted_and_the_next_one_taken(tmp
 def test_a_stop_on_control_finishes_the_run_off_the_evaluation_grid(tmp_path):
     learner = learner_for(tmp_path, **SAC)
     world = FakeWorld(RUN)
-    stop = wire.Control(wire.Stamper(RUN, "operator")(), command="stop", reason="test")
-    learner.on_control(wire.control_key(RUN), wire.encode(stop))
+    stop = messages.Control(messages.Stamper(RUN, "operator")(), command="stop", reason="test")
+    learner.on_control(keys.control_key(RUN), codec.encode(stop))
     assert learner.run(world.ports) == 0
     assert world.out.stops == ["interrupted"] and world.out.evals == []
     assert world.out.trace_ops[-1][0] == "final" and world.out.config is not None

@@ -12,16 +12,16 @@ import time
 from dataclasses import dataclass, field
 from typing import Callable, Protocol
 
-from services.protocol import wire
+from services.protocol import messages
 
 
 class ActorOutbox(Protocol):
-    def transitions(self, msg: wire.TransitionBatch) -> None:
+    def transitions(self, msg: messages.TransitionBatch) -> None:
         """A lane's batch, on the transitions key of its sender (the lane's stream id)."""
 
-    def episode(self, msg: wire.Episode) -> None: ...
+    def episode(self, msg: messages.Episode) -> None: ...
 
-    def metrics(self, msg: wire.Metrics) -> None: ...
+    def metrics(self, msg: messages.Metrics) -> None: ...
 
     def latest_weights(self, timeout: float) -> bytes | None:
         """Ask for the newest published weights (the learner serves them to late joiners)."""

@@ -10,7 +10,7 @@ import time
 from contextlib import contextmanager
 from typing import Iterator
 
-from services.protocol import bus, wire
+from services.protocol import bus, codec, keys, messages
 from services.settings import ServiceConfig
 from services.signals import stop_on_signals
 
@@ -31,32 +31,32 @@ class ZenohActorOutbox:
 
     def __init__(self, session, run: str, actor_id: str, streams: list[str]):
         self.session, self.run = session, run
-        self._transitions = {s: bus.data_publisher(session, wire.transitions_key(run, s)) for s in streams}
-        self._episodes = {s: bus.data_publisher(session, wire.episodes_key(run, s)) for s in streams}
-        self._metrics = bus.data_publisher(session, wire.metrics_key(run, wire.actor_service(actor_id)))
+        self._transitions = {s: bus.data_publisher(session, keys.transitions_key(run, s)) for s in streams}
+        self._episodes = {s: bus.data_publisher(session, keys.episodes_key(run, s)) for s in streams}
+        self._metrics = bus.data_publisher(session, keys.metrics_key(run, keys.actor_service(actor_id)))
 
-    def transitions(self, msg: wire.TransitionBatch) -> None:
-        self._transitions[msg.header.sender].put(wire.encode(msg))
+    def transitions(self, msg: messages.TransitionBatch) -> None:
+        self._transitions[msg.header.sender].put(codec.encode(msg))
 
-    def episode(self, msg: wire.Episode) -> None:
-        self._episodes[msg.header.sender].put(wire.encode(msg))
+    def episode(self, msg: messages.Episode) -> None:
+        self._episodes[msg.header.sender].put(codec.encode(msg))
 
-    def metrics(self, msg: wire.Metrics) -> None:
-        self._metrics.put(wire.encode(msg))
+    def metrics(self, msg: messages.Metrics) -> None:
+        self._metrics.put(codec.encode(msg))
 
     def latest_weights(self, timeout: float) -> bytes | None:
-        return bus.fetch_latest(self.session, wire.weights_key(self.run), timeout=timeout)
+        return bus.fetch_latest(self.session, keys.weights_key(self.run), timeout=timeout)
 
 
 @contextmanager
 def zenoh_ports(session, actor: Actor) -> Iterator[ActorPorts]:
     """The actor's ports on ``session``, its callbacks subscribed and its tokens declared; all undone on the way out."""
     run, streams = actor.run_id, [lane.id for lane in actor.lanes]
-    subs = [bus.subscribe(session, wire.credits_key(run, s), actor.on_credits) for s in streams]
-    subs += [bus.subscribe(session, wire.weights_key(run), actor.on_weights),
-             bus.subscribe(session, wire.control_key(run), actor.on_control),
-             bus.watch_alive(session, wire.alive_key(run, *wire.LEARNER), actor.on_learner_alive)]
-    tokens = [bus.declare_alive(session, wire.alive_key(run, wire.ACTOR_ROLE, s)) for s in streams]
+    subs = [bus.subscribe(session, keys.credits_key(run, s), actor.on_credits) for s in streams]
+    subs += [bus.subscribe(session, keys.weights_key(run), actor.on_weights),
+             bus.subscribe(session, keys.control_key(run), actor.on_control),
+             bus.watch_alive(session, keys.alive_key(run, *keys.LEARNER), actor.on_learner_alive)]
+    tokens = [bus.declare_alive(session, keys.alive_key(run, keys.ACTOR_ROLE, s)) for s in streams]
     try:
         yield ActorPorts(out=ZenohActorOutbox(session, run, actor.id, streams), clock=time.monotonic)
     finally:

@@ -24,7 +24,7 @@ from spf_core.agent import make_policy
 from spf_core.envs import EnvRunner, Step, env_dims, step_columns, uniform_policy
 from spf_core.numpy_policy import NumpyPolicy
 from services.exit_codes import ExitCode
-from services.protocol import wire
+from services.protocol import errors, keys, messages, refusals
 from services.protocol.policy_sync import WeightsMismatch, check_weights, copy_weights, policy_shapes
 from services.settings import ServiceConfig
 
@@ -50,9 +50,9 @@ class EnvLane:
         self.credits = CreditState()
         self.random_policy = uniform_policy(np.random.default_rng(seed), act_dim)
         self.runner: EnvRunner | None = None
-        self.stamp: wire.Stamper | None = None  # the lane's transition seqs, from its first grant on
+        self.stamp: messages.Stamper | None = None  # the lane's transition seqs, from its first grant on
         self.rows: list[Step] = []  # stepped, not sent yet
-        self.stamp_ep = wire.Stamper(run_id, lane_id)
+        self.stamp_ep = messages.Stamper(run_id, lane_id)
 
     @property
     def started(self) -> bool:
@@ -69,7 +69,7 @@ class EnvLane:
         """At this lane's first grant: continue the learner's counts of its steps and seqs."""
         if self.started or not self.credits.has_grant:
             return
-        self.stamp = wire.Stamper(self.run_id, self.id, start_seq=self.credits.start())
+        self.stamp = messages.Stamper(self.run_id, self.id, start_seq=self.credits.start())
 
     def resync_if_new_learner(self) -> None:
         """A new learner took over: its counts of this lane's steps and seqs are the truth from now on
@@ -80,23 +80,23 @@ class EnvLane:
         if lost is None:
             return
         seq = self.credits.grant.received_seq
-        self.stamp = wire.Stamper(self.run_id, self.id, start_seq=seq + 1)
+        self.stamp = messages.Stamper(self.run_id, self.id, start_seq=seq + 1)
         log.info("actor %s: learner (re)joined holding %d of our steps up to seq %d; %d sent steps lost",
                  self.id, self.credits.sent_steps, seq, lost)
 
-    def record(self, s: Step, version: int) -> wire.Episode | None:
+    def record(self, s: Step, version: int) -> messages.Episode | None:
         """Keep a step for the next batch; the episode it ended, if it ended one."""
         self.rows.append(s)
         if s.episode_return is None:
             return None
-        return wire.Episode(self.stamp_ep(), ret=s.episode_return, length=s.episode_length, policy_version=version,
+        return messages.Episode(self.stamp_ep(), ret=s.episode_return, length=s.episode_length, policy_version=version,
                             env_steps=self.runner.steps)
 
-    def take_batch(self, version: int) -> wire.TransitionBatch:
+    def take_batch(self, version: int) -> messages.TransitionBatch:
         """The rows stepped since the last batch, as the next seq's batch (the rows are then gone)."""
         rows, self.rows = self.rows, []
         cols = step_columns(rows, with_logp=self.with_logp)
-        return wire.TransitionBatch(self.stamp(), policy_version=version, first_step=self.runner.steps - len(rows),
+        return messages.TransitionBatch(self.stamp(), policy_version=version, first_step=self.runner.steps - len(rows),
                                     **cols)
 
 
@@ -113,14 +113,14 @@ class Actor:
         torch.set_num_threads(1)
         self.cfg = cfg
         self.run_cfg = cfg.agent.resolve()
-        self.run_id, self.id = cfg.run_id, wire.validate_id(cfg.actor_id(), "actor id")
+        self.run_id, self.id = cfg.run_id, keys.validate_id(cfg.actor_id(), "actor id")
         self.obs_dim, self.act_dim = env_dims(self.run_cfg.train.env_id)
         self.policy = make_policy(self.run_cfg, self.obs_dim, self.act_dim).eval()
         self.forward = NumpyPolicy(self.policy, seed=cfg.actor_seed(self.id))  # its math, without torch's per-op cost
         self.lanes = [EnvLane(self.run_id, i, cfg.actor_seed(i), self.act_dim, self.run_cfg.algo == "ppo")
                       for i in lane_ids(self.id, cfg.actor.envs)]
         self.by_id = {lane.id: lane for lane in self.lanes}
-        self.rejects = wire.RejectCounter(log)
+        self.rejects = refusals.RejectCounter(log)
         self.changed = threading.Condition()  # guards every lane's credits; notified on grants, loss of learner, stop
         self.stop = threading.Event()
         self.weights = WeightsSlot(policy_shapes(self.policy), self.obs_dim, self.act_dim)
@@ -139,7 +139,7 @@ class Actor:
 
     # callbacks (Zenoh's thread in a process: keep them short)
     def on_credits(self, key: str, payload: bytes) -> None:
-        msg = self.rejects.decode(key, payload, wire.Credits, self.run_id)
+        msg = self.rejects.decode(key, payload, messages.Credits, self.run_id)
         lane = self.by_id.get(msg.actor) if msg is not None else None
         if lane is None:
             return
@@ -151,13 +151,13 @@ class Actor:
 
     def on_weights(self, key: str, payload: bytes) -> None:
         """Every weights message is checked as it arrives (so each bad one is counted); the newest good one waits."""
-        msg = self.rejects.decode(key, payload, wire.Weights, self.run_id)
+        msg = self.rejects.decode(key, payload, messages.Weights, self.run_id)
         if msg is None:
             return
         try:
             self.weights.offer(msg)
         except WeightsMismatch as exc:
-            self.rejects.count(wire.WireError("shape", str(exc)), key)
+            self.rejects.count(errors.WireError("shape", str(exc)), key)
 
     def on_learner_alive(self, key: str, alive: bool) -> None:
         if not alive:
@@ -168,7 +168,7 @@ class Actor:
                 self.changed.notify_all()
 
     def on_control(self, key: str, payload: bytes) -> None:
-        msg = self.rejects.decode(key, payload, wire.Control, self.run_id)
+        msg = self.rejects.decode(key, payload, messages.Control, self.run_id)
         if msg is not None and msg.command == "stop":
             log.info("actor %s: stop requested (%s)", self.id, msg.reason)
             self.on_stop_signal()
@@ -197,7 +197,7 @@ class Actor:
         """The newest published weights, asked for (a late joiner, or a lost put)."""
         latest = self.ports.out.latest_weights(timeout)
         if latest is not None:
-            self.on_weights(wire.weights_key(self.run_id), latest)
+            self.on_weights(keys.weights_key(self.run_id), latest)
 
     def await_weights(self) -> None:
         """Wait briefly for the grant's weights; after a while, ask the learner's queryable (a lost put)."""
@@ -244,7 +244,7 @@ class Actor:
         self.ports = ports
         for lane in self.lanes:
             lane.open(self.run_cfg.train.env_id)
-        self.metrics = ActorMetrics(wire.Stamper(self.run_id, self.id), ports.clock())
+        self.metrics = ActorMetrics(messages.Stamper(self.run_id, self.id), ports.clock())
         self.waiting_since = ports.clock()
 
     def step(self) -> Wait:
@@ -316,10 +316,10 @@ class WeightsSlot:
     def __init__(self, shapes: dict[str, tuple[int, ...]], obs_dim: int, act_dim: int):
         self.shapes, self.obs_dim, self.act_dim = shapes, obs_dim, act_dim
         self._lock = threading.Lock()
-        self._latest: wire.Weights | None = None
+        self._latest: messages.Weights | None = None
         self._arrived = threading.Event()
 
-    def offer(self, msg: wire.Weights) -> None:
+    def offer(self, msg: messages.Weights) -> None:
         """Keep ``msg`` if it fits this policy and is newer than what waits; raise WeightsMismatch if it does not fit."""
         check_weights(self.shapes, msg, self.obs_dim, self.act_dim)
         with self._lock:
@@ -332,7 +332,7 @@ class WeightsSlot:
         with self._lock:
             return self._latest is not None
 
-    def take(self) -> wire.Weights | None:
+    def take(self) -> messages.Weights | None:
         with self._lock:
             msg, self._latest = self._latest, None
             self._arrived.clear()
@@ -347,16 +347,16 @@ class ActorMetrics:
     """Once a second: env steps, sent steps, steps/s, policy version, rejections (best effort is not enough:
     metrics go RELIABLE like every data stream)."""
 
-    def __init__(self, stamp: wire.Stamper, now: float):
+    def __init__(self, stamp: messages.Stamper, now: float):
         self.stamp = stamp
         self.t_last, self.steps_at_last = now, 0
 
     def due(self, now: float, env_steps: int, sent_steps: int, version: int, rejected: int,
-            final: bool = False) -> wire.Metrics | None:
+            final: bool = False) -> messages.Metrics | None:
         if now - self.t_last < 1.0 and not final:
             return None
         rate = (env_steps - self.steps_at_last) / max(now - self.t_last, 1e-6)
         self.t_last, self.steps_at_last = now, env_steps
-        return wire.Metrics(self.stamp(), values={"env_steps": env_steps, "sent_steps": sent_steps,
+        return messages.Metrics(self.stamp(), values={"env_steps": env_steps, "sent_steps": sent_steps,
                                                   "steps_per_s": rate, "policy_version": version,
                                                   "rejected": rejected})

@@ -37,7 +37,7 @@ from services.experiments.sweep_progress import (PLAIN_PROGRESS_EVERY_S, PROGRES
                                                  progress_line, write_progress)
 from services.launcher import format_duration, free_port, last_error_line, wait_port
 from services.processes import start_child, stop_child
-from services.protocol import bus, wire
+from services.protocol import bus, keys
 from services.signals import stop_on_signals
 
 
@@ -126,7 +126,7 @@ class Sweep:
             session = bus.open_session(bus.BusConfig(mode="client", connect=[endpoint], listen=[]))
             try:
                 subs = [bus.subscribe(session, key, board.on_message)
-                        for key in (wire.any_run_key("metrics", "learner"), wire.any_run_key("eval"))]
+                        for key in (keys.any_run_key("metrics", "learner"), keys.any_run_key("eval"))]
                 self.loop(pending, board, endpoint)
                 for sub in subs:
                     sub.undeclare()

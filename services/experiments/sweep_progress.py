@@ -18,7 +18,7 @@ import numpy as np
 from rich.table import Table
 
 from services.launcher import format_duration
-from services.protocol import wire
+from services.protocol import codec, errors, keys, messages
 
 PROGRESS_FILE = "progress.json"  # per run: the live table's row, rewritten every PROGRESS_EVERY_S
 PROGRESS_EVERY_S = 10.0
@@ -70,20 +70,20 @@ class SweepBoard:
 
     def on_message(self, key: str, payload: bytes) -> None:
         try:
-            run, stream, who = wire.parse_key(key)
+            run, stream, who = keys.parse_key(key)
             progress = self.runs.get(run)
             if progress is None:
                 return
             if stream == "metrics" and who == "learner":
-                values = wire.decode(payload, wire.Metrics, run).values
+                values = codec.decode(payload, messages.Metrics, run).values
                 progress.updates_per_s = float(values.get("updates_per_s", progress.updates_per_s))
                 if values.get("env_steps") is not None:
                     progress.record(int(values["env_steps"]))
             elif stream == "eval":
-                msg = wire.decode(payload, wire.Eval, run)
+                msg = codec.decode(payload, messages.Eval, run)
                 if msg.returns:
                     progress.eval_return, progress.eval_steps = float(np.mean(msg.returns)), msg.env_steps
-        except (ValueError, wire.WireError):
+        except (ValueError, errors.WireError):
             pass  # the services count bad messages; the table skips them
 
     def eta_s(self, parallel: int) -> float | None:

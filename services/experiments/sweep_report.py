@@ -20,7 +20,7 @@ from services.experiments.code_identity import run_codes
 from services.experiments.sweep_plan import DONE_MARKER, SPEC_FILE
 from services.launcher import format_duration
 from services.offline.curves import variant_label
-from services.protocol import wire
+from services.protocol import messages
 from services.recording import reader
 
 FINAL_EVALS = 3  # a run's final return: the mean of its last 3 evaluations (each over train.eval_episodes episodes)
@@ -66,10 +66,10 @@ def sweep_recordings(folder: Path) -> list[Path]:
 
 def evals_of(recording: reader.Recording) -> list[EvalPoint]:
     """The evaluations (with episodes) one recording holds, in file order."""
-    messages = reader.iter_messages(recording.path, reader.topics_of_stream(recording, "eval"))
+    recorded = reader.iter_messages(recording.path, reader.topics_of_stream(recording, "eval"))
     return [EvalPoint(msg.env_steps, msg.policy_version, float(np.mean(msg.returns)), float(np.min(msg.returns)),
                       float(np.max(msg.returns)), len(msg.returns))
-            for _, msg in reader.decoded(recording, messages, wire.Eval) if msg.returns]
+            for _, msg in reader.decoded(recording, recorded, messages.Eval) if msg.returns]
 
 
 def merge_evals(files: list[list[EvalPoint]]) -> list[EvalPoint]:

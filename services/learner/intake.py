@@ -11,7 +11,7 @@ import logging
 import threading
 from typing import Callable
 
-from services.protocol import wire
+from services.protocol import errors, keys, messages, refusals
 
 from .bounds import ValueBounds
 from .credits import Admission, CreditLedger
@@ -24,29 +24,29 @@ class Intake:
                  seen: Callable[[str], object]):
         self.run_id, self.dims, self.bounds, self.ledger = run_id, dims, bounds, ledger
         self.seen = seen  # told each actor id in the order they are first seen (replay stream numbers)
-        self.rejects = wire.RejectCounter(log)
+        self.rejects = refusals.RejectCounter(log)
         self._alive_lock = threading.Lock()
         self._alive_events: list[tuple[str, bool]] = []
 
-    def batch(self, key: str, payload: bytes, now: float) -> wire.TransitionBatch | None:
+    def batch(self, key: str, payload: bytes, now: float) -> messages.TransitionBatch | None:
         """The batch if the ledger accepts it; None if it is refused (and counted)."""
-        msg = self.rejects.decode(key, payload, wire.TransitionBatch, self.run_id)
+        msg = self.rejects.decode(key, payload, messages.TransitionBatch, self.run_id)
         if msg is None:
             return None
-        _, _, actor = wire.parse_key(key)  # decode checked the key
+        _, _, actor = keys.parse_key(key)  # decode checked the key
         if msg.header.sender == actor:
             try:
                 self.check_values(msg)
-            except wire.WireError as error:
+            except errors.WireError as error:
                 self.rejects.count(error, key)
                 return None
             self.seen(actor)
         return msg if self.ledger.admit(actor, msg, now) is Admission.ACCEPTED else None
 
-    def check_values(self, msg: wire.TransitionBatch) -> None:
+    def check_values(self, msg: messages.TransitionBatch) -> None:
         obs_dim, act_dim = self.dims
         if msg.obs.shape[1] != obs_dim or msg.act.shape[1] != act_dim:
-            raise wire.WireError("shape", f"transitions of obs dim {msg.obs.shape[1]} / act dim {msg.act.shape[1]}, "
+            raise errors.WireError("shape", f"transitions of obs dim {msg.obs.shape[1]} / act dim {msg.act.shape[1]}, "
                                           f"env has {obs_dim} / {act_dim}")
         self.bounds.check(msg)
 
@@ -60,8 +60,8 @@ class Intake:
             events, self._alive_events = self._alive_events, []
         for key, alive in events:
             try:
-                actor = wire.alive_id(key, wire.ACTOR_ROLE)
-            except wire.WireError as error:  # a token such as alive/actor/1-$* names no actor
+                actor = keys.alive_id(key, keys.ACTOR_ROLE)
+            except errors.WireError as error:  # a token such as alive/actor/1-$* names no actor
                 self.rejects.count(error, key)
                 continue
             self.seen(actor)

@@ -10,7 +10,7 @@ import time
 from contextlib import contextmanager
 from typing import Iterator
 
-from services.protocol import bus, wire
+from services.protocol import bus, keys
 from services.settings import ServiceConfig
 from services.signals import stop_on_signals
 
@@ -31,10 +31,10 @@ def run_learner(cfg: ServiceConfig) -> int:
 def zenoh_ports(session, learner: Learner) -> Iterator[LearnerPorts]:
     """The learner's ports on ``session``, its callbacks subscribed, all closed on the way out."""
     run = learner.run_id
-    inbox = bus.Inbox(session, wire.transitions_wildcard(run), capacity=8192)
-    actors = bus.Presence(session, wire.alive_wildcard(run, wire.ACTOR_ROLE), learner.intake.on_alive)
-    control = bus.subscribe(session, wire.control_key(run), learner.on_control)
-    token = bus.declare_alive(session, wire.alive_key(run, *wire.LEARNER))
+    inbox = bus.Inbox(session, keys.transitions_wildcard(run), capacity=8192)
+    actors = bus.Presence(session, keys.alive_wildcard(run, keys.ACTOR_ROLE), learner.intake.on_alive)
+    control = bus.subscribe(session, keys.control_key(run), learner.on_control)
+    token = bus.declare_alive(session, keys.alive_key(run, *keys.LEARNER))
     out = Outbox(session, run)
     try:
         yield LearnerPorts(inbox=inbox, out=out, actors=actors, clock=time.monotonic)

@@ -23,7 +23,7 @@ from spf_core.checkpoint import save_checkpoint, state_hash
 from spf_core.envs import env_dims
 from spf_core.runtime import apply_threads
 from spf_core.schedule import TrainingSchedule
-from services.protocol import wire
+from services.protocol import errors, messages
 from services.protocol.policy_sync import weights_message
 from services.settings import ServiceConfig
 
@@ -98,7 +98,7 @@ class Learner:
         if msg is not None:
             self.store(msg)
 
-    def store(self, msg: wire.TransitionBatch) -> None:
+    def store(self, msg: messages.TransitionBatch) -> None:
         self.core.store(msg)
         self.future_fit.add(msg.header.sender, msg)
         if self.rc.algo == "ppo" and self.schedule.pretrained:
@@ -106,7 +106,7 @@ class Learner:
 
     def on_control(self, key: str, payload: bytes) -> None:
         """A stop on ``control`` (under the auth config only the learner's own credential may send one)."""
-        msg = self.intake.rejects.decode(key, payload, wire.Control, self.run_id)
+        msg = self.intake.rejects.decode(key, payload, messages.Control, self.run_id)
         if msg is not None and msg.command == "stop" and not self.stop.is_set():
             log.info("learner: stop requested on control (%s)", msg.reason)
             self.stop.set()
@@ -237,7 +237,7 @@ class Learner:
         """Publish the next weights version; weights that fail the wire's checks (NaN) are refused, not sent."""
         try:
             msg = weights_message(self.agent, self.ports.out.stamp("weights"), self.version + 1, self.env_steps)
-        except wire.WireError as error:
+        except errors.WireError as error:
             self.unpublishable += 1
             log.error("learner: not publishing weights v%d: %s", self.version + 1, error)
             return
