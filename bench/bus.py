@@ -108,13 +108,13 @@ def publish(endpoint: str, seconds: float, batch: int, target_rate: float | None
 
 
 def weights_latency(endpoint: str, samples: int) -> tuple[float, float]:
-    from spf_core.agent import Agent, make_policy
+    from spf_core.agent import make_agent, make_policy
     from spf_core.config import make_config
 
     from services.protocol.policy_sync import load_weights, weights_message
 
     cfg = make_config("HalfCheetah-v5", "sac", "spf", "paper")
-    agent = Agent(cfg, 17, 6, device="cpu")
+    agent = make_agent(cfg, 17, 6, device="cpu")
     policy = make_policy(cfg, 17, 6)
     session_a = bus.open_session(bus.BusConfig(mode="client", connect=[endpoint]))
     session_b = bus.open_session(bus.BusConfig(mode="client", connect=[endpoint]))

@@ -22,7 +22,7 @@ import torch
 
 from services.protocol import bus, codec, keys, messages
 from services.settings import AgentRecipe
-from spf_core.agent import Agent
+from spf_core.agent import make_agent
 from spf_core.buffers import ReplayBuffer
 from spf_core.envs import EnvRunner, env_dims, uniform_policy
 
@@ -41,7 +41,7 @@ def prefilled_rate(recipe: AgentRecipe, seconds: float) -> float:
         s = runner.step(policy)
         buffer.add(s.obs[None], s.act[None], np.array([s.rew]), s.next_obs[None], np.array([s.terminated]),
                    np.array([s.truncated]), np.array([s.episode]))
-    agent = Agent(cfg, obs_dim, act_dim, device="cpu")
+    agent = make_agent(cfg, obs_dim, act_dim, device="cpu")
     for _ in range(3):
         agent.sac_step(buffer)
     n, t0 = 0, time.perf_counter()

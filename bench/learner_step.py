@@ -29,7 +29,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 sys.path.insert(0, sys.argv[1])
 import numpy as np, torch
 from torch.utils.flop_counter import FlopCounterMode
-from spf_core.agent import Agent
+import spf_core.agent as agents
 from spf_core.buffers import ReplayBuffer
 from spf_core.config import make_config
 from spf_core.envs import env_dims
@@ -43,7 +43,7 @@ if "mse" in ablations:
 cfg = make_config(env, "sac", aux, preset, overrides=over)
 obs_dim, act_dim = env_dims(env)
 torch.manual_seed(0)
-agent = Agent(cfg, obs_dim, act_dim)
+agent = getattr(agents, "make_agent", getattr(agents, "Agent", None))(cfg, obs_dim, act_dim)  # older trees: Agent
 rng = np.random.default_rng(0)
 n = 20_000
 buf = ReplayBuffer(n, obs_dim, act_dim)

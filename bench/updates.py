@@ -41,7 +41,7 @@ from torch.utils.flop_counter import FlopCounterMode  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from spf_core.agent import Agent, resolve_device  # noqa: E402
+from spf_core.agent import Agent, make_agent, resolve_device  # noqa: E402
 from spf_core.buffers import ReplayBuffer  # noqa: E402
 from spf_core.config import make_config  # noqa: E402
 from spf_core.cores import available_cores  # noqa: E402
@@ -158,11 +158,11 @@ class ReferenceSAC:
                     tp.data.mul_(0.995).add_(0.005 * p.data)
 
 
-def make_agent(aux: str, setting: str, device: torch.device) -> Agent:
+def agent_for(aux: str, setting: str, device: torch.device) -> Agent:
     precision, compiled = SETTINGS[setting]
     cfg = make_config("HalfCheetah-v5", "sac", aux, "paper",
                       overrides={"train": {"precision": precision, "compile": compiled}})
-    return Agent(cfg, OBS, ACT, device=device)
+    return make_agent(cfg, OBS, ACT, device=device)
 
 
 def spf_parts(agents: dict[str, Agent], buffer: ReplayBuffer, device: torch.device, peaks: dict[str, float],
@@ -209,7 +209,7 @@ def measure(device: torch.device, threads: int, auxes: list[str], seconds: float
     result: dict = {"threads": threads, "device": str(device), "peaks": peaks, "rows": [], "compile_s": {}}
     spf_agents: dict[str, Agent] = {}
     for aux in auxes:
-        agents = {s: make_agent(aux, s, device) for s in SETTINGS}
+        agents = {s: agent_for(aux, s, device) for s in SETTINGS}
         flops = count_flops(lambda: agents[BASELINE].sac_step(buffer))
         steps = {}
         for setting, agent in agents.items():
@@ -229,7 +229,7 @@ def measure(device: torch.device, threads: int, auxes: list[str], seconds: float
     if spf_agents:
         result["parts"] = spf_parts(spf_agents, buffer, device, peaks, seconds / 2)
     ref = ReferenceSAC(device)
-    raw = make_agent("raw", BASELINE, device)
+    raw = agent_for("raw", BASELINE, device)
     ref_rates = interleaved_rates(
         {"ours": lambda: raw.sac_step(buffer),
          "reference": lambda: ref.update(buffer.sample(BATCH, np.random.default_rng(), device))},

@@ -1,12 +1,16 @@
 """The agent: an auxiliary task (which owns the encoder) composed with SAC or PPO.
 
-    agent = Agent(cfg, obs_dim, act_dim)
+    agent = make_agent(cfg, obs_dim, act_dim)    # a SacAgent or a PpoAgent, as cfg.algo says
     action, logp = agent.act(obs)                # acting (numpy in, numpy out)
-    agent.sac_step(buffer)                       # SAC: one aux update, one SAC update
-    agent.ppo_update(segments)                   # PPO: GAE + epochs on a complete rollout
+    agent.sac_step(buffer)                       # SacAgent: one aux update, one SAC update
+    agent.ppo_update(segments)                   # PpoAgent: GAE + epochs on a complete rollout
     agent.aux_step(buffer, recent)               # one aux update (PPO's K2: on the current rollout)
     agent.pretrain(buffer, n)                    # encoder pre-training on the warm-up data
     agent.state_dict_full() / load_state_dict_full(...)  # everything to continue identically (state_dict(): modules only)
+
+`Agent` holds what both share (the auxiliary task and its encoder, the observation normaliser, the
+policy, minibatch sampling, pre-training, checkpoints); each algorithm is one subclass (SB3's line
+between policies and algorithms), so no method asks which algorithm it is in.
 
 Updates run as `train.precision` and `train.compile` say (`runtime.Runtime`): bf16 autocast
 around the aux, SAC and PPO updates, the aux loss and SAC's losses compiled.
@@ -129,8 +133,14 @@ def make_policy(cfg: RunConfig, obs_dim: int, act_dim: int) -> Policy:
     return Policy(_obs_norm(cfg, obs_dim), phi_s, actor)
 
 
+def make_agent(cfg: RunConfig, obs_dim: int, act_dim: int, device: str | torch.device | None = None) -> "Agent":
+    """The agent of ``cfg.algo``."""
+    kind = {"sac": SacAgent, "ppo": PpoAgent}[cfg.algo]
+    return kind(cfg, obs_dim, act_dim, device)
+
+
 class Agent(nn.Module):
-    """Encoder + auxiliary task + RL algorithm, on one device."""
+    """Encoder + auxiliary task + RL algorithm, on one device (build one with `make_agent`)."""
 
     def __init__(self, cfg: RunConfig, obs_dim: int, act_dim: int, device: str | torch.device | None = None):
         super().__init__()
@@ -141,10 +151,7 @@ class Agent(nn.Module):
         self.rng = np.random.default_rng(cfg.train.seed)
         self.aux: Auxiliary = make_auxiliary(cfg.aux.kind, obs_dim, act_dim, cfg.aux, cfg.encoder)
         enc = self.aux.encoder
-        if cfg.algo == "sac":
-            self.rl: nn.Module = SAC(enc.state_dim, enc.state_action_dim, act_dim, cfg.sac)
-        else:
-            self.rl = PPO(enc.state_dim, act_dim, cfg.ppo)
+        self.rl = self.make_rl()
         self.obs_norm = _obs_norm(cfg, obs_dim)
         phi_s = enc.phi_s if cfg.aux.kind != "raw" else nn.Identity()
         self.policy = Policy(self.obs_norm, phi_s, self.rl.actor)
@@ -154,11 +161,14 @@ class Agent(nn.Module):
         self.to(self.device)
         self.runtime = Runtime(cfg.train, self.device)
         if self.runtime.compiling:  # per-instance compiled forwards; state_dict names are unchanged
-            if self.aux.trains:
-                self.aux.loss = self.runtime.compile(self.aux.loss, "aux loss")
-            if cfg.algo == "sac":
-                self.rl.critic_loss = self.runtime.compile(self.rl.critic_loss, "SAC critic loss")
-                self.rl.actor_loss = self.runtime.compile(self.rl.actor_loss, "SAC actor loss")
+            self.compile_losses()
+
+    def make_rl(self) -> nn.Module:
+        raise NotImplementedError
+
+    def compile_losses(self) -> None:
+        if self.aux.trains:
+            self.aux.loss = self.runtime.compile(self.aux.loss, "aux loss")
 
     # ---- acting -------------------------------------------------------------------------
     def act(self, obs: np.ndarray, deterministic: bool = False) -> tuple[np.ndarray, np.ndarray]:
@@ -218,6 +228,46 @@ class Agent(nn.Module):
             metrics = self.aux_step(buffer, pretraining=True)
         return metrics
 
+    # ---- checkpointing ------------------------------------------------------------------
+    def optimizers(self) -> dict[str, torch.optim.Optimizer]:
+        opts = dict(self.rl.optimizers())
+        if self.aux.optimizer is not None:
+            opts["aux"] = self.aux.optimizer
+        return opts
+
+    def state_dict_full(self) -> dict:
+        """Networks, targets, optimisers, normalisation statistics, RNG and counters."""
+        rng = {"torch": torch.get_rng_state(), "numpy": json.dumps(self.rng.bit_generator.state)}
+        if self.device.type == "cuda":
+            rng["cuda"] = torch.cuda.get_rng_state(self.device)
+        return {"modules": self.state_dict(), "optimizers": {k: o.state_dict() for k, o in self.optimizers().items()},
+                "rng": rng, "config": self.cfg.model_dump_json(), "obs_dim": self.obs_dim, "act_dim": self.act_dim}
+
+    def load_state_dict_full(self, state: dict) -> None:
+        if (state["obs_dim"], state["act_dim"]) != (self.obs_dim, self.act_dim):
+            raise ValueError(f"checkpoint is for obs dim {state['obs_dim']} / act dim {state['act_dim']}, "
+                             f"agent has {self.obs_dim} / {self.act_dim}")
+        self.load_state_dict(state["modules"])
+        for name, opt in self.optimizers().items():
+            opt.load_state_dict(state["optimizers"][name])
+        torch.set_rng_state(state["rng"]["torch"])
+        if "cuda" in state["rng"] and self.device.type == "cuda":
+            torch.cuda.set_rng_state(state["rng"]["cuda"], self.device)
+        self.rng.bit_generator.state = json.loads(state["rng"]["numpy"])
+
+
+class SacAgent(Agent):
+    """SAC on the auxiliary task's features (the paper's off-policy setting)."""
+
+    def make_rl(self) -> SAC:
+        enc = self.aux.encoder
+        return SAC(enc.state_dim, enc.state_action_dim, self.act_dim, self.cfg.sac)
+
+    def compile_losses(self) -> None:
+        super().compile_losses()
+        self.rl.critic_loss = self.runtime.compile(self.rl.critic_loss, "SAC critic loss")
+        self.rl.actor_loss = self.runtime.compile(self.rl.actor_loss, "SAC actor loss")
+
     def sac_step(self, buffer: ReplayBuffer) -> dict[str, float]:
         """The paper's per-env-step SAC update: aux on one minibatch, SAC on a separately sampled one."""
         metrics = self.aux_step(buffer)
@@ -226,6 +276,13 @@ class Agent(nn.Module):
             metrics.update(self.rl.update(batch, self.aux.encoder))
         self.rl_updates += 1
         return metrics
+
+
+class PpoAgent(Agent):
+    """PPO on the auxiliary task's features (the paper's on-policy setting)."""
+
+    def make_rl(self) -> PPO:
+        return PPO(self.aux.encoder.state_dim, self.act_dim, self.cfg.ppo)
 
     def ppo_update(self, segments: list[dict[str, np.ndarray]]) -> dict[str, float]:
         """PPO epochs on a complete rollout: a list of time-ordered segments (one per actor chunk).
@@ -253,30 +310,3 @@ class Agent(nn.Module):
                                      torch.cat(rets), self.rng)
         self.rl_updates += 1
         return metrics
-
-    # ---- checkpointing ------------------------------------------------------------------
-    def optimizers(self) -> dict[str, torch.optim.Optimizer]:
-        opts = dict(self.rl.optimizers())
-        if self.aux.optimizer is not None:
-            opts["aux"] = self.aux.optimizer
-        return opts
-
-    def state_dict_full(self) -> dict:
-        """Networks, targets, optimisers, normalisation statistics, RNG and counters."""
-        rng = {"torch": torch.get_rng_state(), "numpy": json.dumps(self.rng.bit_generator.state)}
-        if self.device.type == "cuda":
-            rng["cuda"] = torch.cuda.get_rng_state(self.device)
-        return {"modules": self.state_dict(), "optimizers": {k: o.state_dict() for k, o in self.optimizers().items()},
-                "rng": rng, "config": self.cfg.model_dump_json(), "obs_dim": self.obs_dim, "act_dim": self.act_dim}
-
-    def load_state_dict_full(self, state: dict) -> None:
-        if (state["obs_dim"], state["act_dim"]) != (self.obs_dim, self.act_dim):
-            raise ValueError(f"checkpoint is for obs dim {state['obs_dim']} / act dim {state['act_dim']}, "
-                             f"agent has {self.obs_dim} / {self.act_dim}")
-        self.load_state_dict(state["modules"])
-        for name, opt in self.optimizers().items():
-            opt.load_state_dict(state["optimizers"][name])
-        torch.set_rng_state(state["rng"]["torch"])
-        if "cuda" in state["rng"] and self.device.type == "cuda":
-            torch.cuda.set_rng_state(state["rng"]["cuda"], self.device)
-        self.rng.bit_generator.state = json.loads(state["rng"]["numpy"])

@@ -18,7 +18,7 @@ from typing import Any, Callable, Iterable
 import numpy as np
 import torch
 
-from .agent import Agent, Policy, RunningMeanStd
+from .agent import Agent, Policy, RunningMeanStd, make_agent
 from .checkpoint import load_checkpoint, restore
 from .config import RunConfig
 from .envs import EnvRunner, clip_action, evaluate
@@ -80,7 +80,7 @@ def agent_from_checkpoint(path: str | Path, device: str = "cpu") -> tuple[Agent,
     state = load_checkpoint(path)
     saved = state["agent"]
     cfg = RunConfig.model_validate_json(saved["config"])
-    agent = Agent(cfg, int(saved["obs_dim"]), int(saved["act_dim"]), device=device)
+    agent = make_agent(cfg, int(saved["obs_dim"]), int(saved["act_dim"]), device=device)
     extra = restore(agent, state)
     return agent.eval(), extra
 

@@ -15,7 +15,7 @@ from typing import Callable
 
 import numpy as np
 
-from .agent import Agent
+from .agent import Agent, make_agent
 from .buffers import ReplayBuffer
 from .config import RunConfig
 from .analysis import evaluate_policy
@@ -69,7 +69,7 @@ class LocalTrainer:
         apply_threads(cfg.train)
         self.cfg = cfg
         self.obs_dim, self.act_dim = env_dims(cfg.train.env_id)
-        self.agent = Agent(cfg, self.obs_dim, self.act_dim)
+        self.agent = make_agent(cfg, self.obs_dim, self.act_dim)
         self.buffer = ReplayBuffer(cfg.train.replay_size, self.obs_dim, self.act_dim)
         self.runner = EnvRunner(cfg.train.env_id, cfg.train.seed)
         self.random_policy = uniform_policy(np.random.default_rng(cfg.train.seed + 1), self.act_dim)

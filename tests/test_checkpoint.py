@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from spf_core.agent import Agent
+from spf_core.agent import Agent, make_agent
 from spf_core.checkpoint import load_checkpoint, restore, save_checkpoint
 from spf_core.config import make_config
 from spf_core.envs import env_dims
@@ -25,7 +25,7 @@ def test_checkpoint_round_trip_continues_identically(tmp_path, algo, aux):
     env = "Hopper-v5"
     cfg = make_config(env, algo, aux, "small", overrides={"aux": {"target_interval": 3}})
     buffer = filled_buffer(env, 400)
-    agent = Agent(cfg, *env_dims(env), device="cpu")
+    agent = make_agent(cfg, *env_dims(env), device="cpu")
     agent.observe(buffer.obs[:400])
     run_updates(agent, buffer, 5)
     path = save_checkpoint(tmp_path / "agent.pt", agent, buffer, extra={"env_steps": 400})
@@ -33,7 +33,7 @@ def test_checkpoint_round_trip_continues_identically(tmp_path, algo, aux):
     run_updates(agent, buffer, 4)
     expected = agent.state_dict()
 
-    clone = Agent(cfg, *env_dims(env), device="cpu")
+    clone = make_agent(cfg, *env_dims(env), device="cpu")
     restored_buffer = type(buffer)(buffer.capacity, *env_dims(env))
     extra = restore(clone, load_checkpoint(path), restored_buffer)
     assert extra == {"env_steps": 400}
@@ -62,19 +62,19 @@ def test_malicious_checkpoint_is_refused(tmp_path):
 
 def test_wrong_dims_checkpoint_names_the_mismatch(tmp_path):
     cfg = make_config("Hopper-v5", "sac", "raw", "small")
-    path = save_checkpoint(tmp_path / "a.pt", Agent(cfg, *env_dims("Hopper-v5"), device="cpu"))
-    other = Agent(make_config("Walker2d-v5", "sac", "raw", "small"), *env_dims("Walker2d-v5"), device="cpu")
+    path = save_checkpoint(tmp_path / "a.pt", make_agent(cfg, *env_dims("Hopper-v5"), device="cpu"))
+    other = make_agent(make_config("Walker2d-v5", "sac", "raw", "small"), *env_dims("Walker2d-v5"), device="cpu")
     with pytest.raises(ValueError, match="obs dim 11"):
         restore(other, load_checkpoint(path))
 
 
 WRITER = """
 import sys, torch
-from spf_core.agent import Agent
+from spf_core.agent import Agent, make_agent
 from spf_core.buffers import ReplayBuffer
 from spf_core.checkpoint import save_checkpoint
 from spf_core.config import make_config
-agent = Agent(make_config("Hopper-v5", "sac", "raw", "small"), 11, 3)
+agent = make_agent(make_config("Hopper-v5", "sac", "raw", "small"), 11, 3)
 import numpy as np
 n = 200_000  # a full-size ring: each write takes long enough to be hit
 buffer = ReplayBuffer(n, 11, 3)

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 import torch
 
-from spf_core.agent import Agent
+from spf_core.agent import Agent, make_agent
 from spf_core.auxiliary import FourierSequence
 from spf_core.buffers import ReplayBuffer
 from spf_core.config import ABLATIONS, AUX_KINDS, make_config
@@ -40,7 +40,7 @@ def hopper_buffer():
 
 
 def test_rl_update_leaves_encoder_unchanged(hopper_buffer):
-    agent = Agent(small(), *env_dims("Hopper-v5"), device="cpu")
+    agent = make_agent(small(), *env_dims("Hopper-v5"), device="cpu")
     enc = snapshot(agent.aux.encoder)
     actor = snapshot(agent.rl.actor)
     agent.rl.update(agent.sample(hopper_buffer, 64), agent.aux.encoder)
@@ -49,7 +49,7 @@ def test_rl_update_leaves_encoder_unchanged(hopper_buffer):
 
 
 def test_aux_update_leaves_targets_unchanged_between_ema(hopper_buffer):
-    agent = Agent(small(aux={"target_interval": 1000}), *env_dims("Hopper-v5"), device="cpu")
+    agent = make_agent(small(aux={"target_interval": 1000}), *env_dims("Hopper-v5"), device="cpu")
     aux: FourierSequence = agent.aux
     targets = {name: snapshot(m) for name, m in [("enc", aux.target_encoder), ("pred", aux.target_predictor),
                                                    ("proj", aux.target_projection)]}
@@ -63,7 +63,7 @@ def test_aux_update_leaves_targets_unchanged_between_ema(hopper_buffer):
 
 def test_ema_applies_exactly_every_k_updates_with_tau(hopper_buffer):
     K, tau = 4, 0.3
-    agent = Agent(small(aux={"target_interval": K, "tau": tau}), *env_dims("Hopper-v5"), device="cpu")
+    agent = make_agent(small(aux={"target_interval": K, "tau": tau}), *env_dims("Hopper-v5"), device="cpu")
     aux: FourierSequence = agent.aux
     name = "phi_s.0.linear.weight"
     for update in range(1, 2 * K + 1):
@@ -89,7 +89,7 @@ def td_target_gradients(agent: Agent, buffer: ReplayBuffer) -> dict[str, float]:
 
 
 def test_notarg_has_no_target_networks_and_gradients_flow_through_target(hopper_buffer):
-    agent = Agent(small(aux={"target_networks": False}), *env_dims("Hopper-v5"), device="cpu")
+    agent = make_agent(small(aux={"target_networks": False}), *env_dims("Hopper-v5"), device="cpu")
     assert not any(n.startswith("target_") for n, _ in agent.aux.named_parameters())
     grads = td_target_gradients(agent, hopper_buffer)
     # Without target networks the TD target is the online encoder + predictor at (s', a'): it is trained too.
@@ -98,7 +98,7 @@ def test_notarg_has_no_target_networks_and_gradients_flow_through_target(hopper_
 
 
 def test_with_target_networks_no_gradient_flows_through_the_td_target(hopper_buffer):
-    agent = Agent(small(), *env_dims("Hopper-v5"), device="cpu")
+    agent = make_agent(small(), *env_dims("Hopper-v5"), device="cpu")
     assert all(g == 0.0 for g in td_target_gradients(agent, hopper_buffer).values())
 
 
@@ -124,6 +124,6 @@ def test_every_variant_trains_with_finite_loss(algo, aux, ablations):
 @pytest.mark.parametrize("n", [2, 3, 5])
 def test_stan_predicts_n_future_states(n, hopper_buffer):
     cfg = small(kind="stan", aux={"n_future": n})
-    agent = Agent(cfg, *env_dims("Hopper-v5"), device="cpu")
+    agent = make_agent(cfg, *env_dims("Hopper-v5"), device="cpu")
     assert agent.aux.head[-1].out_features == n * env_dims("Hopper-v5")[0]
     assert np.isfinite(agent.aux_step(hopper_buffer)["aux_loss"])

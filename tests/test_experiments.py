@@ -426,13 +426,13 @@ def video_frames(path: Path) -> list[np.ndarray]:
 
 
 def test_video_of_a_checkpoint_has_one_frame_per_step_and_is_not_blank(tmp_path):
-    from spf_core.agent import Agent
+    from spf_core.agent import make_agent
     from spf_core.checkpoint import save_checkpoint
     from spf_core.config import make_config
     from spf_core.envs import env_dims
 
     cfg = make_config("HalfCheetah-v5", "sac", "raw", "small", (), {})
-    save_checkpoint(tmp_path / "cheetah.pt", Agent(cfg, *env_dims("HalfCheetah-v5"), device="cpu"))
+    save_checkpoint(tmp_path / "cheetah.pt", make_agent(cfg, *env_dims("HalfCheetah-v5"), device="cpu"))
     proc = render_or_skip("--checkpoint", tmp_path / "cheetah.pt", "--episodes", "2", "--max-steps", "4",
                           "--width", "160", "--height", "128", "-o", tmp_path / "cheetah.mp4", "--still", tmp_path / "still.png")
     assert "10 frames" in proc.stdout  # HalfCheetah never terminates: 2 x (reset + 4 steps)
@@ -507,11 +507,11 @@ def test_sweep_names_are_folder_names_in_the_user_data_folder(monkeypatch, tmp_p
 
 def test_video_of_a_classic_control_task_renders_through_pygame(tmp_path):
     """Pendulum-v1 has no MuJoCo scene: gymnasium draws it with pygame, which the video extra brings."""
-    from spf_core.agent import Agent
+    from spf_core.agent import make_agent
     from spf_core.checkpoint import save_checkpoint
     from spf_core.config import make_config
 
-    save_checkpoint(tmp_path / "pendulum.pt", Agent(make_config("Pendulum-v1", "sac", "raw", "small"), 3, 1, device="cpu"))
+    save_checkpoint(tmp_path / "pendulum.pt", make_agent(make_config("Pendulum-v1", "sac", "raw", "small"), 3, 1, device="cpu"))
     proc = render_or_skip("--checkpoint", tmp_path / "pendulum.pt", "--episodes", "1", "--max-steps", "3",
                           "-o", tmp_path / "pendulum.mp4")
     frames = video_frames(tmp_path / "pendulum.mp4")

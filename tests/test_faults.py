@@ -346,9 +346,9 @@ def test_soak_with_periodic_actor_kills(topology):
     assert extra["env_steps"] == tap.below(extra["actors"])
     assert m.value("duplicates") == 0 and m.value("gaps") == 0
     assert peak_rss < 1500, f"learner RSS {peak_rss:.0f} MB"
-    from spf_core.agent import Agent
+    from spf_core.agent import make_agent
     from spf_core.config import RunConfig
 
-    agent = Agent(RunConfig.model_validate_json(state["agent"]["config"]), state["agent"]["obs_dim"],
+    agent = make_agent(RunConfig.model_validate_json(state["agent"]["config"]), state["agent"]["obs_dim"],
                   state["agent"]["act_dim"], device="cpu")
     agent.load_state_dict_full(state["agent"])  # the final checkpoint loads

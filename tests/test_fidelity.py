@@ -7,7 +7,7 @@ pre-training; PPO-SPF's aux minibatches come from the current rollout; OFE predi
 import numpy as np
 import torch
 
-from spf_core.agent import Agent
+from spf_core.agent import make_agent
 from spf_core.auxiliary import FourierSequence
 from spf_core.buffers import ReplayBuffer
 from spf_core.config import make_config
@@ -27,7 +27,7 @@ def random_buffer(n: int, obs_dim: int = 11, act_dim: int = 3, seed: int = 0) ->
 
 
 def test_target_networks_normalise_with_batch_statistics():
-    agent = Agent(small(), 11, 3, device="cpu")
+    agent = make_agent(small(), 11, 3, device="cpu")
     aux: FourierSequence = agent.aux
     for target in (aux.target_encoder, aux.target_predictor, aux.target_projection):
         assert not [k for k in target.state_dict() if "running" in k or "num_batches" in k]
@@ -50,7 +50,7 @@ def test_target_networks_normalise_with_batch_statistics():
 
 def test_pretraining_moves_no_target_and_the_main_loop_ema_counts_from_zero():
     K = 5
-    agent = Agent(small(aux={"target_interval": K, "tau": 0.5}), 11, 3, device="cpu")
+    agent = make_agent(small(aux={"target_interval": K, "tau": 0.5}), 11, 3, device="cpu")
     aux: FourierSequence = agent.aux
     buf = random_buffer(512)
     before = {k: v.clone() for k, v in aux.target_predictor.state_dict().items()}
@@ -64,7 +64,7 @@ def test_pretraining_moves_no_target_and_the_main_loop_ema_counts_from_zero():
 
 
 def test_ppo_aux_samples_only_the_current_rollout():
-    agent = Agent(make_config("Hopper-v5", "ppo", "spf", "small"), 11, 3, device="cpu")
+    agent = make_agent(make_config("Hopper-v5", "ppo", "spf", "small"), 11, 3, device="cpu")
     buf = ReplayBuffer(1000, 11, 3)
     old, new = np.zeros((700, 11), np.float32), np.full((100, 11), 7.0, np.float32)
     for obs in (old, new):
@@ -86,6 +86,6 @@ def test_ofe_predicts_the_first_27_dims_on_ant_and_292_on_humanoid():
     for env, dims in (("Ant-v5", 27), ("Humanoid-v5", 292), ("Hopper-v5", None)):
         cfg = make_config(env, "sac", "ofe", "small")
         assert cfg.aux.ofe_target_dims == dims, env
-    agent = Agent(make_config("Ant-v5", "sac", "ofe", "small"), 105, 8, device="cpu")
+    agent = make_agent(make_config("Ant-v5", "sac", "ofe", "small"), 105, 8, device="cpu")
     assert agent.aux.head.out_features == 27
     assert np.isfinite(agent.aux_step(random_buffer(300, 105, 8))["aux_loss"])

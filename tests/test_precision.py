@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from spf_core.agent import Agent
+from spf_core.agent import make_agent
 from spf_core.checkpoint import state_hash
 from spf_core.config import make_config
 from spf_core.fourier import discounted_dtft, fourier_td_target
@@ -46,7 +46,7 @@ def test_td_target_fixed_point_holds_in_fp32_under_bf16_autocast(L):
 
 
 def test_bf16_aux_update_computes_target_and_loss_in_fp32(hopper_buffer):
-    agent = Agent(small("bf16"), 11, 3)
+    agent = make_agent(small("bf16"), 11, 3)
     batch = agent.sample(hopper_buffer, 64)
     with agent.runtime.autocast():
         y_re, y_im = agent.aux.td_target(batch, agent.next_action)
@@ -58,7 +58,7 @@ def test_bf16_aux_update_computes_target_and_loss_in_fp32(hopper_buffer):
 
 
 def test_bf16_keeps_fp32_master_weights_and_optimiser_state(hopper_buffer):
-    agent = Agent(small("bf16"), 11, 3)
+    agent = make_agent(small("bf16"), 11, 3)
     for _ in range(3):
         metrics = agent.sac_step(hopper_buffer)
     assert all(np.isfinite(v) for v in metrics.values()), metrics
@@ -72,7 +72,7 @@ def test_bf16_losses_track_fp32_on_the_same_batches(hopper_buffer):
     """Same seed, same batches: bf16 and fp32 losses of the first updates agree to bf16 accuracy."""
     losses = {}
     for precision in ("fp32", "bf16"):
-        agent = Agent(small(precision), 11, 3)
+        agent = make_agent(small(precision), 11, 3)
         losses[precision] = [agent.sac_step(hopper_buffer) for _ in range(3)]
     for m32, m16 in zip(losses["fp32"], losses["bf16"]):
         for key in ("aux_loss", "critic_loss", "actor_loss"):
@@ -84,7 +84,7 @@ def test_same_seed_same_precision_gives_identical_weights(precision, hopper_buff
     """What `spf reproduce` rests on: an update sequence is deterministic on the CPU at either precision."""
     hashes = set()
     for _ in range(2):
-        agent = Agent(small(precision), 11, 3)
+        agent = make_agent(small(precision), 11, 3)
         agent.pretrain(hopper_buffer, 2)
         for _ in range(3):
             agent.sac_step(hopper_buffer)
@@ -135,13 +135,13 @@ def test_compiled_bf16_updates_train_and_stay_deterministic(hopper_buffer):
     """
     code = """
 import sys, torch
-from spf_core.agent import Agent
+from spf_core.agent import make_agent
 from spf_core.checkpoint import state_hash
 from tests.test_precision import small
 from tests.test_core_updates import filled_buffer
 buf = filled_buffer("Hopper-v5", 600)
 torch.set_num_threads(1)
-agent = Agent(small("bf16", compile=True), 11, 3)
+agent = make_agent(small("bf16", compile=True), 11, 3)
 agent.pretrain(buf, 2)
 m = [agent.sac_step(buf) for _ in range(3)][-1]
 assert agent.runtime.compiling and all(v == v for v in m.values()), m
@@ -154,7 +154,7 @@ print(state_hash(agent), m["aux_loss"], m["critic_loss"])
         assert r.returncode == 0, r.stderr[-3000:]
     first, second = (r.stdout.split() for r in runs)
     assert first[0] == second[0]  # identical weights from two processes
-    eager = Agent(small("bf16"), 11, 3)
+    eager = make_agent(small("bf16"), 11, 3)
     eager.pretrain(hopper_buffer, 2)
     m = [eager.sac_step(hopper_buffer) for _ in range(3)][-1]
     assert float(first[1]) == pytest.approx(m["aux_loss"], rel=0.1, abs=0.05)
@@ -190,7 +190,7 @@ def test_bf16_hardware_is_read_from_the_cpu_flags_not_from_onednn():
 def test_each_compiled_loss_is_one_graph_without_breaks(hopper_buffer):
     """What `train.compile` compiles (the aux loss, SAC's critic and actor losses) traces as one graph each:
     a graph break (a float() of a tensor inside a loss) splits it, compiling twice and syncing mid-update."""
-    agent = Agent(small("bf16"), 11, 3)
+    agent = make_agent(small("bf16"), 11, 3)
     batch = agent.sample(hopper_buffer, 64, agent.n_future)
     with agent.runtime.autocast():
         z_s = agent.aux.encoder.state(batch.obs)

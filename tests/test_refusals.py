@@ -17,7 +17,7 @@ from services.learner.ports import LearnerPorts
 from services.learner.role import Learner
 from services.protocol import codec, errors, keys, messages, refusals
 from services.settings import ServiceConfig
-from spf_core.agent import Agent
+from spf_core.agent import make_agent
 from spf_core.checkpoint import state_hash
 from spf_core.optim import adam, step
 from tests.test_core_updates import filled_buffer, small
@@ -111,7 +111,7 @@ def test_a_non_finite_loss_or_gradient_skips_the_step_and_keeps_the_optimiser_st
 
 
 def test_a_poisoned_batch_costs_skipped_updates_not_the_weights():
-    agent = Agent(small(kind="raw", env="Pendulum-v1"), 3, 1)
+    agent = make_agent(small(kind="raw", env="Pendulum-v1"), 3, 1)
     buffer = filled_buffer("Pendulum-v1", 300)
     buffer.rew[:] = 3e38  # what the learner's bounds refuse: here it reaches an update
     before = {k: v.clone() for k, v in agent.state_dict().items()}

@@ -3,12 +3,15 @@ evaluation and future fit, and every counter of refused or lost input (what `spf
 TensorBoard show)."""
 from __future__ import annotations
 
+import logging
 from typing import TYPE_CHECKING
 
 import numpy as np
 
 if TYPE_CHECKING:
     from .role import Learner
+
+log = logging.getLogger("spf.learner")
 
 
 def learner_metrics(learner: "Learner") -> dict[str, float]:
@@ -38,3 +41,13 @@ def refusals(learner: "Learner") -> dict[str, float]:
               "weights_refused": learner.unpublishable}
     values.update({f"rejected_{k}": v for k, v in learner.intake.rejects.counts().items()})
     return values
+
+
+def log_final_counts(learner: "Learner", reason: str) -> None:
+    """The run's last line in the learner's log: where it stopped and every count of lost or refused input."""
+    ledger = learner.ledger
+    log.info("learner: %s at %d env steps, %d updates; checkpoint %s; seq gaps %d, duplicates %d, "
+             "rejected %d, over credit %d, implausible seq %d, lapsed grants %d, stale %d", reason, learner.env_steps,
+             int(learner.agent.rl_updates), learner.ckpt_path, ledger.gaps, ledger.duplicates,
+             learner.intake.rejects.total, ledger.over_credit, ledger.implausible_seq, ledger.lapsed,
+             learner.schedule.stale)

@@ -33,7 +33,7 @@ from .credits import CreditLedger, CreditPolicy
 from .evaluator import Evaluator
 from .future_fit import FutureFitWatch
 from .intake import Intake
-from .metrics import learner_metrics, refusals
+from .metrics import learner_metrics, log_final_counts
 from .ports import LearnerPorts
 from .training import TrainingCore
 
@@ -228,9 +228,7 @@ class Learner:
         actors = self.ports.actors
         if not actors.wait_gone(lambda key: True, STOP_GRACE_S):  # they left: the stop got out
             log.warning("learner: actors %s still up %.0f s after the stop", sorted(actors.up()), STOP_GRACE_S)
-        lost = ", ".join(f"{name} {n}" for name, n in refusals(self).items() if n) or "nothing refused or lost"
-        log.info("learner: %s at %d env steps, %d updates; checkpoint %s; %s", reason, self.env_steps,
-                 int(self.agent.rl_updates), self.ckpt_path, lost)
+        log_final_counts(self, reason)
 
     # publishing
     def publish_weights(self) -> None:

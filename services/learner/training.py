@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 
-from spf_core.agent import Agent
+from spf_core.agent import make_agent
 from spf_core.buffers import ReplayBuffer
 from spf_core.config import RunConfig
 from spf_core.envs import clip_action
@@ -23,7 +23,7 @@ from services.protocol import messages
 class TrainingCore:
     def __init__(self, rc: RunConfig, obs_dim: int, act_dim: int, device: str | None = None):
         self.rc = rc
-        self.agent = Agent(rc, obs_dim, act_dim, device=device)
+        self.agent = make_agent(rc, obs_dim, act_dim, device=device)
         self.buffer = ReplayBuffer(rc.train.replay_size, obs_dim, act_dim)
         self.streams: dict[str, int] = {}
         self.trace: list[list] = []

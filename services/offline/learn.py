@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Callable, Iterable
 
 
-from spf_core.agent import Agent
+from spf_core.agent import Agent, make_agent
 from spf_core.buffers import ReplayBuffer
 from spf_core.checkpoint import save_checkpoint
 from spf_core.config import RunConfig, deep_merge, parse_override
@@ -131,7 +131,7 @@ def learn_offline(recording: Recording, cfg: RunConfig, updates: int, *, aux_onl
     apply_threads(cfg.train)
     transitions = load_transitions(recording)
     buffer = build_replay_buffer(transitions)
-    agent = Agent(cfg, buffer.obs.shape[1], buffer.act.shape[1])
+    agent = make_agent(cfg, buffer.obs.shape[1], buffer.act.shape[1])
     agent.observe(buffer.obs[: len(buffer)])  # PPO's observation statistics; a no-op otherwise
     agent.env_steps.fill_(len(buffer))
     started = time.monotonic()

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import torch
 
-from spf_core.agent import Agent
+from spf_core.agent import make_agent
 from spf_core.checkpoint import load_checkpoint, state_hash
 from spf_core.config import RunConfig
 from spf_core.envs import env_dims
@@ -127,6 +127,6 @@ def reproduce(path: str | Path) -> Reproduction:
 
 def checkpoint_hash(path: str | Path, like: TrainingCore) -> str:
     """The state hash of a checkpoint's agent, rebuilt with the reproduction's config and dims (CPU)."""
-    online = Agent(like.rc, like.agent.obs_dim, like.agent.act_dim, device="cpu")
+    online = make_agent(like.rc, like.agent.obs_dim, like.agent.act_dim, device="cpu")
     online.load_state_dict_full(load_checkpoint(path)["agent"])
     return state_hash(online)
