@@ -305,46 +305,12 @@ class Topology:
         watcher = bus.watch_alive(session, keys.alive_wildcard(run), lambda key, alive: (up.add if alive else up.discard)(key))
         subs = [bus.subscribe(session, key, self.dashboard.on_message)
                 for key in (keys.metrics_wildcard(run), keys.episodes_wildcard(run), keys.eval_key(run))]
-        self.services.append(start("recorder", ["recorder", "--config", config], logs))
-        if not self.wait_alive(up, keys.alive_key(run, *keys.RECORDER), 60):
-            self.console.print("[red]recorder did not come up; see its log")
+        learner = self.start_services(up, config, logs)
+        if learner is None:
             return self.shutdown(failed=True)
-        if self.tensorboard:
-            self.services.append(start("tensorboard", ["tensorboard-writer", "--config", config, "--out",
-                                                       str(Path(self.tensorboard) / run)], logs))
-            if not self.wait_alive(up, keys.alive_key(run, *keys.TENSORBOARD_WRITER), 60):
-                self.console.print("[red]the TensorBoard writer did not come up; see its log")
-                return self.shutdown(failed=True)
-        learner = start("learner", ["learner", "--config", config], logs)
-        self.services.append(learner)
-        for i in range(self.n_actors):
-            self.services.append(start(keys.actor_service(str(i)), ["actor", "--config", config, "--id", str(i)], logs))
         restore_signals = stop_on_signals(self.on_interrupt)  # Ctrl-C or SIGTERM: the learner stops the run
-        total = self.cfg.agent.resolve().train.total_steps
-        failed = False
         try:
-            plain_at = time.monotonic()
-            with Live(self.dashboard.table(total, self.services), console=self.console, refresh_per_second=2,
-                      auto_refresh=self.console.is_terminal) as live:
-                while learner.proc.poll() is None:
-                    time.sleep(0.5)
-                    self.dashboard.record_rate()
-                    if not self.console.is_terminal and time.monotonic() - plain_at >= PLAIN_PROGRESS_EVERY_S:
-                        plain_at = time.monotonic()  # a log file gets a line now and then, not a redrawn table
-                        live.console.print(self.dashboard.progress_line(total), soft_wrap=True, markup=False)
-                    for s in self.services:  # crashed actors and the recorder come back, up to a limit
-                        if keys.actor_of_service(s.name) is not None or s.name == "recorder":
-                            event = supervise(s, time.monotonic(), logs)
-                            if event:
-                                live.console.print(event)
-                    live.update(self.dashboard.table(total, self.services))
-                    # With no actor able to come back, or no router, training cannot go on: everything stops.
-                    actors = [s for s in self.services if keys.actor_of_service(s.name) is not None]
-                    router_down = any(s.name == "router" and s.proc.poll() is not None for s in self.services)
-                    if router_down or all(s.dead for s in actors):
-                        failed = True
-                        break
-                live.update(self.dashboard.table(total, self.services))
+            failed = self.supervise_until_done(learner, logs)
             failed = failed or learner.proc.returncode not in (None, 0)  # a dead learner: stop the rest at once
             self.budget_reached = learner.proc.returncode == 0 and not self.interrupted and not failed
         finally:
@@ -353,6 +319,59 @@ class Topology:
             for sub in subs:
                 sub.undeclare()
         return self.shutdown(failed=failed)
+
+    def start_services(self, up: set[str], config: str, logs: Path) -> Service | None:
+        """The recorder (and the TensorBoard writer), each waited for so that nothing of the run goes unrecorded,
+        then the learner and the actors; returns the learner, or None when a subscriber did not come up."""
+        run = self.cfg.run_id
+        self.services.append(start("recorder", ["recorder", "--config", config], logs))
+        if not self.wait_alive(up, keys.alive_key(run, *keys.RECORDER), 60):
+            self.console.print("[red]recorder did not come up; see its log")
+            return None
+        if self.tensorboard:
+            self.services.append(start("tensorboard", ["tensorboard-writer", "--config", config, "--out",
+                                                       str(Path(self.tensorboard) / run)], logs))
+            if not self.wait_alive(up, keys.alive_key(run, *keys.TENSORBOARD_WRITER), 60):
+                self.console.print("[red]the TensorBoard writer did not come up; see its log")
+                return None
+        learner = start("learner", ["learner", "--config", config], logs)
+        self.services.append(learner)
+        for i in range(self.n_actors):
+            self.services.append(start(keys.actor_service(str(i)), ["actor", "--config", config, "--id", str(i)], logs))
+        return learner
+
+    def supervise_until_done(self, learner: Service, logs: Path) -> bool:
+        """The live display and the restarts until the learner exits; True when training could not go on."""
+        total = self.cfg.agent.resolve().train.total_steps
+        plain_at, failed = time.monotonic(), False
+        with Live(self.dashboard.table(total, self.services), console=self.console, refresh_per_second=2,
+                  auto_refresh=self.console.is_terminal) as live:
+            while learner.proc.poll() is None:
+                time.sleep(0.5)
+                self.dashboard.record_rate()
+                if not self.console.is_terminal and time.monotonic() - plain_at >= PLAIN_PROGRESS_EVERY_S:
+                    plain_at = time.monotonic()  # a log file gets a line now and then, not a redrawn table
+                    live.console.print(self.dashboard.progress_line(total), soft_wrap=True, markup=False)
+                self.restart_crashed(live, logs)
+                live.update(self.dashboard.table(total, self.services))
+                if self.cannot_go_on():
+                    failed = True
+                    break
+            live.update(self.dashboard.table(total, self.services))
+        return failed
+
+    def restart_crashed(self, live: Live, logs: Path) -> None:
+        for s in self.services:  # crashed actors and the recorder come back, up to a limit
+            if keys.actor_of_service(s.name) is not None or s.name == "recorder":
+                event = supervise(s, time.monotonic(), logs)
+                if event:
+                    live.console.print(event)
+
+    def cannot_go_on(self) -> bool:
+        """With no actor able to come back, or no router, training cannot go on: everything stops."""
+        actors = [s for s in self.services if keys.actor_of_service(s.name) is not None]
+        router_down = any(s.name == "router" and s.proc.poll() is not None for s in self.services)
+        return router_down or all(s.dead for s in actors)
 
     def wait_alive(self, up: set[str], key: str, timeout: float) -> bool:
         deadline = time.monotonic() + timeout

@@ -81,7 +81,6 @@ def replay(ctx: typer.Context,
     """Re-publish a recording's wire messages on the Zenoh bus: same keys, identical bytes, log-time order."""
     require_inputs(path)
     from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
     from services.offline import replay as offline_replay
     from services.protocol import bus
@@ -98,25 +97,47 @@ def replay(ctx: typer.Context,
         raise fail(str(error)) from None
     if not selected:
         raise fail(f"no wire channel of {path} matches {topics}; it has {recording.msgpack_topics}")
-    total = sum(recording.channels[t].count for t in selected)
     console = Console(stderr=True)
+    stats = replay_with_progress(recording, open_session_or_exit(cfg), pace, selected,
+                                 wait_timeout if wait_subscriber else None, console)
+    report_replay(console, stats, recording, path, speed, wait_timeout)
+    if stats.interrupted:
+        raise typer.Exit(ExitCode.INTERRUPTED)
+
+
+def open_session_or_exit(cfg):
+    """A Zenoh session, or exit BUS_UNREACHABLE naming why."""
+    from services.protocol import bus
+
     try:
-        session = bus.open_session(cfg)
+        return bus.open_session(cfg)
     except bus.BusError as error:
         raise fail(str(error), code=ExitCode.BUS_UNREACHABLE) from None
+
+
+def replay_with_progress(recording, session, pace, selected: list[str], wait_subscriber_s: Optional[float], console):
+    """Replay onto ``session`` (closed at the end) with a progress bar; the replay's statistics."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    from services.offline import replay as offline_replay
     from services.signals import stop_then_interrupt
 
+    total = sum(recording.channels[t].count for t in selected)
     stop, restore_signals = stop_then_interrupt()  # a clean stop after the current put; twice: at once
     try:
         with Progress(TextColumn("replay"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
                       console=console, transient=False) as progress:
             task = progress.add_task("replay", total=total)
-            stats = offline_replay.replay(recording, session, speed=pace, topics=selected,
-                                   wait_subscriber_s=wait_timeout if wait_subscriber else None,
-                                   on_sent=lambda n: progress.advance(task, n), stop=stop)
+            return offline_replay.replay(recording, session, speed=pace, topics=selected,
+                                         wait_subscriber_s=wait_subscriber_s,
+                                         on_sent=lambda n: progress.advance(task, n), stop=stop)
     finally:
         restore_signals()
         session.close()
+
+
+def report_replay(console, stats, recording, path: Path, speed: str, wait_timeout: float) -> None:
+    """What was replayed, the keys no subscriber matched, and whether the recording was torn."""
     state = "interrupted after" if stats.interrupted else "replayed"
     console.print(f"{state} {stats.sent} messages on {len(stats.per_topic)} keys in {stats.seconds:.2f} s "
                   f"(run {recording.run}, speed {speed})", soft_wrap=True)
@@ -126,8 +147,6 @@ def replay(ctx: typer.Context,
         console.print(f"[yellow]{path} ends early (its writer stopped before closing it): replayed its "
                       f"{stats.sent} messages up to the last complete chunk; `spf recover` rewrites it as a "
                       f"valid file", soft_wrap=True)
-    if stats.interrupted:
-        raise typer.Exit(ExitCode.INTERRUPTED)
 
 
 @app.command("learn-offline")

@@ -243,15 +243,21 @@ def credentials(actors: int = typer.Option(0, "--actors", min=0, help="Actor ids
         (folder / "docker-compose.auth.yml").write_text(override)
         written.append(f"{folder / 'docker-compose.auth.yml'} (compose actors {', '.join(compose_actors)})")
     if tls:
-        from services.protocol import tls as tls_files
-
-        users = ["learner", "recorder", *(acl.actor_user(a) for a in actor_ids)]
-        tls_files.write_tls(folder / "tls", users, host)
-        (folder / "zenoh-router-tls.json5").write_text(tls_files.router_config("tls/0.0.0.0:7447", folder / "tls"))
-        written.append(f"{folder / 'tls'}/ (CA, router for {', '.join(host)}, one certificate per identity; keep "
-                       f"ca-key.pem off the machines) and {folder / 'zenoh-router-tls.json5'}")
+        written.append(write_tls_files(folder, actor_ids, host))
     typer.echo(f"wrote {', '.join(written)} for learner, recorder and {len(actor_ids)} actors "
                f"({', '.join(acl.actor_user(a) for a in actor_ids)})")
+
+
+def write_tls_files(folder, actor_ids: list[str], hosts: list[str]) -> str:
+    """A CA and a certificate per identity in <folder>/tls/ and the mutual-TLS router config; says what it wrote."""
+    from services.protocol import acl
+    from services.protocol import tls as tls_files
+
+    users = ["learner", "recorder", *(acl.actor_user(a) for a in actor_ids)]
+    tls_files.write_tls(folder / "tls", users, hosts)
+    (folder / "zenoh-router-tls.json5").write_text(tls_files.router_config("tls/0.0.0.0:7447", folder / "tls"))
+    return (f"{folder / 'tls'}/ (CA, router for {', '.join(hosts)}, one certificate per identity; keep "
+            f"ca-key.pem off the machines) and {folder / 'zenoh-router-tls.json5'}")
 
 
 def write_private(path, text: str) -> None:

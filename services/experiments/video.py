@@ -69,6 +69,29 @@ def draw_caption(frame: np.ndarray, lines: list[str]) -> np.ndarray:
     return np.asarray(image)
 
 
+class Mp4Sink:
+    """Frames into an MP4 through the ffmpeg of imageio-ffmpeg (H.264, yuv420p), opened at the first frame,
+    whose size it takes."""
+
+    def __init__(self, write_frames: Callable, path: Path, fps: int) -> None:
+        self.write_frames, self.path, self.fps = write_frames, path, fps
+        self.writer = None
+        self.frames = 0
+
+    def send(self, frame: np.ndarray) -> None:
+        if self.writer is None:
+            h, w = frame.shape[:2]
+            self.writer = self.write_frames(str(self.path), (w, h), fps=self.fps, codec="libx264", pix_fmt_in="rgb24",
+                                            pix_fmt_out="yuv420p", macro_block_size=2, quality=7)
+            self.writer.send(None)
+        self.writer.send(np.ascontiguousarray(frame).tobytes())
+        self.frames += 1
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+
+
 def render_video(act: Callable[[np.ndarray], tuple[np.ndarray, float]], env_id: str, out: str | Path, *,
                  episodes: int = 3, seed: int = 10_000, max_steps: int = 1000, fps: int = 30,
                  width: int = 480, height: int = 320, title: str = "", still: str | Path | None = None) -> VideoResult:
@@ -86,41 +109,46 @@ def render_video(act: Callable[[np.ndarray], tuple[np.ndarray, float]], env_id: 
     out.parent.mkdir(parents=True, exist_ok=True)
     env = make_render_env(env_id, width, height)
     result = VideoResult(out, 0, gl=gl)
-    sink = None
+    sink = Mp4Sink(imageio_ffmpeg.write_frames, out, fps)
     try:
         for i in range(episodes):
-            obs, _ = env.reset(seed=seed + i)
-            ret, t, done = 0.0, 0, False
-            while True:
-                frame = _render(env, gl)
-                if sink is None:
-                    h, w = frame.shape[:2]
-                    sink = imageio_ffmpeg.write_frames(str(out), (w, h), fps=fps, codec="libx264", pix_fmt_in="rgb24",
-                                                       pix_fmt_out="yuv420p", macro_block_size=2, quality=7)
-                    sink.send(None)
-                stats = f"episode {i + 1}/{episodes}  step {t}  return {ret:.1f}"
-                captioned = draw_caption(frame, [title, stats] if title else [stats])
-                sink.send(np.ascontiguousarray(captioned).tobytes())
-                result.frames += 1
-                if done or t >= max_steps:
-                    break
-                action, _ = act(np.asarray(obs, np.float32))
-                obs, reward, terminated, truncated, _ = env.step(np.clip(action, -1.0, 1.0))
-                ret += float(reward)
-                t += 1
-                done = terminated or truncated
+            ret, t, last = record_episode(env, act, sink, gl, seed + i, max_steps, title,
+                                          f"episode {i + 1}/{episodes}")
             if still is not None and i == 0:
-                from PIL import Image
-
-                Path(still).parent.mkdir(parents=True, exist_ok=True)
-                Image.fromarray(captioned).save(still)
+                save_still(last, still)
             result.returns.append(ret)
             result.lengths.append(t)
     finally:
         env.close()
-        if sink is not None:
-            sink.close()
+        sink.close()
+    result.frames = sink.frames
     return result
+
+
+def record_episode(env, act: Callable, sink: Mp4Sink, gl: str, seed: int, max_steps: int, title: str,
+                   episode: str) -> tuple[float, int, np.ndarray]:
+    """One episode into ``sink``, a captioned frame after reset and one per step; returns its return, its
+    length and its last captioned frame."""
+    obs, _ = env.reset(seed=seed)
+    ret, t, done = 0.0, 0, False
+    while True:
+        stats = f"{episode}  step {t}  return {ret:.1f}"
+        captioned = draw_caption(_render(env, gl), [title, stats] if title else [stats])
+        sink.send(captioned)
+        if done or t >= max_steps:
+            return ret, t, captioned
+        action, _ = act(np.asarray(obs, np.float32))
+        obs, reward, terminated, truncated, _ = env.step(np.clip(action, -1.0, 1.0))
+        ret += float(reward)
+        t += 1
+        done = terminated or truncated
+
+
+def save_still(frame: np.ndarray, path: str | Path) -> None:
+    from PIL import Image
+
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    Image.fromarray(frame).save(path)
 
 
 def _render(env, gl: str) -> np.ndarray:

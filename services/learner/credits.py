@@ -81,6 +81,60 @@ class ActorBook:
         """Void the unspent grant (kept in ``lapsed_grant``, so a late batch within it can still be taken)."""
         self.lapsed_grant, self.granted = self.granted, self.received
 
+    def may_get_credit(self, now: float, lease_s: float) -> bool:
+        """The lease: live, not lapsed, and new, or it delivered all it holds, or a batch within ``lease_s``."""
+        if not self.alive or self.lapsed_grant is not None:
+            return False
+        if self.granted_at is None or self.outstanding == 0:
+            return True
+        return self.accepted_at is not None and now - self.accepted_at <= lease_s
+
+
+class ActorBooks(dict[str, ActorBook]):
+    """The books of every id ever seen: the live ones in full (this dict), the retired ones (``retired``: id ->
+    (received, next_seq, gaps, duplicates)) by only what a comeback needs, so that the work of every loop and
+    the credit messages scale with the live streams, not with every id ever seen."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.retired: dict[str, tuple[int, int, int, int]] = {}
+
+    def book(self, actor: str) -> ActorBook:
+        """The actor's book; a retired id comes back with its received steps, next seq and counts."""
+        if actor not in self:
+            received, next_seq, gaps, duplicates = self.retired.pop(actor, (0, 0, 0, 0))
+            self[actor] = ActorBook(received=received, granted=received, next_seq=next_seq, gaps=gaps,
+                                    duplicates=duplicates)
+        return self[actor]
+
+    def retire_idle(self, now: float, lease_s: float) -> list[str]:
+        """Retire the ids gone for ``lease_s`` (token gone, nothing outstanding); returns them."""
+        idle = [a for a, b in self.items()
+                if not b.alive and b.outstanding == 0 and b.gone_at is not None and now - b.gone_at > lease_s]
+        for actor in idle:
+            b = self.pop(actor)
+            self.retired[actor] = (b.received, b.next_seq, b.gaps, b.duplicates)
+        return idle
+
+    def positions(self) -> dict[str, tuple[int, int]]:
+        """(steps received, next seq) of every id ever seen, retired ones included (what a checkpoint keeps)."""
+        out = {a: (r, n) for a, (r, n, _, _) in self.retired.items()}
+        out.update({a: (b.received, b.next_seq) for a, b in self.items()})
+        return out
+
+    @property
+    def granted(self) -> int:
+        """Steps granted to the live ids together (what the budget and the pace limit bound)."""
+        return sum(b.granted for b in self.values())
+
+    @property
+    def gaps(self) -> int:
+        return sum(b.gaps for b in self.values()) + sum(r[2] for r in self.retired.values())
+
+    @property
+    def duplicates(self) -> int:
+        return sum(b.duplicates for b in self.values()) + sum(r[3] for r in self.retired.values())
+
 
 PROBATION_S = 2.0  # at the budget's end: how long an id that never delivered may hold its first grant
 
@@ -130,7 +184,7 @@ def _split(n: int, parts: int) -> list[int]:
 
 
 class CreditLedger:
-    """Per-actor books, the global received-step count, and the grant decisions.
+    """Per-actor books (`ActorBooks`), the global received-step count, and the grant decisions.
 
     ``budget``: the run's step budget, which all grants together never exceed; ``first_grant``: the most a
     new id is granted before it delivered; ``lease_s``: how long a grant may sit without an accepted batch
@@ -142,8 +196,7 @@ class CreditLedger:
             raise ValueError(f"budget must be >= 0, first_grant >= 1 and lease_s > 0, got {budget}, {first_grant}, "
                              f"{lease_s}")
         self.first_grant, self.lease_s, self.budget = first_grant, lease_s, budget
-        self.actors: dict[str, ActorBook] = {}
-        self.retired: dict[str, tuple[int, int, int, int]] = {}  # id -> (received, next_seq, gaps, duplicates)
+        self.actors = ActorBooks()
         self.env_steps = 0
         self.over_credit = 0        # batches refused beyond their actor's grant ...
         self.over_credit_steps = 0  # ... and the env steps they held
@@ -152,29 +205,19 @@ class CreditLedger:
         self.lapsed = 0
         self.turn = 0  # who gets the first (larger) share of a split next: a rotation, so no id is always last
 
+    @property
+    def retired(self) -> dict[str, tuple[int, int, int, int]]:
+        return self.actors.retired
+
     def book(self, actor: str) -> ActorBook:
-        if actor not in self.actors:
-            received, next_seq, gaps, duplicates = self.retired.pop(actor, (0, 0, 0, 0))
-            self.actors[actor] = ActorBook(received=received, granted=received, next_seq=next_seq, gaps=gaps,
-                                           duplicates=duplicates)
-        return self.actors[actor]
+        return self.actors.book(actor)
 
     def retire_idle(self, now: float) -> list[str]:
-        """Move the ids gone for ``lease_s`` (token gone, nothing outstanding) out of the books walked every
-        loop into ``retired``, which keeps only what a comeback needs (steps received, next seq, counts):
-        ledger work and credit messages then scale with the live streams, not with every id ever seen."""
-        idle = [a for a, b in self.actors.items()
-                if not b.alive and b.outstanding == 0 and b.gone_at is not None and now - b.gone_at > self.lease_s]
-        for actor in idle:
-            b = self.actors.pop(actor)
-            self.retired[actor] = (b.received, b.next_seq, b.gaps, b.duplicates)
-        return idle
+        """Retire the ids gone for ``lease_s`` from the books walked every loop (see `ActorBooks`)."""
+        return self.actors.retire_idle(now, self.lease_s)
 
     def positions(self) -> dict[str, tuple[int, int]]:
-        """(steps received, next seq) of every id ever seen, retired ones included (what a checkpoint keeps)."""
-        out = {a: (r, n) for a, (r, n, _, _) in self.retired.items()}
-        out.update({a: (b.received, b.next_seq) for a, b in self.actors.items()})
-        return out
+        return self.actors.positions()
 
     def admit(self, actor: str, msg: messages.TransitionBatch, now: float = 0.0) -> Admission:
         """Check a batch that arrived on ``actor``'s key; on ACCEPTED its steps are counted.
@@ -202,7 +245,7 @@ class CreditLedger:
         if b.lapsed_grant is not None:  # a late batch within the lapsed grant: reinstated if the budget has room
             # The budget, not the pace limit: the lapsed grant went to the others, so the pace window is full when
             # a starved actor's late batch comes, and refusing it left that actor waiting for credit forever.
-            if self.budget - sum(o.granted for o in self.actors.values()) < b.lapsed_grant - b.granted:
+            if self.budget - self.actors.granted < b.lapsed_grant - b.granted:
                 b.rejected += 1
                 self.over_credit += 1
                 self.over_credit_steps += msg.n
@@ -222,14 +265,6 @@ class CreditLedger:
         b.gone_at = None if alive else now
         if not alive:
             b.granted = b.received
-
-    def may_get_credit(self, b: ActorBook, now: float) -> bool:
-        """The lease: live, not lapsed, and new, or it delivered all it holds, or a batch within ``lease_s``."""
-        if not b.alive or b.lapsed_grant is not None:
-            return False
-        if b.granted_at is None or b.outstanding == 0:
-            return True
-        return b.accepted_at is not None and now - b.accepted_at <= self.lease_s
 
     def restart_leases(self, now: float) -> None:
         """Every outstanding grant's lease runs from ``now`` (PPO: new epoch weights were just published,
@@ -253,10 +288,9 @@ class CreditLedger:
     def reclaim_probation(self, now: float) -> list[str]:
         """At the budget's end (all of it granted) with an actor that delivers waiting for credit, void the first
         grants that ids which never delivered have held for ``PROBATION_S``; returns those ids."""
-        books = self.actors.values()
-        if sum(b.granted for b in books) < self.budget:
+        if self.actors.granted < self.budget:
             return []
-        if not any(b.alive and b.accepted_at is not None and b.outstanding == 0 for b in books):
+        if not any(b.alive and b.accepted_at is not None and b.outstanding == 0 for b in self.actors.values()):
             return []
         lapsed = [a for a, b in self.actors.items()
                   if b.accepted_at is None and b.holds_grant and now - b.granted_at > PROBATION_S]
@@ -274,19 +308,19 @@ class CreditLedger:
         self.expire_leases(now)
         self.reclaim_probation(now)
         self.retire_idle(now)
-        eligible = sorted(a for a, b in self.actors.items() if self.may_get_credit(b, now))
+        eligible = sorted(a for a, b in self.actors.items() if b.may_get_credit(now, self.lease_s))
         if not eligible:
             return False
         # First grants come out of the budget, not out of the others' pace; many new ids split what is left.
         new = [a for a in eligible if self.actors[a].granted_at is None]
-        left = self.budget - sum(b.granted for b in self.actors.values())
+        left = self.budget - self.actors.granted
         changed = False
         for actor, n in zip(new, _split(max(left, 0), len(new))):
             if min(n, self.first_grant) > 0:
                 self._raise(actor, min(n, self.first_grant), now)
                 changed = True
         eligible = [a for a in eligible if a not in new]
-        free = self.room(limit) - sum(b.granted for b in self.actors.values())
+        free = self.room(limit) - self.actors.granted
         if free <= 0 or not eligible:
             return changed
         # A split's remainder goes to the first ids: the next split starts after them (round robin), so that no id
@@ -331,15 +365,15 @@ class CreditLedger:
         """Live actors that delivered and that the lease allows credit: what the pace window counts. An id that
         never delivered earns no window (a burst of new tokens would otherwise widen the limit at once, and the
         actors already delivering would take it)."""
-        return sum(b.accepted_at is not None and self.may_get_credit(b, now) for b in self.actors.values())
+        return sum(b.accepted_at is not None and b.may_get_credit(now, self.lease_s) for b in self.actors.values())
 
     @property
     def gaps(self) -> int:
-        return sum(b.gaps for b in self.actors.values()) + sum(r[2] for r in self.retired.values())
+        return self.actors.gaps
 
     @property
     def duplicates(self) -> int:
-        return sum(b.duplicates for b in self.actors.values()) + sum(r[3] for r in self.retired.values())
+        return self.actors.duplicates
 
     def restore(self, env_steps: int, actors: dict[str, tuple[int, int]]) -> None:
         """After a restart from a checkpoint: per actor (received, next_seq). Grants not received are void."""

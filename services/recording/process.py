@@ -35,55 +35,74 @@ def recorded_config(cfg: ServiceConfig) -> dict:
 
 
 def run_recorder(cfg: ServiceConfig) -> int:
+    """Record the run into a new MCAP file until its stop message (or SIGINT/SIGTERM); an exit code."""
     stop = threading.Event()
     stop_on_signals(stop.set)
-    run = cfg.run_id
-    path = recording_path(cfg.recorder.log_dir, run)
+    path = recording_path(cfg.recorder.log_dir, cfg.run_id)
     session = bus.open_session(cfg.bus)
     rejects = refusals.RejectCounter(log)
+    try:
+        recorder = open_recorder(session, cfg, path)
+        if recorder is None:
+            return ExitCode.RECORDING_UNWRITABLE
+        record_until_stop(session, recorder, stop, rejects)
+        return close_recording(recorder, rejects)
+    finally:
+        session.close()
+
+
+def open_recorder(session, cfg: ServiceConfig, path: Path) -> Recorder | None:
+    """The recorder writing ``path``; None (and the reason logged) when it cannot be written."""
+    try:
+        Path(cfg.recorder.log_dir).mkdir(parents=True, exist_ok=True)
+        return Recorder(session, cfg.run_id, path, recorded_config(cfg))
+    except (RecorderError, OSError) as exc:
+        log.error("recorder: cannot record run %s: %s", cfg.run_id, exc)
+        return None
+
+
+def record_until_stop(session, recorder: Recorder, stop: threading.Event, rejects: refusals.RejectCounter) -> None:
+    """Declare the recorder alive and record until the stop message or a write error, then give the other
+    services up to ``STOP_GRACE_S`` to leave."""
+    run = recorder.run
 
     def on_control(key: str, payload: bytes) -> None:
         msg = rejects.decode(key, payload, messages.Control, run)
         if msg is not None and msg.command == "stop":
             stop.set()
 
+    control = bus.subscribe(session, keys.control_key(run), on_control)
+    own_key = keys.alive_key(run, *keys.RECORDER)
+    others = bus.Presence(session, keys.alive_wildcard(run))
+    token = bus.declare_alive(session, own_key)
+    config = bus.fetch_latest(session, keys.config_key(run), timeout=2.0)  # a learner already running
+    if config is not None:
+        recorder.offer(keys.config_key(run), config)
+    log.info("recorder: run %s -> %s", run, recorder.path)
+    while not stop.wait(0.5):
+        if recorder.error is not None:
+            log.error("recorder: %s", recorder.error)
+            break
+    # The learner's last messages (final trace, weights, metrics) follow its stop: it leaves after them.
+    if stop.is_set() and not others.wait_gone(lambda key: key != own_key, STOP_GRACE_S):
+        log.warning("recorder: %s still up %.0f s after the stop; closing the file anyway",
+                    sorted(others.up() - {own_key}), STOP_GRACE_S)
+    others.close()
+    token.undeclare()
+    control.undeclare()
+
+
+def close_recording(recorder: Recorder, rejects: refusals.RejectCounter) -> int:
+    """Close the file and report what was lost; an exit code."""
     try:
-        try:
-            Path(cfg.recorder.log_dir).mkdir(parents=True, exist_ok=True)
-            recorder = Recorder(session, run, path, recorded_config(cfg))
-        except (RecorderError, OSError) as exc:
-            log.error("recorder: cannot record run %s: %s", run, exc)
-            return ExitCode.RECORDING_UNWRITABLE
-        control = bus.subscribe(session, keys.control_key(run), on_control)
-        own_key = keys.alive_key(run, *keys.RECORDER)
-        others = bus.Presence(session, keys.alive_wildcard(run))
-        token = bus.declare_alive(session, own_key)
-        config = bus.fetch_latest(session, keys.config_key(run), timeout=2.0)  # a learner already running
-        if config is not None:
-            recorder.offer(keys.config_key(run), config)
-        log.info("recorder: run %s -> %s", run, path)
-        while not stop.wait(0.5):
-            if recorder.error is not None:
-                log.error("recorder: %s", recorder.error)
-                break
-        # The learner's last messages (final trace, weights, metrics) follow its stop: it leaves after them.
-        if stop.is_set() and not others.wait_gone(lambda key: key != own_key, STOP_GRACE_S):
-            log.warning("recorder: %s still up %.0f s after the stop; closing the file anyway",
-                        sorted(others.up() - {own_key}), STOP_GRACE_S)
-        others.close()
-        token.undeclare()
-        control.undeclare()
-        try:
-            recorder.close()
-        except RecorderError as exc:
-            log.error("recorder: %s (complete chunks are recoverable)", exc)
-            return ExitCode.RECORDING_UNWRITABLE
-        finally:
-            report_losses(recorder, rejects)
-        log.info("recorder: %s closed, %d messages", path, sum(recorder.counts().values()))
-        return ExitCode.OK
+        recorder.close()
+    except RecorderError as exc:
+        log.error("recorder: %s (complete chunks are recoverable)", exc)
+        return ExitCode.RECORDING_UNWRITABLE
     finally:
-        session.close()
+        report_losses(recorder, rejects)
+    log.info("recorder: %s closed, %d messages", recorder.path, sum(recorder.counts().values()))
+    return ExitCode.OK
 
 
 def report_losses(recorder: Recorder, control_rejects: refusals.RejectCounter) -> None:
