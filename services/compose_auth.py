@@ -65,14 +65,10 @@ def password_variable(user: str) -> str:
     return "SPF_" + user.upper().replace("-", "_") + "_PASSWORD"
 
 
-def users(actor_ids: list[str]) -> list[str]:
-    return ["learner", "recorder", *(acl.actor_user(a) for a in actor_ids)]
-
-
 def check_variables(actor_ids: list[str]) -> None:
     """Two users whose variables would be the same (``a-b`` and ``a_b``) cannot both log in: refuse them."""
     seen: dict[str, str] = {}
-    for user in users(actor_ids):
+    for user in acl.users(actor_ids):
         var = password_variable(user)
         if var in seen:
             raise ValueError(f"users {seen[var]!r} and {user!r} would share the variable {var}; rename one")

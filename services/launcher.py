@@ -183,7 +183,7 @@ class Dashboard:
             _, stream, who = keys.parse_key(key)
             if stream == "metrics":
                 values = codec.decode(payload, messages.Metrics, None).values
-                (self.learner.update(values) if who == "learner" else self.actors.setdefault(who, {}).update(values))
+                (self.learner.update(values) if who == keys.LEARNER_SERVICE else self.actors.setdefault(who, {}).update(values))
             elif stream == "episodes":
                 self.episodes[who] = codec.decode(payload, messages.Episode, None).ret
             elif stream == "eval":

@@ -253,8 +253,7 @@ def write_tls_files(folder, actor_ids: list[str], hosts: list[str]) -> str:
     from services.protocol import acl
     from services.protocol import tls as tls_files
 
-    users = ["learner", "recorder", *(acl.actor_user(a) for a in actor_ids)]
-    tls_files.write_tls(folder / "tls", users, hosts)
+    tls_files.write_tls(folder / "tls", acl.users(actor_ids), hosts)
     (folder / "zenoh-router-tls.json5").write_text(tls_files.router_config("tls/0.0.0.0:7447", folder / "tls"))
     return (f"{folder / 'tls'}/ (CA, router for {', '.join(hosts)}, one certificate per identity; keep "
             f"ca-key.pem off the machines) and {folder / 'zenoh-router-tls.json5'}")

@@ -103,7 +103,7 @@ def row_of(key: str, msg: messages.Metrics | messages.Episode | messages.Eval, s
     run, stream, who = keys.parse_key(key)
     if isinstance(msg, messages.Metrics):
         values = {k: float(v) for k, v in msg.values.items() if np.isfinite(v)}
-        step = steps.see(run, values["env_steps"]) if who == "learner" and "env_steps" in values else steps.now(run)
+        step = steps.see(run, values["env_steps"]) if who == keys.LEARNER_SERVICE and "env_steps" in values else steps.now(run)
         return Row(run, str(who), step, wall_s, values)
     if isinstance(msg, messages.Episode):
         return Row(run, f"episodes/{who}", steps.now(run), wall_s,

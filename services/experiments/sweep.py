@@ -126,7 +126,7 @@ class Sweep:
             session = bus.open_session(bus.BusConfig(mode="client", connect=[endpoint], listen=[]))
             try:
                 subs = [bus.subscribe(session, key, board.on_message)
-                        for key in (keys.any_run_key("metrics", "learner"), keys.any_run_key("eval"))]
+                        for key in (keys.any_run_key("metrics", keys.LEARNER_SERVICE), keys.any_run_key("eval"))]
                 self.loop(pending, board, endpoint)
                 for sub in subs:
                     sub.undeclare()

@@ -74,7 +74,7 @@ class SweepBoard:
             progress = self.runs.get(run)
             if progress is None:
                 return
-            if stream == "metrics" and who == "learner":
+            if stream == "metrics" and who == keys.LEARNER_SERVICE:
                 values = codec.decode(payload, messages.Metrics, run).values
                 progress.updates_per_s = float(values.get("updates_per_s", progress.updates_per_s))
                 if values.get("env_steps") is not None:

@@ -13,7 +13,7 @@ class Outbox:
         self.session, self.run = session, run
         self._weights = bus.LatestValue(session, keys.weights_key(run))
         self._config = bus.LatestValue(session, keys.config_key(run))
-        self._metrics = bus.data_publisher(session, keys.metrics_key(run, "learner"))
+        self._metrics = bus.data_publisher(session, keys.metrics_key(run, keys.LEARNER_SERVICE))
         self._eval = bus.data_publisher(session, keys.eval_key(run))
         self._control = bus.data_publisher(session, keys.control_key(run))
         self._trace = bus.data_publisher(session, keys.trace_key(run))
@@ -26,7 +26,7 @@ class Outbox:
         with self._lock:
             stamper = self._stamps.get(stream)
             if stamper is None:
-                stamper = self._stamps[stream] = messages.Stamper(self.run, "learner")
+                stamper = self._stamps[stream] = messages.Stamper(self.run, keys.LEARNER_SERVICE)
         return stamper()
 
     def weights(self, msg: messages.Weights) -> None:

@@ -88,7 +88,7 @@ def eval_by_step(recording: Recording) -> dict[int, float]:
 
 
 def learner_metric_by_step(recording: Recording, metric: str) -> dict[int, float]:
-    topics = [t for t in topics_of_stream(recording, "metrics") if keys.parse_key(t)[2] == "learner"]
+    topics = [t for t in topics_of_stream(recording, "metrics") if keys.parse_key(t)[2] == keys.LEARNER_SERVICE]
     by_step: dict[int, float] = {}
     for _, msg in decoded(recording, iter_messages(recording.path, topics), messages.Metrics):
         if metric in msg.values and "env_steps" in msg.values:

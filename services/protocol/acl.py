@@ -29,6 +29,11 @@ def actor_user(actor_id: str) -> str:
     return keys.actor_service(actor_id)
 
 
+def users(actor_ids: list[str]) -> list[str]:
+    """Every login of a run: the learner, the recorder and one per actor."""
+    return [keys.LEARNER_SERVICE, keys.RECORDER_SERVICE, *(actor_user(a) for a in actor_ids)]
+
+
 def _ingress(rule_id: str, messages: list[str], keys: list[str]) -> dict:
     return {"id": rule_id, "messages": messages, "flows": ["ingress"], "permission": "allow", "key_exprs": keys}
 
@@ -45,7 +50,7 @@ def _identity(name: str, rules: list[dict]) -> tuple[list[dict], dict, dict]:
 def learner_rules() -> list[dict]:
     k = keys.any_run_key
     return [
-        _ingress("put", ["put"], [k("weights"), k("credits", "*"), k("metrics", "learner"), k("eval"), k("control"),
+        _ingress("put", ["put"], [k("weights"), k("credits", "*"), k("metrics", keys.LEARNER_SERVICE), k("eval"), k("control"),
                                   k("trace"), k("config")]),
         _ingress("subscribe", ["declare_subscriber"], [k("transitions", "*"), k("control")]),
         _ingress("answer", ["declare_queryable", "reply"], [k("weights"), k("config")]),
@@ -99,7 +104,7 @@ def access_control(actor_ids: list[str], envs: int = 1) -> dict:
     rules = [{"id": "deliver", "messages": list(ALL_MESSAGES), "flows": ["egress"], "permission": "allow",
               "key_exprs": [f"{keys.KEY_ROOT}/**"]}]
     subjects, policies = [], []
-    identities = [("learner", learner_rules()), ("recorder", recorder_rules())]
+    identities = [(keys.LEARNER_SERVICE, learner_rules()), (keys.RECORDER_SERVICE, recorder_rules())]
     identities += [(actor_user(a), actor_rules(a, envs)) for a in actor_ids]
     for name, own in identities:
         own_rules, subject, policy = _identity(name, own)
@@ -132,5 +137,4 @@ def router_config(actor_ids: list[str], listen: str = "tcp/0.0.0.0:7447",
 
 def credentials(actor_ids: list[str], password: callable = lambda user: secrets.token_urlsafe(18)) -> str:
     """The usrpwd dictionary: ``user:password`` per line for the learner, the recorder and each actor."""
-    users = ["learner", "recorder", *(actor_user(a) for a in actor_ids)]
-    return "".join(f"{user}:{password(user)}\n" for user in users)
+    return "".join(f"{user}:{password(user)}\n" for user in users(actor_ids))

@@ -119,8 +119,10 @@ def alive_key(run: str, role: str, id: str) -> str:
 
 # Who holds a liveliness token, as (role, id): one learner, one recorder and one TensorBoard writer per run;
 # actors as ("actor", <stream id>).
-LEARNER = ("learner", "learner")
-RECORDER = ("recorder", "0")
+LEARNER_SERVICE = "learner"  # the learner as a service: its metrics key, its headers' sender, its login, its log
+RECORDER_SERVICE = "recorder"
+LEARNER = ("learner", LEARNER_SERVICE)
+RECORDER = (RECORDER_SERVICE, "0")
 TENSORBOARD_WRITER = ("tensorboard", "0")
 ACTOR_ROLE = "actor"
 ACTOR_SERVICE_PREFIX = "actor-"
