@@ -15,6 +15,7 @@ import pytest
 from services.actor.credits import NO_GRANT, CreditState
 from services.learner.credits import PROBATION_S, Admission, CreditLedger, CreditPolicy
 from services.protocol import codec, messages
+from spf_core.config import make_config
 
 RUN = "credits"
 BUDGET = 1_000_000  # the run's step budget, well beyond the limits these tests grant up to
@@ -236,6 +237,14 @@ def test_ppo_limit_is_one_rollout_per_epoch():
                           rollout_steps=300)
     assert policy.limit(pretrained=True, env_steps=100, rl_updates=0, epoch_start=100, alive=2) == 400
     assert policy.limit(pretrained=True, env_steps=900, rl_updates=0, epoch_start=900, alive=2) == 1000
+
+
+def test_a_runs_credit_policy_is_read_from_its_config():
+    rc = make_config("Pendulum-v1", "ppo", "raw", "small", overrides={
+        "train": {"total_steps": 5000, "warmup_steps": 7000}, "sac": {"utd": 0.5}, "ppo": {"rollout_steps": 300}})
+    policy = CreditPolicy.for_run(rc, credit_window=40, free_running=True)
+    assert policy == CreditPolicy(total_steps=5000, warmup=5000, algo="ppo", utd=0.5, credit_window=40,
+                                  free_running=True, rollout_steps=300)  # the warm-up never beyond the budget
 
 
 def test_restore_voids_grants_not_received():
