@@ -21,7 +21,9 @@ All actions live in [-1, 1]; envs are rescaled to that box by `envs.make_env`.
 """
 from __future__ import annotations
 
+import functools
 import json
+from contextlib import contextmanager
 
 import numpy as np
 import torch
@@ -133,6 +135,15 @@ def make_policy(cfg: RunConfig, obs_dim: int, act_dim: int) -> Policy:
     return Policy(_obs_norm(cfg, obs_dim), phi_s, actor)
 
 
+def drawing(method):
+    """A method of the agent that draws random numbers: it draws them from the agent's own stream."""
+    @functools.wraps(method)
+    def in_own_rng(self, *args, **kwargs):
+        with self.own_rng():
+            return method(self, *args, **kwargs)
+    return in_own_rng
+
+
 def make_agent(cfg: RunConfig, obs_dim: int, act_dim: int, device: str | torch.device | None = None) -> "Agent":
     """The agent of ``cfg.algo``."""
     kind = {"sac": SacAgent, "ppo": PpoAgent}[cfg.algo]
@@ -147,13 +158,15 @@ class Agent(nn.Module):
         self.cfg = cfg
         self.obs_dim, self.act_dim = obs_dim, act_dim
         self.device = resolve_device(device or cfg.train.device)
-        torch.manual_seed(cfg.train.seed)
         self.rng = np.random.default_rng(cfg.train.seed)
-        self.aux: Auxiliary = make_auxiliary(cfg.aux.kind, obs_dim, act_dim, cfg.aux, cfg.encoder)
-        enc = self.aux.encoder
-        self.rl = self.make_rl()
+        self._rng_depth = 0
+        with self._forked_rng():  # the modules' initial weights come from the run's seed; the caller's RNG is left alone
+            torch.manual_seed(cfg.train.seed)
+            self.aux: Auxiliary = make_auxiliary(cfg.aux.kind, obs_dim, act_dim, cfg.aux, cfg.encoder)
+            self.rl = self.make_rl()
+            self._torch_rng = self._rng_states()
         self.obs_norm = _obs_norm(cfg, obs_dim)
-        phi_s = enc.phi_s if cfg.aux.kind != "raw" else nn.Identity()
+        phi_s = self.aux.encoder.phi_s if cfg.aux.kind != "raw" else nn.Identity()
         self.policy = Policy(self.obs_norm, phi_s, self.rl.actor)
         self.register_buffer("env_steps", torch.zeros((), dtype=torch.int64))
         self.register_buffer("rl_updates", torch.zeros((), dtype=torch.int64))
@@ -166,11 +179,41 @@ class Agent(nn.Module):
     def make_rl(self) -> nn.Module:
         raise NotImplementedError
 
+    # ---- the agent's own random stream ----------------------------------------------------
+    def _forked_rng(self):
+        return torch.random.fork_rng(devices=[self.device] if self.device.type == "cuda" else [])
+
+    def _rng_states(self) -> dict[str, torch.Tensor]:
+        states = {"torch": torch.get_rng_state()}
+        if self.device.type == "cuda":
+            states["cuda"] = torch.cuda.get_rng_state(self.device)
+        return states
+
+    @contextmanager
+    def own_rng(self):
+        """Run with torch's RNG holding the agent's stream (seeded by the run; continued by every draw of
+        acting and updating; checkpointed), and give the caller's RNG back untouched afterwards.
+        Re-entrant: an update inside an update draws on from where the outer one is."""
+        if self._rng_depth:
+            yield
+            return
+        with self._forked_rng():
+            torch.set_rng_state(self._torch_rng["torch"])
+            if "cuda" in self._torch_rng:
+                torch.cuda.set_rng_state(self._torch_rng["cuda"], self.device)
+            self._rng_depth += 1
+            try:
+                yield
+            finally:
+                self._rng_depth -= 1
+                self._torch_rng = self._rng_states()
+
     def compile_losses(self) -> None:
         if self.aux.trains:
             self.aux.loss = self.runtime.compile(self.aux.loss, "aux loss")
 
     # ---- acting -------------------------------------------------------------------------
+    @drawing
     def act(self, obs: np.ndarray, deterministic: bool = False) -> tuple[np.ndarray, np.ndarray]:
         return self.policy.act(obs, deterministic)
 
@@ -209,6 +252,7 @@ class Agent(nn.Module):
         self.policy.train(was_training)
         return a.clamp(-1.0, 1.0)
 
+    @drawing
     def aux_step(self, buffer: ReplayBuffer, recent: int | None = None, pretraining: bool = False) -> dict[str, float]:
         """One auxiliary update on a fresh minibatch (no-op for raw states).
 
@@ -221,6 +265,7 @@ class Agent(nn.Module):
         with self.runtime.autocast():
             return self.aux.update(batch, self.next_action, pretraining)
 
+    @drawing
     def pretrain(self, buffer: ReplayBuffer, updates: int) -> dict[str, float]:
         """Encoder pre-training on the warm-up data; target networks do not move (authors' schedule)."""
         metrics: dict[str, float] = {}
@@ -237,9 +282,7 @@ class Agent(nn.Module):
 
     def state_dict_full(self) -> dict:
         """Networks, targets, optimisers, normalisation statistics, RNG and counters."""
-        rng = {"torch": torch.get_rng_state(), "numpy": json.dumps(self.rng.bit_generator.state)}
-        if self.device.type == "cuda":
-            rng["cuda"] = torch.cuda.get_rng_state(self.device)
+        rng = {**self._torch_rng, "numpy": json.dumps(self.rng.bit_generator.state)}
         return {"modules": self.state_dict(), "optimizers": {k: o.state_dict() for k, o in self.optimizers().items()},
                 "rng": rng, "config": self.cfg.model_dump_json(), "obs_dim": self.obs_dim, "act_dim": self.act_dim}
 
@@ -250,9 +293,9 @@ class Agent(nn.Module):
         self.load_state_dict(state["modules"])
         for name, opt in self.optimizers().items():
             opt.load_state_dict(state["optimizers"][name])
-        torch.set_rng_state(state["rng"]["torch"])
+        self._torch_rng = {"torch": state["rng"]["torch"]}
         if "cuda" in state["rng"] and self.device.type == "cuda":
-            torch.cuda.set_rng_state(state["rng"]["cuda"], self.device)
+            self._torch_rng["cuda"] = state["rng"]["cuda"]
         self.rng.bit_generator.state = json.loads(state["rng"]["numpy"])
 
 
@@ -268,6 +311,7 @@ class SacAgent(Agent):
         self.rl.critic_loss = self.runtime.compile(self.rl.critic_loss, "SAC critic loss")
         self.rl.actor_loss = self.runtime.compile(self.rl.actor_loss, "SAC actor loss")
 
+    @drawing
     def sac_step(self, buffer: ReplayBuffer) -> dict[str, float]:
         """The paper's per-env-step SAC update: aux on one minibatch, SAC on a separately sampled one."""
         metrics = self.aux_step(buffer)
@@ -284,6 +328,7 @@ class PpoAgent(Agent):
     def make_rl(self) -> PPO:
         return PPO(self.aux.encoder.state_dim, self.act_dim, self.cfg.ppo)
 
+    @drawing
     def ppo_update(self, segments: list[dict[str, np.ndarray]]) -> dict[str, float]:
         """PPO epochs on a complete rollout: a list of time-ordered segments (one per actor chunk).
 

@@ -6,6 +6,7 @@ import torch
 from spf_core.agent import Agent, make_agent
 from spf_core.auxiliary import FourierSequence
 from spf_core.buffers import ReplayBuffer
+from spf_core.checkpoint import state_hash
 from spf_core.config import ABLATIONS, AUX_KINDS, make_config
 from spf_core.envs import EnvRunner, env_dims, uniform_policy
 from spf_core.loop import LocalTrainer
@@ -127,3 +128,28 @@ def test_stan_predicts_n_future_states(n, hopper_buffer):
     agent = make_agent(cfg, *env_dims("Hopper-v5"), device="cpu")
     assert agent.aux.head[-1].out_features == n * env_dims("Hopper-v5")[0]
     assert np.isfinite(agent.aux_step(hopper_buffer)["aux_loss"])
+
+
+@pytest.mark.quick
+def test_an_agent_draws_from_its_own_stream_and_leaves_the_callers_alone():
+    """No global seeding: building, acting and updating leave torch's RNG as the caller had it, and two
+    agents of one seed do the same updates whatever the caller draws between them (the stream is checkpointed
+    with the agent, so a resumed or reproduced run draws the same numbers)."""
+    cfg, buffer = small(kind="spf", env="Pendulum-v1"), filled_buffer("Pendulum-v1", 300)
+    torch.manual_seed(123)
+    before = torch.get_rng_state()
+    first = make_agent(cfg, 3, 1)
+    first.act(np.zeros(3, np.float32))
+    first.sac_step(buffer)
+    assert torch.equal(torch.get_rng_state(), before)
+    second = make_agent(cfg, 3, 1)
+    second.act(np.zeros(3, np.float32))
+    torch.rand(1000)  # the caller's own draws
+    second.sac_step(buffer)
+    assert state_hash(first) == state_hash(second)
+    with first.own_rng():  # an update inside an update draws on, it does not start the stream again
+        outer = torch.rand(3)
+        with first.own_rng():
+            inner = torch.rand(3)
+    with second.own_rng():
+        assert torch.equal(torch.cat([outer, inner]), torch.rand(6))

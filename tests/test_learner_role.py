@@ -63,7 +63,7 @@ def drive(learner: Learner, world: FakeWorld, actors: list[HonestActor], max_loo
     for loop in range(max_loops):
         if learner.done:
             return loop
-        learner.step(world.clock())
+        learner.step()
         for actor in actors:
             actor.act()
         world.clock.t += 0.01
@@ -85,7 +85,7 @@ def test_three_actors_take_exactly_the_budget_between_them(tmp_path):
     assert all(a.sent >= 60 for a in actors), [a.sent for a in actors]  # equal splits, not first come
     assert [learner.ledger.actors[a.id].received for a in actors] == [a.sent for a in actors]
     world.clock.t += 1.1
-    learner.step(world.clock())
+    learner.step()
     assert world.out.metrics_sent[-1]["actors_alive"] == 3 and world.out.metrics_sent[-1]["env_steps"] == 300
 
 
@@ -94,10 +94,10 @@ def test_a_dead_actors_unused_credit_goes_to_the_living(tmp_path):
     learner, world = begin(tmp_path, steps=200, learner={"lease_s": 1e6}, **SAC)
     dying, living = HonestActor(world, learner, "dying"), HonestActor(world, learner, "living")
     dying.join(), living.join()
-    learner.step(world.clock())
+    learner.step()
     held = world.out.grants["dying"].granted
     dying.send(8)
-    learner.step(world.clock())
+    learner.step()
     dying.leave()
     assert held > 8, "the dying actor should hold unused credit when it goes"
     assert drive(learner, world, [living]) < 3000, "the living actor never got the dead one's credit"
@@ -125,16 +125,16 @@ def test_a_batch_beyond_its_credit_is_refused_counted_and_the_next_one_taken(tmp
     learner, world = begin(tmp_path, **SAC)
     actor = HonestActor(world, learner, "greedy")
     actor.join()
-    learner.step(world.clock())
+    learner.step()
     granted = world.out.grants["greedy"].granted
     actor.send(granted + 1)
     world.clock.t += 1.1  # a metrics message is due
-    learner.step(world.clock())
+    learner.step()
     assert learner.env_steps == 0 and len(learner.buffer) == 0
     assert learner.ledger.over_credit == 1 and world.out.metrics_sent[-1]["over_credit"] == 1
     actor.seq, actor.sent = 0, 0  # a refused batch does not move the expected seq
     actor.send(granted)
-    learner.step(world.clock())
+    learner.step()
     assert learner.env_steps == granted == len(learner.buffer)
 
 

@@ -11,7 +11,6 @@ import threading
 from typing import Callable
 
 import numpy as np
-import torch
 
 from spf_core.agent import Policy, make_policy
 from spf_core.analysis import evaluate_policy
@@ -57,8 +56,7 @@ class Evaluator:
     def start(self, source: Policy, version: int, publish: Publish) -> None:
         """Evaluate a copy of ``source`` (weights ``version``) for the oldest queued point, in a thread."""
         at = self._queue.pop(0)
-        with torch.random.fork_rng(devices=[]):  # building modules draws from the RNG training uses
-            policy = make_policy(self.rc, self.obs_dim, self.act_dim)
+        policy = make_policy(self.rc, self.obs_dim, self.act_dim)  # (its init draws nothing the agent trains with)
         policy.load_state_dict(source.state_dict())
         self._thread = threading.Thread(target=self._run, args=(policy, version, at, publish), daemon=True,
                                         name="evaluator")

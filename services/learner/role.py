@@ -152,7 +152,7 @@ class Learner:
         """Begin, step until the budget is spent or a stop comes, finish."""
         self.begin(ports)
         while not self.stop.is_set() and not self.done:
-            self.step(ports.clock())
+            self.step()
         self.finish()
         return 0
 
@@ -169,22 +169,24 @@ class Learner:
         log.info("learner: run %s, %s-%s on %s, %d env steps", self.run_id, self.rc.algo, self.rc.aux.kind,
                  self.rc.train.env_id, self.rc.train.total_steps)
 
-    def step(self, now: float) -> None:
-        """One pass of the loop: ingest, train, publish what is due, grant credits, wait if idle."""
-        inbox = self.ports.inbox
-        self.intake.apply_alive_events(now)
+    def step(self) -> None:
+        """One pass of the loop: ingest, train, publish what is due, grant credits, wait if idle. Each part
+        reads the clock port when it runs: an update can take seconds, and a lease restarted or a grant given
+        after it must be timed after it."""
+        inbox, clock = self.ports.inbox, self.ports.clock
+        self.intake.apply_alive_events(clock())
         for key, payload in inbox.drain(256):
-            self.ingest(key, payload, now)
-        worked = self.train_and_publish(now)
-        self.grant_and_send(now)
+            self.ingest(key, payload, clock())
+        worked = self.train_and_publish()
+        self.grant_and_send(clock())
         self.maybe_evaluate()
-        self.maybe_send_metrics(now)
+        self.maybe_send_metrics(clock())
         if not worked:
             item = inbox.get(timeout=0.02)
             if item is not None:
-                self.ingest(*item, now)
+                self.ingest(*item, clock())
 
-    def train_and_publish(self, now: float) -> bool:
+    def train_and_publish(self) -> bool:
         """Train what is due, then publish the trace, the weights and a checkpoint when they are due."""
         was_pretrained, updates_before = self.schedule.pretrained, int(self.agent.rl_updates)
         worked = self.train()
@@ -193,7 +195,7 @@ class Learner:
         updates, marks = int(self.agent.rl_updates), self.marks
         if (self.schedule.pretrained and not was_pretrained) or (self.rc.algo == "ppo" and updates > updates_before) or \
                 updates - marks.updates_at_weights >= self.cfg.learner.weights_every:
-            self.publish_policy(now)
+            self.publish_policy(self.ports.clock())
             marks.updates_at_weights = updates
         if updates - marks.updates_at_ckpt >= self.cfg.learner.checkpoint_every:
             self.checkpoint()
