@@ -14,6 +14,7 @@ another process or, with `--listen tcp/0.0.0.0:PORT`, another machine.
 """
 from __future__ import annotations
 
+import enum
 import json
 import os
 import re
@@ -71,9 +72,25 @@ RESTART_BACKOFF_S = 1.0  # doubled per restart of the same service, at most REST
 RESTART_BACKOFF_MAX_S = 30.0
 
 
+class Role(enum.Enum):
+    """What a supervised process is: it decides restarts, the stop order and what a death means."""
+
+    ROUTER = "router"
+    RECORDER = "recorder"
+    TENSORBOARD = "tensorboard"
+    LEARNER = "learner"
+    ACTOR = "actor"
+
+    @property
+    def restarts(self) -> bool:
+        """Actors and the recorder come back after a crash (a new file for the recorder); the rest do not."""
+        return self in (Role.ACTOR, Role.RECORDER)
+
+
 @dataclass
 class Service:
     name: str
+    role: Role
     proc: subprocess.Popen
     log_path: Path
     args: list[str] = field(default_factory=list)
@@ -109,10 +126,12 @@ def format_duration(seconds: float | None) -> str:
         f"{seconds // 60}m{seconds % 60:02d}s" if seconds >= 60 else f"{seconds}s")
 
 
-def start(name: str, args: list[str], log_dir: Path) -> Service:
-    """Start one service, its output appended to ``<log_dir>/<name>.log``."""
+def start(role: Role, args: list[str], log_dir: Path, name: str | None = None) -> Service:
+    """Start one service (named after its role unless ``name`` says otherwise), its output appended to
+    ``<log_dir>/<name>.log``."""
+    name = name or role.value
     log_path = log_dir / f"{name}.log"
-    return Service(name, start_child(name, args, log_path), log_path, args)
+    return Service(name, role, start_child(name, args, log_path), log_path, args)
 
 
 def supervise(s: Service, now: float, log_dir: Path) -> str | None:
@@ -129,7 +148,7 @@ def supervise(s: Service, now: float, log_dir: Path) -> str | None:
         s.restart_at = now + min(RESTART_BACKOFF_S * 2 ** s.restarts, RESTART_BACKOFF_MAX_S)
         return f"{s.name} died ({s.proc.returncode}); restarting in {s.restart_at - now:.0f} s"
     if now >= s.restart_at:
-        s.proc = start(s.name, s.args, log_dir).proc
+        s.proc = start(s.role, s.args, log_dir, name=s.name).proc
         s.restarts += 1
         s.restart_at = None
         return f"{s.name} restarted ({s.restarts} of at most {MAX_RESTARTS})"
@@ -284,7 +303,7 @@ class Topology:
         logs.mkdir(parents=True, exist_ok=True)
         config = str(self.write_config())
         if self.shared_router is None:
-            router = start("router", ["router", "--listen", self.listen], logs)
+            router = start(Role.ROUTER, ["router", "--listen", self.listen], logs)
             self.services.append(router)
             if not wait_port(self.port, 30):
                 self.console.print(f"[red]router did not start; see {router.log_path}")
@@ -324,20 +343,21 @@ class Topology:
         """The recorder (and the TensorBoard writer), each waited for so that nothing of the run goes unrecorded,
         then the learner and the actors; returns the learner, or None when a subscriber did not come up."""
         run = self.cfg.run_id
-        self.services.append(start("recorder", ["recorder", "--config", config], logs))
+        self.services.append(start(Role.RECORDER, ["recorder", "--config", config], logs))
         if not self.wait_alive(up, keys.alive_key(run, *keys.RECORDER), 60):
             self.console.print("[red]recorder did not come up; see its log")
             return None
         if self.tensorboard:
-            self.services.append(start("tensorboard", ["tensorboard-writer", "--config", config, "--out",
+            self.services.append(start(Role.TENSORBOARD, ["tensorboard-writer", "--config", config, "--out",
                                                        str(Path(self.tensorboard) / run)], logs))
             if not self.wait_alive(up, keys.alive_key(run, *keys.TENSORBOARD_WRITER), 60):
                 self.console.print("[red]the TensorBoard writer did not come up; see its log")
                 return None
-        learner = start("learner", ["learner", "--config", config], logs)
+        learner = start(Role.LEARNER, ["learner", "--config", config], logs)
         self.services.append(learner)
         for i in range(self.n_actors):
-            self.services.append(start(keys.actor_service(str(i)), ["actor", "--config", config, "--id", str(i)], logs))
+            self.services.append(start(Role.ACTOR, ["actor", "--config", config, "--id", str(i)], logs,
+                                       name=keys.actor_service(str(i))))
         return learner
 
     def supervise_until_done(self, learner: Service, logs: Path) -> bool:
@@ -362,15 +382,15 @@ class Topology:
 
     def restart_crashed(self, live: Live, logs: Path) -> None:
         for s in self.services:  # crashed actors and the recorder come back, up to a limit
-            if keys.actor_of_service(s.name) is not None or s.name == "recorder":
+            if s.role.restarts:
                 event = supervise(s, time.monotonic(), logs)
                 if event:
                     live.console.print(event)
 
     def cannot_go_on(self) -> bool:
         """With no actor able to come back, or no router, training cannot go on: everything stops."""
-        actors = [s for s in self.services if keys.actor_of_service(s.name) is not None]
-        router_down = any(s.name == "router" and s.proc.poll() is not None for s in self.services)
+        actors = [s for s in self.services if s.role is Role.ACTOR]
+        router_down = any(s.role is Role.ROUTER and s.proc.poll() is not None for s in self.services)
         return router_down or all(s.dead for s in actors)
 
     def wait_alive(self, up: set[str], key: str, timeout: float) -> bool:
@@ -386,13 +406,13 @@ class Topology:
     def on_interrupt(self) -> None:
         self.interrupted = True
         for s in self.services:
-            if s.name == "learner" and s.proc.poll() is None:
+            if s.role is Role.LEARNER and s.proc.poll() is None:
                 s.proc.send_signal(signal.SIGINT)  # the learner checkpoints and tells everyone to stop
 
     def shutdown(self, failed: bool) -> int:
         """Learner, actors and recorder exit on the learner's stop message; the router goes last."""
-        router = [s for s in self.services if s.name == "router"]
-        others = [s for s in self.services if s.name != "router"]
+        router = [s for s in self.services if s.role is Role.ROUTER]
+        others = [s for s in self.services if s.role is not Role.ROUTER]
         died = [s for s in self.services if s.proc.poll() not in (None, 0)]  # failed by themselves, not stopped by us
         # A shared router that is gone (a sweep that died) carries no stop message: stop the others directly.
         if failed or (self.shared_router is not None and not endpoint_reachable(self.shared_router)):
@@ -415,7 +435,8 @@ class Topology:
         self.console.print(f"restarts: {sum(restarted.values())} {restarted or ''}".rstrip()
                            + (f"; exits of the processes that died: {exits}" if exits else "")
                            + (f"; dead: {dead}" if dead else ""), markup=False, highlight=False)
-        if self.budget_reached and "learner" not in bad and "router" not in bad:
+        vital = {s.name for s in self.services if s.role in (Role.LEARNER, Role.ROUTER)}
+        if self.budget_reached and not vital & bad.keys():
             if bad:
                 self.console.print(f"step budget reached; services that exited non-zero at the end: {bad}",
                                    markup=False)
