@@ -11,6 +11,7 @@ from services.actor.ports import ActorPorts
 from services.actor.role import Actor, Wait
 from services.protocol import codec, keys, messages
 from services.settings import ServiceConfig
+from spf_core.agent import policy_tensors
 from tests.fake_ports import FakeActorOutbox, FakeClock
 
 RUN = "actor-role"
@@ -29,8 +30,7 @@ class FakeLearner:
         self.actor.on_credits(keys.credits_key(RUN, stream), codec.encode(msg))
 
     def weights(self, version: int, scale: float = 1.0, shapes_of=None) -> None:
-        state = (shapes_of or self.actor.policy).state_dict()
-        tensors = {k: v.numpy() * scale for k, v in state.items() if v.is_floating_point()}
+        tensors = {k: v.numpy() * scale for k, v in policy_tensors(shapes_of or self.actor.policy).items()}
         cfg = self.actor.run_cfg
         msg = messages.Weights(self.stamp(), version=version, updates=0, env_steps=0, obs_dim=self.actor.obs_dim,
                            act_dim=self.actor.act_dim, algo=cfg.algo, aux=cfg.aux.kind, tensors=tensors)

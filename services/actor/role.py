@@ -289,10 +289,10 @@ class Actor:
             lane.credits.sent(batch.n)
 
     def send_metrics(self, final: bool = False) -> None:
-        msg = self.metrics.due(self.ports.clock(), self.env_steps, self.sent_steps, self.version, self.rejects.total,
-                               final)
-        if msg is not None:
-            self.ports.out.metrics(msg)
+        now = self.ports.clock()
+        if final or self.metrics.due(now):  # the counts are summed over the lanes only when a message goes
+            self.ports.out.metrics(self.metrics.message(now, self.env_steps, self.sent_steps, self.version,
+                                                        self.rejects.total))
 
     def finish(self) -> None:
         self.send_metrics(final=True)  # its own count of what it sent, for the recording
@@ -351,10 +351,10 @@ class ActorMetrics:
         self.stamp = stamp
         self.t_last, self.steps_at_last = now, 0
 
-    def due(self, now: float, env_steps: int, sent_steps: int, version: int, rejected: int,
-            final: bool = False) -> messages.Metrics | None:
-        if now - self.t_last < 1.0 and not final:
-            return None
+    def due(self, now: float) -> bool:
+        return now - self.t_last >= 1.0
+
+    def message(self, now: float, env_steps: int, sent_steps: int, version: int, rejected: int) -> messages.Metrics:
         rate = (env_steps - self.steps_at_last) / max(now - self.t_last, 1e-6)
         self.t_last, self.steps_at_last = now, env_steps
         return messages.Metrics(self.stamp(), values={"env_steps": env_steps, "sent_steps": sent_steps,
