@@ -158,9 +158,20 @@ def compute_gae(rew: torch.Tensor, value: torch.Tensor, next_value: torch.Tensor
     not_term = 1.0 - terminated.float()
     not_cut = 1.0 - cut.float()
     delta = rew + gamma * not_term * next_value - value
-    adv = torch.zeros_like(rew)
-    running = torch.zeros((), dtype=rew.dtype, device=rew.device)
-    for t in range(len(rew) - 1, -1, -1):
-        running = delta[t] + gamma * lam * not_cut[t] * running
-        adv[t] = running
+    adv = reverse_discounted_sum(delta, gamma * lam * not_cut)
     return adv, adv + value
+
+
+def reverse_discounted_sum(x: torch.Tensor, decay: torch.Tensor) -> torch.Tensor:
+    """y[t] = x[t] + decay[t] * y[t+1] (y past the end 0), in x's dtype.
+
+    The recursion runs over numpy scalars of that dtype: the same roundings as torch ops on each row
+    (so the same bits), at well under a microsecond a row where a torch op per row costs several.
+    """
+    xs, ds = x.detach().cpu().numpy(), decay.detach().to(x.dtype).cpu().numpy()
+    out = np.empty_like(xs)
+    running = xs.dtype.type(0)
+    for t in range(len(xs) - 1, -1, -1):
+        running = xs[t] + ds[t] * running
+        out[t] = running
+    return torch.from_numpy(out).to(x.device)

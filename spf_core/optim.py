@@ -42,3 +42,55 @@ def step(opt: torch.optim.Optimizer, loss: torch.Tensor, max_grad_norm: float | 
             return math.nan
     opt.step()
     return value
+
+
+class FlatAdam:
+    """Adam, with gradient norm clipping, over parameters kept in one flat tensor.
+
+    PPO takes 620 minibatch steps a rollout on networks of a few thousand weights, where torch.optim's
+    work per parameter tensor (13 of them: zeroing, one norm each for the clip, the fused step's
+    bookkeeping) cost more than the arithmetic. Here the parameters are views of one tensor and their
+    gradients views of another, so zeroing, the clip and Adam are one op each. Adam's arithmetic is the
+    same, element by element; the clip's norm is one reduction, so it rounds differently from a norm of
+    per-tensor norms. Build it after the parameters are on their device (a later `.to()` would replace
+    them with tensors that are no longer views; `step` refuses then).
+    """
+
+    def __init__(self, params: Iterable[torch.nn.Parameter], lr: float, **kwargs):
+        self.params = list(params)
+        self.flat = nn.Parameter(torch.cat([p.detach().reshape(-1) for p in self.params]))
+        self.flat.grad = torch.zeros_like(self.flat)
+        offset = 0
+        for p in self.params:
+            n = p.numel()
+            p.data = self.flat.data[offset:offset + n].view_as(p)
+            p.grad = self.flat.grad[offset:offset + n].view_as(p)
+            offset += n
+        self.opt = adam([self.flat], lr=lr, **kwargs)
+
+    @property
+    def state(self) -> dict:
+        return self.opt.state
+
+    def state_dict(self) -> dict:
+        return self.opt.state_dict()
+
+    def load_state_dict(self, state: dict) -> None:
+        self.opt.load_state_dict(state)
+
+    def step(self, loss: torch.Tensor, max_grad_norm: float | None = None) -> float:
+        """As `step` above: the loss, or NaN when a non-finite loss or clipped norm skipped the update."""
+        if self.params[0].data_ptr() != self.flat.data_ptr():
+            raise RuntimeError("FlatAdam's parameters were moved off its flat tensor (.to() after it was built)")
+        value = float(loss.detach())
+        if not math.isfinite(value):
+            return math.nan
+        self.flat.grad.zero_()
+        loss.backward()
+        if max_grad_norm is not None:
+            norm = torch.linalg.vector_norm(self.flat.grad)
+            if not math.isfinite(float(norm)):
+                return math.nan  # the next step zeroes the gradients before its backward
+            self.flat.grad.mul_((max_grad_norm / (norm + 1e-6)).clamp(max=1.0))
+        self.opt.step()
+        return value

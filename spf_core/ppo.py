@@ -6,14 +6,19 @@ update, so z_s is computed once per rollout (RL gradients never reach it).
 """
 from __future__ import annotations
 
+import math
+from functools import cached_property
+
 import numpy as np
 import torch
 from torch import nn
 
 from .buffers import compute_gae
 from .config import PPOConfig
-from .optim import adam, step
+from .optim import FlatAdam
 from .sac import mlp
+
+LOG_SQRT_2PI = 0.5 * math.log(2 * math.pi)
 
 
 class GaussianActor(nn.Module):
@@ -34,6 +39,18 @@ class GaussianActor(nn.Module):
         a = dist.mean if deterministic else dist.sample()
         return a, dist.log_prob(a).sum(-1)
 
+    def log_prob(self, z_s: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        """log pi(act|z_s) summed over the action's dimensions: Normal.log_prob's maths in a third of its ops."""
+        z = (act - self.mean(z_s).float()) * (-self.log_std).exp()
+        return -0.5 * z.square().sum(-1) - (self.log_std.sum() + LOG_SQRT_2PI * act.shape[-1])
+
+    def entropy(self) -> torch.Tensor:
+        """The policy's entropy, the same at every state (its std does not depend on z_s)."""
+        return self.log_std.sum() + (0.5 + LOG_SQRT_2PI) * self.log_std.numel()
+
+
+STATS = ("loss", "policy_loss", "value_loss", "entropy", "clip_frac", "approx_kl")
+
 
 class PPO(nn.Module):
     """`update(rollout)` runs the PPO epochs on one complete rollout of feature tensors."""
@@ -43,8 +60,11 @@ class PPO(nn.Module):
         self.cfg = cfg
         self.actor = GaussianActor(z_s_dim, act_dim, cfg.hidden)
         self.critic = mlp(z_s_dim, cfg.hidden, 1, act=nn.Tanh)
-        self.params = list(self.actor.parameters()) + list(self.critic.parameters())  # walked once, not per minibatch
-        self.opt = adam(self.params, lr=cfg.lr, eps=1e-5)
+
+    @cached_property
+    def opt(self) -> FlatAdam:
+        """Built on first use, once the agent has put the networks on their device (FlatAdam's views)."""
+        return FlatAdam([*self.actor.parameters(), *self.critic.parameters()], lr=self.cfg.lr, eps=1e-5)
 
     def value(self, z_s: torch.Tensor) -> torch.Tensor:
         return self.critic(z_s).squeeze(-1).float()
@@ -58,34 +78,34 @@ class PPO(nn.Module):
     def update(self, z_s: torch.Tensor, act: torch.Tensor, logp_old: torch.Tensor, adv: torch.Tensor,
                ret: torch.Tensor, rng: np.random.Generator) -> dict[str, float]:
         n, mb = len(adv), min(self.cfg.minibatch, len(adv))
-        stats = {"loss": 0.0, "policy_loss": 0.0, "value_loss": 0.0, "entropy": 0.0, "clip_frac": 0.0, "approx_kl": 0.0}
-        steps = 0
+        # One table of the rollout, so a minibatch is one gather, its columns views of it.
+        table = torch.cat([z_s.float(), act, logp_old[:, None], adv[:, None], ret[:, None]], 1)
+        widths = [z_s.shape[1], act.shape[1], 1, 1, 1]
+        sums, steps = torch.zeros(len(STATS), device=z_s.device), 0
         for _ in range(self.cfg.epochs):
             perm = torch.from_numpy(rng.permutation(n)).to(z_s.device)
             for start in range(0, n - mb + 1, mb):
-                idx = perm[start:start + mb]
-                for key, value in self.minibatch_step(z_s[idx], act[idx], logp_old[idx], adv[idx], ret[idx]).items():
-                    stats[key] += value
+                z, a, lp, ad, rt = table[perm[start:start + mb]].split(widths, 1)
+                sums += self.minibatch_step(z, a, lp.squeeze(1), ad.squeeze(1), rt.squeeze(1))
                 steps += 1
-        return {k: v / max(steps, 1) for k, v in stats.items()}
+        return dict(zip(STATS, (sums / max(steps, 1)).tolist()))
 
-    def minibatch_step(self, z_s, act, logp_old, adv, ret) -> dict[str, float]:
+    def minibatch_step(self, z_s, act, logp_old, adv, ret) -> torch.Tensor:
+        """One clipped-PPO gradient step; its statistics as a tensor in `STATS` order (summed without a read
+        per minibatch)."""
         adv = (adv - adv.mean()) / (adv.std() + 1e-8)
-        dist = self.actor.distribution(z_s)
-        logp = dist.log_prob(act).sum(-1)
-        log_ratio = logp - logp_old
+        log_ratio = self.actor.log_prob(z_s, act) - logp_old
         ratio = log_ratio.exp()
         clip = self.cfg.clip
         policy_loss = torch.max(-adv * ratio, -adv * ratio.clamp(1 - clip, 1 + clip)).mean()
-        value_loss = 0.5 * ((self.value(z_s) - ret) ** 2).mean()
-        entropy = dist.entropy().sum(-1).mean()
+        value_loss = 0.5 * (self.value(z_s) - ret).square().mean()
+        entropy = self.actor.entropy()
         loss = policy_loss + self.cfg.vf_coef * value_loss - self.cfg.ent_coef * entropy
-        total = step(self.opt, loss, self.cfg.max_grad_norm, self.params)  # NaN: skipped as non-finite
+        total = self.opt.step(loss, self.cfg.max_grad_norm)  # NaN: skipped as non-finite
         with torch.no_grad():
             kl = ((ratio - 1) - log_ratio).mean()
             clip_frac = ((ratio - 1).abs() > clip).float().mean()
-        return {"loss": total, "policy_loss": policy_loss.item(), "value_loss": value_loss.item(),
-                "entropy": entropy.item(), "clip_frac": float(clip_frac), "approx_kl": float(kl)}
+            return torch.stack([loss.new_tensor(total), policy_loss, value_loss, entropy, clip_frac, kl]).float()
 
     def optimizers(self) -> dict[str, torch.optim.Optimizer]:
         return {"ppo": self.opt}

@@ -55,4 +55,20 @@ def test_gae_matches_hand_computation_with_truncation_bootstrap():
     torch.testing.assert_close(ret, adv + v)
 
 
+
+def test_gae_gives_the_bits_of_a_torch_op_per_row():
+    """The recursion moved from one torch op per row to numpy scalars (PPO's rollout: 4,000 rows); the
+    float32 roundings are the same, so rollouts recorded before give the same advantages."""
+    g = torch.Generator().manual_seed(0)
+    rew, v, v_next = (torch.randn(500, generator=g) for _ in range(3))
+    term, cut = torch.rand(500, generator=g) < 0.01, torch.rand(500, generator=g) < 0.03
+    cut |= term
+    adv, _ = compute_gae(rew, v, v_next, term, cut, gamma=0.99, lam=0.95)
+    delta = rew + 0.99 * (1.0 - term.float()) * v_next - v
+    not_cut, expected, running = 1.0 - cut.float(), torch.zeros(500), torch.zeros(())
+    for t in range(499, -1, -1):
+        running = delta[t] + 0.99 * 0.95 * not_cut[t] * running
+        expected[t] = running
+    assert torch.equal(adv, expected)
+
 pytestmark = pytest.mark.quick  # sub-second unit tests: bash scripts/test.sh -m quick

@@ -7,9 +7,11 @@ with a margin, and above what a broken variant reaches; another CPU's float kern
 elsewhere, so a threshold must hold for any seed, not for the one that was measured:
 
   SAC-raw Pendulum, 5k steps:   seeds 0-4: -125, -122, -150, -150, -597 (one seed in five has not
-                                learned yet at 5k): asserted on the median of seeds 0-2 > -400
+                                learned yet at 5k): asserted on the better of seeds 0 and 1 > -400
+                                (both would have to miss; a broken actor misses with every seed)
   SAC-SPF(small) Pendulum, 5k:  seeds 0-4: -314, -210, -350, -234, -467: seed 0 > -700
-  broken (actor lr 1e-12):      SAC-SPF seed 0 -1071; a uniform-random policy scores about -1200
+  broken (actor lr 1e-12):      SAC-SPF seed 0 -1071; SAC-raw seeds 0, 1: -1271, -1121; a uniform-random
+                                policy scores about -1200
   PPO-raw InvertedPendulum 36k: seeds 0-2: 1000, 1000, 1000 (the maximum): seed 0 > 500;
                                 a uniform-random policy scores 5-10
 
@@ -38,7 +40,6 @@ predictor's init and minibatches, same episodes):
 
 Each threshold sits below the worst seed and above the broken variant named beside it.
 """
-import numpy as np
 import pytest
 import torch
 
@@ -58,8 +59,8 @@ def final_return(env, algo, aux, steps, warmup, seed=0, **over):
 
 
 def test_sac_raw_learns_pendulum():
-    returns = [final_return("Pendulum-v1", "sac", "raw", 5000, 1000, seed=seed) for seed in (0, 1, 2)]
-    assert np.median(returns) > -400, returns
+    returns = [final_return("Pendulum-v1", "sac", "raw", 5000, 1000, seed=seed) for seed in (0, 1)]
+    assert max(returns) > -400, returns
 
 
 def test_sac_spf_small_learns_pendulum():

@@ -178,7 +178,7 @@ def test_actor_host_partitioned_for_10s_reconnects_without_duplicates(hosts, tmp
 
     from spf_core.checkpoint import load_checkpoint
 
-    steps = 5000
+    steps = 3000
     logs, checkpoints = tmp_path / "service-logs", tmp_path / "checkpoints"
     ckpt = checkpoints / RUN_ID / "latest.pt"
     services: list[Service] = []

@@ -17,9 +17,11 @@ from tests.test_core_updates import filled_buffer
 from tests.test_fourier import random_walk
 
 
-def small(precision="fp32", compile=False, kind="spf", **train):
+def small(precision="fp32", compile=False, kind="spf", layers=None, **train):
+    """The small preset on Hopper; `layers` shrinks the encoder (a compile's cost grows with its kernels)."""
+    encoder = {} if layers is None else {"encoder": {"layers": layers}}
     return make_config("Hopper-v5", "sac", kind, "small",
-                       overrides={"train": {"precision": precision, "compile": compile, **train}})
+                       overrides={"train": {"precision": precision, "compile": compile, **train}, **encoder})
 
 
 @pytest.fixture(scope="module")
@@ -131,7 +133,9 @@ def test_compiled_bf16_updates_train_and_stay_deterministic(hopper_buffer):
     """torch.compile (inductor) of the aux and SAC losses in bf16: finite, close to eager, same bits twice.
 
     The second agent reuses the first one's compiled code only through inductor's on-disk cache, as a
-    `spf reproduce` process would.
+    `spf reproduce` process would. One encoder layer, not the preset's two: the same code paths, and a
+    cold compile of about a third less (2-core AMD EPYC, 2026-12-18: 139 s instead of 218 s on a loaded
+    machine).
     """
     code = """
 import sys, torch
@@ -141,7 +145,7 @@ from tests.test_precision import small
 from tests.test_core_updates import filled_buffer
 buf = filled_buffer("Hopper-v5", 600)
 torch.set_num_threads(1)
-agent = make_agent(small("bf16", compile=True), 11, 3)
+agent = make_agent(small("bf16", compile=True, layers=1), 11, 3)
 agent.pretrain(buf, 2)
 m = [agent.sac_step(buf) for _ in range(3)][-1]
 assert agent.runtime.compiling and all(v == v for v in m.values()), m
@@ -154,7 +158,7 @@ print(state_hash(agent), m["aux_loss"], m["critic_loss"])
         assert r.returncode == 0, r.stderr[-3000:]
     first, second = (r.stdout.split() for r in runs)
     assert first[0] == second[0]  # identical weights from two processes
-    eager = make_agent(small("bf16"), 11, 3)
+    eager = make_agent(small("bf16", layers=1), 11, 3)
     eager.pretrain(hopper_buffer, 2)
     m = [eager.sac_step(hopper_buffer) for _ in range(3)][-1]
     assert float(first[1]) == pytest.approx(m["aux_loss"], rel=0.1, abs=0.05)

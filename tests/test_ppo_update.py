@@ -1,0 +1,101 @@
+"""PPO's minibatch step against the textbook one: torch.distributions, torch.optim over every parameter
+tensor, clip_grad_norm_. The fast step (one gathered table, hand-written Gaussian log-prob, FlatAdam)
+must give the same losses, gradients and weights to float tolerance."""
+import copy
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from spf_core.config import PPOConfig
+from spf_core.optim import FlatAdam
+from spf_core.ppo import PPO
+
+pytestmark = pytest.mark.quick
+
+
+def rollout(n=256, obs=11, act=3, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return (torch.randn(n, obs, generator=g), torch.rand(n, act, generator=g) * 2 - 1,
+            torch.randn(n, generator=g) - 3, torch.randn(n, generator=g), torch.randn(n, generator=g))
+
+
+def textbook_step(ppo: PPO, opt: torch.optim.Optimizer, z_s, act, logp_old, adv, ret) -> float:
+    cfg = ppo.cfg
+    adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+    dist = torch.distributions.Normal(ppo.actor.mean(z_s), ppo.actor.log_std.exp())
+    ratio = (dist.log_prob(act).sum(-1) - logp_old).exp()
+    policy_loss = torch.max(-adv * ratio, -adv * ratio.clamp(1 - cfg.clip, 1 + cfg.clip)).mean()
+    value_loss = 0.5 * ((ppo.critic(z_s).squeeze(-1) - ret) ** 2).mean()
+    loss = policy_loss + cfg.vf_coef * value_loss - cfg.ent_coef * dist.entropy().sum(-1).mean()
+    opt.zero_grad()
+    loss.backward()
+    nn.utils.clip_grad_norm_(opt.param_groups[0]["params"], cfg.max_grad_norm)
+    opt.step()
+    return float(loss.detach())
+
+
+@pytest.mark.parametrize("max_grad_norm", [0.05, 1000.0])  # every step clipped; none
+def test_the_fast_minibatch_step_matches_the_textbook_one_over_many_steps(max_grad_norm):
+    cfg = PPOConfig(ent_coef=0.01, max_grad_norm=max_grad_norm)
+    fast = PPO(11, 3, cfg)
+    with torch.no_grad():
+        fast.actor.log_std.fill_(-0.3)  # a std other than 1, so the log-prob's scaling is exercised
+    slow = copy.deepcopy(fast)
+    slow_opt = torch.optim.Adam([*slow.actor.parameters(), *slow.critic.parameters()], lr=cfg.lr, eps=1e-5)
+    z, a, lp, adv, ret = rollout()
+    for i in range(40):
+        rows = slice(64 * (i % 4), 64 * (i % 4 + 1))
+        stats = fast.minibatch_step(z[rows], a[rows], lp[rows], adv[rows], ret[rows])
+        expected = textbook_step(slow, slow_opt, z[rows], a[rows], lp[rows], adv[rows], ret[rows])
+        assert float(stats[0]) == pytest.approx(expected, rel=1e-5, abs=1e-6), i
+    for mine, theirs in zip(fast.state_dict().values(), slow.state_dict().values()):
+        torch.testing.assert_close(mine, theirs, rtol=1e-4, atol=1e-6)
+    assert not torch.equal(fast.actor.log_std, torch.full((3,), -0.3))  # the steps did move the weights
+
+
+def test_the_gaussian_log_prob_and_entropy_are_normals():
+    ppo = PPO(11, 3, PPOConfig())
+    with torch.no_grad():
+        ppo.actor.log_std.copy_(torch.tensor([-1.0, 0.2, 0.7]))
+    z, a, *_ = rollout()
+    dist = ppo.actor.distribution(z)
+    torch.testing.assert_close(ppo.actor.log_prob(z, a), dist.log_prob(a).sum(-1))
+    torch.testing.assert_close(ppo.actor.entropy().expand(len(z)), dist.entropy().sum(-1))
+
+
+def test_flat_adam_keeps_the_parameters_views_of_one_tensor_and_refuses_a_move():
+    net = nn.Sequential(nn.Linear(4, 5), nn.Tanh(), nn.Linear(5, 1))
+    opt = FlatAdam(net.parameters(), lr=0.1)
+    loss = net(torch.randn(8, 4)).square().mean()
+    before = net[0].weight.detach().clone()
+    assert opt.step(loss, max_grad_norm=1.0) == pytest.approx(float(loss.detach()))
+    assert not torch.equal(net[0].weight, before) and net[0].weight.data_ptr() == opt.flat.data_ptr()
+    for p in net.parameters():  # what Module.to(other device) does: new tensors in place of the views
+        p.data = p.data.clone()
+    with pytest.raises(RuntimeError, match="moved off its flat tensor"):
+        opt.step(net(torch.randn(8, 4)).mean())
+
+
+def test_a_non_finite_loss_or_gradient_norm_skips_the_flat_step():
+    net = nn.Linear(4, 1)
+    opt = FlatAdam(net.parameters(), lr=0.1)
+    with torch.no_grad():
+        net.weight.fill_(1e-3), net.bias.zero_()
+    before = [p.detach().clone() for p in net.parameters()]
+    assert np.isnan(opt.step(net(torch.full((2, 4), float("nan"))).mean(), max_grad_norm=1.0))
+    finite_loss_infinite_norm = net.weight.sum() * 3e38  # 1.2e36; each gradient 3e38, their norm overflows
+    assert np.isnan(opt.step(finite_loss_infinite_norm, max_grad_norm=1.0))
+    assert all(torch.equal(p, b) for p, b in zip(net.parameters(), before))
+    assert not opt.state  # no Adam step was taken, so no moments either
+
+
+def test_an_update_on_a_rollout_reports_its_statistics_by_name():
+    ppo = PPO(11, 3, PPOConfig(epochs=2, minibatch=64))
+    stats = ppo.update(*rollout(), rng=np.random.default_rng(0))
+    assert set(stats) == {"loss", "policy_loss", "value_loss", "entropy", "clip_frac", "approx_kl"}
+    assert all(np.isfinite(v) for v in stats.values())
+    # log_std starts at 0 and moves by at most lr a step: the mean entropy of 8 steps is the start's, nearly
+    assert stats["entropy"] == pytest.approx(3 * (0.5 + 0.9189385), abs=0.01)
+    assert 0.0 <= stats["clip_frac"] <= 1.0 and stats["approx_kl"] >= 0.0 and stats["value_loss"] > 0.0
