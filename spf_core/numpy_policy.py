@@ -23,11 +23,10 @@ from torch import nn
 
 from .agent import Policy, RunningMeanStd
 from .encoders import DenseLayer, MLPBlock
-from .ppo import GaussianActor
+from .ppo import LOG_SQRT_2PI, GaussianActor
 from .sac import LOG_STD_MAX, LOG_STD_MIN, SquashedGaussianActor
 
 Layer = Callable[[np.ndarray], np.ndarray]
-HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
 
 
 def _array(t: torch.Tensor) -> np.ndarray:
@@ -137,12 +136,12 @@ class NumpyPolicy:
         log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (np.tanh(log_std) + 1)
         eps = self.noise(mean.shape)
         u = mean + np.exp(log_std) * eps
-        logp = (-0.5 * eps ** 2 - log_std - HALF_LOG_2PI).sum(-1)
+        logp = (-0.5 * eps ** 2 - log_std - LOG_SQRT_2PI).sum(-1)
         logp -= (2 * (math.log(2) - u - np.logaddexp(0.0, -2 * u))).sum(-1)
         return np.tanh(u), logp.astype(np.float32)
 
     def _gaussian(self, mean: np.ndarray, deterministic: bool) -> tuple[np.ndarray, np.ndarray]:
         eps = np.zeros_like(mean) if deterministic else self.noise(mean.shape)
         a = mean + np.exp(self.log_std) * eps
-        logp = (-0.5 * eps ** 2 - self.log_std - HALF_LOG_2PI).sum(-1)
+        logp = (-0.5 * eps ** 2 - self.log_std - LOG_SQRT_2PI).sum(-1)
         return a.astype(np.float32), logp.astype(np.float32)
