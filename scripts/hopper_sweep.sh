@@ -6,16 +6,20 @@
 #                                           continue from their checkpoints), in the background
 #   bash scripts/hopper_sweep.sh status     where each run stands
 #
+# Five of the twelve runs finished in a first sweep folder that was later lost with the machine it was on
+# (their curves, all that the report needs of them, are in docs/results/hopper/curves/). The seven others
+# run here as two sweeps side by side, one run at a time each (2 runs at a time in all), each on its own
+# router: hopper-0.2m-seed1 (OFE, SPF, SPF+mse of seed 1) and hopper-0.2m-seed2 (all four of seed 2).
+#
 # It runs from a pinned copy of the code: a clone of PIN in the user's data folder with a .venv of its
 # own, so work on main goes on beside it; the sweep refuses to resume with other code. A clone rather
 # than a `git worktree`: a worktree's .git points into this checkout's .git, and a re-cloned checkout
 # would leave it pointing nowhere (git, and so the sweep's code check, would then fail).
-# Every child runs at nice 19. Its output goes to <sweep folder>/sweep.log.
+# Every child runs at nice 19. Each sweep's output goes to <its folder>/sweep.log.
 set -euo pipefail
 PIN="${SPF_HOPPER_PIN:-e0a9c0bd070e6e6bf797b01f3d47c118833c7318}"  # the code every run of the sweep runs (docs/results.md)
 DATA="${XDG_DATA_HOME:-$HOME/.local/share}/spf"
 CODE="$DATA/code/hopper-0.2m-${PIN:0:12}"
-NAME=hopper-0.2m
 REPO="$(cd "$(dirname "$0")/.." && pwd)"
 if [ ! -d "$CODE" ]; then
     mkdir -p "$CODE"
@@ -27,11 +31,21 @@ if [ ! -x "$CODE/.venv/bin/spf" ]; then
     (cd "$CODE" && bash scripts/setup.sh)
 fi
 cd "$CODE"
+declare -A AUXES=([hopper-0.2m-seed1]=ofe,spf,spf+mse [hopper-0.2m-seed2]=raw,ofe,spf,spf+mse)
 if [ "${1:-}" = status ]; then
-    exec .venv/bin/spf sweep status "$NAME"
+    for name in hopper-0.2m-seed1 hopper-0.2m-seed2; do
+        .venv/bin/spf sweep status "$name"
+    done
+    exit 0
 fi
-mkdir -p "$DATA/sweeps/$NAME"
-nohup nice -n 19 .venv/bin/spf sweep --name "$NAME" --env Hopper-v5 --algo sac --aux raw,ofe,spf,spf+mse \
-    --seeds 0-2 --steps 200000 --preset cpu --actors 2 --parallel 2 --nice 19 --set train.eval_episodes=10 \
-    >> "$DATA/sweeps/$NAME/sweep.log" 2>&1 &
-echo "spf sweep $NAME running in the background (pid $!) from $CODE; log $DATA/sweeps/$NAME/sweep.log"
+for name in hopper-0.2m-seed1 hopper-0.2m-seed2; do
+    if pgrep -f "spf sweep --name $name " >/dev/null; then
+        echo "spf sweep $name is already running"
+        continue
+    fi
+    mkdir -p "$DATA/sweeps/$name"
+    nohup nice -n 19 .venv/bin/spf sweep --name "$name" --env Hopper-v5 --algo sac --aux "${AUXES[$name]}" \
+        --seeds "${name##*seed}" --steps 200000 --preset cpu --actors 2 --parallel 1 --nice 19 \
+        --set train.eval_episodes=10 >> "$DATA/sweeps/$name/sweep.log" 2>&1 &
+    echo "spf sweep $name running in the background (pid $!) from $CODE; log $DATA/sweeps/$name/sweep.log"
+done

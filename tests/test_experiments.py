@@ -485,6 +485,74 @@ def test_a_run_starts_from_the_recipe_file_the_sweep_validated(tmp_path):
     assert (resolved.aux.kind, resolved.train.seed, resolved.train.total_steps, resolved.sac.utd) == ("ofe", 3, 5000, 0.5)
 
 
+@pytest.mark.slow
+def test_a_report_gathers_a_sweep_and_an_earlier_report_whose_recordings_are_gone(sweep, tmp_path):
+    """A run whose recordings were lost counts through the earlier report's runs.csv and curve; a run that has
+    recordings is taken from them, even when an earlier report has it too."""
+    out = tmp_path / "sweep"
+    shutil.copytree(sweep["out"], out, ignore=shutil.ignore_patterns("tensorboard"))
+    first = spf_process("sweep", "report", out, "-o", tmp_path / "first")
+    assert first.returncode == 0, first.stderr
+    with open(tmp_path / "first" / "runs.csv") as f:
+        before = {row["run"]: row for row in csv.DictReader(f)}
+    shutil.rmtree(out / RAW)  # the machine that held SAC-raw's recordings is gone
+    with open(tmp_path / "first" / "curves" / f"{OFE}.csv", "a") as f:
+        f.write("99999,0,-1.0,-1.0,-1.0,1\n")  # the report's copy of OFE is not what its recordings say
+    gathered = spf_process("sweep", "report", tmp_path / "first", out, "-o", tmp_path / "both")
+    assert gathered.returncode == 0, gathered.stderr
+    with open(tmp_path / "both" / "runs.csv") as f:
+        runs = {row["run"]: row for row in csv.DictReader(f)}
+    assert set(runs) == {RAW, OFE}
+    assert runs[RAW]["final_return"] == before[RAW]["final_return"] and runs[RAW]["files"] == ""
+    assert runs[RAW]["wall_s"] == before[RAW]["wall_s"] and runs[RAW]["finished"] == "yes"
+    assert runs[OFE]["final_return"] == before[OFE]["final_return"] and runs[OFE]["files"] == "2"
+    with open(tmp_path / "both" / "results.csv") as f:
+        assert {row["variant"] for row in csv.DictReader(f)} == {"SAC-RAW", "SAC-OFE"}
+    assert "an earlier report in `first` (1 runs whose recordings are gone)" in gathered.stdout
+    twice = spf_process("sweep", "report", tmp_path / "first", tmp_path / "both", "-o", tmp_path / "x")
+    assert twice.returncode != 0 and f"run {OFE} is in both" in twice.stderr, twice.stderr
+
+
+def test_a_report_made_from_an_earlier_report_alone_scores_each_run_from_its_curve(tmp_path):
+    """runs.csv and curves/<run>.csv are a report's whole record of a run: a later report reads them back, scores
+    every run again from its curve (the mean of its last 3 evaluations) and leaves an unfinished run out."""
+    from services.experiments.sweep_report import write_report
+
+    finals = {("raw", 0): [1.0, 2.0, 3.0, 9.0], ("raw", 1): [0.0, 4.0, 5.0, 6.0], ("ofe", 0): [1.0, 1.0, 1.0, 1.0]}
+    rows = ["run,env,variant,seed,final_env_steps,final_return,wall_s,files,code,finished"]
+    (tmp_path / "curves").mkdir()
+    for (aux, seed), returns in [*finals.items(), (("ofe", 1), [7.0])]:
+        run = run_id_for("Hopper-v5", "sac", aux, seed)
+        done = "no" if (aux, seed) == ("ofe", 1) else "yes"
+        rows.append(f"{run},Hopper-v5,SAC-{aux.upper()},{seed},,,{'60.0' if seed == 0 else ''},,e0a9c0bd070e,{done}")
+        (tmp_path / "curves" / f"{run}.csv").write_text(
+            "env_steps,policy_version,mean_return,min_return,max_return,episodes\n"
+            + "".join(f"{10_000 * (i + 1)},{i},{r},{r},{r},10\n" for i, r in enumerate(returns)))
+    (tmp_path / "runs.csv").write_text("\n".join(rows) + "\n")
+    report = write_report(tmp_path, tmp_path / "out")
+    by_variant = {s.variant: s for s in report.summaries}
+    assert by_variant["SAC-RAW"].finals == [pytest.approx(14 / 3), 5.0] and by_variant["SAC-RAW"].runs == 2
+    assert by_variant["SAC-OFE"].finals == [1.0]  # seed 1 is unfinished: not a variant result
+    with open(tmp_path / "out" / "runs.csv") as f:
+        written = {row["run"]: row for row in csv.DictReader(f)}
+    raw1 = written[run_id_for("Hopper-v5", "sac", "raw", 1)]
+    assert (raw1["final_return"], raw1["wall_s"], raw1["code"]) == ("5.000", "", "e0a9c0bd070e")
+    assert written[run_id_for("Hopper-v5", "sac", "ofe", 1)]["finished"] == "no"
+    assert (tmp_path / "out" / "curves.png").stat().st_size > 10_000
+
+
+def test_a_report_folder_without_a_column_it_needs_is_refused_naming_the_file(tmp_path):
+    from services.experiments.sweep_report import write_report
+
+    (tmp_path / "runs.csv").write_text("run,env,variant,seed\nHopper-v5-sac-raw-s0,Hopper-v5,SAC-RAW,0\n")
+    with pytest.raises(ValueError, match=r"runs\.csv lacks the column\(s\) final_env_steps, final_return"):
+        write_report(tmp_path, tmp_path / "out")
+    (tmp_path / "runs.csv").write_text("run,env,variant,seed,final_env_steps,final_return,wall_s,files,code,finished\n"
+                                       "Hopper-v5-sac-raw-s0,Hopper-v5,SAC-RAW,zero,200000,1.0,,,,yes\n")
+    with pytest.raises(ValueError, match="line 2 \\(run 'Hopper-v5-sac-raw-s0'\\): cannot read .*sac-raw-s0.csv"):
+        write_report(tmp_path, tmp_path / "out")
+
+
 def test_a_step_evaluated_before_a_kill_and_after_the_resume_counts_once_the_later_one():
     from services.experiments.sweep_report import EvalPoint, merge_evals
 

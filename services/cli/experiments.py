@@ -1,7 +1,7 @@
 """The experiment commands of the `spf` CLI: sweep, export, video, and the live TensorBoard writer.
 
     spf sweep --env Hopper-v5 --algo sac --aux raw,ofe,spf --seeds 0-2 --steps 200000 --parallel 2 --out runs/hopper
-    spf sweep report runs/hopper [-o docs/results]
+    spf sweep report runs/hopper [more folders] [-o docs/results]
     spf export tensorboard RUN.mcap... -o tb/              spf export csv RUN.mcap... -o csv/
     spf video --checkpoint latest.pt -o hopper.mp4          spf video RUN.mcap --version latest -o hopper.mp4
     spf tensorboard-writer --config service.json -o DIR          (what `spf up --tensorboard DIR` starts)
@@ -126,18 +126,20 @@ def sweep_status(sweep: str = typer.Argument(..., help="A sweep's name or folder
 
 
 @sweep_app.command("report")
-def sweep_report(folder: Path = typer.Argument(..., help="A sweep's --out folder (or a folder of recordings)."),
-                 dest: Optional[Path] = typer.Option(None, "--out", "-o", help="Where to write (default: the folder).")) -> None:
-    """results.md + results.csv (per variant), runs.csv, curves/<run>.csv and curves.png, from the recordings alone."""
-    require_inputs(folder)
-    _report(folder, dest)
+def sweep_report(folders: list[Path] = typer.Argument(..., help="Sweeps' --out folders, folders of recordings, or "
+                                                                  "folders of earlier reports (runs.csv + curves/)."),
+                 dest: Optional[Path] = typer.Option(None, "--out", "-o", help="Where to write (default: the first folder).")) -> None:
+    """results.md + results.csv (per variant), runs.csv, curves/<run>.csv and curves.png, from the recordings
+    (and, for runs whose recordings are gone, from what an earlier report wrote of them)."""
+    require_inputs(folders)
+    _report(folders, dest)
 
 
-def _report(folder: Path, dest: Optional[Path]) -> None:
+def _report(folders: Path | list[Path], dest: Optional[Path]) -> None:
     from services.experiments.sweep_report import write_report
 
     try:
-        report = write_report(folder, dest)
+        report = write_report(folders, dest)
     except ValueError as error:
         raise fail(str(error), code=ExitCode.FAILED) from None
     typer.echo(report.markdown.read_text())

@@ -1,6 +1,11 @@
 """`spf sweep report`: results.md, the per-variant and per-run tables and the learning curves of a sweep,
 made from its recordings alone (``<out>/*/*.mcap``, read through ``services.recording.reader``).
 
+A report can gather several sources: sweeps' folders, folders of recordings, and the folders of earlier
+reports (their runs.csv and curves/<run>.csv), so that runs whose recordings are gone (a lost disk, a sweep
+split over machines) still count through what their report kept. A run found in recordings and in a report
+is taken from the recordings; a run in two sources of the same kind is refused.
+
 A run's score is the mean of its last FINAL_EVALS evaluations; a variant's is over its seeds' scores, with
 rliable's confidence intervals and probabilities of improvement over BASELINES when it is installed. In a
 sweep's folder only runs that finished count for the variants; the others are listed as in progress.
@@ -19,7 +24,7 @@ from services.experiments import stats
 from services.experiments.code_identity import run_codes
 from services.experiments.sweep_plan import DONE_MARKER, SPEC_FILE
 from services.launcher import format_duration
-from services.offline.curves import variant_label
+from services.offline.curves import RunCurve, VariantCurve, aggregate_seeds, variant_label
 from services.protocol import messages
 from services.recording import reader
 
@@ -45,7 +50,7 @@ class RunResult:
     seed: int
     files: list[Path]
     evals: list[EvalPoint]
-    wall_s: float
+    wall_s: float | None  # None: unknown (a run read back from a report that did not have it)
     codes: list[str] = field(default_factory=list)  # the code of each attempt (sweep runs); two or more: mixed
     finished: bool = True  # False: a sweep run without its done marker (still running or to be resumed)
 
@@ -57,6 +62,12 @@ class RunResult:
     def final_return(self) -> float | None:
         """The run's score: the mean of its last FINAL_EVALS evaluations' mean returns (fewer if it has fewer)."""
         return float(np.mean([p.mean_return for p in self.evals[-FINAL_EVALS:]])) if self.evals else None
+
+
+RUNS_CSV, CURVES = "runs.csv", "curves"  # what a report writes, and what a later report reads back
+RUN_COLUMNS = ["run", "env", "variant", "seed", "final_env_steps", "final_return", "wall_s", "files", "code",
+               "finished"]
+CURVE_COLUMNS = ["env_steps", "policy_version", "mean_return", "min_return", "max_return", "episodes"]
 
 
 def sweep_recordings(folder: Path) -> list[Path]:
@@ -97,6 +108,65 @@ def collect_results(paths: Iterable[Path]) -> list[RunResult]:
     return results
 
 
+def results_of(folder: Path) -> list[RunResult]:
+    """The runs of one source: its recordings when it has any, else the runs.csv of an earlier report."""
+    paths = sweep_recordings(folder)
+    if paths:
+        results = collect_results(paths)
+        mark_finished(folder, results)
+        return results
+    if (folder / RUNS_CSV).exists():
+        return report_results(folder)
+    raise reader.RecordingError(f"no recordings under {folder} (expected <run>/<run>-<time>.mcap) and no "
+                                f"{RUNS_CSV} of an earlier report")
+
+
+def report_results(folder: Path) -> list[RunResult]:
+    """The runs an earlier report wrote down: a row of runs.csv each, its evaluations from curves/<run>.csv."""
+    table = folder / RUNS_CSV
+    rows = read_csv(table, RUN_COLUMNS)
+    results = []
+    for line, row in enumerate(rows, start=2):
+        try:
+            curve = folder / CURVES / f"{row['run']}.csv"
+            evals = [EvalPoint(int(c["env_steps"]), int(c["policy_version"]), float(c["mean_return"]),
+                               float(c["min_return"]), float(c["max_return"]), int(c["episodes"]))
+                     for c in read_csv(curve, CURVE_COLUMNS)]
+            results.append(RunResult(row["run"], row["env"], row["variant"], int(row["seed"]), [],
+                                     evals, float(row["wall_s"]) if row["wall_s"] else None, row["code"].split(),
+                                     row["finished"] == "yes"))
+        except ValueError as exc:
+            raise ValueError(f"{table}, line {line} (run {row['run']!r}): {exc}") from exc
+    return results
+
+
+def read_csv(path: Path, columns: list[str]) -> list[dict[str, str]]:
+    """The rows of a report's CSV, refused with the file named when it is missing or lacks a column."""
+    try:
+        with open(path, newline="") as f:
+            table = csv.DictReader(f)
+            missing = [c for c in columns if c not in (table.fieldnames or [])]
+            if missing:
+                raise ValueError(f"{path} lacks the column(s) {', '.join(missing)}")
+            return list(table)
+    except OSError as exc:
+        raise ValueError(f"cannot read {path}: {exc.strerror}") from None
+
+
+def gather_results(sources: Iterable[Path]) -> list[RunResult]:
+    """Every run of every source, by run id; recordings win over a report, and two recordings or two reports
+    of one run are refused (which one holds the truth is for the user to say)."""
+    taken: dict[str, tuple[RunResult, Path]] = {}
+    for folder in sources:
+        for result in results_of(folder):
+            earlier = taken.get(result.run)
+            if earlier is None or (earlier[0].files == [] and result.files):
+                taken[result.run] = (result, folder)
+            elif bool(earlier[0].files) == bool(result.files):
+                raise ValueError(f"run {result.run} is in both {earlier[1]} and {folder}: name one of them")
+    return [taken[run][0] for run in sorted(taken)]
+
+
 @dataclass
 class VariantSummary:
     env_id: str
@@ -106,7 +176,7 @@ class VariantSummary:
     mean: float
     low: float
     high: float
-    wall_s: list[float]
+    wall_s: list[float | None]
     finals: list[float] = field(default_factory=list)
     stats: object | None = None  # stats.VariantStats when rliable is installed
 
@@ -151,23 +221,20 @@ class Report:
     results: list[RunResult]
 
 
-def write_report(folder: str | Path, dest: str | Path | None = None) -> Report:
-    """results.md, results.csv (per variant), runs.csv (per run), curves/<run>.csv, curves.png in ``dest``."""
-    folder = Path(folder)
-    dest = Path(dest) if dest is not None else folder
-    paths = sweep_recordings(folder)
-    if not paths:
-        raise reader.RecordingError(f"no recordings under {folder} (expected <run>/<run>-<time>.mcap)")
-    results = collect_results(paths)
-    mark_finished(folder, results)
+def write_report(sources: str | Path | Iterable[str | Path], dest: str | Path | None = None) -> Report:
+    """results.md, results.csv (per variant), runs.csv (per run), curves/<run>.csv, curves.png in ``dest``
+    (default: the first source), from one source or several (see the module's docstring)."""
+    folders = [Path(sources)] if isinstance(sources, (str, Path)) else [Path(s) for s in sources]
+    dest = Path(dest) if dest is not None else folders[0]
+    results = gather_results(folders)
     summaries = summarise(results)
     dest.mkdir(parents=True, exist_ok=True)
-    curve_files = [write_curve(dest / "curves" / f"{r.run}.csv", r) for r in results]
+    curve_files = [write_curve(dest / CURVES / f"{r.run}.csv", r) for r in results]
     variants_csv = write_variants_csv(dest / "results.csv", summaries)
-    runs_csv = write_runs_csv(dest / "runs.csv", results)
-    figure, better = draw_figures(paths, summaries, dest)
+    runs_csv = write_runs_csv(dest / RUNS_CSV, results)
+    figure, better = draw_figures(results, summaries, dest)
     markdown = dest / "results.md"
-    markdown.write_text(results_markdown(folder, summaries, results, figure, dest, better))
+    markdown.write_text(results_markdown(folders, summaries, results, figure, dest, better))
     return Report(markdown, variants_csv, runs_csv, figure, curve_files, summaries, results)
 
 
@@ -190,7 +257,7 @@ def write_csv(path: Path, header: list[str], rows: Iterable[list]) -> Path:
 
 def write_curve(path: Path, result: RunResult) -> Path:
     """``curves/<run>.csv``: every evaluation of one run, by env step (what curves.png draws, as numbers)."""
-    return write_csv(path, ["env_steps", "policy_version", "mean_return", "min_return", "max_return", "episodes"],
+    return write_csv(path, CURVE_COLUMNS,
                      ([p.env_steps, p.policy_version, f"{p.mean_return:.3f}", f"{p.min_return:.3f}",
                        f"{p.max_return:.3f}", p.episodes] for p in result.evals))
 
@@ -206,42 +273,72 @@ def variant_row(s: VariantSummary) -> list:
     ci = ([f"{x:.3f}" for x in (s.stats.mean.low, s.stats.mean.high, s.stats.iqm.point, s.stats.iqm.low,
                                 s.stats.iqm.high)] if s.stats is not None else [""] * 5)
     return [s.env_id, s.variant, s.runs, s.final_step, f"{s.mean:.3f}", f"{s.low:.3f}", f"{s.high:.3f}",
-            f"{np.mean(s.wall_s):.1f}", *ci]
+            mean_known(s.wall_s), *ci]
+
+
+def mean_known(values: list[float | None]) -> str:
+    known = [v for v in values if v is not None]
+    return f"{np.mean(known):.1f}" if known else ""
 
 
 def write_runs_csv(path: Path, results: list[RunResult]) -> Path:
-    """``runs.csv``: a row per run, finished or not (a run with no evaluation yet has empty finals)."""
-    return write_csv(path, ["run", "env", "variant", "seed", "final_env_steps", "final_return", "wall_s", "files"],
+    """``runs.csv``: a row per run, finished or not (a run with no evaluation yet has empty finals); blank
+    files for a run read back from an earlier report, blank wall_s where it is unknown."""
+    return write_csv(path, RUN_COLUMNS,
                      ([r.run, r.env_id, r.variant, r.seed, r.final.env_steps if r.final else "",
-                       f"{r.final_return:.3f}" if r.final else "", f"{r.wall_s:.1f}", len(r.files)] for r in results))
+                       f"{r.final_return:.3f}" if r.final else "", "" if r.wall_s is None else f"{r.wall_s:.1f}",
+                       len(r.files) or "", " ".join(r.codes), "yes" if r.finished else "no"] for r in results))
 
 
-def draw_figures(paths: list[Path], summaries: list[VariantSummary], dest: Path) -> tuple[Path | None, dict]:
-    """curves.png once a variant has a final return, improvement.png when rliable gives P(X > Y); the curves'
-    path (None: not drawn) and those probabilities, for results.md."""
+def draw_figures(results: list[RunResult], summaries: list[VariantSummary], dest: Path) -> tuple[Path | None, dict]:
+    """curves.png (the finished runs, as the variant table) once a variant has a final return, improvement.png
+    when rliable gives P(X > Y); the curves' path (None: not drawn) and those probabilities, for results.md."""
     from services.offline import plots
 
     figure = None
     if summaries:
         figure = dest / "curves.png"
-        plots.plot_curves(paths, figure, "variant")
+        plots.save_figure(plots.curves_figure(variant_curves(results)), figure)
     better = improvements(summaries)
     if better:
         plots.plot_improvements(better, dest / "improvement.png")
     return figure, better
 
 
-def results_markdown(folder: Path, summaries: list[VariantSummary], results: list[RunResult], figure: Path | None,
+def variant_curves(results: list[RunResult]) -> list[VariantCurve]:
+    """Per (task, variant) the finished runs' evaluation curves, seeds averaged on a common step grid."""
+    groups: dict[tuple[str, str], list[RunCurve]] = {}
+    for r in results:
+        if r.finished and r.evals:
+            curve = RunCurve(Path(r.run), r.variant, r.env_id, np.array([p.env_steps for p in r.evals]),
+                             np.array([p.mean_return for p in r.evals]))
+            groups.setdefault((r.env_id, r.variant), []).append(curve)
+    return [aggregate_seeds(runs) for _, runs in sorted(groups.items())]
+
+
+def describe_sources(folders: list[Path], results: list[RunResult]) -> str:
+    """``the recordings in `a` and `b``` / ``..., and an earlier report in `c```: where the runs came from."""
+    recorded = [f"`{f.resolve().name}`" for f in folders if sweep_recordings(f)]
+    reports = [f"`{f.resolve().name}`" for f in folders if not sweep_recordings(f)]
+    from_reports = sum(1 for r in results if not r.files)
+    parts = [f"the recordings in {', '.join(recorded)}"] if recorded else []
+    if reports:
+        parts.append(f"the runs.csv and curves of an earlier report in {', '.join(reports)} ({from_reports} runs whose "
+                     "recordings are gone)")
+    return " and ".join(parts)
+
+
+def results_markdown(folders: list[Path], summaries: list[VariantSummary], results: list[RunResult], figure: Path | None,
                      dest: Path, better: dict | None = None) -> str:
     with_stats = all(s.stats is not None for s in summaries)
-    lines = [f"Generated by `spf sweep report` from the recordings of {len(results)} runs in `{folder.resolve().name}`. "
+    lines = [f"Generated by `spf sweep report` from {len(results)} runs: {describe_sources(folders, results)}. "
              f"Final return of a run: the mean of its last {FINAL_EVALS} deterministic-policy evaluations by the "
              "learner (each the mean over its episodes); per variant the mean and min-max over seeds"
              + ("; mean and interquartile mean (IQM) with 95% stratified-bootstrap confidence intervals (rliable, "
                 f"{stats.BOOTSTRAP_REPS} resamples): with a handful of seeds these intervals are wide, and two "
                 "variants whose intervals overlap are not told apart" if with_stats else
                 "; `pip install -e \".[stats]\"` adds rliable's confidence intervals and probabilities of improvement")
-             + ". Wall time: the time each run's recordings span.", ""]
+             + ". Wall time: the time each run's recordings span (`-`: not known).", ""]
     head = "| env | variant | seeds | final env steps | final return mean | min | max |"
     rule = "|---|---|---|---|---|---|---|"
     if with_stats:
@@ -265,7 +362,7 @@ def results_markdown(folder: Path, summaries: list[VariantSummary], results: lis
         code = "-" if not r.codes else (r.codes[0] if len(r.codes) == 1 else "mixed: " + ", ".join(r.codes))
         code += "" if r.finished else " (in progress: not in the variant table)"
         lines.append(f"| {r.run} | {r.variant} | {r.seed} | {f'{final.env_steps:,}' if final else '-'} | "
-                     f"{f'{r.final_return:.1f}' if final else '-'} | {format_duration(r.wall_s)} | {len(r.files)} | "
+                     f"{f'{r.final_return:.1f}' if final else '-'} | {format_duration(r.wall_s)} | {len(r.files) or '-'} | "
                      f"{code} |")
     if figure is not None:
         lines += ["", f"![learning curves]({os.path.relpath(figure, dest)})"]
