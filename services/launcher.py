@@ -367,7 +367,10 @@ class Topology:
         with Live(self.dashboard.table(total, self.services), console=self.console, refresh_per_second=2,
                   auto_refresh=self.console.is_terminal) as live:
             while learner.proc.poll() is None:
-                time.sleep(0.5)
+                try:
+                    learner.proc.wait(timeout=0.5)  # the learner's exit ends the wait at once, not at the next tick
+                except subprocess.TimeoutExpired:
+                    pass
                 self.dashboard.record_rate()
                 if not self.console.is_terminal and time.monotonic() - plain_at >= PLAIN_PROGRESS_EVERY_S:
                     plain_at = time.monotonic()  # a log file gets a line now and then, not a redrawn table

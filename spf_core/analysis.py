@@ -23,6 +23,7 @@ from .checkpoint import load_checkpoint, restore
 from .config import RunConfig
 from .envs import EnvRunner, clip_action, evaluate
 from .fourier import discounted_dtft, recover_states
+from .numpy_policy import NumpyPolicy
 
 EVAL_SEED_OFFSET = 10_000
 """Evaluation episodes use env seeds run seed + EVAL_SEED_OFFSET + i, apart from every actor's seeds."""
@@ -59,8 +60,12 @@ class EvalSummary:
 
 
 def deterministic(policy: Policy) -> Callable[[np.ndarray], tuple[np.ndarray, float]]:
-    """The act function of ``spf_core.envs``: the policy's mean action, no exploration."""
-    return lambda obs: (policy.act(obs, deterministic=True)[0], 0.0)
+    """The act function of ``spf_core.envs``: the policy's mean action, no exploration, for the weights it has
+    now. Evaluated in numpy, as the actors act (the same eval-mode math, tests/test_numpy_policy.py): one
+    observation a step is where torch's per-op cost is most of the forward; a 5-episode HalfCheetah
+    evaluation took ~3x less time."""
+    forward = NumpyPolicy(policy, seed=0)
+    return lambda obs: (forward.act(obs[None], deterministic=True)[0][0], 0.0)
 
 
 def evaluate_policy(policy: Policy, cfg: RunConfig, episodes: int | None = None, seed: int | None = None,

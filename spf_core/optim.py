@@ -50,13 +50,17 @@ class FlatAdam:
     PPO takes 620 minibatch steps a rollout on networks of a few thousand weights, where torch.optim's
     work per parameter tensor (13 of them: zeroing, one norm each for the clip, the fused step's
     bookkeeping) cost more than the arithmetic. Here the parameters are views of one tensor and their
-    gradients views of another, so zeroing, the clip and Adam are one op each. Adam's arithmetic is the
-    same, element by element; the clip's norm is one reduction, so it rounds differently from a norm of
-    per-tensor norms. Build it after the parameters are on their device (a later `.to()` would replace
-    them with tensors that are no longer views; `step` refuses then).
+    gradients views of another, so zeroing, the clip and Adam are one op each. Adam itself is written
+    out (torch.optim's single-tensor Adam, op for op): on one tensor torch.optim's fused step still
+    spent ~330 us a step in its Python wrapper, about 7x the arithmetic, and its first call imports
+    torch._dynamo (seconds of every learner's start). The clip's norm is one reduction, so it rounds
+    differently from a norm of per-tensor norms. `state_dict()` has torch.optim.Adam's layout, so a
+    checkpoint of either loads in the other. Build it after the parameters are on their device (a later
+    `.to()` would replace them with tensors that are no longer views; `step` refuses then).
     """
 
-    def __init__(self, params: Iterable[torch.nn.Parameter], lr: float, **kwargs):
+    def __init__(self, params: Iterable[torch.nn.Parameter], lr: float, betas: tuple[float, float] = (0.9, 0.999),
+                 eps: float = 1e-8):
         self.params = list(params)
         self.flat = nn.Parameter(torch.cat([p.detach().reshape(-1) for p in self.params]))
         self.flat.grad = torch.zeros_like(self.flat)
@@ -66,17 +70,35 @@ class FlatAdam:
             p.data = self.flat.data[offset:offset + n].view_as(p)
             p.grad = self.flat.grad[offset:offset + n].view_as(p)
             offset += n
-        self.opt = adam([self.flat], lr=lr, **kwargs)
-
-    @property
-    def state(self) -> dict:
-        return self.opt.state
+        self.lr, self.betas, self.eps = lr, tuple(betas), eps
+        self.steps = 0
+        self.state: dict[str, torch.Tensor] = {}  # exp_avg, exp_avg_sq once a step was taken
 
     def state_dict(self) -> dict:
-        return self.opt.state_dict()
+        group = {"lr": self.lr, "betas": self.betas, "eps": self.eps, "weight_decay": 0.0, "amsgrad": False,
+                 "maximize": False, "foreach": None, "capturable": False, "differentiable": False, "fused": None,
+                 "params": [0]}
+        moments = {"step": torch.tensor(float(self.steps)), **self.state} if self.state else None
+        return {"state": {0: moments} if moments else {}, "param_groups": [group]}
 
     def load_state_dict(self, state: dict) -> None:
-        self.opt.load_state_dict(state)
+        group = state["param_groups"][0]
+        self.lr, self.betas, self.eps = group["lr"], tuple(group["betas"]), group["eps"]
+        moments = state["state"].get(0)
+        self.steps = int(moments["step"]) if moments else 0
+        self.state = {k: moments[k].to(self.flat).clone() for k in ("exp_avg", "exp_avg_sq")} if moments else {}
+
+    def adam_step(self) -> None:
+        """torch.optim.Adam's update (no weight decay, no amsgrad) of the flat tensor by its gradient."""
+        if not self.state:
+            self.state = {"exp_avg": torch.zeros_like(self.flat), "exp_avg_sq": torch.zeros_like(self.flat)}
+        st, (beta1, beta2), grad = self.state, self.betas, self.flat.grad
+        self.steps += 1
+        step = self.steps
+        st["exp_avg"].lerp_(grad, 1 - beta1)
+        st["exp_avg_sq"].mul_(beta2).addcmul_(grad, grad, value=1 - beta2)
+        denom = (st["exp_avg_sq"].sqrt() / math.sqrt(1 - beta2 ** step)).add_(self.eps)
+        self.flat.data.addcdiv_(st["exp_avg"], denom, value=-self.lr / (1 - beta1 ** step))
 
     def step(self, loss: torch.Tensor, max_grad_norm: float | None = None) -> float:
         """As `step` above: the loss, or NaN when a non-finite loss or clipped norm skipped the update."""
@@ -92,5 +114,5 @@ class FlatAdam:
             if not math.isfinite(float(norm)):
                 return math.nan  # the next step zeroes the gradients before its backward
             self.flat.grad.mul_((max_grad_norm / (norm + 1e-6)).clamp(max=1.0))
-        self.opt.step()
+        self.adam_step()
         return value

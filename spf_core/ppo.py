@@ -97,7 +97,10 @@ class PPO(nn.Module):
         log_ratio = self.actor.log_prob(z_s, act) - logp_old
         ratio = log_ratio.exp()
         clip = self.cfg.clip
-        policy_loss = torch.max(-adv * ratio, -adv * ratio.clamp(1 - clip, 1 + clip)).mean()
+        unclipped, clipped = -adv * ratio, -adv * ratio.clamp(1 - clip, 1 + clip)
+        # max(unclipped, clipped) as a where: max's backward splits ties in halves (every ratio inside the clip
+        # range is a tie) at ~5x the cost of where's, for the same gradient.
+        policy_loss = torch.where(unclipped > clipped, unclipped, clipped).mean()
         value_loss = 0.5 * (self.value(z_s) - ret).square().mean()
         entropy = self.actor.entropy()
         loss = policy_loss + self.cfg.vf_coef * value_loss - self.cfg.ent_coef * entropy

@@ -78,6 +78,28 @@ def test_flat_adam_keeps_the_parameters_views_of_one_tensor_and_refuses_a_move()
         opt.step(net(torch.randn(8, 4)).mean())
 
 
+def test_flat_adam_is_torch_adam_and_their_states_load_in_each_other():
+    """The written-out Adam against torch.optim.Adam on the same flat tensor, step for step, and across a
+    state_dict handed from one to the other (a checkpoint of either resumes in the other)."""
+    torch.manual_seed(0)
+    net = nn.Sequential(nn.Linear(4, 5), nn.Tanh(), nn.Linear(5, 2))
+    opt = FlatAdam(net.parameters(), lr=0.01, betas=(0.8, 0.95), eps=1e-5)
+    twin = nn.Parameter(opt.flat.detach().clone())
+    ref = torch.optim.Adam([twin], lr=0.01, betas=(0.8, 0.95), eps=1e-5)
+    grads = torch.randn(12, len(twin))
+    for i, g in enumerate(grads):
+        if i == 6:  # swap: each goes on from the other's state
+            mine, theirs = opt.state_dict(), ref.state_dict()
+            opt.load_state_dict(theirs)
+            ref.load_state_dict(mine)
+        opt.flat.grad.copy_(g)
+        opt.adam_step()
+        twin.grad = g.clone()
+        ref.step()
+        torch.testing.assert_close(opt.flat.detach(), twin.detach(), rtol=0, atol=1e-7)
+    assert opt.steps == 12 and float(ref.state_dict()["state"][0]["step"]) == 12
+
+
 def test_a_non_finite_loss_or_gradient_norm_skips_the_flat_step():
     net = nn.Linear(4, 1)
     opt = FlatAdam(net.parameters(), lr=0.1)

@@ -1,6 +1,7 @@
 """The `spf` command line (typer): `services` holds the service commands, `offline` the offline ones."""
 from __future__ import annotations
 
+import gc
 import os
 
 # Before torch loads OpenMP (it reads this once): idle OpenMP threads sleep instead of spinning (as
@@ -50,4 +51,10 @@ register_experiment_commands(app)  # sweep, export, video, tensorboard-writer (s
 
 
 def main() -> None:
-    app()
+    try:
+        app()
+    finally:
+        # The interpreter's exit collects every tracked object, and torch brings ~165k of them: about a
+        # second of each process's exit on 2 busy cores (0.3 s frozen), paid by every service at every stop.
+        # Frozen, they are left to the OS like the rest of the process's memory; atexit handlers still run.
+        gc.freeze()
