@@ -488,29 +488,29 @@ def test_a_run_starts_from_the_recipe_file_the_sweep_validated(tmp_path):
 @pytest.mark.slow
 def test_a_report_gathers_a_sweep_and_an_earlier_report_whose_recordings_are_gone(sweep, tmp_path):
     """A run whose recordings were lost counts through the earlier report's runs.csv and curve; a run that has
-    recordings is taken from them, even when an earlier report has it too."""
+    recordings is taken from them, even when an earlier report has it too. (In-process: `spf sweep report`
+    is the same call, and the recordings test above runs the command.)"""
+    from services.experiments.sweep_report import write_report
+
     out = tmp_path / "sweep"
     shutil.copytree(sweep["out"], out, ignore=shutil.ignore_patterns("tensorboard"))
-    first = spf_process("sweep", "report", out, "-o", tmp_path / "first")
-    assert first.returncode == 0, first.stderr
+    write_report(out, tmp_path / "first")
     with open(tmp_path / "first" / "runs.csv") as f:
         before = {row["run"]: row for row in csv.DictReader(f)}
     shutil.rmtree(out / RAW)  # the machine that held SAC-raw's recordings is gone
     with open(tmp_path / "first" / "curves" / f"{OFE}.csv", "a") as f:
         f.write("99999,0,-1.0,-1.0,-1.0,1\n")  # the report's copy of OFE is not what its recordings say
-    gathered = spf_process("sweep", "report", tmp_path / "first", out, "-o", tmp_path / "both")
-    assert gathered.returncode == 0, gathered.stderr
+    gathered = write_report([tmp_path / "first", out], tmp_path / "both")
     with open(tmp_path / "both" / "runs.csv") as f:
         runs = {row["run"]: row for row in csv.DictReader(f)}
     assert set(runs) == {RAW, OFE}
     assert runs[RAW]["final_return"] == before[RAW]["final_return"] and runs[RAW]["files"] == ""
     assert runs[RAW]["wall_s"] == before[RAW]["wall_s"] and runs[RAW]["finished"] == "yes"
     assert runs[OFE]["final_return"] == before[OFE]["final_return"] and runs[OFE]["files"] == "2"
-    with open(tmp_path / "both" / "results.csv") as f:
-        assert {row["variant"] for row in csv.DictReader(f)} == {"SAC-RAW", "SAC-OFE"}
-    assert "an earlier report in `first` (1 runs whose recordings are gone)" in gathered.stdout
-    twice = spf_process("sweep", "report", tmp_path / "first", tmp_path / "both", "-o", tmp_path / "x")
-    assert twice.returncode != 0 and f"run {OFE} is in both" in twice.stderr, twice.stderr
+    assert {s.variant for s in gathered.summaries} == {"SAC-RAW", "SAC-OFE"}
+    assert "an earlier report in `first` (1 runs whose recordings are gone)" in gathered.markdown.read_text()
+    with pytest.raises(ValueError, match=f"run {OFE} is in both"):
+        write_report([tmp_path / "first", tmp_path / "both"], tmp_path / "x")
 
 
 def test_a_report_made_from_an_earlier_report_alone_scores_each_run_from_its_curve(tmp_path):
