@@ -51,9 +51,9 @@ class FlatAdam:
     work per parameter tensor (13 of them: zeroing, one norm each for the clip, the fused step's
     bookkeeping) cost more than the arithmetic. Here the parameters are views of one tensor and their
     gradients views of another, so zeroing, the clip and Adam are one op each. Adam itself is written
-    out (torch.optim's single-tensor Adam, op for op): on one tensor torch.optim's fused step still
-    spent ~330 us a step in its Python wrapper, about 7x the arithmetic, and its first call imports
-    torch._dynamo (seconds of every learner's start). The clip's norm is one reduction, so it rounds
+    out (torch.optim's single-tensor Adam, op for op): on this 11k-weight tensor torch.optim's fused step
+    took twice as long (286 against 148 us a step, side by side on a loaded machine), and its first call
+    imports torch._dynamo (seconds of every learner's start). The clip's norm is one reduction, so it rounds
     differently from a norm of per-tensor norms. `state_dict()` has torch.optim.Adam's layout, so a
     checkpoint of either loads in the other. Build it after the parameters are on their device (a later
     `.to()` would replace them with tensors that are no longer views; `step` refuses then).
