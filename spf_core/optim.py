@@ -94,11 +94,10 @@ class FlatAdam:
             self.state = {"exp_avg": torch.zeros_like(self.flat), "exp_avg_sq": torch.zeros_like(self.flat)}
         st, (beta1, beta2), grad = self.state, self.betas, self.flat.grad
         self.steps += 1
-        step = self.steps
         st["exp_avg"].lerp_(grad, 1 - beta1)
         st["exp_avg_sq"].mul_(beta2).addcmul_(grad, grad, value=1 - beta2)
-        denom = (st["exp_avg_sq"].sqrt() / math.sqrt(1 - beta2 ** step)).add_(self.eps)
-        self.flat.data.addcdiv_(st["exp_avg"], denom, value=-self.lr / (1 - beta1 ** step))
+        denom = (st["exp_avg_sq"].sqrt() / math.sqrt(1 - beta2 ** self.steps)).add_(self.eps)
+        self.flat.data.addcdiv_(st["exp_avg"], denom, value=-self.lr / (1 - beta1 ** self.steps))
 
     def step(self, loss: torch.Tensor, max_grad_norm: float | None = None) -> float:
         """As `step` above: the loss, or NaN when a non-finite loss or clipped norm skipped the update."""

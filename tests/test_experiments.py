@@ -509,6 +509,8 @@ def test_a_report_gathers_a_sweep_and_an_earlier_report_whose_recordings_are_gon
     assert runs[OFE]["final_return"] == before[OFE]["final_return"] and runs[OFE]["files"] == "2"
     assert {s.variant for s in gathered.summaries} == {"SAC-RAW", "SAC-OFE"}
     assert "an earlier report in `first` (1 runs whose recordings are gone)" in gathered.markdown.read_text()
+    in_either_order = write_report([out, tmp_path / "first"], tmp_path / "again")  # recordings first, report after
+    assert {r.run: r.final_return for r in in_either_order.results} == {r.run: r.final_return for r in gathered.results}
     with pytest.raises(ValueError, match=f"run {OFE} is in both"):
         write_report([tmp_path / "first", tmp_path / "both"], tmp_path / "x")
 

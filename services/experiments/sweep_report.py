@@ -159,11 +159,13 @@ def gather_results(sources: Iterable[Path]) -> list[RunResult]:
     taken: dict[str, tuple[RunResult, Path]] = {}
     for folder in sources:
         for result in results_of(folder):
-            earlier = taken.get(result.run)
-            if earlier is None or (earlier[0].files == [] and result.files):
-                taken[result.run] = (result, folder)
-            elif bool(earlier[0].files) == bool(result.files):
-                raise ValueError(f"run {result.run} is in both {earlier[1]} and {folder}: name one of them")
+            if result.run in taken:
+                earlier, where = taken[result.run]
+                if bool(earlier.files) == bool(result.files):  # files: the run's recordings (none: from a report)
+                    raise ValueError(f"run {result.run} is in both {where} and {folder}: name one of them")
+                if earlier.files:
+                    continue
+            taken[result.run] = (result, folder)
     return [taken[run][0] for run in sorted(taken)]
 
 
@@ -318,8 +320,9 @@ def variant_curves(results: list[RunResult]) -> list[VariantCurve]:
 
 def describe_sources(folders: list[Path], results: list[RunResult]) -> str:
     """``the recordings in `a` and `b``` / ``..., and an earlier report in `c```: where the runs came from."""
-    recorded = [f"`{f.resolve().name}`" for f in folders if sweep_recordings(f)]
-    reports = [f"`{f.resolve().name}`" for f in folders if not sweep_recordings(f)]
+    has_recordings = {f: bool(sweep_recordings(f)) for f in folders}
+    recorded = [f"`{f.resolve().name}`" for f in folders if has_recordings[f]]
+    reports = [f"`{f.resolve().name}`" for f in folders if not has_recordings[f]]
     from_reports = sum(1 for r in results if not r.files)
     parts = [f"the recordings in {', '.join(recorded)}"] if recorded else []
     if reports:
