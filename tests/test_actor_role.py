@@ -78,6 +78,19 @@ def test_a_new_learner_is_recognised_and_its_counts_are_taken():
     assert actor.sent_steps == 24 and actor.env_steps == 32
 
 
+def test_a_voided_grant_is_dropped_with_its_unsent_rows_and_the_lane_goes_on_at_the_learners_seq():
+    actor, out, learner = actor_for()
+    learner.grant("w", 100)
+    for _ in range(20):
+        actor.step()
+    assert out.seqs("w") == [0, 1] and actor.lanes[0].buffered == 4
+    # Its token went: the learner got batch 0 only, voided the grant and skipped seqs 1-14; back, 2 steps more.
+    learner.grant("w", 10, received_seq=14, received_steps=8)
+    assert step_until_waiting(actor) is Wait.CREDIT
+    assert out.seqs("w") == [0, 1, 15] and out.sizes("w") == [8, 8, 2]  # the 4 rows of the old grant are gone
+    assert out.batches["w"][-1].first_step == 20 and actor.sent_steps == 10
+
+
 def test_a_ppo_grant_is_spent_only_with_the_weights_it_names():
     actor, out, learner = actor_for(algo="ppo")
     learner.grant("w", 16, min_version=2)

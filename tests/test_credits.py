@@ -83,7 +83,7 @@ def test_grants_share_the_free_steps_among_live_actors_only_and_never_exceed_the
     ledger = CreditLedger(BUDGET, first_grant=1)
     ledger.set_alive("a", True)
     ledger.set_alive("b", True)
-    ledger.book("c")  # known but not alive
+    ledger.actors.book("c")  # known but not alive
     assert ledger.grant(101) is True  # first grants, out of the budget
     ledger.admit("a", batch("a", 0, 1))
     ledger.admit("b", batch("b", 0, 1))
@@ -99,7 +99,7 @@ def test_grants_share_the_free_steps_among_live_actors_only_and_never_exceed_the
 
 def test_no_live_actor_gets_nothing():
     ledger = CreditLedger(BUDGET)
-    ledger.book("a")
+    ledger.actors.book("a")
     assert ledger.grant(100) is False and ledger.actors["a"].granted == 0
 
 
@@ -164,12 +164,14 @@ def test_a_restarted_actor_with_the_same_id_continues_the_seqs_and_steps():
     ledger.set_alive("a", True)  # the same id comes back
     ledger.grant(100)
     credit = grants_of(ledger)["a"]
-    assert (credit.received_seq, credit.received_steps, credit.granted) == (2, 30, 100)
+    # Its 3 batches are seqs 0-2; the void skipped the 34 + 1 seqs its first grant of 64 could have covered, and
+    # back it is a new id again: a first grant of 64.
+    assert (credit.received_seq, credit.received_steps, credit.granted) == (37, 30, 94)
     state = CreditState()
     state.on_credits(credit)
-    assert state.start() == 3  # its first batch continues the learner's seq count ...
+    assert state.start() == 38  # its first batch continues the learner's seq count ...
     assert state.sent_steps == 30  # ... and its step count
-    assert ledger.admit("a", batch("a", 3, 10)) is Admission.ACCEPTED
+    assert ledger.admit("a", batch("a", 38, 10)) is Admission.ACCEPTED
     assert ledger.actors["a"].gaps == 0 and ledger.actors["a"].duplicates == 0
 
 
@@ -374,7 +376,7 @@ def test_a_resumed_learner_takes_the_next_batch_of_an_actor_that_sent_batches_it
     state = CreditState()
     state.on_credits(credits_msg(0, 0))
     state.start()
-    state.sent(422 + 136)  # what it sent to the old learner, 3 batches of it lost with that learner
+    state.sent(422 + 136, 24)  # what it sent to the old learner, 3 batches of it lost with that learner
     state.learner_gone()
     credit = grants_of(ledger)["a"]
     state.on_credits(credit)
@@ -383,6 +385,74 @@ def test_a_resumed_learner_takes_the_next_batch_of_an_actor_that_sent_batches_it
     assert ledger.admit("a", batch("a", 25, room), now=101.0) is Admission.IMPLAUSIBLE_SEQ  # a gap of 3 > 16 - 16
     assert ledger.admit("a", batch("a", state.grant.received_seq + 1, room), now=101.0) is Admission.ACCEPTED
     assert ledger.actors["a"].gaps == 0 and ledger.env_steps == 438
+
+
+class PlayedActor:
+    """One actor lane's credit decisions as `services.actor.role.EnvLane` takes them: start at the first grant,
+    resync when due, send batches of up to ``batch`` steps within the grant."""
+
+    def __init__(self, actor: str, batch_steps: int = 8):
+        self.id, self.state, self.seq, self.batch_steps = actor, CreditState(), None, batch_steps
+
+    def send(self) -> messages.TransitionBatch | None:
+        if self.seq is None:
+            if not self.state.has_grant:
+                return None
+            self.seq = self.state.start()
+        if self.state.resync() is not None:
+            self.seq = self.state.grant.received_seq + 1
+        n = min(self.batch_steps, self.state.granted - self.state.sent_steps)
+        if n <= 0:
+            return None
+        self.state.sent(n, self.seq)
+        self.seq += 1
+        return batch(self.id, self.seq - 1, n)
+
+
+@pytest.mark.parametrize("window", [64, 128])
+def test_actors_whose_tokens_blink_with_batches_in_flight_deliver_the_whole_budget(window):
+    """Starved actors miss Zenoh's lease: their tokens go and come back while they hold grants and two batches
+    each are on the way. Before the void skipped seqs, each actor kept spending the old grant the learner had
+    voided (the new one was smaller: the other took the freed steps), every batch beyond it was refused, and
+    learner and actors each waited for the other: the run stopped for good (at 288 of 2,000 steps with this
+    pace, over credit 8, lapsed 2; with a wider pace the last 64 steps never came)."""
+    ledger, stamps = CreditLedger(budget=2000, first_grant=64, lease_s=10.0), Stamps()
+    actors = {a: PlayedActor(a) for a in "ab"}
+    for a in actors:
+        ledger.set_alive(a, True, 0.0)
+    in_flight: list[messages.TransitionBatch] = []
+    for tick in range(600):
+        now = tick * 0.1
+        if tick in (10, 11):  # gone for one tick; what was sent before arrives after they are back
+            for a in actors:
+                ledger.set_alive(a, tick == 11, now)
+        for msg in in_flight:  # a tick late
+            ledger.admit(msg.header.sender, msg, now)
+        ledger.grant(min(2000, ledger.env_steps + window), now)
+        for credit in ledger.credits(stamps):
+            actors[credit.actor].state.on_credits(credit)
+        in_flight = [msg for actor in actors.values() for msg in (actor.send(), actor.send()) if msg is not None]
+    assert ledger.env_steps == 2000
+    assert (ledger.voided, ledger.over_credit, ledger.lapsed) == (4, 0, 0)  # the 4 batches on the way, refused
+    assert all(actor.state.sent_steps == ledger.actors[a].received == 1000 for a, actor in actors.items())
+
+
+def test_batches_sent_under_a_voided_grant_are_refused_and_the_next_grant_says_so():
+    ledger = CreditLedger(BUDGET, first_grant=64)
+    ledger.set_alive("a", True)
+    ledger.grant(100)
+    assert ledger.admit("a", batch("a", 0, 10)) is Admission.ACCEPTED
+    ledger.set_alive("a", False)  # it holds 54 steps: seqs 1 to 54 could carry them
+    credit = grants_of(ledger)["a"]
+    assert (credit.granted, credit.received_steps, credit.received_seq) == (10, 10, 55)
+    for seq in (1, 2, 54):  # on the way when the token went, or sent by the old grant afterwards
+        assert ledger.admit("a", batch("a", seq, 1)) is Admission.VOIDED
+    assert ledger.admit("a", batch("a", 0, 10)) is Admission.DUPLICATE  # received before: still a duplicate
+    assert (ledger.voided, ledger.voided_steps, ledger.duplicates, ledger.gaps, ledger.env_steps) == (3, 3, 1, 0, 10)
+    ledger.set_alive("a", True)
+    ledger.grant(100)  # back: a new id's first grant
+    assert grants_of(ledger)["a"].granted == 74
+    assert ledger.admit("a", batch("a", 56, 64)) is Admission.ACCEPTED and ledger.actors["a"].gaps == 0
 
 
 # ---- the actor's credit state ---------------------------------------------------------------------------------
@@ -400,12 +470,12 @@ def test_actor_steps_and_sends_only_within_its_grant():
     assert state.may_step(9) and not state.may_step(10)
     assert not state.should_send(5, batch=8)  # neither a full batch nor the grant's end
     assert state.should_send(8, batch=8)
-    state.sent(8)
+    state.sent(8, 0)
     assert state.may_step(1) and not state.may_step(2)
     assert state.should_send(2, batch=8)  # the last steps of the grant go out at once
     assert not state.should_send(0, batch=8)
     assert state.out_of_credit(2) and not state.out_of_credit(1)
-    state.sent(2)
+    state.sent(2, 1)
     assert state.out_of_credit(0) and not state.may_step(0)
     assert not state.should_send(0, batch=8)  # nothing buffered: nothing to send, even at the grant's end
 
@@ -424,6 +494,27 @@ def test_grants_only_grow_while_one_learner_lives():
     assert state.granted == 100 and state.grant.received_steps == 10
     state.on_credits(credits_msg(2, 150, received_steps=40, received_seq=3))
     assert (state.granted, state.grant.received_steps, state.grant.received_seq) == (150, 40, 3)
+
+
+def test_a_grant_that_counts_seqs_we_never_sent_is_taken_whatever_its_size_and_resyncs():
+    state = CreditState()
+    state.on_credits(credits_msg(0, 100))
+    state.start()
+    state.sent(40, 4)  # seqs 0-4
+    assert state.on_credits(credits_msg(1, 30, received_seq=3, received_steps=30)) is False
+    assert state.granted == 100 and state.resync() is None  # smaller, but within what we sent: a late grant
+    state.on_credits(credits_msg(2, 30, received_seq=65, received_steps=30))  # the learner skipped past seq 4
+    assert state.granted == 30 and state.resync() == 10  # 40 sent, 30 held: 10 lost
+    assert state.sent_steps == 30 and state.last_seq == 65 and state.resync() is None
+    state.on_credits(credits_msg(3, 50, received_seq=65, received_steps=30))
+    assert state.may_step(19) and not state.may_step(20)
+
+
+def test_before_its_first_batch_an_actor_starts_from_a_grant_that_voided_the_one_it_held():
+    state = CreditState()
+    state.on_credits(credits_msg(0, 64, received_seq=2, received_steps=24))
+    state.on_credits(credits_msg(1, 24, received_seq=67, received_steps=24))  # its token went before it began
+    assert state.start() == 68 and state.sent_steps == 24 and state.granted == 24 and state.resync() is None
 
 
 def test_a_repeated_grant_updates_the_learner_counts_and_version():
@@ -448,13 +539,13 @@ def test_every_change_of_learner_resyncs_once():
     state = CreditState()
     state.on_credits(credits_msg(5, 100, received_steps=0))
     state.start()
-    state.sent(100)
+    state.sent(100, 9)
     for received, lost in ((70, 30), (40, 40)):  # two replacements in a row, each knowing less
         state.learner_gone()
         assert state.on_credits(credits_msg(0, received + 10, received_steps=received)) is False  # already gone
         assert state.resync() == lost
         assert state.sent_steps == received and state.resync() is None
-        state.sent(10)
+        state.sent(10, 0)
 
 
 def test_ppo_grant_waits_for_its_weights_version():
@@ -486,7 +577,7 @@ def test_new_learner_is_recognised_by_its_credit_seq_restarting():
     for seq in range(1, 6):
         assert state.on_credits(credits_msg(seq, 100)) is False
     state.adopt_weights(9)
-    state.sent(100)
+    state.sent(100, 9)
     # A replacement learner (resumed from a checkpoint holding 60 of our steps) starts its seqs at 0 again.
     assert state.on_credits(credits_msg(0, 80, received_seq=4, received_steps=60, min_version=2)) is True
     assert state.granted == 80  # its smaller grant is taken: the old one is void
@@ -503,7 +594,7 @@ def test_learner_gone_voids_the_grant_and_the_actor_waits_for_the_next_one():
     state = CreditState()
     state.on_credits(credits_msg(0, 100))
     state.start()
-    state.sent(30)
+    state.sent(30, 2)
     state.learner_gone()
     assert state.granted == NO_GRANT and not state.may_step(0) and state.out_of_credit(0)
     assert not state.should_send(5, batch=1)  # nothing goes out without a grant
@@ -603,9 +694,9 @@ def test_five_thousand_one_shot_ids_are_retired_and_cost_no_credit_messages():
         ledger.set_alive(actor, False, now)  # ... and gone
         deliver_all(ledger, ["0"], seq, now)
     ledger.grant(20_000, now=100.0)
-    assert set(ledger.actors) == {"0"} and len(ledger.retired) == 5000
+    assert set(ledger.actors) == {"0"} and len(ledger.actors.retired) == 5000
     assert [c.actor for c in ledger.credits(lambda a: messages.Header("r", "learner", 0, 0.0))] == ["0"]
-    assert len(ledger.positions()) == 5001 and ledger.env_steps == sum(r for r, _ in ledger.positions().values())
+    assert len(ledger.actors.positions()) == 5001 and ledger.env_steps == sum(r for r, _ in ledger.actors.positions().values())
 
 
 def test_a_retired_id_that_comes_back_continues_its_seqs():
@@ -615,11 +706,11 @@ def test_a_retired_id_that_comes_back_continues_its_seqs():
     assert ledger.admit("a", batch("a", 0, 8), 0.0) is Admission.ACCEPTED
     ledger.set_alive("a", False, 1.0)
     ledger.grant(100, 5.0)
-    assert "a" not in ledger.actors and ledger.retired["a"][:2] == (8, 1)
+    assert "a" not in ledger.actors and ledger.actors.retired["a"][:2] == (8, 2)  # seq 1 skipped when its token went
     ledger.set_alive("a", True, 6.0)  # a restarted actor with the same id
     assert ledger.admit("a", batch("a", 0, 1), 6.0) is Admission.DUPLICATE  # seq 0 was received before it left
     ledger.grant(100, 6.0)
-    assert ledger.admit("a", batch("a", 1, 1), 6.0) is Admission.ACCEPTED and ledger.actors["a"].received == 9
+    assert ledger.admit("a", batch("a", 2, 1), 6.0) is Admission.ACCEPTED and ledger.actors["a"].received == 9
 
 
 pytestmark = pytest.mark.quick  # sub-second unit tests: bash scripts/test.sh -m quick

@@ -340,10 +340,10 @@ def test_soak_with_periodic_actor_kills(topology):
     print(f"soak: {duration:.0f} s, {kills} actor kills, {extra['env_steps']} env steps, "
           f"peak learner RSS {peak_rss:.0f} MB, duplicates {m.value('duplicates'):.0f}, gaps {m.value('gaps'):.0f}")
     assert kills >= 3
-    # Counted independently: the rows of every batch the test saw on the bus below the learner's expected
-    # seqs are exactly the steps it took (a refused batch - a killed actor's last one, arriving after its
-    # credit was voided - never moves the expected seq, so it is not below it).
-    assert extra["env_steps"] == tap.below(extra["actors"])
+    # Counted on the bus: the rows of every batch the test saw below the learner's expected seqs are the steps it
+    # took and those of the batches it refused as sent under a voided grant (a killed actor's last ones, arriving
+    # after its token went: the void skipped their seqs); any other refused batch never moves the expected seq.
+    assert extra["env_steps"] == tap.below(extra["actors"]) - m.value("voided_steps")
     assert m.value("duplicates") == 0 and m.value("gaps") == 0
     assert peak_rss < 1500, f"learner RSS {peak_rss:.0f} MB"
     from spf_core.agent import make_agent

@@ -3,7 +3,13 @@
 The learner grants a cumulative number of env steps per actor (`messages.Credits`); the actor never steps
 beyond it, so a slow or dead learner makes actors pause instead of filling Zenoh's queues.
 
-- Grants only grow while one learner lives. When the learner goes (its liveliness token vanishes) the
+- Grants only grow while one learner lives, but for one case: when this actor's liveliness token went
+  (a crash, or a starved process missing Zenoh's lease), the learner voided its grant and skipped every
+  seq it could have sent under it. Its next grant then names a ``received_seq`` beyond any seq this actor
+  sent, which no grant can otherwise do: the actor adopts that grant whatever its size and resyncs to the
+  learner's counts (what the void refused is lost), instead of spending an old grant the learner no longer
+  honours (every batch refused, and both sides waiting for the other).
+- When the learner goes (its liveliness token vanishes) the
   grant is void: a restarted (resumed) learner knows less than the old one did, so the actor waits
   for its first grant and adopts its counts (`resync`) and continues at its `received_seq + 1`;
   what that learner never got is lost (never sent twice), not a seq gap (the learner refuses a gap
@@ -31,6 +37,7 @@ class CreditState:
         self.last_credit_seq: int | None = None  # seq of the latest grant message: a new learner starts again from 0
         self.resync_pending = False  # the learner changed: adopt the next one's count of our steps
         self.sent_steps = 0          # env steps sent (or taken from the learner's count at a resync)
+        self.last_seq: int | None = None  # the last transition seq sent, or the learner's at a (re)start
         self.version = -1            # weights version the policy holds (-1: uniform warm-up policy)
         self.any_version = False     # a new learner: its next weights are taken whatever their version
 
@@ -55,9 +62,18 @@ class CreditState:
         if new_learner:
             self.learner_gone()
         self.last_credit_seq = msg.header.seq
-        if msg.granted >= self.granted:  # grants only grow: a smaller one is late (reordered)
+        if self.voids_ours(msg):
+            self.grant, self.resync_pending = msg, True  # before the first batch, `start` takes its counts
+        elif msg.granted >= self.granted:  # grants only grow: a smaller one is late (reordered)
             self.grant = msg
         return new_learner
+
+    def voids_ours(self, msg: messages.Credits) -> bool:
+        """Does the learner count seqs past every one we sent (or past the grant we hold, before we start)?
+        Only a learner that voided our grant does (`CreditLedger` skips the seqs it could have covered)."""
+        if self.last_seq is not None:
+            return msg.received_seq > self.last_seq
+        return self.grant is not None and msg.received_seq > self.grant.received_seq
 
     def learner_gone(self) -> None:
         """The learner went: its grant is void, and its successor's weight versions start afresh."""
@@ -67,12 +83,12 @@ class CreditState:
 
     def start(self) -> int:
         """At the first grant: continue the learner's counts. Returns the first transition seq to send."""
-        self.sent_steps = self.grant.received_steps
+        self.sent_steps, self.last_seq = self.grant.received_steps, self.grant.received_seq
         self.resync_pending = False
-        return self.grant.received_seq + 1
+        return self.last_seq + 1
 
     def resync(self) -> int | None:
-        """After a change of learner, once the new one granted: adopt its count of our steps.
+        """After a change of learner (once the new one granted) or a void of our grant: adopt its counts.
 
         Returns the steps sent that it never got (lost), or None when there is nothing to do; the caller's
         next batch then has seq ``received_seq + 1``.
@@ -81,7 +97,7 @@ class CreditState:
             return None
         self.resync_pending = False
         lost = self.sent_steps - self.grant.received_steps
-        self.sent_steps = self.grant.received_steps
+        self.sent_steps, self.last_seq = self.grant.received_steps, self.grant.received_seq
         return lost
 
     # weights
@@ -110,5 +126,8 @@ class CreditState:
         """Send the buffered steps: a full batch, or the last steps of the grant."""
         return buffered > 0 and self.has_grant and (buffered >= batch or self.sent_steps + buffered >= self.granted)
 
-    def sent(self, n: int) -> None:
+    def sent(self, n: int, seq: int) -> None:
+        """Batch ``seq`` of ``n`` steps went out. (A grant answering it may come first and look like a void: the
+        resync it sets runs at the next step, after this, and so changes nothing.)"""
         self.sent_steps += n
+        self.last_seq = seq

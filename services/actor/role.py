@@ -71,9 +71,10 @@ class EnvLane:
             return
         self.stamp = messages.Stamper(self.run_id, self.id, start_seq=self.credits.start())
 
-    def resync_if_new_learner(self) -> None:
-        """A new learner took over: its counts of this lane's steps and seqs are the truth from now on
-        (continue at its seq: what it never got is lost, not a gap)."""
+    def resync_if_due(self) -> None:
+        """A new learner took over, or the learner voided this lane's grant: its counts of the lane's steps and
+        seqs are the truth from now on (continue at its seq: what it never got is lost, not a gap). The rows
+        stepped under the old grant are dropped: they may not fit the new one."""
         if not self.started:
             return
         lost = self.credits.resync()
@@ -81,8 +82,9 @@ class EnvLane:
             return
         seq = self.credits.grant.received_seq
         self.stamp = messages.Stamper(self.run_id, self.id, start_seq=seq + 1)
-        log.info("actor %s: learner (re)joined holding %d of our steps up to seq %d; %d sent steps lost",
-                 self.id, self.credits.sent_steps, seq, lost)
+        log.info("actor %s: the learner holds %d of our steps up to seq %d; %d sent and %d unsent steps lost",
+                 self.id, self.credits.sent_steps, seq, lost, len(self.rows))
+        self.rows = []
 
     def record(self, s: Step, version: int) -> messages.Episode | None:
         """Keep a step for the next batch; the episode it ended, if it ended one."""
@@ -252,7 +254,7 @@ class Actor:
         with self.changed:
             for lane in self.lanes:
                 lane.start_if_granted()
-                lane.resync_if_new_learner()
+                lane.resync_if_due()
         if self.weights.pending:
             for lane in self.lanes:  # a batch is collected by one policy version (PPO's staleness check)
                 self.flush(lane)
@@ -286,7 +288,7 @@ class Actor:
         batch = lane.take_batch(self.version)
         self.ports.out.transitions(batch)
         with self.changed:
-            lane.credits.sent(batch.n)
+            lane.credits.sent(batch.n, batch.header.seq)
 
     def send_metrics(self, final: bool = False) -> None:
         now = self.ports.clock()

@@ -27,7 +27,7 @@ def positions(learner: "Learner") -> dict:
     return {"env_steps": learner.env_steps, "version": learner.version, **learner.schedule.position(),
             "next_eval": learner.evaluator.next_at,
             "actors": {a: [learner.core.stream(a), received, next_seq]
-                       for a, (received, next_seq) in learner.ledger.positions().items()}}
+                       for a, (received, next_seq) in learner.ledger.actors.positions().items()}}
 
 
 def resume(learner: "Learner") -> None:

@@ -16,7 +16,7 @@ the `messages.Credits` it returns. The rules:
   more only once it delivered all it holds or had a batch accepted within `lease_s`. A grant sat
   on for `lease_s` without an accepted batch lapses (void, re-granted to the others), and a lapsed
   id gets nothing more until a batch of it is accepted (a late one within its old grant still is,
-  while the budget has room). A liveliness token that never delivers (a ghost) so costs at most
+  while the budget has room) or its token goes and comes back (then it is a new id again). A liveliness token that never delivers (a ghost) so costs at most
   one `first_grant`, for at most `lease_s`; and while the step `budget` has room, the unspent first
   grants of ids that have not delivered yet do not count against the pace limit, so ghosts do not
   slow the actors that deliver; once every step of the budget is granted and an actor that delivers
@@ -25,7 +25,11 @@ the `messages.Credits` it returns. The rules:
   while the budget has room);
 - free steps are split evenly; the remainder of a split goes round robin (the next split starts after
   the ids that got it), never by sort order, so no id is always the one left out;
-- a dead actor's unused grant is void (granted = received) and so is re-granted to the living; an id
+- a dead actor's unused grant is void (granted = received) and so is re-granted to the living; the seqs it
+  could have sent under that grant are skipped, so that its batches still in flight are refused (`voided`)
+  instead of being taken under a later grant, and its next grant (whose ``received_seq`` lies beyond every
+  seq it sent) tells it to drop its old grant and continue at the learner's counts: a token that went and
+  came back (a starved actor) is so never left holding a grant the learner no longer honours; an id
   gone for ``lease_s`` is retired from the books (only its received steps, next seq and counts are
   kept, for a comeback), so the work of every loop and the credit messages scale with the live ids;
 - only ids that delivered count for the pace window: new tokens widen nothing until they deliver;
@@ -50,6 +54,7 @@ class Admission(Enum):
     DUPLICATE = "duplicate"        # a seq already received from this actor
     OVER_CREDIT = "over_credit"    # more steps than the actor's grant allows
     IMPLAUSIBLE_SEQ = "implausible_seq"  # a seq the sender could not have reached under its grant
+    VOIDED = "voided"              # sent under a grant voided when its actor's token went
 
 
 @dataclass
@@ -67,6 +72,7 @@ class ActorBook:
     accepted_at: float | None = None  # when a batch of it was last accepted
     lapsed_grant: int | None = None  # the grant that lapsed (None: not lapsed)
     gone_at: float | None = None  # when its liveliness token went (None: up, or never seen)
+    voided_from: int | None = None  # the first seq skipped when its grant was last voided
 
     @property
     def outstanding(self) -> int:
@@ -80,6 +86,14 @@ class ActorBook:
     def lapse(self) -> None:
         """Void the unspent grant (kept in ``lapsed_grant``, so a late batch within it can still be taken)."""
         self.lapsed_grant, self.granted = self.granted, self.received
+
+    def void(self) -> None:
+        """Its token went: void the grant it holds and skip every seq it could have sent under it (each batch
+        holds at least one step), so no batch of the old grant is taken later, and its next grant tells it so.
+        Back, it counts as a new id (a first grant): it may be a restarted process."""
+        held = (self.granted if self.lapsed_grant is None else self.lapsed_grant) - self.received
+        self.voided_from, self.next_seq = self.next_seq, self.next_seq + held + 1
+        self.granted, self.lapsed_grant, self.granted_at = self.received, None, None
 
     def may_get_credit(self, now: float, lease_s: float) -> bool:
         """The lease: live, not lapsed, and new, or it delivered all it holds, or a batch within ``lease_s``."""
@@ -203,21 +217,13 @@ class CreditLedger:
         self.wrong_sender = 0
         self.implausible_seq = 0
         self.lapsed = 0
+        self.voided = 0        # batches sent under a grant voided when their actor's token went ...
+        self.voided_steps = 0  # ... and the env steps they held
         self.turn = 0  # who gets the first (larger) share of a split next: a rotation, so no id is always last
-
-    @property
-    def retired(self) -> dict[str, tuple[int, int, int, int]]:
-        return self.actors.retired
-
-    def book(self, actor: str) -> ActorBook:
-        return self.actors.book(actor)
 
     def retire_idle(self, now: float) -> list[str]:
         """Retire the ids gone for ``lease_s`` from the books walked every loop (see `ActorBooks`)."""
         return self.actors.retire_idle(now, self.lease_s)
-
-    def positions(self) -> dict[str, tuple[int, int]]:
-        return self.actors.positions()
 
     def admit(self, actor: str, msg: messages.TransitionBatch, now: float = 0.0) -> Admission:
         """Check a batch that arrived on ``actor``'s key; on ACCEPTED its steps are counted.
@@ -227,11 +233,10 @@ class CreditLedger:
         if msg.header.sender != actor:
             self.wrong_sender += 1
             return Admission.WRONG_SENDER
-        b = self.book(actor)
+        b = self.actors.book(actor)
         seq = msg.header.seq
         if seq < b.next_seq:
-            b.duplicates += 1
-            return Admission.DUPLICATE
+            return self.behind(b, msg)
         gap = seq - b.next_seq
         granted = b.granted if b.lapsed_grant is None else b.lapsed_grant
         if gap + msg.n > granted - b.received:
@@ -258,13 +263,22 @@ class CreditLedger:
         self.env_steps += msg.n
         return Admission.ACCEPTED
 
+    def behind(self, b: ActorBook, msg: messages.TransitionBatch) -> Admission:
+        """A seq below the expected one: sent under a voided grant (the void skipped it), or a duplicate."""
+        if b.voided_from is not None and msg.header.seq >= b.voided_from:
+            self.voided += 1
+            self.voided_steps += msg.n
+            return Admission.VOIDED
+        b.duplicates += 1
+        return Admission.DUPLICATE
+
     def set_alive(self, actor: str, alive: bool, now: float = 0.0) -> None:
-        """An actor's liveliness token appeared or went; a gone actor's unused grant is void."""
-        b = self.book(actor)
+        """An actor's liveliness token appeared or went; a gone actor's unused grant is void (`ActorBook.void`)."""
+        b = self.actors.book(actor)
         b.alive = alive
         b.gone_at = None if alive else now
         if not alive:
-            b.granted = b.received
+            b.void()
 
     def restart_leases(self, now: float) -> None:
         """Every outstanding grant's lease runs from ``now`` (PPO: new epoch weights were just published,

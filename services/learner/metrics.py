@@ -36,7 +36,8 @@ def refusals(learner: "Learner") -> dict[str, float]:
     values = {"inbox_dropped": learner.ports.inbox.dropped, "gaps": ledger.gaps, "duplicates": ledger.duplicates,
               "over_credit": ledger.over_credit, "over_credit_steps": ledger.over_credit_steps,
               "stale": learner.schedule.stale, "wrong_sender": ledger.wrong_sender,
-              "implausible_seq": ledger.implausible_seq, "lapsed": ledger.lapsed,
+              "implausible_seq": ledger.implausible_seq, "lapsed": ledger.lapsed, "voided": ledger.voided,
+              "voided_steps": ledger.voided_steps,
               "nonfinite_updates": learner.core.nonfinite_updates, "restores": learner.restores,
               "weights_refused": learner.unpublishable}
     values.update({f"rejected_{k}": v for k, v in learner.intake.rejects.counts().items()})
@@ -47,7 +48,7 @@ def log_final_counts(learner: "Learner", reason: str) -> None:
     """The run's last line in the learner's log: where it stopped and every count of lost or refused input."""
     ledger = learner.ledger
     log.info("learner: %s at %d env steps, %d updates; checkpoint %s; seq gaps %d, duplicates %d, "
-             "rejected %d, over credit %d, implausible seq %d, lapsed grants %d, stale %d", reason, learner.env_steps,
-             int(learner.agent.rl_updates), learner.ckpt_path, ledger.gaps, ledger.duplicates,
-             learner.intake.rejects.total, ledger.over_credit, ledger.implausible_seq, ledger.lapsed,
+             "rejected %d, over credit %d, implausible seq %d, lapsed grants %d, voided %d, stale %d", reason,
+             learner.env_steps, int(learner.agent.rl_updates), learner.ckpt_path, ledger.gaps, ledger.duplicates,
+             learner.intake.rejects.total, ledger.over_credit, ledger.implausible_seq, ledger.lapsed, ledger.voided,
              learner.schedule.stale)

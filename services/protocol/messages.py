@@ -157,9 +157,11 @@ class Weights:
 @dataclass(frozen=True, slots=True)
 class Credits:
     """Learner -> one actor: ``actor`` may have sent ``granted`` env steps in total (cumulative and
-    monotonic, so a lost or duplicated grant is harmless); ``received_seq`` is the last contiguous
+    monotonic, so a lost or duplicated grant is harmless); ``received_seq`` is the last
     transition seq the learner received from it (-1: none yet) and ``received_steps`` the env
-    steps it holds from it, so a restarted actor with the same id continues both counts.
+    steps it holds from it, so a restarted actor with the same id continues both counts. A
+    ``received_seq`` beyond every seq the actor sent means its grant was voided (its token went):
+    the actor takes this grant, smaller or not, and continues at these counts (docs/wire.md).
     ``min_version``: the actor spends this grant only while it holds weights of at least this
     version from this learner (-1: any policy, the random warm-up one included). PPO sets it to the
     epoch's weights, so no rollout is collected with a policy the learner already left behind.
