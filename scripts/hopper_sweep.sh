@@ -5,6 +5,8 @@
 #   bash scripts/hopper_sweep.sh            start it, or resume it (finished runs are skipped, the others
 #                                           continue from their checkpoints), in the background
 #   bash scripts/hopper_sweep.sh status     where each run stands
+#   bash scripts/hopper_sweep.sh collect    the finished runs' curves and rows into docs/results/hopper/
+#                                           (this checkout's spf reports; commit what it wrote)
 #
 # Five of the twelve runs finished in a first sweep folder that was later lost with the machine it was on
 # (their curves, all that the report needs of them, are in docs/results/hopper/curves/). The seven others
@@ -30,15 +32,39 @@ fi
 if [ ! -x "$CODE/.venv/bin/spf" ]; then
     (cd "$CODE" && bash scripts/setup.sh)
 fi
+NAMES=(hopper-0.2m-seed1 hopper-0.2m-seed2)
+if [ "${1:-}" = collect ]; then
+    OUT="$(mktemp -d)"
+    trap 'rm -rf "$OUT"' EXIT
+    "$REPO/.venv/bin/spf" sweep report "$REPO/docs/results/hopper" "${NAMES[@]/#/$DATA/sweeps/}" -o "$OUT" >/dev/null
+    "$REPO/.venv/bin/python" - "$OUT" "$REPO/docs/results/hopper" <<'EOF'
+import csv, shutil, sys
+from pathlib import Path
+
+report, results = map(Path, sys.argv[1:])
+with open(report / "runs.csv", newline="") as f:
+    reader = csv.DictReader(f)
+    columns, finished = reader.fieldnames, sorted((r for r in reader if r["finished"] == "yes"), key=lambda r: r["run"])
+with open(results / "runs.csv", "w", newline="") as f:
+    writer = csv.DictWriter(f, columns)
+    writer.writeheader()
+    writer.writerows(finished)
+for row in finished:
+    shutil.copy(report / "curves" / f"{row['run']}.csv", results / "curves")
+print(f"{len(finished)} finished runs in {results}/runs.csv and {results}/curves/:",
+      ", ".join(f"{r['run']} {float(r['final_return']):.0f}" for r in finished))
+EOF
+    exit 0
+fi
 cd "$CODE"
 declare -A AUXES=([hopper-0.2m-seed1]=ofe,spf,spf+mse [hopper-0.2m-seed2]=raw,ofe,spf,spf+mse)
 if [ "${1:-}" = status ]; then
-    for name in hopper-0.2m-seed1 hopper-0.2m-seed2; do
+    for name in "${NAMES[@]}"; do
         .venv/bin/spf sweep status "$name"
     done
     exit 0
 fi
-for name in hopper-0.2m-seed1 hopper-0.2m-seed2; do
+for name in "${NAMES[@]}"; do
     if pgrep -f "spf sweep --name $name " >/dev/null; then
         echo "spf sweep $name is already running"
         continue
