@@ -455,6 +455,25 @@ def test_batches_sent_under_a_voided_grant_are_refused_and_the_next_grant_says_s
     assert ledger.admit("a", batch("a", 56, 64)) is Admission.ACCEPTED and ledger.actors["a"].gaps == 0
 
 
+def test_an_id_whose_grant_lapsed_gets_a_first_grant_when_its_process_comes_back():
+    """A lapsed id gets nothing until a batch of it is accepted; a restarted process of it (its token went and
+    came back) holds no grant to send that batch under, so it waited for credit forever."""
+    ledger = CreditLedger(BUDGET, first_grant=64, lease_s=10.0)
+    ledger.set_alive("a", True, 0.0)
+    ledger.grant(1000, 0.0)
+    assert ledger.admit("a", batch("a", 0, 8), 1.0) is Admission.ACCEPTED
+    ledger.grant(1000, 20.0)  # nothing more for the lease: its grant lapses
+    assert ledger.actors["a"].lapsed_grant is not None and grants_of(ledger)["a"].granted == 8
+    ledger.set_alive("a", False, 21.0)
+    ledger.set_alive("a", True, 22.0)
+    ledger.grant(1000, 22.0)
+    credit = grants_of(ledger)["a"]
+    assert (credit.granted, credit.received_steps) == (72, 8)
+    state = CreditState()
+    state.on_credits(credit)
+    assert ledger.admit("a", batch("a", state.start(), 64), 23.0) is Admission.ACCEPTED
+
+
 # ---- the actor's credit state ---------------------------------------------------------------------------------
 def credits_msg(seq: int, granted: int, received_seq: int = -1, received_steps: int = 0,
                 min_version: int = -1) -> messages.Credits:

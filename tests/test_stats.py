@@ -5,6 +5,8 @@ from scipy import stats as scipy_stats
 
 from services.experiments import stats
 
+pytestmark = pytest.mark.filterwarnings("error::FutureWarning")  # a report prints its tables, not rliable's warnings
+
 
 def test_mean_and_iqm_with_bootstrap_intervals_that_contain_them():
     rng = np.random.default_rng(0)

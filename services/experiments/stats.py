@@ -11,6 +11,7 @@ leaves these columns out and says how to get them.
 from __future__ import annotations
 
 import contextlib
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -52,11 +53,16 @@ def _library():
 
 @contextlib.contextmanager
 def _seeded():
-    """rliable draws its resamples from numpy's global generator: seed it for the report, then put it back."""
+    """rliable draws its resamples from numpy's global generator: seed it for the report, then put it back.
+
+    rliable hands its RandomState to arch's bootstrap under the keyword arch deprecates (a FutureWarning per
+    call in every report); the draws are the same, so that one warning is silenced here."""
     saved = np.random.get_state()
     np.random.seed(SEED)
     try:
-        yield np.random.RandomState(SEED)
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message="random_state is deprecated", category=FutureWarning)
+            yield np.random.RandomState(SEED)
     finally:
         np.random.set_state(saved)
 
