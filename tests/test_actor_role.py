@@ -91,6 +91,27 @@ def test_a_voided_grant_is_dropped_with_its_unsent_rows_and_the_lane_goes_on_at_
     assert out.batches["w"][-1].first_step == 20 and actor.sent_steps == 10
 
 
+class AnsweringOutbox(FakeActorOutbox):
+    """A learner that answers each batch before the put returns (Zenoh may run the callback first)."""
+
+    learner: FakeLearner | None = None
+
+    def transitions(self, msg: messages.TransitionBatch) -> None:
+        super().transitions(msg)
+        self.learner.grant("w", 40, received_seq=msg.header.seq, received_steps=sum(self.sizes("w")))
+
+
+def test_a_grant_answering_a_batch_before_its_put_returns_is_no_void(caplog):
+    actor, out, learner = actor_for()
+    answering = AnsweringOutbox()
+    answering.learner, actor.ports.out = learner, answering
+    learner.grant("w", 40)
+    with caplog.at_level("INFO", logger="spf.actor"):
+        assert step_until_waiting(actor) is Wait.CREDIT
+    assert answering.seqs("w") == [0, 1, 2, 3, 4] and actor.sent_steps == 40
+    assert not any("the learner holds" in r.getMessage() for r in caplog.records)  # no resync, nothing dropped
+
+
 def test_a_ppo_grant_is_spent_only_with_the_weights_it_names():
     actor, out, learner = actor_for(algo="ppo")
     learner.grant("w", 16, min_version=2)

@@ -127,7 +127,7 @@ class CreditState:
         return buffered > 0 and self.has_grant and (buffered >= batch or self.sent_steps + buffered >= self.granted)
 
     def sent(self, n: int, seq: int) -> None:
-        """Batch ``seq`` of ``n`` steps went out. (A grant answering it may come first and look like a void: the
-        resync it sets runs at the next step, after this, and so changes nothing.)"""
+        """Batch ``seq`` of ``n`` steps goes out: counted before it is put, or a grant answering it at once would
+        count a seq we had not sent yet and read as a void."""
         self.sent_steps += n
         self.last_seq = seq

@@ -286,9 +286,9 @@ class Actor:
         if not lane.buffered:
             return
         batch = lane.take_batch(self.version)
-        self.ports.out.transitions(batch)
-        with self.changed:
+        with self.changed:  # before the put: a grant answering it may come back first
             lane.credits.sent(batch.n, batch.header.seq)
+        self.ports.out.transitions(batch)
 
     def send_metrics(self, final: bool = False) -> None:
         now = self.ports.clock()
