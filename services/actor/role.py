@@ -80,10 +80,9 @@ class EnvLane:
         lost = self.credits.resync()
         if lost is None:
             return
-        seq = self.credits.grant.received_seq
-        self.stamp = messages.Stamper(self.run_id, self.id, start_seq=seq + 1)
+        self.stamp = messages.Stamper(self.run_id, self.id, start_seq=self.credits.last_seq + 1)
         log.info("actor %s: the learner holds %d of our steps up to seq %d; %d sent and %d unsent steps lost",
-                 self.id, self.credits.sent_steps, seq, lost, len(self.rows))
+                 self.id, self.credits.sent_steps, self.credits.last_seq, lost, len(self.rows))
         self.rows = []
 
     def record(self, s: Step, version: int) -> messages.Episode | None:

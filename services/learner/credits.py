@@ -16,9 +16,9 @@ the `messages.Credits` it returns. The rules:
   more only once it delivered all it holds or had a batch accepted within `lease_s`. A grant sat
   on for `lease_s` without an accepted batch lapses (void, re-granted to the others), and a lapsed
   id gets nothing more until a batch of it is accepted (a late one within its old grant still is,
-  while the budget has room) or its token goes and comes back (then it is a new id again). A liveliness token that never delivers (a ghost) so costs at most
-  one `first_grant`, for at most `lease_s`; and while the step `budget` has room, the unspent first
-  grants of ids that have not delivered yet do not count against the pace limit, so ghosts do not
+  while the budget has room) or its token goes and comes back (then it is a new id again). A
+  liveliness token that never delivers (a ghost) so costs at most one `first_grant`, for at most
+  `lease_s`; and while the step `budget` has room, the unspent first grants of ids that have not delivered yet do not count against the pace limit, so ghosts do not
   slow the actors that deliver; once every step of the budget is granted and an actor that delivers
   waits for credit, the first grants of ids that never delivered lapse after `PROBATION_S` instead of
   `lease_s` (they were all that held the run's last steps back; a late batch within one is still taken
@@ -83,6 +83,11 @@ class ActorBook:
         """Granted steps it has not sent yet, under a grant that has not lapsed."""
         return self.outstanding > 0 and self.lapsed_grant is None and self.granted_at is not None
 
+    @property
+    def held_grant(self) -> int:
+        """The grant the actor may still be spending: its lapsed one while lapsed (a late batch within it is taken)."""
+        return self.granted if self.lapsed_grant is None else self.lapsed_grant
+
     def lapse(self) -> None:
         """Void the unspent grant (kept in ``lapsed_grant``, so a late batch within it can still be taken)."""
         self.lapsed_grant, self.granted = self.granted, self.received
@@ -91,8 +96,7 @@ class ActorBook:
         """Its token went: void the grant it holds and skip every seq it could have sent under it (each batch
         holds at least one step), so no batch of the old grant is taken later, and its next grant tells it so.
         Back, it counts as a new id (a first grant): it may be a restarted process."""
-        held = (self.granted if self.lapsed_grant is None else self.lapsed_grant) - self.received
-        self.voided_from, self.next_seq = self.next_seq, self.next_seq + held + 1
+        self.voided_from, self.next_seq = self.next_seq, self.next_seq + self.held_grant - self.received + 1
         self.granted, self.lapsed_grant, self.granted_at = self.received, None, None
 
     def may_get_credit(self, now: float, lease_s: float) -> bool:
@@ -238,7 +242,7 @@ class CreditLedger:
         if seq < b.next_seq:
             return self.behind(b, msg)
         gap = seq - b.next_seq
-        granted = b.granted if b.lapsed_grant is None else b.lapsed_grant
+        granted = b.held_grant
         if gap + msg.n > granted - b.received:
             b.rejected += 1
             if msg.n > granted - b.received:
