@@ -565,6 +565,28 @@ def test_a_step_evaluated_before_a_kill_and_after_the_resume_counts_once_the_lat
     assert [(p.env_steps, p.mean_return) for p in merge_evals([first, second])] == [(10, 1.0), (20, 5.0), (30, 3.0)]
 
 
+def test_an_evaluation_an_interrupt_made_off_the_grid_is_neither_scored_nor_drawn(tmp_path):
+    """Code before e0a9c0b's successor evaluated at every stop: such an evaluation (180,240 below) must not push
+    a scheduled one out of the last 3, or where a run was interrupted would change its score. Its curve CSV keeps
+    it; a later report, reading the eval_interval column back, scores the run the same."""
+    from services.experiments.sweep_report import EvalPoint, RunResult, variant_curves, write_report, write_runs_csv
+    from services.experiments.sweep_report import write_curve
+
+    steps_returns = [(170_000, 1.0), (180_000, 2.0), (180_240, 100.0), (190_000, 3.0), (200_000, 4.0)]
+    run = RunResult(run_id_for("Hopper-v5", "sac", "spf", 0), "Hopper-v5", "SAC-SPF", 0, [],
+                    [EvalPoint(s, i, r, r, r, 10) for i, (s, r) in enumerate(steps_returns)], 60.0, ["e0a9c0bd070e"],
+                    eval_interval=10_000)
+    assert run.final_return == pytest.approx(3.0)
+    assert 180_240 not in variant_curves([run])[0].steps.tolist()
+    write_runs_csv(tmp_path / "runs.csv", [run])
+    write_curve(tmp_path / "curves" / f"{run.run}.csv", run)
+    assert "180240," in (tmp_path / "curves" / f"{run.run}.csv").read_text()
+    again = write_report(tmp_path, tmp_path / "out")
+    assert again.summaries[0].finals == [pytest.approx(3.0)]
+    off_budget = RunResult(run.run, "Hopper-v5", "SAC-SPF", 0, [], run.evals[:3], None, eval_interval=10_000)
+    assert off_budget.final_return == pytest.approx(103 / 3)  # the last evaluation (the final one at the budget) counts
+
+
 def test_sweep_names_are_folder_names_in_the_user_data_folder(monkeypatch, tmp_path):
     from services.experiments.sweep_plan import sweep_folder
 

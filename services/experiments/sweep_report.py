@@ -6,7 +6,10 @@ reports (their runs.csv and curves/<run>.csv), so that runs whose recordings are
 split over machines) still count through what their report kept. A run found in recordings and in a report
 is taken from the recordings; a run in two sources of the same kind is refused.
 
-A run's score is the mean of its last FINAL_EVALS evaluations; a variant's is over its seeds' scores, with
+A run's score is the mean of its last FINAL_EVALS scheduled evaluations (every ``train.eval_interval`` env
+steps, and the last one): an evaluation a stop made off that grid (code before the learner stopped doing so) is
+kept in the curve CSV but neither scored nor drawn, so that where a run was interrupted does not change its score.
+A variant's is over its seeds' scores, with
 rliable's confidence intervals and probabilities of improvement over BASELINES when it is installed. In a
 sweep's folder only runs that finished count for the variants; the others are listed as in progress.
 """
@@ -53,20 +56,30 @@ class RunResult:
     wall_s: float | None  # None: unknown (a run read back from a report that did not have it)
     codes: list[str] = field(default_factory=list)  # the code of each attempt (sweep runs); two or more: mixed
     finished: bool = True  # False: a sweep run without its done marker (still running or to be resumed)
+    eval_interval: int | None = None  # the run's evaluation grid (None: unknown, every evaluation is scheduled)
 
     @property
     def final(self) -> EvalPoint | None:
         return self.evals[-1] if self.evals else None
 
     @property
+    def scheduled(self) -> list[EvalPoint]:
+        """The evaluations on the run's grid, and its last one (the final evaluation at the budget)."""
+        last = len(self.evals) - 1
+        return [p for i, p in enumerate(self.evals)
+                if self.eval_interval is None or p.env_steps % self.eval_interval == 0 or i == last]
+
+    @property
     def final_return(self) -> float | None:
-        """The run's score: the mean of its last FINAL_EVALS evaluations' mean returns (fewer if it has fewer)."""
-        return float(np.mean([p.mean_return for p in self.evals[-FINAL_EVALS:]])) if self.evals else None
+        """The run's score: the mean of its last FINAL_EVALS scheduled evaluations' mean returns (fewer if it
+        has fewer)."""
+        return float(np.mean([p.mean_return for p in self.scheduled[-FINAL_EVALS:]])) if self.evals else None
 
 
 RUNS_CSV, CURVES = "runs.csv", "curves"  # what a report writes, and what a later report reads back
 RUN_COLUMNS = ["run", "env", "variant", "seed", "final_env_steps", "final_return", "wall_s", "files", "code",
                "finished"]
+EVAL_INTERVAL = "eval_interval"  # a later runs.csv column: read when there (blank or absent: every evaluation counts)
 CURVE_COLUMNS = ["env_steps", "policy_version", "mean_return", "min_return", "max_return", "episodes"]
 
 
@@ -104,7 +117,8 @@ def collect_results(paths: Iterable[Path]) -> list[RunResult]:
         cfg = first.run_config()
         results.append(RunResult(run, cfg.train.env_id, variant_label(first), cfg.train.seed,
                                  [r.path for r in files], merge_evals([evals_of(r) for r in files]),
-                                 sum(r.inspection.duration_s for r in files), run_codes(first.path.parent)))
+                                 sum(r.inspection.duration_s for r in files), run_codes(first.path.parent),
+                                 eval_interval=cfg.train.eval_interval))
     return results
 
 
@@ -134,7 +148,7 @@ def report_results(folder: Path) -> list[RunResult]:
                      for c in read_csv(curve, CURVE_COLUMNS)]
             results.append(RunResult(row["run"], row["env"], row["variant"], int(row["seed"]), [],
                                      evals, float(row["wall_s"]) if row["wall_s"] else None, row["code"].split(),
-                                     row["finished"] == "yes"))
+                                     row["finished"] == "yes", int(row.get(EVAL_INTERVAL) or 0) or None))
         except ValueError as exc:
             raise ValueError(f"{table}, line {line} (run {row['run']!r}): {exc}") from exc
     return results
@@ -286,10 +300,11 @@ def mean_known(values: list[float | None]) -> str:
 def write_runs_csv(path: Path, results: list[RunResult]) -> Path:
     """``runs.csv``: a row per run, finished or not (a run with no evaluation yet has empty finals); blank
     files for a run read back from an earlier report, blank wall_s where it is unknown."""
-    return write_csv(path, RUN_COLUMNS,
+    return write_csv(path, [*RUN_COLUMNS, EVAL_INTERVAL],
                      ([r.run, r.env_id, r.variant, r.seed, r.final.env_steps if r.final else "",
                        f"{r.final_return:.3f}" if r.final else "", "" if r.wall_s is None else f"{r.wall_s:.1f}",
-                       len(r.files) or "", " ".join(r.codes), "yes" if r.finished else "no"] for r in results))
+                       len(r.files) or "", " ".join(r.codes), "yes" if r.finished else "no", r.eval_interval or ""]
+                      for r in results))
 
 
 def draw_figures(results: list[RunResult], summaries: list[VariantSummary], dest: Path) -> tuple[Path | None, dict]:
@@ -308,12 +323,12 @@ def draw_figures(results: list[RunResult], summaries: list[VariantSummary], dest
 
 
 def variant_curves(results: list[RunResult]) -> list[VariantCurve]:
-    """Per (task, variant) the finished runs' evaluation curves, seeds averaged on a common step grid."""
+    """Per (task, variant) the finished runs' scheduled evaluations, seeds averaged on a common step grid."""
     groups: dict[tuple[str, str], list[RunCurve]] = {}
     for r in results:
         if r.finished and r.evals:
-            curve = RunCurve(Path(r.run), r.variant, r.env_id, np.array([p.env_steps for p in r.evals]),
-                             np.array([p.mean_return for p in r.evals]))
+            curve = RunCurve(Path(r.run), r.variant, r.env_id, np.array([p.env_steps for p in r.scheduled]),
+                             np.array([p.mean_return for p in r.scheduled]))
             groups.setdefault((r.env_id, r.variant), []).append(curve)
     return [aggregate_seeds(runs) for _, runs in sorted(groups.items())]
 
@@ -335,8 +350,9 @@ def results_markdown(folders: list[Path], summaries: list[VariantSummary], resul
                      dest: Path, better: dict | None = None) -> str:
     with_stats = all(s.stats is not None for s in summaries)
     lines = [f"Generated by `spf sweep report` from {len(results)} runs: {describe_sources(folders, results)}. "
-             f"Final return of a run: the mean of its last {FINAL_EVALS} deterministic-policy evaluations by the "
-             "learner (each the mean over its episodes); per variant the mean and min-max over seeds"
+             f"Final return of a run: the mean of its last {FINAL_EVALS} scheduled deterministic-policy evaluations by "
+             "the learner (each the mean over its episodes; scheduled: every `train.eval_interval` env steps and the "
+             "last, not the ones an interrupted attempt made off that grid, which only its curve CSV keeps); per variant the mean and min-max over seeds"
              + ("; mean and interquartile mean (IQM) with 95% stratified-bootstrap confidence intervals (rliable, "
                 f"{stats.BOOTSTRAP_REPS} resamples): with a handful of seeds these intervals are wide, and two "
                 "variants whose intervals overlap are not told apart" if with_stats else
