@@ -583,6 +583,7 @@ def test_an_evaluation_an_interrupt_made_off_the_grid_is_neither_scored_nor_draw
     assert "180240," in (tmp_path / "curves" / f"{run.run}.csv").read_text()
     again = write_report(tmp_path, tmp_path / "out")
     assert again.summaries[0].finals == [pytest.approx(3.0)]
+    assert "the IQM trims no seed, so it equals the mean" in again.markdown.read_text()  # one seed: say so
     off_budget = RunResult(run.run, "Hopper-v5", "SAC-SPF", 0, [], run.evals[:3], None, eval_interval=10_000)
     assert off_budget.final_return == pytest.approx(103 / 3)  # the last evaluation (the final one at the budget) counts
 

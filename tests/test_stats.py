@@ -28,3 +28,15 @@ def test_probability_of_improvement_counts_pairs_of_runs():
     assert p[("SAC-SPF", "SAC-OFE")].point == 0.0
     assert ("SAC-RAW", "SAC-RAW") not in p and p[("SAC-OFE", "SAC-RAW")].point == 1.0
     assert p[("SAC-SPF", "SAC-RAW")].low < 7 / 9 < p[("SAC-SPF", "SAC-RAW")].high
+
+
+def test_with_three_seeds_the_mean_interval_is_the_min_max_and_the_iqm_the_mean():
+    """What the report's few-seeds sentence says (FEW_SEEDS): at 3 seeds, at 4 no longer."""
+    from services.experiments.sweep_report import FEW_SEEDS
+
+    three, four = [1374.0, 1646.0, 1490.0], [1374.0, 1646.0, 1490.0, 1553.0]
+    out = stats.variant_stats({"three": three, "four": four})
+    assert (out["three"].mean.low, out["three"].mean.high) == (min(three), max(three)) and FEW_SEEDS == len(three)
+    assert out["three"].iqm.point == pytest.approx(np.mean(three))
+    assert min(four) < out["four"].mean.low and out["four"].mean.high < max(four)
+    assert out["four"].iqm.point != pytest.approx(np.mean(four))
