@@ -7,6 +7,8 @@
 #   bash scripts/hopper_sweep.sh status     where each run stands
 #   bash scripts/hopper_sweep.sh collect    the finished runs' curves and rows into docs/results/hopper/
 #                                           (this checkout's spf reports; commit what it wrote)
+#   bash scripts/hopper_sweep.sh pause      stop both sweeps cleanly (every learner checkpoints), e.g. for
+#                                           the test suite to run alone; the plain command resumes them
 #
 # Five of the twelve runs finished in a first sweep folder that was later lost with the machine it was on
 # (their curves, all that the report needs of them, are in docs/results/hopper/curves/). The seven others
@@ -58,6 +60,21 @@ EOF
 fi
 cd "$CODE"
 declare -A AUXES=([hopper-0.2m-seed1]=ofe,spf,spf+mse [hopper-0.2m-seed2]=raw,ofe,spf,spf+mse)
+if [ "${1:-}" = pause ]; then
+    pkill -INT -f "bin/spf sweep --name hopper-0.2m-seed" || true
+    for _ in $(seq 120); do
+        pgrep -f "$CODE/.venv/bin/python" >/dev/null || { echo "paused: resume with bash $0"; exit 0; }
+        sleep 1
+    done
+    echo "still running after 120 s: $(pgrep -f "$CODE/.venv/bin/python" | tr '\n' ' ')" >&2
+    exit 1
+fi
+# The pinned code's credits can deadlock a run whose actors starve long enough for their liveliness tokens
+# to lapse (fixed on main in 8d8f4a7). Without autogroup, nice-19 processes starve under any other load.
+if [ "$(cat /proc/sys/kernel/sched_autogroup_enabled 2>/dev/null || echo 1)" = 0 ]; then
+    echo "warning: kernel.sched_autogroup_enabled is 0: under other load the nice-19 runs starve and the pinned" \
+         "code's runs can stall for good; sysctl kernel.sched_autogroup_enabled=1 (or pause the sweep)" >&2
+fi
 if [ "${1:-}" = status ]; then
     for name in "${NAMES[@]}"; do
         .venv/bin/spf sweep status "$name"
