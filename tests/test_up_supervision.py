@@ -140,9 +140,10 @@ def test_an_actor_killed_mid_run_restarts_the_run_reaches_its_budget_and_three_c
         if stream == "transitions":
             batch = codec.decode(message.data, messages.TransitionBatch, run)
             rows[(who, batch.header.seq)] = batch.n
-        elif stream == "metrics" and who.startswith("actor-"):
+        elif stream == "metrics" and (who.startswith("actor-") or who == keys.LEARNER_SERVICE):
             last_metrics[who] = codec.decode(message.data, messages.Metrics, run).values
-    from_mcap = sum(rows.values())
+    # the killed actor's batches still on the way when its token went are on the wire but refused as voided
+    from_mcap = sum(rows.values()) - int(last_metrics.pop(keys.LEARNER_SERVICE)["voided_steps"])
     from_actors = sum(int(v["sent_steps"]) for v in last_metrics.values())
     assert set(last_metrics) == {"actor-0", "actor-1"}
     assert (from_mcap, from_actors, learner["env_steps"]) == (steps, steps, steps), up.report
