@@ -31,7 +31,7 @@ from services.offline.curves import RunCurve, VariantCurve, aggregate_seeds, var
 from services.protocol import messages
 from services.recording import reader
 
-FINAL_EVALS = 3  # a run's final return: the mean of its last 3 evaluations (each over train.eval_episodes episodes)
+FINAL_EVALS = 3  # a run's final return: the mean of its last 3 scheduled evaluations (each over train.eval_episodes)
 FEW_SEEDS = 3  # at most this many seeds, a bootstrap interval of the mean is the min-max and the IQM the mean
 BASELINES = ("SAC-RAW", "SAC-OFE")  # the report's probability of improvement is of every variant over these
 
@@ -328,8 +328,9 @@ def variant_curves(results: list[RunResult]) -> list[VariantCurve]:
     groups: dict[tuple[str, str], list[RunCurve]] = {}
     for r in results:
         if r.finished and r.evals:
-            curve = RunCurve(Path(r.run), r.variant, r.env_id, np.array([p.env_steps for p in r.scheduled]),
-                             np.array([p.mean_return for p in r.scheduled]))
+            points = r.scheduled
+            curve = RunCurve(Path(r.run), r.variant, r.env_id, np.array([p.env_steps for p in points]),
+                             np.array([p.mean_return for p in points]))
             groups.setdefault((r.env_id, r.variant), []).append(curve)
     return [aggregate_seeds(runs) for _, runs in sorted(groups.items())]
 
