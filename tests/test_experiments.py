@@ -588,6 +588,26 @@ def test_an_evaluation_an_interrupt_made_off_the_grid_is_neither_scored_nor_draw
     assert off_budget.final_return == pytest.approx(103 / 3)  # the last evaluation (the final one at the budget) counts
 
 
+def test_a_runs_mean_over_the_run_is_the_area_under_its_scheduled_curve_over_its_span(tmp_path):
+    """How fast a run learned: trapezoids over env steps (a lost evaluation, 30k below, is interpolated, not a
+    zero), off-grid evaluations left out; the report's tables and results.csv carry it per run and per variant."""
+    from services.experiments.sweep_report import EvalPoint, RunResult, write_curve, write_report, write_runs_csv
+
+    steps_returns = [(10_000, 0.0), (20_000, 100.0), (25_123, 9999.0), (40_000, 400.0)]
+    run = RunResult(run_id_for("Hopper-v5", "sac", "raw", 0), "Hopper-v5", "SAC-RAW", 0, [],
+                    [EvalPoint(s, i, r, r, r, 10) for i, (s, r) in enumerate(steps_returns)], 60.0, eval_interval=10_000)
+    assert run.mean_over_run == pytest.approx((50.0 * 10_000 + 250.0 * 20_000) / 30_000)
+    one = RunResult(run.run, "Hopper-v5", "SAC-RAW", 0, [], run.evals[:1], None, eval_interval=10_000)
+    assert one.mean_over_run == 0.0
+    write_runs_csv(tmp_path / "runs.csv", [run])
+    write_curve(tmp_path / "curves" / f"{run.run}.csv", run)
+    report = write_report(tmp_path, tmp_path / "out")
+    assert report.summaries[0].over_run == [pytest.approx(5500 / 30)]
+    with open(tmp_path / "out" / "results.csv") as f:
+        assert next(csv.DictReader(f))["mean_over_run"] == "183.333"
+    assert "| 166.7 | 183.3 |" in report.markdown.read_text()  # the run's final return, then its mean over the run
+
+
 def test_sweep_names_are_folder_names_in_the_user_data_folder(monkeypatch, tmp_path):
     from services.experiments.sweep_plan import sweep_folder
 

@@ -9,8 +9,9 @@ is taken from the recordings; a run in two sources of the same kind is refused.
 A run's score is the mean of its last FINAL_EVALS scheduled evaluations (every ``train.eval_interval`` env
 steps, and the last one): an evaluation a stop made off that grid (code before the learner stopped doing so) is
 kept in the curve CSV but neither scored nor drawn, so that where a run was interrupted does not change its score.
-A variant's is over its seeds' scores, with
-rliable's confidence intervals and probabilities of improvement over BASELINES when it is installed. In a
+Its speed of learning is its mean return along the run (the area under the scheduled evaluations' curve over the
+steps it spans: a sample-efficiency score that a fall at the very end does not decide). A variant's are over its
+seeds', with rliable's confidence intervals and probabilities of improvement over BASELINES when it is installed. In a
 sweep's folder only runs that finished count for the variants; the others are listed as in progress.
 """
 from __future__ import annotations
@@ -75,6 +76,17 @@ class RunResult:
         """The run's score: the mean of its last FINAL_EVALS scheduled evaluations' mean returns (fewer if it
         has fewer)."""
         return float(np.mean([p.mean_return for p in self.scheduled[-FINAL_EVALS:]])) if self.evals else None
+
+    @property
+    def mean_over_run(self) -> float | None:
+        """How fast the run learned: the area under its scheduled evaluations' curve (trapezoids over env steps,
+        so a missing evaluation is interpolated) over the steps it spans, i.e. its mean return along the run."""
+        points = self.scheduled
+        if not points:
+            return None
+        steps, returns = np.array([p.env_steps for p in points], float), np.array([p.mean_return for p in points])
+        span = steps[-1] - steps[0]
+        return float(returns[0] if span == 0 else np.sum((returns[1:] + returns[:-1]) / 2 * np.diff(steps)) / span)
 
 
 RUNS_CSV, CURVES = "runs.csv", "curves"  # what a report writes, and what a later report reads back
@@ -195,7 +207,9 @@ class VariantSummary:
     high: float
     wall_s: list[float | None]
     finals: list[float] = field(default_factory=list)
-    stats: object | None = None  # stats.VariantStats when rliable is installed
+    over_run: list[float] = field(default_factory=list)  # each seed's mean return along the run (RunResult.mean_over_run)
+    stats: object | None = None  # stats.VariantStats of the finals when rliable is installed
+    over_run_stats: object | None = None  # and of over_run
 
 
 def summarise(results: list[RunResult]) -> list[VariantSummary]:
@@ -207,12 +221,15 @@ def summarise(results: list[RunResult]) -> list[VariantSummary]:
     for (env_id, variant), runs in sorted(groups.items()):
         finals = np.array([r.final_return for r in runs])
         out.append(VariantSummary(env_id, variant, len(runs), min(r.final.env_steps for r in runs), float(finals.mean()),
-                                  float(finals.min()), float(finals.max()), [r.wall_s for r in runs], finals.tolist()))
+                                  float(finals.min()), float(finals.max()), [r.wall_s for r in runs], finals.tolist(),
+                                  [r.mean_over_run for r in runs]))
     if stats.available():
         for env_id in {s.env_id for s in out}:
             mine = [s for s in out if s.env_id == env_id]
-            for s, v in zip(mine, stats.variant_stats({s.variant: s.finals for s in mine}).values()):
-                s.stats = v
+            finals_stats = stats.variant_stats({s.variant: s.finals for s in mine}).values()
+            over_run_stats = stats.variant_stats({s.variant: s.over_run for s in mine}).values()
+            for s, v, w in zip(mine, finals_stats, over_run_stats):
+                s.stats, s.over_run_stats = v, w
     return out
 
 
@@ -283,14 +300,17 @@ def write_variants_csv(path: Path, summaries: list[VariantSummary]) -> Path:
     """``results.csv``: a row per variant; the confidence-interval columns are empty without rliable."""
     return write_csv(path, ["env", "variant", "runs", "final_env_steps", "final_return_mean", "final_return_min",
                             "final_return_max", "wall_s_mean", "mean_ci_low", "mean_ci_high", "iqm", "iqm_ci_low",
-                            "iqm_ci_high"], (variant_row(s) for s in summaries))
+                            "iqm_ci_high", "mean_over_run", "mean_over_run_ci_low", "mean_over_run_ci_high"],
+                     (variant_row(s) for s in summaries))
 
 
 def variant_row(s: VariantSummary) -> list:
     ci = ([f"{x:.3f}" for x in (s.stats.mean.low, s.stats.mean.high, s.stats.iqm.point, s.stats.iqm.low,
                                 s.stats.iqm.high)] if s.stats is not None else [""] * 5)
+    over_run_ci = ([f"{s.over_run_stats.mean.low:.3f}", f"{s.over_run_stats.mean.high:.3f}"]
+                   if s.over_run_stats is not None else ["", ""])
     return [s.env_id, s.variant, s.runs, s.final_step, f"{s.mean:.3f}", f"{s.low:.3f}", f"{s.high:.3f}",
-            mean_known(s.wall_s), *ci]
+            mean_known(s.wall_s), *ci, f"{np.mean(s.over_run):.3f}", *over_run_ci]
 
 
 def mean_known(values: list[float | None]) -> str:
@@ -361,12 +381,14 @@ def definitions(folders: list[Path], summaries: list[VariantSummary], results: l
     else:
         text += ("; mean and interquartile mean (IQM) with 95% stratified-bootstrap confidence intervals (rliable, "
                  f"{stats.BOOTSTRAP_REPS} resamples): with a handful of seeds these intervals are wide, and two "
-                 "variants whose intervals overlap are not told apart")
+                 "variants whose intervals overlap are not told apart; the mean over the run with the same interval")
         if any(s.runs <= FEW_SEEDS for s in summaries):
             text += (f". With {FEW_SEEDS} seeds or fewer the 95% interval of the mean is the seeds' min-max (a "
                      "resample that draws the lowest seed every time comes 1 in 27 times or more, above 2.5%) "
                      "and the IQM trims no seed, so it equals the mean")
-    return text + ". Wall time: the time each run's recordings span (`-`: not known)."
+    return text + (". Mean over the run: how fast a run learned, the area under its scheduled evaluations' curve "
+                   "divided by the env steps it spans (its mean return along the run). Wall time: the time each "
+                   "run's recordings span (`-`: not known).")
 
 
 def results_markdown(folders: list[Path], summaries: list[VariantSummary], results: list[RunResult], figure: Path | None,
@@ -377,26 +399,28 @@ def results_markdown(folders: list[Path], summaries: list[VariantSummary], resul
     rule = "|---|---|---|---|---|---|---|"
     if with_stats:
         head, rule = head + " mean [95% CI] | IQM [95% CI] |", rule + "---|---|"
-    lines += [head + " wall time per run |", rule + "---|"]
+    lines += [head + " mean over the run | wall time per run |", rule + "---|---|"]
     for s in summaries:
         walls = ", ".join(format_duration(w) for w in s.wall_s)
         cis = f" {s.stats.mean} | {s.stats.iqm} |" if with_stats else ""
+        over_run = s.over_run_stats.mean if with_stats else f"{np.mean(s.over_run):.1f}"
         lines.append(f"| {s.env_id} | {s.variant} | {s.runs} | {s.final_step:,} | {s.mean:.1f} | {s.low:.1f} | "
-                     f"{s.high:.1f} |{cis} {walls} |")
+                     f"{s.high:.1f} |{cis} {over_run} | {walls} |")
     if better:
         lines += ["", "Probability of improvement P(X > Y) over seeds (Mann-Whitney), with its 95% CI:", "",
                   "| env | X | Y | P(X > Y) [95% CI] |", "|---|---|---|---|"]
         for (env_id, x, y), p in sorted(better.items()):
             lines.append(f"| {env_id} | {x} | {y} | {p.point:.2f} [{p.low:.2f}, {p.high:.2f}] |")
         lines += ["", "![probability of improvement](improvement.png)"]
-    lines += ["", "| run | variant | seed | final env steps | final return | wall time | files | code |",
-              "|---|---|---|---|---|---|---|---|"]
+    lines += ["", "| run | variant | seed | final env steps | final return | mean over the run | wall time | files | code |",
+              "|---|---|---|---|---|---|---|---|---|"]
     for r in results:
         final = r.final
         code = "-" if not r.codes else (r.codes[0] if len(r.codes) == 1 else "mixed: " + ", ".join(r.codes))
         code += "" if r.finished else " (in progress: not in the variant table)"
         lines.append(f"| {r.run} | {r.variant} | {r.seed} | {f'{final.env_steps:,}' if final else '-'} | "
-                     f"{f'{r.final_return:.1f}' if final else '-'} | {format_duration(r.wall_s)} | {len(r.files) or '-'} | "
+                     f"{f'{r.final_return:.1f}' if final else '-'} | {f'{r.mean_over_run:.1f}' if final else '-'} | "
+                     f"{format_duration(r.wall_s)} | {len(r.files) or '-'} | "
                      f"{code} |")
     if figure is not None:
         lines += ["", f"![learning curves]({os.path.relpath(figure, dest)})"]
