@@ -597,8 +597,8 @@ def test_a_runs_mean_over_the_run_is_the_area_under_its_scheduled_curve_over_its
     run = RunResult(run_id_for("Hopper-v5", "sac", "raw", 0), "Hopper-v5", "SAC-RAW", 0, [],
                     [EvalPoint(s, i, r, r, r, 10) for i, (s, r) in enumerate(steps_returns)], 60.0, eval_interval=10_000)
     assert run.mean_over_run == pytest.approx((50.0 * 10_000 + 250.0 * 20_000) / 30_000)
-    one = RunResult(run.run, "Hopper-v5", "SAC-RAW", 0, [], run.evals[:1], None, eval_interval=10_000)
-    assert one.mean_over_run == 0.0
+    one = RunResult(run.run, "Hopper-v5", "SAC-RAW", 0, [], run.evals[1:2], None, eval_interval=10_000)
+    assert one.mean_over_run == 100.0  # one evaluation spans no steps: its return
     write_runs_csv(tmp_path / "runs.csv", [run])
     write_curve(tmp_path / "curves" / f"{run.run}.csv", run)
     report = write_report(tmp_path, tmp_path / "out")

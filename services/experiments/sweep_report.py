@@ -211,6 +211,11 @@ class VariantSummary:
     stats: object | None = None  # stats.VariantStats of the finals when rliable is installed
     over_run_stats: object | None = None  # and of over_run
 
+    @property
+    def mean_over_run(self) -> float:
+        """The seeds' mean of their mean return along the run."""
+        return float(np.mean(self.over_run))
+
 
 def summarise(results: list[RunResult]) -> list[VariantSummary]:
     groups: dict[tuple[str, str], list[RunResult]] = {}
@@ -310,7 +315,7 @@ def variant_row(s: VariantSummary) -> list:
     over_run_ci = ([f"{s.over_run_stats.mean.low:.3f}", f"{s.over_run_stats.mean.high:.3f}"]
                    if s.over_run_stats is not None else ["", ""])
     return [s.env_id, s.variant, s.runs, s.final_step, f"{s.mean:.3f}", f"{s.low:.3f}", f"{s.high:.3f}",
-            mean_known(s.wall_s), *ci, f"{np.mean(s.over_run):.3f}", *over_run_ci]
+            mean_known(s.wall_s), *ci, f"{s.mean_over_run:.3f}", *over_run_ci]
 
 
 def mean_known(values: list[float | None]) -> str:
@@ -403,7 +408,7 @@ def results_markdown(folders: list[Path], summaries: list[VariantSummary], resul
     for s in summaries:
         walls = ", ".join(format_duration(w) for w in s.wall_s)
         cis = f" {s.stats.mean} | {s.stats.iqm} |" if with_stats else ""
-        over_run = s.over_run_stats.mean if with_stats else f"{np.mean(s.over_run):.1f}"
+        over_run = s.over_run_stats.mean if with_stats else f"{s.mean_over_run:.1f}"
         lines.append(f"| {s.env_id} | {s.variant} | {s.runs} | {s.final_step:,} | {s.mean:.1f} | {s.low:.1f} | "
                      f"{s.high:.1f} |{cis} {over_run} | {walls} |")
     if better:
