@@ -165,8 +165,9 @@ def test_a_restarted_actor_with_the_same_id_continues_the_seqs_and_steps():
     ledger.grant(100)
     credit = grants_of(ledger)["a"]
     # Its 3 batches are seqs 0-2; the void skipped the 34 + 1 seqs its first grant of 64 could have covered, and
-    # back it is a new id again: a first grant of 64.
-    assert (credit.received_seq, credit.received_steps, credit.granted) == (37, 30, 94)
+    # back it is not a new id (it delivered): it takes its share of the pace limit, not a first grant out of the
+    # budget (else an id that cycles its token takes a first grant per cycle).
+    assert (credit.received_seq, credit.received_steps, credit.granted) == (37, 30, 100)
     state = CreditState()
     state.on_credits(credit)
     assert state.start() == 38  # its first batch continues the learner's seq count ...
@@ -450,12 +451,12 @@ def test_batches_sent_under_a_voided_grant_are_refused_and_the_next_grant_says_s
     assert ledger.admit("a", batch("a", 0, 10)) is Admission.DUPLICATE  # received before: still a duplicate
     assert (ledger.voided, ledger.voided_steps, ledger.duplicates, ledger.gaps, ledger.env_steps) == (3, 3, 1, 0, 10)
     ledger.set_alive("a", True)
-    ledger.grant(100)  # back: a new id's first grant
-    assert grants_of(ledger)["a"].granted == 74
+    ledger.grant(100)  # back: it delivered before, so it takes the pace limit's free steps, not a first grant
+    assert grants_of(ledger)["a"].granted == 100
     assert ledger.admit("a", batch("a", 56, 64)) is Admission.ACCEPTED and ledger.actors["a"].gaps == 0
 
 
-def test_an_id_whose_grant_lapsed_gets_a_first_grant_when_its_process_comes_back():
+def test_an_id_whose_grant_lapsed_gets_credit_when_its_process_comes_back():
     """A lapsed id gets nothing until a batch of it is accepted; a restarted process of it (its token went and
     came back) holds no grant to send that batch under, so it waited for credit forever."""
     ledger = CreditLedger(BUDGET, first_grant=64, lease_s=10.0)
@@ -468,7 +469,7 @@ def test_an_id_whose_grant_lapsed_gets_a_first_grant_when_its_process_comes_back
     ledger.set_alive("a", True, 22.0)
     ledger.grant(1000, 22.0)
     credit = grants_of(ledger)["a"]
-    assert (credit.granted, credit.received_steps) == (72, 8)
+    assert (credit.granted, credit.received_steps) == (1000, 8)  # it delivered: the pace limit's share
     state = CreditState()
     state.on_credits(credit)
     assert ledger.admit("a", batch("a", state.start(), 64), 23.0) is Admission.ACCEPTED
@@ -806,3 +807,72 @@ def test_an_id_retires_only_a_whole_lease_after_its_token_went():
     ledger.set_alive("a", True, now=100.0)
     ledger.set_alive("a", False, now=100.0)
     assert ledger.retire_idle(110.0) == [] and ledger.retire_idle(110.5) == ["a"]
+
+
+def test_an_actor_that_leaves_for_good_keeps_its_received_steps_in_the_budget():
+    """Retired after its token went, an id's received steps still count: before, they were granted again
+    (1,200 steps on a 1,000 budget; in real runs 11,630 on 10,000)."""
+    ledger = CreditLedger(1000, lease_s=10.0)
+    for actor in ("a", "b"):
+        ledger.set_alive(actor, True, 0.0)
+    seqs = {"a": 0, "b": 0}
+    for t in range(200):
+        ledger.grant(1000, float(t))
+        for actor in ("a", "b") if t < 5 else ("a",):
+            b = ledger.actors.get(actor)
+            n = b.granted - b.received if b is not None else 0
+            if n > 0:
+                assert ledger.admit(actor, batch(actor, seqs[actor], n), float(t)) is Admission.ACCEPTED
+                seqs[actor] += 1
+        if t == 5:
+            ledger.set_alive("b", False, 5.0)
+    assert "b" in ledger.actors.retired and ledger.env_steps == 1000
+
+
+def test_a_lapsed_id_whose_late_batch_never_comes_is_voided_a_lease_later_and_resyncs():
+    """Its batch was lost (a router restart) or refused: the sender counts it as sent and waits for credit beyond
+    it, the learner waited for the batch; a lease after the lapse the grant is voided, and the next grant tells
+    the sender to resync (its received_seq lies past every seq it sent)."""
+    ledger = CreditLedger(BUDGET, lease_s=10.0)
+    ledger.set_alive("a", True, 0.0)
+    ledger.grant(100, 0.0)
+    assert ledger.admit("a", batch("a", 0, 8), 1.0) is Admission.ACCEPTED
+    ledger.grant(100, 1.0)
+    state = CreditState()
+    state.on_credits(grants_of(ledger)["a"])
+    state.start()
+    state.sent(state.granted - 8, 1)  # seq 1 goes out and is lost
+    ledger.grant(100, 12.0)
+    assert ledger.actors["a"].lapsed_grant is not None
+    ledger.grant(100, 30.0)
+    credit = grants_of(ledger)["a"]
+    assert credit.granted > credit.received_steps == 8
+    state.on_credits(credit)
+    assert state.resync() is not None and state.may_step(0)
+
+
+def test_a_late_batch_refused_for_the_budget_voids_its_lapsed_grant_so_the_sender_resyncs():
+    ledger = CreditLedger(100, first_grant=50, lease_s=10.0)
+    for actor in ("a", "b"):
+        ledger.set_alive(actor, True, 0.0)
+    ledger.grant(100, 0.0)
+    ledger.admit("a", batch("a", 0, 10), 1.0)
+    ledger.admit("b", batch("b", 0, 10), 1.0)
+    ledger.grant(100, 1.0)
+    ledger.grant(100, 12.0)  # both lapse; what they held goes back to the budget
+    ledger.admit("b", batch("b", 1, 40), 12.5)  # b's late batch is taken back into the budget
+    ledger.grant(100, 12.5)
+    assert ledger.admit("a", batch("a", 1, 40), 13.0) is Admission.OVER_CREDIT
+    credit = grants_of(ledger)["a"]
+    assert ledger.actors["a"].lapsed_grant is None and credit.received_seq > 1  # seq 1 and beyond: resync
+
+
+def test_ids_without_a_token_are_retired_after_the_lease_and_get_no_credit_messages():
+    ledger = CreditLedger(BUDGET, lease_s=10.0)
+    ledger.set_alive("a", True, 0.0)
+    ledger.grant(100, 0.0)
+    for k in range(50):  # names that send a batch but never declare a token
+        ledger.admit(f"x{k}", batch(f"x{k}", 0, 1), 1.0)
+    assert {c.actor for c in ledger.credits(Stamps(), now=20.0)} == {"a"}
+    ledger.grant(100, 20.0)
+    assert set(ledger.actors) == {"a"}

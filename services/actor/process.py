@@ -8,9 +8,10 @@ from __future__ import annotations
 
 import time
 from contextlib import contextmanager
-from typing import Iterator
+from typing import Callable, Iterator
 
 from services.protocol import bus, codec, keys, messages
+from services.protocol.transport import Transport
 from services.settings import ServiceConfig
 from services.signals import stop_on_signals
 
@@ -22,18 +23,18 @@ def run_actor(cfg: ServiceConfig) -> int:
     actor = Actor(cfg)
     stop_on_signals(actor.on_stop_signal)  # docker stop / Ctrl-C: finish the step, leave cleanly
     with bus.session_for(cfg.bus) as session:
-        with zenoh_ports(session, actor) as ports:
+        with transport_ports(bus.ZenohTransport(session), actor, time.monotonic) as ports:
             return actor.run(ports)
 
 
-class ZenohActorOutbox:
-    """Publishers for each env stream's transitions and episodes and the actor's metrics."""
+class TransportActorOutbox:
+    """Publishers for each env stream's transitions and episodes and the actor's metrics (on any `Transport`)."""
 
-    def __init__(self, session, run: str, actor_id: str, streams: list[str]):
-        self.session, self.run = session, run
-        self._transitions = {s: bus.data_publisher(session, keys.transitions_key(run, s)) for s in streams}
-        self._episodes = {s: bus.data_publisher(session, keys.episodes_key(run, s)) for s in streams}
-        self._metrics = bus.data_publisher(session, keys.metrics_key(run, keys.actor_service(actor_id)))
+    def __init__(self, transport: Transport, run: str, actor_id: str, streams: list[str]):
+        self.transport, self.run = transport, run
+        self._transitions = {s: transport.publisher(keys.transitions_key(run, s)) for s in streams}
+        self._episodes = {s: transport.publisher(keys.episodes_key(run, s)) for s in streams}
+        self._metrics = transport.publisher(keys.metrics_key(run, keys.actor_service(actor_id)))
 
     def transitions(self, msg: messages.TransitionBatch) -> None:
         self._transitions[msg.header.sender].put(codec.encode(msg))
@@ -45,20 +46,21 @@ class ZenohActorOutbox:
         self._metrics.put(codec.encode(msg))
 
     def latest_weights(self, timeout: float) -> bytes | None:
-        return bus.fetch_latest(self.session, keys.weights_key(self.run), timeout=timeout)
+        return self.transport.fetch_latest(keys.weights_key(self.run), timeout=timeout)
 
 
 @contextmanager
-def zenoh_ports(session, actor: Actor) -> Iterator[ActorPorts]:
-    """The actor's ports on ``session``, its callbacks subscribed and its tokens declared; all undone on the way out."""
+def transport_ports(transport: Transport, actor: Actor, clock: Callable[[], float]) -> Iterator[ActorPorts]:
+    """The actor's ports on ``transport``, its callbacks subscribed and its tokens declared; all undone on the way
+    out. The simulator builds the same ports on its in-memory network."""
     run, streams = actor.run_id, [lane.id for lane in actor.lanes]
-    subs = [bus.subscribe(session, keys.credits_key(run, s), actor.on_credits) for s in streams]
-    subs += [bus.subscribe(session, keys.weights_key(run), actor.on_weights),
-             bus.subscribe(session, keys.control_key(run), actor.on_control),
-             bus.watch_alive(session, keys.alive_key(run, *keys.LEARNER), actor.on_learner_alive)]
-    tokens = [bus.declare_alive(session, keys.alive_key(run, keys.ACTOR_ROLE, s)) for s in streams]
+    subs = [transport.subscribe(keys.credits_key(run, s), actor.on_credits) for s in streams]
+    subs += [transport.subscribe(keys.weights_key(run), actor.on_weights),
+             transport.subscribe(keys.control_key(run), actor.on_control),
+             transport.watch_alive(keys.alive_key(run, *keys.LEARNER), actor.on_learner_alive)]
+    tokens = [transport.declare_alive(keys.alive_key(run, keys.ACTOR_ROLE, s)) for s in streams]
     try:
-        yield ActorPorts(out=ZenohActorOutbox(session, run, actor.id, streams), clock=time.monotonic)
+        yield ActorPorts(out=TransportActorOutbox(transport, run, actor.id, streams), clock=clock)
     finally:
         for token in tokens:
             token.undeclare()

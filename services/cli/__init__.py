@@ -14,6 +14,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import typer  # noqa: E402
 
 from . import offline, services  # noqa: E402
+from .simulate import register as register_simulate  # noqa: E402
 from .experiments import register as register_experiment_commands  # noqa: E402
 
 _value_placeholder = typer.core.TyperOption.display_type_rich
@@ -48,6 +49,7 @@ for _module in (services, offline):
     app.registered_commands.extend(_module.app.registered_commands)
     app.registered_groups.extend(_module.app.registered_groups)
 register_experiment_commands(app)  # sweep, export, video, tensorboard-writer (services/experiments/)
+register_simulate(app)  # simulate (services/sim/)
 
 
 def main() -> None:

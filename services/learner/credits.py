@@ -3,7 +3,9 @@
 Pure state, no bus: the learner process feeds it wire messages and liveliness changes and publishes
 the `messages.Credits` it returns. The rules:
 
-- global env steps are counted from what was *received* (`env_steps`), so they are exact;
+- global env steps are counted from what was *received* (`env_steps`), so they are exact; the budget and the pace
+  limit bound `committed` (received by every id ever seen, retired ones included, plus what is outstanding), so an
+  id that leaves for good keeps its steps in the sum;
 - grants are cumulative per actor and never let all actors together exceed the limit
   (`CreditPolicy.limit`, at most the step budget), so the global step count ends exactly there;
 - a batch beyond its actor's grant is refused and counted (`over_credit`); a repeated seq is a
@@ -16,7 +18,9 @@ the `messages.Credits` it returns. The rules:
   more only once it delivered all it holds or had a batch accepted within `lease_s`. A grant sat
   on for `lease_s` without an accepted batch lapses (void, re-granted to the others), and a lapsed
   id gets nothing more until a batch of it is accepted (a late one within its old grant still is,
-  while the budget has room) or its token goes and comes back (then it is a new id again). A
+  while the budget has room; a late batch that does not fit voids the lapsed grant, and a lapse with no late batch
+  within another lease is voided too, so a sender whose batch was lost or refused resyncs instead of both sides
+  waiting for good) or its token goes and comes back. A
   liveliness token that never delivers (a ghost) so costs at most one `first_grant`, for at most
   `lease_s`; and while the step `budget` has room, the unspent first grants of ids that have not
   delivered yet do not count against the pace limit, so ghosts do not slow the actors that deliver; once every step of the budget is granted and an actor that delivers
@@ -29,8 +33,10 @@ the `messages.Credits` it returns. The rules:
   could have sent under that grant are skipped, so that its batches still in flight are refused (`voided`)
   instead of being taken under a later grant, and its next grant (whose ``received_seq`` lies beyond every
   seq it sent) tells it to drop its old grant and continue at the learner's counts: a token that went and
-  came back (a starved actor) is so never left holding a grant the learner no longer honours; an id
-  gone for ``lease_s`` is retired from the books (only its received steps, next seq and counts are
+  came back (a starved actor) is so never left holding a grant the learner no longer honours; back, an id that
+  delivered before takes its share of the pace limit, never a first grant out of the budget (a token cycled every
+  0.8 s took one per cycle); an id without a token (gone, or never declared) and unheard of for ``lease_s`` is
+  retired from the books, and only ids with a token or a batch accepted within the lease get credit messages (only its received steps, next seq and counts are
   kept, for a comeback), so the work of every loop and the credit messages scale with the live ids;
 - only ids that delivered count for the pace window: new tokens widen nothing until they deliver;
 - a restarted actor with the same id continues the seqs and step count the ledger holds for it
@@ -73,6 +79,20 @@ class ActorBook:
     lapsed_grant: int | None = None  # the grant that lapsed (None: not lapsed)
     gone_at: float | None = None  # when its liveliness token went (None: up, or never seen)
     voided_from: int | None = None  # the first seq skipped when its grant was last voided
+    lapsed_at: float | None = None  # when its grant lapsed
+    seen_at: float = 0.0  # when the ledger last heard of it (a batch, a token change)
+
+    @property
+    def is_new(self) -> bool:
+        """Gets a first grant out of the budget: holds no grant and never delivered. An id that delivered before
+        (a token back after a blink, a restarted process) takes from the pace like the others, or an id cycling its
+        token would take a first grant per cycle."""
+        return self.granted_at is None and not self.delivered
+
+    @property
+    def delivered(self) -> bool:
+        """A batch of it was accepted once (a comeback from retirement counts: ``accepted_at`` = -inf)."""
+        return self.accepted_at is not None
 
     @property
     def outstanding(self) -> int:
@@ -88,16 +108,16 @@ class ActorBook:
         """The grant the actor may still be spending: its lapsed one while lapsed (a late batch within it is taken)."""
         return self.granted if self.lapsed_grant is None else self.lapsed_grant
 
-    def lapse(self) -> None:
+    def lapse(self, now: float) -> None:
         """Void the unspent grant (kept in ``lapsed_grant``, so a late batch within it can still be taken)."""
-        self.lapsed_grant, self.granted = self.granted, self.received
+        self.lapsed_grant, self.granted, self.lapsed_at = self.granted, self.received, now
 
     def void(self) -> None:
         """Its token went: void the grant it holds and skip every seq it could have sent under it (each batch
         holds at least one step), so no batch of the old grant is taken later, and its next grant tells it so.
         Back, it counts as a new id (a first grant): it may be a restarted process."""
         self.voided_from, self.next_seq = self.next_seq, self.next_seq + self.held_grant - self.received + 1
-        self.granted, self.lapsed_grant, self.granted_at = self.received, None, None
+        self.granted, self.lapsed_grant, self.granted_at, self.lapsed_at = self.received, None, None, None
 
     def may_get_credit(self, now: float, lease_s: float) -> bool:
         """The lease: live, not lapsed, and new, or it delivered all it holds, or a batch within ``lease_s``."""
@@ -122,13 +142,13 @@ class ActorBooks(dict[str, ActorBook]):
         if actor not in self:
             received, next_seq, gaps, duplicates = self.retired.pop(actor, (0, 0, 0, 0))
             self[actor] = ActorBook(received=received, granted=received, next_seq=next_seq, gaps=gaps,
-                                    duplicates=duplicates)
+                                    duplicates=duplicates, accepted_at=float("-inf") if received else None)
         return self[actor]
 
     def retire_idle(self, now: float, lease_s: float) -> list[str]:
-        """Retire the ids gone for ``lease_s`` (token gone, nothing outstanding); returns them."""
-        idle = [a for a, b in self.items()
-                if not b.alive and b.outstanding == 0 and b.gone_at is not None and now - b.gone_at > lease_s]
+        """Retire the ids without a token and unheard of for ``lease_s`` (whether their token went or never came),
+        holding nothing outstanding; returns them."""
+        idle = [a for a, b in self.items() if not b.alive and b.outstanding == 0 and now - b.seen_at > lease_s]
         for actor in idle:
             b = self.pop(actor)
             self.retired[actor] = (b.received, b.next_seq, b.gaps, b.duplicates)
@@ -141,9 +161,9 @@ class ActorBooks(dict[str, ActorBook]):
         return out
 
     @property
-    def granted(self) -> int:
-        """Steps granted to the live ids together (what the budget and the pace limit bound)."""
-        return sum(b.granted for b in self.values())
+    def outstanding(self) -> int:
+        """Steps granted to the ids in the books and not received yet."""
+        return sum(b.outstanding for b in self.values())
 
     @property
     def gaps(self) -> int:
@@ -229,6 +249,12 @@ class CreditLedger:
         """Retire the ids gone for ``lease_s`` from the books walked every loop (see `ActorBooks`)."""
         return self.actors.retire_idle(now, self.lease_s)
 
+    @property
+    def committed(self) -> int:
+        """Global env steps received or granted: what the budget and the pace limit bound. Received steps of
+        every id ever seen count, retired ones included (a leaving id's steps stay in the budget's sum)."""
+        return self.env_steps + self.actors.outstanding
+
     def admit(self, actor: str, msg: messages.TransitionBatch, now: float = 0.0) -> Admission:
         """Check a batch that arrived on ``actor``'s key; on ACCEPTED its steps are counted.
 
@@ -238,6 +264,7 @@ class CreditLedger:
             self.wrong_sender += 1
             return Admission.WRONG_SENDER
         b = self.actors.book(actor)
+        b.seen_at = now
         seq = msg.header.seq
         if seq < b.next_seq:
             return self.behind(b, msg)
@@ -254,7 +281,10 @@ class CreditLedger:
         if b.lapsed_grant is not None:  # a late batch within the lapsed grant: reinstated if the budget has room
             # The budget, not the pace limit: the lapsed grant went to the others, so the pace window is full when
             # a starved actor's late batch comes, and refusing it left that actor waiting for credit forever.
-            if self.budget - self.actors.granted < b.lapsed_grant - b.granted:
+            if self.budget - self.committed < b.lapsed_grant - b.granted:
+                # Void the lapsed grant too: the sender counts this batch as sent and would wait for credit
+                # beyond it forever; its next grant skips the seqs and so tells it to resync.
+                b.void()
                 b.rejected += 1
                 self.over_credit += 1
                 self.over_credit_steps += msg.n
@@ -279,7 +309,7 @@ class CreditLedger:
     def set_alive(self, actor: str, alive: bool, now: float = 0.0) -> None:
         """An actor's liveliness token appeared or went; a gone actor's unused grant is void (`ActorBook.void`)."""
         b = self.actors.book(actor)
-        b.alive = alive
+        b.alive, b.seen_at = alive, now
         b.gone_at = None if alive else now
         if not alive:
             b.void()
@@ -298,22 +328,27 @@ class CreditLedger:
             if b.holds_grant:
                 since = max(b.granted_at, b.accepted_at if b.accepted_at is not None else b.granted_at)
                 if now - since > self.lease_s:
-                    b.lapse()
+                    b.lapse(now)
                     self.lapsed += 1
                     lapsed.append(actor)
+            elif b.lapsed_at is not None and b.delivered and now - b.lapsed_at > self.lease_s:
+                # No late batch came within another lease: what it sent under the grant is lost (a router lost
+                # it, or a refusal). Void it so the id's next grant tells the sender to resync, and let it earn
+                # credit again; else both sides wait for the other for good.
+                b.void()
         return lapsed
 
     def reclaim_probation(self, now: float) -> list[str]:
         """At the budget's end (all of it granted) with an actor that delivers waiting for credit, void the first
         grants that ids which never delivered have held for ``PROBATION_S``; returns those ids."""
-        if self.actors.granted < self.budget:
+        if self.committed < self.budget:
             return []
         if not any(b.alive and b.accepted_at is not None and b.outstanding == 0 for b in self.actors.values()):
             return []
         lapsed = [a for a, b in self.actors.items()
                   if b.accepted_at is None and b.holds_grant and now - b.granted_at > PROBATION_S]
         for actor in lapsed:
-            self.actors[actor].lapse()
+            self.actors[actor].lapse(now)
             self.lapsed += 1
         return lapsed
 
@@ -330,15 +365,15 @@ class CreditLedger:
         if not eligible:
             return False
         # First grants come out of the budget, not out of the others' pace; many new ids split what is left.
-        new = [a for a in eligible if self.actors[a].granted_at is None]
-        left = self.budget - self.actors.granted
+        new = [a for a in eligible if self.actors[a].is_new]
+        left = self.budget - self.committed
         changed = False
         for actor, n in zip(new, _split(max(left, 0), len(new))):
             if min(n, self.first_grant) > 0:
                 self._raise(actor, min(n, self.first_grant), now)
                 changed = True
         eligible = [a for a in eligible if a not in new]
-        free = self.room(limit) - self.actors.granted
+        free = self.room(limit) - self.committed
         if free <= 0 or not eligible:
             return changed
         # A split's remainder goes to the first ids: the next split starts after them (round robin), so that no id
@@ -363,12 +398,14 @@ class CreditLedger:
             b.granted_at = now  # the lease runs from the grant it has not started spending
         b.granted += n
 
-    def credits(self, stamp: Callable[[str], messages.Header], min_version: int = -1) -> list[messages.Credits]:
-        """The grant message of every id in the books (retired ones get none); ``stamp(actor)`` gives the header
-        of its credits key."""
+    def credits(self, stamp: Callable[[str], messages.Header], min_version: int = -1,
+                now: float = 0.0) -> list[messages.Credits]:
+        """The grant message of every id with a token up or a batch accepted within ``lease_s`` (no message to an
+        id that has neither); ``stamp(actor)`` gives the header of its credits key."""
         return [messages.Credits(stamp(actor), actor=actor, granted=b.granted, received_seq=b.next_seq - 1,
                              received_steps=b.received, min_version=min_version)
-                for actor, b in self.actors.items()]
+                for actor, b in self.actors.items()
+                if b.alive or (b.accepted_at is not None and now - b.accepted_at <= self.lease_s)]
 
     @property
     def outstanding(self) -> int:

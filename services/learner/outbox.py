@@ -1,22 +1,23 @@
-"""The learner's side of the bus: every key it publishes on, one header Stamper per key."""
+"""The learner's side of the bus: every key it publishes on, one header Stamper per key (on any `Transport`)."""
 from __future__ import annotations
 
 import threading
 
-from services.protocol import bus, codec, keys, messages
+from services.protocol import codec, keys, messages
+from services.protocol.transport import Transport
 
 
 class Outbox:
     """Publishers for weights (latest value served to late joiners), metrics, eval, control, trace, credits."""
 
-    def __init__(self, session, run: str):
-        self.session, self.run = session, run
-        self._weights = bus.LatestValue(session, keys.weights_key(run))
-        self._config = bus.LatestValue(session, keys.config_key(run))
-        self._metrics = bus.data_publisher(session, keys.metrics_key(run, keys.LEARNER_SERVICE))
-        self._eval = bus.data_publisher(session, keys.eval_key(run))
-        self._control = bus.data_publisher(session, keys.control_key(run))
-        self._trace = bus.data_publisher(session, keys.trace_key(run))
+    def __init__(self, transport: Transport, run: str):
+        self.transport, self.run = transport, run
+        self._weights = transport.serve_latest(keys.weights_key(run))
+        self._config = transport.serve_latest(keys.config_key(run))
+        self._metrics = transport.publisher(keys.metrics_key(run, keys.LEARNER_SERVICE))
+        self._eval = transport.publisher(keys.eval_key(run))
+        self._control = transport.publisher(keys.control_key(run))
+        self._trace = transport.publisher(keys.trace_key(run))
         self._credits: dict[str, object] = {}
         self._lock = threading.Lock()  # the evaluator thread stamps "eval" while the loop stamps the rest
         self._stamps: dict[str, messages.Stamper] = {}
@@ -50,7 +51,7 @@ class Outbox:
     def credits(self, grants: list[messages.Credits]) -> None:
         for msg in grants:
             if msg.actor not in self._credits:
-                self._credits[msg.actor] = bus.data_publisher(self.session, keys.credits_key(self.run, msg.actor))
+                self._credits[msg.actor] = self.transport.publisher(keys.credits_key(self.run, msg.actor))
             self._credits[msg.actor].put(codec.encode(msg))
 
     def credit_header(self, actor: str) -> messages.Header:

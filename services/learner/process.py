@@ -8,36 +8,44 @@ from __future__ import annotations
 
 import time
 from contextlib import contextmanager
-from typing import Iterator
+from typing import Callable, Iterator
 
 from services.protocol import bus, keys
+from services.protocol.transport import Presence, Transport
 from services.settings import ServiceConfig
 from services.signals import stop_on_signals
 
 from .outbox import Outbox
-from .ports import LearnerPorts
+from .ports import LearnerPorts, TransitionInbox
 from .role import Learner
 
 
 def run_learner(cfg: ServiceConfig) -> int:
     learner = Learner(cfg)
     stop_on_signals(learner.stop.set)
-    with bus.session_for(cfg.bus) as session:
-        with zenoh_ports(session, learner) as ports:
-            return learner.run(ports)
+    with bus.session_for(cfg.bus) as session, zenoh_ports(session, learner) as ports:
+        return learner.run(ports)
+
+
+def zenoh_ports(session, learner: Learner):
+    """The learner's ports on a Zenoh session: a queue-backed inbox, the real clock."""
+    inbox = bus.Inbox(session, keys.transitions_wildcard(learner.run_id), capacity=8192)
+    return transport_ports(bus.ZenohTransport(session), learner, inbox, time.monotonic)
 
 
 @contextmanager
-def zenoh_ports(session, learner: Learner) -> Iterator[LearnerPorts]:
-    """The learner's ports on ``session``, its callbacks subscribed, all closed on the way out."""
+def transport_ports(transport: Transport, learner: Learner, inbox: TransitionInbox, clock: Callable[[], float],
+                    presence: type[Presence] = Presence) -> Iterator[LearnerPorts]:
+    """The learner's ports on ``transport`` (``inbox`` already subscribed to the transitions), its callbacks
+    subscribed, all closed on the way out. The simulator builds the same ports on its in-memory network (with a
+    `Presence` that does not wait in real time)."""
     run = learner.run_id
-    inbox = bus.Inbox(session, keys.transitions_wildcard(run), capacity=8192)
-    actors = bus.Presence(session, keys.alive_wildcard(run, keys.ACTOR_ROLE), learner.intake.on_alive)
-    control = bus.subscribe(session, keys.control_key(run), learner.on_control)
-    token = bus.declare_alive(session, keys.alive_key(run, *keys.LEARNER))
-    out = Outbox(session, run)
+    actors = presence(transport, keys.alive_wildcard(run, keys.ACTOR_ROLE), learner.intake.on_alive)
+    control = transport.subscribe(keys.control_key(run), learner.on_control)
+    token = transport.declare_alive(keys.alive_key(run, *keys.LEARNER))
+    out = Outbox(transport, run)
     try:
-        yield LearnerPorts(inbox=inbox, out=out, actors=actors, clock=time.monotonic)
+        yield LearnerPorts(inbox=inbox, out=out, actors=actors, clock=clock)
     finally:
         inbox.close()
         control.undeclare()

@@ -206,7 +206,7 @@ class Learner:
         """New grants go out at once; unchanged ones are repeated every half second (a lost put is harmless)."""
         changed = self.ledger.grant(self.credit_limit(now), now)
         if changed or now - self.marks.t_credits > 0.5:
-            self.ports.out.credits(self.ledger.credits(self.ports.out.credit_header, self.rollout_version))
+            self.ports.out.credits(self.ledger.credits(self.ports.out.credit_header, self.rollout_version, now))
             self.marks.t_credits = now
 
     def maybe_send_metrics(self, now: float) -> None:

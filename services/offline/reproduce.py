@@ -88,7 +88,14 @@ def read_recording(path: str | Path) -> tuple[RunConfig, str, dict[tuple[str, in
 
 
 def reproduce(path: str | Path) -> Reproduction:
-    rc, run, payloads, traces = read_recording(path)
+    return replay(*read_recording(path), source=str(path))
+
+
+def replay(rc: RunConfig, run: str, payloads: dict[tuple[str, int], bytes], traces: list[messages.Trace],
+           source: str = "the recording") -> Reproduction:
+    """Carry out the traced ops on the transition payloads (by arrival key's actor and seq) from a fresh agent:
+    what `spf reproduce` does with a recording, and the simulator with what its network carried."""
+    path = source
     apply_threads(rc.train)
     core = TrainingCore(rc, *env_dims(rc.train.env_id), device="cpu")
     recorded_hash, n_ops = None, 0

@@ -23,8 +23,7 @@ from services.signals import stop_on_signals
 
 logger = logging.getLogger(__name__)
 
-OnMessage = Callable[[str, bytes], None]
-OnAliveChange = Callable[[str, bool], None]
+from services.protocol.transport import OnAliveChange, OnMessage, Presence  # noqa: F401 (Presence: the shells' import)
 
 
 class BusError(RuntimeError):
@@ -305,38 +304,6 @@ def watch_alive(session: zenoh.Session, pattern: str, on_change: OnAliveChange) 
     return session.liveliness().declare_subscriber(pattern, on_sample, history=True)
 
 
-class Presence:
-    """Who is up, from the liveliness tokens matching ``pattern``; a service can wait for the others to leave.
-
-    ``on_change(key, alive)`` (optional) is called too, on Zenoh's callback thread.
-    """
-
-    def __init__(self, session: zenoh.Session, pattern: str, on_change: OnAliveChange | None = None):
-        self._changed = threading.Condition()
-        self._up: set[str] = set()
-        self._on_change = on_change
-        self._subscriber = watch_alive(session, pattern, self._on_alive)
-
-    def _on_alive(self, key: str, alive: bool) -> None:
-        with self._changed:
-            (self._up.add if alive else self._up.discard)(key)
-            self._changed.notify_all()
-        if self._on_change is not None:
-            self._on_change(key, alive)
-
-    def up(self) -> set[str]:
-        with self._changed:
-            return set(self._up)
-
-    def wait_gone(self, keys: Callable[[str], bool], timeout: float) -> bool:
-        """Wait until no token for which ``keys(key)`` holds is up; False if some still are after ``timeout`` s."""
-        with self._changed:
-            return self._changed.wait_for(lambda: not any(keys(k) for k in self._up), timeout)
-
-    def close(self) -> None:
-        self._subscriber.undeclare()
-
-
 class LatestValue:
     """Publishes payloads on one key and answers queries on it with the latest one.
 
@@ -396,6 +363,31 @@ def fetch_latest(session: zenoh.Session, key: str, timeout: float) -> bytes | No
         if reply.ok is not None:
             return reply.ok.payload.to_bytes()
     return None
+
+
+class ZenohTransport:
+    """The transport port (`services.protocol.transport`) on a Zenoh session."""
+
+    def __init__(self, session: zenoh.Session):
+        self.session = session
+
+    def publisher(self, key: str) -> zenoh.Publisher:
+        return data_publisher(self.session, key)
+
+    def subscribe(self, key_expr: str, on_message: OnMessage) -> zenoh.Subscriber:
+        return subscribe(self.session, key_expr, on_message)
+
+    def declare_alive(self, key: str) -> zenoh.LivelinessToken:
+        return declare_alive(self.session, key)
+
+    def watch_alive(self, pattern: str, on_change: OnAliveChange) -> zenoh.Subscriber:
+        return watch_alive(self.session, pattern, on_change)
+
+    def serve_latest(self, key: str) -> LatestValue:
+        return LatestValue(self.session, key)
+
+    def fetch_latest(self, key: str, timeout: float) -> bytes | None:
+        return fetch_latest(self.session, key, timeout)
 
 
 def run_router(listen: list[str], config_file: str | None = None, *, stop: threading.Event | None = None) -> None:

@@ -73,7 +73,7 @@ def record_until_stop(session, recorder: Recorder, stop: threading.Event, reject
 
     control = bus.subscribe(session, keys.control_key(run), on_control)
     own_key = keys.alive_key(run, *keys.RECORDER)
-    others = bus.Presence(session, keys.alive_wildcard(run))
+    others = bus.Presence(bus.ZenohTransport(session), keys.alive_wildcard(run))
     token = bus.declare_alive(session, own_key)
     config = bus.fetch_latest(session, keys.config_key(run), timeout=2.0)  # a learner already running
     if config is not None:

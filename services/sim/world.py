@@ -1,0 +1,220 @@
+"""One simulated run: the real learner, K real actors (and maybe an attacker) on one seeded network.
+
+`simulate(seed)` draws everything from the seed (the run's size, the network's delays, the faults), runs the
+processes on the virtual clock until the learner finishes or the virtual-time cap passes, and returns the
+`SimResult` with every invariant violation (`invariants.py`) and the event log to print for a failing seed.
+The same seed gives the same event sequence (one `random.Random`, no real time, no threads but the learner's
+final evaluation, which it joins).
+"""
+from __future__ import annotations
+
+import random
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from spf_core.envs import env_dims
+from services.learner.credits import PROBATION_S
+from services.settings import ServiceConfig
+
+from . import invariants
+from .faults import Fault, draw_attack, draw_faults
+from .network import ZENOH_LEASE_S, Delays, Scheduler, SimNetwork
+from .processes import ActorProcess, Attacker, LearnerProcess
+
+ENV = "Pendulum-v1"
+LEASE_S = 10.0  # the learner's credit lease (its default)
+
+
+@dataclass
+class SimSpec:
+    """What one simulated run is; `SimSpec.draw(seed)` picks it."""
+
+    seed: int
+    algo: str = "sac"
+    budget: int = 600
+    actors: int = 2
+    batch: int = 8
+    credit_window: int = 64
+    first_grant: int = 16
+    update_cost_s: float = 0.002
+    step_cost_s: float = 0.001
+    delays: Delays = field(default_factory=Delays)
+    faults: list[Fault] = field(default_factory=list)
+    reproduce: bool = True
+
+    @classmethod
+    def draw(cls, seed: int, attacks: bool = True, reproduce: bool = True) -> "SimSpec":
+        rng = random.Random(f"spec-{seed}")
+        spec = cls(seed=seed, algo=rng.choice(["sac", "sac", "ppo"]), budget=rng.choice([400, 600, 1000]),
+                   actors=rng.randint(1, 3), batch=rng.choice([4, 8, 16]), credit_window=rng.choice([32, 64, 128]),
+                   first_grant=rng.choice([8, 16, 64]), reproduce=reproduce,
+                   update_cost_s=rng.choice([0.002, 0.01, 0.05]),
+                   delays=Delays(fast_s=rng.choice([0.001, 0.01]), slow_s=rng.choice([0.5, 3.0]),
+                                 p_slow=rng.choice([0.0, 0.02, 0.1]), p_merge=rng.choice([0.0, 0.5])))
+        horizon = spec.budget * (spec.update_cost_s + spec.step_cost_s) + 5.0
+        if attacks and rng.random() < 0.3:
+            # docs/security.md's share bound holds for an honest identity that delivers promptly: seconds-long
+            # delays of its batches leave the greedy attacker the only id eligible for credit meanwhile.
+            # An attack pays off with time (a cycling id's gains grow per cycle): these runs are long in virtual
+            # time, paced by updates as slow as a real learner's.
+            spec.delays.p_slow, spec.budget, spec.update_cost_s = 0.0, 2000, 0.05
+            spec.faults = [draw_attack(rng, horizon)]
+        else:
+            spec.faults = draw_faults(rng, spec.actors, horizon)
+        return spec
+
+    @property
+    def attacked(self) -> bool:
+        return any(f.kind == "attack" for f in self.faults)
+
+    def liveness_bound_s(self) -> float:
+        """Virtual time within which the run must finish while one honest actor lives: its steps and updates,
+        plus per fault what the protocol may spend recovering (the fault itself, a lease, the probation, Zenoh's
+        lease, a resync's poll) and the slow links' delays."""
+        work = self.budget * (self.update_cost_s * 2 + self.step_cost_s) + 10.0
+        per_fault = LEASE_S + PROBATION_S + ZENOH_LEASE_S + 5.0 + 10 * self.delays.slow_s
+        return work + sum(f.duration + per_fault for f in self.faults) + 30.0
+
+
+@dataclass
+class SimResult:
+    spec: SimSpec
+    env_steps: int
+    virtual_s: float
+    finished: bool
+    violations: list[str]
+    log: list[str]
+    honest_steps: int = 0
+
+    @property
+    def ok(self) -> bool:
+        return not self.violations
+
+
+class SimWorld:
+    def __init__(self, spec: SimSpec, folder: Path):
+        self.spec, self.folder, self.run = spec, folder, f"sim{spec.seed}"
+        self.sched = Scheduler(spec.seed)
+        self.net = SimNetwork(self.sched, spec.delays)
+        self.obs_dim, self.act_dim = env_dims(ENV)
+        self.actors: dict[str, ActorProcess] = {}
+        self.incarnations: dict[str, int] = {}
+        self.learner: LearnerProcess | None = None
+        self.lives = 0
+        self.attacker: Attacker | None = None
+        self.attacker_sent = 0
+        self.slow_updates: list[float] = []
+        self.done = False
+        self.watch = invariants.Watch(self)
+        self.net.taps.append(self.watch.on_put)
+
+    def service_config(self, resume: bool = False, actor_id: str = "") -> ServiceConfig:
+        s = self.spec
+        overrides = {"train": {"warmup_steps": min(100, s.budget // 4), "pretrain_updates": 0, "eval_interval": 10**9,
+                               "eval_episodes": 1, "replay_size": 4096, "torch_threads": 1},
+                     "sac": {"hidden": [16], "batch_size": 16, "utd": 0.25},
+                     "ppo": {"hidden": [16], "rollout_steps": 200, "epochs": 1, "minibatch": 64}}
+        return ServiceConfig(
+            run_id=self.run, agent={"env": ENV, "algo": s.algo, "aux": "raw", "steps": s.budget, "seed": s.seed,
+                                    "device": "cpu", "overrides": overrides},
+            learner={"checkpoint_dir": str(self.folder), "resume": resume, "checkpoint_every": 20,
+                     "credit_window": s.credit_window, "first_grant": s.first_grant, "lease_s": LEASE_S,
+                     "weights_every": 10},
+            actor={"id": actor_id or "0", "batch": s.batch})
+
+    # the run
+    def start(self) -> None:
+        self.start_learner(resume=False)
+        for k in range(self.spec.actors):
+            self.start_actor(str(k))
+        for fault in self.spec.faults:
+            self.sched.at(fault.at, lambda f=fault: self.apply(f))
+
+    def start_learner(self, resume: bool) -> None:
+        self.lives += 1
+        self.sched.note(f"learner starts (life {self.lives}, resume={resume})")
+        self.learner = LearnerProcess(self, resume, self.lives)
+        self.watch.new_learner(self.learner)
+
+    def start_actor(self, actor_id: str) -> None:
+        self.incarnations[actor_id] = self.incarnations.get(actor_id, 0) + 1
+        self.sched.note(f"actor {actor_id} starts (incarnation {self.incarnations[actor_id]})")
+        self.actors[actor_id] = ActorProcess(self, actor_id, self.incarnations[actor_id])
+
+    def learner_finished(self, learner: LearnerProcess) -> None:
+        self.done = True
+        self.sched.note(f"learner finished at {learner.learner.env_steps} env steps")
+
+    def take_slow_update(self) -> float:
+        return self.slow_updates.pop() if self.slow_updates else 0.0
+
+    def check_learner(self, learner: LearnerProcess) -> None:
+        self.watch.after_step(learner)
+
+    # faults
+    def apply(self, fault: Fault) -> None:
+        if self.done:
+            return
+        self.sched.note(f"fault {fault}")
+        actor = self.actors.get(str(fault.target))
+        handler = getattr(self, f"fault_{fault.kind}")
+        handler(fault, actor)
+
+    def fault_blink(self, fault: Fault, actor: ActorProcess | None) -> None:
+        if actor is not None and actor.node.up:
+            self.net.disconnect(actor.node)
+            self.sched.after(fault.duration, lambda: self.net.reconnect(actor.node))
+
+    def fault_starve(self, fault: Fault, actor: ActorProcess | None) -> None:
+        if actor is not None and actor.node.up:
+            actor.pause(fault.duration)
+
+    def fault_kill_restart(self, fault: Fault, actor: ActorProcess | None) -> None:
+        if actor is not None and actor.node.up:
+            actor.kill()
+            self.sched.after(fault.duration, lambda: None if self.done else self.start_actor(str(fault.target)))
+
+    def fault_leave(self, fault: Fault, actor: ActorProcess | None) -> None:
+        if actor is not None and actor.node.up:
+            actor.actor.on_stop_signal()
+            actor.wake()
+
+    def fault_learner_restart(self, fault: Fault, actor: ActorProcess | None) -> None:
+        if self.learner is not None and self.learner.node.up and not self.learner.finished:
+            self.learner.kill()
+            self.sched.after(fault.duration, lambda: None if self.done else self.start_learner(resume=True))
+
+    def fault_router_restart(self, fault: Fault, actor: ActorProcess | None) -> None:
+        self.net.restart_router(fault.duration)
+
+    def fault_clock_jump(self, fault: Fault, actor: ActorProcess | None) -> None:
+        process = actor if actor is not None and fault.target % 2 else self.learner
+        if process is not None:
+            process.clock_offset += fault.duration
+
+    def fault_slow_update(self, fault: Fault, actor: ActorProcess | None) -> None:
+        self.slow_updates.append(fault.duration)
+
+    def fault_attack(self, fault: Fault, actor: ActorProcess | None) -> None:
+        streams = [f"evil-{k}" for k in range(max(1, self.spec.actors))]
+        self.attacker = Attacker(self, fault.attack, streams, self.obs_dim, self.act_dim)
+
+    # the result
+    def run_to_end(self) -> SimResult:
+        self.start()
+        cap = self.spec.liveness_bound_s()
+        while not self.done and self.sched.t <= cap and self.sched.run_one():
+            pass
+        if self.done:  # let the actors hear the stop and leave
+            end = self.sched.t + 5.0
+            while self.sched.t <= end and self.sched.run_one():
+                pass
+        return self.watch.result(cap)
+
+
+def simulate(seed: int, attacks: bool = True, reproduce: bool = True, spec: SimSpec | None = None) -> SimResult:
+    """Run one seed (or ``spec``) to its end and check every invariant."""
+    spec = spec or SimSpec.draw(seed, attacks=attacks, reproduce=reproduce)
+    with tempfile.TemporaryDirectory(prefix="spf-sim-") as folder:
+        return SimWorld(spec, Path(folder)).run_to_end()
