@@ -71,6 +71,25 @@ class RunningMeanStd(nn.Module):
         return z.clamp(-self.clip, self.clip)
 
 
+@contextmanager
+def in_eval_mode(module: nn.Module):
+    """Eval mode inside; afterwards each submodule gets back its own flag.
+
+    The policy shares phi_s with the auxiliary task, so its own flag says nothing of phi_s's: putting
+    `module.training` back onto every submodule would switch an encoder the caller had put in eval mode
+    back to training (and its BatchNorm statistics would move on the next forward). Only the modules in
+    train mode are touched, so acting with everything in eval mode switches nothing.
+    """
+    training = [m for m in module.modules() if m.training]
+    for m in training:
+        m.training = False
+    try:
+        yield
+    finally:
+        for m in training:
+            m.training = True
+
+
 class Policy(nn.Module):
     """obs -> normalise -> phi_s -> actor. What a learner publishes and an actor loads."""
 
@@ -91,17 +110,12 @@ class Policy(nn.Module):
 
         On the actors' hot path (one call per env step): no mode switch unless needed, no autograd.
         """
-        was_training = self.training
-        if was_training:
-            self.eval()
-        with torch.inference_mode():
+        with in_eval_mode(self), torch.inference_mode():
             x = torch.from_numpy(np.asarray(obs, np.float32))
             if x.device != self._device():
                 x = x.to(self._device())
             single = x.ndim == 1
             a, logp = self(x.unsqueeze(0) if single else x, deterministic)
-        if was_training:
-            self.train()
         a, logp = a.cpu().numpy(), logp.cpu().numpy()
         return (a[0], logp[0]) if single else (a, logp)
 
@@ -246,10 +260,8 @@ class Agent(nn.Module):
     @torch.no_grad()
     def next_action(self, next_obs: torch.Tensor) -> torch.Tensor:
         """a_{t+1} ~ pi(. | phi_s(s_{t+1})) on the online features, as the authors do."""
-        was_training = self.policy.training
-        self.policy.eval()
-        a, _ = self.policy.from_normalized(next_obs)
-        self.policy.train(was_training)
+        with in_eval_mode(self.policy):
+            a, _ = self.policy.from_normalized(next_obs)
         return a.clamp(-1.0, 1.0)
 
     @drawing
@@ -337,9 +349,7 @@ class PpoAgent(Agent):
         """
         enc = self.aux.encoder
         feats, acts, logps, advs, rets = [], [], [], [], []
-        was_training = enc.training
-        enc.eval()
-        with torch.no_grad():
+        with in_eval_mode(enc), torch.no_grad():
             for seg in segments:
                 t = {k: torch.as_tensor(np.asarray(v), device=self.device) for k, v in seg.items()}
                 z = enc.state(self.obs_norm(t["obs"].float()))
@@ -349,7 +359,6 @@ class PpoAgent(Agent):
                 adv, ret = self.rl.advantages(z, z_next, t["rew"].float(), t["terminated"], cut)
                 feats.append(z), acts.append(t["act"].float()), logps.append(t["logp"].float())
                 advs.append(adv), rets.append(ret)
-        enc.train(was_training)
         with self.runtime.autocast():
             metrics = self.rl.update(torch.cat(feats), torch.cat(acts), torch.cat(logps), torch.cat(advs),
                                      torch.cat(rets), self.rng)
