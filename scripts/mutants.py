@@ -75,11 +75,22 @@ def tier(failed: list[str], quick: set[str]) -> str:
     return "quick" if any(t in quick for t in failed) else "default"
 
 
+def machine() -> str:
+    """The CPU model and the cores this process may use, for the record of a measurement."""
+    model = "unknown CPU"
+    cpuinfo = Path("/proc/cpuinfo")
+    if cpuinfo.exists():
+        model = next((line.split(":", 1)[1].strip() for line in cpuinfo.read_text().splitlines()
+                      if line.startswith("model name")), model)
+    return f"{model}, {len(os.sched_getaffinity(0)) if hasattr(os, 'sched_getaffinity') else os.cpu_count()} cores"
+
+
 def table(rows: list[tuple[Mutant, list[str], str]], command: str, seconds: float) -> str:
     lines = ["# Semantic mutants of spf_core", "",
              "Each row: one mutant of `tests/mutant_catalogue.py` applied alone, the tests of the selection that "
              "failed under it, and the tier that caught it (docs/testing.md). Written by `scripts/mutants.py`.", "",
-             f"Command: `{command}`; {len(rows)} mutants, {seconds:.0f} s.", "",
+             f"Command: `{command}`, {time.strftime('%Y-%m-%d', time.gmtime())}, {machine()}: {len(rows)} mutants "
+             f"in {seconds:.0f} s (one pytest per mutant, shared cores).", "",
              "| mutant | file | expected symptom | failing tests | tier |", "|---|---|---|---|---|"]
     for m, failed, t in rows:
         names = "<br>".join(f"`{f.removeprefix('tests/')}`" for f in failed) or "none"

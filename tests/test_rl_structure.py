@@ -108,7 +108,7 @@ def test_the_actor_gradient_flows_through_phi_sa_and_q_to_the_action():
     agent = spf_sac_agent()
     sac, enc = agent.rl, agent.aux.encoder
     batch, params = spf_batch(agent), list(agent.rl.actor.parameters())
-    alpha = float(sac.log_alpha.exp())
+    alpha = float(sac.log_alpha.detach().exp())
     with frozen(enc), frozen(sac.critic):
         z_s = enc.state(batch.obs)
         torch.manual_seed(3)
