@@ -7,6 +7,7 @@ are recorded. A mutant no test kills is a gap in the suite. The table goes to do
     python scripts/mutants.py                       # the fast selection below, every mutant (a few minutes)
     python scripts/mutants.py --only sac-gamma-0.9  # one or more mutants by name
     python scripts/mutants.py --full -n 2           # the whole default suite per mutant (hours)
+    python scripts/mutants.py --tests tests/test_analytic_dtft.py --out /tmp/analytic.md  # a selection of your own
 
 Tier of a mutant: `quick` when a test marked quick kills it, `default` when only the rest of the selection
 does, `SURVIVED` when none does.
@@ -102,12 +103,13 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--only", nargs="+", help="mutant names (default: all)")
     p.add_argument("--full", action="store_true", help="run the whole default suite (tests/) per mutant")
+    p.add_argument("--tests", nargs="+", help="a test selection of your own (paths, -k ...) instead of the fast one")
     p.add_argument("--out", type=Path, default=ROOT / "docs/results/mutants.md")
     args, extra = p.parse_known_args()
     chosen = [m for m in MUTANTS if not args.only or m.name in args.only]
     if args.only and len(chosen) != len(set(args.only)):
         raise SystemExit(f"unknown mutants: {sorted(set(args.only) - {m.name for m in chosen})}")
-    selection = ["tests"] if args.full else FAST_SELECTION
+    selection = args.tests or (["tests"] if args.full else FAST_SELECTION)
     t0, rows = time.monotonic(), []
     with tempfile.TemporaryDirectory(prefix="spf-mutants-") as tmp:
         tree = Path(tmp) / "tree"

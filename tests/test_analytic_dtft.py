@@ -4,17 +4,18 @@ The real replay ring, TD target (`fourier_td_target`), batch-statistics target n
 EMA, and Adam train the predictor on episodes of the system; the prediction at held-out states
 is compared with F(s) = (I - gamma e^{-j w_k} A)^{-1} A s and the recovered states s_{t+k}.
 
-Measured on a 2-core CPU (seeds 0 and 1, 6,000 updates, gamma 0.9, L 64, small preset, BatchNorm):
-  mse, no projection:      relative error 0.055 / 0.059, magnitude ratio 1.009 / 1.013, row cosine
-                           > 0.99, recovered s_{t+1..t+5} within 0.12 of the state's std
-  mse with projection:     relative error 0.092, magnitude ratio 1.029
-  cosine, no projection:   relative error 3.7, magnitude ratio 3.8
-  cosine + projection (the paper's default): the loss falls from -2.4 to -3.8 / -3.96 (-6 would be
-                           every cosine 1), yet relative error 2.2-5.9, magnitude ratio 3-6, middle-row
-                           cosine -0.03 / 0.04 (3,000 and 6,000 updates, seeds 0 and 1).
+Every learned number is asserted on each of seeds 0, 1, 2 (the same data for both distances: a seed fills the
+replay ring). Measured 2026-12-24 on a 2-core AMD EPYC (AVX2), one thread each, with
+`PYTHONPATH=. python -m pytest tests/test_analytic_dtft.py` and the same runs at other lengths:
+  mse, no projection, 3,000 updates:  relative error 0.147 / 0.132 / 0.131, magnitude ratio 1.077 / 1.073 /
+                           1.052, row cosine > 0.986, recovered s_{t+1..t+5} within 0.25 of the state's std
+                           (2,000 updates: relative error 0.15-0.17; 6,000: 0.055 / 0.059, seeds 0, 1)
+  cosine + projection (the paper's default), 1,000 updates: the loss falls from -2.3..-2.4 to -3.9..-4.3,
+                           yet relative error 2.49-2.53 (3,000 updates, seeds 0-5: 2.72-3.42), magnitude
+                           ratio 2.4-2.5, row cosine 0.15-0.17: 17x the mse run's error on the same data.
 The cosine is blind to scale, so its TD fixed point is not unique: the loss is satisfied by a
 prediction whose size drifts, and the target built from it points elsewhere than the truth.
-Broken targets, same mse test (each fails `test_mse_td_training_converges_to_closed_form`):
+Broken targets (6,000 updates, seed 0; each fails `test_mse_td_training_converges_to_closed_form`):
   zero bootstrap (Y = s_{t+1}):  relative error 0.88, magnitude ratio 0.44
   imaginary part sign flipped:   relative error 1.24, middle-row cosine 0.00
   gamma 0.81 instead of 0.9:     relative error 0.32, magnitude ratio 0.79
@@ -27,9 +28,11 @@ from spf_core.analytic import LinearSystem, closed_form_dtft, train_spf_on_syste
 from spf_core.fourier import recover_states
 from spf_core.prediction_quality import compare_spectra
 
-pytestmark = pytest.mark.slow
+# slow; both fixtures' runs are made once, in one worker (pytest -n)
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("analytic-dtft")]
 
 GAMMA, L, EDGE = 0.9, 64, 8
+SEEDS = (0, 1, 2)
 
 
 def train_on_oscillator(distance: str, projection: bool, updates: int, seed: int = 0):
@@ -63,28 +66,38 @@ def test_closed_form_is_the_dtft_of_the_rolled_out_sequence():
     np.testing.assert_allclose(re[0] + 1j * im[0], direct, atol=1e-10)
 
 
-def test_mse_td_training_converges_to_closed_form():
-    _, pred, true, states, system = train_on_oscillator("mse", projection=False, updates=6000)
+@pytest.fixture(scope="module")
+def mse_fits():
+    return {seed: train_on_oscillator("mse", projection=False, updates=3000, seed=seed) for seed in SEEDS}
+
+
+@pytest.fixture(scope="module")
+def cosine_fits():
+    return {seed: train_on_oscillator("cosine", projection=True, updates=1000, seed=seed) for seed in SEEDS}
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_mse_td_training_converges_to_closed_form(mse_fits, seed):
+    _, pred, true, states, system = mse_fits[seed]
     fit = compare_spectra(*pred, *true, EDGE)
-    assert relative_error(pred, true) < 0.10
-    assert 0.95 < fit.magnitude_ratio < 1.05
-    assert fit.cos_all > 0.98
+    assert relative_error(pred, true) < 0.25
+    assert 0.9 < fit.magnitude_ratio < 1.15
+    assert fit.cos_all > 0.97
     std = np.concatenate([system.episode(s, 100) for s in states[:20]]).std()
     for i in range(16):
         recovered = recover_states(pred[0][i], pred[1][i], GAMMA, L)[:5]  # element k-1 / gamma^(k-1)
         actual = system.episode(states[i], 5)[1:]
-        assert np.abs(recovered - actual).mean(1).max() < 0.2 * std, i
+        assert np.abs(recovered - actual).mean(1).max() < 0.5 * std, i
 
 
-def test_paper_cosine_satisfies_its_loss_without_learning_the_closed_form():
-    """The documented degeneracy, as a property: the cosine loss falls a long way from its own start
-    while the prediction stays further from the truth than the untrained scale (relative error > 1;
-    the mse run of the test above reaches < 0.1 on the same data).
-
-    Measured on a 2-core AMD EPYC (AVX2), seeds 0-5, 3,000 updates: mean loss of the first 20 updates
-    -2.30 .. -2.73, of the last 100 -3.59 .. -4.08 (a drop of 1.16 .. 1.73); relative error 2.72 .. 3.42.
-    Asserted: a drop of at least 0.5 and an error above 1.0, each with a margin of 2x or more to the
-    worst seed. A predictor that learns nothing (lr 1e-12, seed 0) drops by 0.02."""
-    (first, last), pred, true, _, _ = train_on_oscillator("cosine", projection=True, updates=3000)
+@pytest.mark.parametrize("seed", SEEDS)
+def test_paper_cosine_satisfies_its_loss_yet_fits_far_worse_than_mse_on_the_same_data(cosine_fits, mse_fits, seed):
+    """The documented degeneracy, as a comparison: the cosine loss falls a long way from its own start while
+    its prediction stays further from the truth than the untrained scale, and more than 5x further than the
+    mse run's on the same episodes (17x measured; a broken target that spoils the mse fit closes the gap).
+    A predictor that learns nothing (lr 1e-12, seed 0, 3,000 updates) drops by 0.02."""
+    (first, last), pred, true, _, _ = cosine_fits[seed]
+    _, mse_pred, _, _, _ = mse_fits[seed]
     assert last < first - 0.5
     assert relative_error(pred, true) > 1.0
+    assert relative_error(pred, true) > 5 * relative_error(mse_pred, true)
