@@ -195,6 +195,7 @@ class Dashboard:
     episodes: dict = field(default_factory=dict)
     eval_return: float | None = None
     eval_steps: int = 0
+    eval_version: int = 0
     samples: list = field(default_factory=list)  # (monotonic s, env steps) of the last PROGRESS_WINDOW_S
 
     def on_message(self, key: str, payload: bytes) -> None:
@@ -208,6 +209,7 @@ class Dashboard:
             elif stream == "eval":
                 msg = codec.decode(payload, messages.Eval, None)
                 self.eval_return, self.eval_steps = sum(msg.returns) / len(msg.returns), msg.env_steps
+                self.eval_version = msg.policy_version
         except errors.WireError:
             pass  # the services count bad messages; the display just skips them
 
@@ -246,7 +248,8 @@ class Dashboard:
                                f"{format_duration((total_steps - steps) / rate if rate else None)}")
         t.add_row("updates", f"{int(L.get('rl_updates', 0)):,}  ({L.get('updates_per_s', 0):.1f}/s)")
         t.add_row("policy version", str(int(L.get("policy_version", 0))))
-        t.add_row("eval return", "-" if self.eval_return is None else f"{self.eval_return:.1f} @ {self.eval_steps:,}")
+        t.add_row("eval return", "-" if self.eval_return is None else f"{self.eval_return:.1f} @ {self.eval_steps:,} "
+                                                                      f"(v{self.eval_version})")
         if "future_cos_edge" in L:  # is SPF learning the future, or only satisfying its loss?
             t.add_row("spf vs future", f"row cosine edge {L['future_cos_edge']:.2f} mid {L['future_cos_mid']:.2f}  "
                                        f"|pred|/|true| {L['future_mag_ratio']:.2f}  loss {L.get('aux_loss', 0):.3f}")

@@ -5,10 +5,14 @@ rules end to end over Zenoh."""
 from __future__ import annotations
 
 import pytest
+import torch
 
 from services.learner.role import Learner
 from services.protocol import codec, keys, messages
+from services.protocol.policy_sync import load_weights
 from services.settings import ServiceConfig
+from spf_core.agent import make_policy
+from spf_core.checkpoint import load_checkpoint
 from tests.fake_ports import FakeWorld, rows
 
 RUN = "role"
@@ -147,6 +151,27 @@ def test_a_stop_on_control_finishes_the_run_off_the_evaluation_grid(tmp_path):
     assert world.out.stops == ["interrupted"] and world.out.evals == []
     assert world.out.trace_ops[-1][0] == "final" and world.out.config is not None
     assert learner.ckpt_path.exists() and learner.ckpt_path.is_relative_to(tmp_path)
+
+
+def test_the_last_evaluation_is_of_the_final_weights_the_checkpoint_holds(tmp_path):
+    # one update per pass, so the updates trail the env steps: the budget is reached with updates still due
+    learner, world = begin(tmp_path, steps=300, learner={"max_updates_per_poll": 1},
+                           train={"warmup_steps": 60, "pretrain_updates": 0, "eval_interval": 150,
+                                  "eval_episodes": 1}, sac={"batch_size": 16, "utd": 0.25})
+    actors = [HonestActor(world, learner, a) for a in ("a", "b")]
+    for actor in actors:
+        actor.join()
+    assert drive(learner, world, actors) < 3000, "the run did not finish"
+    learner.finish()
+    at, version = world.out.evals[-1][:2]
+    saved = load_checkpoint(learner.ckpt_path)
+    assert [e[0] for e in world.out.evals] == [150, 300]  # the end is evaluated once, on the grid point
+    assert at == 300 and version == world.out.version == saved["extra"]["version"] == learner.version
+    assert int(learner.agent.rl_updates) == (300 - 60) // 4  # every due update was done before the end
+    evaluated = make_policy(learner.rc, 3, 1)
+    load_weights(evaluated, world.out.weights_sent[-1], 3, 1)
+    for name, tensor in learner.agent.policy.state_dict().items():  # the evaluated version is the final policy
+        assert torch.equal(evaluated.state_dict()[name], tensor), name
 
 
 pytestmark = pytest.mark.quick

@@ -120,6 +120,18 @@ def test_online_evaluations_are_reproduced_offline_from_the_recorded_weights(run
         np.testing.assert_allclose(offline.returns, e.returns, rtol=1e-6)
 
 
+def test_the_last_evaluation_the_last_weights_and_the_checkpoint_are_one_version(run):
+    """The reported final return is of the policy the run ships: no update after the evaluated weights."""
+    base, mcap_path, stdout = run
+    decoded = [(c.topic, m.data) for c, m in read_messages(mcap_path) if c.topic in ("spf/e2e/eval", "spf/e2e/weights")]
+    last_eval = [codec.decode(d, messages.Eval, "e2e") for t, d in decoded if t == "spf/e2e/eval"][-1]
+    last_weights = [codec.decode(d, messages.Weights, "e2e") for t, d in decoded if t == "spf/e2e/weights"][-1]
+    saved = load_checkpoint(base / "checkpoints" / "latest.pt")["extra"]
+    assert last_eval.policy_version == last_weights.version == saved["version"]
+    assert f"weights v{saved['version']}; checkpoint" in (base / "logs" / "learner.log").read_text()
+    assert f"at 2,400 env steps, weights v{saved['version']}" in stdout  # spf up's closing lines
+
+
 def test_learner_reports_how_well_spf_predicts_the_real_future(run, tmp_path):
     _, mcap_path, _ = run
     fits = [codec.decode(m.data, messages.Metrics, "e2e").values for c, m in read_messages(mcap_path)

@@ -317,7 +317,12 @@ def up(config: Optional[str] = ConfigOpt, run_id: Optional[str] = RunIdOpt, env:
             int(listen.rpartition(":")[2])
         except ValueError as exc:
             raise typer.BadParameter(f"--listen {listen!r} should look like tcp/0.0.0.0:7447") from exc
-    code = Topology(cfg, actors, base, console, router=router, tensorboard=tensorboard, listen=listen).run()
+    topology = Topology(cfg, actors, base, console, router=router, tensorboard=tensorboard, listen=listen)
+    code = topology.run()
+    board = topology.dashboard
+    if board.eval_return is not None:  # the policy the checkpoint holds when the run reached its budget
+        console.print(f"last evaluation: return {board.eval_return:.1f} at {board.eval_steps:,} env steps, "
+                      f"weights v{board.eval_version}", markup=False, highlight=False)
     mcaps = sorted(base.glob("*.mcap"))
     console.print(f"recording: {mcaps[-1] if mcaps else 'none'}; checkpoint: {base / 'checkpoints' / 'latest.pt'}")
     raise typer.Exit(code)

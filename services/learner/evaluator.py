@@ -31,8 +31,12 @@ class Evaluator:
         self._last_return: float | None = None
 
     def schedule(self, env_steps: int, pretrained: bool, final: bool = False) -> None:
-        """Queue the evaluations due at ``env_steps`` (periodic ones only after pre-training; ``final``: one at the end)."""
-        while pretrained and env_steps >= self.next_at:
+        """Queue the evaluations due at ``env_steps`` (periodic ones only after pre-training; ``final``: one at the end).
+
+        A grid point at the step budget waits for ``final``: updates still due when the last env step arrives
+        change the policy, and the run's last evaluation must be of the policy it ends with."""
+        budget = self.rc.train.total_steps
+        while pretrained and env_steps >= self.next_at and (final or self.next_at < budget):
             self._queue.append(self.next_at)
             self._last_scheduled = self.next_at
             self.next_at += self.rc.train.eval_interval

@@ -47,8 +47,8 @@ def refusals(learner: "Learner") -> dict[str, float]:
 def log_final_counts(learner: "Learner", reason: str) -> None:
     """The run's last line in the learner's log: where it stopped and every count of lost or refused input."""
     ledger = learner.ledger
-    log.info("learner: %s at %d env steps, %d updates; checkpoint %s; seq gaps %d, duplicates %d, "
+    log.info("learner: %s at %d env steps, %d updates, weights v%d; checkpoint %s; seq gaps %d, duplicates %d, "
              "rejected %d, over credit %d, implausible seq %d, lapsed grants %d, voided %d, stale %d", reason,
-             learner.env_steps, int(learner.agent.rl_updates), learner.ckpt_path, ledger.gaps, ledger.duplicates,
+             learner.env_steps, int(learner.agent.rl_updates), learner.version, learner.ckpt_path, ledger.gaps, ledger.duplicates,
              learner.intake.rejects.total, ledger.over_credit, ledger.implausible_seq, ledger.lapsed, ledger.voided,
              learner.schedule.stale)

@@ -127,21 +127,24 @@ class Learner:
                                         alive=self.ledger.delivering(now))
 
     # evaluation
-    def maybe_evaluate(self, final: bool = False) -> None:
-        """Start the next due evaluation on freshly published weights (one at a time, in a thread)."""
+    def maybe_evaluate(self, final: bool = False, published: bool = False) -> None:
+        """Start the next due evaluation on freshly published weights (one at a time, in a thread);
+        ``published``: the latest published version is the agent's current state (after training)."""
         self.evaluator.schedule(self.env_steps, self.schedule.pretrained, final)
         if self.evaluator.ready:
-            self.publish_weights()
+            if not published:
+                self.publish_weights()
             self.evaluator.start(self.agent.policy, self.version, self.ports.out.eval)
             self.future_fit.measure(self.agent)
 
     def finish_evals(self, final: bool = True) -> None:
         """The evaluations still due, and (``final``) one at the last step: not after an interrupt, whose
-        step is off the evaluation grid (a resumed run evaluates there anyway at its next grid point)."""
-        self.maybe_evaluate(final=final)
+        step is off the evaluation grid (a resumed run evaluates there anyway at its next grid point).
+        Training is over and finish() has published the final weights: every evaluation left is of them."""
+        self.maybe_evaluate(final=final, published=True)
         while self.evaluator.pending:
             self.evaluator.join()
-            self.maybe_evaluate()
+            self.maybe_evaluate(published=True)
 
     # the loop
     @property
@@ -218,8 +221,8 @@ class Learner:
 
     def finish(self) -> None:
         """Last evaluations, final weights and checkpoint, the final hash in the trace, then stop everyone."""
+        self.publish_weights()  # the final weights: the checkpoint's version, and every evaluation left is of it
         self.finish_evals(final=not self.stop.is_set())
-        self.publish_weights()
         self.checkpoint()
         self.core.trace.append(["final", state_hash(self.agent)])
         self.ports.out.trace(self.core.take_trace())
