@@ -302,6 +302,13 @@ class Topology:
         return path
 
     def run(self) -> int:
+        restore_signals = stop_on_signals(self.on_interrupt)  # Ctrl-C or SIGTERM, even while starting: a clean stop
+        try:
+            return self._start()
+        finally:
+            restore_signals()
+
+    def _start(self) -> int:
         logs = self.run_dir / "logs"
         logs.mkdir(parents=True, exist_ok=True)
         config = str(self.write_config())
@@ -329,14 +336,14 @@ class Topology:
                 for key in (keys.metrics_wildcard(run), keys.episodes_wildcard(run), keys.eval_key(run))]
         learner = self.start_services(up, config, logs)
         if learner is None:
-            return self.shutdown(failed=True)
-        restore_signals = stop_on_signals(self.on_interrupt)  # Ctrl-C or SIGTERM: the learner stops the run
+            return self.shutdown(failed=True)  # (after a Ctrl-C too: SIGINT stops what did start)
+        if self.interrupted:
+            self.on_interrupt()  # a Ctrl-C while the services started: the learner, started since, stops the run
         try:
             failed = self.supervise_until_done(learner, logs)
             failed = failed or learner.proc.returncode not in (None, 0)  # a dead learner: stop the rest at once
             self.budget_reached = learner.proc.returncode == 0 and not self.interrupted and not failed
         finally:
-            restore_signals()
             watcher.undeclare()
             for sub in subs:
                 sub.undeclare()
@@ -401,7 +408,7 @@ class Topology:
 
     def wait_alive(self, up: set[str], key: str, timeout: float) -> bool:
         deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
+        while time.monotonic() < deadline and not self.interrupted:
             if key in up:
                 return True
             if any(s.proc.poll() is not None for s in self.services):
@@ -473,22 +480,3 @@ def last_error_line(log_path: Path, tail_bytes: int = 64 * 1024) -> str:
         if found:
             return found[-1]
     return lines[-1] if lines else f"(no output; see {log_path})"
-
-
-def default_run_id() -> str:
-    return time.strftime("run-%Y%m%d-%H%M%S", time.gmtime())
-
-
-def place_run(cfg: ServiceConfig, run_dir: Path) -> Path:
-    """Where `spf up` keeps a run: <run_dir>/<run id>/ (logs/, the MCAP files, checkpoints/).
-
-    A run id not set by flag, file or environment becomes a fresh time-stamped one.
-    """
-    if "run_id" not in cfg.model_fields_set:
-        cfg.run_id = default_run_id()
-    base = run_dir / cfg.run_id
-    cfg.learner.checkpoint_dir = str(base / "checkpoints")
-    cfg.learner.checkpoint_per_run = False  # <run_dir>/<run id>/checkpoints/latest.pt, no second run-id folder
-    cfg.recorder.log_dir = str(base)
-    base.mkdir(parents=True, exist_ok=True)
-    return base

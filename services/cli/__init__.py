@@ -13,7 +13,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import typer  # noqa: E402
 
-from . import offline, services  # noqa: E402
+from . import offline, services, up  # noqa: E402
 from .experiments import register as register_experiment_commands  # noqa: E402
 
 _value_placeholder = typer.core.TyperOption.display_type_rich
@@ -44,7 +44,7 @@ def spf(show_version: bool = typer.Option(False, "--version", callback=_print_ve
     """SPF: distributed RL with Fourier state-sequence representations."""
 
 
-for _module in (services, offline):
+for _module in (services, up, offline):
     app.registered_commands.extend(_module.app.registered_commands)
     app.registered_groups.extend(_module.app.registered_groups)
 register_experiment_commands(app)  # sweep, export, video, tensorboard-writer (services/experiments/)

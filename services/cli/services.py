@@ -1,7 +1,7 @@
 """The service commands of `spf`: every process of the topology, and the single-process reference.
 
     spf local    single-process reference loop (env + agent, no transport)
-    spf up       the whole topology on one machine: Zenoh router, recorder, learner, N actors
+    spf up       the whole topology on one machine (`up.py`)
     spf learner | actor | recorder | router    one service each (what docker compose runs)
     spf credentials --actors N          the credentials file and per-identity ACL router config for N actors
 
@@ -266,63 +266,3 @@ def write_private(path, text: str) -> None:
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
     with os.fdopen(fd, "w") as f:
         f.write(text)
-
-
-@app.command()
-def up(config: Optional[str] = ConfigOpt, run_id: Optional[str] = RunIdOpt, env: Optional[str] = SvcEnvOpt,
-       algo: Optional[str] = SvcAlgoOpt, aux: Optional[str] = SvcAuxOpt, preset: Optional[str] = SvcPresetOpt,
-       steps: Optional[int] = StepsOpt, seed: Optional[int] = SvcSeedOpt, device: Optional[str] = SvcDeviceOpt,
-       ablation: list[str] = AblationOpt, set_: list[str] = SetOpt,
-       actors: int = typer.Option(2, "--actors", min=1, help="Number of actor processes."),
-       envs_per_actor: Optional[int] = typer.Option(None, "--envs-per-actor", min=1,
-                                                    help="Envs each actor steps together (default 1)."),
-       run_dir: str = typer.Option("runs", "--out", "-o", help="Folder: logs, MCAP files and checkpoints go under <out>/<run-id>/."),
-       resume: bool = typer.Option(False, "--resume", help="The learner continues from <out>/<run-id>/checkpoints/latest.pt."),
-       router: Optional[str] = typer.Option(None, "--router", help="Join this running Zenoh router (e.g. tcp/127.0.0.1:7447) "
-                                            "instead of starting one; spf sweep shares one router between its runs."),
-       listen: Optional[str] = typer.Option(None, "--listen", help="Endpoint of the router spf up starts, e.g. "
-                                            "tcp/0.0.0.0:7447 to let other machines join (default: a free loopback port)."),
-       tensorboard: Optional[str] = typer.Option(None, "--tensorboard", help="Also write TensorBoard event files to "
-                                                 "DIR/<run-id>/, live from the bus (a subscriber process).")) -> None:
-    """The whole topology on this machine: Zenoh router on loopback, recorder, learner, N actors."""
-    from pathlib import Path
-
-    from rich.console import Console
-
-    from services.launcher import Topology, place_run
-
-    flags = service_flags(run_id, [], [], None, env, algo, aux, preset, steps, seed, device, ablation, set_)
-    if envs_per_actor is not None:
-        flags["actor"] = {"envs": envs_per_actor}
-    cfg = settings_or_exit(config, flags)
-    if tensorboard:
-        from services.experiments.export import require_tensorboard
-
-        try:
-            require_tensorboard()
-        except RuntimeError as exc:
-            typer.echo(f"spf: {exc}; nothing was started", err=True)
-            raise typer.Exit(ExitCode.BAD_CONFIG) from exc
-    base = place_run(cfg, Path(run_dir))
-    cfg.learner.resume = cfg.learner.resume or resume
-    console = Console()
-    rc = cfg.agent.resolve()
-    console.print(f"[bold]spf up[/] run {cfg.run_id}: {rc.train.env_id} {rc.algo}-{rc.aux.kind} preset={rc.preset} "
-                  f"steps={rc.train.total_steps} actors={actors}x{cfg.actor.envs} envs")
-    if listen is not None:
-        from services.protocol.bus import BusConfig
-
-        try:
-            BusConfig(listen=[listen])
-            int(listen.rpartition(":")[2])
-        except ValueError as exc:
-            raise typer.BadParameter(f"--listen {listen!r} should look like tcp/0.0.0.0:7447") from exc
-    topology = Topology(cfg, actors, base, console, router=router, tensorboard=tensorboard, listen=listen)
-    code = topology.run()
-    board = topology.dashboard
-    if board.eval_return is not None:  # the policy the checkpoint holds when the run reached its budget
-        console.print(f"last evaluation: return {board.eval_return:.1f} at {board.eval_steps:,} env steps, "
-                      f"weights v{board.eval_version}", markup=False, highlight=False)
-    mcaps = sorted(base.glob("*.mcap"))
-    console.print(f"recording: {mcaps[-1] if mcaps else 'none'}; checkpoint: {base / 'checkpoints' / 'latest.pt'}")
-    raise typer.Exit(code)
