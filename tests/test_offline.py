@@ -23,12 +23,15 @@ from PIL import Image
 from typer.testing import CliRunner
 
 from services.offline import curves, evaluate, learn, plots, replay
+from services.offline.evaluate import load_recorded_policy
 from services.protocol import bus, codec, keys, messages
 from services.recording import reader, recover
 from tests.mcap_cuts import cut_inside_last_chunk, messages_in_complete_chunks
 from tests.topology import free_port
 from services.cli import app
+from spf_core.analysis import evaluation_seed
 from spf_core.checkpoint import load_checkpoint
+from spf_core.inference import load_policy
 
 from tests.recorded_run import REPO, RUN, RUN_STEPS, SHARED_RUN_GROUP, RecordedRun, record_run
 
@@ -171,6 +174,33 @@ def test_recorded_latest_weights_act_exactly_like_the_final_checkpoint(run):
     recorded = evaluate.evaluate_recorded(reader.open_recording(run.mcap), "latest", episodes=2)
     checkpoint = evaluate.evaluate_checkpoint(run.checkpoint, episodes=2)
     assert recorded.returns == checkpoint.returns
+
+
+def plain_env_returns(policy, episodes: int) -> list[float]:
+    """What a user writes: gym.make, reset on the evaluation seeds, step with the policy's actions."""
+    env, returns = policy.make_env(), []
+    for i in range(episodes):
+        obs, _ = env.reset(seed=evaluation_seed(policy.cfg) + i)
+        done, ret = False, 0.0
+        while not done:
+            obs, reward, terminated, truncated, _ = env.step(policy.act(obs))
+            ret, done = ret + float(reward), terminated or truncated
+        returns.append(ret)
+    return returns
+
+
+def test_a_checkpoint_acts_from_python_on_the_plain_env_and_scores_what_spf_eval_reports(run):
+    result = spf("eval", "--checkpoint", run.checkpoint, "--episodes", "2")
+    assert result.exit_code == 0, result.output
+    reported = float(re.search(r"mean (-?[\d.]+)", result.output).group(1))
+    policy = load_policy(run.checkpoint)
+    assert policy.env_id == "Pendulum-v1" and policy.action_space.high[0] == 2.0  # not the agents' [-1, 1]
+    assert np.mean(plain_env_returns(policy, 2)) == pytest.approx(reported, abs=0.006)  # printed to 2 decimals
+    obs = np.array([1.0, 0.0, 0.5], np.float32)
+    recorded = load_recorded_policy(run.mcap, "latest")  # the same final weights, from the recording
+    assert np.array_equal(recorded.act(obs), policy.act(obs)) and policy.predict(obs)[0].shape == (1,)
+    sampled = np.stack([policy.act(obs, deterministic=False) for _ in range(20)])
+    assert np.all(np.abs(sampled) <= 2.0) and np.ptp(sampled) > 0  # samples spread inside the env's bounds
 
 
 def test_eval_names_the_missing_version(run):

@@ -6,6 +6,7 @@ from pathlib import Path
 from spf_core.agent import Policy, make_policy
 from spf_core.analysis import EvalSummary, agent_from_checkpoint, evaluate_policy
 from spf_core.config import RunConfig
+from spf_core.inference import TrainedPolicy
 from services.protocol import messages
 from services.protocol.policy_sync import load_weights
 from services.recording.reader import Recording, RecordingError, decoded, iter_messages, topics_of_stream
@@ -35,6 +36,15 @@ def policy_from_recording(recording: Recording, version: int | str = "latest") -
     policy = make_policy(cfg, msg.obs_dim, msg.act_dim)
     load_weights(policy, msg, msg.obs_dim, msg.act_dim)
     return policy.eval(), cfg, msg
+
+
+def load_recorded_policy(path: str | Path, version: int | str = "latest", seed: int = 0) -> TrainedPolicy:
+    """A recorded weights version (default the latest) acting in the env's own action space, as
+    `spf_core.inference.load_policy` loads a checkpoint's."""
+    from services.recording.reader import open_recording
+
+    policy, cfg, _ = policy_from_recording(open_recording(path), version)
+    return TrainedPolicy(policy, cfg, seed)
 
 
 def evaluate_recorded(recording: Recording, version: int | str = "latest", episodes: int = 10,
