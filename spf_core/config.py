@@ -207,8 +207,8 @@ def deep_merge(base: dict[str, Any], override: dict[str, Any]) -> dict[str, Any]
 
 
 def task_family(env_id: str) -> str:
-    """'HalfCheetah-v5' -> 'HalfCheetah'."""
-    return env_id.split("-")[0]
+    """'HalfCheetah-v5' -> 'HalfCheetah' (and 'my_pkg.envs:Reach-v0' -> 'Reach')."""
+    return env_id.rpartition(":")[2].split("-")[0]
 
 
 def make_config(env_id: str = "HalfCheetah-v5", algo: str = "sac", aux: str = "spf",

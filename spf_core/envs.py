@@ -6,6 +6,7 @@ distributed actors both step envs through it, so the two are measured on the sam
 from __future__ import annotations
 
 import difflib
+import importlib
 import warnings
 from dataclasses import dataclass, field
 from typing import Callable
@@ -42,13 +43,18 @@ def make_env(env_id: str, **make_kwargs) -> gym.Env:
 
 
 def check_env(env_id: str) -> None:
-    """Raise ValueError unless `env_id` is a registered task with Box actions (what every service checks at start).
+    """Raise ValueError unless `env_id` is a task `gym.make` builds, with Box actions (what every service checks
+    at start): a registered id, or gymnasium's ``module:EnvId``, whose module registers it when imported
+    (every process imports it, so it must be importable there too: installed, or on PYTHONPATH).
 
     An unknown id names the closest registered ids; a task that cannot be built says why.
     """
+    module, _, name = env_id.rpartition(":")
+    if module:
+        import_env_module(env_id, module)
     registered = list(gym.envs.registry)
-    if env_id not in gym.envs.registry:
-        close = difflib.get_close_matches(env_id, registered, n=3, cutoff=0.6)
+    if name not in gym.envs.registry:
+        close = difflib.get_close_matches(name, registered, n=3, cutoff=0.6)
         hint = f"closest registered ids: {', '.join(close)}" if close else "see gymnasium.pprint_registry() for the registered ids"
         raise ValueError(f"unknown env id {env_id!r}; {hint}")
     try:
@@ -56,6 +62,15 @@ def check_env(env_id: str) -> None:
     except gym.error.Error as exc:  # a missing optional dependency (box2d, ...) and the like
         raise ValueError(f"{env_id} cannot be created: {exc}") from exc
     env.close()
+
+
+def import_env_module(env_id: str, module: str) -> None:
+    """Import the module of a ``module:EnvId`` id (what gym.make does), naming the id when it fails."""
+    try:
+        importlib.import_module(module)
+    except Exception as exc:  # ImportError, or the module's own error while it registers
+        raise ValueError(f"env id {env_id!r}: cannot import module {module!r} ({type(exc).__name__}: {exc}); "
+                         f"it must be importable where spf runs (installed, or on PYTHONPATH)") from exc
 
 
 def env_dims(env_id: str) -> tuple[int, int]:

@@ -15,7 +15,8 @@ ABLATION_HELP = choices("Paper ablation (repeatable)", Ablation)
 SET_HELP = "Override any field: section.field=value, e.g. sac.hidden=[128,128] (repeatable)."
 
 # spf local: defaults in the flags
-EnvOpt = typer.Option("HalfCheetah-v5", "--env", help="gymnasium task id.")
+ENV_HELP = "gymnasium task id, or module:EnvId for a task of your own (importing the module registers it)."
+EnvOpt = typer.Option("HalfCheetah-v5", "--env", help=ENV_HELP)
 AlgoOpt = typer.Option("sac", "--algo", help=ALGO_HELP)
 AuxOpt = typer.Option("spf", "--aux", help=AUX_HELP)
 PresetOpt = typer.Option("small", "--preset", help=PRESET_HELP)
@@ -40,7 +41,7 @@ def recipe_default(name: str) -> str:
     return f"{AgentRecipe.model_fields[name].default}, unless --config or SPF_AGENT__{name.upper()} sets it"
 
 
-SvcEnvOpt = typer.Option(None, "--env", help="gymnasium task id.", show_default=recipe_default("env"))
+SvcEnvOpt = typer.Option(None, "--env", help=ENV_HELP, show_default=recipe_default("env"))
 SvcAlgoOpt = typer.Option(None, "--algo", help=ALGO_HELP, show_default=recipe_default("algo"))
 SvcAuxOpt = typer.Option(None, "--aux", help=AUX_HELP, show_default=recipe_default("aux"))
 SvcPresetOpt = typer.Option(None, "--preset", help=PRESET_HELP, show_default=recipe_default("preset"))
