@@ -19,7 +19,7 @@ import typer
 
 from services.exit_codes import ExitCode
 
-from .options import fail, require_inputs
+from .options import ENV_HELP, fail, require_inputs
 
 sweep_app = typer.Typer(help="Variants x seeds through `spf up`, resumable, with a live table; `report` for the results.")
 export_app = typer.Typer(no_args_is_help=True, help="Recordings to TensorBoard event files or CSV tables.")
@@ -36,7 +36,7 @@ def register(app: typer.Typer) -> None:
 # ---- sweep -------------------------------------------------------------------------------------------------------
 @sweep_app.callback(invoke_without_command=True)
 def sweep(ctx: typer.Context,
-          env: str = typer.Option("HalfCheetah-v5", "--env", help="gymnasium task id."),
+          env: str = typer.Option("HalfCheetah-v5", "--env", help=ENV_HELP),
           algo: str = typer.Option("sac", "--algo", help="Comma-separated: sac, ppo."),
           aux: str = typer.Option("raw,ofe,spf", "--aux", help="Comma-separated: raw, ofe, spf, sta1, stan, rew1, rewft; "
                                                          "aux+ablation for a variant of its own, e.g. spf+mse."),
