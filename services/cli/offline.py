@@ -344,6 +344,7 @@ def reproduce(path: str = typer.Argument(..., help="An MCAP file of a whole run 
     typer.echo(f"recorded   final state sha256 {result.recorded_hash or '(none: the run did not finish)'}")
     same = result.identical
     if checkpoint:
+        refuse_other_attempts_checkpoint(checkpoint, path, int(result.core.agent.env_steps), same)
         ckpt_hash = checkpoint_hash(checkpoint, result.core)
         typer.echo(f"checkpoint final state sha256 {ckpt_hash}")
         same = same and ckpt_hash == result.final_hash
@@ -351,3 +352,22 @@ def reproduce(path: str = typer.Argument(..., help="An MCAP file of a whole run 
         save_checkpoint(out, result.core.agent, result.core.buffer)
     typer.echo("identical" if same else "DIFFERENT")
     raise typer.Exit(ExitCode.OK if same else ExitCode.FAILED)
+
+
+def refuse_other_attempts_checkpoint(checkpoint: str, recording: str, recording_steps: int, identical: bool) -> None:
+    """A checkpoint of another point of the run (a later attempt's, resumed from this recording's, overwrote
+    ``latest.pt``) cannot match this recording's end: say so, with the recording's own verdict, and exit 6."""
+    from spf_core.checkpoint import load_checkpoint
+
+    try:
+        steps = load_checkpoint(checkpoint).get("extra", {}).get("env_steps")
+    except ValueError as exc:
+        raise fail(str(exc), code=ExitCode.UNREADABLE_INPUT) from None
+    if steps is None or int(steps) == recording_steps:
+        return  # (a checkpoint without positions, e.g. spf learn-offline's, is compared as it is)
+    when = "later" if int(steps) > recording_steps else "earlier"
+    typer.echo(f"the recording alone: {'identical' if identical else 'DIFFERENT'}")
+    raise fail(f"reproduce: --checkpoint {checkpoint} holds the run at {int(steps):,} env steps, {when} than where "
+               f"{recording} ends ({recording_steps:,}): it is another attempt's checkpoint (a resumed attempt "
+               f"overwrites latest.pt), not this recording's end; reproduce without --checkpoint checks the recording "
+               f"alone", code=ExitCode.UNREADABLE_INPUT)
