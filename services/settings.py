@@ -162,12 +162,12 @@ UP_FLAGS = ("env", "algo", "aux", "preset", "steps", "seed", "device")  # agent 
 
 
 def plain_config_error(exc: ValidationError) -> str:
-    """One plain sentence per bad value (the field, what is allowed, what was given, how to change it),
-    then pydantic's own text for the details."""
+    """One plain sentence per bad value (the field, what is allowed, what was given, how to change it): all a
+    user needs, so pydantic's own dump (its types and documentation URLs) is left out."""
     recipe = exc.title == RunConfig.__name__  # raised by the resolved recipe: set through --set / overrides
     model = RunConfig if recipe else ServiceConfig
     sentences = [_plain(error, model, recipe) for error in exc.errors()]
-    return "bad configuration: " + "; ".join(sentences) + f"\n  ({exc})"
+    return "bad configuration: " + "; ".join(sentences)
 
 
 def _plain(error: dict, model: type[BaseModel], recipe: bool) -> str:
@@ -182,6 +182,8 @@ def _plain(error: dict, model: type[BaseModel], recipe: bool) -> str:
         how = f"--set {path}=VALUE"
     elif loc[0] == "agent" and len(loc) == 2 and loc[1] in UP_FLAGS:
         how = f"--{loc[1]} or SPF_AGENT__{loc[1].upper()}"
+    elif loc[:2] == ["agent", "ablations"]:  # one of a list the --ablation flag fills
+        how = "--ablation or SPF_AGENT__ABLATIONS"
     else:
         how = "SPF_" + "__".join(p.upper() for p in loc)
     return f"{sentence} (change it with {how})"

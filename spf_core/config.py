@@ -225,7 +225,7 @@ def make_config(env_id: str = "HalfCheetah-v5", algo: str = "sac", aux: str = "s
     layers = deep_merge(layers, PRESETS[preset])
     for name in ablations:
         if name not in ABLATIONS:
-            raise ValueError(f"ablation {name!r} is unknown; choose from {sorted(ABLATIONS)}")
+            raise ValueError(f"ablation {name!r} (--ablation) is unknown; choose from {', '.join(sorted(ABLATIONS))}")
         layers = deep_merge(layers, ABLATIONS[name])
     layers = deep_merge(layers, overrides or {})
     return RunConfig.model_validate(layers)
@@ -236,7 +236,7 @@ def parse_override(text: str) -> dict[str, Any]:
     import json
 
     if "=" not in text:
-        raise ValueError(f"override {text!r} must look like section.field=value")
+        raise ValueError(f"--set {text!r} must look like section.field=value, e.g. --set sac.batch_size=128")
     path, raw = text.split("=", 1)
     try:
         value: Any = json.loads(raw)

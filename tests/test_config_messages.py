@@ -1,5 +1,5 @@
-"""A bad value fails at start with one plain sentence first: the field, what is allowed, what was given, how to
-change it; pydantic's own text follows for the details."""
+"""A bad value fails at start with one plain sentence: the field, what is allowed, what was given, how to
+change it; not pydantic's own dump (its types and documentation URLs)."""
 import pytest
 
 from services.settings import ConfigError, load_settings
@@ -19,12 +19,10 @@ pytestmark = pytest.mark.quick
     ({"agent": {"overrides": {"sac": {"actr_lr": 1}}}},
      "bad configuration: sac.actr_lr is not a setting (did you mean sac.actor_lr?)"),
 ])
-def test_a_bad_value_leads_with_a_plain_sentence(flags, first_line):
+def test_a_bad_value_is_one_plain_sentence(flags, first_line):
     with pytest.raises(ConfigError) as info:
         load_settings(None, flags)
-    lines = str(info.value).splitlines()
-    assert lines[0] == first_line
-    assert "validation error" in lines[1]  # pydantic's details follow
+    assert str(info.value) == first_line
 
 
 def test_spf_version():

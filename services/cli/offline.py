@@ -54,17 +54,27 @@ def inspect(paths: list[str] = typer.Argument(..., help="MCAP files written by t
     """Channels, message counts, time span and run config of a recording (and totals over several files)."""
     from services.recording.reader import format_inspection, inspect_mcap, inspection_totals
 
+    require_inputs(paths)
     infos = []
     for path in paths:
         try:
             infos.append(inspect_mcap(path))
         except Exception as exc:  # a damaged or foreign file: say so, never a traceback
-            raise fail(f"inspect: {path} is not a readable recording ({type(exc).__name__}: {exc}); "
-                       f"try `spf recover {path}`", code=ExitCode.UNREADABLE_INPUT) from exc
+            hint = f"; try `spf recover {path}`" if is_mcap(path) else ""  # recover mends torn MCAP files only
+            raise fail(f"inspect: {path} is not a readable recording ({type(exc).__name__}: {exc}){hint}",
+                       code=ExitCode.UNREADABLE_INPUT) from exc
         typer.echo(f"== {path}")
         typer.echo(format_inspection(infos[-1]))
     if len(infos) > 1:
         typer.echo(inspection_totals(infos))
+
+
+def is_mcap(path: str) -> bool:
+    """The file starts with MCAP's magic: a torn recording, not another kind of file."""
+    from services.recording.format import MCAP_MAGIC
+
+    with open(path, "rb") as f:
+        return f.read(len(MCAP_MAGIC)) == MCAP_MAGIC
 
 
 @app.command("replay", context_settings=MULTI_VALUE)

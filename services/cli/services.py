@@ -19,7 +19,7 @@ from services.exit_codes import ExitCode
 
 from .options import (AblationOpt, AlgoOpt, AuxOpt, ConfigOpt, ConnectOpt, DeviceOpt, EnvOpt, ListenOpt, ModeOpt,
                       PresetOpt, RunIdOpt, SeedOpt, SetOpt, StepsOpt, SvcAlgoOpt, SvcAuxOpt, SvcDeviceOpt, SvcEnvOpt,
-                      SvcPresetOpt, SvcSeedOpt)
+                      SvcPresetOpt, SvcSeedOpt, fail)
 
 app = typer.Typer()  # the commands are registered on the main app by `register`
 
@@ -27,17 +27,33 @@ app = typer.Typer()  # the commands are registered on the main app by `register`
 def build_run_config(env: str, algo: str, aux: str, preset: str, steps: Optional[int], seed: int, device: str,
                      ablations: list[str], sets: list[str]) -> RunConfig:
     """One RunConfig from the shared flags; a bad value exits with the field named."""
+    from pydantic import ValidationError
+
+    from services.settings import plain_config_error
+
     overrides: dict = {"train": {"seed": seed, "device": device}}
     if steps is not None:
         overrides["train"]["total_steps"] = steps
-    for text in sets:
-        overrides = deep_merge(overrides, parse_override(text))
+    overrides = deep_merge(overrides, parse_sets(sets))
     try:
         cfg = make_config(env, algo, aux, preset, tuple(ablations), overrides)
-    except ValueError as exc:  # pydantic's ValidationError is a ValueError and names the field
-        raise typer.BadParameter(str(exc)) from exc
+    except ValidationError as exc:  # one plain sentence per field, naming the --set that changes it
+        raise fail(plain_config_error(exc)) from None
+    except ValueError as exc:  # an unknown preset, algo or ablation
+        raise fail(f"bad configuration: {exc}") from None
     check_env_or_exit(cfg.train.env_id)
     return cfg
+
+
+def parse_sets(sets: list[str]) -> dict:
+    """The ``--set section.field=value`` overrides as one nested dict; a malformed one exits 2 naming it."""
+    overrides: dict = {}
+    for text in sets:
+        try:
+            overrides = deep_merge(overrides, parse_override(text))
+        except ValueError as exc:
+            raise fail(str(exc)) from None
+    return overrides
 
 
 def check_env_or_exit(env_id: str) -> None:
@@ -91,8 +107,8 @@ def service_flags(run_id, connect, listen, mode, env, algo, aux, preset, steps, 
                                 "seed": seed, "device": device}.items() if v is not None}
     if ablation:
         agent["ablations"] = list(ablation)
-    for text in sets:
-        agent["overrides"] = deep_merge(agent.get("overrides", {}), parse_override(text))
+    if sets:
+        agent["overrides"] = parse_sets(sets)
     if agent:
         flags["agent"] = agent
     return flags
