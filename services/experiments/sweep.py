@@ -202,7 +202,6 @@ class Sweep:
     def finish(self, running: Running, progress: RunProgress) -> None:
         code = running.proc.returncode
         progress.wall_s += time.monotonic() - running.started
-        write_progress(self.out / running.run.run_id, progress)
         run_id = running.run.run_id
         if code == 0 and not self.stopping:
             (self.out / run_id / DONE_MARKER).write_text(json.dumps(
@@ -218,6 +217,7 @@ class Sweep:
             self.failed[run_id] = reason
             progress.status, progress.note = "failed", f"exit {code}"
             self.console.print(f"[red]failed {run_id} (exit {code}): {reason}; log {running.log_path}", soft_wrap=True)
+        write_progress(self.out / run_id, progress)  # with its end: `spf sweep status` must not show it running
 
 
 def up_failure_line(log_path: Path) -> str:

@@ -13,6 +13,8 @@ from services.experiments.code_identity import run_codes
 from services.experiments.sweep_plan import SPEC_FILE, SweepSpec, plan, run_state, validate
 from services.experiments.sweep_progress import PROGRESS_EVERY_S, PROGRESS_FILE
 
+LIVE_STATES = ("starting", "running")  # a progress.json of a run that stopped, failed or finished says so
+
 
 @dataclass
 class RunStatus:
@@ -54,10 +56,12 @@ def sweep_status(folder: Path) -> list[RunStatus]:
         steps = total if state == "done" else 0
         if state == "resumable":
             steps = int(load_checkpoint(run_folder / "checkpoints" / "latest.pt")["extra"]["env_steps"])
-        if state != "done" and live and time.time() - live.get("unix_s", 0) < 3 * PROGRESS_EVERY_S:
+        fresh = time.time() - live.get("unix_s", 0) < 3 * PROGRESS_EVERY_S
+        if state != "done" and live.get("status") in LIVE_STATES and fresh:
             state, steps = "running", int(live.get("env_steps", steps))
-        rate = live.get("steps_per_s")
-        rows.append(RunStatus(run.run_id, state, steps, total, live.get("updates_per_s"),
-                              (total - steps) / rate if rate and state != "done" else (0.0 if state == "done" else None),
+        rate = live.get("steps_per_s") if state == "running" else None  # a stopped run's last rate is no ETA
+        updates_rate = live.get("updates_per_s") if state in ("running", "done") else None
+        rows.append(RunStatus(run.run_id, state, steps, total, updates_rate,
+                              (total - steps) / rate if rate else (0.0 if state == "done" else None),
                               live.get("eval_return"), int(live.get("eval_steps", 0)), run_codes(run_folder)))
     return rows
