@@ -30,6 +30,12 @@ def test_probability_of_improvement_counts_pairs_of_runs():
     assert p[("SAC-SPF", "SAC-RAW")].low < 7 / 9 < p[("SAC-SPF", "SAC-RAW")].high
 
 
+def test_one_run_of_a_variant_gives_no_probability_of_improvement_rather_than_a_certain_one():
+    finals = {"SAC-SPF": [3.0], "SAC-RAW": [1.0], "SAC-OFE": [0.5, 2.0]}
+    p = stats.probability_of_improvement(finals, ["SAC-RAW", "SAC-OFE"])
+    assert p == {}  # one run against one: 1.00 [1.00, 1.00] would read as certainty
+
+
 def test_with_three_seeds_the_mean_interval_is_the_min_max_and_the_iqm_the_mean():
     """What the report's few-seeds sentence says (FEW_SEEDS): at 3 seeds, at 4 no longer."""
     from services.experiments.sweep_report import FEW_SEEDS

@@ -417,6 +417,11 @@ def results_markdown(folders: list[Path], summaries: list[VariantSummary], resul
         for (env_id, x, y), p in sorted(better.items()):
             lines.append(f"| {env_id} | {x} | {y} | {p.point:.2f} [{p.low:.2f}, {p.high:.2f}] |")
         lines += ["", "![probability of improvement](improvement.png)"]
+    lone = sorted(s.variant for s in summaries if s.runs < stats.MIN_RUNS_FOR_P)
+    if with_stats and lone:
+        lines += ["", f"No probability of improvement for {', '.join(lone)}: one run each, and P(X > Y) of one run "
+                      f"against others is 0 or 1 with an interval of no width; it needs {stats.MIN_RUNS_FOR_P} seeds "
+                      f"or more of both variants."]
     lines += ["", "| run | variant | seed | final env steps | final return | mean over the run | wall time | files | code |",
               "|---|---|---|---|---|---|---|---|---|"]
     for r in results:
