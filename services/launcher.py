@@ -254,8 +254,9 @@ class Dashboard:
             t.add_row("spf vs future", f"row cosine edge {L['future_cos_edge']:.2f} mid {L['future_cos_mid']:.2f}  "
                                        f"|pred|/|true| {L['future_mag_ratio']:.2f}  loss {L.get('aux_loss', 0):.3f}")
         elif "future_needs_steps" in L:
+            fits = f"; aux.gamma {L['future_fits_gamma']:g} would fit" if "future_fits_gamma" in L else ""
             t.add_row("spf vs future", f"not measured: no episode long enough (needs {int(L['future_needs_steps'])} "
-                                       f"steps after a state, longest {int(L['future_longest_episode'])})")
+                                       f"steps after a state, longest {int(L['future_longest_episode'])}{fits})")
         by_name = {s.name: s for s in services}
         for actor, values in sorted(self.actors.items()):
             ep = self.last_episode(keys.actor_of_service(actor) or actor)

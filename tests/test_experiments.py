@@ -316,8 +316,9 @@ def test_the_sweep_report_is_made_from_the_recordings(sweep):
         assert [s for s, _ in curve] == sorted({s for s, _ in evals})
     markdown = (dest / "results.md").read_text()
     assert "| InvertedPendulum-v5 | SAC-OFE | 1 |" in markdown and "![learning curves](curves.png)" in markdown
-    assert "IQM [95% CI]" in markdown and "| InvertedPendulum-v5 | SAC-OFE | SAC-RAW |" in markdown, markdown
-    assert (dest / "curves.png").stat().st_size > 10_000 and (dest / "improvement.png").stat().st_size > 5_000
+    assert "IQM [95% CI]" in markdown and "| InvertedPendulum-v5 | SAC-OFE | SAC-RAW |" not in markdown, markdown
+    assert "No probability of improvement for SAC-OFE, SAC-RAW: one run each" in markdown  # not 1.00 [1.00, 1.00]
+    assert (dest / "curves.png").stat().st_size > 10_000 and not (dest / "improvement.png").exists()
     assert (out / "results.md").exists()  # the sweep itself wrote one at the end
 
 

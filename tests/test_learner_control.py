@@ -7,6 +7,7 @@ from services.learner.process import zenoh_ports
 from services.learner.role import Learner
 from services.protocol import bus, codec, keys, messages
 from services.settings import ServiceConfig
+from spf_core.prediction_quality import FUTURE_TAIL, horizon_for
 from tests.topology import free_port
 
 RUN = "control"
@@ -61,9 +62,12 @@ def test_the_future_fit_says_why_it_is_missing_on_time_limited_short_episodes(tm
     with caplog.at_level(logging.INFO, logger="spf.learner"):
         learner.future_fit.measure(learner.agent)
         learner.future_fit.measure(learner.agent)
-    assert learner.future_fit.values == {"future_needs_steps": 299.0, "future_longest_episode": 200.0}
+    assert learner.future_fit.values == {"future_needs_steps": 299.0, "future_longest_episode": 200.0,
+                                         "future_fits_gamma": 0.985}
+    assert horizon_for(0.985, FUTURE_TAIL) <= 200 < horizon_for(0.986, FUTURE_TAIL)  # the largest that fits
     said = [r.getMessage() for r in caplog.records if "spf vs future not measured" in r.getMessage()]
     assert len(said) == 1 and "needs 299 steps" in said[0] and "longest episode so far has 200" in said[0], said
+    assert "measurable with episodes of 299 steps or more" in said[0] and "--set aux.gamma=0.985" in said[0]
     # a terminated episode counts whole, however short: then the metric is there
     learner.future_fit.recent.add("2", np.zeros((50, 3), np.float32), np.zeros((50, 1), np.float32),
                                 np.ones((50, 3), np.float32), np.arange(50) == 49, np.zeros(50, bool),

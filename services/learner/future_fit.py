@@ -4,6 +4,7 @@ changes the agent)."""
 from __future__ import annotations
 
 import logging
+import math
 
 from spf_core.config import RunConfig
 from spf_core.prediction_quality import FUTURE_TAIL, RecentEpisodes, horizon_for, predictor_fit
@@ -38,8 +39,18 @@ class FutureFitWatch:
         """Why the metrics are missing, once in the log and on the metrics stream (spf up's table)."""
         needs = horizon_for(self.rc.aux.gamma, FUTURE_TAIL)
         longest = max(len(ep.next_obs) for ep in self.recent.completed)
+        fits = gamma_that_fits(longest)
         if not self.values:
             log.info("learner: spf vs future not measured: no episode long enough (a state needs %d steps after it "
                      "at gamma %g for 95%% of its discounted future; the longest episode so far has %d, and only "
-                     "terminated episodes count whole)", needs, self.rc.aux.gamma, longest)
-        return {"future_needs_steps": float(needs), "future_longest_episode": float(longest)}
+                     "terminated episodes count whole); it is measurable with episodes of %d steps or more (a longer "
+                     "time limit), or with aux.gamma %g or lower (--set aux.gamma=%g, which changes what SPF "
+                     "predicts)", needs, self.rc.aux.gamma, longest, needs, fits, fits)
+        return {"future_needs_steps": float(needs), "future_longest_episode": float(longest),
+                "future_fits_gamma": fits}
+
+
+def gamma_that_fits(steps: int) -> float:
+    """The largest gamma (to 3 decimals) whose discounted future is 95% inside ``steps`` steps."""
+    gamma = math.floor(FUTURE_TAIL ** (1.0 / max(steps, 1)) * 1000) / 1000
+    return gamma if horizon_for(gamma, FUTURE_TAIL) <= steps else gamma - 0.001
