@@ -195,6 +195,7 @@ class Dashboard:
     episodes: dict = field(default_factory=dict)
     eval_return: float | None = None
     eval_steps: int = 0
+    eval_version: int = 0
     samples: list = field(default_factory=list)  # (monotonic s, env steps) of the last PROGRESS_WINDOW_S
 
     def on_message(self, key: str, payload: bytes) -> None:
@@ -208,6 +209,7 @@ class Dashboard:
             elif stream == "eval":
                 msg = codec.decode(payload, messages.Eval, None)
                 self.eval_return, self.eval_steps = sum(msg.returns) / len(msg.returns), msg.env_steps
+                self.eval_version = msg.policy_version
         except errors.WireError:
             pass  # the services count bad messages; the display just skips them
 
@@ -246,13 +248,15 @@ class Dashboard:
                                f"{format_duration((total_steps - steps) / rate if rate else None)}")
         t.add_row("updates", f"{int(L.get('rl_updates', 0)):,}  ({L.get('updates_per_s', 0):.1f}/s)")
         t.add_row("policy version", str(int(L.get("policy_version", 0))))
-        t.add_row("eval return", "-" if self.eval_return is None else f"{self.eval_return:.1f} @ {self.eval_steps:,}")
+        t.add_row("eval return", "-" if self.eval_return is None else f"{self.eval_return:.1f} @ {self.eval_steps:,} "
+                                                                      f"(v{self.eval_version})")
         if "future_cos_edge" in L:  # is SPF learning the future, or only satisfying its loss?
             t.add_row("spf vs future", f"row cosine edge {L['future_cos_edge']:.2f} mid {L['future_cos_mid']:.2f}  "
                                        f"|pred|/|true| {L['future_mag_ratio']:.2f}  loss {L.get('aux_loss', 0):.3f}")
         elif "future_needs_steps" in L:
+            fits = f"; aux.gamma {L['future_fits_gamma']:g} would fit" if "future_fits_gamma" in L else ""
             t.add_row("spf vs future", f"not measured: no episode long enough (needs {int(L['future_needs_steps'])} "
-                                       f"steps after a state, longest {int(L['future_longest_episode'])})")
+                                       f"steps after a state, longest {int(L['future_longest_episode'])}{fits})")
         by_name = {s.name: s for s in services}
         for actor, values in sorted(self.actors.items()):
             ep = self.last_episode(keys.actor_of_service(actor) or actor)
@@ -299,6 +303,13 @@ class Topology:
         return path
 
     def run(self) -> int:
+        restore_signals = stop_on_signals(self.on_interrupt)  # Ctrl-C or SIGTERM, even while starting: a clean stop
+        try:
+            return self._start()
+        finally:
+            restore_signals()
+
+    def _start(self) -> int:
         logs = self.run_dir / "logs"
         logs.mkdir(parents=True, exist_ok=True)
         config = str(self.write_config())
@@ -326,14 +337,14 @@ class Topology:
                 for key in (keys.metrics_wildcard(run), keys.episodes_wildcard(run), keys.eval_key(run))]
         learner = self.start_services(up, config, logs)
         if learner is None:
-            return self.shutdown(failed=True)
-        restore_signals = stop_on_signals(self.on_interrupt)  # Ctrl-C or SIGTERM: the learner stops the run
+            return self.shutdown(failed=True)  # (after a Ctrl-C too: SIGINT stops what did start)
+        if self.interrupted:
+            self.on_interrupt()  # a Ctrl-C while the services started: the learner, started since, stops the run
         try:
             failed = self.supervise_until_done(learner, logs)
             failed = failed or learner.proc.returncode not in (None, 0)  # a dead learner: stop the rest at once
             self.budget_reached = learner.proc.returncode == 0 and not self.interrupted and not failed
         finally:
-            restore_signals()
             watcher.undeclare()
             for sub in subs:
                 sub.undeclare()
@@ -398,7 +409,7 @@ class Topology:
 
     def wait_alive(self, up: set[str], key: str, timeout: float) -> bool:
         deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
+        while time.monotonic() < deadline and not self.interrupted:
             if key in up:
                 return True
             if any(s.proc.poll() is not None for s in self.services):
@@ -470,22 +481,3 @@ def last_error_line(log_path: Path, tail_bytes: int = 64 * 1024) -> str:
         if found:
             return found[-1]
     return lines[-1] if lines else f"(no output; see {log_path})"
-
-
-def default_run_id() -> str:
-    return time.strftime("run-%Y%m%d-%H%M%S", time.gmtime())
-
-
-def place_run(cfg: ServiceConfig, run_dir: Path) -> Path:
-    """Where `spf up` keeps a run: <run_dir>/<run id>/ (logs/, the MCAP files, checkpoints/).
-
-    A run id not set by flag, file or environment becomes a fresh time-stamped one.
-    """
-    if "run_id" not in cfg.model_fields_set:
-        cfg.run_id = default_run_id()
-    base = run_dir / cfg.run_id
-    cfg.learner.checkpoint_dir = str(base / "checkpoints")
-    cfg.learner.checkpoint_per_run = False  # <run_dir>/<run id>/checkpoints/latest.pt, no second run-id folder
-    cfg.recorder.log_dir = str(base)
-    base.mkdir(parents=True, exist_ok=True)
-    return base
