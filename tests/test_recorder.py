@@ -266,3 +266,43 @@ def test_full_disk_raises_a_clear_recorder_error(lone_session):
     assert os.path.exists("/dev/full"), "Linux without /dev/full: cannot simulate a full disk"
     with pytest.raises(RecorderError, match="No space left"):
         Recorder(lone_session, RUN, "/dev/full", CONFIG)
+
+
+@pytest.mark.slow
+def test_two_runs_on_one_router_each_record_only_their_own_keys(tmp_path):
+    """Runs A and B share one real router; B's sender also puts on ``spf/*/transitions/0`` and ``spf/**``, which
+    Zenoh hands to every subscriber they intersect, A's ``spf/A/**`` included. Each MCAP holds only its run's keys;
+    the wildcard puts are counted as not this run's (before, A's file held both as channels)."""
+    from tests.topology import Topology
+
+    topo = Topology(tmp_path, "two-runs", {})
+    topo.start_router()
+    sessions = []
+    try:
+        recorders, sent = {}, {}
+        for run in ("run-a", "run-b"):
+            recorder_side, sender_side = topo.session(), topo.session()
+            sessions += [recorder_side, sender_side]
+            recorders[run] = Recorder(recorder_side, run, tmp_path / f"{run}.mcap", {"run": run})
+            stamp = messages.Stamper(run, "0")
+            sent[run] = {keys.transitions_key(run, "0"): [transition_payload(stamp, 64 * i) for i in range(5)],
+                         keys.metrics_key(run, "learner"): [codec.encode(messages.Metrics(
+                             messages.Stamper(run, "learner")(), values={"updates": 1}))]}
+            publish_all(sender_side, sent[run])
+        stray = messages.Stamper("run-b", "0")
+        strays = {"spf/*/transitions/0": [transition_payload(stray, 0)], "spf/**": [b"\x01"]}
+        publish_all(sessions[-1], strays)
+        for run, recorder in recorders.items():
+            total = sum(len(p) for p in sent[run].values())
+            assert wait_until(lambda: sum(recorder.counts().get(k, 0) for k in sent[run]) == total
+                              and recorder.foreign.total + sum(recorder.counts().get(k, 0) for k in strays) == 2)
+            recorder.close()
+    finally:
+        for session in sessions:
+            session.close()
+        topo.stop()
+    for run in ("run-a", "run-b"):
+        with open(tmp_path / f"{run}.mcap", "rb") as stream:
+            topics = {channel.topic for _, channel, _ in make_reader(stream).iter_messages()}
+        assert {t.removesuffix("/json") for t in topics} == set(sent[run]), topics
+        assert recorders[run].foreign.total == 2

@@ -47,6 +47,17 @@ def run_wildcard(run: str) -> str:
     return f"{run_prefix(run)}/**"
 
 
+def in_run(key: str, run: str) -> bool:
+    """Whether ``key`` lies in run ``run``'s key space: its run chunk is ``run`` itself.
+
+    A subscriber on ``spf/<run>/**`` is also handed puts on keys that merely intersect it, such as
+    ``spf/*/control`` or ``spf/**`` (another run's sender, or anyone on a shared router): those are
+    not this run's.
+    """
+    parts = str(key).split("/")
+    return len(parts) >= 3 and parts[0] == KEY_ROOT and parts[1] == run
+
+
 def transitions_key(run: str, actor: str) -> str:
     """``spf/<run>/transitions/<actor>``: one actor's transition batches (SAC) or rollouts (PPO)."""
     return f"{run_prefix(run)}/transitions/{validate_id(actor, 'actor')}"

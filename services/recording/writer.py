@@ -28,6 +28,7 @@ import zenoh
 from mcap.writer import CompressionType, Writer
 
 from services.protocol import bus, codec, keys, messages, refusals
+from services.protocol.errors import WireError
 
 from .format import CONFIG_METADATA, DEFAULT_CHUNK_SIZE, JSON_SUFFIX, MSGPACK, RECORDING_METADATA
 
@@ -70,7 +71,10 @@ class _UnbufferedFile:
 
 
 class Recorder:
-    """Subscribes to ``spf/<run>/**`` and writes every message into one MCAP file at ``path``.
+    """Subscribes to ``spf/<run>/**`` and writes every message of the run into one MCAP file at ``path``.
+
+    Zenoh also hands it puts on keys that only intersect the subscription (``spf/*/control``, ``spf/**``):
+    those are not this run's, so they are counted in ``foreign`` and not written.
 
     ``config`` (the run config, JSON-serialisable) is stored as metadata ``spf.config``, one
     entry per top-level key with its value as JSON text. When the learner's own config arrives
@@ -90,6 +94,7 @@ class Recorder:
             raise TypeError(f"config must be a dict (e.g. model_dump(mode='json')), got {type(config).__name__}")
         self.path = Path(path)
         self.rejects = refusals.RejectCounter(logger)
+        self.foreign = refusals.RejectCounter(logger)  # keys that only intersect spf/<run>/**: not recorded
         self._flush_interval_s = flush_interval_s
         self._full_wait_s = full_wait_s
         self._queue: queue.Queue = queue.Queue(maxsize=queue_capacity)
@@ -114,6 +119,9 @@ class Recorder:
         self._subscriber = bus.subscribe(session, keys.run_wildcard(run), self._on_message)
 
     def _on_message(self, key: str, payload: bytes) -> None:
+        if not keys.in_run(key, self.run):
+            self.foreign.count(WireError("run", f"{key!r:.120} is not a key of run {self.run!r}; not recorded"), key)
+            return
         if self._error is not None:
             self._count_drop(key, "recording stopped after a write error")
             return
