@@ -1,27 +1,36 @@
-"""A run under the per-identity auth router, recorded by a recorder started alone, reproduces exactly.
+"""A run under the per-identity auth router, recorded by a recorder started alone and attacked with the actor's
+own login, reproduces exactly.
 
 The router runs `spf credentials`' config; learner, recorder and actor each log in as their own
 identity (the actor takes its id from its login `actor-0`). The recorder gets only the run id and
 its login, no recipe: its own defaults say HalfCheetah-v5 with the SPF auxiliary task, while the run
-is Pendulum-v1 SAC without one. The recording must hold the learner's config (and its trace, which
-only the learner's identity may put), and `spf reproduce` must end at identical weights.
+is Pendulum-v1 SAC without one. Before the actor starts, a second session on the actor's login puts,
+on the actor's own key at the seqs the actor will use, in-credit batches the learner's own checks
+refuse: a reward of 3e38, observations 5 wide (Pendulum's are 3) and a NaN reward. None moves the seq,
+so the actor's batches at those seqs are the ones trained on. The recording must hold the learner's
+config (and its trace, which only the learner's identity may put), and `spf reproduce` must end at
+identical weights (taking the first wire-valid batch per seq, it came out DIFFERENT).
 """
 from __future__ import annotations
 
 import subprocess
 import sys
+import threading
 
+import msgpack
+import numpy as np
 import pytest
 
-from services.protocol import acl
+from services.protocol import acl, bus, codec, keys, messages
 from services.recording.reader import open_recording
+from tests.test_services_faults import valid_batch
 from tests.topology import Topology, _port_open, wait_until
 
 pytestmark = pytest.mark.slow
 STEPS = 800
 
 
-def test_an_auth_run_recorded_by_a_recorder_started_alone_reproduces(tmp_path):
+def test_an_attacked_auth_run_recorded_by_a_recorder_started_alone_reproduces(tmp_path):
     creds = tmp_path / "credentials.txt"
     creds.write_text(acl.credentials(["0"]))
     passwords = dict(line.split(":", 1) for line in creds.read_text().split())
@@ -41,6 +50,7 @@ def test_an_auth_run_recorded_by_a_recorder_started_alone_reproduces(tmp_path):
         assert wait_until(lambda: _port_open(topo.port), 30), topo.log("router")
         topo.start("recorder", "recorder", **login("recorder"))  # no recipe: its defaults are another task
         topo.start("learner", "learner", **recipe, **login("learner"))
+        refused = attack_with_the_actors_login(topo, login)
         topo.start("actor", "actor", **recipe, **login("actor-0"))
         assert topo.wait("learner", 300) == 0, topo.log("learner")
         assert topo.wait("actor", 60) == 0, topo.log("actor")
@@ -48,6 +58,7 @@ def test_an_auth_run_recorded_by_a_recorder_started_alone_reproduces(tmp_path):
     finally:
         topo.stop()
     assert f"step budget reached at {STEPS} env steps" in topo.log("learner")
+    assert refused == {"rejected_out_of_range": 3, "rejected_shape": 3, "rejected_nonfinite": 3}
     (mcap,) = (tmp_path / "logs").glob("*.mcap")
     recording = open_recording(mcap)
     assert recording.config["config_source"] == "learner"
@@ -56,3 +67,47 @@ def test_an_auth_run_recorded_by_a_recorder_started_alone_reproduces(tmp_path):
                           str(tmp_path / "ckpt" / "authrepro" / "latest.pt")], capture_output=True, text=True,
                          timeout=300)
     assert out.returncode == 0 and "identical" in out.stdout, out.stdout + out.stderr
+
+
+def refused_batches(run: str, actor: str, seq: int) -> list[bytes]:
+    """Three in-credit batches (4 rows) at ``seq`` that only the learner's own checks refuse, in a varying order."""
+    huge = valid_batch(actor, seq, run=run)
+    huge.rew[:] = 3e38
+    nan = msgpack.unpackb(codec.encode(valid_batch(actor, seq, run=run)))
+    nan["rew"] = {"dtype": "<f4", "shape": [4], "data": np.full(4, np.nan, np.float32).tobytes()}
+    batches = [codec.encode(huge), codec.encode(valid_batch(actor, seq, obs_dim=5, run=run)), msgpack.packb(nan)]
+    return batches[seq:] + batches[:seq]
+
+
+def attack_with_the_actors_login(topo: Topology, login) -> dict[str, int]:
+    """Once the learner is up, put `refused_batches` at seqs 0-2 on actor 0's key with actor 0's login; return the
+    learner's refusal counts (read with the recorder's login) once it has counted all nine."""
+    def session_as(user: str):
+        credentials = login(user)
+        return bus.session_for(bus.BusConfig(mode="client", connect=[topo.endpoint],
+                                             user=credentials["SPF_BUS__USER"], password=credentials["SPF_BUS__PASSWORD"]))
+
+    kinds = ("rejected_out_of_range", "rejected_shape", "rejected_nonfinite")
+    counts: dict[str, int] = {}
+    counted = threading.Event()
+
+    def on_metrics(key: str, payload: bytes) -> None:
+        values = codec.decode(payload, messages.Metrics, topo.run_id).values
+        counts.update({k: int(values[k]) for k in kinds})
+        if sum(counts.values()) >= 9:
+            counted.set()
+
+    with session_as("recorder") as watcher, session_as("actor-0") as attacker:
+        metrics = bus.subscribe(watcher, keys.metrics_key(topo.run_id, keys.LEARNER_SERVICE), on_metrics)
+        up = bus.Presence(watcher, keys.alive_key(topo.run_id, *keys.RECORDER))
+        assert wait_until(lambda: bool(up.up()), 120), topo.log("recorder")  # its token follows its subscription
+        publisher = bus.data_publisher(attacker, keys.transitions_key(topo.run_id, "0"))
+        assert bus.wait_for_subscriber(publisher, 120), topo.log("learner")
+        assert wait_until(lambda: bool(counts), 120), topo.log("learner")  # the learner's metrics: it is up
+        for seq in range(3):
+            for payload in refused_batches(topo.run_id, "0", seq):
+                publisher.put(payload)
+        assert counted.wait(60), (counts, topo.log("learner"))
+        metrics.undeclare()
+        up.close()
+    return dict(counts)

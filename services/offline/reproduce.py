@@ -24,9 +24,12 @@ from spf_core.checkpoint import load_checkpoint, state_hash
 from spf_core.config import RunConfig
 from spf_core.envs import env_dims
 from spf_core.runtime import apply_threads
+from services.learner.bounds import ValueBounds
+from services.learner.intake import BatchChecks
 from services.learner.training import TrainingCore
 from services.protocol import codec, keys, messages, refusals
 from services.recording.reader import RecordingError, iter_messages, open_recording, topics_of_stream
+from services.settings import LearnerSettings
 
 logger = logging.getLogger("spf.reproduce")
 
@@ -60,19 +63,20 @@ def read_recording(path: str | Path) -> tuple[RunConfig, str, dict[tuple[str, in
     except RecordingError as error:
         raise ReproduceError(str(error)) from None
     run = recording.run
+    checks = BatchChecks(run, env_dims(rc.train.env_id), recorded_bounds(recording.config))
     batches: dict[tuple[str, int], bytes] = {}
     traces: list[messages.Trace] = []
     topics = topics_of_stream(recording, "transitions") + topics_of_stream(recording, "trace")
     rejects = refusals.RejectCounter(logger)
     for message in iter_messages(recording.path, topics):
-        _, stream, actor = keys.parse_key(message.topic)
-        if stream == "transitions":
-            # Keyed by the arrival key and the seq, first valid one wins, as the learner's ledger takes them
-            # (a later copy of a seq is a duplicate it dropped); what the learner refused (malformed, another
-            # sender named in the header) never enters the trace, so it never enters the replay.
-            msg = rejects.decode(message.topic, message.data, messages.TransitionBatch, run)
-            if msg is not None and msg.header.sender == actor:
-                batches.setdefault((actor, msg.header.seq), message.data)
+        if keys.parse_key(message.topic)[1] == "transitions":
+            # Keyed by the arrival key and the seq, the first one that passes the learner's own checks wins, as
+            # its ledger takes them (a later copy of a seq is a duplicate it dropped); what those checks refused
+            # (malformed, non-finite, wrong width, beyond the bounds, another sender named in the header) moved
+            # no seq, so a later batch at that seq is the one the learner trained on.
+            passed = checks.passed(message.topic, message.data, rejects)
+            if passed is not None and passed[1].header.sender == passed[0]:
+                batches.setdefault((passed[0], passed[1].header.seq), message.data)
         else:
             traces.append(codec.decode(message.data, messages.Trace, run))
     traces.sort(key=lambda t: t.header.seq)
@@ -85,6 +89,15 @@ def read_recording(path: str | Path) -> tuple[RunConfig, str, dict[tuple[str, in
     if missing:
         raise ReproduceError(f"{path} misses trace messages {missing[:5]}... (the recorder started late or lost them)")
     return rc, run, batches, traces
+
+
+def recorded_bounds(config: dict) -> ValueBounds:
+    """The learner's value bounds from the recorded service config (its ``learner`` section; the defaults when
+    the recording holds only a recorder's config of an older form)."""
+    section = config.get("learner") if isinstance(config.get("learner"), dict) else {}
+    defaults = LearnerSettings()
+    return ValueBounds(obs=float(section.get("obs_bound", defaults.obs_bound)),
+                       reward=float(section.get("reward_bound", defaults.reward_bound)))
 
 
 def reproduce(path: str | Path) -> Reproduction:
