@@ -80,6 +80,8 @@ class ActorSettings(Section):
     envs: int = Field(1, ge=1, le=256, description="Envs this actor steps together, one batched policy forward per "
                                                    "step; each env streams as <id>-<k> (as <id> when 1).")
     first_credit_timeout_s: float = Field(120.0, gt=0, description="Give up if no learner grants credit within this time.")
+    leave_timeout_s: float = Field(5.0, ge=0, description="On a stop, wait at most this long for the learner to count "
+                                                       "the last batches sent before leaving.")
 
 
 class RecorderSettings(Section):

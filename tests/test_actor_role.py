@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from services.actor.ports import ActorPorts
-from services.actor.role import Actor, Wait
+from services.actor.role import Actor, Wait, finish, leave
 from services.protocol import codec, keys, messages
 from services.settings import ServiceConfig
 from spf_core.agent import policy_tensors
@@ -152,8 +152,23 @@ def test_the_final_metrics_count_what_was_sent():
     actor, out, learner = actor_for()
     learner.grant("w", 12)
     step_until_waiting(actor)
-    actor.finish()
+    finish(actor)
     assert out.metrics_sent[-1]["sent_steps"] == 12 and out.metrics_sent[-1]["env_steps"] == 12
 
 
 pytestmark = pytest.mark.quick
+
+
+def test_a_leave_sends_the_last_partial_batch_and_counts_as_voided_only_what_the_learner_did_not_count():
+    actor, out, learner = actor_for(batch=8)
+    actor.cfg.actor.leave_timeout_s = 0.0
+    learner.grant("w", 100)
+    for _ in range(13):  # one full batch sent, 5 rows buffered
+        actor.step()
+    assert out.sizes("w") == [8] and actor.lanes[0].buffered == 5
+    learner.grant("w", 100, received_seq=0, received_steps=8)
+    assert leave(actor) == (8, 5)  # the partial batch went out; the learner has not counted it yet
+    assert out.sizes("w") == [8, 5] and out.seqs("w") == [0, 1] and actor.lanes[0].buffered == 0
+    learner.grant("w", 100, received_seq=1, received_steps=13)
+    assert leave(actor) == (13, 0)  # answered: all delivered, nothing more to send
+    assert out.sizes("w") == [8, 5]

@@ -1,6 +1,7 @@
 """Late joiners, wrong-shape weights and bad messages, against real service processes on a real router."""
 from __future__ import annotations
 
+import re
 import threading
 
 import msgpack
@@ -167,4 +168,33 @@ def test_actor_spends_a_credit_only_with_the_weights_it_names(topology):
     finally:
         stop.set()
         granter.join(5)
+        session.close()
+
+
+def test_a_clean_leave_delivers_its_last_partial_batch_and_voids_nothing(topology):
+    """SIGTERM mid-batch (1000-row batches, within a 50,000-step warm-up grant): the actor sends its partial batch and waits
+    for the learner's grant to count it before its token goes. Its closing line says every step was delivered and
+    none voided, and the learner holds exactly those steps with none voided (before: the partial batch was never
+    sent, so the actor had stepped more than it sent)."""
+    warmup = {"SPF_AGENT__STEPS": "100000",
+              "SPF_AGENT__OVERRIDES": '{"train": {"warmup_steps": 50000, "eval_interval": 100000, "eval_episodes": 1}}'}
+    session = topology.session()
+    try:
+        tap = Tap(session)
+        topology.start("learner", "learner", **warmup)
+        actor = topology.start("actor-0", "actor", "--id", "0", **warmup, SPF_ACTOR__BATCH="1000")
+        service = keys.actor_service("0")
+        assert wait_until(lambda: tap.actor_metrics.get(service, {}).get("env_steps", 0) > 200, 120), \
+            topology.log("actor-0")
+        actor.terminate()
+        assert topology.wait("actor-0", 60) == 0, topology.log("actor-0")
+        line = re.findall(r"stopped after (\d+) env steps, (\d+) sent; (\d+) steps delivered \(the learner's count\), "
+                          r"(\d+) voided", topology.log("actor-0"))
+        assert line, topology.log("actor-0")[-2000:]
+        stepped, sent, delivered, voided = map(int, line[-1])
+        assert (stepped, sent, voided) == (delivered, delivered, 0)
+        assert 64 < delivered < 50000  # stopped mid warm-up: the partial batch (1 in 1000 stops falls between batches)
+        assert wait_until(lambda: tap.learner_metrics.get("env_steps") == delivered, 30), tap.learner_metrics
+        assert tap.learner_metrics["voided_steps"] == 0
+    finally:
         session.close()

@@ -126,6 +126,19 @@ class CreditState:
         """Send the buffered steps: a full batch, or the last steps of the grant."""
         return buffered > 0 and self.has_grant and (buffered >= batch or self.sent_steps + buffered >= self.granted)
 
+    @property
+    def answered(self) -> bool:
+        """Has the learner answered every batch we sent (its latest grant counts seqs up to our last one)?
+        True with nothing sent; False while it holds no grant of ours (void, or gone)."""
+        if self.last_seq is None or self.grant is None:
+            return self.last_seq is None
+        return self.grant.received_seq >= self.last_seq
+
+    @property
+    def delivered_steps(self) -> int:
+        """Our steps the learner counts as received (its latest grant's count; 0 without one)."""
+        return 0 if self.grant is None else self.grant.received_steps
+
     def sent(self, n: int, seq: int) -> None:
         """Batch ``seq`` of ``n`` steps goes out: counted before it is put, or a grant answering it at once would
         count a seq we had not sent yet and read as a void."""

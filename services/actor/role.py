@@ -62,6 +62,11 @@ class EnvLane:
     def buffered(self) -> int:
         return len(self.rows)
 
+    @property
+    def undelivered(self) -> int:
+        """Steps the learner does not count: sent but uncounted, and stepped but never sent."""
+        return max(self.credits.sent_steps - self.credits.delivered_steps, 0) + self.buffered
+
     def open(self, env_id: str) -> None:
         self.runner = EnvRunner(env_id, self.seed)
 
@@ -124,6 +129,7 @@ class Actor:
         self.rejects = refusals.RejectCounter(log)
         self.changed = threading.Condition()  # guards every lane's credits; notified on grants, loss of learner, stop
         self.stop = threading.Event()
+        self.run_stopped = False  # the stop came on the run's control key (not a signal: a leave of this actor)
         self.weights = WeightsSlot(policy_shapes(self.policy), self.obs_dim, self.act_dim)
         self.version = -1  # the weights the policy holds (-1: the uniform warm-up policy)
         self.ports: ActorPorts | None = None
@@ -172,6 +178,7 @@ class Actor:
         msg = self.rejects.decode(key, payload, messages.Control, self.run_id)
         if msg is not None and msg.command == "stop":
             log.info("actor %s: stop requested (%s)", self.id, msg.reason)
+            self.run_stopped = True
             self.on_stop_signal()
 
     def on_stop_signal(self) -> None:
@@ -232,7 +239,7 @@ class Actor:
                 elif wait is Wait.CREDIT:
                     self.wait_for_credit()
         finally:
-            self.finish()
+            finish(self)
         return 0
 
     def wait_first_credit(self) -> bool:
@@ -295,13 +302,6 @@ class Actor:
             self.ports.out.metrics(self.metrics.message(now, self.env_steps, self.sent_steps, self.version,
                                                         self.rejects.total))
 
-    def finish(self) -> None:
-        self.send_metrics(final=True)  # its own count of what it sent, for the recording
-        for lane in self.lanes:
-            if lane.runner is not None:
-                lane.runner.close()
-        log.info("actor %s: stopped after %d env steps, %d sent", self.id, self.env_steps, self.sent_steps)
-
     def wait_for_credit(self, timeout: float = 0.2) -> None:
         """Until some lane is granted more than it sent (or a lane not yet started gets its first grant)."""
         with self.changed:
@@ -309,6 +309,34 @@ class Actor:
             self.changed.wait_for(lambda: self.stop.is_set() or any(
                 lane.credits.granted > sent[lane.id] or (not lane.started and lane.credits.has_grant)
                 for lane in self.lanes), timeout=timeout)
+
+
+def finish(actor: Actor) -> None:
+    """The actor's way out, whatever ended its loop: `leave`, the final metrics, the envs closed, the closing line."""
+    delivered, voided = leave(actor)
+    actor.send_metrics(final=True)  # its own count of what it sent, for the recording
+    for lane in actor.lanes:
+        if lane.runner is not None:
+            lane.runner.close()
+    log.info("actor %s: stopped after %d env steps, %d sent; %d steps delivered (the learner's count), "
+             "%d voided", actor.id, actor.env_steps, actor.sent_steps, delivered, voided)
+
+
+def leave(actor: Actor) -> tuple[int, int]:
+    """A clean leave (stop signal) delivers what it holds: each lane's last partial batch (stepped within its
+    grant) goes out, then the actor waits up to ``actor.leave_timeout_s`` for the learner's grants to count
+    every batch sent, before its tokens go (a batch arriving after its token went is voided). A lane whose
+    learner went has nobody to wait for; nor has a run's own stop (the learner is done, and what it did not
+    count is past the budget). Returns (steps the learner counts, steps it does not: `EnvLane.undelivered`)."""
+    for lane in actor.lanes:
+        if lane.started and lane.credits.has_grant and not lane.credits.resync_pending:
+            actor.flush(lane)
+    with actor.changed:
+        actor.changed.wait_for(lambda: actor.run_stopped or all(
+            lane.credits.answered or not lane.credits.has_grant for lane in actor.lanes),
+            timeout=actor.cfg.actor.leave_timeout_s)
+        return (sum(lane.credits.delivered_steps for lane in actor.lanes),
+                sum(lane.undelivered for lane in actor.lanes))
 
 
 class WeightsSlot:

@@ -71,10 +71,7 @@ class _UnbufferedFile:
 
 
 class Recorder:
-    """Subscribes to ``spf/<run>/**`` and writes every message of the run into one MCAP file at ``path``.
-
-    Zenoh also hands it puts on keys that only intersect the subscription (``spf/*/control``, ``spf/**``):
-    those are not this run's, so they are counted in ``foreign`` and not written.
+    """Subscribes to ``spf/<run>/**`` and writes every message of the run (`only_run`) into one MCAP file at ``path``.
 
     ``config`` (the run config, JSON-serialisable) is stored as metadata ``spf.config``, one
     entry per top-level key with its value as JSON text. When the learner's own config arrives
@@ -116,12 +113,9 @@ class Recorder:
         self._last_flush = time.monotonic()
         self._thread = threading.Thread(target=self._write_loop, name=f"recorder-{run}", daemon=True)
         self._thread.start()
-        self._subscriber = bus.subscribe(session, keys.run_wildcard(run), self._on_message)
+        self._subscriber = bus.subscribe(session, keys.run_wildcard(run), only_run(run, self.foreign, self._on_message))
 
     def _on_message(self, key: str, payload: bytes) -> None:
-        if not keys.in_run(key, self.run):
-            self.foreign.count(WireError("run", f"{key!r:.120} is not a key of run {self.run!r}; not recorded"), key)
-            return
         if self._error is not None:
             self._count_drop(key, "recording stopped after a write error")
             return
@@ -276,6 +270,17 @@ class Recorder:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def only_run(run: str, foreign: refusals.RejectCounter, on_message: bus.OnMessage) -> bus.OnMessage:
+    """``on_message`` for the keys of run ``run``; any other key (one that only intersects ``spf/<run>/**``, such
+    as ``spf/*/control``) is counted in ``foreign`` instead."""
+    def on_run_message(key: str, payload: bytes) -> None:
+        if keys.in_run(key, run):
+            on_message(key, payload)
+        else:
+            foreign.count(WireError("run", f"{key!r:.120} is not a key of run {run!r}"), key)
+    return on_run_message
 
 
 def _open_output(path: Path) -> _UnbufferedFile:
