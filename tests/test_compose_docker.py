@@ -48,3 +48,21 @@ def test_compose_up_on_a_real_docker_engine(tmp_path):
     for run in ("plain", "auth"):
         assert f"[{run}] OK with " in text, f"the {run} run did not pass:\n{text[-8000:]}"
     assert "stopping dockerd" in text or "using the Docker engine" in text
+
+
+@pytest.mark.skipif(not WANTED, reason="needs docker compose (set SPF_COMPOSE_DOCKER=1 where the engine is)")
+def test_docker_compose_merges_the_one_tls_override_as_the_suite_reads_it():
+    """`docker compose config` of docker-compose.yml + deploy/docker-compose.tls.yml: what
+    test_compose_topology's static merge checks, from compose itself."""
+    import json
+
+    out = subprocess.run(["docker", "compose", "-f", "docker-compose.yml", "-f", "deploy/docker-compose.tls.yml",
+                          "config", "--format", "json"], cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    services = json.loads(out.stdout)["services"]
+    assert services["router"]["command"] == ["-c", "/deploy/zenoh-router-tls.json5"]
+    for name in ("learner", "recorder", "actor-0", "actor-1", "actor-2", "actor-3"):
+        env = services[name]["environment"]
+        assert env["SPF_BUS__TLS_CERTIFICATE"] == f"/deploy/tls/{name}.pem" and env["SPF_BUS__TLS_MTLS"] == "true"
+        assert json.loads(env["SPF_BUS__CONNECT"]) == ["tls/router:7447"]
+    assert "actor" not in services  # the scaled actor (no certificate of its own) only with --profile scaled

@@ -505,8 +505,9 @@ def test_compose_topology_runs_under_the_auth_router_config(compose, tmp_path):
 @pytest.mark.timeout(240)
 def test_compose_topology_runs_over_mutual_tls(compose, tmp_path):
     """deploy/docker-compose.tls.yml over deploy/zenoh-router-tls.json5: the router on tls/ requiring client
-    certificates, every service dialling tls/router:7447 with the certificate the override names, made here by
-    `spf credentials --tls`' own code for the host names compose uses; the run reaches its budget."""
+    certificates and allowing each identity only its part by its certificate's common name, every service dialling
+    tls/router:7447 with its own certificate as the override names it, made here by `spf credentials --tls`' own
+    code for the host names compose uses; actor 0 as its own service `actor-0`; the run reaches its budget."""
     from services.protocol import tls
 
     port = free_port()
@@ -525,11 +526,60 @@ def test_compose_topology_runs_over_mutual_tls(compose, tmp_path):
         router = start_service("router", [SPF, "router", "--listen", endpoint, "--config", str(config)], base_env(), logs)
         services.append(router)
         wait_for_port("127.0.0.1", port, 20, router)
-        for name, replica in (("recorder", None), ("learner", None), ("actor", 0)):
-            env = service_env(compose, name, port, runs, replica=replica, override=override, mounts={"/deploy/tls": certs})
+        for name, base in (("recorder", "recorder"), ("learner", "learner"), ("actor-0", "actor")):
+            env = service_env(compose, base, port, runs, override={base: override[name]}, mounts={"/deploy/tls": certs})
             assert json.loads(env["SPF_BUS__CONNECT"]) == [endpoint] and env["SPF_BUS__TLS_MTLS"] == "true"
-            services.append(start_service(name, [SPF, *compose["services"][name]["command"]], env, logs))
+            services.append(start_service(name, [SPF, *compose["services"][base]["command"]], env, logs))
         learner = run_to_the_end(services)
     finally:
         stop_all(services)
     assert f"step budget reached at {TEST_STEPS} env steps" in learner.log.read_text()
+
+
+def merged(base: dict, override: dict) -> dict:
+    """The services of a compose file with an override merged over it as compose merges them: a service's mappings
+    (environment) key by key, its volumes by container path, anything else replaced; a service that ``extends``
+    a service of the base file starts from that one."""
+    services = {name: dict(service) for name, service in base["services"].items()}
+    for name, extra in override["services"].items():
+        extends = extra.get("extends")
+        start = dict(base["services"][extends["service"]]) if extends else services.get(name, {})
+        service = {**start, **{k: v for k, v in extra.items() if k not in ("extends", "environment", "volumes")}}
+        service["environment"] = {**environment(start), **environment(extra)}
+        service["volumes"] = [f"{host}:{container}" for container, host in {**volumes(start), **volumes(extra)}.items()]
+        services[name] = service
+    return services
+
+
+def test_the_one_tls_override_gives_every_identity_its_own_certificate_and_the_router_the_acl(compose):
+    """docker-compose.yml + deploy/docker-compose.tls.yml, merged as compose merges them: the router runs the TLS
+    config (one override: no other sets its command), whose ACL names every certificate's common name; every
+    service that starts dials tls/router:7447 with mutual TLS and a certificate of its own, actor-<id> with
+    actor-<id>.pem and id <id>; the scaled actor (replicas would share a certificate) starts only on request.
+    Both deploy files are what `spf credentials --actors 4 --tls` writes."""
+    from services.protocol import tls
+
+    assert TLS_OVERRIDE.read_text() == compose_auth.tls_compose_override(["0", "1", "2", "3"])
+    assert TLS_ROUTER_CONFIG.read_text() == tls.router_config("tls/0.0.0.0:7447", "deploy/tls", ["0", "1", "2", "3"])
+    services = merged(compose, load_compose(TLS_OVERRIDE))
+    router = services["router"]
+    assert router["command"] == ["-c", "/deploy/zenoh-router-tls.json5"]
+    assert volumes(router)["/deploy/zenoh-router-tls.json5"] == "./deploy/zenoh-router-tls.json5"
+    acl_config = config_value(zenoh.Config.from_file(str(TLS_ROUTER_CONFIG)), "access_control")
+    names = {n for subject in acl_config["subjects"] for n in subject["cert_common_names"]}
+    assert acl_config["default_permission"] == "deny" and names == {"learner", "recorder", *(f"actor-{a}" for a in "0123")}
+    assert services["actor"]["profiles"] == ["scaled"]
+    started = {name: s for name, s in services.items() if name != "router" and "profiles" not in s}
+    assert set(started) == {"learner", "recorder", "actor-0", "actor-1", "actor-2", "actor-3"}
+    certificates = set()
+    for name, service in started.items():
+        env = environment(service)
+        assert json.loads(env["SPF_BUS__CONNECT"]) == ["tls/router:7447"] and env["SPF_BUS__TLS_MTLS"] == "true", name
+        assert env["SPF_BUS__TLS_CERTIFICATE"] == f"/deploy/tls/{name}.pem" and name in names, name
+        assert env["SPF_BUS__TLS_PRIVATE_KEY"] == f"/deploy/tls/{name}-key.pem", name
+        assert volumes(service)["/deploy/tls"] == "./deploy/tls", name
+        assert service["command"] == compose["services"][name.split("-")[0]]["command"], name
+        if name.startswith("actor-"):
+            assert env["SPF_ACTOR__ID"] == name.removeprefix("actor-"), name
+        certificates.add(env["SPF_BUS__TLS_CERTIFICATE"])
+    assert len(certificates) == len(started)

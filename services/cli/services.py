@@ -206,8 +206,9 @@ def credentials(actors: int = typer.Option(0, "--actors", min=0, help="Actor ids
                                                    help="Envs each actor steps (actor.envs): the ACL allows exactly "
                                                         "these streams per identity, <id> for 1, <id>-0..<id>-(K-1) for K."),
                 tls: bool = typer.Option(False, "--tls", help="Also a CA and TLS certificates for the router and every "
-                                                             "identity in <out>/tls/, and <out>/zenoh-router-tls.json5 "
-                                                             "(mutual TLS on tls/0.0.0.0:7447)."),
+                                                             "identity in <out>/tls/, <out>/zenoh-router-tls.json5 "
+                                                             "(mutual TLS on tls/0.0.0.0:7447 and the per-identity ACL "
+                                                             "over certificate names) and docker-compose.tls.yml."),
                 host: list[str] = typer.Option(["localhost", "127.0.0.1"], "--host",
                                                help="With --tls: a name or address actors dial the router by (repeatable).")) -> None:
     """Write <out>/credentials.txt and credentials.env (fresh random passwords, mode 600), <out>/zenoh-router-auth.json5
@@ -243,20 +244,27 @@ def credentials(actors: int = typer.Option(0, "--actors", min=0, help="Actor ids
         (folder / "docker-compose.auth.yml").write_text(override)
         written.append(f"{folder / 'docker-compose.auth.yml'} (compose actors {', '.join(compose_actors)})")
     if tls:
-        written.append(write_tls_files(folder, actor_ids, host))
+        written.append(write_tls_files(folder, actor_ids, host, envs_per_actor, compose_actors))
     typer.echo(f"wrote {', '.join(written)} for learner, recorder and {len(actor_ids)} actors "
                f"({', '.join(acl.actor_user(a) for a in actor_ids)})")
 
 
-def write_tls_files(folder, actor_ids: list[str], hosts: list[str]) -> str:
-    """A CA and a certificate per identity in <folder>/tls/ and the mutual-TLS router config; says what it wrote."""
+def write_tls_files(folder, actor_ids: list[str], hosts: list[str], envs: int, compose_actors: list[str]) -> str:
+    """A CA and a certificate per identity in <folder>/tls/, the router config with mutual TLS and the ACL over the
+    certificates' common names, and (for the compose actors) its compose override; says what it wrote."""
+    from services import compose_auth
     from services.protocol import acl
     from services.protocol import tls as tls_files
 
     tls_files.write_tls(folder / "tls", acl.users(actor_ids), hosts)
-    (folder / "zenoh-router-tls.json5").write_text(tls_files.router_config("tls/0.0.0.0:7447", folder / "tls"))
-    return (f"{folder / 'tls'}/ (CA, router for {', '.join(hosts)}, one certificate per identity; keep "
-            f"ca-key.pem off the machines) and {folder / 'zenoh-router-tls.json5'}")
+    (folder / "zenoh-router-tls.json5").write_text(
+        tls_files.router_config("tls/0.0.0.0:7447", folder / "tls", actor_ids, envs))
+    said = (f"{folder / 'tls'}/ (CA, router for {', '.join(hosts)}, one certificate per identity; keep "
+            f"ca-key.pem off the machines), {folder / 'zenoh-router-tls.json5'} (mutual TLS and the ACL)")
+    if compose_actors:
+        (folder / "docker-compose.tls.yml").write_text(compose_auth.tls_compose_override(compose_actors))
+        said += f" and {folder / 'docker-compose.tls.yml'}"
+    return said
 
 
 def write_private(path, text: str) -> None:

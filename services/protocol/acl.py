@@ -3,7 +3,8 @@
     spf credentials --actors 4 --out deploy/     # credentials.txt + zenoh-router-auth.json5
 
 Zenoh's ACL cannot bind a key expression to the login (no `${username}`), so every actor id gets
-its own user (``actor-<id>``), its own rules and its own policy, and may only put on its own keys:
+its own user (``actor-<id>``; over TLS, its own certificate of that common name: ``tls.router_config``),
+its own rules and its own policy, and may only put on its own keys:
 ``transitions/<id>``, ``episodes/<id>``, ``metrics/actor-<id>`` and the liveliness token
 ``alive/actor/<id>`` (with K envs per actor, ``spf credentials --envs-per-actor K``: exactly the K streams
 ``<id>-0 .. <id>-(K-1)``, so an identity's share is K env streams however many it declares). Only the learner may put weights, credits, eval, control, trace and config,
@@ -20,6 +21,9 @@ import secrets
 from . import keys
 
 MAX_ENVS = 256  # actor.envs' bound
+# What names an identity to the router's ACL (a subject's field): its usrpwd login, or under mutual TLS the common
+# name of the certificate it presented (`tls.issue` makes it the identity's name).
+BY_LOGIN, BY_CERTIFICATE = "usernames", "cert_common_names"
 ALL_MESSAGES = ("put", "delete", "declare_subscriber", "declare_queryable", "query", "reply",
                 "liveliness_token", "declare_liveliness_subscriber", "liveliness_query")
 
@@ -38,11 +42,12 @@ def _ingress(rule_id: str, messages: list[str], keys: list[str]) -> dict:
     return {"id": rule_id, "messages": messages, "flows": ["ingress"], "permission": "allow", "key_exprs": keys}
 
 
-def _identity(name: str, rules: list[dict]) -> tuple[list[dict], dict, dict]:
-    """Rules prefixed by ``name``, the subject of user ``name`` and the policy binding them."""
+def _identity(name: str, rules: list[dict], matched_by: str) -> tuple[list[dict], dict, dict]:
+    """Rules prefixed by ``name``, the subject ``name`` (the login or certificate common name ``name``, as
+    ``matched_by`` says) and the policy binding them."""
     for rule in rules:
         rule["id"] = f"{name}-{rule['id']}"
-    subject = {"id": name, "usernames": [name]}
+    subject = {"id": name, matched_by: [name]}
     policy = {"id": name, "rules": ["deliver", *(r["id"] for r in rules)], "subjects": [name]}
     return rules, subject, policy
 
@@ -93,8 +98,11 @@ def actor_rules(actor_id: str, envs: int = 1) -> list[dict]:
     ]
 
 
-def access_control(actor_ids: list[str], envs: int = 1) -> dict:
-    """The ``access_control`` section for the learner, the recorder and these actor ids, each with ``envs`` envs."""
+def access_control(actor_ids: list[str], envs: int = 1, matched_by: str = BY_LOGIN) -> dict:
+    """The ``access_control`` section for the learner, the recorder and these actor ids, each with ``envs`` envs;
+    an identity is its login (`BY_LOGIN`) or the common name of its TLS certificate (`BY_CERTIFICATE`)."""
+    if matched_by not in (BY_LOGIN, BY_CERTIFICATE):
+        raise ValueError(f"an identity is matched by {BY_LOGIN} or {BY_CERTIFICATE}, not {matched_by!r}")
     if not 1 <= envs <= MAX_ENVS:
         raise ValueError(f"envs per actor must be 1..{MAX_ENVS}, got {envs}")
     for a in actor_ids:  # an actor's env streams are <id>-<k>: another id must not look like one of them
@@ -107,7 +115,7 @@ def access_control(actor_ids: list[str], envs: int = 1) -> dict:
     identities = [(keys.LEARNER_SERVICE, learner_rules()), (keys.RECORDER_SERVICE, recorder_rules())]
     identities += [(actor_user(a), actor_rules(a, envs)) for a in actor_ids]
     for name, own in identities:
-        own_rules, subject, policy = _identity(name, own)
+        own_rules, subject, policy = _identity(name, own, matched_by)
         rules += own_rules
         subjects.append(subject)
         policies.append(policy)
