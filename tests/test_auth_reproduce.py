@@ -6,10 +6,12 @@ identity (the actor takes its id from its login `actor-0`). The recorder gets on
 its login, no recipe: its own defaults say HalfCheetah-v5 with the SPF auxiliary task, while the run
 is Pendulum-v1 SAC without one. Before the actor starts, a second session on the actor's login puts,
 on the actor's own key at the seqs the actor will use, in-credit batches the learner's own checks
-refuse: a reward of 3e38, observations 5 wide (Pendulum's are 3) and a NaN reward. None moves the seq,
-so the actor's batches at those seqs are the ones trained on. The recording must hold the learner's
-config (and its trace, which only the learner's identity may put), and `spf reproduce` must end at
-identical weights (taking the first wire-valid batch per seq, it came out DIFFERENT).
+refuse: a reward of 3e38, observations 5 wide (Pendulum's are 3) and a NaN reward, at seqs 0-2, and at
+seq 3 a valid batch beyond any credit, which its ledger refuses. None moves the seq, so the actor's
+batches at those seqs are the ones trained on. The recording must hold the learner's config (and its
+trace, which only the learner's identity may put), and `spf reproduce` must end at identical weights
+(taking the first wire-valid batch per seq, it crashed on the 5-wide one; taking the first that passes
+the learner's value checks, it replayed the one beyond credit and came out DIFFERENT).
 """
 from __future__ import annotations
 
@@ -58,7 +60,7 @@ def test_an_attacked_auth_run_recorded_by_a_recorder_started_alone_reproduces(tm
     finally:
         topo.stop()
     assert f"step budget reached at {STEPS} env steps" in topo.log("learner")
-    assert refused == {"rejected_out_of_range": 3, "rejected_shape": 3, "rejected_nonfinite": 3}
+    assert refused == {"rejected_out_of_range": 3, "rejected_shape": 3, "rejected_nonfinite": 3, "over_credit": 1}
     (mcap,) = (tmp_path / "logs").glob("*.mcap")
     recording = open_recording(mcap)
     assert recording.config["config_source"] == "learner"
@@ -80,21 +82,22 @@ def refused_batches(run: str, actor: str, seq: int) -> list[bytes]:
 
 
 def attack_with_the_actors_login(topo: Topology, login) -> dict[str, int]:
-    """Once the learner is up, put `refused_batches` at seqs 0-2 on actor 0's key with actor 0's login; return the
-    learner's refusal counts (read with the recorder's login) once it has counted all nine."""
+    """Once the learner is up, put `refused_batches` at seqs 0-2 and a batch beyond any credit at seq 3 on actor
+    0's key with actor 0's login; return the learner's refusal counts (read with the recorder's login) once it
+    has counted all ten."""
     def session_as(user: str):
         credentials = login(user)
         return bus.session_for(bus.BusConfig(mode="client", connect=[topo.endpoint],
                                              user=credentials["SPF_BUS__USER"], password=credentials["SPF_BUS__PASSWORD"]))
 
-    kinds = ("rejected_out_of_range", "rejected_shape", "rejected_nonfinite")
+    kinds = ("rejected_out_of_range", "rejected_shape", "rejected_nonfinite", "over_credit")
     counts: dict[str, int] = {}
     counted = threading.Event()
 
     def on_metrics(key: str, payload: bytes) -> None:
         values = codec.decode(payload, messages.Metrics, topo.run_id).values
         counts.update({k: int(values[k]) for k in kinds})
-        if sum(counts.values()) >= 9:
+        if sum(counts.values()) >= 10:
             counted.set()
 
     with session_as("recorder") as watcher, session_as("actor-0") as attacker:
@@ -107,6 +110,7 @@ def attack_with_the_actors_login(topo: Topology, login) -> dict[str, int]:
         for seq in range(3):
             for payload in refused_batches(topo.run_id, "0", seq):
                 publisher.put(payload)
+        publisher.put(codec.encode(valid_batch("0", 3, run=topo.run_id, n=STEPS + 1)))  # in bounds, beyond credit
         assert counted.wait(60), (counts, topo.log("learner"))
         metrics.undeclare()
         up.close()

@@ -58,7 +58,7 @@ def learner_units(trace) -> list[tuple]:
         elif kind == "aux":
             units += [(env_steps, "aux", op[2])] * op[1]
         elif kind == "ppo":
-            units.append((env_steps, "ppo", [seq for _, seq in op[1]]))
+            units.append((env_steps, "ppo", [pair[1] for pair in op[1]]))
     return units
 
 

@@ -138,4 +138,4 @@ def test_distributed_ppo_assembles_epochs_from_two_actors_and_reproduces(tmp_pat
     assert result.identical, (result.final_hash, result.recorded_hash)
     ppo_ops = [op for trace in read_recording(mcap)[3] for op in trace.ops if op[0] == "ppo"]
     assert len(ppo_ops) == 3
-    assert all({actor for actor, _ in op[1]} == {"0", "1"} for op in ppo_ops)  # each epoch holds both actors' data
+    assert all({pair[0] for pair in op[1]} == {"0", "1"} for op in ppo_ops)  # each epoch holds both actors' data

@@ -66,8 +66,8 @@ def every_message() -> list:
 
 def trace() -> messages.Trace:
     return messages.Trace(header(sender="learner"), ops=[
-        ["ingest", "actor-0", 3], ["pretrain", 5], ["sac", 2], ["aux", 1],
-        ["ppo", [["actor-0", 3], ["actor-1", 4]]], ["final", "ab" * 32]])
+        ["ingest", "actor-0", 3, "0123456789abcdef"], ["ingest", "actor-0", 4], ["pretrain", 5], ["sac", 2],
+        ["aux", 1], ["ppo", [["actor-0", 3, "0123456789abcdef"], ["actor-1", 4]]], ["final", "ab" * 32]])
 
 
 def raw(msg) -> dict:
@@ -233,7 +233,8 @@ def test_missing_extra_or_wrong_typed_fields_are_malformed(tamper):
 
 @pytest.mark.parametrize("ops", [
     "ingest", [["ingest", "actor-0"]], [["ingest", "actor/0", 1]], [["ingest", "actor-0", -1]],
-    [["ingest", "actor-0", 1.0]], [["sac"]], [["sac", -2]], [["sac", True]], [["aux", 1, -2]], [["aux", 1, 2, 3]], [["bogus", 1]], [[]],
+    [["ingest", "actor-0", 1.0]], [["ingest", "actor-0", 1, ""]], [["ingest", "actor-0", 1, 7]],
+    [["ingest", "actor-0", 1, "d" * 65]], [["ingest", "actor-0", 1, "d", "e"]], [["sac"]], [["sac", -2]], [["sac", True]], [["aux", 1, -2]], [["aux", 1, 2, 3]], [["bogus", 1]], [[]],
     [["ppo", "actor-0"]], [["ppo", [["actor-0"]]]], [["ppo", [["actor-0", -1]]]], [["final", ""]],
     [["final", "x" * 65]], [["final", 3]], [[["sac"], 1]],
 ])

@@ -8,6 +8,7 @@ same torch build and thread count).
 """
 from __future__ import annotations
 
+import hashlib
 import math
 
 import numpy as np
@@ -42,7 +43,7 @@ class TrainingCore:
                         self.stream(actor))
         self.agent.observe(msg.obs)
         self.agent.env_steps += msg.n
-        self.trace.append(["ingest", actor, msg.header.seq])
+        self.trace.append(["ingest", actor, msg.header.seq, batch_digest(msg)])
 
     def apply(self, op: Op) -> None:
         """Do one of the schedule's ops."""
@@ -76,7 +77,7 @@ class TrainingCore:
 
     def ppo(self, batches: list[messages.TransitionBatch]) -> None:
         self.record(self.agent.ppo_update(rollout_segments(batches)))
-        self.trace.append(["ppo", [[m.header.sender, m.header.seq] for m in batches]])
+        self.trace.append(["ppo", [[m.header.sender, m.header.seq, batch_digest(m)] for m in batches]])
 
     def record(self, metrics: dict[str, float]) -> None:
         """Keep an update's metrics; a NaN loss means one of its optimiser steps was skipped as non-finite."""
@@ -88,6 +89,19 @@ class TrainingCore:
     def take_trace(self) -> list[list]:
         ops, self.trace = self.trace, []
         return ops
+
+
+def batch_digest(msg: messages.TransitionBatch) -> str:
+    """A short hash of what a batch holds (header and every field), for the trace: several batches may arrive at
+    one arrival key and seq (a refused one moves no seq), and the trace names the one that was taken."""
+    h = hashlib.blake2b(digest_size=8)
+    h.update(f"{msg.header.sender}/{msg.header.seq}/{msg.header.t!r}/{msg.policy_version}/{msg.first_step}".encode())
+    for name in ("obs", "act", "rew", "next_obs", "terminated", "truncated", "episode", "logp"):
+        values = getattr(msg, name)
+        if values is not None:
+            h.update(f"{name}{values.dtype.str}{values.shape}".encode())
+            h.update(np.ascontiguousarray(values).tobytes())
+    return h.hexdigest()
 
 
 def rollout_segments(batches: list[messages.TransitionBatch]) -> list[dict[str, np.ndarray]]:

@@ -26,7 +26,7 @@ from spf_core.envs import env_dims
 from spf_core.runtime import apply_threads
 from services.learner.bounds import ValueBounds
 from services.learner.intake import BatchChecks
-from services.learner.training import TrainingCore
+from services.learner.training import TrainingCore, batch_digest
 from services.protocol import codec, keys, messages, refusals
 from services.recording.reader import RecordingError, iter_messages, open_recording, topics_of_stream
 from services.settings import LearnerSettings
@@ -51,8 +51,9 @@ class Reproduction:
         return self.recorded_hash is not None and self.final_hash == self.recorded_hash
 
 
-def read_recording(path: str | Path) -> tuple[RunConfig, str, dict[tuple[str, int], bytes], list[messages.Trace]]:
-    """The resolved config, run id, transition payloads by (actor, seq), and the traces in seq order.
+def read_recording(path: str | Path) -> tuple[RunConfig, str, dict[tuple[str, int], list[bytes]], list[messages.Trace]]:
+    """The resolved config, run id, the transition payloads that pass the learner's own checks by (actor, seq) in
+    arrival order, and the traces in seq order.
 
     A torn recording (recorder killed) is read up to its last complete chunk; what is missing then shows
     as missing trace or transition messages.
@@ -64,19 +65,19 @@ def read_recording(path: str | Path) -> tuple[RunConfig, str, dict[tuple[str, in
         raise ReproduceError(str(error)) from None
     run = recording.run
     checks = BatchChecks(run, env_dims(rc.train.env_id), recorded_bounds(recording.config))
-    batches: dict[tuple[str, int], bytes] = {}
+    batches: dict[tuple[str, int], list[bytes]] = {}
     traces: list[messages.Trace] = []
     topics = topics_of_stream(recording, "transitions") + topics_of_stream(recording, "trace")
     rejects = refusals.RejectCounter(logger)
     for message in iter_messages(recording.path, topics):
         if keys.parse_key(message.topic)[1] == "transitions":
-            # Keyed by the arrival key and the seq, the first one that passes the learner's own checks wins, as
-            # its ledger takes them (a later copy of a seq is a duplicate it dropped); what those checks refused
-            # (malformed, non-finite, wrong width, beyond the bounds, another sender named in the header) moved
-            # no seq, so a later batch at that seq is the one the learner trained on.
+            # Keyed by the arrival key and the seq, in arrival order, those that pass the learner's own checks in
+            # its order: what they refused (malformed, non-finite, wrong width, beyond the bounds, another sender
+            # named in the header) moved no seq, so a later batch at that seq may be the one the learner trained
+            # on; the trace's digest says which (`taken_batch`).
             passed = checks.passed(message.topic, message.data, rejects)
             if passed is not None and passed[1].header.sender == passed[0]:
-                batches.setdefault((passed[0], passed[1].header.seq), message.data)
+                batches.setdefault((passed[0], passed[1].header.seq), []).append(message.data)
         else:
             traces.append(codec.decode(message.data, messages.Trace, run))
     traces.sort(key=lambda t: t.header.seq)
@@ -106,10 +107,8 @@ def reproduce(path: str | Path) -> Reproduction:
     core = TrainingCore(rc, *env_dims(rc.train.env_id), device="cpu")
     recorded_hash, n_ops = None, 0
 
-    def batch(actor: str, seq: int) -> messages.TransitionBatch:
-        if (actor, seq) not in payloads:
-            raise ReproduceError(f"transition batch seq {seq} of actor {actor} was ingested online but is not recorded")
-        return codec.decode(payloads[(actor, seq)], messages.TransitionBatch, run)
+    def batch(actor: str, seq: int, digest: str | None = None) -> messages.TransitionBatch:
+        return taken_batch(payloads.get((actor, seq), []), run, actor, seq, digest)
 
     for trace in traces:
         for op in trace.ops:
@@ -124,7 +123,7 @@ def reproduce(path: str | Path) -> Reproduction:
             elif name == "aux":
                 core.aux(*args)
             elif name == "ppo":
-                core.ppo([batch(actor, seq) for actor, seq in args[0]])
+                core.ppo([batch(*pair) for pair in args[0]])
             elif name == "resumed":
                 raise ReproduceError(f"{path} is the recording of a learner resumed from a checkpoint (state "
                                      f"{args[0][:12]}): its earlier history is in the run's first recording; "
@@ -136,6 +135,19 @@ def reproduce(path: str | Path) -> Reproduction:
             elif name == "final":
                 recorded_hash = args[0]
     return Reproduction(run, n_ops, state_hash(core.agent), recorded_hash, core)
+
+
+def taken_batch(candidates: list[bytes], run: str, actor: str, seq: int, digest: str | None) -> messages.TransitionBatch:
+    """The batch the learner took at (``actor``, ``seq``) among the recorded ``candidates`` that pass its own checks:
+    the one of the trace's `batch_digest` (another may have been refused by its ledger, which moves no seq either:
+    beyond its credit, say), or, in recordings before the digest, the first."""
+    for payload in candidates:
+        msg = codec.decode(payload, messages.TransitionBatch, run)
+        if digest is None or batch_digest(msg) == digest:
+            return msg
+    raise ReproduceError(f"transition batch seq {seq} of actor {actor} was ingested online but is not recorded"
+                         + (f" (none of the {len(candidates)} recorded at that seq is the one of digest {digest})"
+                            if candidates else ""))
 
 
 def checkpoint_hash(path: str | Path, like: TrainingCore) -> str:

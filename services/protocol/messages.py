@@ -308,9 +308,10 @@ TRACE_OPS = ("resumed", "ingest", "pretrain", "sac", "aux", "ppo", "restore", "f
 class Trace:
     """Learner -> recorder: what the learner did, in order, since its previous Trace.
 
-    ``ops`` is a list of ``["ingest", actor, seq]`` (that transition batch entered the replay),
+    ``ops`` is a list of ``["ingest", actor, seq, digest]`` (the transition batch that arrived on actor's key at
+    that seq, with that `batch_digest`, entered the replay; recordings before the digest have no 4th element),
     ``["pretrain", n]`` / ``["sac", n]`` / ``["aux", n]`` (n updates of that kind),
-    ``["ppo", [[actor, seq], ...]]`` (one PPO update on exactly those batches) and
+    ``["ppo", [[actor, seq, digest], ...]]`` (one PPO update on exactly those batches) and
     ``["resumed", sha256]`` (the learner started from a checkpoint of that state hash: the history
     before it is in an earlier recording), ``["restore", sha256]`` (after repeated non-finite updates the agent was reloaded from its last
     checkpoint, of that hash: a reproduction cannot go past it) and ``["final", sha256]`` (hash of
@@ -333,9 +334,11 @@ def _check_trace_op(op: Any) -> None:
     if type(op) is not list or not op or op[0] not in TRACE_OPS:
         raise WireError("malformed", f"trace op {op!r:.60} is not [name, ...] with name in {TRACE_OPS}")
     name, args = op[0], op[1:]
-    if name == "ingest" and len(args) == 2:
+    if name == "ingest" and len(args) in (2, 3):  # [actor, seq] in recordings before the batch digest
         checks.require_id(args[0], "trace actor")
         checks.require_int(args[1], "trace seq", minimum=0)
+        if len(args) == 3:
+            checks.require_text(args[2], "trace batch digest", keys.MAX_ID_LEN, allow_empty=False)
     elif name in ("pretrain", "sac", "aux") and len(args) == 1:
         checks.require_int(args[0], f"trace {name} count", minimum=0)
     elif name == "aux" and len(args) == 2:  # PPO: [aux, count, rows of the current rollout sampled]
