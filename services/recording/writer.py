@@ -28,6 +28,7 @@ import zenoh
 from mcap.writer import CompressionType, Writer
 
 from services.protocol import bus, codec, keys, messages, refusals
+from services.protocol.errors import WireError
 
 from .format import CONFIG_METADATA, DEFAULT_CHUNK_SIZE, JSON_SUFFIX, MSGPACK, RECORDING_METADATA
 
@@ -70,7 +71,7 @@ class _UnbufferedFile:
 
 
 class Recorder:
-    """Subscribes to ``spf/<run>/**`` and writes every message into one MCAP file at ``path``.
+    """Subscribes to ``spf/<run>/**`` and writes every message of the run (`only_run`) into one MCAP file at ``path``.
 
     ``config`` (the run config, JSON-serialisable) is stored as metadata ``spf.config``, one
     entry per top-level key with its value as JSON text. When the learner's own config arrives
@@ -90,6 +91,7 @@ class Recorder:
             raise TypeError(f"config must be a dict (e.g. model_dump(mode='json')), got {type(config).__name__}")
         self.path = Path(path)
         self.rejects = refusals.RejectCounter(logger)
+        self.foreign = refusals.RejectCounter(logger)  # keys that only intersect spf/<run>/**: not recorded
         self._flush_interval_s = flush_interval_s
         self._full_wait_s = full_wait_s
         self._queue: queue.Queue = queue.Queue(maxsize=queue_capacity)
@@ -111,7 +113,7 @@ class Recorder:
         self._last_flush = time.monotonic()
         self._thread = threading.Thread(target=self._write_loop, name=f"recorder-{run}", daemon=True)
         self._thread.start()
-        self._subscriber = bus.subscribe(session, keys.run_wildcard(run), self._on_message)
+        self._subscriber = bus.subscribe(session, keys.run_wildcard(run), only_run(run, self.foreign, self._on_message))
 
     def _on_message(self, key: str, payload: bytes) -> None:
         if self._error is not None:
@@ -268,6 +270,17 @@ class Recorder:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def only_run(run: str, foreign: refusals.RejectCounter, on_message: bus.OnMessage) -> bus.OnMessage:
+    """``on_message`` for the keys of run ``run``; any other key (one that only intersects ``spf/<run>/**``, such
+    as ``spf/*/control``) is counted in ``foreign`` instead."""
+    def on_run_message(key: str, payload: bytes) -> None:
+        if keys.in_run(key, run):
+            on_message(key, payload)
+        else:
+            foreign.count(WireError("run", f"{key!r:.120} is not a key of run {run!r}"), key)
+    return on_run_message
 
 
 def _open_output(path: Path) -> _UnbufferedFile:
