@@ -105,9 +105,10 @@ def reproduce(path: str | Path) -> Reproduction:
     return replay(*read_recording(path), source=str(path))
 
 
-def replay(rc: RunConfig, run: str, payloads: dict[tuple[str, int], bytes], traces: list[messages.Trace],
+def replay(rc: RunConfig, run: str, payloads: dict[tuple[str, int], list[bytes]], traces: list[messages.Trace],
            source: str = "the recording") -> Reproduction:
-    """Carry out the traced ops on the transition payloads (by arrival key's actor and seq) from a fresh agent:
+    """Carry out the traced ops on the transition payloads (by arrival key's actor and seq, in arrival order) from a
+    fresh agent:
     what `spf reproduce` does with a recording, and the simulator with what its network carried."""
     path = source
     apply_threads(rc.train)

@@ -30,7 +30,7 @@ class Watch:
         self.violations: list[str] = []
         self.granted: dict[str, int] = {}
         self.ingested: set[tuple[str, int]] = set()
-        self.payloads: dict[tuple[str, int], bytes] = {}
+        self.payloads: dict[tuple[str, int], list[bytes]] = {}
         self.traces: list[messages.Trace] = []
         self.ids_seen: set[str] = set()
 
@@ -59,7 +59,7 @@ class Watch:
             msg = codec.decode(payload, messages.TransitionBatch, run)
             self.world.sched.note(f"batch <- {actor}: seq {msg.header.seq}, {msg.n} steps")
             if msg.header.sender == actor:
-                self.payloads.setdefault((actor, msg.header.seq), payload)
+                self.payloads.setdefault((actor, msg.header.seq), []).append(payload)
         elif stream == "trace":
             self.on_trace(codec.decode(payload, messages.Trace, run))
 

@@ -147,6 +147,7 @@ class ActorProcess(Process):
         self.actor.fetch_weights(timeout=0.0)
         self.actor.begin(self.ports)
         self.done = False
+        self.leave_by: float | None = None
         self.schedule(0.0)
 
     def step(self) -> None:
@@ -163,13 +164,27 @@ class ActorProcess(Process):
         self.schedule(0.2)  # the real loop's wait for credit (or weights), cut short by a delivery
 
     def leave(self) -> None:
-        """A clean stop: the role finishes, its session undeclares its tokens and subscriptions."""
-        if not self.done:
-            self.done = True
-            self.actor.finish()
-            self.stack.close()
-            self.node.up = False
-            self.world.sched.note(f"{self.name} left")
+        """A clean stop, as `actor_role.finish` does it, its wait for the learner's answer in virtual time: the last
+        partial batches go out, then (answered, or after ``leave_timeout_s``) the role finishes and its session
+        undeclares its tokens and subscriptions."""
+        actor = self.actor
+        if self.done:
+            return
+        if self.leave_by is None:
+            self.leave_by = self.world.sched.t + actor.cfg.actor.leave_timeout_s
+            for lane in actor.lanes:
+                if lane.started and lane.credits.has_grant and not lane.credits.resync_pending:
+                    actor.flush(lane)
+        answered = actor.run_stopped or all(lane.credits.answered or not lane.credits.has_grant for lane in actor.lanes)
+        if not answered and self.world.sched.t < self.leave_by:
+            self.schedule(0.05)
+            return
+        actor.run_stopped = True  # the role's own wait for the answer is over (it came, or the time is up)
+        actor_role.finish(actor)
+        self.done = True
+        self.stack.close()
+        self.node.up = False
+        self.world.sched.note(f"{self.name} left")
 
 
 class Attacker(Process):
