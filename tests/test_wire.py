@@ -204,6 +204,14 @@ def test_another_run_is_rejected_as_run():
     assert rejection_kind(codec.encode(transition_batch()), run="run-2") == "run"
 
 
+def test_a_key_is_in_a_run_only_when_its_run_chunk_is_that_run():
+    """What Zenoh hands a `spf/<run>/**` subscriber also includes keys that merely intersect it."""
+    assert keys.in_run(keys.transitions_key("run-1", "0"), "run-1") and keys.in_run("spf/run-1/transitions/*", "run-1")
+    for key in ("spf/*/transitions/0", "spf/**", "spf/run-2/control", "spf/run-1", "other/run-1/control",
+                "spf/run-1$*/control"):
+        assert not keys.in_run(key, "run-1"), key
+
+
 @pytest.mark.parametrize("tamper", [
     lambda m: m.pop("seq"),
     lambda m: m.pop("logp"),
