@@ -53,7 +53,7 @@ def test_spf_local_trains_on_a_module_env_id():
 
 @pytest.mark.slow
 def test_spf_up_runs_a_module_env_id_with_the_actors_importing_it(tmp_path):
-    out = spf("up", "--env", CUSTOM, "--algo", "sac", "--aux", "raw", "--steps", "600", "--actors", "1",
+    out = spf("up", "--env", CUSTOM, "--algo", "sac", "--aux", "raw", "--steps", "400", "--actors", "1",
               "--run-id", "custom", "--out", str(tmp_path), *SMALL)
     logs = {p.name: p.read_text()[-1500:] for p in (tmp_path / "custom" / "logs").glob("*.log")}
     assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:] + str(logs)

@@ -10,7 +10,7 @@ from mcap.reader import make_reader
 from services.exit_codes import ExitCode
 from services.offline.reproduce import ReproduceError, read_recording, reproduce
 from services.protocol import keys
-from tests.recorded_run import RUN, SHARED_RUN_GROUP
+from tests.recorded_run import RUN, RUN_STEPS, SHARED_RUN_GROUP, run_up
 
 pytestmark = [pytest.mark.slow, pytest.mark.xdist_group(SHARED_RUN_GROUP)]  # the shared recorded run
 
@@ -26,6 +26,21 @@ def test_reproduce_gives_identical_final_weights(recorded_run):
     assert "identical" in out.stdout
     hashes = {line.split()[0]: line.split()[-1] for line in out.stdout.splitlines() if "sha256" in line}
     assert len(set(hashes.values())) == 1 and len(hashes) == 3, hashes
+
+
+def test_reproduce_with_a_later_attempts_checkpoint_says_so_not_different(recorded_run, tmp_path):
+    """A later attempt resumes the run from its end (1200 env steps) to 1500 and overwrites latest.pt; the
+    first attempt's recording still reproduces, and the checkpoint is named as the other attempt's."""
+    shutil.copytree(recorded_run.mcap.parent, tmp_path / RUN)
+    later = run_up(RUN, tmp_path, 0, RUN_STEPS + 300, "--resume")
+    assert later.returncode == 0, later.stdout[-2000:] + later.stderr[-2000:]
+    first = tmp_path / RUN / recorded_run.mcap.name
+    out = spf("reproduce", str(first), "--checkpoint", str(tmp_path / RUN / "checkpoints" / "latest.pt"))
+    assert out.returncode == ExitCode.UNREADABLE_INPUT, out.stdout + out.stderr
+    assert "the recording alone: identical" in out.stdout and "DIFFERENT" not in out.stdout
+    said = " ".join(out.stderr.split())
+    assert f"holds the run at {RUN_STEPS + 300:,} env steps, later than where" in said, said
+    assert "another attempt's checkpoint" in said, said
 
 
 def test_a_truncated_recording_is_reported_as_truncated_torn_or_recovered(recorded_run, tmp_path):

@@ -69,20 +69,3 @@ def test_a_busy_listen_port_exits_3_naming_it_and_leaves_no_run_folder(tmp_path)
     assert f"--listen tcp/127.0.0.1:{port}" in out.stderr and "Traceback" not in out.stderr + out.stdout
     assert not (tmp_path / "busy").exists()
 
-
-@pytest.mark.slow
-def test_reproduce_with_a_later_attempts_checkpoint_says_so_not_different(tmp_path):
-    """Attempt 1 ends at 600 env steps; attempt 2 resumes it to 900 and overwrites latest.pt."""
-    run = ["up", "--env", "Pendulum-v1", "--algo", "sac", "--aux", "raw", "--actors", "1", "--run-id", "two",
-           "--out", str(tmp_path), "--set", "train.warmup_steps=200", "--set", "train.eval_interval=300",
-           "--set", "train.eval_episodes=1", "--set", "sac.utd=0.25"]
-    first = spf(*run, "--steps", "600")
-    assert first.returncode == 0, first.stdout[-2000:] + first.stderr[-2000:]
-    (first_mcap,) = (tmp_path / "two").glob("*.mcap")
-    later = spf(*run, "--steps", "900", "--resume")
-    assert later.returncode == 0, later.stdout[-2000:] + later.stderr[-2000:]
-    out = spf("reproduce", str(first_mcap), "--checkpoint", str(tmp_path / "two" / "checkpoints" / "latest.pt"))
-    assert out.returncode == ExitCode.UNREADABLE_INPUT, out.stdout + out.stderr
-    assert "the recording alone: identical" in out.stdout and "DIFFERENT" not in out.stdout
-    said = " ".join(out.stderr.split())
-    assert "holds the run at 900 env steps, later than where" in said and "another attempt's checkpoint" in said
