@@ -154,6 +154,17 @@ class ActorBooks(dict[str, ActorBook]):
             self.retired[actor] = (b.received, b.next_seq, b.gaps, b.duplicates)
         return idle
 
+    def reclaim_probation(self, now: float) -> list[str]:
+        """With an actor that delivers waiting for credit, lapse the first grants that ids which never delivered
+        have held for ``PROBATION_S`` (at the budget's end they hold the run's last steps); returns those ids."""
+        if not any(b.alive and b.accepted_at is not None and b.outstanding == 0 for b in self.values()):
+            return []
+        lapsed = [a for a, b in self.items()
+                  if b.accepted_at is None and b.holds_grant and now - b.granted_at > PROBATION_S]
+        for actor in lapsed:
+            self[actor].lapse(now)
+        return lapsed
+
     def positions(self) -> dict[str, tuple[int, int]]:
         """(steps received, next seq) of every id ever seen, retired ones included (what a checkpoint keeps)."""
         out = {a: (r, n) for a, (r, n, _, _) in self.retired.items()}
@@ -236,18 +247,14 @@ class CreditLedger:
         self.first_grant, self.lease_s, self.budget = first_grant, lease_s, budget
         self.actors = ActorBooks()
         self.env_steps = 0
-        self.over_credit = 0        # batches refused beyond their actor's grant ...
-        self.over_credit_steps = 0  # ... and the env steps they held
-        self.wrong_sender = 0
-        self.implausible_seq = 0
-        self.lapsed = 0
-        self.voided = 0        # batches sent under a grant voided when their actor's token went ...
-        self.voided_steps = 0  # ... and the env steps they held
+        # Refused: batches (and the env steps they held) beyond their actor's grant, or sent under a grant voided
+        # when their actor's token went; batches naming another sender or an unreachable seq. Grants lapsed.
+        self.over_credit = self.over_credit_steps = self.voided = self.voided_steps = 0
+        self.wrong_sender = self.implausible_seq = self.lapsed = 0
         self.turn = 0  # who gets the first (larger) share of a split next: a rotation, so no id is always last
 
     def retire_idle(self, now: float) -> list[str]:
-        """Retire the ids gone for ``lease_s`` from the books walked every loop (see `ActorBooks`)."""
-        return self.actors.retire_idle(now, self.lease_s)
+        return self.actors.retire_idle(now, self.lease_s)  # see ActorBooks
 
     @property
     def committed(self) -> int:
@@ -256,10 +263,8 @@ class CreditLedger:
         return self.env_steps + self.actors.outstanding
 
     def admit(self, actor: str, msg: messages.TransitionBatch, now: float = 0.0) -> Admission:
-        """Check a batch that arrived on ``actor``'s key; on ACCEPTED its steps are counted.
-
-        Only an accepted batch moves the actor's expected seq.
-        """
+        """Check a batch that arrived on ``actor``'s key; on ACCEPTED its steps are counted (and only then does
+        the actor's expected seq move)."""
         if msg.header.sender != actor:
             self.wrong_sender += 1
             return Admission.WRONG_SENDER
@@ -271,11 +276,9 @@ class CreditLedger:
         gap = seq - b.next_seq
         granted = b.held_grant
         if gap + msg.n > granted - b.received:
-            b.rejected += 1
             if msg.n > granted - b.received:
-                self.over_credit += 1
-                self.over_credit_steps += msg.n
-                return Admission.OVER_CREDIT
+                return self.refuse_over_credit(b, msg.n)
+            b.rejected += 1
             self.implausible_seq += 1
             return Admission.IMPLAUSIBLE_SEQ
         if b.lapsed_grant is not None:  # a late batch within the lapsed grant: reinstated if the budget has room
@@ -285,10 +288,7 @@ class CreditLedger:
                 # Void the lapsed grant too: the sender counts this batch as sent and would wait for credit
                 # beyond it forever; its next grant skips the seqs and so tells it to resync.
                 b.void()
-                b.rejected += 1
-                self.over_credit += 1
-                self.over_credit_steps += msg.n
-                return Admission.OVER_CREDIT
+                return self.refuse_over_credit(b, msg.n)
             b.granted, b.lapsed_grant = b.lapsed_grant, None
         b.gaps += gap
         b.next_seq = seq + 1
@@ -296,6 +296,11 @@ class CreditLedger:
         b.accepted_at = now
         self.env_steps += msg.n
         return Admission.ACCEPTED
+
+    def refuse_over_credit(self, b: ActorBook, n: int) -> Admission:
+        b.rejected += 1
+        self.over_credit, self.over_credit_steps = self.over_credit + 1, self.over_credit_steps + n
+        return Admission.OVER_CREDIT
 
     def behind(self, b: ActorBook, msg: messages.TransitionBatch) -> Admission:
         """A seq below the expected one: sent under a voided grant (the void skipped it), or a duplicate."""
@@ -339,17 +344,9 @@ class CreditLedger:
         return lapsed
 
     def reclaim_probation(self, now: float) -> list[str]:
-        """At the budget's end (all of it granted) with an actor that delivers waiting for credit, void the first
-        grants that ids which never delivered have held for ``PROBATION_S``; returns those ids."""
-        if self.committed < self.budget:
-            return []
-        if not any(b.alive and b.accepted_at is not None and b.outstanding == 0 for b in self.actors.values()):
-            return []
-        lapsed = [a for a, b in self.actors.items()
-                  if b.accepted_at is None and b.holds_grant and now - b.granted_at > PROBATION_S]
-        for actor in lapsed:
-            self.actors[actor].lapse(now)
-            self.lapsed += 1
+        """At the budget's end (all of it granted): `ActorBooks.reclaim_probation`; returns the ids lapsed."""
+        lapsed = self.actors.reclaim_probation(now) if self.committed >= self.budget else []
+        self.lapsed += len(lapsed)
         return lapsed
 
     def grant(self, limit: int, now: float = 0.0) -> bool:
@@ -400,8 +397,8 @@ class CreditLedger:
 
     def credits(self, stamp: Callable[[str], messages.Header], min_version: int = -1,
                 now: float = 0.0) -> list[messages.Credits]:
-        """The grant message of every id with a token up or a batch accepted within ``lease_s`` (no message to an
-        id that has neither); ``stamp(actor)`` gives the header of its credits key."""
+        """The grant message of every id with a token up or a batch accepted within ``lease_s``; ``stamp(actor)``
+        gives the header of its credits key."""
         return [messages.Credits(stamp(actor), actor=actor, granted=b.granted, received_seq=b.next_seq - 1,
                              received_steps=b.received, min_version=min_version)
                 for actor, b in self.actors.items()
@@ -410,16 +407,15 @@ class CreditLedger:
     @property
     def outstanding(self) -> int:
         """Steps granted but not yet received, all actors together."""
-        return sum(b.granted - b.received for b in self.actors.values())
+        return self.actors.outstanding
 
     @property
     def alive(self) -> int:
         return sum(b.alive for b in self.actors.values())
 
     def delivering(self, now: float = 0.0) -> int:
-        """Live actors that delivered and that the lease allows credit: what the pace window counts. An id that
-        never delivered earns no window (a burst of new tokens would otherwise widen the limit at once, and the
-        actors already delivering would take it)."""
+        """Live actors that delivered and that the lease allows credit: what the pace window counts (a burst of new
+        tokens widens nothing: the actors already delivering would take it)."""
         return sum(b.accepted_at is not None and b.may_get_credit(now, self.lease_s) for b in self.actors.values())
 
     @property

@@ -138,9 +138,8 @@ class Learner:
             self.future_fit.measure(self.agent)
 
     def finish_evals(self, final: bool = True) -> None:
-        """The evaluations still due, and (``final``) one at the last step: not after an interrupt, whose
-        step is off the evaluation grid (a resumed run evaluates there anyway at its next grid point).
-        Training is over and finish() has published the final weights: every evaluation left is of them."""
+        """The evaluations still due, all of the final weights finish() published, and (``final``) one at the last
+        step (not after an interrupt: off the grid; a resumed run evaluates at its next grid point)."""
         self.maybe_evaluate(final=final, published=True)
         while self.evaluator.pending:
             self.evaluator.join()
@@ -173,9 +172,8 @@ class Learner:
                  self.rc.train.env_id, self.rc.train.total_steps)
 
     def step(self) -> None:
-        """One pass of the loop: ingest, train, publish what is due, grant credits, wait if idle. Each part
-        reads the clock port when it runs: an update can take seconds, and a lease restarted or a grant given
-        after it must be timed after it."""
+        """One pass of the loop: ingest, train, publish what is due, grant credits, wait if idle. Each part reads
+        the clock port when it runs (an update can take seconds: what follows it is timed after it)."""
         inbox, clock = self.ports.inbox, self.ports.clock
         self.intake.apply_alive_events(clock())
         for key, payload in inbox.drain(256):
