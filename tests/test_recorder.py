@@ -73,7 +73,7 @@ def recorded_stream(tmp_path, sessions, **recorder_options):
         keys.metrics_key(RUN, "broken"): [b"\xc1 definitely not msgpack"],
     }
     path = tmp_path / "logs" / f"{RUN}.mcap"
-    recorder = Recorder(recorder_side, RUN, path, CONFIG, **recorder_options)
+    recorder = Recorder(bus.ZenohTransport(recorder_side), RUN, path, CONFIG, **recorder_options)
     publish_all(sender_side, sent)
     total = sum(len(p) for p in sent.values())
     assert wait_until(lambda: sum(recorder.counts().get(key, 0) for key in sent) == total)
@@ -177,7 +177,7 @@ import sys
 from services.protocol import bus
 from services.recording.writer import Recorder
 session = bus.open_session(bus.BusConfig(listen=[sys.argv[1]]))
-recorder = Recorder(session, sys.argv[2], sys.argv[3], {"seed": 1}, chunk_size=int(sys.argv[4]),
+recorder = Recorder(bus.ZenohTransport(session), sys.argv[2], sys.argv[3], {"seed": 1}, chunk_size=int(sys.argv[4]),
                     flush_interval_s=float(sys.argv[5]))
 print("ready", flush=True)
 for line in sys.stdin:  # "count": how many messages the writer has taken so far
@@ -258,14 +258,14 @@ def test_unwritable_directory_raises_a_clear_recorder_error(tmp_path, lone_sessi
     blocker = tmp_path / "not-a-directory"
     blocker.write_text("a file where the log directory should be")
     with pytest.raises(RecorderError, match="cannot create MCAP file .*writable"):
-        Recorder(lone_session, RUN, blocker / "run.mcap", CONFIG)
+        Recorder(bus.ZenohTransport(lone_session), RUN, blocker / "run.mcap", CONFIG)
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="/dev/full (a full disk) is Linux's")
 def test_full_disk_raises_a_clear_recorder_error(lone_session):
     assert os.path.exists("/dev/full"), "Linux without /dev/full: cannot simulate a full disk"
     with pytest.raises(RecorderError, match="No space left"):
-        Recorder(lone_session, RUN, "/dev/full", CONFIG)
+        Recorder(bus.ZenohTransport(lone_session), RUN, "/dev/full", CONFIG)
 
 
 @pytest.mark.slow
@@ -283,7 +283,7 @@ def test_two_runs_on_one_router_each_record_only_their_own_keys(tmp_path):
         for run in ("run-a", "run-b"):
             recorder_side, sender_side = topo.session(), topo.session()
             sessions += [recorder_side, sender_side]
-            recorders[run] = Recorder(recorder_side, run, tmp_path / f"{run}.mcap", {"run": run})
+            recorders[run] = Recorder(bus.ZenohTransport(recorder_side), run, tmp_path / f"{run}.mcap", {"run": run})
             stamp = messages.Stamper(run, "0")
             sent[run] = {keys.transitions_key(run, "0"): [transition_payload(stamp, 64 * i) for i in range(5)],
                          keys.metrics_key(run, "learner"): [codec.encode(messages.Metrics(

@@ -18,7 +18,7 @@ def test_the_learners_config_replaces_the_recorders_own_in_the_recording(tmp_pat
     own = ServiceConfig(run_id=RUN).recorded()  # defaults: HalfCheetah-v5, spf
     learners = ServiceConfig(run_id=RUN, agent={"env": "Pendulum-v1", "aux": "raw", "steps": 500}).recorded()
     path = tmp_path / f"{RUN}.mcap"
-    recorder = Recorder(recorder_side, RUN, path, own)
+    recorder = Recorder(bus.ZenohTransport(recorder_side), RUN, path, own)
     publisher = bus.data_publisher(sender_side, keys.config_key(RUN))
     assert bus.wait_for_subscriber(publisher, 5.0)
     publisher.put(codec.encode(messages.RunConfigMessage(messages.Stamper(RUN, "learner")(), config=learners)))

@@ -7,6 +7,9 @@ import logging
 
 import pytest
 
+from typer.testing import CliRunner
+
+from services.cli import app
 from services.learner.credits import ActorBook, CreditLedger
 from services.sim.faults import Fault
 from services.sim.network import Delays, key_matches
@@ -44,11 +47,22 @@ def test_a_seed_replays_the_same_event_sequence():
     assert first.log == again.log and len(first.log) > 100
 
 
-def test_sac_and_ppo_runs_reach_their_exact_budget_and_reproduce():
-    for algo in ("sac", "ppo"):
-        spec = SimSpec(seed=5, algo=algo, budget=600, actors=3)
-        result = simulate(5, spec=spec)
-        assert result.ok and result.finished and result.env_steps == 600, describe(result)
+@pytest.mark.parametrize("algo", ["sac", "ppo"])
+def test_sac_and_ppo_runs_reach_their_exact_budget_and_their_recording_reproduces(algo, tmp_path):
+    """Three real actors, the real learner and the real recorder on the simulated network; the MCAP file it wrote
+    is read back by `spf inspect` and reproduced bit for bit by `spf reproduce` (both in-process here)."""
+    from services.offline.reproduce import reproduce
+    from services.recording.reader import inspect_mcap
+
+    spec = SimSpec(seed=5, algo=algo, budget=600, actors=3, record=True)
+    result = simulate(5, spec=spec, folder=tmp_path)
+    assert result.ok and result.finished and result.env_steps == 600, describe(result)
+    listing = CliRunner().invoke(app, ["inspect", str(result.recording)])
+    assert listing.exit_code == 0 and "spf/sim5/trace" in listing.output, listing.output
+    inspection = inspect_mcap(result.recording)
+    batches = [c for c in inspection.channels if "/transitions/" in c.topic and c.message_encoding == "msgpack"]
+    assert inspection.complete and {c.topic.rsplit("/", 1)[1] for c in batches} == {"0", "1", "2"}
+    assert reproduce(result.recording).identical
 
 
 def test_the_simulator_finds_the_budget_overshoot_of_an_actor_that_leaves(monkeypatch):
@@ -79,5 +93,5 @@ def test_only_the_zenoh_transport_and_its_last_direct_users_import_zenoh():
     root = Path(__file__).resolve().parents[1]
     importers = {p.relative_to(root).as_posix() for folder in ("services", "spf_core") for p in (root / folder).rglob("*.py")
                  if any(line.strip().startswith(("import zenoh", "from zenoh")) for line in p.read_text().splitlines())}
-    # recording/writer.py and offline/replay.py still take a session (not yet on the port: docs/testing.md).
-    assert importers == {"services/protocol/bus.py", "services/recording/writer.py", "services/offline/replay.py"}
+    # offline/replay.py still takes a session (not yet on the port: docs/testing.md).
+    assert importers == {"services/protocol/bus.py", "services/offline/replay.py"}

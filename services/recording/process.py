@@ -55,7 +55,7 @@ def open_recorder(session, cfg: ServiceConfig, path: Path) -> Recorder | None:
     """The recorder writing ``path``; None (and the reason logged) when it cannot be written."""
     try:
         Path(cfg.recorder.log_dir).mkdir(parents=True, exist_ok=True)
-        return Recorder(session, cfg.run_id, path, recorded_config(cfg))
+        return Recorder(bus.ZenohTransport(session), cfg.run_id, path, recorded_config(cfg))
     except (RecorderError, OSError) as exc:
         log.error("recorder: cannot record run %s: %s", cfg.run_id, exc)
         return None

@@ -24,11 +24,11 @@ from collections import Counter
 from pathlib import Path
 from typing import Any
 
-import zenoh
 from mcap.writer import CompressionType, Writer
 
-from services.protocol import bus, codec, keys, messages, refusals
+from services.protocol import codec, keys, messages, refusals
 from services.protocol.errors import WireError
+from services.protocol.transport import OnMessage, Transport
 
 from .format import CONFIG_METADATA, DEFAULT_CHUNK_SIZE, JSON_SUFFIX, MSGPACK, RECORDING_METADATA
 
@@ -83,7 +83,7 @@ class Recorder:
     :meth:`close`.
     """
 
-    def __init__(self, session: zenoh.Session, run: str, path: str | os.PathLike, config: dict[str, Any], *,
+    def __init__(self, transport: Transport, run: str, path: str | os.PathLike, config: dict[str, Any], *,
                  chunk_size: int = DEFAULT_CHUNK_SIZE, flush_interval_s: float = 1.0,
                  queue_capacity: int = 65536, full_wait_s: float = 1.0):
         self.run = keys.validate_id(run, "run")
@@ -113,7 +113,7 @@ class Recorder:
         self._last_flush = time.monotonic()
         self._thread = threading.Thread(target=self._write_loop, name=f"recorder-{run}", daemon=True)
         self._thread.start()
-        self._subscriber = bus.subscribe(session, keys.run_wildcard(run), only_run(run, self.foreign, self._on_message))
+        self._subscriber = transport.subscribe(keys.run_wildcard(run), only_run(run, self.foreign, self._on_message))
 
     def _on_message(self, key: str, payload: bytes) -> None:
         if self._error is not None:
@@ -272,7 +272,7 @@ class Recorder:
         self.close()
 
 
-def only_run(run: str, foreign: refusals.RejectCounter, on_message: bus.OnMessage) -> bus.OnMessage:
+def only_run(run: str, foreign: refusals.RejectCounter, on_message: OnMessage) -> OnMessage:
     """``on_message`` for the keys of run ``run``; any other key (one that only intersects ``spf/<run>/**``, such
     as ``spf/*/control``) is counted in ``foreign`` instead."""
     def on_run_message(key: str, payload: bytes) -> None:

@@ -15,6 +15,7 @@ from pathlib import Path
 
 from spf_core.envs import env_dims
 from services.learner.credits import PROBATION_S
+from services.recording.writer import Recorder
 from services.settings import ServiceConfig
 
 from . import invariants
@@ -42,6 +43,7 @@ class SimSpec:
     delays: Delays = field(default_factory=Delays)
     faults: list[Fault] = field(default_factory=list)
     reproduce: bool = True
+    record: bool = False  # also run the real recorder on the network, into <folder>/<run>.mcap
 
     @classmethod
     def draw(cls, seed: int, attacks: bool = True, reproduce: bool = True) -> "SimSpec":
@@ -86,6 +88,7 @@ class SimResult:
     violations: list[str]
     log: list[str]
     honest_steps: int = 0
+    recording: Path | None = None
 
     @property
     def ok(self) -> bool:
@@ -108,6 +111,7 @@ class SimWorld:
         self.done = False
         self.watch = invariants.Watch(self)
         self.net.taps.append(self.watch.on_put)
+        self.recorder: Recorder | None = None
 
     def service_config(self, resume: bool = False, actor_id: str = "") -> ServiceConfig:
         s = self.spec
@@ -125,6 +129,9 @@ class SimWorld:
 
     # the run
     def start(self) -> None:
+        if self.spec.record:  # first, as `spf up` starts it: it must see the learner's first trace
+            self.recorder = Recorder(self.net.transport("recorder"), self.run, self.folder / f"{self.run}.mcap",
+                                     self.service_config().recorded())
         self.start_learner(resume=False)
         for k in range(self.spec.actors):
             self.start_actor(str(k))
@@ -210,11 +217,19 @@ class SimWorld:
             end = self.sched.t + 5.0
             while self.sched.t <= end and self.sched.run_one():
                 pass
-        return self.watch.result(cap)
+        result = self.watch.result(cap)
+        if self.recorder is not None:
+            self.recorder.close()
+            result.recording = self.recorder.path
+        return result
 
 
-def simulate(seed: int, attacks: bool = True, reproduce: bool = True, spec: SimSpec | None = None) -> SimResult:
-    """Run one seed (or ``spec``) to its end and check every invariant."""
+def simulate(seed: int, attacks: bool = True, reproduce: bool = True, spec: SimSpec | None = None,
+             folder: Path | None = None) -> SimResult:
+    """Run one seed (or ``spec``) to its end and check every invariant; files (checkpoints, a recording) go to
+    ``folder`` if given, else to a temporary one."""
     spec = spec or SimSpec.draw(seed, attacks=attacks, reproduce=reproduce)
-    with tempfile.TemporaryDirectory(prefix="spf-sim-") as folder:
+    if folder is not None:
         return SimWorld(spec, Path(folder)).run_to_end()
+    with tempfile.TemporaryDirectory(prefix="spf-sim-") as tmp:
+        return SimWorld(spec, Path(tmp)).run_to_end()
