@@ -238,7 +238,8 @@ class Dashboard:
         evaluation = "-" if self.eval_return is None else f"{self.eval_return:.1f} @ {self.eval_steps:,}"
         return (f"env steps {steps:,}/{total_steps:,} ({100 * steps / max(total_steps, 1):.1f}%)  "
                 f"{'-' if rate is None else f'{rate:.1f}'} steps/s  {self.learner.get('updates_per_s', 0):.1f} updates/s  "
-                f"eval {evaluation}  ETA {format_duration(eta)}")
+                f"eval {evaluation}  ETA {format_duration(eta)}"
+                + (f"  STALLED {self.learner['stalled_s']:.0f} s" if self.learner.get("stalled_s", 0) > 0 else ""))
 
     def table(self, total_steps: int, services: list[Service]) -> Table:
         t = Table(title="spf up", show_header=False, expand=False)
@@ -248,6 +249,8 @@ class Dashboard:
                                f"{format_duration((total_steps - steps) / rate if rate else None)}")
         t.add_row("updates", f"{int(L.get('rl_updates', 0)):,}  ({L.get('updates_per_s', 0):.1f}/s)")
         t.add_row("policy version", str(int(L.get("policy_version", 0))))
+        if L.get("stalled_s", 0) > 0:  # the learner says it has accepted no batch for that long (its log has the books)
+            t.add_row("STALLED", f"no batch accepted for {L['stalled_s']:.0f} s: see the learner's log for its books")
         t.add_row("eval return", "-" if self.eval_return is None else f"{self.eval_return:.1f} @ {self.eval_steps:,} "
                                                                       f"(v{self.eval_version})")
         if "future_cos_edge" in L:  # is SPF learning the future, or only satisfying its loss?

@@ -28,7 +28,7 @@ def progress(learner: "Learner") -> dict[str, float]:
     return {"env_steps": learner.env_steps, "rl_updates": int(learner.agent.rl_updates),
             "aux_updates": int(learner.agent.aux.updates), "updates_per_s": learner.last_update_rate,
             "policy_version": learner.version, "replay_size": len(learner.buffer), "inbox": inbox.qsize(),
-            "actors_alive": learner.ledger.alive}
+            "actors_alive": learner.ledger.alive, "stalled_s": learner.marks.stall.last}
 
 
 def refusals(learner: "Learner") -> dict[str, float]:

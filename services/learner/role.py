@@ -34,6 +34,7 @@ from .evaluator import Evaluator
 from .future_fit import FutureFitWatch
 from .intake import Intake
 from .metrics import learner_metrics, log_final_counts
+from .stall import StallWatch
 from .ports import LearnerPorts
 from .training import TrainingCore
 
@@ -50,6 +51,7 @@ class LoopMarks:
     updates_at_ckpt: int
     updates_at_metrics: int
     t_metrics: float
+    stall: StallWatch
     t_credits: float = 0.0
 
 
@@ -167,7 +169,7 @@ class Learner:
             self.publish_policy(now)  # resumed: actors get the restored policy at once
         updates = int(self.agent.rl_updates)
         self.marks = LoopMarks(updates_at_weights=updates, updates_at_ckpt=updates, updates_at_metrics=updates,
-                               t_metrics=now)
+                               t_metrics=now, stall=StallWatch(now))
         log.info("learner: run %s, %s-%s on %s, %d env steps", self.run_id, self.rc.algo, self.rc.aux.kind,
                  self.rc.train.env_id, self.rc.train.total_steps)
 
@@ -214,6 +216,7 @@ class Learner:
         marks, updates = self.marks, int(self.agent.rl_updates)
         if now - marks.t_metrics >= self.cfg.learner.metrics_interval_s:
             self.last_update_rate = (updates - marks.updates_at_metrics) / (now - marks.t_metrics)
+            marks.stall.report(self.ledger, now)
             self.ports.out.metrics(learner_metrics(self))
             marks.t_metrics, marks.updates_at_metrics = now, updates
 
