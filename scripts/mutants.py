@@ -35,6 +35,7 @@ FAST_SELECTION = ["tests/test_fourier.py", "tests/test_buffers.py", "tests/test_
                   "tests/test_spf_structure.py", "tests/test_rl_structure.py",
                   "tests/test_core_updates.py", "-k", "not every_variant_trains"]
 COPIED = ("spf_core", "services", "tests", "pyproject.toml")
+CATALOGUE_TEST = "tests/test_mutant_catalogue.py"
 
 
 def copy_tree(dest: Path) -> None:
@@ -49,7 +50,9 @@ def copy_tree(dest: Path) -> None:
 def run_selection(tree: Path, selection: list[str], report: Path, extra: list[str]) -> tuple[int, list[str]]:
     """(pytest's exit code, the node ids that failed or errored)."""
     env = {**os.environ, "PYTHONPATH": str(tree), "PYTHONDONTWRITEBYTECODE": "1"}
-    cmd = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", f"--junitxml={report}", *extra, *selection]
+    # The catalogue's own test fails under every mutant (its old text is gone): it would kill them all.
+    cmd = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", f"--junitxml={report}",
+           f"--ignore={CATALOGUE_TEST}", *extra, *selection]
     proc = subprocess.run(cmd, cwd=tree, env=env, capture_output=True, text=True)
     return proc.returncode, failed_tests(report) if report.exists() else ["<no report: " + proc.stderr[-300:] + ">"]
 
@@ -109,7 +112,7 @@ def main() -> int:
     chosen = [m for m in MUTANTS if not args.only or m.name in args.only]
     if args.only and len(chosen) != len(set(args.only)):
         raise SystemExit(f"unknown mutants: {sorted(set(args.only) - {m.name for m in chosen})}")
-    selection = args.tests or (["tests"] if args.full else FAST_SELECTION)
+    selection = [t for t in args.tests or (["tests"] if args.full else FAST_SELECTION) if CATALOGUE_TEST not in t]
     t0, rows = time.monotonic(), []
     with tempfile.TemporaryDirectory(prefix="spf-mutants-") as tmp:
         tree = Path(tmp) / "tree"
