@@ -38,7 +38,18 @@ predictor's init and minibatches, same episodes):
   cosine: cos edge 0.320 .. 0.344, cos row0 0.691 .. 0.769, |cos mid| <= 0.012,
           last / first loss 4.4 .. 5.3
 
-Each threshold sits below the worst seed and above the broken variant named beside it.
+The tests below run 500 updates on each of seeds 0, 1, 2 (3 fits for the time of 1.5 at 1,000). Measured
+2026-12-24, 2-core AMD EPYC (AVX2), one thread, `spf_core.fixed_dataset.train_fixed` at 500 updates:
+
+  mse, seeds 0-4:               cos mid 0.251 .. 0.292, cos edge 0.304 .. 0.329, |pred|/|true| 0.286 .. 0.302,
+                                loss drop 7.9 .. 8.5 (bf16, seeds 0-2: the same to 0.001)
+  mse, zero bootstrap, 0-2:     cos mid 0.181 .. 0.186, cos edge 0.254 .. 0.273, |pred|/|true| 0.202 .. 0.237
+  cosine, seeds 0-4:            cos edge 0.293 .. 0.320, cos row0 0.677 .. 0.759, |cos mid| <= 0.013,
+                                last / first loss 4.5 .. 5.4
+  flipped imaginary sign, 0-2:  mse and cosine within 0.02 of the working target at 500 updates (it separates
+                                only later, 0.257 cos edge at 1,000): tests/test_spf_structure.py catches it exactly
+
+Each threshold sits below the worst seed, and above the broken variant where one is named beside it.
 """
 import pytest
 import torch
@@ -76,24 +87,29 @@ def hopper_episodes():
     return collect("Hopper-v5", 100, seed=0), collect("Hopper-v5", 20, seed=1000)
 
 
-def fixed_dataset_fit(episodes, distance: str, precision: str = "fp32") -> dict:
+SEEDS = (0, 1, 2)
+
+
+def fixed_dataset_fit(episodes, distance: str, seed: int, precision: str = "fp32") -> dict:
     torch.set_num_threads(1)  # small networks: a second thread only adds contention (and changes the numbers)
     train, test = episodes
-    return train_fixed("Hopper-v5", "small", distance, 1000, train, test, seed=0, precision=precision)
+    return train_fixed("Hopper-v5", "small", distance, 500, train, test, seed=seed, precision=precision)
 
 
+@pytest.mark.parametrize("seed", SEEDS)
 @pytest.mark.parametrize("precision", ["fp32", "bf16"])  # bf16 must not change what is learned (issue 10)
-def test_spf_with_mse_learns_the_future_that_the_data_shows(hopper_episodes, precision):
-    fit = fixed_dataset_fit(hopper_episodes, "mse", precision)
+def test_spf_with_mse_learns_the_future_that_the_data_shows(hopper_episodes, precision, seed):
+    fit = fixed_dataset_fit(hopper_episodes, "mse", seed, precision)
     assert fit["last_loss"] < fit["first_loss"] - 5.0
-    assert fit["future_cos_mid"] > 0.28  # zero bootstrap 0.18, untrained -0.01
-    assert fit["future_cos_edge"] > 0.32  # zero bootstrap 0.26, untrained 0.015
-    assert fit["future_mag_ratio"] > 0.25  # zero bootstrap 0.215, untrained 0.04
+    assert fit["future_cos_mid"] > 0.22  # worst seed 0.251; zero bootstrap 0.186, untrained -0.01
+    assert fit["future_cos_edge"] > 0.25  # worst seed 0.304; untrained 0.015
+    assert fit["future_mag_ratio"] > 0.26  # worst seed 0.286; zero bootstrap 0.237, untrained 0.04
 
 
-def test_spf_paper_cosine_learns_the_low_rows_only(hopper_episodes):
-    fit = fixed_dataset_fit(hopper_episodes, "cosine")
-    assert fit["last_loss"] < 3.5 * fit["first_loss"]  # -1.04 -> -5.28
-    assert fit["future_cos_edge"] > 0.30  # worst seed 0.320; flipped imaginary sign 0.257, untrained 0.015
-    assert fit["future_cos_row0"] > 0.5  # untrained 0.15
+@pytest.mark.parametrize("seed", SEEDS)
+def test_spf_paper_cosine_learns_the_low_rows_only(hopper_episodes, seed):
+    fit = fixed_dataset_fit(hopper_episodes, "cosine", seed)
+    assert fit["last_loss"] < 3.5 * fit["first_loss"]  # worst seed 4.5x
+    assert fit["future_cos_edge"] > 0.25  # worst seed 0.293; untrained 0.015
+    assert fit["future_cos_row0"] > 0.5  # worst seed 0.677; untrained 0.15
     assert abs(fit["future_cos_mid"]) < 0.1  # the projected middle rows learn nothing of the future
