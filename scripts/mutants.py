@@ -7,7 +7,7 @@ are recorded. A mutant no test kills is a gap in the suite. The table goes to do
     python scripts/mutants.py                       # the fast selection below, every mutant (a few minutes)
     python scripts/mutants.py --only sac-gamma-0.9  # one or more mutants by name
     python scripts/mutants.py --full -n 2           # the whole default suite per mutant (hours)
-    python scripts/mutants.py --tests tests/test_analytic_dtft.py --out /tmp/analytic.md  # a selection of your own
+    python scripts/mutants.py --tests tests/test_analytic_dtft.py --out analytic-mutants.md  # a selection of your own
 
 Tier of a mutant: `quick` when a test marked quick kills it, `default` when only the rest of the selection
 does, `SURVIVED` when none does.
