@@ -98,7 +98,8 @@ def table(rows: list[tuple[Mutant, list[str], str]], command: str, seconds: floa
              "| mutant | file | expected symptom | failing tests | tier |", "|---|---|---|---|---|"]
     for m, failed, t in rows:
         names = "<br>".join(f"`{f.removeprefix('tests/')}`" for f in failed) or "none"
-        lines.append(f"| `{m.name}` | `{m.file.removeprefix('spf_core/')}` | {m.symptom} | {names} | {t} |")
+        symptom = m.symptom.replace("|", "\\|")  # a |A| would end the cell
+        lines.append(f"| `{m.name}` | `{m.file.removeprefix('spf_core/')}` | {symptom} | {names} | {t} |")
     return "\n".join(lines) + "\n"
 
 
