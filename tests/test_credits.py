@@ -53,7 +53,7 @@ def grants_of(ledger: CreditLedger, min_version: int = -1, stamps: Stamps | None
 # ---- the learner's ledger -------------------------------------------------------------------------------------
 def test_global_step_budget_is_exact_with_three_actors_sending_all_they_may():
     policy = sac_policy(total=1003, warmup=100, window=37)
-    ledger = CreditLedger(BUDGET)
+    ledger = CreditLedger(policy.total_steps)  # the budget's one owner
     for actor in ("a", "b", "c"):
         ledger.set_alive(actor, True)
     seqs = dict.fromkeys("abc", 0)
@@ -62,8 +62,8 @@ def test_global_step_budget_is_exact_with_three_actors_sending_all_they_may():
         pretrained = ledger.env_steps >= policy.warmup
         limit = policy.limit(pretrained=pretrained, env_steps=ledger.env_steps, rl_updates=rl_updates,
                              epoch_start=0, alive=ledger.alive)
-        assert limit <= policy.total_steps
         ledger.grant(limit)
+        assert ledger.committed <= policy.total_steps
         for actor, credit in grants_of(ledger).items():  # each actor sends everything it may, in batches of 7
             room = credit.granted - ledger.actors[actor].received
             while room > 0:
@@ -217,7 +217,7 @@ def test_credit_messages_carry_the_learner_counts_and_the_weights_version():
     assert [c.header.seq for c in ledger.credits(stamps)] == [1, 1]  # one seq count per actor's credits key
 
 
-def test_credit_limit_follows_warmup_then_updates_then_budget():
+def test_credit_limit_follows_warmup_then_updates_and_the_ledger_holds_the_budget():
     policy = sac_policy(total=1000, warmup=100, window=50)
     limit = lambda **kw: policy.limit(**{"pretrained": True, "env_steps": 0, "rl_updates": 0,  # noqa: E731
                                          "epoch_start": 0, "alive": 1, **kw})
@@ -226,20 +226,26 @@ def test_credit_limit_follows_warmup_then_updates_then_budget():
     assert limit(alive=3) == 250  # a window per live actor
     assert limit(alive=0) == 150  # at least one window
     assert limit(rl_updates=400) == 550
-    assert limit(rl_updates=5000) == 1000  # never beyond the budget
+    assert limit(rl_updates=5000) == 5150  # the budget is the ledger's: it grants no more than 1000
+    ledger = CreditLedger(policy.total_steps, first_grant=10)
+    ledger.set_alive("a", True)
+    ledger.grant(limit(rl_updates=5000))
+    ledger.admit("a", batch("a", 0, 10))
+    ledger.grant(limit(rl_updates=5000))
+    assert ledger.committed == 1000
     half = CreditPolicy(total_steps=1000, warmup=100, algo="sac", utd=0.5, credit_window=50, free_running=False,
                         rollout_steps=0)
     assert half.limit(pretrained=True, env_steps=0, rl_updates=100, epoch_start=0, alive=1) == 350
     free = sac_policy(free_running=True)
     assert free.limit(pretrained=True, env_steps=300, rl_updates=0, epoch_start=0, alive=2) == 400
-    assert free.limit(pretrained=True, env_steps=990, rl_updates=0, epoch_start=0, alive=2) == 1000
+    assert free.limit(pretrained=True, env_steps=990, rl_updates=0, epoch_start=0, alive=2) == 1090
 
 
 def test_ppo_limit_is_one_rollout_per_epoch():
     policy = CreditPolicy(total_steps=1000, warmup=100, algo="ppo", utd=1.0, credit_window=50, free_running=False,
                           rollout_steps=300)
     assert policy.limit(pretrained=True, env_steps=100, rl_updates=0, epoch_start=100, alive=2) == 400
-    assert policy.limit(pretrained=True, env_steps=900, rl_updates=0, epoch_start=900, alive=2) == 1000
+    assert policy.limit(pretrained=True, env_steps=900, rl_updates=0, epoch_start=900, alive=2) == 1200  # ledger: 1000
 
 
 def test_a_runs_credit_policy_is_read_from_its_config():

@@ -118,7 +118,7 @@ def test_a_ppo_epoch_is_assembled_from_two_actors_with_the_epochs_weights(tmp_pa
     for actor in actors:
         actor.join()
     assert drive(learner, world, actors) < 3000, "the run did not finish"
-    epochs = [sorted(op[1]) for op in world.out.trace_ops if op[0] == "ppo"]
+    epochs = [sorted(batch[:2] for batch in op[1]) for op in world.out.trace_ops if op[0] == "ppo"]  # (actor, seq)
     assert epochs == [[[a, seq] for a in ("a", "b") for seq in seqs] for seqs in (range(4), range(4, 8))]
     assert learner.env_steps == 128 and learner.schedule.stale == 0
     assert [w.version for w in world.out.weights_sent] == [1, 2, 3]  # pre-training done, after each epoch

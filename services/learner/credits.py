@@ -212,16 +212,17 @@ class CreditPolicy:
 
         Before pre-training: the warm-up. PPO: the current rollout. SAC: the steps the updates so far
         stand for at the update-to-data ratio, plus `credit_window` per live actor (free-running: that
-        window ahead of what was received). Never beyond the step budget.
+        window ahead of what was received). The step budget is not this limit's to keep: the ledger's
+        `CreditLedger.budget` is its one owner.
         """
         if not pretrained:
             return self.warmup
         if self.algo == "ppo":
-            return min(epoch_start + self.rollout_steps, self.total_steps)
+            return epoch_start + self.rollout_steps
         window = self.credit_window * max(1, alive)
         if self.free_running:
-            return min(env_steps + window, self.total_steps)
-        return min(self.warmup + int(rl_updates / self.utd) + window, self.total_steps)
+            return env_steps + window
+        return self.warmup + int(rl_updates / self.utd) + window
 
 
 def _split(n: int, parts: int) -> list[int]:
