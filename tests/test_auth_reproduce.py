@@ -102,7 +102,7 @@ def attack_with_the_actors_login(topo: Topology, login) -> dict[str, int]:
 
     with session_as("recorder") as watcher, session_as("actor-0") as attacker:
         metrics = bus.subscribe(watcher, keys.metrics_key(topo.run_id, keys.LEARNER_SERVICE), on_metrics)
-        up = bus.Presence(watcher, keys.alive_key(topo.run_id, *keys.RECORDER))
+        up = bus.Presence(bus.ZenohTransport(watcher), keys.alive_key(topo.run_id, *keys.RECORDER))
         assert wait_until(lambda: bool(up.up()), 120), topo.log("recorder")  # its token follows its subscription
         publisher = bus.data_publisher(attacker, keys.transitions_key(topo.run_id, "0"))
         assert bus.wait_for_subscriber(publisher, 120), topo.log("learner")

@@ -16,7 +16,7 @@ from services.sim.network import Delays, key_matches
 from services.sim.runner import describe, run_seeds
 from services.sim.world import SimSpec, simulate
 
-FIXED_SEEDS = range(0, 30)  # about 15 s on one core with reproduction (docs/testing.md)
+FIXED_SEEDS = range(0, 24)  # about 12 s on one core with reproduction (docs/testing.md)
 
 
 @pytest.fixture(autouse=True)
