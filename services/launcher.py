@@ -34,6 +34,7 @@ from spf_core.config import deep_merge
 from spf_core.cores import available_cores
 from services.processes import start_child, stop_child
 from services.protocol import bus, codec, errors, keys, messages
+from services.protocol.transport import Transport
 from services.settings import ServiceConfig
 from services.signals import stop_on_signals
 
@@ -328,15 +329,15 @@ class Topology:
                            highlight=False)
         session = bus.open_session(self.cfg.bus.model_copy(update={"mode": "client", "connect": [self.endpoint], "listen": []}))
         try:
-            return self._run(session, config, logs)
+            return self._run(bus.ZenohTransport(session), config, logs)
         finally:
             session.close()
 
-    def _run(self, session, config: str, logs: Path) -> int:
+    def _run(self, transport: Transport, config: str, logs: Path) -> int:
         run = self.cfg.run_id
         up: set[str] = set()
-        watcher = bus.watch_alive(session, keys.alive_wildcard(run), lambda key, alive: (up.add if alive else up.discard)(key))
-        subs = [bus.subscribe(session, key, self.dashboard.on_message)
+        watcher = transport.watch_alive(keys.alive_wildcard(run), lambda key, alive: (up.add if alive else up.discard)(key))
+        subs = [transport.subscribe(key, self.dashboard.on_message)
                 for key in (keys.metrics_wildcard(run), keys.episodes_wildcard(run), keys.eval_key(run))]
         learner = self.start_services(up, config, logs)
         if learner is None:

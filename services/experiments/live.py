@@ -13,6 +13,7 @@ import threading
 import time
 
 from services.protocol import bus, codec, keys, messages, refusals
+from services.protocol.transport import Transport
 from services.settings import ServiceConfig
 from services.signals import stop_on_signals
 
@@ -65,14 +66,14 @@ class LiveScalars:
         return written + self.drain(0.0)
 
 
-def join_run(session, scalars: LiveScalars) -> list:
+def join_run(transport: Transport, scalars: LiveScalars) -> list:
     """Subscribe to the run's metrics, episodes, eval and control, and declare the writer alive (what `spf up`
     waits for); returns what to undeclare at the end, the liveliness token first."""
     run = scalars.run
-    subs = [bus.subscribe(session, key, scalars.on_data)
+    subs = [transport.subscribe(key, scalars.on_data)
             for key in (keys.metrics_wildcard(run), keys.episodes_wildcard(run), keys.eval_key(run))]
-    subs.append(bus.subscribe(session, keys.control_key(run), scalars.on_control))
-    token = bus.declare_alive(session, keys.alive_key(run, ROLE, "0"))
+    subs.append(transport.subscribe(keys.control_key(run), scalars.on_control))
+    token = transport.declare_alive(keys.alive_key(run, ROLE, "0"))
     return [token, *subs]
 
 
@@ -83,7 +84,7 @@ def run_tensorboard_writer(cfg: ServiceConfig, logdir: str) -> int:
     scalars = LiveScalars(cfg.run_id, tensorboard_writer(logdir), stop)
     session = bus.open_session(cfg.bus)
     try:
-        declared = join_run(session, scalars)
+        declared = join_run(bus.ZenohTransport(session), scalars)
         log.info("tensorboard: run %s -> %s", cfg.run_id, logdir)
         written = scalars.write_until_stop()
         for declaration in declared:

@@ -125,7 +125,8 @@ class Sweep:
                 raise RuntimeError(f"the sweep's Zenoh router did not start; see {self.out / 'router.log'}")
             session = bus.open_session(bus.BusConfig(mode="client", connect=[endpoint], listen=[]))
             try:
-                subs = [bus.subscribe(session, key, board.on_message)
+                transport = bus.ZenohTransport(session)
+                subs = [transport.subscribe(key, board.on_message)
                         for key in (keys.any_run_key("metrics", keys.LEARNER_SERVICE), keys.any_run_key("eval"))]
                 self.loop(pending, board, endpoint)
                 for sub in subs:
