@@ -95,3 +95,25 @@ def test_only_the_zenoh_transport_and_its_last_direct_users_import_zenoh():
                  if any(line.strip().startswith(("import zenoh", "from zenoh")) for line in p.read_text().splitlines())}
     # offline/replay.py still takes a session (not yet on the port: docs/testing.md).
     assert importers == {"services/protocol/bus.py", "services/offline/replay.py"}
+
+
+def test_a_stalled_learner_says_so_with_its_books(monkeypatch, caplog):
+    """With one old rule put back (a lapsed id whose late batch never comes stays lapsed: bench/sim_bugs.py
+    lapse_forever found seed 225), the run stalls; the learner's log says so with every id's books, and its
+    metrics carry the seconds it has been stalled."""
+    original = CreditLedger.expire_leases
+
+    def expire_leases_without_revival(self, now):
+        for book in self.actors.values():
+            if book.lapsed_at is not None:
+                book.lapsed_at = now
+        return original(self, now)
+
+    monkeypatch.setattr(CreditLedger, "expire_leases", expire_leases_without_revival)
+    logging.disable(logging.NOTSET)
+    with caplog.at_level(logging.WARNING, logger="spf.learner"):
+        result = simulate(225, reproduce=False)
+    assert any(v.startswith("liveness") for v in result.violations), describe(result)
+    stalls = [r.getMessage() for r in caplog.records if "stalled" in r.getMessage()]
+    assert stalls and "granted" in stalls[0] and "lapsed" in stalls[0] and "alive True" in stalls[0], stalls[:1]
+    assert len(stalls) >= 2  # repeated while the stall lasts
