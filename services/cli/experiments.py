@@ -118,7 +118,7 @@ def sweep_status(sweep: str = typer.Argument(..., help="A sweep's name or folder
     for column in ("run", "state", "env steps", "updates/s", "ETA", "last eval", "code"):
         table.add_column(column, no_wrap=True)
     for r in rows:
-        table.add_row(r.run, r.state, f"{r.env_steps:,}/{r.total:,} ({100 * r.env_steps / max(r.total, 1):.0f}%)",
+        table.add_row(r.run, r.state + (f" (STALLED {r.stalled_s:.0f} s)" if r.stalled_s else ""), f"{r.env_steps:,}/{r.total:,} ({100 * r.env_steps / max(r.total, 1):.0f}%)",
                       "-" if r.updates_per_s is None else f"{r.updates_per_s:.1f}", format_duration(r.eta_s),
                       "-" if r.eval_return is None else f"{r.eval_return:.1f} @ {r.eval_steps:,}",
                       ", ".join(r.codes) or "-")

@@ -37,6 +37,7 @@ class RunProgress:
     wall_s: float = 0.0
     note: str = ""
     updates_per_s: float = 0.0
+    stalled_s: float = 0.0  # the learner's own count of seconds without an accepted batch (services/learner/stall.py)
     samples: deque = field(default_factory=lambda: deque(maxlen=256))
     # Zenoh's callback thread appends samples while the table reads them (iterating a deque that another
     # thread appends to raises "deque mutated during iteration": it ended a sweep once).
@@ -77,6 +78,7 @@ class SweepBoard:
             if stream == "metrics" and who == keys.LEARNER_SERVICE:
                 values = codec.decode(payload, messages.Metrics, run).values
                 progress.updates_per_s = float(values.get("updates_per_s", progress.updates_per_s))
+                progress.stalled_s = float(values.get("stalled_s", 0.0))
                 if values.get("env_steps") is not None:
                     progress.record(int(values["env_steps"]))
             elif stream == "eval":
@@ -118,7 +120,8 @@ def write_progress(folder: Path, progress: RunProgress) -> None:
     """The run's row to ``<run>/progress.json``, replaced whole: `spf sweep status` never reads half a file."""
     row = {"status": progress.status, "env_steps": progress.env_steps, "total": progress.total,
            "steps_per_s": progress.sps(), "updates_per_s": progress.updates_per_s, "eval_return": progress.eval_return,
-           "eval_steps": progress.eval_steps, "eta_s": progress.eta_s(), "unix_s": time.time()}
+           "eval_steps": progress.eval_steps, "eta_s": progress.eta_s(), "stalled_s": progress.stalled_s,
+           "unix_s": time.time()}
     tmp = folder / (PROGRESS_FILE + ".tmp")
     tmp.write_text(json.dumps(row, indent=1))
     os.replace(tmp, folder / PROGRESS_FILE)

@@ -27,6 +27,7 @@ class RunStatus:
     eval_return: float | None
     eval_steps: int
     codes: list[str]
+    stalled_s: float = 0.0  # a running run's learner has accepted no batch for this long (its log has the books)
 
 
 def load_spec(folder: Path) -> tuple[SweepSpec, dict | None]:
@@ -63,5 +64,6 @@ def sweep_status(folder: Path) -> list[RunStatus]:
         updates_rate = live.get("updates_per_s") if state in ("running", "done") else None
         rows.append(RunStatus(run.run_id, state, steps, total, updates_rate,
                               (total - steps) / rate if rate else (0.0 if state == "done" else None),
-                              live.get("eval_return"), int(live.get("eval_steps", 0)), run_codes(run_folder)))
+                              live.get("eval_return"), int(live.get("eval_steps", 0)), run_codes(run_folder),
+                              float(live.get("stalled_s", 0.0)) if state == "running" else 0.0))
     return rows
