@@ -59,6 +59,8 @@ class LearnerSettings(Section):
     weights_every: int = Field(50, ge=1, description="Publish policy weights every this many RL updates.")
     checkpoint_every: int = Field(5000, ge=1, description="Checkpoint every this many RL updates (and at shutdown).")
     checkpoint_dir: str = Field("runs/checkpoints", description="Checkpoints go to <checkpoint_dir>/<run_id>/latest.pt.")
+    keep_checkpoints: int = Field(0, ge=0, description="Also keep the newest N checkpoints as step-<env steps>.pt beside latest.pt (the agent without the replay buffer; 0: none).")
+    keep_best: bool = Field(True, description="Also write best.pt: the agent of the best evaluation so far by mean return (no replay buffer).")
     checkpoint_per_run: bool = Field(True, description="Off: checkpoints go to <checkpoint_dir>/latest.pt (spf up: runs/<run>/checkpoints/).")
     resume: bool = Field(False, description="Continue from the latest checkpoint of this run id.")
     free_running: bool = Field(False, description="SAC: update as fast as possible instead of the paper's update-to-data ratio.")

@@ -4,6 +4,7 @@ as real ones do; the subprocess tests (test_up_e2e, test_services_faults, test_a
 rules end to end over Zenoh."""
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 
@@ -12,7 +13,9 @@ from services.protocol import codec, keys, messages
 from services.protocol.policy_sync import load_weights
 from services.settings import ServiceConfig
 from spf_core.agent import make_policy
+from spf_core.analysis import agent_from_checkpoint
 from spf_core.checkpoint import load_checkpoint
+from spf_core.inference import load_policy
 from tests.fake_ports import FakeWorld, rows
 
 RUN = "role"
@@ -172,6 +175,31 @@ def test_the_last_evaluation_is_of_the_final_weights_the_checkpoint_holds(tmp_pa
     load_weights(evaluated, world.out.weights_sent[-1], 3, 1)
     for name, tensor in learner.agent.policy.state_dict().items():  # the evaluated version is the final policy
         assert torch.equal(evaluated.state_dict()[name], tensor), name
+
+
+def test_best_pt_is_the_agent_of_the_best_evaluation_and_only_the_newest_step_checkpoints_stay(tmp_path):
+    learner, world = begin(tmp_path, steps=300, learner={"keep_checkpoints": 2, "checkpoint_every": 10},
+                           train={"warmup_steps": 60, "pretrain_updates": 0, "eval_interval": 60,
+                                  "eval_episodes": 1}, sac={"batch_size": 16, "utd": 0.25})
+    actors = [HonestActor(world, learner, a) for a in ("a", "b")]
+    for actor in actors:
+        actor.join()
+    assert drive(learner, world, actors) < 3000, "the run did not finish"
+    learner.finish()
+    at, version, returns, _ = max(world.out.evals, key=lambda e: np.mean(e[2]))  # the first of the best
+    folder = learner.ckpt_path.parent
+    saved = load_checkpoint(folder / "best.pt")["extra"]
+    assert len(world.out.evals) == 5 and saved["eval_return"] == np.mean(returns) and saved["version"] == version
+    assert load_checkpoint(learner.ckpt_path)["extra"]["best_eval"] == saved["eval_return"]  # a resume goes on from it
+    best, _ = agent_from_checkpoint(folder / "best.pt")
+    evaluated = make_policy(learner.rc, 3, 1)
+    load_weights(evaluated, next(w for w in world.out.weights_sent if w.version == version), 3, 1)
+    for name, tensor in evaluated.state_dict().items():  # best.pt holds the agent of the version that scored
+        assert torch.equal(best.policy.state_dict()[name], tensor), name
+    assert load_policy(folder / "best.pt").act(np.zeros(3, np.float32)).shape == (1,)
+    steps = sorted(folder.glob("step-*.pt"))
+    assert [p.name for p in steps][-1] == "step-000000300.pt" and len(steps) == 2
+    assert "replay" not in torch.load(steps[-1], weights_only=True)  # small: the agent and its positions
 
 
 pytestmark = pytest.mark.quick

@@ -37,6 +37,9 @@ def up(config: Optional[str] = ConfigOpt, run_id: Optional[str] = RunIdOpt, env:
        checkpoint_every: Optional[int] = typer.Option(None, "--checkpoint-every", min=1,
                                                       help="Learner checkpoints every this many updates (default 5000): "
                                                            "how much a killed run can lose."),
+       keep_checkpoints: Optional[int] = typer.Option(None, "--keep-checkpoints", min=0,
+                                                      help="Also keep the newest N checkpoints as "
+                                                           "checkpoints/step-<env steps>.pt (without the replay buffer)."),
        router: Optional[str] = typer.Option(None, "--router", help="Join this running Zenoh router (e.g. tcp/127.0.0.1:7447) "
                                             "instead of starting one; spf sweep shares one router between its runs."),
        listen: Optional[str] = typer.Option(None, "--listen", help="Endpoint of the router spf up starts, e.g. "
@@ -47,8 +50,10 @@ def up(config: Optional[str] = ConfigOpt, run_id: Optional[str] = RunIdOpt, env:
     flags = service_flags(run_id, [], [], None, env, algo, aux, preset, steps, seed, device, ablation, set_)
     if envs_per_actor is not None:
         flags["actor"] = {"envs": envs_per_actor}
-    if checkpoint_every is not None:
-        flags["learner"] = {"checkpoint_every": checkpoint_every}
+    learner = {k: v for k, v in {"checkpoint_every": checkpoint_every, "keep_checkpoints": keep_checkpoints}.items()
+               if v is not None}
+    if learner:
+        flags["learner"] = learner
     cfg = settings_or_exit(config, flags)
     cfg.learner.resume = cfg.learner.resume or resume
     if tensorboard:

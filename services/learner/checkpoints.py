@@ -4,6 +4,7 @@ version, the schedule's clocks, the next evaluation)."""
 from __future__ import annotations
 
 import logging
+import math
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -26,6 +27,7 @@ def checkpoint_path(cfg: "ServiceConfig") -> Path:
 def positions(learner: "Learner") -> dict:
     return {"env_steps": learner.env_steps, "version": learner.version, **learner.schedule.position(),
             "next_eval": learner.evaluator.next_at,
+            "best_eval": None if learner.best.best == -math.inf else learner.best.best,  # what best.pt scored
             "actors": {a: [learner.core.stream(a), received, next_seq]
                        for a, (received, next_seq) in learner.ledger.actors.positions().items()}}
 
@@ -45,6 +47,8 @@ def restore_positions(learner: "Learner", extra: dict) -> None:
     learner.version = int(extra["version"])
     learner.schedule.restore(extra)
     learner.evaluator.next_at = int(extra["next_eval"])
+    if extra.get("best_eval") is not None:  # (a checkpoint from before best.pt has none)
+        learner.best.best = float(extra["best_eval"])
     books = {}
     for actor, (stream, received, next_seq) in extra["actors"].items():
         learner.core.streams[actor] = int(stream)

@@ -33,6 +33,7 @@ from .credits import CreditLedger, CreditPolicy
 from .evaluator import Evaluator
 from .future_fit import FutureFitWatch
 from .intake import Intake
+from .kept import BestCheckpoint, keep_step_checkpoint, keeping_the_best
 from .metrics import learner_metrics, log_final_counts
 from .ports import LearnerPorts
 from .training import TrainingCore
@@ -80,6 +81,7 @@ class Learner:
         self.ports: LearnerPorts | None = None  # the outside world, from begin() on
         self.marks: LoopMarks | None = None
         self.ckpt_path = checkpoint_path(cfg)
+        self.best = BestCheckpoint(self.ckpt_path.parent, cfg.learner.keep_best)
         if cfg.learner.resume:
             resume(self)
 
@@ -91,6 +93,7 @@ class Learner:
     # checkpoints
     def checkpoint(self) -> None:
         save_checkpoint(self.ckpt_path, self.agent, self.buffer, positions(self))
+        keep_step_checkpoint(self.ckpt_path.parent, self.cfg.learner.keep_checkpoints, self.agent, positions(self))
 
     # ingestion
     def ingest(self, key: str, payload: bytes, now: float) -> None:
@@ -134,7 +137,8 @@ class Learner:
         if self.evaluator.ready:
             if not published:
                 self.publish_weights()
-            self.evaluator.start(self.agent.policy, self.version, self.ports.out.eval)
+            candidate = self.best.candidate(self.agent, {"env_steps": self.env_steps, "version": self.version})
+            self.evaluator.start(self.agent.policy, self.version, keeping_the_best(self.ports.out.eval, candidate))
             self.future_fit.measure(self.agent)
 
     def finish_evals(self, final: bool = True) -> None:
