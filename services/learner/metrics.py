@@ -44,6 +44,15 @@ def refusals(learner: "Learner") -> dict[str, float]:
     return values
 
 
+def send_metrics_when_due(learner: "Learner", now: float) -> None:
+    """The metrics message every ``learner.metrics_interval_s``, with the update rate since the last one."""
+    marks, updates = learner.marks, int(learner.agent.rl_updates)
+    if now - marks.t_metrics >= learner.cfg.learner.metrics_interval_s:
+        learner.last_update_rate = (updates - marks.updates_at_metrics) / (now - marks.t_metrics)
+        learner.ports.out.metrics(learner_metrics(learner))
+        marks.t_metrics, marks.updates_at_metrics = now, updates
+
+
 def log_final_counts(learner: "Learner", reason: str) -> None:
     """The run's last line in the learner's log: where it stopped and every count of lost or refused input."""
     ledger = learner.ledger

@@ -34,7 +34,7 @@ from .evaluator import Evaluator
 from .future_fit import FutureFitWatch
 from .intake import Intake
 from .kept import BestCheckpoint, keep_step_checkpoint, keeping_the_best
-from .metrics import learner_metrics, log_final_counts
+from .metrics import learner_metrics, log_final_counts, send_metrics_when_due
 from .ports import LearnerPorts
 from .training import TrainingCore
 
@@ -187,7 +187,7 @@ class Learner:
         worked = self.train_and_publish()
         self.grant_and_send(clock())
         self.maybe_evaluate()
-        self.maybe_send_metrics(clock())
+        send_metrics_when_due(self, clock())
         if not worked:
             item = inbox.get(timeout=0.02)
             if item is not None:
@@ -215,13 +215,6 @@ class Learner:
         if changed or now - self.marks.t_credits > 0.5:
             self.ports.out.credits(self.ledger.credits(self.ports.out.credit_header, self.rollout_version))
             self.marks.t_credits = now
-
-    def maybe_send_metrics(self, now: float) -> None:
-        marks, updates = self.marks, int(self.agent.rl_updates)
-        if now - marks.t_metrics >= self.cfg.learner.metrics_interval_s:
-            self.last_update_rate = (updates - marks.updates_at_metrics) / (now - marks.t_metrics)
-            self.ports.out.metrics(learner_metrics(self))
-            marks.t_metrics, marks.updates_at_metrics = now, updates
 
     def finish(self) -> None:
         """Last evaluations, final weights and checkpoint, the final hash in the trace, then stop everyone."""
