@@ -45,6 +45,8 @@ class AgentRecipe(Section):
     seed: int = Field(0, description="Run seed; actor k uses seed + 1 + k (a hashed offset for a non-numeric id).")
     device: str = Field("auto", description="Learner torch device: auto, cpu, cuda, cuda:N.")
     overrides: dict[str, Any] = Field(default_factory=dict, description="Nested overrides of any RunConfig field.")
+    variant_fields: list[str] = Field(default_factory=list, description="RunConfig fields (section.field) that name "
+                                      "this run's variant beside algo, aux and ablations (spf sweep --grid).")
 
     def resolve(self) -> RunConfig:
         over = deep_merge({"train": {"seed": self.seed, "device": self.device}}, self.overrides)

@@ -55,6 +55,9 @@ def sweep(ctx: typer.Context,
                                                help="Without a terminal: a progress line per running run this often (s)."),
           set_: list[str] = typer.Option([], "--set", help="Override for every run: section.field=value (repeatable)."),
           ablation: list[str] = typer.Option([], "--ablation", help="Ablation for every run (repeatable)."),
+          grid: list[str] = typer.Option([], "--grid", help="A hyperparameter grid: section.field=a,b,c makes each value "
+                                                            "a variant of its own (repeatable: every combination), "
+                                                            "named so in run ids and the report, e.g. sac.utd=0.25,0.5."),
           tensorboard: Optional[Path] = typer.Option(None, "--tensorboard", help="Also write every run's TensorBoard event files to DIR/<run-id>/, live (as spf up --tensorboard DIR)."),
           checkpoint_every: Optional[int] = typer.Option(None, "--checkpoint-every", min=1,
                                                          help="Learner checkpoints every this many updates (default 5000): "
@@ -65,18 +68,19 @@ def sweep(ctx: typer.Context,
     from rich.console import Console
 
     from services.experiments.sweep import Sweep
-    from services.experiments.sweep_plan import SweepSpec, default_name, parse_list, parse_seeds, plan, sweep_folder
+    from services.experiments.sweep_plan import (SweepSpec, default_name, parse_grid, parse_list, parse_seeds, plan,
+                                                 sweep_folder)
 
     try:
         spec = SweepSpec(env, parse_list(algo, "algo"), parse_list(aux, "aux"), parse_seeds(seeds), steps, preset,
                          actors, parallel, list(set_), list(ablation),
-                         str(tensorboard.resolve()) if tensorboard else None, checkpoint_every, nice)
+                         str(tensorboard.resolve()) if tensorboard else None, checkpoint_every, nice, parse_grid(grid))
         name = name or (out.name if out else default_name(spec))
         out = out or sweep_folder(name)
     except ValueError as error:
         raise fail(str(error)) from None
     console = Console(width=None if sys.stdout.isatty() else 120)  # a log file gets whole rows
-    console.print(f"[bold]spf sweep {name}[/]: {len(plan(spec))} runs ({len(spec.algos) * len(spec.auxes)} variants x "
+    console.print(f"[bold]spf sweep {name}[/]: {len(plan(spec))} runs ({len(plan(spec)) // len(spec.seeds)} variants x "
                   f"{len(spec.seeds)} seeds) of {env}, {parallel} at once, in {out}\n"
                   f"  resume: the same command; progress: spf sweep status {out}", soft_wrap=True)
     try:

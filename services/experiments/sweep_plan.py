@@ -7,11 +7,13 @@ started with) and one folder per run, ``<run>/`` with its recipe, recordings, ch
 """
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 DONE_MARKER = "sweep-done.json"
 SPEC_FILE = "sweep.json"
@@ -75,6 +77,7 @@ class SweepSpec:
     tensorboard: str | None = None  # live event files go to <tensorboard>/<run-id>/
     checkpoint_every: int | None = None
     nice: int = 0
+    grid: dict[str, list] = field(default_factory=dict)  # section.field -> its values: a variant per combination
 
 
 @dataclass(frozen=True)
@@ -84,6 +87,7 @@ class PlannedRun:
     aux: str
     seed: int
     ablations: tuple[str, ...] = ()
+    grid: tuple[tuple[str, Any], ...] = ()  # this run's (section.field, value) of the sweep's --grid
 
 
 def split_variant(token: str) -> tuple[str, tuple[str, ...]]:
@@ -97,15 +101,44 @@ def run_id_for(env: str, algo: str, aux: str, seed: int) -> str:
     return re.sub(r"[^A-Za-z0-9_-]", "-", f"{env}-{algo}-{aux}-s{seed}")
 
 
+def parse_grid(texts: list[str]) -> dict[str, list]:
+    """``--grid sac.utd=0.25,0.5`` (repeatable) -> ``{"sac.utd": [0.25, 0.5]}``; each value parsed as JSON when
+    it can be (numbers, true/false), else kept as text. Scalars only: a comma separates values."""
+    from spf_core.config import parse_override
+
+    grid: dict[str, list] = {}
+    for text in texts:
+        name, sep, values = text.partition("=")
+        items = [v.strip() for v in values.split(",")]
+        if not sep or "." not in name or not all(items) or len(set(items)) < len(items):
+            raise ValueError(f"--grid {text!r} must look like section.field=a,b,c with distinct values, "
+                             f"e.g. --grid sac.utd=0.25,0.5")
+        if name.strip() in grid:
+            raise ValueError(f"--grid {name.strip()} is given twice; give all its values in one --grid")
+        grid[name.strip()] = [parse_override(f"value={v}")["value"] for v in items]
+    return grid
+
+
+def grid_points(grid: dict[str, list]) -> list[tuple[tuple[str, Any], ...]]:
+    """Every combination of the grid's values (one empty point without a grid)."""
+    return [tuple(zip(grid, combo)) for combo in itertools.product(*grid.values())]
+
+
+def grid_label(point: tuple[tuple[str, Any], ...]) -> str:
+    """``sac.utd=0.5``: how a grid point reads in run ids and the report's variant names."""
+    return ", ".join(f"{name}={json.dumps(value) if not isinstance(value, str) else value}" for name, value in point)
+
+
 def plan(spec: SweepSpec) -> list[PlannedRun]:
     """Seeds outermost, so that with --parallel 1 every variant has a first seed early."""
-    return [planned_run(spec.env, algo, token, seed) for seed in spec.seeds for algo in spec.algos
-            for token in spec.auxes]
+    return [planned_run(spec.env, algo, token, seed, point) for seed in spec.seeds for algo in spec.algos
+            for token in spec.auxes for point in grid_points(spec.grid)]
 
 
-def planned_run(env: str, algo: str, token: str, seed: int) -> PlannedRun:
+def planned_run(env: str, algo: str, token: str, seed: int, point: tuple = ()) -> PlannedRun:
     aux, ablations = split_variant(token)
-    return PlannedRun(run_id_for(env, algo, "-".join((aux, *ablations)), seed), algo, aux, seed, ablations)
+    variant = "-".join((aux, *ablations, *([grid_label(point).replace(", ", "-")] if point else [])))
+    return PlannedRun(run_id_for(env, algo, variant, seed), algo, aux, seed, ablations, point)
 
 
 def recipe(spec: SweepSpec, run: PlannedRun) -> dict:
@@ -120,6 +153,10 @@ def recipe(spec: SweepSpec, run: PlannedRun) -> dict:
         agent["ablations"] = [*spec.ablations, *run.ablations]
     for text in spec.sets:
         agent["overrides"] = deep_merge(agent.get("overrides", {}), parse_override(text))
+    for name, value in run.grid:  # the grid point last: it is what tells this variant from the others
+        agent["overrides"] = deep_merge(agent.get("overrides", {}), parse_override(f"{name}={json.dumps(value)}"))
+    if run.grid:
+        agent["variant_fields"] = [name for name, _ in run.grid]
     config: dict = {"run_id": run.run_id, "agent": agent}
     if spec.checkpoint_every is not None:
         config["learner"] = {"checkpoint_every": spec.checkpoint_every}
@@ -142,8 +179,11 @@ def validate(spec: SweepSpec) -> dict[str, int]:
     from services.settings import ConfigError, load_settings
 
     check_env(spec.env)
+    runs = plan(spec)
+    if len({run.run_id for run in runs}) < len(runs):  # e.g. grid values that differ only in '.' against '-'
+        raise ValueError(f"two runs of this sweep would share a run id: {sorted(r.run_id for r in runs)}")
     totals = {}
-    for run in plan(spec):
+    for run in runs:
         try:
             totals[run.run_id] = load_settings(None, recipe(spec, run)).agent.resolve().train.total_steps
         except ConfigError as exc:

@@ -47,9 +47,10 @@ def variant_label(recording: Recording, label_by: str = "variant") -> str:
     id, the env id, or ``field=value`` for any dotted field of the resolved config (e.g. ``encoder.block``)."""
     cfg = recording.run_config()
     if label_by == "variant":
-        ablations = recording.config.get("agent", {}).get("ablations") or []
+        agent = recording.config.get("agent", {})
+        marks = [*(agent.get("ablations") or []), *(variant_label(recording, f) for f in agent.get("variant_fields") or [])]
         base = f"{cfg.algo}-{cfg.aux.kind}".upper()
-        return f"{base} ({', '.join(ablations)})" if ablations else base
+        return f"{base} ({', '.join(marks)})" if marks else base
     if label_by == "algo":
         return cfg.algo.upper()
     if label_by == "aux":
