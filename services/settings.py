@@ -45,6 +45,8 @@ class AgentRecipe(Section):
     seed: int = Field(0, description="Run seed; actor k uses seed + 1 + k (a hashed offset for a non-numeric id).")
     device: str = Field("auto", description="Learner torch device: auto, cpu, cuda, cuda:N.")
     overrides: dict[str, Any] = Field(default_factory=dict, description="Nested overrides of any RunConfig field.")
+    variant_fields: list[str] = Field(default_factory=list, description="RunConfig fields (section.field) that name "
+                                      "this run's variant beside algo, aux and ablations (spf sweep --grid).")
 
     def resolve(self) -> RunConfig:
         over = deep_merge({"train": {"seed": self.seed, "device": self.device}}, self.overrides)
@@ -59,6 +61,8 @@ class LearnerSettings(Section):
     weights_every: int = Field(50, ge=1, description="Publish policy weights every this many RL updates.")
     checkpoint_every: int = Field(5000, ge=1, description="Checkpoint every this many RL updates (and at shutdown).")
     checkpoint_dir: str = Field("runs/checkpoints", description="Checkpoints go to <checkpoint_dir>/<run_id>/latest.pt.")
+    keep_checkpoints: int = Field(0, ge=0, description="Also keep the newest N checkpoints as step-<env steps>.pt beside latest.pt (the agent without the replay buffer; 0: none).")
+    keep_best: bool = Field(True, description="Also write best.pt: the agent of the best evaluation so far by mean return (no replay buffer).")
     checkpoint_per_run: bool = Field(True, description="Off: checkpoints go to <checkpoint_dir>/latest.pt (spf up: runs/<run>/checkpoints/).")
     resume: bool = Field(False, description="Continue from the latest checkpoint of this run id.")
     free_running: bool = Field(False, description="SAC: update as fast as possible instead of the paper's update-to-data ratio.")

@@ -33,7 +33,8 @@ from .credits import CreditLedger, CreditPolicy
 from .evaluator import Evaluator
 from .future_fit import FutureFitWatch
 from .intake import Intake
-from .metrics import learner_metrics, log_final_counts
+from .kept import BestCheckpoint, keep_step_checkpoint, keeping_the_best
+from .metrics import learner_metrics, log_final_counts, send_metrics_when_due
 from .stall import StallWatch
 from .ports import LearnerPorts
 from .training import TrainingCore
@@ -82,6 +83,7 @@ class Learner:
         self.ports: LearnerPorts | None = None  # the outside world, from begin() on
         self.marks: LoopMarks | None = None
         self.ckpt_path = checkpoint_path(cfg)
+        self.best = BestCheckpoint(self.ckpt_path.parent, cfg.learner.keep_best)
         if cfg.learner.resume:
             resume(self)
 
@@ -93,6 +95,7 @@ class Learner:
     # checkpoints
     def checkpoint(self) -> None:
         save_checkpoint(self.ckpt_path, self.agent, self.buffer, positions(self))
+        keep_step_checkpoint(self.ckpt_path.parent, self.cfg.learner.keep_checkpoints, self.agent, positions(self))
 
     # ingestion
     def ingest(self, key: str, payload: bytes, now: float) -> None:
@@ -136,7 +139,8 @@ class Learner:
         if self.evaluator.ready:
             if not published:
                 self.publish_weights()
-            self.evaluator.start(self.agent.policy, self.version, self.ports.out.eval)
+            candidate = self.best.candidate(self.agent, {"env_steps": self.env_steps, "version": self.version})
+            self.evaluator.start(self.agent.policy, self.version, keeping_the_best(self.ports.out.eval, candidate))
             self.future_fit.measure(self.agent)
 
     def finish_evals(self, final: bool = True) -> None:
@@ -183,7 +187,7 @@ class Learner:
         worked = self.train_and_publish()
         self.grant_and_send(clock())
         self.maybe_evaluate()
-        self.maybe_send_metrics(clock())
+        send_metrics_when_due(self, clock())
         if not worked:
             item = inbox.get(timeout=0.02)
             if item is not None:
@@ -211,14 +215,6 @@ class Learner:
         if changed or now - self.marks.t_credits > 0.5:
             self.ports.out.credits(self.ledger.credits(self.ports.out.credit_header, self.rollout_version, now))
             self.marks.t_credits = now
-
-    def maybe_send_metrics(self, now: float) -> None:
-        marks, updates = self.marks, int(self.agent.rl_updates)
-        if now - marks.t_metrics >= self.cfg.learner.metrics_interval_s:
-            self.last_update_rate = (updates - marks.updates_at_metrics) / (now - marks.t_metrics)
-            marks.stall.report(self.ledger, now)
-            self.ports.out.metrics(learner_metrics(self))
-            marks.t_metrics, marks.updates_at_metrics = now, updates
 
     def finish(self) -> None:
         """Last evaluations, final weights and checkpoint, the final hash in the trace, then stop everyone."""
