@@ -9,6 +9,7 @@ import argparse
 import logging
 
 from services.learner import role
+from services.learner.metrics import send_metrics_when_due
 from services.learner.credits import ActorBook, CreditLedger
 from services.sim.runner import run_seeds
 
@@ -47,7 +48,7 @@ def lease_before_update() -> None:
         self.train_and_publish()
         self.grant_and_send(now)
         self.maybe_evaluate()
-        self.maybe_send_metrics(now)
+        send_metrics_when_due(self, now)
     role.Learner.step = step
 
 
