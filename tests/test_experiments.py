@@ -609,6 +609,85 @@ def test_a_runs_mean_over_the_run_is_the_area_under_its_scheduled_curve_over_its
     assert "| 166.7 | 183.3 |" in report.markdown.read_text()  # the run's final return, then its mean over the run
 
 
+def write_report_folder(folder: Path, curves: dict[tuple[str, int], list[tuple[int, float]]]) -> Path:
+    """An earlier report's folder (runs.csv with a 10k grid, curves/<run>.csv) holding these (aux, seed) curves."""
+    rows = ["run,env,variant,seed,final_env_steps,final_return,wall_s,files,code,finished,eval_interval"]
+    (folder / "curves").mkdir(parents=True)
+    for (aux, seed), points in curves.items():
+        run = run_id_for("Hopper-v5", "sac", aux, seed)
+        rows.append(f"{run},Hopper-v5,SAC-{aux.upper()},{seed},,,,,e0a9c0bd070e,yes,10000")
+        (folder / "curves" / f"{run}.csv").write_text(
+            "env_steps,policy_version,mean_return,min_return,max_return,episodes\n"
+            + "".join(f"{s},{i},{r},{r},{r},10\n" for i, (s, r) in enumerate(points)))
+    (folder / "runs.csv").write_text("\n".join(rows) + "\n")
+    return folder
+
+
+def test_the_report_flags_each_run_whose_curve_lacks_scheduled_evaluations(tmp_path):
+    """A lost recording leaves a gap in the 10k grid (40k and 70k below): runs.csv's missing_evals and a sentence
+    of results.md name it, from the curve alone; an off-grid evaluation inside the gap (45,123) does not fill it."""
+    from services.experiments.sweep_report import write_report
+
+    gappy = [(s, 1.0) for s in range(10_000, 100_001, 10_000) if s not in (40_000, 70_000)] + [(45_123, 5.0)]
+    whole = [(s, 2.0) for s in range(10_000, 100_001, 10_000)]
+    folder = write_report_folder(tmp_path / "in", {("raw", 0): sorted(gappy), ("raw", 1): whole})
+    report = write_report(folder, tmp_path / "out")
+    with open(report.runs_csv) as f:
+        missing = {row["run"]: row["missing_evals"] for row in csv.DictReader(f)}
+    raw0, raw1 = run_id_for("Hopper-v5", "sac", "raw", 0), run_id_for("Hopper-v5", "sac", "raw", 1)
+    assert missing == {raw0: "40000 70000", raw1: ""}
+    markdown = report.markdown.read_text()
+    assert "Scheduled evaluations missing from a run's curve" in markdown
+    assert f"{raw0} at 40,000 and 70,000." in markdown and f"{raw1} at" not in markdown
+
+
+def test_the_report_names_every_final_return_the_off_grid_rule_changed(tmp_path):
+    """Two runs whose last 3 would take in an off-grid evaluation, and one whose off-grid evaluation is too early
+    to change its score: the sentence counts two and gives each change, counted -> scheduled."""
+    from services.experiments.sweep_report import write_report
+
+    grid = [(s, 10.0 * s / 10_000) for s in range(10_000, 100_001, 10_000)]  # 10, 20, ..., 100
+    folder = write_report_folder(tmp_path / "in", {("spf", 0): sorted(grid + [(95_500, 0.0)]),
+                                                   ("spf", 1): sorted(grid + [(81_000, 1000.0)]),
+                                                   ("spf", 2): sorted(grid + [(15_000, -50.0)])})
+    markdown = write_report(folder, tmp_path / "out").markdown.read_text()
+    spf0, spf1 = run_id_for("Hopper-v5", "sac", "spf", 0), run_id_for("Hopper-v5", "sac", "spf", 1)
+    # scheduled, each scores (80 + 90 + 100) / 3 = 90; counted, spf0's last 3 are 90k, 95.5k and 100k: (90 + 0 + 100) / 3,
+    # spf1's 81k, 90k and 100k: (1000 + 90 + 100) / 3; spf2's 15k is not among its last 3
+    assert ("Leaving the off-grid evaluations out changed 2 final returns (every evaluation of the curve counted -> "
+            f"scheduled ones only): {spf0} 63.3 -> 90.0; {spf1} 396.7 -> 90.0.") in markdown
+    assert run_id_for("Hopper-v5", "sac", "spf", 2) + " " not in markdown.split("changed 2 final returns")[1]
+
+
+def test_the_report_gives_a_late_window_mean_and_the_seeds_a_difference_would_need(tmp_path):
+    """The late window of a 100k run is its scheduled evaluations from 70k on (70k, 80k, 90k, 100k; the
+    off-grid one at 75,500 is not one): per seed their mean, per variant the seeds' mean with its interval (the
+    min-max at 3 seeds); and the seeds per variant a difference of that size needs at 80% power, from the normal
+    approximation n = 2 (z_0.975 + z_0.8)^2 sd^2 / delta^2 with the pooled SD."""
+    from statistics import NormalDist
+
+    from services.experiments import stats
+    from services.experiments.sweep_report import write_report
+
+    early = [(s, 0.0) for s in range(10_000, 60_001, 10_000)]
+    late = {("raw", 0): [100.0, 200.0, 300.0, 400.0], ("raw", 1): [150.0] * 4, ("raw", 2): [200.0] * 4,
+            ("spf", 0): [250.0] * 4, ("spf", 1): [300.0] * 4, ("spf", 2): [400.0, 400.0, 400.0, 200.0]}
+    curves = {key: early + list(zip(range(70_000, 100_001, 10_000), returns)) + [(75_500, 9999.0)]
+              for key, returns in late.items()}
+    report = write_report(write_report_folder(tmp_path / "in", {k: sorted(v) for k, v in curves.items()}), tmp_path / "out")
+    markdown = report.markdown.read_text()
+    raw, spf = [250.0, 150.0, 200.0], [250.0, 300.0, 350.0]  # each seed's mean of its 4 late evaluations
+    assert "| Hopper-v5 | SAC-RAW | 3 | 70,000-100,000 | 200.0 [150.0, 250.0] | 0: 250.0, 1: 150.0, 2: 200.0 |" in markdown
+    assert "| Hopper-v5 | SAC-SPF | 3 | 70,000-100,000 | 300.0 [250.0, 350.0] | 0: 250.0, 1: 300.0, 2: 350.0 |" in markdown
+    sd = np.sqrt((np.var(raw, ddof=1) + np.var(spf, ddof=1)) / 2)
+    z = NormalDist().inv_cdf(0.975) + NormalDist().inv_cdf(0.8)
+    seeds = int(np.ceil(2 * z ** 2 * sd ** 2 / (np.mean(spf) - np.mean(raw)) ** 2))
+    assert (sd, seeds) == (50.0, 4) and stats.seeds_for_power(spf, raw).seeds == seeds  # 2 * 7.85 * 50^2 / 100^2 = 3.9
+    assert "| Hopper-v5 | SAC-SPF | SAC-RAW | late-window mean | +100.0 | 50.0 | 4 |" in markdown
+    assert "| Hopper-v5 | SAC-SPF | SAC-RAW | final return |" in markdown
+    assert "n = 2 (z_0.975 + z_0.8)^2 sd^2 / (X - Y)^2" in markdown
+
+
 def test_sweep_names_are_folder_names_in_the_user_data_folder(monkeypatch, tmp_path):
     from services.experiments.sweep_plan import sweep_folder
 

@@ -46,3 +46,18 @@ def test_with_three_seeds_the_mean_interval_is_the_min_max_and_the_iqm_the_mean(
     assert out["three"].iqm.point == pytest.approx(np.mean(three))
     assert min(four) < out["four"].mean.low and out["four"].mean.high < max(four)
     assert out["four"].iqm.point != pytest.approx(np.mean(four))
+
+
+def test_seeds_for_power_is_the_normal_approximation_from_the_pooled_spread():
+    """n = 2 (z_0.975 + z_0.8)^2 sd^2 / delta^2 per group, rounded up, sd pooled with ddof 1 (the report's formula),
+    against scipy's quantiles; no difference needs no finite number, one run has no spread to pool."""
+    x, y = [10.0, 12.0, 14.0, 20.0], [9.0, 10.0, 11.0]
+    sd = np.sqrt((3 * np.var(x, ddof=1) + 2 * np.var(y, ddof=1)) / 5)
+    z = scipy_stats.norm.ppf(0.975) + scipy_stats.norm.ppf(0.8)
+    need = stats.seeds_for_power(x, y)
+    assert need.difference == pytest.approx(4.0) and need.pooled_sd == pytest.approx(sd)
+    assert need.seeds == int(np.ceil(2 * z ** 2 * sd ** 2 / 4.0 ** 2)) == 12 and need.seeds_text() == "12"
+    assert stats.seeds_for_power(y, x).seeds == 12  # the sign of the difference does not matter
+    assert stats.seeds_for_power(x, y, power=0.9).seeds == int(np.ceil(2 * (scipy_stats.norm.ppf(0.975) + scipy_stats.norm.ppf(0.9)) ** 2 * sd ** 2 / 16))
+    assert stats.seeds_for_power([1.0, 3.0], [3.0, 1.0]).seeds_text() == "-"
+    assert stats.seeds_for_power([1.0], [2.0, 3.0]) is None

@@ -6,13 +6,16 @@ P(X > Y) (Mann-Whitney over runs) with its interval. One task per sweep, so each
 [runs, 1]. With 3 seeds the intervals are wide: they say how little 3 seeds can tell apart.
 
 rliable comes with the ``stats`` extra (``pip install -e ".[stats]"``); without it the report
-leaves these columns out and says how to get them.
+leaves these columns out and says how to get them. The seeds a difference would need (``seeds_for_power``)
+come without it.
 """
 from __future__ import annotations
 
 import contextlib
+import math
 import warnings
 from dataclasses import dataclass
+from statistics import NormalDist
 
 import numpy as np
 
@@ -95,3 +98,31 @@ def probability_of_improvement(finals: dict[str, list[float]], baselines: list[s
                                                            random_state=rng)
     return {tuple(k.split("|")): Interval(float(points[k]), *(float(x) for x in np.ravel(intervals[k])))
             for k in pairs}
+
+
+POWER, ALPHA = 0.8, 0.05  # the seeds a difference would need: at this power, in a two-sided test at this level
+
+
+@dataclass
+class SeedsNeeded:
+    difference: float  # mean(x) - mean(y)
+    pooled_sd: float  # the two samples' pooled sample standard deviation
+    seeds: float  # per variant, at least 2 (math.inf: no difference to find)
+
+    def seeds_text(self) -> str:
+        return "-" if math.isinf(self.seeds) else f"{self.seeds:,.0f}"
+
+
+def seeds_for_power(x: list[float], y: list[float], power: float = POWER, alpha: float = ALPHA) -> SeedsNeeded | None:
+    """Seeds per variant a two-sided test at ``alpha`` needs to find, with probability ``power``, a true
+    difference of the observed size mean(x) - mean(y) given the observed spread: the normal approximation
+    n = 2 (z_{1-alpha/2} + z_{power})^2 sd^2 / delta^2, rounded up, sd the pooled sample SD (ddof 1). None with
+    fewer than 2 runs of either (no spread to pool)."""
+    if len(x) < 2 or len(y) < 2:
+        return None
+    a, b = np.asarray(x, np.float64), np.asarray(y, np.float64)
+    delta = float(a.mean() - b.mean())
+    sd = math.sqrt(((len(a) - 1) * a.var(ddof=1) + (len(b) - 1) * b.var(ddof=1)) / (len(a) + len(b) - 2))
+    z = NormalDist().inv_cdf(1 - alpha / 2) + NormalDist().inv_cdf(power)
+    seeds = math.inf if delta == 0 else max(2, math.ceil(2 * z ** 2 * sd ** 2 / delta ** 2))
+    return SeedsNeeded(delta, sd, seeds)

@@ -24,7 +24,7 @@ from typing import Iterable
 
 import numpy as np
 
-from services.experiments import stats
+from services.experiments import stats, sweep_reading
 from services.experiments.code_identity import run_codes
 from services.experiments.sweep_plan import DONE_MARKER, SPEC_FILE
 from services.launcher import format_duration
@@ -72,6 +72,15 @@ class RunResult:
                 if self.eval_interval is None or p.env_steps % self.eval_interval == 0 or i == last]
 
     @property
+    def missing_scheduled(self) -> list[int]:
+        """The grid's env steps (every eval_interval up to the last evaluation) its curve has no evaluation at
+        (a lost recording's stretch); none where the grid is unknown."""
+        if self.eval_interval is None or not self.evals:
+            return []
+        have = {p.env_steps for p in self.evals}
+        return [s for s in range(self.eval_interval, self.evals[-1].env_steps + 1, self.eval_interval) if s not in have]
+
+    @property
     def final_return(self) -> float | None:
         """The run's score: the mean of its last FINAL_EVALS scheduled evaluations' mean returns (fewer if it
         has fewer)."""
@@ -93,6 +102,7 @@ RUNS_CSV, CURVES = "runs.csv", "curves"  # what a report writes, and what a late
 RUN_COLUMNS = ["run", "env", "variant", "seed", "final_env_steps", "final_return", "wall_s", "files", "code",
                "finished"]
 EVAL_INTERVAL = "eval_interval"  # a later runs.csv column: read when there (blank or absent: every evaluation counts)
+MISSING_EVALS = "missing_evals"  # written, not read: RunResult.missing_scheduled, from the curve
 CURVE_COLUMNS = ["env_steps", "policy_version", "mean_return", "min_return", "max_return", "episodes"]
 
 
@@ -326,10 +336,11 @@ def mean_known(values: list[float | None]) -> str:
 def write_runs_csv(path: Path, results: list[RunResult]) -> Path:
     """``runs.csv``: a row per run, finished or not (a run with no evaluation yet has empty finals); blank
     files for a run read back from an earlier report, blank wall_s where it is unknown."""
-    return write_csv(path, [*RUN_COLUMNS, EVAL_INTERVAL],
+    return write_csv(path, [*RUN_COLUMNS, EVAL_INTERVAL, MISSING_EVALS],
                      ([r.run, r.env_id, r.variant, r.seed, r.final.env_steps if r.final else "",
                        f"{r.final_return:.3f}" if r.final else "", "" if r.wall_s is None else f"{r.wall_s:.1f}",
-                       len(r.files) or "", " ".join(r.codes), "yes" if r.finished else "no", r.eval_interval or ""]
+                       len(r.files) or "", " ".join(r.codes), "yes" if r.finished else "no", r.eval_interval or "",
+                       " ".join(map(str, r.missing_scheduled))]
                       for r in results))
 
 
@@ -432,6 +443,7 @@ def results_markdown(folders: list[Path], summaries: list[VariantSummary], resul
                      f"{f'{r.final_return:.1f}' if final else '-'} | {f'{r.mean_over_run:.1f}' if final else '-'} | "
                      f"{format_duration(r.wall_s)} | {len(r.files) or '-'} | "
                      f"{code} |")
+    lines += sweep_reading.reading_lines(results, BASELINES, with_stats)
     if figure is not None:
         lines += ["", f"![learning curves]({os.path.relpath(figure, dest)})"]
     return "\n".join(lines) + "\n"
