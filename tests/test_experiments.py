@@ -639,6 +639,7 @@ def test_the_report_flags_each_run_whose_curve_lacks_scheduled_evaluations(tmp_p
     markdown = report.markdown.read_text()
     assert "Scheduled evaluations missing from a run's curve" in markdown
     assert f"{raw0} at 40,000 and 70,000." in markdown and f"{raw1} at" not in markdown
+    assert "| 70,000-100,000 | 1.5 [1.0, 2.0] | 0: 1.0 (3 of 4 evaluations), 1: 2.0 |" in markdown  # 70k is lost
 
 
 def test_the_report_names_every_final_return_the_off_grid_rule_changed(tmp_path):

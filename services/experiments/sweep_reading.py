@@ -123,7 +123,7 @@ def power_lines(results: list["RunResult"], baselines: tuple[str, ...]) -> list[
     rows = []
     for (env_id, x), (_, y) in ((a, b) for a in scores for b in scores if a[0] == b[0] and b[1] in baselines):
         if x == y or (x in baselines and baselines.index(x) < baselines.index(y)):
-            continue  # each pair once: a baseline against the other in BASELINES' order
+            continue  # the two baselines once: the later one against the earlier
         for statistic, values in scores[(env_id, x)].items():
             need = stats.seeds_for_power(values, scores[(env_id, y)][statistic])
             if need is not None:
