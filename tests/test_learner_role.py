@@ -156,16 +156,22 @@ def test_a_stop_on_control_finishes_the_run_off_the_evaluation_grid(tmp_path):
     assert learner.ckpt_path.exists() and learner.ckpt_path.is_relative_to(tmp_path)
 
 
-def test_the_last_evaluation_is_of_the_final_weights_the_checkpoint_holds(tmp_path):
-    # one update per pass, so the updates trail the env steps: the budget is reached with updates still due
-    learner, world = begin(tmp_path, steps=300, learner={"max_updates_per_poll": 1},
-                           train={"warmup_steps": 60, "pretrain_updates": 0, "eval_interval": 150,
+def finished_run(tmp_path, eval_interval: int, learner: dict) -> tuple[Learner, FakeWorld]:
+    """A 300-step SAC run of two honest actors, evaluated every ``eval_interval`` steps, driven to its end."""
+    learner, world = begin(tmp_path, steps=300, learner=learner,
+                           train={"warmup_steps": 60, "pretrain_updates": 0, "eval_interval": eval_interval,
                                   "eval_episodes": 1}, sac={"batch_size": 16, "utd": 0.25})
     actors = [HonestActor(world, learner, a) for a in ("a", "b")]
     for actor in actors:
         actor.join()
     assert drive(learner, world, actors) < 3000, "the run did not finish"
     learner.finish()
+    return learner, world
+
+
+def test_the_last_evaluation_is_of_the_final_weights_the_checkpoint_holds(tmp_path):
+    # one update per pass, so the updates trail the env steps: the budget is reached with updates still due
+    learner, world = finished_run(tmp_path, eval_interval=150, learner={"max_updates_per_poll": 1})
     at, version = world.out.evals[-1][:2]
     saved = load_checkpoint(learner.ckpt_path)
     assert [e[0] for e in world.out.evals] == [150, 300]  # the end is evaluated once, on the grid point
@@ -178,14 +184,7 @@ def test_the_last_evaluation_is_of_the_final_weights_the_checkpoint_holds(tmp_pa
 
 
 def test_best_pt_is_the_agent_of_the_best_evaluation_and_only_the_newest_step_checkpoints_stay(tmp_path):
-    learner, world = begin(tmp_path, steps=300, learner={"keep_checkpoints": 2, "checkpoint_every": 10},
-                           train={"warmup_steps": 60, "pretrain_updates": 0, "eval_interval": 60,
-                                  "eval_episodes": 1}, sac={"batch_size": 16, "utd": 0.25})
-    actors = [HonestActor(world, learner, a) for a in ("a", "b")]
-    for actor in actors:
-        actor.join()
-    assert drive(learner, world, actors) < 3000, "the run did not finish"
-    learner.finish()
+    learner, world = finished_run(tmp_path, eval_interval=60, learner={"keep_checkpoints": 2, "checkpoint_every": 10})
     at, version, returns, _ = max(world.out.evals, key=lambda e: np.mean(e[2]))  # the first of the best
     folder = learner.ckpt_path.parent
     saved = load_checkpoint(folder / "best.pt")["extra"]
