@@ -34,47 +34,68 @@ def register(app: typer.Typer) -> None:
 
 
 # ---- sweep -------------------------------------------------------------------------------------------------------
+# What a sweep runs: the flags `spf sweep` and `spf sweep plan` share.
+SweepEnvOpt = typer.Option("HalfCheetah-v5", "--env", help=ENV_HELP)
+SweepAlgoOpt = typer.Option("sac", "--algo", help="Comma-separated: sac, ppo.")
+SweepAuxOpt = typer.Option("raw,ofe,spf", "--aux", help="Comma-separated: raw, ofe, spf, sta1, stan, rew1, rewft; "
+                                                      "aux+ablation for a variant of its own, e.g. spf+mse.")
+SweepSeedsOpt = typer.Option("0", "--seeds", help="Seeds: 0-2, or 0,3,5-6.")
+SweepStepsOpt = typer.Option(None, "--steps", min=1, help="Env steps per run (default: the preset's).")
+SweepPresetOpt = typer.Option("small", "--preset", help="paper, cpu or small.")
+SweepActorsOpt = typer.Option(2, "--actors", min=1, help="Actor processes per run.")
+SweepNameOpt = typer.Option(None, "--name", help="The sweep's name: its folder is "
+                            "$XDG_DATA_HOME/spf/sweeps/<name> (default <env>-<algo>).")
+SweepSetOpt = typer.Option([], "--set", help="Override for every run: section.field=value (repeatable).")
+SweepAblationOpt = typer.Option([], "--ablation", help="Ablation for every run (repeatable).")
+SweepGridOpt = typer.Option([], "--grid", help="A hyperparameter grid: section.field=a,b,c makes each value "
+                                               "a variant of its own (repeatable: every combination), "
+                                               "named so in run ids and the report, e.g. sac.utd=0.25,0.5.")
+SweepTensorboardOpt = typer.Option(None, "--tensorboard", help="Also write every run's TensorBoard event files to "
+                                   "DIR/<run-id>/, live (as spf up --tensorboard DIR).")
+SweepCheckpointOpt = typer.Option(None, "--checkpoint-every", min=1, help="Learner checkpoints every this many updates "
+                                  "(default 5000): how much an interrupted run can lose.")
+
+
+def sweep_spec(env: str, algo: str, aux: str, seeds: str, steps: Optional[int], preset: str, actors: int,
+               set_: list[str], ablation: list[str], grid: list[str], tensorboard: Optional[str],
+               checkpoint_every: Optional[int], parallel: int = 1, nice: int = 0):
+    """The SweepSpec of the shared flags; a malformed one exits 2 naming it."""
+    from services.experiments.sweep_plan import SweepSpec, parse_grid, parse_list, parse_seeds
+
+    try:
+        return SweepSpec(env, parse_list(algo, "algo"), parse_list(aux, "aux"), parse_seeds(seeds), steps, preset,
+                         actors, parallel, list(set_), list(ablation), tensorboard, checkpoint_every, nice,
+                         parse_grid(grid))
+    except ValueError as error:
+        raise fail(str(error)) from None
+
+
 @sweep_app.callback(invoke_without_command=True)
-def sweep(ctx: typer.Context,
-          env: str = typer.Option("HalfCheetah-v5", "--env", help=ENV_HELP),
-          algo: str = typer.Option("sac", "--algo", help="Comma-separated: sac, ppo."),
-          aux: str = typer.Option("raw,ofe,spf", "--aux", help="Comma-separated: raw, ofe, spf, sta1, stan, rew1, rewft; "
-                                                         "aux+ablation for a variant of its own, e.g. spf+mse."),
-          seeds: str = typer.Option("0", "--seeds", help="Seeds: 0-2, or 0,3,5-6."),
-          steps: Optional[int] = typer.Option(None, "--steps", min=1, help="Env steps per run (default: the preset's)."),
-          preset: str = typer.Option("small", "--preset", help="paper, cpu or small."),
-          actors: int = typer.Option(2, "--actors", min=1, help="Actor processes per run."),
+def sweep(ctx: typer.Context, env: str = SweepEnvOpt, algo: str = SweepAlgoOpt, aux: str = SweepAuxOpt,
+          seeds: str = SweepSeedsOpt, steps: Optional[int] = SweepStepsOpt, preset: str = SweepPresetOpt,
+          actors: int = SweepActorsOpt,
           parallel: int = typer.Option(1, "--parallel", min=1, help="Runs at once."),
-          name: Optional[str] = typer.Option(None, "--name", help="The sweep's name: its folder is "
-                                             "$XDG_DATA_HOME/spf/sweeps/<name> (default <env>-<algo>)."),
+          name: Optional[str] = SweepNameOpt,
           out: Optional[Path] = typer.Option(None, "--out", "-o", help="Folder of the sweep instead (<out>/<run>/ per run)."),
           nice: int = typer.Option(0, "--nice", min=0, max=19, help="Run every child process at this niceness."),
           allow_code_change: bool = typer.Option(False, "--allow-code-change",
                                                  help="Resume runs begun with other code (the report marks them mixed)."),
           progress_every: float = typer.Option(30.0, "--progress-every", min=0.5,
                                                help="Without a terminal: a progress line per running run this often (s)."),
-          set_: list[str] = typer.Option([], "--set", help="Override for every run: section.field=value (repeatable)."),
-          ablation: list[str] = typer.Option([], "--ablation", help="Ablation for every run (repeatable)."),
-          grid: list[str] = typer.Option([], "--grid", help="A hyperparameter grid: section.field=a,b,c makes each value "
-                                                            "a variant of its own (repeatable: every combination), "
-                                                            "named so in run ids and the report, e.g. sac.utd=0.25,0.5."),
-          tensorboard: Optional[Path] = typer.Option(None, "--tensorboard", help="Also write every run's TensorBoard event files to DIR/<run-id>/, live (as spf up --tensorboard DIR)."),
-          checkpoint_every: Optional[int] = typer.Option(None, "--checkpoint-every", min=1,
-                                                         help="Learner checkpoints every this many updates (default 5000): "
-                                                              "how much an interrupted run can lose.")) -> None:
+          set_: list[str] = SweepSetOpt, ablation: list[str] = SweepAblationOpt, grid: list[str] = SweepGridOpt,
+          tensorboard: Optional[Path] = SweepTensorboardOpt,
+          checkpoint_every: Optional[int] = SweepCheckpointOpt) -> None:
     """Run every (algo, aux, seed) of one task through the distributed system, then write the report."""
     if ctx.invoked_subcommand is not None:
         return
     from rich.console import Console
 
     from services.experiments.sweep import Sweep
-    from services.experiments.sweep_plan import (SweepSpec, default_name, parse_grid, parse_list, parse_seeds, plan,
-                                                 sweep_folder)
+    from services.experiments.sweep_plan import default_name, plan, sweep_folder
 
+    spec = sweep_spec(env, algo, aux, seeds, steps, preset, actors, set_, ablation, grid,
+                      str(tensorboard.resolve()) if tensorboard else None, checkpoint_every, parallel, nice)
     try:
-        spec = SweepSpec(env, parse_list(algo, "algo"), parse_list(aux, "aux"), parse_seeds(seeds), steps, preset,
-                         actors, parallel, list(set_), list(ablation),
-                         str(tensorboard.resolve()) if tensorboard else None, checkpoint_every, nice, parse_grid(grid))
         name = name or (out.name if out else default_name(spec))
         out = out or sweep_folder(name)
     except ValueError as error:
@@ -93,6 +114,36 @@ def sweep(ctx: typer.Context,
     console.print()
     _report(out, None)
     raise typer.Exit(code)
+
+
+@sweep_app.command("plan")
+def sweep_plan(env: str = SweepEnvOpt, algo: str = SweepAlgoOpt, aux: str = SweepAuxOpt, seeds: str = SweepSeedsOpt,
+               steps: Optional[int] = SweepStepsOpt, preset: str = SweepPresetOpt, actors: int = SweepActorsOpt,
+               name: Optional[str] = typer.Option(None, "--name", help="The sweep's name, for the default --runs "
+                                                  "folder (default <env>-<algo>)."), set_: list[str] = SweepSetOpt, ablation: list[str] = SweepAblationOpt,
+               grid: list[str] = SweepGridOpt, tensorboard: Optional[str] = SweepTensorboardOpt,
+               checkpoint_every: Optional[int] = SweepCheckpointOpt,
+               runs: Optional[str] = typer.Option(None, "--runs", show_default="runs/<name>",
+                                                  help="Folder each line's spf up puts its run in (<runs>/<run>/), on "
+                                                       "the machine that runs the line."),
+               out: Optional[Path] = typer.Option(None, "--out", "-o", help="File for the command lines (default: "
+                                                  "standard output).")) -> None:
+    """One `spf up` line per run of the sweep's plan (run id, recipe, seed, folder), for a SLURM job array or any
+    batch system: line i is run i; `spf sweep report` over the runs' folders then reads them all."""
+    from services.experiments.sweep_plan import default_name, plan, up_line, validate
+
+    spec = sweep_spec(env, algo, aux, seeds, steps, preset, actors, set_, ablation, grid, tensorboard, checkpoint_every)
+    try:
+        validate(spec)  # every recipe resolves and the task exists, here, before a job is queued
+        lines = [up_line(spec, run, runs or f"runs/{name or default_name(spec)}") for run in plan(spec)]
+    except ValueError as error:
+        raise fail(str(error)) from None
+    if out is None:
+        typer.echo("\n".join(lines))
+        return
+    out.write_text("\n".join(lines) + "\n")
+    typer.echo(f"wrote {len(lines)} spf up lines to {out}; e.g. sbatch --array=1-{len(lines)} with "
+               f"sed -n \"${{SLURM_ARRAY_TASK_ID}}p\" {out} | bash (docs/experiments.md)", err=True)
 
 
 @sweep_app.command("status")

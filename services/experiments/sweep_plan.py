@@ -199,3 +199,46 @@ def run_state(out: Path, run_id: str) -> str:
     if (folder / "checkpoints" / "latest.pt").exists():
         return "resume"
     return "new"
+
+
+UP_AGENT_FLAGS = ("env", "algo", "aux", "preset", "seed", "steps")  # recipe fields with a flag of spf up's own
+
+
+def up_line(spec: SweepSpec, run: PlannedRun, runs: str) -> str:
+    """The run as one self-contained shell line, ``spf up --run-id ... --out <runs>`` (a line of `spf sweep plan`),
+    for a batch system: its recipe as spf up's flags (``--set`` for every override), the variant's grid fields as
+    ``SPF_AGENT__VARIANT_FIELDS`` before it; the line starts exactly the config the sweep would run."""
+    import shlex
+
+    config = recipe(spec, run)
+    agent = dict(config.pop("agent"))
+    args = ["spf", "up", "--run-id", config.pop("run_id")]
+    args += [a for key in UP_AGENT_FLAGS if key in agent for a in (f"--{key}", str(agent.pop(key)))]
+    args += [a for ablation in agent.pop("ablations", []) for a in ("--ablation", ablation)]
+    args += [a for path, value in leaves(agent.pop("overrides", {})) for a in ("--set", f"{path}={set_value(value)}")]
+    learner = dict(config.pop("learner", {}))
+    if "checkpoint_every" in learner:
+        args += ["--checkpoint-every", str(learner.pop("checkpoint_every"))]
+    config.update({"learner": learner} if learner else {})
+    variant_fields = agent.pop("variant_fields", [])
+    if agent or config:  # a recipe field with no flag here would be lost on the batch system: refuse it
+        raise ValueError(f"run {run.run_id}: no spf up flag for {sorted(agent) + sorted(config)}")
+    args += ["--actors", str(spec.actors), "--out", runs, *(["--tensorboard", spec.tensorboard] if spec.tensorboard else [])]
+    prefix = [f"SPF_AGENT__VARIANT_FIELDS={shlex.quote(json.dumps(variant_fields))}"] if variant_fields else []
+    return " ".join([*prefix, shlex.join(args)])
+
+
+def leaves(tree: dict, where: str = "") -> list[tuple[str, Any]]:
+    """``{"sac": {"utd": 0.5}}`` -> ``[("sac.utd", 0.5)]``: the dotted path of every value of nested overrides."""
+    return [pair for key, value in tree.items()
+            for pair in (leaves(value, f"{where}{key}.") if isinstance(value, dict) else [(f"{where}{key}", value)])]
+
+
+def set_value(value: Any) -> str:
+    """A ``--set`` value that parses back to ``value``: text as itself unless it would read as JSON, else JSON."""
+    if isinstance(value, str):
+        try:
+            json.loads(value)
+        except ValueError:
+            return value
+    return json.dumps(value, separators=(",", ":"))
