@@ -36,6 +36,7 @@ class LocalResult:
     agent: Agent
     evals: list[EvalPoint] = field(default_factory=list)
     episode_returns: list[float] = field(default_factory=list)
+    episodes: list[tuple[int, float, int]] = field(default_factory=list)  # (env steps at its end, return, length)
     seconds: float = 0.0
 
 
@@ -92,10 +93,12 @@ class LocalTrainer:
         store(self.buffer, s)
         if s.episode_return is not None:
             self.result.episode_returns.append(s.episode_return)
-        self.maybe_evaluate()
+            self.result.episodes.append((int(self.agent.env_steps), float(s.episode_return), int(s.episode_length or 0)))
         return s
 
     def maybe_evaluate(self) -> None:
+        """Evaluate the agent after the updates due at this step, so that the last evaluation is of the final
+        agent (what the run's checkpoint holds), as the distributed learner's is."""
         step = int(self.agent.env_steps)
         if step % self.cfg.train.eval_interval != 0 and step != self.cfg.train.total_steps:
             return
@@ -112,6 +115,7 @@ class LocalTrainer:
             if self.cfg.algo == "ppo" and self.schedule.pretrained:
                 self.schedule.collected(Collected(s, int(self.agent.rl_updates)), int(self.agent.rl_updates))
             self.train_due()
+            self.maybe_evaluate()
         self.result.seconds = time.perf_counter() - self._t0
         self.runner.close()
         return self.result

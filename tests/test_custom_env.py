@@ -45,8 +45,8 @@ def test_a_sweep_plans_and_validates_runs_of_a_module_env_id():
 
 
 @pytest.mark.slow
-def test_spf_local_trains_on_a_module_env_id():
-    out = spf("local", "--env", CUSTOM, "--algo", "sac", "--aux", "raw", "--steps", "300", *SMALL)
+def test_spf_local_trains_on_a_module_env_id(tmp_path):
+    out = spf("local", "--env", CUSTOM, "--algo", "sac", "--aux", "raw", "--steps", "300", "--out", str(tmp_path), *SMALL)
     assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
     assert "final eval return" in out.stdout
 

@@ -9,7 +9,6 @@ Heavy imports (torch, zenoh) happen inside the commands, so `spf --help` stays f
 """
 from __future__ import annotations
 
-import json
 from typing import Optional
 
 import typer
@@ -71,28 +70,56 @@ def check_env_or_exit(env_id: str) -> None:
 def local(env: str = EnvOpt, algo: str = AlgoOpt, aux: str = AuxOpt, preset: str = PresetOpt,
           steps: Optional[int] = StepsOpt, seed: int = SeedOpt, device: str = DeviceOpt,
           ablation: list[str] = AblationOpt, set_: list[str] = SetOpt,
-          json_out: Optional[str] = typer.Option(None, "--out", "-o", help="Write the evaluation history to this JSON file.")) -> None:
+          run_id: Optional[str] = typer.Option(None, "--run-id", help="Run id: the run's folder <out>/<run-id>/ "
+                                               "(default: a fresh time-stamped one)."),
+          out: str = typer.Option("runs", "--out", "-o", help="Folder: the final checkpoint and the evaluation "
+                                  "history go to <out>/<run-id>/checkpoints/latest.pt and <out>/<run-id>/evals.json."),
+          tensorboard: Optional[str] = typer.Option(None, "--tensorboard", help="Also write TensorBoard event files "
+                                                    "to DIR/<run-id>/ (the tags of spf up --tensorboard).")) -> None:
     """Train in one process (no transport): the reference the distributed system is measured against."""
+    from pathlib import Path
+
     from rich.console import Console
 
-    from spf_core.loop import run_local
+    from services.experiments import local_run
+    from spf_core.loop import LocalTrainer
 
     cfg = build_run_config(env, algo, aux, preset, steps, seed, device, ablation, set_)
+    if tensorboard:
+        from .up import require_tensorboard_or_exit
+
+        require_tensorboard_or_exit()
+    try:
+        run_id, base = local_run.place_local_run(Path(out), run_id)
+    except ValueError as exc:
+        raise fail(str(exc)) from None
     console = Console()
-    console.print(f"[bold]spf local[/] {cfg.train.env_id} {cfg.algo}-{cfg.aux.kind} preset={cfg.preset} "
+    console.print(f"[bold]spf local[/] run {run_id}: {cfg.train.env_id} {cfg.algo}-{cfg.aux.kind} preset={cfg.preset} "
                   f"steps={cfg.train.total_steps} seed={cfg.train.seed}")
+    trainer = LocalTrainer(cfg)
+    board = local_run.LocalScalars(Path(tensorboard) / run_id, run_id, trainer.result) if tensorboard else None
 
-    def show(info: dict) -> None:
-        losses = " ".join(f"{k}={v:.3g}" for k, v in info.items() if k.endswith("loss"))
-        rate = info["env_steps"] / max(info["elapsed"], 1e-9)
-        console.print(f"step {info['env_steps']:>8}  eval {info['eval_return']:>9.1f}  "
-                      f"updates {info['rl_updates']:>8}  {rate:7.0f} steps/s  {losses}")
+    def progress(info: dict) -> None:  # at each evaluation
+        show_local_progress(console, info)
+        if board is not None:
+            board(info)
 
-    result = run_local(cfg, progress=show)
-    console.print(f"done in {result.seconds:.1f}s; final eval return {result.evals[-1].mean_return:.1f}")
-    if json_out:
-        with open(json_out, "w") as f:
-            json.dump({"config": cfg.model_dump(), "evals": [e.__dict__ for e in result.evals]}, f, indent=1)
+    trainer.progress = progress
+    try:
+        result = trainer.run()
+    finally:
+        if board is not None:
+            board.close()
+    checkpoint = local_run.save_local_run(base, cfg, result)
+    console.print(f"done in {result.seconds:.1f}s; final eval return {result.evals[-1].mean_return:.1f}; "
+                  f"checkpoint: {checkpoint}", soft_wrap=True, markup=False, highlight=False)
+
+
+def show_local_progress(console, info: dict) -> None:
+    losses = " ".join(f"{k}={v:.3g}" for k, v in info.items() if k.endswith("loss"))
+    rate = info["env_steps"] / max(info["elapsed"], 1e-9)
+    console.print(f"step {info['env_steps']:>8}  eval {info['eval_return']:>9.1f}  "
+                  f"updates {info['rl_updates']:>8}  {rate:7.0f} steps/s  {losses}")
 
 
 def service_flags(run_id, connect, listen, mode, env, algo, aux, preset, steps, seed, device, ablation, sets) -> dict:
