@@ -1,6 +1,7 @@
 """The experiment commands of the `spf` CLI: sweep, export, video, and the live TensorBoard writer.
 
     spf sweep --env Hopper-v5 --algo sac --aux raw,ofe,spf --seeds 0-2 --steps 200000 --parallel 2 --out runs/hopper
+    spf sweep plan --env Hopper-v5 --aux raw,ofe,spf --seeds 0-2 --runs runs/hopper -o commands.txt   (a batch system's)
     spf sweep report runs/hopper [more folders] [-o docs/results]
     spf export tensorboard RUN.mcap... -o tb/              spf export csv RUN.mcap... -o csv/
     spf video --checkpoint latest.pt -o hopper.mp4          spf video RUN.mcap --version latest -o hopper.mp4
@@ -21,7 +22,8 @@ from services.exit_codes import ExitCode
 
 from .options import ENV_HELP, fail, require_inputs
 
-sweep_app = typer.Typer(help="Variants x seeds through `spf up`, resumable, with a live table; `report` for the results.")
+sweep_app = typer.Typer(help="Variants x seeds through `spf up`, resumable, with a live table; `plan` for a batch "
+                        "system (one spf up line per run), `report` for the results.")
 export_app = typer.Typer(no_args_is_help=True, help="Recordings to TensorBoard event files or CSV tables.")
 
 

@@ -4,6 +4,7 @@ run's recipe (the config file its `spf up --config` runs) checked before anythin
 A sweep lives in ``<data home>/spf/sweeps/<name>`` (or its --out): ``sweep.json`` (the spec and the code it
 started with) and one folder per run, ``<run>/`` with its recipe, recordings, checkpoints and logs, and
 ``sweep-done.json`` once it finished (a finished run is skipped on resume; one with a checkpoint resumes).
+For a batch system, `spf sweep plan` writes each run as one self-contained `spf up` line (``up_line``).
 """
 from __future__ import annotations
 
