@@ -12,7 +12,8 @@ import pytest
 from typer.testing import CliRunner
 
 from services.cli import app
-from services.experiments.sweep_plan import SweepSpec, parse_grid, plan, recipe
+from services.experiments.sweep_plan import SPEC_FILE, SweepSpec, parse_grid, plan, recipe
+from services.experiments.sweep_report import EvalPoint, RunResult, mark_finished
 from services.settings import load_settings
 from tests.recorded_run import REPO
 
@@ -83,3 +84,17 @@ def test_a_line_run_by_a_shell_makes_a_run_the_report_reads(tmp_path):
     with open(tmp_path / "report" / "runs.csv") as f:
         (row,) = csv.DictReader(f)
     assert (row["run"], row["variant"], row["seed"]) == ("Pendulum-v1-sac-raw-sac-utd-0-5-s0", "SAC-RAW (sac.utd=0.5)", "0")
+
+
+@pytest.mark.quick
+def test_in_a_folder_of_spf_up_runs_a_run_stopped_short_of_its_budget_is_in_progress(tmp_path):
+    def run(name: str, last_eval_at: int) -> RunResult:
+        evals = [EvalPoint(step, 1, -100.0, -100.0, -100.0, 1) for step in range(150, last_eval_at + 1, 150)]
+        return RunResult(name, "Pendulum-v1", "SAC-RAW", 0, [], evals, 1.0, eval_interval=150, total_steps=300)
+
+    results = [run("done", 300), run("preempted", 150), run("no-eval-yet", 0)]
+    mark_finished(tmp_path, results)  # no sweep.json: the lines of `spf sweep plan`, run by a batch system
+    assert [r.finished for r in results] == [True, False, False]
+    (tmp_path / SPEC_FILE).write_text("{}")  # a sweep's folder: its done markers decide
+    mark_finished(tmp_path, results)
+    assert [r.finished for r in results] == [False, False, False]

@@ -12,7 +12,8 @@ kept in the curve CSV but neither scored nor drawn, so that where a run was inte
 Its speed of learning is its mean return along the run (the area under the scheduled evaluations' curve over the
 steps it spans: a sample-efficiency score that a fall at the very end does not decide). A variant's are over its
 seeds', with rliable's confidence intervals and probabilities of improvement over BASELINES when it is installed. In a
-sweep's folder only runs that finished count for the variants; the others are listed as in progress.
+sweep's folder only runs that finished (their done marker) count for the variants, in a folder of `spf up` runs
+only those whose last evaluation is at their step budget; the others are listed as in progress.
 """
 from __future__ import annotations
 
@@ -59,6 +60,7 @@ class RunResult:
     codes: list[str] = field(default_factory=list)  # the code of each attempt (sweep runs); two or more: mixed
     finished: bool = True  # False: a sweep run without its done marker (still running or to be resumed)
     eval_interval: int | None = None  # the run's evaluation grid (None: unknown, every evaluation is scheduled)
+    total_steps: int | None = None  # the run's step budget (None: unknown, a run read back from a report)
 
     @property
     def final(self) -> EvalPoint | None:
@@ -131,7 +133,7 @@ def collect_results(paths: Iterable[Path]) -> list[RunResult]:
         results.append(RunResult(run, cfg.train.env_id, variant_label(first), cfg.train.seed,
                                  [r.path for r in files], merge_evals([evals_of(r) for r in files]),
                                  sum(r.inspection.duration_s for r in files), run_codes(first.path.parent),
-                                 eval_interval=cfg.train.eval_interval))
+                                 eval_interval=cfg.train.eval_interval, total_steps=cfg.train.total_steps))
     return results
 
 
@@ -279,10 +281,14 @@ def write_report(sources: str | Path | Iterable[str | Path], dest: str | Path | 
 
 def mark_finished(folder: Path, results: list[RunResult]) -> None:
     """In a sweep's folder a run without its done marker is still running or to be resumed: its numbers so far
-    stay out of the variant table. A folder of recordings alone has no markers, and every run counts."""
-    if (folder / SPEC_FILE).exists():
-        for r in results:
+    stay out of the variant table. A folder of recordings alone (`spf up` runs, a batch system's lines of `spf sweep
+    plan`) has no markers: there a run has finished once its last evaluation is at its step budget (the learner's
+    last evaluation is at the budget), so a job stopped short of it (a time limit, a preemption) is in progress."""
+    for r in results:
+        if (folder / SPEC_FILE).exists():
             r.finished = (folder / r.run / DONE_MARKER).exists()
+        else:
+            r.finished = r.final is not None and r.total_steps is not None and r.final.env_steps >= r.total_steps
 
 
 def write_csv(path: Path, header: list[str], rows: Iterable[list]) -> Path:
