@@ -64,7 +64,23 @@ def lapse_forever() -> None:
     CreditLedger.expire_leases = expire_leases
 
 
-BUGS = {f.__name__: f for f in (overshoot, cycling, probation, blink_deadlock, lease_before_update, lapse_forever)}
+def no_round_robin() -> None:
+    """a rule of the ledger's docstring taken out: a split's remainder by sort order, not round robin"""
+    CreditLedger.turn = property(lambda self: 0, lambda self, value: None)
+
+
+def pace_counts_every_token() -> None:
+    """a rule taken out: every live id widens the pace window, not only the ids that delivered"""
+    CreditLedger.delivering = lambda self, now=0.0: self.alive
+
+
+def ghosts_hold_the_pace() -> None:
+    """a rule taken out: the unspent first grants of ids that never delivered count against the pace limit"""
+    CreditLedger.room = lambda self, limit: min(limit, self.budget)
+
+
+BUGS = {f.__name__: f for f in (overshoot, cycling, probation, blink_deadlock, lease_before_update, lapse_forever,
+                                no_round_robin, pace_counts_every_token, ghosts_hold_the_pace)}
 
 
 def main() -> None:
