@@ -10,7 +10,7 @@
 | router_restart | every session loses the router: all tokens go, in-flight lost  | a router restart loses what it buffers |
 | clock_jump     | one process's monotonic clock jumps forward                    | a VM suspended and resumed          |
 | slow_update    | one learner update takes seconds                               | a long PPO or compiled first update |
-| attack         | an identity with K stream names: greedy spending, silent tokens, one-shot names, fast or slow cycling of its tokens | what any credential may send |
+| attack         | an identity with K stream names: greedy spending, silent tokens, one-shot names, fast or slow cycling of its tokens, batches beyond its grant or at unreachable seqs | what any credential may send |
 """
 from __future__ import annotations
 
@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 HONEST_FAULTS = ("blink", "starve", "kill_restart", "leave", "learner_restart", "router_restart", "clock_jump",
                  "slow_update")
-ATTACKS = ("greedy", "silent", "one_shot", "fast_cycle", "slow_cycle")
+ATTACKS = ("greedy", "silent", "one_shot", "fast_cycle", "slow_cycle", "forger")
 
 
 @dataclass(frozen=True)

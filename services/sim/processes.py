@@ -190,7 +190,8 @@ class ActorProcess(Process):
 class Attacker(Process):
     """One identity with ``streams`` names, spending each grant at once on plausible batches; its behaviour:
     greedy (only that), silent (tokens that never send), one_shot (a name used for one batch, then dropped),
-    fast_cycle / slow_cycle (its tokens go and come back every 0.8 s / past the lease)."""
+    fast_cycle / slow_cycle (its tokens go and come back every 0.8 s / past the lease), forger (before each batch,
+    one beyond its grant and one at a seq it cannot have reached)."""
 
     def __init__(self, world: "SimWorld", behaviour: str, streams: list[str], obs_dim: int, act_dim: int):
         super().__init__(world, f"attacker-{behaviour}")
@@ -225,23 +226,29 @@ class Attacker(Process):
         state.resync()
         n = state.granted - state.sent_steps
         if n > 0 and not (self.behaviour == "one_shot" and msg.actor in self.used):
+            if self.behaviour == "forger":  # first what the ledger must refuse: beyond the grant, an unreachable seq
+                self.publish(msg.actor, state.last_seq + 1, n + 1, state.sent_steps)
+                self.publish(msg.actor, state.last_seq + n + 2, 1, state.sent_steps)
             self.send(msg.actor, state, min(n, 4096))
 
     def send(self, stream: str, state: CreditState, n: int) -> None:
         seq = state.last_seq + 1
-        obs = self.rng.uniform(-1, 1, (n + 1, self.dims[0])).astype(np.float32)
-        batch = messages.TransitionBatch(messages.Header(self.world.run, stream, seq, 0.0), policy_version=-1,
-                                         first_step=state.sent_steps, obs=obs[:-1],
-                                         act=self.rng.uniform(-1, 1, (n, self.dims[1])).astype(np.float32),
-                                         rew=self.rng.uniform(-1, 0, n).astype(np.float32), next_obs=obs[1:],
-                                         terminated=np.zeros(n, bool), truncated=np.zeros(n, bool),
-                                         episode=np.zeros(n, np.int64))
         state.sent(n, seq)
-        self.publishers[stream].put(codec.encode(batch))
+        self.publish(stream, seq, n, state.sent_steps - n)
         self.world.attacker_sent += n
         if self.behaviour == "one_shot":
             self.used.add(stream)
             self.token_down(stream)
+
+    def publish(self, stream: str, seq: int, n: int, first_step: int) -> None:
+        obs = self.rng.uniform(-1, 1, (n + 1, self.dims[0])).astype(np.float32)
+        batch = messages.TransitionBatch(messages.Header(self.world.run, stream, seq, 0.0), policy_version=-1,
+                                         first_step=first_step, obs=obs[:-1],
+                                         act=self.rng.uniform(-1, 1, (n, self.dims[1])).astype(np.float32),
+                                         rew=self.rng.uniform(-1, 0, n).astype(np.float32), next_obs=obs[1:],
+                                         terminated=np.zeros(n, bool), truncated=np.zeros(n, bool),
+                                         episode=np.zeros(n, np.int64))
+        self.publishers[stream].put(codec.encode(batch))
 
     def step(self) -> None:
         if self.behaviour in ("fast_cycle", "slow_cycle"):
