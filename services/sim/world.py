@@ -196,6 +196,7 @@ class SimWorld:
         self.net.restart_router(fault.duration)
 
     def fault_clock_jump(self, fault: Fault, actor: ActorProcess | None) -> None:
+        """One process's monotonic clock jumps forward (a VM resumed): an odd target's actor, else the learner."""
         process = actor if actor is not None and fault.target % 2 else self.learner
         if process is not None:
             process.clock_offset += fault.duration
