@@ -4,23 +4,26 @@ A message is a msgpack map holding its header (``v``, ``type``, ``run``, ``sende
 and its body fields side by side; numpy arrays travel as ``{"dtype": "<f4", "shape": [n, d], "data":
 <bin>}``. ``docs/wire.md`` is the full specification, written for someone with only zenoh and msgpack.
 
-The registry (``REGISTRY``) says once, per message type, its stream, its fields and how each travels;
-encoding, decoding, the stream -> type table and the recorder's JSON schemas are all derived from it,
-so they cannot disagree. Decoding is strict: anything other than exactly the expected fields with
-exactly the expected types raises :class:`WireError`, whose ``kind`` says why, and a hostile
-declared shape is refused before anything is allocated.
+Each message class declares its body fields once, each annotated with its wire kind
+(``services/protocol/wire_types.py``); the registry (``REGISTRY``) adds, per message type, its stream and whether
+the recorder writes it as JSON. Encoding, decoding, the stream -> type table and the recorder's JSON schemas are
+all derived from the two, so they cannot disagree (docs/wire.md's field tables are checked against them).
+Decoding is strict: anything other than exactly the expected fields with exactly the expected types raises
+:class:`WireError`, whose ``kind`` says why, and a hostile declared shape is refused before anything is allocated.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
+import typing
 from dataclasses import dataclass, field
 from typing import Any, Callable, NamedTuple, TypeVar, Union
 
 import msgpack
 import numpy as np
 
-from . import checks, keys, messages
+from . import checks, keys, messages, wire_types
 from .errors import WireError
 
 MAX_PAYLOAD_BYTES = 256 * 2**20
@@ -103,30 +106,45 @@ def _as_is(value: Any, name: str) -> Any:
     return value
 
 
-def _plain(json_schema: dict[str, Any]) -> _Codec:
-    return _Codec(lambda value: value, _as_is, json_schema)
+def _plain(kind: wire_types.WireKind) -> _Codec:
+    return _Codec(lambda value: value, _as_is, kind.json)
 
 
-def _array(dtype: np.dtype, optional: bool = False) -> _Codec:
+def _array(kind: wire_types.WireKind) -> _Codec:
     def encode(value: np.ndarray | None) -> Any:
         return None if value is None else _encode_array(value)
 
     def decode(value: Any, name: str) -> np.ndarray | None:
-        return None if optional and value is None else _decode_array(value, name, dtype)
+        return None if kind.optional and value is None else _decode_array(value, name, kind.dtype)
 
-    return _Codec(encode, decode, {"type": "object", "description": f"array of {dtype.str}"})
+    return _Codec(encode, decode, kind.json)
 
 
-_INT = _plain({"type": "integer"})
-_FLOAT = _plain({"type": "number"})
-_STR = _plain({"type": "string"})
-_FLOAT_LIST = _plain({"type": "array", "items": {"type": "number"}})
-_INT_LIST = _plain({"type": "array", "items": {"type": "integer"}})
-_SCALAR_MAP = _plain({"type": "object", "additionalProperties": {"type": "number"}})
-_OPS = _plain({"type": "array"})
-_F32_ARRAY, _BOOL_ARRAY, _I64_ARRAY = _array(checks.F32), _array(checks.BOOL), _array(checks.I64)
-_TENSORS = _Codec(lambda tensors: {k: _encode_array(v) for k, v in tensors.items()}, _decode_tensor_map,
-                  {"type": "object"})
+def _tensors(kind: wire_types.WireKind) -> _Codec:
+    return _Codec(lambda tensors: {k: _encode_array(v) for k, v in tensors.items()}, _decode_tensor_map, kind.json)
+
+
+_CODECS: dict[str, _Codec] = {
+    kind.name: (_tensors if kind is wire_types.TENSORS else _array if kind.dtype is not None else _plain)(kind)
+    for kind in wire_types.KINDS}
+
+
+def body_fields(cls: type) -> tuple[tuple[str, wire_types.WireKind], ...]:
+    """A message class's body fields in wire order, each with the wire kind its annotation names
+    (``obs: wire.F32Array``): every dataclass field after ``header``. Raises TypeError for a class
+    whose first field is not ``header`` or whose body field names no wire kind, or more than one."""
+    hints = typing.get_type_hints(cls, include_extras=True)
+    names = [f.name for f in dataclasses.fields(cls)]
+    if names[:1] != ["header"] or hints["header"] is not messages.Header:
+        raise TypeError(f"{cls.__name__}: a wire message's first field must be header: Header")
+    body = []
+    for name in names[1:]:
+        kinds = [meta for meta in getattr(hints[name], "__metadata__", ()) if isinstance(meta, wire_types.WireKind)]
+        if len(kinds) != 1:
+            raise TypeError(f"{cls.__name__}.{name}: annotate it with one wire kind of "
+                            f"services/protocol/wire_types.py (e.g. wire.Int), got {hints[name]!r}")
+        body.append((name, kinds[0]))
+    return tuple(body)
 
 
 def _eval_mean(msg: messages.Eval) -> float:
@@ -141,36 +159,27 @@ class MessageSpec:
 
     cls: type
     stream: str
-    fields: tuple[tuple[str, _Codec], ...]
     as_json: bool = False
     json_extras: tuple[tuple[str, dict[str, Any], Callable[[Any], Any]], ...] = ()
+    fields: tuple[tuple[str, _Codec], ...] = field(init=False)  # from the class: body_fields(cls)
     wire_keys: frozenset[str] = field(init=False)  # the exact keys of the msgpack map
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "fields", tuple((name, _CODECS[kind.name]) for name, kind in body_fields(self.cls)))
         object.__setattr__(self, "wire_keys", frozenset(_HEADER_KEYS) | {name for name, _ in self.fields})
 
 
 REGISTRY: tuple[MessageSpec, ...] = (
-    MessageSpec(messages.TransitionBatch, "transitions", (
-        ("policy_version", _INT), ("first_step", _INT), ("obs", _F32_ARRAY), ("act", _F32_ARRAY),
-        ("rew", _F32_ARRAY), ("next_obs", _F32_ARRAY), ("terminated", _BOOL_ARRAY),
-        ("truncated", _BOOL_ARRAY), ("episode", _I64_ARRAY), ("logp", _array(checks.F32, optional=True)))),
-    MessageSpec(messages.Weights, "weights", (
-        ("version", _INT), ("updates", _INT), ("env_steps", _INT), ("obs_dim", _INT),
-        ("act_dim", _INT), ("algo", _STR), ("aux", _STR), ("tensors", _TENSORS))),
-    MessageSpec(messages.Credits, "credits", (
-        ("actor", _STR), ("granted", _INT), ("received_seq", _INT), ("received_steps", _INT),
-        ("min_version", _INT))),
-    MessageSpec(messages.Episode, "episodes", (
-        ("ret", _FLOAT), ("length", _INT), ("policy_version", _INT), ("env_steps", _INT)), as_json=True),
-    MessageSpec(messages.Metrics, "metrics", (("values", _SCALAR_MAP),), as_json=True),
-    MessageSpec(messages.Eval, "eval", (
-        ("env_steps", _INT), ("policy_version", _INT), ("returns", _FLOAT_LIST), ("lengths", _INT_LIST)),
-        as_json=True, json_extras=(("mean_return", {"type": "number", "description": "mean of returns (0 if none), "
-                                                    "for plotting"}, _eval_mean),)),
-    MessageSpec(messages.Control, "control", (("command", _STR), ("reason", _STR))),
-    MessageSpec(messages.Trace, "trace", (("ops", _OPS),)),
-    MessageSpec(messages.RunConfigMessage, "config", (("config", _plain({"type": "object"})),)),
+    MessageSpec(messages.TransitionBatch, "transitions"),
+    MessageSpec(messages.Weights, "weights"),
+    MessageSpec(messages.Credits, "credits"),
+    MessageSpec(messages.Episode, "episodes", as_json=True),
+    MessageSpec(messages.Metrics, "metrics", as_json=True),
+    MessageSpec(messages.Eval, "eval", as_json=True, json_extras=(
+        ("mean_return", {"type": "number", "description": "mean of returns (0 if none), for plotting"}, _eval_mean),)),
+    MessageSpec(messages.Control, "control"),
+    MessageSpec(messages.Trace, "trace"),
+    MessageSpec(messages.RunConfigMessage, "config"),
 )
 
 SPECS: dict[type, MessageSpec] = {spec.cls: spec for spec in REGISTRY}

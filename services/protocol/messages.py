@@ -3,7 +3,8 @@
 Construction runs every check a receiver runs (the decoder builds messages through the same
 constructors), so a message that exists is one a receiver accepts: arrays coerced to their wire
 dtypes, C-contiguous and finite, shapes consistent, ids and texts within their limits. A message is
-a ``Header`` (who sent it, when, in which order) and its body fields; ``codec`` turns it into bytes.
+a ``Header`` (who sent it, when, in which order) and its body fields, each annotated with its wire kind
+(``wire.Int``, ``wire.F32Array``, ...: ``wire_types``), in wire order; ``codec`` turns it into bytes from these.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from . import checks, keys
+from . import wire_types as wire
 from .errors import WireError
 
 SCHEMA_VERSION = 1
@@ -74,16 +76,16 @@ class TransitionBatch:
 
     TYPE: ClassVar[str] = "transition_batch"
     header: Header
-    policy_version: int
-    first_step: int
-    obs: np.ndarray
-    act: np.ndarray
-    rew: np.ndarray
-    next_obs: np.ndarray
-    terminated: np.ndarray
-    truncated: np.ndarray
-    episode: np.ndarray
-    logp: np.ndarray | None = None
+    policy_version: wire.Int
+    first_step: wire.Int
+    obs: wire.F32Array
+    act: wire.F32Array
+    rew: wire.F32Array
+    next_obs: wire.F32Array
+    terminated: wire.BoolArray
+    truncated: wire.BoolArray
+    episode: wire.I64Array
+    logp: wire.OptionalF32Array = None
 
     def __post_init__(self) -> None:
         _set(self, "policy_version", checks.require_int(self.policy_version, "policy_version", minimum=-1))
@@ -128,14 +130,14 @@ class Weights:
 
     TYPE: ClassVar[str] = "weights"
     header: Header
-    version: int
-    updates: int
-    env_steps: int
-    obs_dim: int
-    act_dim: int
-    algo: str
-    aux: str
-    tensors: dict[str, np.ndarray] = field(default_factory=dict)
+    version: wire.Int
+    updates: wire.Int
+    env_steps: wire.Int
+    obs_dim: wire.Int
+    act_dim: wire.Int
+    algo: wire.Str
+    aux: wire.Str
+    tensors: wire.Tensors = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         for name in ("version", "updates", "env_steps"):
@@ -169,11 +171,11 @@ class Credits:
 
     TYPE: ClassVar[str] = "credits"
     header: Header
-    actor: str
-    granted: int
-    received_seq: int
-    received_steps: int = 0
-    min_version: int = -1
+    actor: wire.Str
+    granted: wire.Int
+    received_seq: wire.Int
+    received_steps: wire.Int = 0
+    min_version: wire.Int = -1
 
     def __post_init__(self) -> None:
         checks.require_id(self.actor, "actor")
@@ -191,10 +193,10 @@ class Episode:
 
     TYPE: ClassVar[str] = "episode"
     header: Header
-    ret: float
-    length: int
-    policy_version: int
-    env_steps: int
+    ret: wire.Float
+    length: wire.Int
+    policy_version: wire.Int
+    env_steps: wire.Int
 
     def __post_init__(self) -> None:
         _set(self, "ret", checks.require_finite_float(self.ret, "ret"))
@@ -209,7 +211,7 @@ class Metrics:
 
     TYPE: ClassVar[str] = "metrics"
     header: Header
-    values: dict[str, float]
+    values: wire.ScalarMap
 
     def __post_init__(self) -> None:
         if not isinstance(self.values, dict):
@@ -234,10 +236,10 @@ class Eval:
 
     TYPE: ClassVar[str] = "eval"
     header: Header
-    env_steps: int
-    policy_version: int
-    returns: list[float]
-    lengths: list[int]
+    env_steps: wire.Int
+    policy_version: wire.Int
+    returns: wire.FloatList
+    lengths: wire.IntList
 
     def __post_init__(self) -> None:
         _set(self, "env_steps", checks.require_int(self.env_steps, "env_steps", minimum=0))
@@ -256,8 +258,8 @@ class Control:
 
     TYPE: ClassVar[str] = "control"
     header: Header
-    command: str
-    reason: str = ""
+    command: wire.Str
+    reason: wire.Str = ""
 
     def __post_init__(self) -> None:
         if self.command not in CONTROL_COMMANDS:
@@ -277,7 +279,7 @@ class RunConfigMessage:
 
     TYPE: ClassVar[str] = "run_config"
     header: Header
-    config: dict
+    config: wire.JsonMap
 
     def __post_init__(self) -> None:
         if type(self.config) is not dict or not isinstance(self.config.get("resolved"), dict):
@@ -321,7 +323,7 @@ class Trace:
 
     TYPE: ClassVar[str] = "trace"
     header: Header
-    ops: list
+    ops: wire.Ops
 
     def __post_init__(self) -> None:
         if type(self.ops) is not list:
