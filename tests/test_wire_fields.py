@@ -7,17 +7,20 @@ recordings made before must decode, and a re-encoding must reproduce them byte f
 
 from __future__ import annotations
 
+import itertools
+import re
 from pathlib import Path
 
 import msgpack
 import numpy as np
 import pytest
 
-from services.protocol import codec, messages
+from services.protocol import codec, messages, wire_types
 
 pytestmark = pytest.mark.quick
 
 GOLDEN = Path(__file__).resolve().parent / "data" / "wire_golden.msgpack"
+WIRE_MD = Path(__file__).resolve().parents[1] / "docs" / "wire.md"
 
 
 def golden_messages() -> list:
@@ -61,6 +64,60 @@ def test_payloads_encoded_before_decode_and_reencode_byte_for_byte():
     for msg, payload in zip(golden_messages(), golden_payloads(), strict=True):
         decoded = codec.decode(payload, type(msg), run="run-1")
         assert codec.encode(decoded) == payload
+
+
+def markdown_table_rows(text: str) -> list[list[str]]:
+    """The rows of the first markdown table in ``text`` (header and separator left out), as cells with
+    escaped pipes (``\\|``) restored."""
+    table = list(itertools.takewhile(lambda line: line.startswith("|"), text[text.index("\n|") + 1:].splitlines()))
+    return [[cell.strip().replace("\\|", "|") for cell in re.split(r"(?<!\\)\|", row)[1:-1]] for row in table[2:]]
+
+
+def documented_fields(rows: list[list[str]]) -> list[tuple[str, str]]:
+    """(field, type) per field a table documents, in order: a row may name several fields (`obs_dim`,
+    `act_dim`); the type is written without its range (``>= 0``) or shape (``[n, D]``)."""
+    out = []
+    for names, type_text, *_ in rows:
+        bare_type = re.sub(r" \[[^\]]*\]| >= -?\d+", "", type_text)
+        out.extend((name, bare_type) for name in re.findall(r"`([^`]+)`", names))
+    return out
+
+
+def documented_messages() -> dict[str, tuple[str, list[tuple[str, str]]]]:
+    """docs/wire.md's ``### Name (`tag`), on `stream...``` sections: tag -> (stream, its table's fields)."""
+    text = WIRE_MD.read_text()
+    sections = re.split(r"^### ", text[text.index("\n## Messages\n"):].split("\n## ", 2)[1], flags=re.M)[1:]
+    out = {}
+    for section in sections:
+        tag, stream = re.match(r"\w+ \(`(\w+)`\), on `([\w]+)", section).groups()
+        out[tag] = (stream, documented_fields(markdown_table_rows(section)))
+    return out
+
+
+def test_wire_md_header_table_names_the_header_fields_in_order():
+    layout = WIRE_MD.read_text().split("\n## Message layout\n")[1]
+    assert [name for name, _ in documented_fields(markdown_table_rows(layout))] == list(codec._HEADER_KEYS)
+
+
+def test_wire_md_documents_every_message_with_the_fields_the_codec_encodes_in_order():
+    documented = documented_messages()
+    assert sorted(documented) == sorted(spec.cls.TYPE for spec in codec.REGISTRY)
+    for spec in codec.REGISTRY:
+        stream, fields = documented[spec.cls.TYPE]
+        assert stream == spec.stream, f"docs/wire.md puts {spec.cls.TYPE} on {stream}, the registry on {spec.stream}"
+        declared = [(name, kind.doc) for name, kind in codec.body_fields(spec.cls)]
+        assert fields == declared, f"docs/wire.md's {spec.cls.TYPE} table disagrees with {spec.cls.__name__}"
+
+
+def test_wire_md_types_are_those_of_the_recorders_json_schemas():
+    kind_of_doc = {kind.doc: kind for kind in wire_types.KINDS}
+    documented = documented_messages()
+    for cls, schema in codec.JSON_SCHEMAS.items():
+        extras = [name for name, _, _ in codec.SPECS[cls].json_extras]
+        properties = {name: kind_of_doc[doc].json for name, doc in documented[cls.TYPE][1]}
+        assert [name for name in schema["properties"] if name not in codec._HEADER_JSON and name not in extras] \
+            == list(properties)
+        assert all(schema["properties"][name] == json for name, json in properties.items()), cls.__name__
 
 
 if __name__ == "__main__":  # writes the golden file: only ever from the codec the recordings were made with
