@@ -105,7 +105,7 @@ def test_wire_md_documents_every_message_with_the_fields_the_codec_encodes_in_or
     for spec in codec.REGISTRY:
         stream, fields = documented[spec.cls.TYPE]
         assert stream == spec.stream, f"docs/wire.md puts {spec.cls.TYPE} on {stream}, the registry on {spec.stream}"
-        declared = [(name, kind.doc) for name, kind in codec.body_fields(spec.cls)]
+        declared = [(name, kind.doc) for name, kind in wire_types.body_fields(spec.cls)]
         assert fields == declared, f"docs/wire.md's {spec.cls.TYPE} table disagrees with {spec.cls.__name__}"
 
 

@@ -14,7 +14,6 @@ Decoding is strict: anything other than exactly the expected fields with exactly
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import typing
 from dataclasses import dataclass, field
@@ -129,24 +128,6 @@ _CODECS: dict[str, _Codec] = {
     for kind in wire_types.KINDS}
 
 
-def body_fields(cls: type) -> tuple[tuple[str, wire_types.WireKind], ...]:
-    """A message class's body fields in wire order, each with the wire kind its annotation names
-    (``obs: wire.F32Array``): every dataclass field after ``header``. Raises TypeError for a class
-    whose first field is not ``header`` or whose body field names no wire kind, or more than one."""
-    hints = typing.get_type_hints(cls, include_extras=True)
-    names = [f.name for f in dataclasses.fields(cls)]
-    if names[:1] != ["header"] or hints["header"] is not messages.Header:
-        raise TypeError(f"{cls.__name__}: a wire message's first field must be header: Header")
-    body = []
-    for name in names[1:]:
-        kinds = [meta for meta in getattr(hints[name], "__metadata__", ()) if isinstance(meta, wire_types.WireKind)]
-        if len(kinds) != 1:
-            raise TypeError(f"{cls.__name__}.{name}: annotate it with one wire kind of "
-                            f"services/protocol/wire_types.py (e.g. wire.Int), got {hints[name]!r}")
-        body.append((name, kinds[0]))
-    return tuple(body)
-
-
 def _eval_mean(msg: messages.Eval) -> float:
     return sum(msg.returns) / len(msg.returns) if msg.returns else 0.0
 
@@ -161,11 +142,14 @@ class MessageSpec:
     stream: str
     as_json: bool = False
     json_extras: tuple[tuple[str, dict[str, Any], Callable[[Any], Any]], ...] = ()
-    fields: tuple[tuple[str, _Codec], ...] = field(init=False)  # from the class: body_fields(cls)
+    fields: tuple[tuple[str, _Codec], ...] = field(init=False)  # from the class: wire_types.body_fields
     wire_keys: frozenset[str] = field(init=False)  # the exact keys of the msgpack map
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "fields", tuple((name, _CODECS[kind.name]) for name, kind in body_fields(self.cls)))
+        if typing.get_type_hints(self.cls)["header"] is not messages.Header:
+            raise TypeError(f"{self.cls.__name__}: a wire message's first field must be header: Header")
+        body = wire_types.body_fields(self.cls)
+        object.__setattr__(self, "fields", tuple((name, _CODECS[kind.name]) for name, kind in body))
         object.__setattr__(self, "wire_keys", frozenset(_HEADER_KEYS) | {name for name, _ in self.fields})
 
 

@@ -90,17 +90,14 @@ class TransitionBatch:
     def __post_init__(self) -> None:
         _set(self, "policy_version", checks.require_int(self.policy_version, "policy_version", minimum=-1))
         _set(self, "first_step", checks.require_int(self.first_step, "first_step", minimum=0))
-        for name, dtype in self._array_dtypes():
+        arrays = [(name, kind.dtype) for name, kind in wire.body_fields(TransitionBatch)
+                  if kind.dtype is not None and getattr(self, name) is not None]  # in their annotated dtypes
+        for name, dtype in arrays:
             _set(self, name, checks.as_array(getattr(self, name), dtype, name))
         self._check_shapes()
-        for name in ("obs", "act", "rew", "next_obs", "logp"):
-            if getattr(self, name) is not None:
+        for name, dtype in arrays:
+            if dtype == checks.F32:
                 checks.require_finite_array(getattr(self, name), name)
-
-    def _array_dtypes(self) -> list[tuple[str, np.dtype]]:
-        dtypes = [("obs", checks.F32), ("act", checks.F32), ("rew", checks.F32), ("next_obs", checks.F32),
-                  ("terminated", checks.BOOL), ("truncated", checks.BOOL), ("episode", checks.I64)]
-        return dtypes + ([("logp", checks.F32)] if self.logp is not None else [])
 
     def _check_shapes(self) -> None:
         checks.require_shape(self.obs, "obs", (None, None))

@@ -8,6 +8,9 @@ write its type (ranges such as ``>= 0`` and shapes such as ``[n, D]`` aside).
 
 from __future__ import annotations
 
+import dataclasses
+import functools
+import typing
 from typing import Annotated, Any, NamedTuple
 
 import numpy as np
@@ -21,8 +24,8 @@ class WireKind(NamedTuple):
     name: str
     json: dict[str, Any]
     doc: str
-    dtype: np.dtype | None = None
-    optional: bool = False
+    dtype: np.dtype | None = None  # an array kind's dtype; None for every other kind
+    optional: bool = False  # an array kind that may be nil
 
 
 def _array(name: str, dtype: np.dtype, optional: bool = False) -> WireKind:
@@ -39,7 +42,7 @@ SCALAR_MAP = WireKind("scalar_map", {"type": "object", "additionalProperties": {
                       "map str -> int or float")
 OPS = WireKind("ops", {"type": "array"}, "list of ops")
 JSON_MAP = WireKind("json_map", {"type": "object"}, "map")
-TENSORS = WireKind("tensors", {"type": "object"}, f"map str -> array `{checks.F32.str}`", checks.F32)
+TENSORS = WireKind("tensors", {"type": "object"}, f"map str -> array `{checks.F32.str}`")
 F32_ARRAY = _array("f32_array", checks.F32)
 OPTIONAL_F32_ARRAY = _array("optional_f32_array", checks.F32, optional=True)
 BOOL_ARRAY = _array("bool_array", checks.BOOL)
@@ -60,3 +63,22 @@ F32Array = Annotated[np.ndarray, F32_ARRAY]
 OptionalF32Array = Annotated[np.ndarray | None, OPTIONAL_F32_ARRAY]
 BoolArray = Annotated[np.ndarray, BOOL_ARRAY]
 I64Array = Annotated[np.ndarray, I64_ARRAY]
+
+
+@functools.cache
+def body_fields(cls: type) -> tuple[tuple[str, WireKind], ...]:
+    """A message class's body fields in wire order, each with the wire kind its annotation names
+    (``obs: wire.F32Array``): every dataclass field after ``header``. Raises TypeError for a class
+    whose first field is not ``header`` or whose body field names no wire kind, or more than one."""
+    hints = typing.get_type_hints(cls, include_extras=True)
+    names = [f.name for f in dataclasses.fields(cls)]
+    if names[:1] != ["header"]:
+        raise TypeError(f"{cls.__name__}: a wire message's first field must be header")
+    body = []
+    for name in names[1:]:
+        kinds = [meta for meta in getattr(hints[name], "__metadata__", ()) if isinstance(meta, WireKind)]
+        if len(kinds) != 1:
+            raise TypeError(f"{cls.__name__}.{name}: annotate it with one wire kind of "
+                            f"services/protocol/wire_types.py (e.g. wire.Int), got {hints[name]!r}")
+        body.append((name, kinds[0]))
+    return tuple(body)
