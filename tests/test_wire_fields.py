@@ -96,7 +96,15 @@ def documented_messages() -> dict[str, tuple[str, list[tuple[str, str]]]]:
 
 def test_wire_md_header_table_names_the_header_fields_in_order():
     layout = WIRE_MD.read_text().split("\n## Message layout\n")[1]
-    assert [name for name, _ in documented_fields(markdown_table_rows(layout))] == list(codec._HEADER_KEYS)
+    assert [name for name, _ in documented_fields(markdown_table_rows(layout))] == list(codec.HEADER_KEYS)
+
+
+def test_wire_md_key_table_names_the_message_type_of_every_stream():
+    rows = markdown_table_rows(WIRE_MD.read_text().split("\n## Key space\n")[1])
+    documented = {re.match(r"`spf/<run>/(\w+)", key).group(1): re.findall(r"\(`(\w+)`\)", message)
+                  for key, _, message in rows}
+    assert {stream: tags for stream, tags in documented.items() if tags} \
+        == {stream: [cls.TYPE] for stream, cls in codec.STREAM_TYPES.items()}
 
 
 def test_wire_md_documents_every_message_with_the_fields_the_codec_encodes_in_order():
@@ -115,7 +123,7 @@ def test_wire_md_types_are_those_of_the_recorders_json_schemas():
     for cls, schema in codec.JSON_SCHEMAS.items():
         extras = [name for name, _, _ in codec.SPECS[cls].json_extras]
         properties = {name: kind_of_doc[doc].json for name, doc in documented[cls.TYPE][1]}
-        assert [name for name in schema["properties"] if name not in codec._HEADER_JSON and name not in extras] \
+        assert [name for name in schema["properties"] if name not in codec.HEADER_JSON and name not in extras] \
             == list(properties)
         assert all(schema["properties"][name] == json for name, json in properties.items()), cls.__name__
 

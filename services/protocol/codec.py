@@ -29,7 +29,7 @@ MAX_PAYLOAD_BYTES = 256 * 2**20
 MAX_ARRAY_NDIM = 8
 
 _ARRAY_KEYS = frozenset({"dtype", "shape", "data"})
-_HEADER_KEYS = ("v", "type", "run", "sender", "seq", "t")
+HEADER_KEYS = ("v", "type", "run", "sender", "seq", "t")
 
 
 class _Codec(NamedTuple):
@@ -150,7 +150,7 @@ class MessageSpec:
             raise TypeError(f"{self.cls.__name__}: a wire message's first field must be header: Header")
         body = wire_types.body_fields(self.cls)
         object.__setattr__(self, "fields", tuple((name, _CODECS[kind.name]) for name, kind in body))
-        object.__setattr__(self, "wire_keys", frozenset(_HEADER_KEYS) | {name for name, _ in self.fields})
+        object.__setattr__(self, "wire_keys", frozenset(HEADER_KEYS) | {name for name, _ in self.fields})
 
 
 REGISTRY: tuple[MessageSpec, ...] = (
@@ -181,7 +181,7 @@ def message_type_for_key(key: str) -> type | None:
     return STREAM_TYPES.get(stream)
 
 
-_HEADER_JSON = {
+HEADER_JSON = {
     "run": {"type": "string"},
     "sender": {"type": "string"},
     "seq": {"type": "integer"},
@@ -193,7 +193,7 @@ def _json_schema(spec: MessageSpec) -> dict[str, Any]:
     properties = {name: codec.json for name, codec in spec.fields}
     properties.update({name: schema for name, schema, _ in spec.json_extras})
     return {"$schema": "http://json-schema.org/draft-07/schema#", "title": f"spf.{spec.cls.__name__}",
-            "type": "object", "properties": {**_HEADER_JSON, **properties}}
+            "type": "object", "properties": {**HEADER_JSON, **properties}}
 
 
 JSON_SCHEMAS: dict[type, dict[str, Any]] = {spec.cls: _json_schema(spec) for spec in REGISTRY if spec.as_json}
