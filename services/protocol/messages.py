@@ -91,7 +91,7 @@ class TransitionBatch:
         _set(self, "policy_version", checks.require_int(self.policy_version, "policy_version", minimum=-1))
         _set(self, "first_step", checks.require_int(self.first_step, "first_step", minimum=0))
         arrays = [(name, kind.dtype) for name, kind in wire.body_fields(TransitionBatch)
-                  if kind.dtype is not None and getattr(self, name) is not None]  # in their annotated dtypes
+                  if kind.dtype is not None and not (kind.optional and getattr(self, name) is None)]
         for name, dtype in arrays:
             _set(self, name, checks.as_array(getattr(self, name), dtype, name))
         self._check_shapes()
