@@ -91,7 +91,8 @@ def test_only_the_zenoh_transport_and_its_last_direct_users_import_zenoh():
     from pathlib import Path
 
     root = Path(__file__).resolve().parents[1]
-    importers = {p.relative_to(root).as_posix() for folder in ("services", "spf_core") for p in (root / folder).rglob("*.py")
+    sources = [p for folder in ("services", "spf_core") for p in (root / folder).rglob("*.py")]
+    importers = {p.relative_to(root).as_posix() for p in sources
                  if any(line.strip().startswith(("import zenoh", "from zenoh")) for line in p.read_text().splitlines())}
     # offline/replay.py still takes a session (not yet on the port: docs/testing.md).
     assert importers == {"services/protocol/bus.py", "services/offline/replay.py"}

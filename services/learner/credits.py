@@ -23,8 +23,8 @@ the `messages.Credits` it returns. The rules:
   waiting for good) or its token goes and comes back. A
   liveliness token that never delivers (a ghost) so costs at most one `first_grant`, for at most
   `lease_s`; and while the step `budget` has room, the unspent first grants of ids that have not
-  delivered yet do not count against the pace limit, so ghosts do not slow the actors that deliver; once every step of the budget is granted and an actor that delivers
-  waits for credit, the first grants of ids that never delivered lapse after `PROBATION_S` instead of
+  delivered yet do not count against the pace limit, so ghosts do not slow the actors that deliver; once every
+  step of the budget is granted and an actor that delivers waits for credit, the first grants of ids that never delivered lapse after `PROBATION_S` instead of
   `lease_s` (they were all that held the run's last steps back; a late batch within one is still taken
   while the budget has room);
 - free steps are split evenly; the remainder of a split goes round robin (the next split starts after
@@ -36,8 +36,9 @@ the `messages.Credits` it returns. The rules:
   came back (a starved actor) is so never left holding a grant the learner no longer honours; back, an id that
   delivered before takes its share of the pace limit, never a first grant out of the budget (a token cycled every
   0.8 s took one per cycle); an id without a token (gone, or never declared) and unheard of for ``lease_s`` is
-  retired from the books, and only ids with a token or a batch accepted within the lease get credit messages (only its received steps, next seq and counts are
-  kept, for a comeback), so the work of every loop and the credit messages scale with the live ids;
+  retired from the books (only its received steps, next seq and counts are kept, for a comeback), and only ids
+  with a token or a batch accepted within the lease get credit messages, so the work of every loop and the credit
+  messages scale with the live ids;
 - only ids that delivered count for the pace window: new tokens widen nothing until they deliver;
 - a restarted actor with the same id continues the seqs and step count the ledger holds for it
   (its grants carry `received_seq` and `received_steps`).

@@ -1,16 +1,19 @@
 """The faults a simulated run can meet, each drawn by the seed, and the Zenoh behaviour it stays within.
 
-| fault          | what happens                                                   | within Zenoh's promise because     |
-|----------------|----------------------------------------------------------------|------------------------------------|
-| blink          | an actor's session is dropped and reconnects after a while     | a router drops a session whose link stalls; the client reconnects and redeclares |
-| starve         | an actor's process runs nothing for seconds (past the lease)   | a descheduled process; past Zenoh's lease its session is dropped |
-| kill_restart   | an actor dies (state lost), the same id starts again later     | a crashed process's tokens go with its session |
-| leave          | an actor stops for good (SIGTERM: it finishes and leaves)      | undeclared tokens go |
-| learner_restart| the learner dies and resumes from its last checkpoint          | as kill_restart |
-| router_restart | every session loses the router: all tokens go, in-flight lost  | a router restart loses what it buffers |
-| clock_jump     | one process's monotonic clock jumps forward                    | a VM suspended and resumed          |
-| slow_update    | one learner update takes seconds                               | a long PPO or compiled first update |
-| attack         | an identity with K stream names: greedy spending, silent tokens, one-shot names, fast or slow cycling of its tokens, batches beyond its grant or at unreachable seqs | what any credential may send |
+- blink: an actor's session is dropped and reconnects after a while (a router drops a session whose link stalls;
+  the client reconnects and redeclares);
+- starve: an actor's process runs nothing for seconds, within or past the lease (a descheduled process; past
+  Zenoh's lease the router drops its session);
+- kill_restart: an actor dies (state lost) and the same id starts again later (a crashed process's tokens go with
+  its session);
+- leave: an actor stops for good, cleanly (SIGTERM: it finishes, then its tokens are undeclared);
+- learner_restart: the learner dies and resumes from its last checkpoint (as kill_restart);
+- router_restart: every session loses the router: all tokens go, what is in flight is lost (a router restart
+  loses what it buffers);
+- clock_jump: one process's monotonic clock jumps forward (a VM suspended and resumed);
+- slow_update: one learner update takes seconds (a long PPO update, a first compiled one);
+- attack: an identity with K stream names: greedy spending, silent tokens, one-shot names, fast or slow cycling of
+  its tokens, batches beyond its grant or at unreachable seqs (what any credential may send).
 """
 from __future__ import annotations
 
