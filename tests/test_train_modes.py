@@ -9,8 +9,8 @@ import pytest
 import torch
 
 from spf_core.agent import make_agent
-from spf_core.buffers import ReplayBuffer
 from spf_core.config import make_config
+from tests.test_fidelity import random_buffer
 
 pytestmark = pytest.mark.quick
 
@@ -19,15 +19,6 @@ OBS_DIM, ACT_DIM = 11, 3
 
 def spf_agent():
     return make_agent(make_config("Hopper-v5", "sac", "spf", "small"), OBS_DIM, ACT_DIM, device="cpu")
-
-
-def random_buffer(n: int = 256, seed: int = 0) -> ReplayBuffer:
-    rng = np.random.default_rng(seed)
-    buf = ReplayBuffer(n, OBS_DIM, ACT_DIM)
-    buf.add(rng.normal(3.0, 2.0, (n, OBS_DIM)).astype(np.float32), rng.uniform(-1, 1, (n, ACT_DIM)).astype(np.float32),
-            rng.normal(size=n).astype(np.float32), rng.normal(3.0, 2.0, (n, OBS_DIM)).astype(np.float32),
-            np.zeros(n, bool), np.zeros(n, bool), np.zeros(n, np.int64))
-    return buf
 
 
 def batchnorm_statistics(module: torch.nn.Module) -> dict[str, torch.Tensor]:
@@ -39,7 +30,7 @@ def moved(before: dict[str, torch.Tensor], module: torch.nn.Module) -> list[str]
 
 
 def test_eval_mode_predict_and_loss_after_acting_leave_batchnorm_statistics_alone():
-    agent, buffer = spf_agent(), random_buffer()
+    agent, buffer = spf_agent(), random_buffer(256, OBS_DIM, ACT_DIM)
     agent.aux_step(buffer)  # a train-mode update first: the statistics have moved once, as in a run
     agent.aux.eval()
     agent.act(np.zeros(OBS_DIM, np.float32))
@@ -50,7 +41,7 @@ def test_eval_mode_predict_and_loss_after_acting_leave_batchnorm_statistics_alon
         agent.aux.predict(batch.obs, batch.act)
         assert moved(before, agent.aux) == []
         for seed in range(3):  # held-out batches: the TD target calls next_action, which acts
-            agent.aux.loss(agent.normalize(random_buffer(64, seed + 1).gather(np.arange(64))), agent.next_action)
+            agent.aux.loss(agent.normalize(random_buffer(64, OBS_DIM, ACT_DIM, seed=seed + 1).gather(np.arange(64))), agent.next_action)
     assert moved(before, agent.aux) == []
     assert not any(m.training for m in agent.aux.modules())
 

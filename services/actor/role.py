@@ -328,15 +328,23 @@ def leave(actor: Actor) -> tuple[int, int]:
     every batch sent, before its tokens go (a batch arriving after its token went is voided). A lane whose
     learner went has nobody to wait for; nor has a run's own stop (the learner is done, and what it did not
     count is past the budget). Returns (steps the learner counts, steps it does not: `EnvLane.undelivered`)."""
+    send_last_batches(actor)
+    with actor.changed:
+        actor.changed.wait_for(lambda: leave_answered(actor), timeout=actor.cfg.actor.leave_timeout_s)
+        return (sum(lane.credits.delivered_steps for lane in actor.lanes),
+                sum(lane.undelivered for lane in actor.lanes))
+
+
+def send_last_batches(actor: Actor) -> None:
+    """Each lane's rows stepped within a grant it still holds go out as one last, short batch."""
     for lane in actor.lanes:
         if lane.started and lane.credits.has_grant and not lane.credits.resync_pending:
             actor.flush(lane)
-    with actor.changed:
-        actor.changed.wait_for(lambda: actor.run_stopped or all(
-            lane.credits.answered or not lane.credits.has_grant for lane in actor.lanes),
-            timeout=actor.cfg.actor.leave_timeout_s)
-        return (sum(lane.credits.delivered_steps for lane in actor.lanes),
-                sum(lane.undelivered for lane in actor.lanes))
+
+
+def leave_answered(actor: Actor) -> bool:
+    """Nothing left to wait for: the learner's grants count every batch sent, or the run itself stopped."""
+    return actor.run_stopped or all(lane.credits.answered or not lane.credits.has_grant for lane in actor.lanes)
 
 
 class WeightsSlot:

@@ -172,11 +172,8 @@ class ActorProcess(Process):
             return
         if self.leave_by is None:
             self.leave_by = self.world.sched.t + actor.cfg.actor.leave_timeout_s
-            for lane in actor.lanes:
-                if lane.started and lane.credits.has_grant and not lane.credits.resync_pending:
-                    actor.flush(lane)
-        answered = actor.run_stopped or all(lane.credits.answered or not lane.credits.has_grant for lane in actor.lanes)
-        if not answered and self.world.sched.t < self.leave_by:
+            actor_role.send_last_batches(actor)
+        if not actor_role.leave_answered(actor) and self.world.sched.t < self.leave_by:
             self.schedule(0.05)
             return
         actor.run_stopped = True  # the role's own wait for the answer is over (it came, or the time is up)

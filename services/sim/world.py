@@ -16,7 +16,7 @@ from pathlib import Path
 from spf_core.envs import env_dims
 from services.learner.credits import PROBATION_S
 from services.recording.writer import Recorder
-from services.settings import ServiceConfig
+from services.settings import LearnerSettings, ServiceConfig
 
 from . import invariants
 from .faults import Fault, draw_attack, draw_faults
@@ -24,7 +24,7 @@ from .network import ZENOH_LEASE_S, Delays, Scheduler, SimNetwork
 from .processes import ActorProcess, Attacker, LearnerProcess
 
 ENV = "Pendulum-v1"
-LEASE_S = 10.0  # the learner's credit lease (its default)
+LEASE_S = LearnerSettings().lease_s  # the learner's credit lease, its default
 
 
 @dataclass
