@@ -16,7 +16,9 @@ from services.sim.network import Delays, key_matches
 from services.sim.runner import describe, run_seeds
 from services.sim.world import SimSpec, simulate
 
-FIXED_SEEDS = range(0, 24)  # about 12 s on one core with reproduction (docs/testing.md)
+# Seeds 0-19, and the first seed that found each credit bug put back (bench/sim_bugs.py: overshoot 24, cycling 206,
+# lapse_forever 225, blink_deadlock 286), so the set fails if any of those rules goes; about 25 s on one core.
+FIXED_SEEDS = [*range(0, 20), 24, 206, 225, 286]
 
 
 @pytest.fixture(autouse=True)
