@@ -80,7 +80,13 @@ def read_recording(path: str | Path) -> tuple[RunConfig, str, dict[tuple[str, in
                 batches.setdefault((passed[0], passed[1].header.seq), []).append(message.data)
         else:
             traces.append(codec.decode(message.data, messages.Trace, run))
-    traces.sort(key=lambda t: t.header.seq)
+    traces = complete_traces(traces, str(path), run)
+    return rc, run, batches, traces
+
+
+def complete_traces(traces: list[messages.Trace], path: str, run: str) -> list[messages.Trace]:
+    """The learner's traces in seq order; ReproduceError naming what is missing (none, the final hash, a seq)."""
+    traces = sorted(traces, key=lambda t: t.header.seq)
     if not traces:
         raise ReproduceError(f"{path} holds no learner trace (spf/{run}/trace)")
     if not any(op[0] == "final" for op in traces[-1].ops):
@@ -89,7 +95,7 @@ def read_recording(path: str | Path) -> tuple[RunConfig, str, dict[tuple[str, in
     missing = sorted(set(range(traces[-1].header.seq + 1)) - {t.header.seq for t in traces})
     if missing:
         raise ReproduceError(f"{path} misses trace messages {missing[:5]}... (the recorder started late or lost them)")
-    return rc, run, batches, traces
+    return traces
 
 
 def recorded_bounds(config: dict) -> ValueBounds:

@@ -9,7 +9,8 @@
 - **share**: beside an attacking identity of K streams, the honest streams keep at least (budget - K) / 2
   (docs/security.md);
 - **reproduce**: the trace and the transitions the network carried (what a recorder keeps) rebuild the final
-  weights bit for bit with `spf reproduce`'s code (`offline.reproduce.replay`), for a learner that never restarted.
+  weights bit for bit with `spf reproduce`'s code (`offline.reproduce.replay`), for a learner that never restarted;
+  where a router restart lost trace messages, reproduce must refuse naming them (never a false DIFFERENT).
 """
 from __future__ import annotations
 
@@ -116,9 +117,16 @@ class Watch:
         return SimResult(spec, steps, world.sched.t, world.done, self.violations, world.sched.log, honest)
 
     def check_reproduces(self, learner) -> None:
-        from services.offline.reproduce import ReproduceError, replay
+        """Identical final weights, or (only where a router restart lost some of them) the refusal `spf reproduce`
+        gives a recording that lacks trace messages: a put while the router is down reaches nobody."""
+        from services.offline.reproduce import ReproduceError, complete_traces, replay
 
-        traces = sorted(self.traces, key=lambda t: t.header.seq)
+        try:
+            traces = complete_traces(self.traces, "the simulated run", self.world.run)
+        except ReproduceError as error:
+            if not any(f.kind == "router_restart" for f in self.world.spec.faults):
+                self.fail(f"reproduce: {error}")
+            return
         try:
             result = replay(learner.rc, self.world.run, self.payloads, traces, source="the simulated run")
         except ReproduceError as error:
