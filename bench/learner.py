@@ -1,6 +1,6 @@
 """Learner updates/s while ingesting from 2 actors, against the same updates on a pre-filled buffer.
 
-Baseline: `Agent.sac_step` in this process on a replay buffer filled with real env transitions,
+Baseline: `Agent.rl_step` in this process on a replay buffer filled with real env transitions,
 one torch thread (the learner's default). Distributed: a real `spf learner` fed by two real
 `spf actor` processes through a Zenoh router at the paper's 1:1 update-to-data ratio; its rate is
 read from its metrics messages after the warm-up. Both in this one invocation (baseline before
@@ -43,10 +43,10 @@ def prefilled_rate(recipe: AgentRecipe, seconds: float) -> float:
                    np.array([s.truncated]), np.array([s.episode]))
     agent = make_agent(cfg, obs_dim, act_dim, device="cpu")
     for _ in range(3):
-        agent.sac_step(buffer)
+        agent.rl_step(buffer)
     n, t0 = 0, time.perf_counter()
     while time.perf_counter() - t0 < seconds:
-        agent.sac_step(buffer)
+        agent.rl_step(buffer)
         n += 1
     return n / (time.perf_counter() - t0)
 

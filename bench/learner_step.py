@@ -4,7 +4,7 @@
                                  [--threads 1,2] [--rounds 5] [--seconds 3] [--compile]
 
 The other commit is checked out in a temporary `git worktree`. For every (aux, threads) setting one
-child process per tree times `Agent.sac_step` on the same seeded replay ring (batch 256), in
+child process per tree times `Agent.rl_step` on the same seeded replay ring (batch 256), in
 alternating rounds (old, new, old, new, ...), so a machine whose speed drifts hits both alike; each
 tree keeps its best round. Printed per setting: updates/s of both, the ratio new/old, and the time
 per update that is not matmul (total minus the FLOPs of one update, counted by torch's
@@ -51,9 +51,9 @@ obs = rng.normal(size=(n + 1, obs_dim)).astype(np.float32)
 buf.add(obs[:-1], rng.uniform(-1, 1, (n, act_dim)).astype(np.float32), rng.normal(size=n).astype(np.float32),
         obs[1:], np.zeros(n, bool), (np.arange(n) % 1000) == 999, np.arange(n) // 1000)
 for _ in range(20):
-    agent.sac_step(buf)
+    agent.rl_step(buf)
 with FlopCounterMode(display=False) as counter:
-    agent.sac_step(buf)
+    agent.rl_step(buf)
 flops = counter.get_total_flops()
 a, b = torch.randn(1024, 1024), torch.randn(1024, 1024)
 t = time.perf_counter(); k = 0
@@ -65,7 +65,7 @@ end = time.perf_counter() + seconds
 while time.perf_counter() < end:
     t, m = time.perf_counter(), 0
     while time.perf_counter() - t < 0.5:
-        agent.sac_step(buf); m += 1
+        agent.rl_step(buf); m += 1
     best = max(best, m / (time.perf_counter() - t))
 print(json.dumps({"ups": best, "flops": flops, "gemm": gemm}))
 """

@@ -210,15 +210,15 @@ def measure(device: torch.device, threads: int, auxes: list[str], seconds: float
     spf_agents: dict[str, Agent] = {}
     for aux in auxes:
         agents = {s: agent_for(aux, s, device) for s in SETTINGS}
-        flops = count_flops(lambda: agents[BASELINE].sac_step(buffer))
+        flops = count_flops(lambda: agents[BASELINE].rl_step(buffer))
         steps = {}
         for setting, agent in agents.items():
             t0 = time.perf_counter()
             for _ in range(3):  # compiles (compiled settings) and warms up
-                agent.sac_step(buffer)
+                agent.rl_step(buffer)
             sync(device)
             result["compile_s"][f"{aux} {setting}"] = time.perf_counter() - t0
-            steps[setting] = (lambda a: lambda: a.sac_step(buffer))(agent)
+            steps[setting] = (lambda a: lambda: a.rl_step(buffer))(agent)
         rates = interleaved_rates(steps, device, seconds * len(steps), slices)
         for setting, r in rates.items():
             peak = peaks[SETTINGS[setting][0]]
@@ -231,7 +231,7 @@ def measure(device: torch.device, threads: int, auxes: list[str], seconds: float
     ref = ReferenceSAC(device)
     raw = agent_for("raw", BASELINE, device)
     ref_rates = interleaved_rates(
-        {"ours": lambda: raw.sac_step(buffer),
+        {"ours": lambda: raw.rl_step(buffer),
          "reference": lambda: ref.update(buffer.sample(BATCH, np.random.default_rng(), device))},
         device, 2 * seconds, slices)
     result["reference"] = ref_rates

@@ -1,8 +1,8 @@
 """The agent: an auxiliary task (which owns the encoder) composed with SAC or PPO.
 
-    agent = make_agent(cfg, obs_dim, act_dim)    # a SacAgent or a PpoAgent, as cfg.algo says
+    agent = make_agent(cfg, obs_dim, act_dim)    # the Agent subclass cfg.algo's family names
     action, logp = agent.act(obs)                # acting (numpy in, numpy out)
-    agent.sac_step(buffer)                       # SacAgent: one aux update, one SAC update
+    agent.rl_step(buffer)                        # off-policy (SacAgent, Td3Agent): one aux update, one RL update
     agent.ppo_update(segments)                   # PpoAgent: GAE + epochs on a complete rollout
     agent.aux_step(buffer, recent)               # one aux update (PPO's K2: on the current rollout)
     agent.pretrain(buffer, n)                    # encoder pre-training on the warm-up data
@@ -33,6 +33,7 @@ from .auxiliary import Auxiliary, make_auxiliary
 from .buffers import Batch, ReplayBuffer
 from .config import RunConfig
 from .encoders import make_block
+from .families import family
 from .ppo import PPO, GaussianActor
 from .runtime import Runtime
 from .sac import SAC, SquashedGaussianActor
@@ -136,17 +137,18 @@ def _phi_s(cfg: RunConfig, obs_dim: int) -> tuple[nn.Module, int]:
 
 
 def _obs_norm(cfg: RunConfig, obs_dim: int) -> nn.Module:
-    return RunningMeanStd(obs_dim) if cfg.algo == "ppo" and cfg.ppo.obs_norm else nn.Identity()
+    return RunningMeanStd(obs_dim) if agent_class(cfg).normalises_obs(cfg) else nn.Identity()
+
+
+def agent_class(cfg: RunConfig) -> type["Agent"]:
+    """The `Agent` subclass of ``cfg.algo`` (spf_core.families)."""
+    return family(cfg.algo).agent_class()
 
 
 def make_policy(cfg: RunConfig, obs_dim: int, act_dim: int) -> Policy:
     """A stand-alone policy with exactly the learner's parameter names and shapes."""
     phi_s, z_dim = _phi_s(cfg, obs_dim)
-    if cfg.algo == "sac":
-        actor: nn.Module = SquashedGaussianActor(z_dim, act_dim, cfg.sac.hidden)
-    else:
-        actor = GaussianActor(z_dim, act_dim, cfg.ppo.hidden)
-    return Policy(_obs_norm(cfg, obs_dim), phi_s, actor)
+    return Policy(_obs_norm(cfg, obs_dim), phi_s, agent_class(cfg).actor_head(cfg, z_dim, act_dim))
 
 
 def drawing(method):
@@ -160,8 +162,7 @@ def drawing(method):
 
 def make_agent(cfg: RunConfig, obs_dim: int, act_dim: int, device: str | torch.device | None = None) -> "Agent":
     """The agent of ``cfg.algo``."""
-    kind = {"sac": SacAgent, "ppo": PpoAgent}[cfg.algo]
-    return kind(cfg, obs_dim, act_dim, device)
+    return agent_class(cfg)(cfg, obs_dim, act_dim, device)
 
 
 class Agent(nn.Module):
@@ -179,7 +180,7 @@ class Agent(nn.Module):
             self.aux: Auxiliary = make_auxiliary(cfg.aux.kind, obs_dim, act_dim, cfg.aux, cfg.encoder)
             self.rl = self.make_rl()
             self._torch_rng = self._rng_states()
-        self.obs_norm = _obs_norm(cfg, obs_dim)
+        self.obs_norm = RunningMeanStd(obs_dim) if self.normalises_obs(cfg) else nn.Identity()
         phi_s = self.aux.encoder.phi_s if cfg.aux.kind != "raw" else nn.Identity()
         self.policy = Policy(self.obs_norm, phi_s, self.rl.actor)
         self.register_buffer("env_steps", torch.zeros((), dtype=torch.int64))
@@ -192,6 +193,16 @@ class Agent(nn.Module):
 
     def make_rl(self) -> nn.Module:
         raise NotImplementedError
+
+    @classmethod
+    def actor_head(cls, cfg: RunConfig, z_dim: int, act_dim: int) -> nn.Module:
+        """The policy's head on z_s: what the RL module trains as `rl.actor` and what actors run."""
+        raise NotImplementedError
+
+    @classmethod
+    def normalises_obs(cls, cfg: RunConfig) -> bool:
+        """Whether observations go through running statistics before phi_s (kept in checkpoints)."""
+        return False
 
     # ---- the agent's own random stream ----------------------------------------------------
     def _forked_rng(self):
@@ -311,27 +322,37 @@ class Agent(nn.Module):
         self.rng.bit_generator.state = json.loads(state["rng"]["numpy"])
 
 
-class SacAgent(Agent):
+class OffPolicyAgent(Agent):
+    """An actor-critic learning from replay on the auxiliary task's features (SAC, TD3): its RL module has
+    `update(batch, encoder)`, `critic_loss` and `actor_loss`; its config section has `batch_size`."""
+
+    def compile_losses(self) -> None:
+        super().compile_losses()
+        name = self.cfg.algo.upper()
+        self.rl.critic_loss = self.runtime.compile(self.rl.critic_loss, f"{name} critic loss")
+        self.rl.actor_loss = self.runtime.compile(self.rl.actor_loss, f"{name} actor loss")
+
+    @drawing
+    def rl_step(self, buffer: ReplayBuffer) -> dict[str, float]:
+        """The paper's per-env-step update: aux on one minibatch, the RL update on a separately sampled one."""
+        metrics = self.aux_step(buffer)
+        batch = self.sample(buffer, self.cfg.rl.batch_size)
+        with self.runtime.autocast():
+            metrics.update(self.rl.update(batch, self.aux.encoder))
+        self.rl_updates += 1
+        return metrics
+
+
+class SacAgent(OffPolicyAgent):
     """SAC on the auxiliary task's features (the paper's off-policy setting)."""
 
     def make_rl(self) -> SAC:
         enc = self.aux.encoder
         return SAC(enc.state_dim, enc.state_action_dim, self.act_dim, self.cfg.sac)
 
-    def compile_losses(self) -> None:
-        super().compile_losses()
-        self.rl.critic_loss = self.runtime.compile(self.rl.critic_loss, "SAC critic loss")
-        self.rl.actor_loss = self.runtime.compile(self.rl.actor_loss, "SAC actor loss")
-
-    @drawing
-    def sac_step(self, buffer: ReplayBuffer) -> dict[str, float]:
-        """The paper's per-env-step SAC update: aux on one minibatch, SAC on a separately sampled one."""
-        metrics = self.aux_step(buffer)
-        batch = self.sample(buffer, self.cfg.sac.batch_size)
-        with self.runtime.autocast():
-            metrics.update(self.rl.update(batch, self.aux.encoder))
-        self.rl_updates += 1
-        return metrics
+    @classmethod
+    def actor_head(cls, cfg: RunConfig, z_dim: int, act_dim: int) -> nn.Module:
+        return SquashedGaussianActor(z_dim, act_dim, cfg.sac.hidden)
 
 
 class PpoAgent(Agent):
@@ -339,6 +360,14 @@ class PpoAgent(Agent):
 
     def make_rl(self) -> PPO:
         return PPO(self.aux.encoder.state_dim, self.act_dim, self.cfg.ppo)
+
+    @classmethod
+    def actor_head(cls, cfg: RunConfig, z_dim: int, act_dim: int) -> nn.Module:
+        return GaussianActor(z_dim, act_dim, cfg.ppo.hidden)
+
+    @classmethod
+    def normalises_obs(cls, cfg: RunConfig) -> bool:
+        return cfg.ppo.obs_norm
 
     @drawing
     def ppo_update(self, segments: list[dict[str, np.ndarray]]) -> dict[str, float]:

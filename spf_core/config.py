@@ -15,8 +15,10 @@ from typing import Any, Literal, get_args
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from .families import FAMILIES, family
+
 AuxKind = Literal["raw", "ofe", "spf", "sta1", "stan", "rew1", "rewft"]
-Algo = Literal["sac", "ppo"]
+Algo = Literal[tuple(FAMILIES)]  # type: ignore[valid-type]  # the registry's names
 Preset = Literal["paper", "cpu", "small"]
 Ablation = Literal["notarg", "nofreqloss", "noproj", "mlp", "mlp-cat", "mse"]
 """The paper's ablations, and spf's scale-identifying `mse` distance (each a named bundle of switches,
@@ -80,18 +82,32 @@ class AuxConfig(Strict):
         return self
 
 
-class SACConfig(Strict):
-    """Soft actor-critic: twin Q, learned temperature (Haarnoja et al. 2018b)."""
+class OffPolicyConfig(Strict):
+    """What the replay-based actor-critics share: networks, learning rates, discount, targets, pace."""
 
     hidden: list[int] = Field([256, 256], description="Hidden layers of the actor and of each critic.")
     actor_lr: float = Field(3e-4, gt=0.0, description="Adam learning rate of the actor.")
     critic_lr: float = Field(3e-4, gt=0.0, description="Adam learning rate of the critics.")
-    alpha_lr: float = Field(3e-4, gt=0.0, description="Adam learning rate of the log temperature.")
     gamma: float = Field(0.99, gt=0.0, lt=1.0, description="Reward discount.")
-    tau: float = Field(0.005, gt=0.0, le=1.0, description="Polyak coefficient of the target critics, every update.")
-    batch_size: int = Field(256, ge=1, description="Minibatch of one SAC update (paper: 256).")
-    init_alpha: float = Field(1.0, gt=0.0, description="Initial temperature.")
+    tau: float = Field(0.005, gt=0.0, le=1.0, description="Polyak coefficient of the target networks, every update.")
+    batch_size: int = Field(256, ge=1, description="Minibatch of one RL update (paper: 256).")
     utd: float = Field(1.0, gt=0.0, description="Updates per env step (the paper's 1:1).")
+
+
+class SACConfig(OffPolicyConfig):
+    """Soft actor-critic: twin Q, learned temperature (Haarnoja et al. 2018b)."""
+
+    alpha_lr: float = Field(3e-4, gt=0.0, description="Adam learning rate of the log temperature.")
+    init_alpha: float = Field(1.0, gt=0.0, description="Initial temperature.")
+
+
+class TD3Config(OffPolicyConfig):
+    """Twin delayed DDPG (Fujimoto et al. 2018), the OFENet paper's other off-policy learner; its defaults."""
+
+    policy_noise: float = Field(0.2, ge=0.0, description="Std of the target policy's smoothing noise.")
+    noise_clip: float = Field(0.5, ge=0.0, description="The smoothing noise is clipped to +-this.")
+    policy_delay: int = Field(2, ge=1, description="One actor and target update every this many critic updates.")
+    exploration_noise: float = Field(0.1, ge=0.0, description="Std of the Gaussian noise actors add to actions.")
 
 
 class PPOConfig(Strict):
@@ -140,6 +156,17 @@ class RunConfig(Strict):
     aux: AuxConfig = Field(default_factory=AuxConfig)
     sac: SACConfig = Field(default_factory=SACConfig)
     ppo: PPOConfig = Field(default_factory=PPOConfig)
+    td3: TD3Config = Field(default_factory=TD3Config)
+
+    @property
+    def rl(self) -> OffPolicyConfig | PPOConfig:
+        """The section of the run's algorithm (``cfg.sac`` for SAC, ...)."""
+        return getattr(self, self.algo)
+
+    @property
+    def utd(self) -> float:
+        """Off-policy updates per env step (an on-policy run's pace is its rollout, not this)."""
+        return getattr(self.rl, "utd", 1.0)
 
 
 # Per-task encoder sizes (paper Table: layers x units) and PPO's K2.
@@ -154,10 +181,7 @@ _TASKS: dict[str, dict[str, Any]] = {
 _CHEAP_TASK = {"encoder": {"layers": 6, "units": 40}, "ppo": {"aux_interval": 5}}
 
 # Protocol differences between the algorithms (paper Table 3), applied by every preset.
-_BY_ALGO: dict[str, dict[str, Any]] = {
-    "sac": {"encoder": {"norm": "batch"}, "train": {"warmup_steps": 10_000, "pretrain_updates": 10_000}},
-    "ppo": {"encoder": {"norm": "layer"}, "train": {"warmup_steps": 4_000, "pretrain_updates": 10_000}},
-}
+_BY_ALGO: dict[str, dict[str, Any]] = {name: f.protocol for name, f in FAMILIES.items()}
 
 # A CPU-sized SPF for demos and tests: same code paths, narrower networks, shorter protocol.
 _SMALL: dict[str, Any] = {
@@ -165,6 +189,7 @@ _SMALL: dict[str, Any] = {
     "aux": {"L": 32, "predictor_units": 128, "projection_units": 64, "projection_dim": 64,
             "projection2_units": 64, "edge_rows": 4, "target_interval": 100, "tau": 0.05},
     "sac": {"hidden": [64, 64], "actor_lr": 1e-3, "critic_lr": 1e-3, "alpha_lr": 1e-3},
+    "td3": {"hidden": [64, 64], "actor_lr": 1e-3, "critic_lr": 1e-3},
     "ppo": {"rollout_steps": 2048},
     "train": {"warmup_steps": 1_000, "pretrain_updates": 200, "eval_interval": 2_000,
               "eval_episodes": 5, "total_steps": 20_000},
@@ -217,8 +242,7 @@ def make_config(env_id: str = "HalfCheetah-v5", algo: str = "sac", aux: str = "s
     """Build a validated RunConfig: defaults <- algo protocol <- task sizes <- preset <- ablations <- overrides."""
     if preset not in PRESETS:
         raise ValueError(f"preset={preset!r} is unknown; choose one of {sorted(PRESETS)}")
-    if algo not in _BY_ALGO:
-        raise ValueError(f"algo={algo!r} is unknown; choose one of {', '.join(get_args(Algo))}")
+    family(algo)  # a ValueError naming the known ones
     layers: dict[str, Any] = {"algo": algo, "preset": preset, "train": {"env_id": env_id}, "aux": {"kind": aux}}
     layers = deep_merge(layers, _BY_ALGO[algo])
     layers = deep_merge(layers, _TASKS.get(task_family(env_id), _CHEAP_TASK))

@@ -21,7 +21,7 @@ from .config import RunConfig
 from .analysis import evaluate_policy
 from .envs import EnvRunner, Step, clip_action, env_dims, step_columns, uniform_policy
 from .runtime import apply_threads
-from .schedule import Aux, Op, Ppo, Pretrain, Sac, TrainingSchedule
+from .schedule import Aux, Op, Pretrain, RlUpdates, Rollout, TrainingSchedule
 
 
 @dataclass
@@ -112,7 +112,7 @@ class LocalTrainer:
         self.train_due()  # without warm-up the schedule starts pre-trained
         while int(self.agent.env_steps) < self.cfg.train.total_steps:
             s = self.env_step(self.policy if self.schedule.pretrained else self.random_policy)
-            if self.cfg.algo == "ppo" and self.schedule.pretrained:
+            if self.schedule.on_policy and self.schedule.pretrained:
                 self.schedule.collected(Collected(s, int(self.agent.rl_updates)), int(self.agent.rl_updates))
             self.train_due()
             self.maybe_evaluate()
@@ -130,13 +130,13 @@ class LocalTrainer:
         match op:
             case Pretrain(n):
                 self.metrics.update(self.agent.pretrain(self.buffer, n))
-            case Sac(n):
+            case RlUpdates(n):
                 for _ in range(n):
-                    self.metrics.update(self.agent.sac_step(self.buffer))
+                    self.metrics.update(self.agent.rl_step(self.buffer))
             case Aux(n, recent):
                 for _ in range(n):
                     self.metrics.update(self.agent.aux_step(self.buffer, recent=recent))
-            case Ppo(batches):
+            case Rollout(batches):
                 self.metrics.update(self.agent.ppo_update([rollout_segment([b.step for b in batches])]))
                 self.schedule.published(int(self.agent.rl_updates), int(self.agent.rl_updates))
 

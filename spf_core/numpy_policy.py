@@ -14,7 +14,6 @@ outputs for every encoder block, norm and actor head.
 """
 from __future__ import annotations
 
-import math
 from typing import Callable
 
 import numpy as np
@@ -23,8 +22,6 @@ from torch import nn
 
 from .agent import Policy, RunningMeanStd
 from .encoders import DenseLayer, MLPBlock
-from .ppo import LOG_SQRT_2PI, GaussianActor
-from .sac import LOG_STD_MAX, LOG_STD_MIN, SquashedGaussianActor
 
 Layer = Callable[[np.ndarray], np.ndarray]
 
@@ -113,35 +110,14 @@ class NumpyPolicy:
 
     def refresh(self) -> None:
         p = self.policy
-        if isinstance(p.actor, SquashedGaussianActor):
-            head, self.sample = p.actor.net, self._squashed_gaussian
-        elif isinstance(p.actor, GaussianActor):
-            head, self.sample = p.actor.mean, self._gaussian
-            self.log_std = _array(p.actor.log_std)
-        else:
-            raise TypeError(f"NumpyPolicy does not know the actor {type(p.actor).__name__}")
+        if not hasattr(p.actor, "numpy_head"):
+            raise TypeError(f"NumpyPolicy does not know the actor {type(p.actor).__name__} (it has no numpy_head)")
+        head, self.sample = p.actor.numpy_head()
         self.network: Layer = _sequence([p.obs_norm, p.phi_s, head])  # obs -> the actor head's output
 
     def act(self, obs: np.ndarray, deterministic: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """[N, D] observations -> (actions [N, A], behaviour log-probs [N]), as `Policy.act` in eval mode."""
-        return self.sample(self.network(np.asarray(obs, np.float32)), deterministic)
+        return self.sample(self.network(np.asarray(obs, np.float32)), deterministic, self.noise)
 
     def noise(self, shape: tuple[int, ...]) -> np.ndarray:
         return self.rng.standard_normal(shape, dtype=np.float32)
-
-    def _squashed_gaussian(self, out: np.ndarray, deterministic: bool) -> tuple[np.ndarray, np.ndarray]:
-        mean, log_std = np.split(out, 2, axis=-1)
-        if deterministic:
-            return np.tanh(mean), np.zeros(len(mean), np.float32)
-        log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (np.tanh(log_std) + 1)
-        eps = self.noise(mean.shape)
-        u = mean + np.exp(log_std) * eps
-        logp = (-0.5 * eps ** 2 - log_std - LOG_SQRT_2PI).sum(-1)
-        logp -= (2 * (math.log(2) - u - np.logaddexp(0.0, -2 * u))).sum(-1)
-        return np.tanh(u), logp.astype(np.float32)
-
-    def _gaussian(self, mean: np.ndarray, deterministic: bool) -> tuple[np.ndarray, np.ndarray]:
-        eps = np.zeros_like(mean) if deterministic else self.noise(mean.shape)
-        a = mean + np.exp(self.log_std) * eps
-        logp = (-0.5 * eps ** 2 - self.log_std - LOG_SQRT_2PI).sum(-1)
-        return a.astype(np.float32), logp.astype(np.float32)

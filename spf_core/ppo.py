@@ -16,7 +16,7 @@ from torch import nn
 from .buffers import compute_gae
 from .config import PPOConfig
 from .optim import FlatAdam
-from .sac import mlp
+from .sac import Noise, NumpySampler, mlp
 
 LOG_SQRT_2PI = 0.5 * math.log(2 * math.pi)
 
@@ -43,6 +43,17 @@ class GaussianActor(nn.Module):
         """log pi(act|z_s) summed over the action's dimensions: Normal.log_prob's maths in a third of its ops."""
         z = (act - self.mean(z_s).float()) * (-self.log_std).exp()
         return -0.5 * z.square().sum(-1) - (self.log_std.sum() + LOG_SQRT_2PI * act.shape[-1])
+
+    def numpy_head(self) -> tuple[nn.Module, NumpySampler]:
+        """The module whose output `NumpyPolicy` computes, and its sampling in numpy (the log std as it is now)."""
+        log_std = self.log_std.detach().to("cpu", torch.float32).numpy().copy()
+
+        def sample(mean: np.ndarray, deterministic: bool, noise: Noise) -> tuple[np.ndarray, np.ndarray]:
+            eps = np.zeros_like(mean) if deterministic else noise(mean.shape)
+            a = mean + np.exp(log_std) * eps
+            logp = (-0.5 * eps ** 2 - log_std - LOG_SQRT_2PI).sum(-1)
+            return a.astype(np.float32), logp.astype(np.float32)
+        return self.mean, sample
 
     def entropy(self) -> torch.Tensor:
         """The policy's entropy, the same at every state (its std does not depend on z_s)."""

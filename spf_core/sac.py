@@ -13,7 +13,9 @@ from __future__ import annotations
 import contextlib
 import copy
 import math
+from typing import Callable
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -23,6 +25,8 @@ from .config import SACConfig
 from .optim import adam, step
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+Noise = Callable[[tuple[int, ...]], np.ndarray]  # standard normal float32 draws of a shape
+NumpySampler = Callable[[np.ndarray, bool, Noise], tuple[np.ndarray, np.ndarray]]  # (out, deterministic, noise)
 
 
 def mlp(in_dim: int, hidden: list[int], out_dim: int, act: type[nn.Module] = nn.ReLU) -> nn.Sequential:
@@ -54,6 +58,23 @@ class SquashedGaussianActor(nn.Module):
         logp = logp - (2 * (math.log(2) - u - F.softplus(-2 * u))).sum(-1)
         return a, logp
 
+    def numpy_head(self) -> tuple[nn.Module, NumpySampler]:
+        """The module whose output `NumpyPolicy` computes, and its sampling in numpy."""
+        return self.net, squashed_gaussian_numpy
+
+
+def squashed_gaussian_numpy(out: np.ndarray, deterministic: bool, noise: Noise) -> tuple[np.ndarray, np.ndarray]:
+    """`SquashedGaussianActor.forward` on the net's output, in numpy (the actors' hot path)."""
+    mean, log_std = np.split(out, 2, axis=-1)
+    if deterministic:
+        return np.tanh(mean), np.zeros(len(mean), np.float32)
+    log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (np.tanh(log_std) + 1)
+    eps = noise(mean.shape)
+    u = mean + np.exp(log_std) * eps
+    logp = (-0.5 * eps ** 2 - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+    logp -= (2 * (math.log(2) - u - np.logaddexp(0.0, -2 * u))).sum(-1)
+    return np.tanh(u), logp.astype(np.float32)
+
 
 class TwinCritic(nn.Module):
     """Two Q heads as one ensemble: each layer is a batched matmul over the two critics."""
@@ -81,6 +102,18 @@ class TwinCritic(nn.Module):
             if i < last:
                 x = F.relu(x)
         return x.squeeze(-1).float()  # Q in fp32 under bf16 autocast
+
+
+def twin_q_loss(critic: TwinCritic, target_q: Callable[[Batch, nn.Module], torch.Tensor], batch: Batch,
+                encoder: nn.Module) -> tuple[torch.Tensor, torch.Tensor]:
+    """(twin-Q TD loss against ``target_q(batch, encoder)``, z_s of batch.obs); the encoder and the TD target
+    carry no gradient."""
+    with torch.no_grad():
+        z_s = encoder.state(batch.obs)
+        z_sa = encoder.state_action(z_s, batch.act)
+        target = target_q(batch, encoder)
+    q = critic(z_sa)
+    return F.mse_loss(q, target.expand_as(q), reduction="none").mean(1).sum(), z_s
 
 
 @contextlib.contextmanager
@@ -133,13 +166,7 @@ class SAC(nn.Module):
                 "alpha": float(self.log_alpha.detach().exp()), "entropy": float(-logp.mean())}
 
     def critic_loss(self, batch: Batch, encoder: nn.Module) -> tuple[torch.Tensor, torch.Tensor]:
-        """(twin-Q TD loss, z_s of batch.obs); the encoder and the TD target carry no gradient."""
-        with torch.no_grad():
-            z_s = encoder.state(batch.obs)
-            z_sa = encoder.state_action(z_s, batch.act)
-            target_q = self.target_q(batch, encoder)
-        q = self.critic(z_sa)
-        return F.mse_loss(q, target_q.expand_as(q), reduction="none").mean(1).sum(), z_s
+        return twin_q_loss(self.critic, self.target_q, batch, encoder)
 
     def actor_loss(self, z_s: torch.Tensor, encoder: nn.Module) -> tuple[torch.Tensor, torch.Tensor]:
         """(E[alpha log pi - min Q], log pi); gradients reach the actor only (critic and encoder frozen)."""

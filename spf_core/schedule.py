@@ -7,9 +7,9 @@ Each asks `due(...)` after new steps arrived and carries out the ops it returns,
     warm-up    `warmup` env steps of the uniform policy, no updates
     pre-train  `pretrain_updates` aux updates on the warm-up data, in slices of at most `max_updates`
                (a learner stays live through the paper's 10,000)
-    SAC        RL updates until rl_updates == (env steps - warmup) * utd (the paper's 1:1), or one update per
-               call when free-running; each SAC update does its aux update too (Agent.sac_step)
-    PPO        `aux_interval` aux updates per `aux_interval` steps collected, sampled from the current
+    replay     (SAC, TD3) RL updates until rl_updates == (env steps - warmup) * utd (the paper's 1:1), or one
+               update per call when free-running; each RL update does its aux update too (Agent.rl_step)
+    rollouts   (PPO) `aux_interval` aux updates per `aux_interval` steps collected, sampled from the current
                rollout; a PPO update once the epoch's rollout is complete (`rollout_steps` rows, or the
                epoch's whole credit received: the last, shorter epoch); batches collected with weights more
                than `max_policy_lag` PPO updates old, or without behaviour log-probs, are dropped and counted
@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 from .config import RunConfig
+from .families import family
 
 
 @dataclass(frozen=True)
@@ -28,7 +29,7 @@ class Pretrain:
 
 
 @dataclass(frozen=True)
-class Sac:
+class RlUpdates:
     n: int
 
 
@@ -39,11 +40,11 @@ class Aux:
 
 
 @dataclass(frozen=True)
-class Ppo:
+class Rollout:
     batches: list  # the rollout's batches, in arrival order
 
 
-Op = Pretrain | Sac | Aux | Ppo
+Op = Pretrain | RlUpdates | Aux | Rollout
 
 
 class Batch(Protocol):
@@ -56,7 +57,7 @@ class Batch(Protocol):
 
 @dataclass
 class TrainingSchedule:
-    algo: str
+    on_policy: bool               # spf_core.families: rollouts (PPO) or replay at the update-to-data ratio
     total_steps: int
     warmup: int
     pretrain_updates: int
@@ -75,9 +76,9 @@ class TrainingSchedule:
 
     @classmethod
     def for_run(cls, rc: RunConfig, free_running: bool = False) -> "TrainingSchedule":
-        return cls(algo=rc.algo, total_steps=rc.train.total_steps,
+        return cls(on_policy=family(rc.algo).on_policy, total_steps=rc.train.total_steps,
                    warmup=min(rc.train.warmup_steps, rc.train.total_steps), pretrain_updates=rc.train.pretrain_updates,
-                   utd=rc.sac.utd, rollout_steps=rc.ppo.rollout_steps, aux_interval=rc.ppo.aux_interval,
+                   utd=rc.utd, rollout_steps=rc.ppo.rollout_steps, aux_interval=rc.ppo.aux_interval,
                    max_policy_lag=rc.ppo.max_policy_lag, free_running=free_running)
 
     # what is due
@@ -86,9 +87,9 @@ class TrainingSchedule:
         credit granted but not yet received (``outstanding``; 0 in a single process)."""
         if not self.pretrained:
             return self.pretrain_due(env_steps, buffered, max_updates)
-        if self.algo == "sac":
-            n = min(self.sac_updates_due(env_steps, rl_updates, buffered), max_updates)
-            return [Sac(n)] if n > 0 else []
+        if not self.on_policy:
+            n = min(self.rl_updates_due(env_steps, rl_updates, buffered), max_updates)
+            return [RlUpdates(n)] if n > 0 else []
         return self.ppo_due(env_steps, outstanding)
 
     def pretrain_due(self, env_steps: int, buffered: int, max_updates: int) -> list[Op]:
@@ -102,19 +103,19 @@ class TrainingSchedule:
             self.epoch_start = env_steps
         return [Pretrain(n)] if n > 0 else []
 
-    def sac_updates_due(self, env_steps: int, rl_updates: int, buffered: int) -> int:
+    def rl_updates_due(self, env_steps: int, rl_updates: int, buffered: int) -> int:
         """RL updates owed to the received env steps (free-running: one whenever there is data)."""
         if self.free_running:
             return 1 if buffered else 0
         return int((env_steps - self.warmup) * self.utd) - rl_updates
 
     def finished(self, env_steps: int, rl_updates: int, buffered: int) -> bool:
-        """The budget is received and nothing more is owed to it: SAC's updates for its last steps, PPO's
-        last rollout (free-running SAC owes nothing at the end)."""
+        """The budget is received and nothing more is owed to it: the off-policy updates for its last steps, PPO's
+        last rollout (free-running, nothing is owed at the end)."""
         if env_steps < self.total_steps:
             return False
-        if self.algo == "sac":
-            return self.free_running or self.sac_updates_due(env_steps, rl_updates, buffered) <= 0
+        if not self.on_policy:
+            return self.free_running or self.rl_updates_due(env_steps, rl_updates, buffered) <= 0
         return not self.rollout
 
     def ppo_due(self, env_steps: int, outstanding: int) -> list[Op]:
@@ -122,7 +123,7 @@ class TrainingSchedule:
         ops: list[Op] = [Aux(self.aux_interval, env_steps - self.epoch_start) for _ in range(blocks)]
         if self.rollout_complete(env_steps, outstanding):
             if self.rollout:
-                ops.append(Ppo(self.rollout))
+                ops.append(Rollout(self.rollout))
             self.rollout = []
             self.epoch_start = env_steps
         return ops

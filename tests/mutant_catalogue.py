@@ -159,11 +159,11 @@ REPLAY = [
 NUMPY = [
     Mutant("numpy-batchnorm-mean-sign", NUMPY_POLICY, "(b - _array(norm.running_mean)) * scale",
            "(b + _array(norm.running_mean)) * scale", "the actors fold BatchNorm's running mean with the wrong sign"),
-    Mutant("numpy-tanh-jacobian-sign", NUMPY_POLICY, "logp -= (2 * (math.log(2) - u - np.logaddexp(0.0, -2 * u))).sum(-1)",
+    Mutant("numpy-tanh-jacobian-sign", SAC, "logp -= (2 * (math.log(2) - u - np.logaddexp(0.0, -2 * u))).sum(-1)",
            "logp += (2 * (math.log(2) - u - np.logaddexp(0.0, -2 * u))).sum(-1)",
            "the actors' squashed log-prob adds the tanh Jacobian instead of subtracting it"),
-    Mutant("numpy-gaussian-variance-as-std", NUMPY_POLICY, "a = mean + np.exp(self.log_std) * eps",
-           "a = mean + np.exp(2 * self.log_std) * eps", "PPO actors sample with the variance as the std"),
+    Mutant("numpy-gaussian-variance-as-std", PPO, "a = mean + np.exp(log_std) * eps",
+           "a = mean + np.exp(2 * log_std) * eps", "PPO actors sample with the variance as the std"),
 ]
 
 TRAIN_MODE = [
@@ -172,4 +172,27 @@ TRAIN_MODE = [
            "acting puts the Policy's flag back on the shared encoder (the train-mode trap)"),
 ]
 
-MUTANTS: list[Mutant] = SPF_TARGET + OFE + SAC_MUTANTS + PPO_MUTANTS + REPLAY + NUMPY + TRAIN_MODE
+TD3 = "spf_core/td3.py"
+TD3_MUTANTS = [
+    Mutant("td3-target-from-online-critic", TD3, "q_next = self.target_critic(encoder", "q_next = self.critic(encoder",
+           "TD3's target bootstraps from the online critics"),
+    Mutant("td3-bootstrap-through-terminations", TD3, "return batch.rew + self.cfg.gamma * batch.not_done * q_next",
+           "return batch.rew + self.cfg.gamma * q_next", "TD3's target bootstraps past a termination"),
+    Mutant("td3-smoothing-unclipped", TD3, ".clamp(-self.cfg.noise_clip, self.cfg.noise_clip)", "",
+           "the target policy's smoothing noise is not clipped"),
+    Mutant("td3-no-policy-delay", TD3, "if int(self.critic_updates) % self.cfg.policy_delay == 0:", "if True:",
+           "the actor and the targets move on every critic update"),
+    Mutant("td3-target-action-from-online-actor", TD3, "a_next, _ = self.target_actor(z_s_next, deterministic=True)",
+           "a_next, _ = self.actor(z_s_next, deterministic=True)", "the target's action comes from the online actor"),
+    Mutant("td3-actor-on-min-q", TD3, "return -self.critic(encoder.state_action(z_s, a))[0].mean()",
+           "return -self.critic(encoder.state_action(z_s, a)).min(0).values.mean()",
+           "the actor ascends the smaller Q, not the first critic"),
+    Mutant("td3-target-actor-never-moves", TD3,
+           "for target, online in ((self.target_actor, self.actor), (self.target_critic, self.critic)):",
+           "for target, online in ((self.target_critic, self.critic),):", "the target actor stays at its init"),
+    Mutant("td3-exploration-unclipped", TD3, "a = (a + self.noise * torch.randn_like(a)).clamp(-1.0, 1.0)",
+           "a = a + self.noise * torch.randn_like(a)", "exploring actions leave the [-1, 1] box"),
+]
+
+MUTANTS: list[Mutant] = (SPF_TARGET + OFE + SAC_MUTANTS + PPO_MUTANTS + REPLAY + NUMPY + TRAIN_MODE
+                         + TD3_MUTANTS)

@@ -15,7 +15,7 @@ from tests.test_core_updates import filled_buffer
 def run_updates(agent: Agent, buffer, n: int) -> None:
     for _ in range(n):
         if agent.cfg.algo == "sac":
-            agent.sac_step(buffer)
+            agent.rl_step(buffer)
         else:
             agent.aux_step(buffer)
 

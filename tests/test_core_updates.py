@@ -140,12 +140,12 @@ def test_an_agent_draws_from_its_own_stream_and_leaves_the_callers_alone():
     before = torch.get_rng_state()
     first = make_agent(cfg, 3, 1)
     first.act(np.zeros(3, np.float32))
-    first.sac_step(buffer)
+    first.rl_step(buffer)
     assert torch.equal(torch.get_rng_state(), before)
     second = make_agent(cfg, 3, 1)
     second.act(np.zeros(3, np.float32))
     torch.rand(1000)  # the caller's own draws
-    second.sac_step(buffer)
+    second.rl_step(buffer)
     assert state_hash(first) == state_hash(second)
     with first.own_rng():  # an update inside an update draws on, it does not start the stream again
         outer = torch.rand(3)

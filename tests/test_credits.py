@@ -30,7 +30,7 @@ def batch(actor: str, seq: int, n: int, sender: str | None = None) -> messages.T
 
 
 def sac_policy(total: int = 1000, warmup: int = 100, window: int = 50, free_running: bool = False) -> CreditPolicy:
-    return CreditPolicy(total_steps=total, warmup=warmup, algo="sac", utd=1.0, credit_window=window,
+    return CreditPolicy(total_steps=total, warmup=warmup, on_policy=False, utd=1.0, credit_window=window,
                         free_running=free_running, rollout_steps=200)
 
 
@@ -233,7 +233,7 @@ def test_credit_limit_follows_warmup_then_updates_and_the_ledger_holds_the_budge
     ledger.admit("a", batch("a", 0, 10))
     ledger.grant(limit(rl_updates=5000))
     assert ledger.committed == 1000
-    half = CreditPolicy(total_steps=1000, warmup=100, algo="sac", utd=0.5, credit_window=50, free_running=False,
+    half = CreditPolicy(total_steps=1000, warmup=100, on_policy=False, utd=0.5, credit_window=50, free_running=False,
                         rollout_steps=0)
     assert half.limit(pretrained=True, env_steps=0, rl_updates=100, epoch_start=0, alive=1) == 350
     free = sac_policy(free_running=True)
@@ -242,7 +242,7 @@ def test_credit_limit_follows_warmup_then_updates_and_the_ledger_holds_the_budge
 
 
 def test_ppo_limit_is_one_rollout_per_epoch():
-    policy = CreditPolicy(total_steps=1000, warmup=100, algo="ppo", utd=1.0, credit_window=50, free_running=False,
+    policy = CreditPolicy(total_steps=1000, warmup=100, on_policy=True, utd=1.0, credit_window=50, free_running=False,
                           rollout_steps=300)
     assert policy.limit(pretrained=True, env_steps=100, rl_updates=0, epoch_start=100, alive=2) == 400
     assert policy.limit(pretrained=True, env_steps=900, rl_updates=0, epoch_start=900, alive=2) == 1200  # ledger: 1000
@@ -250,9 +250,9 @@ def test_ppo_limit_is_one_rollout_per_epoch():
 
 def test_a_runs_credit_policy_is_read_from_its_config():
     rc = make_config("Pendulum-v1", "ppo", "raw", "small", overrides={
-        "train": {"total_steps": 5000, "warmup_steps": 7000}, "sac": {"utd": 0.5}, "ppo": {"rollout_steps": 300}})
+        "train": {"total_steps": 5000, "warmup_steps": 7000}, "sac": {"utd": 0.5}, "ppo": {"rollout_steps": 300}})  # SAC's pace is not PPO's
     policy = CreditPolicy.for_run(rc, credit_window=40, free_running=True)
-    assert policy == CreditPolicy(total_steps=5000, warmup=5000, algo="ppo", utd=0.5, credit_window=40,
+    assert policy == CreditPolicy(total_steps=5000, warmup=5000, on_policy=True, utd=1.0, credit_window=40,
                                   free_running=True, rollout_steps=300)  # the warm-up never beyond the budget
 
 
@@ -672,7 +672,7 @@ def test_leftover_credit_goes_round_robin_not_by_sort_order():
 
 
 def sac_limit(ledger: CreditLedger, rl_updates: int, now: float, window: int = 256) -> int:
-    policy = CreditPolicy(total_steps=1_000_000, warmup=0, algo="sac", utd=1.0, credit_window=window,
+    policy = CreditPolicy(total_steps=1_000_000, warmup=0, on_policy=False, utd=1.0, credit_window=window,
                           free_running=False, rollout_steps=0)
     return policy.limit(pretrained=True, env_steps=ledger.env_steps, rl_updates=rl_updates, epoch_start=0,
                         alive=ledger.delivering(now))

@@ -9,7 +9,8 @@ from spf_core.numpy_policy import NumpyPolicy
 
 VARIANTS = [("sac", "raw", {}), ("sac", "spf", {}), ("sac", "spf", {"block": "mlp"}),
             ("sac", "spf", {"block": "mlp-cat"}), ("sac", "spf", {"norm": "layer"}), ("sac", "spf", {"norm": "none"}),
-            ("ppo", "raw", {}), ("ppo", "spf", {}), ("ppo", "spf", {"block": "mlp-cat", "norm": "batch"})]
+            ("ppo", "raw", {}), ("ppo", "spf", {}), ("ppo", "spf", {"block": "mlp-cat", "norm": "batch"}),
+            ("td3", "raw", {}), ("td3", "spf", {})]
 OBS_DIM, ACT_DIM, N = 11, 3, 16
 
 
@@ -52,7 +53,7 @@ def test_sampled_actions_and_log_probs_match_the_torch_policy_on_the_same_noise(
     a_np, logp_np = fast.act(obs)
     with torch.no_grad():
         z = policy.phi_s(policy.obs_norm(torch.from_numpy(obs)))
-        if algo == "sac":  # the same noise through the torch actor's own sampling code
+        if algo in ("sac", "td3"):  # the same noise through the torch actor's own sampling code
             monkeypatch.setattr(torch, "randn_like", lambda t: torch.from_numpy(eps))
             a_torch, logp_torch = policy.actor(z)
         else:

@@ -13,7 +13,7 @@ import pytest
 
 from spf_core.envs import step_columns
 from spf_core.loop import LocalTrainer
-from spf_core.schedule import Aux, Ppo, Pretrain, Sac
+from spf_core.schedule import Aux, Pretrain, RlUpdates, Rollout
 from services.learner.role import Learner
 from services.protocol import codec, keys, messages
 from services.settings import ServiceConfig
@@ -37,11 +37,11 @@ def loop_units(trace, steps) -> list[tuple]:
         match op:
             case Pretrain(n):
                 units += [(env_steps, "pretrain")] * n
-            case Sac(n):
+            case RlUpdates(n):
                 units += [(env_steps, "sac")] * n
             case Aux(n, recent):
                 units += [(env_steps, "aux", recent)] * n
-            case Ppo(batches):
+            case Rollout(batches):
                 units.append((env_steps, "ppo", [index[id(b.step)] for b in batches]))
     return units
 

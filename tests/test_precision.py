@@ -62,7 +62,7 @@ def test_bf16_aux_update_computes_target_and_loss_in_fp32(hopper_buffer):
 def test_bf16_keeps_fp32_master_weights_and_optimiser_state(hopper_buffer):
     agent = make_agent(small("bf16"), 11, 3)
     for _ in range(3):
-        metrics = agent.sac_step(hopper_buffer)
+        metrics = agent.rl_step(hopper_buffer)
     assert all(np.isfinite(v) for v in metrics.values()), metrics
     assert all(p.dtype == torch.float32 for p in agent.parameters())
     for opt in agent.optimizers().values():
@@ -75,7 +75,7 @@ def test_bf16_losses_track_fp32_on_the_same_batches(hopper_buffer):
     losses = {}
     for precision in ("fp32", "bf16"):
         agent = make_agent(small(precision), 11, 3)
-        losses[precision] = [agent.sac_step(hopper_buffer) for _ in range(3)]
+        losses[precision] = [agent.rl_step(hopper_buffer) for _ in range(3)]
     for m32, m16 in zip(losses["fp32"], losses["bf16"]):
         for key in ("aux_loss", "critic_loss", "actor_loss"):
             assert m16[key] == pytest.approx(m32[key], rel=0.05, abs=0.02), (key, m32[key], m16[key])
@@ -89,7 +89,7 @@ def test_same_seed_same_precision_gives_identical_weights(precision, hopper_buff
         agent = make_agent(small(precision), 11, 3)
         agent.pretrain(hopper_buffer, 2)
         for _ in range(3):
-            agent.sac_step(hopper_buffer)
+            agent.rl_step(hopper_buffer)
         hashes.add(state_hash(agent))
     assert len(hashes) == 1
 
@@ -147,7 +147,7 @@ buf = filled_buffer("Hopper-v5", 600)
 torch.set_num_threads(1)
 agent = make_agent(small("bf16", compile=True, layers=1), 11, 3)
 agent.pretrain(buf, 2)
-m = [agent.sac_step(buf) for _ in range(3)][-1]
+m = [agent.rl_step(buf) for _ in range(3)][-1]
 assert agent.runtime.compiling and all(v == v for v in m.values()), m
 print(state_hash(agent), m["aux_loss"], m["critic_loss"])
 """
@@ -160,7 +160,7 @@ print(state_hash(agent), m["aux_loss"], m["critic_loss"])
     assert first[0] == second[0]  # identical weights from two processes
     eager = make_agent(small("bf16", layers=1), 11, 3)
     eager.pretrain(hopper_buffer, 2)
-    m = [eager.sac_step(hopper_buffer) for _ in range(3)][-1]
+    m = [eager.rl_step(hopper_buffer) for _ in range(3)][-1]
     assert float(first[1]) == pytest.approx(m["aux_loss"], rel=0.1, abs=0.05)
 
 

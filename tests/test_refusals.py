@@ -115,7 +115,7 @@ def test_a_poisoned_batch_costs_skipped_updates_not_the_weights():
     buffer = filled_buffer("Pendulum-v1", 300)
     buffer.rew[:] = 3e38  # what the learner's bounds refuse: here it reaches an update
     before = {k: v.clone() for k, v in agent.state_dict().items()}
-    metrics = agent.sac_step(buffer)
+    metrics = agent.rl_step(buffer)
     assert math.isnan(metrics["critic_loss"])
     assert all(torch.isfinite(p).all() for p in agent.parameters())
     changed = [k for k, v in agent.state_dict().items() if k.startswith("rl.critic.") and not torch.equal(v, before[k])]

@@ -5,7 +5,8 @@ from dataclasses import dataclass
 
 import pytest
 
-from spf_core.schedule import Aux, Ppo, Pretrain, Sac, TrainingSchedule
+from spf_core.families import family
+from spf_core.schedule import Aux, Pretrain, RlUpdates, Rollout, TrainingSchedule
 
 pytestmark = pytest.mark.quick  # sub-second unit tests: bash scripts/test.sh -m quick
 
@@ -21,7 +22,7 @@ class Rows:
 
 
 def schedule(algo="sac", total=1000, warmup=100, pretrain=0, utd=1.0, rollout=100, aux=10, lag=1, free=False):
-    return TrainingSchedule(algo=algo, total_steps=total, warmup=warmup, pretrain_updates=pretrain, utd=utd,
+    return TrainingSchedule(on_policy=family(algo).on_policy, total_steps=total, warmup=warmup, pretrain_updates=pretrain, utd=utd,
                             rollout_steps=rollout, aux_interval=aux, max_policy_lag=lag, free_running=free)
 
 
@@ -41,13 +42,13 @@ def test_without_warmup_data_pretraining_is_skipped():
 def test_sac_updates_keep_the_update_to_data_ratio_after_warmup():
     s = schedule()
     s.due(100, 0, 100, 10)
-    assert s.due(env_steps=164, rl_updates=0, buffered=164, max_updates=1000) == [Sac(64)]
-    assert s.due(env_steps=164, rl_updates=60, buffered=164, max_updates=1000) == [Sac(4)]
-    assert s.due(env_steps=164, rl_updates=0, buffered=164, max_updates=16) == [Sac(16)]  # at most a slice
-    assert schedule(utd=0.5).sac_updates_due(300, 50, 300) == 50
+    assert s.due(env_steps=164, rl_updates=0, buffered=164, max_updates=1000) == [RlUpdates(64)]
+    assert s.due(env_steps=164, rl_updates=60, buffered=164, max_updates=1000) == [RlUpdates(4)]
+    assert s.due(env_steps=164, rl_updates=0, buffered=164, max_updates=16) == [RlUpdates(16)]  # at most a slice
+    assert schedule(utd=0.5).rl_updates_due(300, 50, 300) == 50
     free = schedule(free=True)
-    assert free.sac_updates_due(env_steps=0, rl_updates=10, buffered=5) == 1
-    assert free.sac_updates_due(env_steps=0, rl_updates=10, buffered=0) == 0
+    assert free.rl_updates_due(env_steps=0, rl_updates=10, buffered=5) == 1
+    assert free.rl_updates_due(env_steps=0, rl_updates=10, buffered=0) == 0
 
 
 def test_ppo_keeps_fresh_batches_and_counts_stale_or_unknown_ones():
@@ -91,7 +92,7 @@ def test_ppo_rollout_completes_when_full_or_when_the_epochs_credit_is_all_in():
     s.collected(first, 0)
     assert s.due(env_steps=30, rl_updates=0, buffered=30, max_updates=10, outstanding=20) == []
     assert s.due(env_steps=50, rl_updates=0, buffered=50, max_updates=10, outstanding=20) == []  # credit still out
-    assert s.due(env_steps=50, rl_updates=0, buffered=50, max_updates=10, outstanding=0) == [Ppo([first])]
+    assert s.due(env_steps=50, rl_updates=0, buffered=50, max_updates=10, outstanding=0) == [Rollout([first])]
     assert s.epoch_start == 50 and s.rollout == []
     assert s.due(50, 1, 50, 10) == []  # nothing this epoch: no empty update
 
@@ -103,7 +104,7 @@ def test_a_full_rollout_completes_however_much_credit_is_out():
     batches = [Rows(0, 30, 1), Rows(1, 20, 1)]
     for b in batches:
         s.collected(b, 0)
-    assert s.due(env_steps=50, rl_updates=0, buffered=50, max_updates=10, outstanding=10) == [Ppo(batches)]
+    assert s.due(env_steps=50, rl_updates=0, buffered=50, max_updates=10, outstanding=10) == [Rollout(batches)]
 
 
 def test_a_checkpointed_position_restores_the_phase():
@@ -128,10 +129,10 @@ def test_a_restored_position_keeps_the_phase_and_an_older_checkpoint_without_pre
 def test_one_due_update_or_pretraining_step_is_still_due():
     s = schedule(pretrain=1)
     assert s.due(100, 0, 100, 10) == [Pretrain(1)]
-    assert s.due(101, 0, 101, 10) == [Sac(1)]
+    assert s.due(101, 0, 101, 10) == [RlUpdates(1)]
     free = schedule(warmup=0, free=True)
     free.due(0, 0, 0, 10)
-    assert free.due(0, 0, buffered=5, max_updates=10) == [Sac(1)] and free.due(0, 0, 0, 10) == []
+    assert free.due(0, 0, buffered=5, max_updates=10) == [RlUpdates(1)] and free.due(0, 0, 0, 10) == []
 
 
 def test_skipped_pretraining_counts_no_updates():
@@ -156,7 +157,7 @@ def test_a_single_process_completes_the_last_shorter_epoch_without_naming_outsta
     assert len(s.due(100, 0, 100, 10)) == 1
     last = Rows(1, 50, 0)
     s.collected(last, 1)
-    assert s.due(150, 1, 150, 10) == [Ppo([last])]
+    assert s.due(150, 1, 150, 10) == [Rollout([last])]
 
 
 def test_a_runs_schedule_is_read_from_its_config():
@@ -164,7 +165,7 @@ def test_a_runs_schedule_is_read_from_its_config():
 
     cfg = make_config("Hopper-v5", "ppo", "spf", "small", overrides={"train": {"total_steps": 500, "warmup_steps": 800}})
     s = TrainingSchedule.for_run(cfg, free_running=True)
-    assert (s.algo, s.total_steps, s.warmup, s.pretrain_updates) == ("ppo", 500, 500, cfg.train.pretrain_updates)
+    assert (s.on_policy, s.total_steps, s.warmup, s.pretrain_updates) == (True, 500, 500, cfg.train.pretrain_updates)
     assert (s.utd, s.rollout_steps, s.aux_interval, s.max_policy_lag, s.free_running) == (
         cfg.sac.utd, cfg.ppo.rollout_steps, cfg.ppo.aux_interval, cfg.ppo.max_policy_lag, True)
     assert not TrainingSchedule.for_run(cfg).free_running and not s.pretrained

@@ -49,8 +49,8 @@ def test_a_seed_replays_the_same_event_sequence():
     assert first.log == again.log and len(first.log) > 100
 
 
-@pytest.mark.parametrize("algo", ["sac", "ppo"])
-def test_sac_and_ppo_runs_reach_their_exact_budget_and_their_recording_reproduces(algo, tmp_path):
+@pytest.mark.parametrize("algo", ["sac", "ppo", "td3"])
+def test_each_familys_run_reaches_its_exact_budget_and_its_recording_reproduces(algo, tmp_path):
     """Three real actors, the real learner and the real recorder on the simulated network; the MCAP file it wrote
     is read back by `spf inspect` and reproduced bit for bit by `spf reproduce` (both in-process here)."""
     from services.offline.reproduce import reproduce

@@ -22,6 +22,7 @@ import torch
 
 from spf_core.agent import make_policy
 from spf_core.envs import EnvRunner, Step, env_dims, step_columns, uniform_policy
+from spf_core.families import family
 from spf_core.numpy_policy import NumpyPolicy
 from services.exit_codes import ExitCode
 from services.protocol import errors, keys, messages, refusals
@@ -123,7 +124,8 @@ class Actor:
         self.obs_dim, self.act_dim = env_dims(self.run_cfg.train.env_id)
         self.policy = make_policy(self.run_cfg, self.obs_dim, self.act_dim).eval()
         self.forward = NumpyPolicy(self.policy, seed=cfg.actor_seed(self.id))  # its math, without torch's per-op cost
-        self.lanes = [EnvLane(self.run_id, i, cfg.actor_seed(i), self.act_dim, self.run_cfg.algo == "ppo")
+        self.lanes = [EnvLane(self.run_id, i, cfg.actor_seed(i), self.act_dim,
+                              family(self.run_cfg.algo).on_policy)
                       for i in lane_ids(self.id, cfg.actor.envs)]
         self.by_id = {lane.id: lane for lane in self.lanes}
         self.rejects = refusals.RejectCounter(log)

@@ -50,6 +50,7 @@ from enum import Enum
 from typing import Callable
 
 from spf_core.config import RunConfig
+from spf_core.families import family
 from services.protocol import messages
 
 
@@ -195,7 +196,7 @@ class CreditPolicy:
 
     total_steps: int
     warmup: int
-    algo: str
+    on_policy: bool  # spf_core.families: credit per rollout epoch, or paced by the RL updates done
     utd: float
     credit_window: int
     free_running: bool
@@ -204,21 +205,21 @@ class CreditPolicy:
     @classmethod
     def for_run(cls, rc: RunConfig, credit_window: int, free_running: bool) -> "CreditPolicy":
         train = rc.train
-        return cls(total_steps=train.total_steps, warmup=min(train.warmup_steps, train.total_steps), algo=rc.algo,
-                   utd=rc.sac.utd, credit_window=credit_window, free_running=free_running,
+        return cls(total_steps=train.total_steps, warmup=min(train.warmup_steps, train.total_steps),
+                   on_policy=family(rc.algo).on_policy, utd=rc.utd, credit_window=credit_window, free_running=free_running,
                    rollout_steps=rc.ppo.rollout_steps)
 
     def limit(self, *, pretrained: bool, env_steps: int, rl_updates: int, epoch_start: int, alive: int) -> int:
         """The most global env steps the actors may have taken by now.
 
-        Before pre-training: the warm-up. PPO: the current rollout. SAC: the steps the updates so far
+        Before pre-training: the warm-up. On-policy (PPO): the current rollout. Off-policy: the steps the updates so far
         stand for at the update-to-data ratio, plus `credit_window` per live actor (free-running: that
         window ahead of what was received). The step budget is not this limit's to keep: the ledger's
         `CreditLedger.budget` is its one owner.
         """
         if not pretrained:
             return self.warmup
-        if self.algo == "ppo":
+        if self.on_policy:
             return epoch_start + self.rollout_steps
         window = self.credit_window * max(1, alive)
         if self.free_running:

@@ -29,7 +29,7 @@ class FutureFitWatch:
             return
         rc = self.rc
         fit = predictor_fit(agent.aux, self.recent.completed, rc.aux.edge_rows,
-                            normalize=agent.obs_norm if rc.algo == "ppo" and rc.ppo.obs_norm else None)
+                            normalize=agent.obs_norm if agent.normalises_obs(rc) else None)
         if fit is not None:
             self.values = fit.metrics()
         elif not self.values or "future_needs_steps" in self.values:

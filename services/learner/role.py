@@ -106,7 +106,7 @@ class Learner:
     def store(self, msg: messages.TransitionBatch) -> None:
         self.core.store(msg)
         self.future_fit.add(msg.header.sender, msg)
-        if self.rc.algo == "ppo" and self.schedule.pretrained:
+        if self.schedule.on_policy and self.schedule.pretrained:
             self.schedule.collected(msg, int(self.agent.rl_updates))
 
     def on_control(self, key: str, payload: bytes) -> None:
@@ -200,7 +200,7 @@ class Learner:
         recover_from_nonfinite(self)
         self.ports.out.trace(self.core.take_trace())
         updates, marks = int(self.agent.rl_updates), self.marks
-        if (self.schedule.pretrained and not was_pretrained) or (self.rc.algo == "ppo" and updates > updates_before) or \
+        if (self.schedule.pretrained and not was_pretrained) or (self.schedule.on_policy and updates > updates_before) or \
                 updates - marks.updates_at_weights >= self.cfg.learner.weights_every:
             self.publish_policy(self.ports.clock())
             marks.updates_at_weights = updates
@@ -248,7 +248,7 @@ class Learner:
     def publish_policy(self, now: float) -> None:
         """Weights after pre-training or an RL update (evaluations republish without one)."""
         self.publish_weights()
-        if self.rc.algo == "ppo":
+        if self.schedule.on_policy:
             self.rollout_version = self.version
             # A PPO grant is spent only with these weights: the wait for them is not sitting on credit.
             self.ledger.restart_leases(now)

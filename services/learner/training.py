@@ -17,7 +17,7 @@ from spf_core.agent import make_agent
 from spf_core.buffers import ReplayBuffer
 from spf_core.config import RunConfig
 from spf_core.envs import clip_action
-from spf_core.schedule import Aux, Op, Ppo, Pretrain, Sac
+from spf_core.schedule import Aux, Op, Pretrain, RlUpdates, Rollout
 from services.protocol import messages
 
 
@@ -50,11 +50,11 @@ class TrainingCore:
         match op:
             case Pretrain(n):
                 self.pretrain(n)
-            case Sac(n):
-                self.sac(n)
+            case RlUpdates(n):
+                self.rl(n)
             case Aux(n, recent):
                 self.aux(n, recent=recent)
-            case Ppo(batches):
+            case Rollout(batches):
                 self.ppo(batches)
 
     def pretrain(self, n: int | None = None) -> None:
@@ -64,10 +64,10 @@ class TrainingCore:
         self.record(self.agent.pretrain(self.buffer, n))
         self.trace.append(["pretrain", n])
 
-    def sac(self, n: int) -> None:
+    def rl(self, n: int) -> None:
         for _ in range(n):
-            self.record(self.agent.sac_step(self.buffer))
-        self.trace.append(["sac", n])
+            self.record(self.agent.rl_step(self.buffer))
+        self.trace.append([self.rc.algo, n])  # the off-policy family's name (spf_core.families)
 
     def aux(self, n: int, recent: int | None = None) -> None:
         """`n` aux updates; PPO samples them from the `recent` rows of its current rollout."""
@@ -77,7 +77,7 @@ class TrainingCore:
 
     def ppo(self, batches: list[messages.TransitionBatch]) -> None:
         self.record(self.agent.ppo_update(rollout_segments(batches)))
-        self.trace.append(["ppo", [[m.header.sender, m.header.seq, batch_digest(m)] for m in batches]])
+        self.trace.append([self.rc.algo, [[m.header.sender, m.header.seq, batch_digest(m)] for m in batches]])
 
     def record(self, metrics: dict[str, float]) -> None:
         """Keep an update's metrics; a NaN loss means one of its optimiser steps was skipped as non-finite."""

@@ -15,6 +15,7 @@ from spf_core.buffers import ReplayBuffer
 from spf_core.checkpoint import save_checkpoint
 from spf_core.config import RunConfig, deep_merge, parse_override
 from spf_core.envs import clip_action
+from spf_core.families import family
 from spf_core.runtime import apply_threads
 from services.protocol import keys, messages, refusals
 from services.recording.format import CONFIG_METADATA
@@ -122,11 +123,11 @@ def learn_offline(recording: Recording, cfg: RunConfig, updates: int, *, aux_onl
     """Train a fresh agent of ``cfg`` on the recording's transitions, in-process, no env stepping.
 
     ``pretrain_updates`` aux updates first (the paper's encoder pre-training), then ``updates`` updates:
-    SAC's ``sac_step`` (one aux + one SAC update), or only ``aux_step`` with ``aux_only`` (the only thing
+    SAC's ``rl_step`` (one aux + one SAC update), or only ``aux_step`` with ``aux_only`` (the only thing
     PPO, an on-policy method, can learn from old data). Every ``log_every`` updates (and at the last) the
     metrics go to ``on_log`` and the history. Raises FloatingPointError as soon as a loss is not finite.
     """
-    if cfg.algo != "sac" and not aux_only:
+    if family(cfg.algo).on_policy and not aux_only:
         raise ValueError(f"algo {cfg.algo} is on-policy: learning offline can only train its encoder (use --aux-only)")
     apply_threads(cfg.train)
     transitions = load_transitions(recording)
@@ -136,7 +137,7 @@ def learn_offline(recording: Recording, cfg: RunConfig, updates: int, *, aux_onl
     agent.env_steps.fill_(len(buffer))
     started = time.monotonic()
     history: list[tuple[int, dict[str, float]]] = []
-    step = agent.aux_step if aux_only else agent.sac_step
+    step = agent.aux_step if aux_only else agent.rl_step
     agent.pretrain(buffer, pretrain_updates)
     for i in range(1, updates + 1):
         metrics = step(buffer)

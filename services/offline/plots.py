@@ -140,7 +140,7 @@ def plot_recovered(checkpoint: str | Path, out: str | Path, episode_steps: int =
     dims = pick_dims(dims, true.shape[1])
     title = (f"SPF state recovery on {cfg.train.env_id} ({cfg.algo}-{cfg.aux.kind}, {int(agent.rl_updates)} updates): "
              f"$s_t$ from the predicted DTFT at $(s_{{t-k}}, a_{{t-k}})$")
-    fig = recovered_figure(true, recovered, dims, title, normalised=cfg.algo == "ppo" and cfg.ppo.obs_norm)
+    fig = recovered_figure(true, recovered, dims, title, normalised=agent.normalises_obs(cfg))
     save_figure(fig, out)
     return fig
 

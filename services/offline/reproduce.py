@@ -132,11 +132,11 @@ def replay(rc: RunConfig, run: str, payloads: dict[tuple[str, int], list[bytes]]
                 core.store(batch(*args))
             elif name == "pretrain":
                 core.pretrain(args[0])
-            elif name == "sac":
-                core.sac(args[0])
+            elif name in messages.RL_UPDATE_OPS:
+                core.rl(args[0])
             elif name == "aux":
                 core.aux(*args)
-            elif name == "ppo":
+            elif name in messages.ROLLOUT_OPS:
                 core.ppo([batch(*pair) for pair in args[0]])
             elif name == "resumed":
                 raise ReproduceError(f"{path} is the recording of a learner resumed from a checkpoint (state "

@@ -16,6 +16,8 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from spf_core.families import FAMILIES
+
 from . import checks, keys
 from . import wire_types as wire
 from .errors import WireError
@@ -300,7 +302,9 @@ def _check_json_value(value: Any, name: str, depth: int) -> None:
         raise WireError("malformed", f"{name} is a {type(value).__name__}, not JSON data")
 
 
-TRACE_OPS = ("resumed", "ingest", "pretrain", "sac", "aux", "ppo", "restore", "final")
+RL_UPDATE_OPS = tuple(name for name, f in FAMILIES.items() if not f.on_policy)  # ["sac", n], ["td3", n]
+ROLLOUT_OPS = tuple(name for name, f in FAMILIES.items() if f.on_policy)  # ["ppo", [[actor, seq, digest], ...]]
+TRACE_OPS = ("resumed", "ingest", "pretrain", *RL_UPDATE_OPS, "aux", *ROLLOUT_OPS, "restore", "final")
 
 
 @dataclass(frozen=True, slots=True)
@@ -309,7 +313,8 @@ class Trace:
 
     ``ops`` is a list of ``["ingest", actor, seq, digest]`` (the transition batch that arrived on actor's key at
     that seq, with that `batch_digest`, entered the replay; recordings before the digest have no 4th element),
-    ``["pretrain", n]`` / ``["sac", n]`` / ``["aux", n]`` (n updates of that kind),
+    ``["pretrain", n]`` / ``["sac", n]`` / ``["td3", n]`` / ``["aux", n]`` (n updates of that kind; an off-policy
+    family's RL updates go by its name, spf_core.families),
     ``["ppo", [[actor, seq, digest], ...]]`` (one PPO update on exactly those batches) and
     ``["resumed", sha256]`` (the learner started from a checkpoint of that state hash: the history
     before it is in an earlier recording), ``["restore", sha256]`` (after repeated non-finite updates the agent was reloaded from its last
@@ -338,12 +343,12 @@ def _check_trace_op(op: Any) -> None:
         checks.require_int(args[1], "trace seq", minimum=0)
         if len(args) == 3:
             checks.require_text(args[2], "trace batch digest", keys.MAX_ID_LEN, allow_empty=False)
-    elif name in ("pretrain", "sac", "aux") and len(args) == 1:
+    elif name in ("pretrain", *RL_UPDATE_OPS, "aux") and len(args) == 1:
         checks.require_int(args[0], f"trace {name} count", minimum=0)
     elif name == "aux" and len(args) == 2:  # PPO: [aux, count, rows of the current rollout sampled]
         checks.require_int(args[0], "trace aux count", minimum=0)
         checks.require_int(args[1], "trace aux recent rows", minimum=0)
-    elif name == "ppo" and len(args) == 1 and type(args[0]) is list:
+    elif name in ROLLOUT_OPS and len(args) == 1 and type(args[0]) is list:
         for pair in args[0]:
             _check_trace_op(["ingest", *pair] if type(pair) is list else pair)
     elif name in ("resumed", "restore", "final") and len(args) == 1:

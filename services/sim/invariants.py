@@ -83,7 +83,7 @@ class Watch:
             if book.received > self.granted.get(actor, 0):
                 self.fail(f"credit: actor {actor} has {book.received} steps received, granted at most "
                           f"{self.granted.get(actor, 0)}")
-        if spec.algo == "sac" and learner.schedule.pretrained:
+        if not learner.schedule.on_policy and learner.schedule.pretrained:
             ids = len(self.ids_seen)
             limit = (learner.schedule.warmup + int(learner.agent.rl_updates) / learner.schedule.utd
                      + ids * (2 * spec.credit_window + spec.first_grant))

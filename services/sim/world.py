@@ -118,6 +118,7 @@ class SimWorld:
         overrides = {"train": {"warmup_steps": min(100, s.budget // 4), "pretrain_updates": 0, "eval_interval": 10**9,
                                "eval_episodes": 1, "replay_size": 4096, "torch_threads": 1},
                      "sac": {"hidden": [16], "batch_size": 16, "utd": 0.25},
+                     "td3": {"hidden": [16], "batch_size": 16, "utd": 0.25},
                      "ppo": {"hidden": [16], "rollout_steps": 200, "epochs": 1, "minibatch": 64}}
         return ServiceConfig(
             run_id=self.run, agent={"env": ENV, "algo": s.algo, "aux": "raw", "steps": s.budget, "seed": s.seed,
