@@ -122,7 +122,8 @@ def actor_rate(recipe: AgentRecipe, seconds: float, workdir: Path, envs: int = 1
     with lock:
         if len(samples) < 3:
             raise RuntimeError(f"the actor never acted with learned weights; see the logs in {workdir}:\n"
-                               + (workdir / "actor.log").read_text()[-2000:] + (workdir / "learner.log").read_text()[-2000:])
+                               + (workdir / "actor.log").read_text()[-2000:]
+                               + (workdir / "learner.log").read_text()[-2000:])
         (t0, s0), (t1, s1) = samples[1], samples[-1]  # skip the first, partial, interval
     return (s1 - s0) / (t1 - t0)
 

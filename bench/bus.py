@@ -156,8 +156,8 @@ def main() -> None:
         plain = publish(endpoint, args.seconds, args.batch)
         plain_paced = publish(endpoint, args.seconds, args.batch, args.paced_rate)
         with tempfile.TemporaryDirectory() as logs:
-            recorder = subprocess.Popen([sys.executable, "-m", "services.cli", "recorder", "--run-id", RUN, "--mode", "client",
-                                         "--connect", endpoint, "--out", logs],
+            recorder = subprocess.Popen([sys.executable, "-m", "services.cli", "recorder", "--run-id", RUN,
+                                         "--mode", "client", "--connect", endpoint, "--out", logs],
                                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
             time.sleep(3.0)
             recorded = publish(endpoint, args.seconds, args.batch)
@@ -175,10 +175,11 @@ def main() -> None:
               f"received {r['rows']:,}, lost {lost}, seq gaps {r['gaps']}")
     print(f"recorder on / off throughput at saturation (3 processes on this machine's cores): "
           f"{recorded['rate'] / plain['rate']:.3f}x")
-    print(f"recorder on / off throughput paced at {args.paced_rate:.0f}/s: {recorded_paced['rate'] / plain_paced['rate']:.3f}x")
+    print(f"recorder on / off throughput paced at {args.paced_rate:.0f}/s: "
+          f"{recorded_paced['rate'] / plain_paced['rate']:.3f}x")
     print(f"weights (paper SPF policy, HalfCheetah) publish-to-applied latency: p50 {p50:.1f} ms, p99 {p99:.1f} ms")
-    print(json.dumps({"plain": plain, "recorded": recorded, "plain_paced": plain_paced, "recorded_paced": recorded_paced,
-                      "weights_ms": [p50, p99]}))
+    print(json.dumps({"plain": plain, "recorded": recorded, "plain_paced": plain_paced,
+                      "recorded_paced": recorded_paced, "weights_ms": [p50, p99]}))
 
 
 if __name__ == "__main__":

@@ -112,8 +112,8 @@ def main() -> None:
                                 best[name] = r
                     o, n = best["old"], best["new"]
                     rest = {k: 1e3 * (1 / r["ups"] - r["flops"] / r["gemm"]) for k, r in best.items()}
-                    print(f"{variant:<10} {threads:>3} {o['ups']:>10.1f} {n['ups']:>10.1f} {n['ups'] / o['ups']:>7.2f}x "
-                          f"{rest['old']:>18.1f} {rest['new']:>18.1f}", flush=True)
+                    print(f"{variant:<10} {threads:>3} {o['ups']:>10.1f} {n['ups']:>10.1f} "
+                          f"{n['ups'] / o['ups']:>7.2f}x {rest['old']:>18.1f} {rest['new']:>18.1f}", flush=True)
         finally:
             subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(old)], capture_output=True)
 

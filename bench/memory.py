@@ -36,10 +36,10 @@ def main() -> None:
     parser.add_argument("--aux", default="spf")
     parser.add_argument("--seconds", type=float, default=40.0)
     args = parser.parse_args()
-    env = {"SPF_AGENT__ENV": args.env, "SPF_AGENT__ALGO": "sac", "SPF_AGENT__AUX": args.aux, "SPF_AGENT__PRESET": "paper",
-           "SPF_AGENT__STEPS": "100000000", "SPF_AGENT__DEVICE": "cpu",
-           "SPF_AGENT__OVERRIDES": json.dumps({"train": {"replay_size": REPLAY, "warmup_steps": 2000, "pretrain_updates": 10,
-                                                         "eval_interval": 100_000_000}})}
+    train = {"replay_size": REPLAY, "warmup_steps": 2000, "pretrain_updates": 10, "eval_interval": 100_000_000}
+    env = {"SPF_AGENT__ENV": args.env, "SPF_AGENT__ALGO": "sac", "SPF_AGENT__AUX": args.aux,
+           "SPF_AGENT__PRESET": "paper", "SPF_AGENT__STEPS": "100000000", "SPF_AGENT__DEVICE": "cpu",
+           "SPF_AGENT__OVERRIDES": json.dumps({"train": train})}
     peaks: dict[str, float] = {}
     with tempfile.TemporaryDirectory(prefix="spf-bench-") as tmp, BenchTopology(Path(tmp), "bench", env) as topo:
         topo.start("recorder", "recorder")
@@ -55,7 +55,8 @@ def main() -> None:
     obs_dim, act_dim = env_dims(args.env)
     full = ReplayBuffer(REPLAY, obs_dim, act_dim)
     replay_mb = sum(v.nbytes for v in vars(full).values() if hasattr(v, "nbytes")) / 2**20
-    print(f"{args.env} sac-{args.aux} paper preset, replay {REPLAY:,} ({replay_mb:.0f} MB when full), {args.seconds:.0f} s")
+    print(f"{args.env} sac-{args.aux} paper preset, replay {REPLAY:,} ({replay_mb:.0f} MB when full), "
+          f"{args.seconds:.0f} s")
     for name, mb in sorted(peaks.items()):
         print(f"  {name:9s} peak RSS {mb:7.0f} MB")
     print(f"  learner projected with a full replay: <= {peaks['learner'] + replay_mb:.0f} MB")

@@ -38,8 +38,9 @@ ROLLOUT, EPOCHS, MINIBATCH = 4000, 10, 64
 
 
 def spf_rate(env_id: str, steps: int, actors: int, envs: int, workdir: Path, seed: int = 0) -> float:
-    cmd = [sys.executable, "-m", "services.cli", "up", "--env", env_id, "--algo", "ppo", "--aux", "raw", "--seed", str(seed),
-           "--preset", "small", "--steps", str(steps), "--actors", str(actors), "--envs-per-actor", str(envs),
+    cmd = [sys.executable, "-m", "services.cli", "up", "--env", env_id, "--algo", "ppo", "--aux", "raw",
+           "--seed", str(seed), "--preset", "small", "--steps", str(steps), "--actors", str(actors),
+           "--envs-per-actor", str(envs),
            "--run-id", f"bench-ppo-{int(time.time())}", "--out", str(workdir),
            "--set", f"ppo.rollout_steps={ROLLOUT}", "--set", f"ppo.epochs={EPOCHS}",
            "--set", f"ppo.minibatch={MINIBATCH}", "--set", "train.eval_interval=100000000"]
@@ -63,7 +64,8 @@ def sb3_rate(env_id: str, steps: int, envs: int = 1, seed: int = 0, returns: lis
     venv = VecNormalize(DummyVecEnv([lambda: gym.make(env_id)] * envs), norm_obs=True, norm_reward=False)
     model = PPO("MlpPolicy", venv, n_steps=ROLLOUT // envs, batch_size=MINIBATCH, n_epochs=EPOCHS, learning_rate=3e-4,
                 gamma=0.99, gae_lambda=0.95, clip_range=0.2, ent_coef=0.0, vf_coef=0.5, max_grad_norm=0.5,
-                policy_kwargs={"net_arch": [64, 64], "activation_fn": torch.nn.Tanh}, device="cpu", seed=seed, verbose=0)
+                policy_kwargs={"net_arch": [64, 64], "activation_fn": torch.nn.Tanh}, device="cpu", seed=seed,
+                verbose=0)
     model.learn(total_timesteps=steps)
     rate = steps / (time.perf_counter() - t0)
     if returns is not None:
@@ -119,7 +121,8 @@ def main() -> None:
         for i in range(args.repeat):
             for k in ks:
                 workdir = Path(tmp) / f"{i}-{k}"
-                rates.setdefault(f"spf {args.actors}x{k}", []).append(spf_rate(args.env, args.steps, args.actors, k, workdir))
+                rate = spf_rate(args.env, args.steps, args.actors, k, workdir)
+                rates.setdefault(f"spf {args.actors}x{k}", []).append(rate)
             for n in sb3_envs:
                 rates.setdefault(f"SB3 {n}", []).append(sb3_rate(args.env, args.steps, n))
             print(f"round {i + 1}: " + ", ".join(f"{name} {r[-1]:.0f}" for name, r in rates.items()), flush=True)

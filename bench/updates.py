@@ -249,7 +249,8 @@ def print_one(res: dict) -> None:
         print(f"sac-{r['aux']:6s} {r['setting']:14s} {r['rate']:10.1f} {r['vs_fp32_eager']:13.2f}x {r['gflop']:10.2f} "
               f"{r['roofline']:13.2f}x {res['compile_s'][r['aux'] + ' ' + r['setting']]:15.1f}s")
     for r in res.get("parts", []):
-        print(f"  spf part, {r['setting']:13s}: {r['part']:34s} {r['ms']:7.2f} ms  time/roofline = {r['roofline']:5.2f}x")
+        print(f"  spf part, {r['setting']:13s}: {r['part']:34s} {r['ms']:7.2f} ms  "
+              f"time/roofline = {r['roofline']:5.2f}x")
     ref = res["reference"]
     print(f"reference CleanRL-style SAC-raw: {ref['reference']:8.1f} updates/s; ours (fp32 eager) {ref['ours']:8.1f}: "
           f"ours/reference = {ref['ours'] / ref['reference']:5.2f}x")
@@ -260,11 +261,13 @@ def print_summary(results: list[dict]) -> None:
     rate = {(res["threads"], r["aux"], r["setting"]): r["rate"] for res in results for r in res["rows"]}
     auxes = list(dict.fromkeys(r["aux"] for r in results[0]["rows"]))
     print("\n== summary: updates/s (x fp32 eager on 1 thread)")
-    print(f"{'variant':10s} {'setting':14s} " + " ".join(f"{f'{t} thread' + ('s' if t > 1 else ''):>18s}" for t in threads))
+    columns = " ".join(f"{f'{t} thread' + ('s' if t > 1 else ''):>18s}" for t in threads)
+    print(f"{'variant':10s} {'setting':14s} " + columns)
     for aux in auxes:
         base = rate[(threads[0], aux, BASELINE)]
         for setting in SETTINGS:
-            cells = " ".join(f"{rate[(t, aux, setting)]:9.1f} ({rate[(t, aux, setting)] / base:4.2f}x)" for t in threads)
+            cells = " ".join(f"{rate[(t, aux, setting)]:9.1f} ({rate[(t, aux, setting)] / base:4.2f}x)"
+                             for t in threads)
             print(f"sac-{aux:6s} {setting:14s} {cells}")
     if "spf" not in auxes:
         return

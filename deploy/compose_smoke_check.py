@@ -5,8 +5,8 @@
 
 Reads the MCAP file with the mcap and msgpack libraries alone (docs/wire.md) and the learner's
 checkpoint with torch.load(weights_only=True), so it does not depend on the project's modules.
-Checks: every actor id given (the containers' host names; under auth, the logins' ids) has transitions, each actor's batch
-seqs are exactly 0..n-1, no other actor sent any, the rows add up to the step budget, and the
+Checks: every actor id given (the containers' host names; under auth, the logins' ids) has transitions, each
+actor's batch seqs are exactly 0..n-1, no other actor sent any, the rows add up to the step budget, and the
 learner's own counts in its final checkpoint (rows and next seq per actor, global env steps)
 equal the MCAP's. Prints one line per actor; exit 1 with the reason on the first mismatch.
 """
@@ -27,7 +27,8 @@ def main() -> int:
     parser.add_argument("--checkpoint", required=True)
     parser.add_argument("--run-id", required=True)
     parser.add_argument("--steps", type=int, required=True)
-    parser.add_argument("--actors", nargs="+", required=True, help="the actor ids expected (container host names, or the ids of the actor-<id> logins)")
+    parser.add_argument("--actors", nargs="+", required=True,
+                        help="the actor ids expected (container host names, or the ids of the actor-<id> logins)")
     args = parser.parse_args()
 
     prefix = f"spf/{args.run_id}/transitions/"
@@ -40,7 +41,8 @@ def main() -> int:
             actor = channel.topic[len(prefix):]
             batch = msgpack.unpackb(message.data, raw=False)
             if batch.get("type") != "transition_batch" or batch.get("sender") != actor:
-                return fail(f"{channel.topic}: not a transition batch of {actor}: {batch.get('type')} from {batch.get('sender')}")
+                return fail(f"{channel.topic}: not a transition batch of {actor}: {batch.get('type')} "
+                            f"from {batch.get('sender')}")
             seqs[actor].append(int(batch["seq"]))
             rows[actor] += int(batch["obs"]["shape"][0])
 

@@ -89,7 +89,8 @@ def real_case(env: str, distance: str, updates: int, train, test) -> dict:
     with torch.no_grad():
         p_re, p_im = (x.double().numpy()[0] for x in aux.predict(torch.as_tensor(ep.obs[t0:t0 + 1]),
                                                                  torch.as_tensor(np.clip(ep.act[t0:t0 + 1], -1, 1))))
-    spectrum = SpectrumComparison(t0, len(ep.obs) - t0, re[t0] + 1j * im[t0], p_re + 1j * p_im, aux.cfg.L, aux.cfg.gamma)
+    spectrum = SpectrumComparison(t0, len(ep.obs) - t0, re[t0] + 1j * im[t0], p_re + 1j * p_im, aux.cfg.L,
+                                  aux.cfg.gamma)
     fit = compare_spectra(p_re[None], p_im[None], re[t0:t0 + 1], im[t0:t0 + 1], aux.cfg.edge_rows)
     return {"states": states, "rec": rec, "spectrum": spectrum, "fit": fit, "std": float(states.std(0).mean()),
             "title": f"{env} (fixed dataset, {updates} updates), {distance}",
@@ -98,12 +99,14 @@ def real_case(env: str, distance: str, updates: int, train, test) -> dict:
 
 def draw(case: dict, name: str, out: Path, dims) -> dict:
     states, rec = case["states"], case["rec"]
-    save_figure(recovered_figure(states, rec, dims, f"recovered states: {case['title']}"), out / f"{name}_recovered.png")
+    save_figure(recovered_figure(states, rec, dims, f"recovered states: {case['title']}"),
+                out / f"{name}_recovered.png")
     norm_rec = {k: normalise_window(v) for k, v in rec.items()}
     save_figure(recovered_figure(normalise_window(states), norm_rec, dims,
                                  f"recovered states, normalised as the authors plot them: {case['title']}",
                                  normalised=True), out / f"{name}_recovered_normalised.png")
-    save_figure(dtft_figure(case["spectrum"], dims, f"|DTFT| true vs predicted: {case['title']}"), out / f"{name}_dtft.png")
+    save_figure(dtft_figure(case["spectrum"], dims, f"|DTFT| true vs predicted: {case['title']}"),
+                out / f"{name}_dtft.png")
     fit = case["fit"]
     row = {"case": case["title"], "recovered_error_over_std": recovery_errors(states, rec, case["std"]),
            **{k: round(v, 4) for k, v in fit.metrics().items()}}

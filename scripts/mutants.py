@@ -68,8 +68,8 @@ def failed_tests(report: Path) -> list[str]:
 
 def quick_tests(tree: Path, selection: list[str]) -> set[str]:
     env = {**os.environ, "PYTHONPATH": str(tree)}
-    out = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "--collect-only", "-m", "quick",
-                          *selection], cwd=tree, env=env, capture_output=True, text=True).stdout
+    out = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "--collect-only",
+                          "-m", "quick", *selection], cwd=tree, env=env, capture_output=True, text=True).stdout
     return {line.strip() for line in out.splitlines() if "::" in line}
 
 

@@ -204,7 +204,8 @@ class Dashboard:
             _, stream, who = keys.parse_key(key)
             if stream == "metrics":
                 values = codec.decode(payload, messages.Metrics, None).values
-                (self.learner.update(values) if who == keys.LEARNER_SERVICE else self.actors.setdefault(who, {}).update(values))
+                shown = self.learner if who == keys.LEARNER_SERVICE else self.actors.setdefault(who, {})
+                shown.update(values)
             elif stream == "episodes":
                 self.episodes[who] = codec.decode(payload, messages.Episode, None).ret
             elif stream == "eval":
@@ -237,8 +238,9 @@ class Dashboard:
         steps, rate = int(self.learner.get("env_steps", 0)), self.steps_per_s()
         eta = (total_steps - steps) / rate if rate else None
         evaluation = "-" if self.eval_return is None else f"{self.eval_return:.1f} @ {self.eval_steps:,}"
+        rate_text = "-" if rate is None else f"{rate:.1f}"
         return (f"env steps {steps:,}/{total_steps:,} ({100 * steps / max(total_steps, 1):.1f}%)  "
-                f"{'-' if rate is None else f'{rate:.1f}'} steps/s  {self.learner.get('updates_per_s', 0):.1f} updates/s  "
+                f"{rate_text} steps/s  {self.learner.get('updates_per_s', 0):.1f} updates/s  "
                 f"eval {evaluation}  ETA {format_duration(eta)}"
                 + (f"  STALLED {self.learner['stalled_s']:.0f} s" if self.learner.get("stalled_s", 0) > 0 else ""))
 
@@ -327,7 +329,8 @@ class Topology:
         self.console.print(f"router: {self.listen}", soft_wrap=True, markup=False, highlight=False)
         self.console.print(f"join: {join_command(self.cfg, advertised, 'remote-1')}", soft_wrap=True, markup=False,
                            highlight=False)
-        session = bus.open_session(self.cfg.bus.model_copy(update={"mode": "client", "connect": [self.endpoint], "listen": []}))
+        client = self.cfg.bus.model_copy(update={"mode": "client", "connect": [self.endpoint], "listen": []})
+        session = bus.open_session(client)
         try:
             return self._run(bus.ZenohTransport(session), config, logs)
         finally:
@@ -336,7 +339,8 @@ class Topology:
     def _run(self, transport: Transport, config: str, logs: Path) -> int:
         run = self.cfg.run_id
         up: set[str] = set()
-        watcher = transport.watch_alive(keys.alive_wildcard(run), lambda key, alive: (up.add if alive else up.discard)(key))
+        watcher = transport.watch_alive(keys.alive_wildcard(run),
+                                        lambda key, alive: (up.add if alive else up.discard)(key))
         subs = [transport.subscribe(key, self.dashboard.on_message)
                 for key in (keys.metrics_wildcard(run), keys.episodes_wildcard(run), keys.eval_key(run))]
         learner = self.start_services(up, config, logs)
@@ -462,7 +466,8 @@ class Topology:
         if bad or failed or dead:
             self.console.print()  # below the live table
             for s in died:
-                self.console.print(f"[red]{s.name} exited {s.proc.returncode}: {last_error_line(s.log_path)}", soft_wrap=True)
+                self.console.print(f"[red]{s.name} exited {s.proc.returncode}: {last_error_line(s.log_path)}",
+                                   soft_wrap=True)
             self.console.print(f"[red]services failed: {bad}; logs in {self.run_dir / 'logs'}", soft_wrap=True)
             return 1
         return 0

@@ -41,7 +41,8 @@ class AgentRecipe(Section):
     aux: AuxKind = Field("spf", description=choices("Auxiliary task", AuxKind))
     preset: Preset = Field("small", description=choices("Sizes", Preset))
     ablations: list[Ablation] = Field(default_factory=list, description=choices("Paper ablations", Ablation))
-    steps: Optional[int] = Field(None, ge=1, description="Total env steps of the run (all actors); default: the preset's.")
+    steps: Optional[int] = Field(None, ge=1,
+                                 description="Total env steps of the run (all actors); default: the preset's.")
     seed: int = Field(0, description="Run seed; actor k uses seed + 1 + k (a hashed offset for a non-numeric id).")
     device: str = Field("auto", description="Learner torch device: auto, cpu, cuda, cuda:N.")
     overrides: dict[str, Any] = Field(default_factory=dict, description="Nested overrides of any RunConfig field.")
@@ -60,20 +61,34 @@ class LearnerSettings(Section):
 
     weights_every: int = Field(50, ge=1, description="Publish policy weights every this many RL updates.")
     checkpoint_every: int = Field(5000, ge=1, description="Checkpoint every this many RL updates (and at shutdown).")
-    checkpoint_dir: str = Field("runs/checkpoints", description="Checkpoints go to <checkpoint_dir>/<run_id>/latest.pt.")
-    keep_checkpoints: int = Field(0, ge=0, description="Also keep the newest N checkpoints as step-<env steps>.pt beside latest.pt (the agent without the replay buffer; 0: none).")
-    keep_best: bool = Field(True, description="Also write best.pt: the agent of the best evaluation so far by mean return (no replay buffer).")
-    checkpoint_per_run: bool = Field(True, description="Off: checkpoints go to <checkpoint_dir>/latest.pt (spf up: runs/<run>/checkpoints/).")
+    checkpoint_dir: str = Field("runs/checkpoints",
+                                description="Checkpoints go to <checkpoint_dir>/<run_id>/latest.pt.")
+    keep_checkpoints: int = Field(0, ge=0, description="Also keep the newest N checkpoints as step-<env steps>.pt "
+                                                       "beside latest.pt (the agent without the replay buffer; "
+                                                       "0: none).")
+    keep_best: bool = Field(True, description="Also write best.pt: the agent of the best evaluation so far by mean "
+                                              "return (no replay buffer).")
+    checkpoint_per_run: bool = Field(True, description="Off: checkpoints go to <checkpoint_dir>/latest.pt "
+                                                       "(spf up: runs/<run>/checkpoints/).")
     resume: bool = Field(False, description="Continue from the latest checkpoint of this run id.")
-    free_running: bool = Field(False, description="SAC: update as fast as possible instead of the paper's update-to-data ratio.")
-    credit_window: int = Field(256, ge=1, description="Env steps actors may run ahead of the learner's updates, per env stream (an actor with K envs runs K windows ahead: lower it for many envs).")
-    first_grant: int = Field(64, ge=1, description="The most env steps a new actor id is granted before it delivered a batch.")
-    lease_s: float = Field(10.0, gt=0, description="A grant unused this long without an accepted batch lapses (re-granted to others).")
+    free_running: bool = Field(False, description="SAC: update as fast as possible instead of the paper's "
+                                                  "update-to-data ratio.")
+    credit_window: int = Field(256, ge=1, description="Env steps actors may run ahead of the learner's updates, per "
+                                                      "env stream (an actor with K envs runs K windows ahead: lower "
+                                                      "it for many envs).")
+    first_grant: int = Field(64, ge=1, description="The most env steps a new actor id is granted before it "
+                                                   "delivered a batch.")
+    lease_s: float = Field(10.0, gt=0, description="A grant unused this long without an accepted batch lapses "
+                                                   "(re-granted to others).")
     metrics_interval_s: float = Field(1.0, gt=0, description="Seconds between metrics messages.")
-    max_updates_per_poll: int = Field(16, ge=1, description="Updates between two looks at the inbox (keeps ingestion live).")
-    obs_bound: float = Field(1e4, gt=0, description="Refuse a batch holding an observation entry beyond +-this (MuJoCo tasks stay within a few hundred).")
-    reward_bound: float = Field(1e4, gt=0, description="Refuse a batch holding a reward beyond +-this (MuJoCo tasks give at most tens per step).")
-    max_nonfinite_skips: int = Field(100, ge=1, description="After this many consecutive updates skipped as non-finite, restore the last checkpoint.")
+    max_updates_per_poll: int = Field(16, ge=1, description="Updates between two looks at the inbox "
+                                                            "(keeps ingestion live).")
+    obs_bound: float = Field(1e4, gt=0, description="Refuse a batch holding an observation entry beyond +-this "
+                                                    "(MuJoCo tasks stay within a few hundred).")
+    reward_bound: float = Field(1e4, gt=0, description="Refuse a batch holding a reward beyond +-this "
+                                                       "(MuJoCo tasks give at most tens per step).")
+    max_nonfinite_skips: int = Field(100, ge=1, description="After this many consecutive updates skipped as "
+                                                            "non-finite, restore the last checkpoint.")
 
 
 class ActorSettings(Section):
@@ -83,7 +98,8 @@ class ActorSettings(Section):
     batch: int = Field(64, ge=1, le=4096, description="Transitions per message (per env).")
     envs: int = Field(1, ge=1, le=256, description="Envs this actor steps together, one batched policy forward per "
                                                    "step; each env streams as <id>-<k> (as <id> when 1).")
-    first_credit_timeout_s: float = Field(120.0, gt=0, description="Give up if no learner grants credit within this time.")
+    first_credit_timeout_s: float = Field(120.0, gt=0,
+                                          description="Give up if no learner grants credit within this time.")
     leave_timeout_s: float = Field(5.0, ge=0, description="On a stop, wait at most this long for the learner to count "
                                                        "the last batches sent before leaving.")
 
@@ -108,7 +124,8 @@ class ServiceConfig(BaseSettings):
 
     @classmethod
     def settings_customise_sources(cls, settings_cls: type[BaseSettings], init_settings: PydanticBaseSettingsSource,
-                                   env_settings: PydanticBaseSettingsSource, dotenv_settings: PydanticBaseSettingsSource,
+                                   env_settings: PydanticBaseSettingsSource,
+                                   dotenv_settings: PydanticBaseSettingsSource,
                                    file_secret_settings: PydanticBaseSettingsSource):
         # Flags (init) over environment variables; the file is merged under both by `load_settings`.
         return init_settings, env_settings
@@ -127,7 +144,8 @@ class ServiceConfig(BaseSettings):
         return self.actor.id or "".join(c if c.isalnum() or c in "-_" else "-" for c in socket.gethostname())
 
     def actor_seed(self, actor_id: str) -> int:
-        """run seed + 1 + actor id for numeric ids (spf up uses 0, 1, ...); a stable hash in place of the id otherwise."""
+        """run seed + 1 + actor id for numeric ids (spf up uses 0, 1, ...); a stable hash in place of the id
+        otherwise."""
         offset = int(actor_id) if actor_id.isdigit() else zlib.crc32(actor_id.encode()) % 100_000
         return self.agent.seed + 1 + offset
 

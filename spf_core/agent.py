@@ -6,7 +6,8 @@
     agent.ppo_update(segments)                   # PpoAgent: GAE + epochs on a complete rollout
     agent.aux_step(buffer, recent)               # one aux update (PPO's K2: on the current rollout)
     agent.pretrain(buffer, n)                    # encoder pre-training on the warm-up data
-    agent.state_dict_full() / load_state_dict_full(...)  # everything to continue identically (state_dict(): modules only)
+    agent.state_dict_full() / load_state_dict_full(...)  # everything to continue identically
+                                                         # (state_dict(): modules only)
 
 `Agent` holds what both share (the auxiliary task and its encoder, the observation normaliser, the
 policy, minibatch sampling, pre-training, checkpoints); each algorithm is one subclass (SB3's line
@@ -174,7 +175,8 @@ class Agent(nn.Module):
         self.device = resolve_device(device or cfg.train.device)
         self.rng = np.random.default_rng(cfg.train.seed)
         self._rng_depth = 0
-        with self._forked_rng():  # the modules' initial weights come from the run's seed; the caller's RNG is left alone
+        # The modules' initial weights come from the run's seed; the caller's RNG is left alone.
+        with self._forked_rng():
             torch.manual_seed(cfg.train.seed)
             self.aux: Auxiliary = make_auxiliary(cfg.aux.kind, obs_dim, act_dim, cfg.aux, cfg.encoder)
             self.rl = self.make_rl()

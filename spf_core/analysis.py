@@ -148,7 +148,8 @@ def predicted_spectra(agent: Agent, obs: np.ndarray, act: np.ndarray) -> tuple[n
     return re.double().cpu().numpy(), im.double().cpu().numpy()
 
 
-def recovered_states(agent: Agent, episode: EpisodeTrace, ks: Iterable[int] = range(1, 6)) -> tuple[np.ndarray, dict[int, np.ndarray]]:
+def recovered_states(agent: Agent, episode: EpisodeTrace,
+                     ks: Iterable[int] = range(1, 6)) -> tuple[np.ndarray, dict[int, np.ndarray]]:
     """(true states, {k: estimates}) in the aux's signal space, each [T+1, D].
 
     Row t of estimate k recovers s_t from the prediction at (s_{t-k}, a_{t-k}) by the inverse DTFT

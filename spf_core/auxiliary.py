@@ -100,7 +100,8 @@ class NextStateRegression(Auxiliary):
         self.target_dims = min(cfg.ofe_target_dims or obs_dim, obs_dim) if cfg.kind == "ofe" else obs_dim
         out_dim = {"ofe": self.target_dims, "sta1": obs_dim, "stan": cfg.n_future * obs_dim, "rew1": 1}[cfg.kind]
         z = self.encoder.state_action_dim
-        self.head = nn.Linear(z, out_dim) if cfg.kind == "ofe" else mlp_head(z, cfg.predictor_units, out_dim, enc_cfg.norm)
+        self.head = (nn.Linear(z, out_dim) if cfg.kind == "ofe"
+                     else mlp_head(z, cfg.predictor_units, out_dim, enc_cfg.norm))
         self.build_optimizer()
 
     @property

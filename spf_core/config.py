@@ -61,7 +61,8 @@ class AuxConfig(Strict):
     batch_size: int = Field(256, ge=1, description="Minibatch of one auxiliary update.")
     tau: float = Field(0.01, gt=0.0, le=1.0, description="EMA coefficient of the target networks.")
     target_interval: int = Field(1000, ge=1, description="Apply the target EMA every this many aux updates.")
-    target_networks: bool = Field(True, description="False = ablation notarg: the TD target comes from the online networks, with gradients.")
+    target_networks: bool = Field(True, description="False = ablation notarg: the TD target comes from the online "
+                                                     "networks, with gradients.")
     freqloss: bool = Field(True, description="False = ablation nofreqloss: project all rows, no raw low/high terms.")
     projection: bool = Field(True, description="False = ablation noproj: cosine of the raw predictions, no psi.")
     distance: Literal["cosine", "mse"] = Field(
@@ -69,7 +70,8 @@ class AuxConfig(Strict):
         "(the paper's) is blind to scale; mse (squared error over the target's mean square) identifies "
         "it, and with a projection also regresses the projected rows raw.")
     ofe_target_dims: int | None = Field(
-        None, ge=1, description="OFE predicts the first this many state dims (OFENet: Ant 27, Humanoid 292); None = all.")
+        None, ge=1, description="OFE predicts the first this many state dims (OFENet: Ant 27, Humanoid 292); "
+        "None = all.")
 
     @model_validator(mode="after")
     def _edge_rows_fit(self) -> "AuxConfig":
@@ -110,7 +112,8 @@ class PPOConfig(Strict):
     max_grad_norm: float = Field(0.5, gt=0.0, description="Gradient norm clip.")
     aux_interval: int = Field(5, ge=1, description="K2: this many aux updates every K2 env steps.")
     obs_norm: bool = Field(True, description="Normalise observations with running statistics (kept in checkpoints).")
-    max_policy_lag: int = Field(1, ge=0, description="Distributed: drop batches collected with weights more than this many PPO updates old.")
+    max_policy_lag: int = Field(1, ge=0, description="Distributed: drop batches collected with weights more than "
+                                                     "this many PPO updates old.")
 
 
 class TrainConfig(Strict):
@@ -118,16 +121,23 @@ class TrainConfig(Strict):
 
     env_id: str = Field("HalfCheetah-v5", description="gymnasium environment id.")
     total_steps: int = Field(1_000_000, ge=1, description="Env steps of the whole run (all actors together).")
-    warmup_steps: int = Field(10_000, ge=0, description="Uniform-random-policy steps before learning (SAC 10k, PPO 4k).")
+    warmup_steps: int = Field(10_000, ge=0,
+                              description="Uniform-random-policy steps before learning (SAC 10k, PPO 4k).")
     pretrain_updates: int = Field(10_000, ge=0, description="Encoder pre-training updates on the warm-up samples.")
-    replay_size: int = Field(100_000, ge=1, description="Replay capacity in transitions (paper 1e5; authors' code 1e6).")
+    replay_size: int = Field(100_000, ge=1,
+                             description="Replay capacity in transitions (paper 1e5; authors' code 1e6).")
     eval_interval: int = Field(5_000, ge=1, description="Evaluate the deterministic policy every this many env steps.")
     eval_episodes: int = Field(10, ge=1, description="Episodes per evaluation.")
-    seed: int = Field(0, description="Run seed; actor k uses seed + 1 + k, evaluation seed + 10_000 + i (analysis.EVAL_SEED_OFFSET).")
+    seed: int = Field(0, description="Run seed; actor k uses seed + 1 + k, evaluation seed + 10_000 + i "
+                                     "(analysis.EVAL_SEED_OFFSET).")
     device: str = Field("auto", description="torch device: auto (cuda when present), cpu, cuda, cuda:1 ...")
-    torch_threads: int = Field(0, ge=0, description="torch intra-op threads of the learner; 0 = every core this process may use (its affinity).")
-    precision: Literal["fp32", "bf16"] = Field("fp32", description="Updates in fp32, or bf16 autocast with fp32 master weights, optimiser state, TD targets and losses.")
-    compile: bool = Field(False, description="Compile the aux and SAC update steps with torch.compile (eager, with a warning, where unavailable).")
+    torch_threads: int = Field(0, ge=0, description="torch intra-op threads of the learner; 0 = every core this "
+                                                    "process may use (its affinity).")
+    precision: Literal["fp32", "bf16"] = Field("fp32", description="Updates in fp32, or bf16 autocast with fp32 "
+                                                                   "master weights, optimiser state, TD targets and "
+                                                                   "losses.")
+    compile: bool = Field(False, description="Compile the aux and SAC update steps with torch.compile (eager, with "
+                                             "a warning, where unavailable).")
 
 
 class RunConfig(Strict):

@@ -55,7 +55,8 @@ def check_env(env_id: str) -> None:
     registered = list(gym.envs.registry)
     if name not in gym.envs.registry:
         close = difflib.get_close_matches(name, registered, n=3, cutoff=0.6)
-        hint = f"closest registered ids: {', '.join(close)}" if close else "see gymnasium.pprint_registry() for the registered ids"
+        hint = (f"closest registered ids: {', '.join(close)}" if close
+                else "see gymnasium.pprint_registry() for the registered ids")
         raise ValueError(f"unknown env id {env_id!r}; {hint}")
     try:
         env = make_env(env_id)

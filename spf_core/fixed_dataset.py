@@ -61,7 +61,8 @@ def train_fixed(env_id: str, preset: str, distance: str, updates: int, train: li
     losses, curve = [], []
     for i in range(1, updates + 1):
         with runtime.autocast():
-            losses.append(aux.update(buffer.gather(buffer.sample_indices(cfg.aux.batch_size, rng)), behaviour)["aux_loss"])
+            batch = buffer.gather(buffer.sample_indices(cfg.aux.batch_size, rng))
+            losses.append(aux.update(batch, behaviour)["aux_loss"])
         if log_every and i % log_every == 0:
             curve.append({"updates": i, **predictor_fit(aux, test, cfg.aux.edge_rows).metrics()})
     fit = predictor_fit(aux, test, cfg.aux.edge_rows)

@@ -40,7 +40,8 @@ def discounted_dtft(seq: Array, gamma: float, L: int) -> Array:
         n = torch.arange(T, dtype=torch.float64, device=seq.device)
         k = torch.arange(num_rows(L), dtype=torch.float64, device=seq.device)
         phase = torch.exp(-2j * math.pi * torch.outer(k, n) / L) * (gamma ** n)
-        return (phase @ seq.to(torch.complex128)).to(torch.complex64 if seq.dtype == torch.float32 else torch.complex128)
+        out_dtype = torch.complex64 if seq.dtype == torch.float32 else torch.complex128
+        return (phase @ seq.to(torch.complex128)).to(out_dtype)
     seq = np.asarray(seq)
     n = np.arange(seq.shape[0])
     k = np.arange(num_rows(L))

@@ -60,7 +60,8 @@ class TrainedPolicy:
         return gym.make(self.env_id, **make_kwargs)
 
     def training_env(self, **make_kwargs) -> gym.Env:
-        """The env as training saw it (``spf_core.envs.make_env``: actions in [-1, 1]); act there with ``policy.raw``."""
+        """The env as training saw it (``spf_core.envs.make_env``: actions in [-1, 1]); act there with
+        ``policy.raw``."""
         return make_env(self.env_id, **make_kwargs)
 
     def raw(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:

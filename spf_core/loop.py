@@ -93,7 +93,8 @@ class LocalTrainer:
         store(self.buffer, s)
         if s.episode_return is not None:
             self.result.episode_returns.append(s.episode_return)
-            self.result.episodes.append((int(self.agent.env_steps), float(s.episode_return), int(s.episode_length or 0)))
+            self.result.episodes.append((int(self.agent.env_steps), float(s.episode_return),
+                                         int(s.episode_length or 0)))
         return s
 
     def maybe_evaluate(self) -> None:

@@ -69,7 +69,8 @@ class TwinCritic(nn.Module):
                 lin = nn.Linear(a, b)  # PyTorch's default init, per critic
                 w[i] = lin.weight.detach().T
             self.weights.append(nn.Parameter(w))
-            self.biases.append(nn.Parameter(torch.stack([nn.Linear(a, b).bias.detach() for _ in range(n)]).unsqueeze(1)))
+            biases = torch.stack([nn.Linear(a, b).bias.detach() for _ in range(n)])
+            self.biases.append(nn.Parameter(biases.unsqueeze(1)))
         self.n = n
 
     def forward(self, z_sa: torch.Tensor) -> torch.Tensor:

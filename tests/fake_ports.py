@@ -71,7 +71,8 @@ class FakeOutbox:
             self.grant_log.append(self.grants[msg.actor])
 
     def metrics(self, values: dict[str, float]) -> None:
-        self.metrics_sent.append(self._echo(messages.Metrics(self.stamp("metrics"), values=values), messages.Metrics).values)
+        echoed = self._echo(messages.Metrics(self.stamp("metrics"), values=values), messages.Metrics)
+        self.metrics_sent.append(echoed.values)
 
     def eval(self, at: int, version: int, returns: list[float], lengths: list[int]) -> None:
         self.evals.append((at, version, returns, lengths))
@@ -123,8 +124,9 @@ def rows(run: str, sender: str, seq: int, n: int, first_step: int = 0, version: 
     """``n`` plausible transitions of Pendulum's shapes (random values inside every bound)."""
     rng = np.random.default_rng([seed, seq])
     obs = rng.uniform(-1, 1, (n + 1, obs_dim)).astype(np.float32)
-    return messages.TransitionBatch(messages.Header(run, sender, seq, 0.0), policy_version=version, first_step=first_step,
-                                obs=obs[:-1], act=rng.uniform(-1, 1, (n, act_dim)), rew=rng.uniform(-1, 0, n),
+    return messages.TransitionBatch(messages.Header(run, sender, seq, 0.0), policy_version=version,
+                                first_step=first_step, obs=obs[:-1], act=rng.uniform(-1, 1, (n, act_dim)),
+                                rew=rng.uniform(-1, 0, n),
                                 next_obs=obs[1:], terminated=np.zeros(n, bool), truncated=np.zeros(n, bool),
                                 episode=np.zeros(n, np.int64), logp=rng.uniform(-2, 0, n) if logp else None)
 

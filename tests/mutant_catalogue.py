@@ -82,13 +82,15 @@ SPF_TARGET = [
     Mutant("projection-online-target", AUX, "y_proj = self.target_projection(y.flatten(1))",
            "y_proj = self.projection(y.flatten(1))", "the target's projection is the online one, not its EMA copy"),
     Mutant("projection-no-second-head", AUX, "self.projection2(self.projection(f.flatten(1)))",
-           "self.projection(f.flatten(1))", "no extra projection on the online side (the paper's guard against collapse)"),
+           "self.projection(f.flatten(1))",
+           "no extra projection on the online side (the paper's guard against collapse)"),
 ]
 
 OFE = [
     Mutant("ofe-predicts-current-state", AUX, "F.mse_loss(pred, batch.next_obs[:, : self.target_dims])",
            "F.mse_loss(pred, batch.obs[:, : self.target_dims])", "OFENet regresses s_t instead of s_{t+1}"),
-    Mutant("ofe-every-dim", AUX, "self.target_dims = min(cfg.ofe_target_dims or obs_dim, obs_dim) if cfg.kind == \"ofe\" else obs_dim",
+    Mutant("ofe-every-dim", AUX,
+           "self.target_dims = min(cfg.ofe_target_dims or obs_dim, obs_dim) if cfg.kind == \"ofe\" else obs_dim",
            "self.target_dims = obs_dim", "OFENet predicts the contact forces of Ant and Humanoid too"),
 ]
 
@@ -126,7 +128,8 @@ PPO_MUTANTS = [
            "log_ratio = logp_old - self.actor.log_prob(z_s, act)", "the importance ratio is pi_old / pi"),
     Mutant("ppo-no-advantage-normalisation", PPO, "adv = (adv - adv.mean()) / (adv.std() + 1e-8)", "adv = adv",
            "advantages are not normalised per minibatch"),
-    Mutant("ppo-value-loss-unhalved", PPO, "value_loss = 0.5 * (self.value(z_s) - ret)", "value_loss = (self.value(z_s) - ret)",
+    Mutant("ppo-value-loss-unhalved", PPO, "value_loss = 0.5 * (self.value(z_s) - ret)",
+           "value_loss = (self.value(z_s) - ret)",
            "the value loss is twice the textbook's"),
     Mutant("gae-lambda-one", BUFFERS, "reverse_discounted_sum(delta, gamma * lam * not_cut)",
            "reverse_discounted_sum(delta, gamma * not_cut)", "GAE ignores lambda (Monte-Carlo advantages)"),
@@ -159,7 +162,8 @@ REPLAY = [
 NUMPY = [
     Mutant("numpy-batchnorm-mean-sign", NUMPY_POLICY, "(b - _array(norm.running_mean)) * scale",
            "(b + _array(norm.running_mean)) * scale", "the actors fold BatchNorm's running mean with the wrong sign"),
-    Mutant("numpy-tanh-jacobian-sign", NUMPY_POLICY, "logp -= (2 * (math.log(2) - u - np.logaddexp(0.0, -2 * u))).sum(-1)",
+    Mutant("numpy-tanh-jacobian-sign", NUMPY_POLICY,
+           "logp -= (2 * (math.log(2) - u - np.logaddexp(0.0, -2 * u))).sum(-1)",
            "logp += (2 * (math.log(2) - u - np.logaddexp(0.0, -2 * u))).sum(-1)",
            "the actors' squashed log-prob adds the tanh Jacobian instead of subtracting it"),
     Mutant("numpy-gaussian-variance-as-std", NUMPY_POLICY, "a = mean + np.exp(self.log_std) * eps",

@@ -28,7 +28,8 @@ def record_run(tmp_path_factory, run_id: str, seed: int) -> RecordedRun:
     """A real ~15 s SAC-SPF run on Pendulum: recording and final checkpoint."""
     base = tmp_path_factory.mktemp("recorded-run")
     done = run_up(run_id, base, seed, RUN_STEPS)
-    logs = "\n".join(f"--- {p.name}\n{p.read_text(errors='replace')[-2000:]}" for p in (base / run_id / "logs").glob("*.log"))
+    logs = "\n".join(f"--- {p.name}\n{p.read_text(errors='replace')[-2000:]}"
+                     for p in (base / run_id / "logs").glob("*.log"))
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:] + logs
     mcaps = sorted((base / run_id).glob("*.mcap"))
     checkpoint = base / run_id / "checkpoints" / "latest.pt"

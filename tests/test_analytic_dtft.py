@@ -46,7 +46,8 @@ def train_on_oscillator(distance: str, projection: bool, updates: int, seed: int
     aux.eval()
     with torch.no_grad():
         re, im = aux.predict(torch.tensor(states, dtype=torch.float32), torch.zeros(len(states), system.act_dim))
-    return loss, (re.double().numpy(), im.double().numpy()), closed_form_dtft(system.A, states, GAMMA, L), states, system
+    expected = closed_form_dtft(system.A, states, GAMMA, L)
+    return loss, (re.double().numpy(), im.double().numpy()), expected, states, system
 
 
 def relative_error(pred, true) -> float:

@@ -88,7 +88,8 @@ def attack_with_the_actors_login(topo: Topology, login) -> dict[str, int]:
     def session_as(user: str):
         credentials = login(user)
         return bus.session_for(bus.BusConfig(mode="client", connect=[topo.endpoint],
-                                             user=credentials["SPF_BUS__USER"], password=credentials["SPF_BUS__PASSWORD"]))
+                                             user=credentials["SPF_BUS__USER"],
+                                             password=credentials["SPF_BUS__PASSWORD"]))
 
     kinds = ("rejected_out_of_range", "rejected_shape", "rejected_nonfinite", "over_credit")
     counts: dict[str, int] = {}

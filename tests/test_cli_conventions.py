@@ -22,8 +22,8 @@ RETIRED_OUTPUT_FLAGS = {"--run-dir", "--logdir", "--log-dir", "--json", "--outpu
 # Commands that read files, called with one that does not exist (the rest of each line: what they need besides).
 READERS = [["inspect"], ["replay"], ["learn-offline"], ["eval"], ["eval", "--checkpoint"], ["recover"], ["reproduce"],
            ["video"], ["video", "--checkpoint"], ["plot", "curves"], ["plot", "recovered", "--checkpoint"],
-           ["plot", "dtft", "--checkpoint"], ["export", "tensorboard", "-o", "tb", "--"], ["export", "csv", "-o", "csv", "--"],
-           ["sweep", "report"], ["sweep", "status"]]
+           ["plot", "dtft", "--checkpoint"], ["export", "tensorboard", "-o", "tb", "--"],
+           ["export", "csv", "-o", "csv", "--"], ["sweep", "report"], ["sweep", "status"]]
 
 
 def commands(cmd=None, path=()):

@@ -9,8 +9,8 @@ starts its own dockerd, so it needs root, as CI here is. Where Docker Hub and th
 cannot be reached (here) it uses stand-ins for python:3.11-slim, eclipse/zenoh and the torch
 index, and says so in its output (docs/deploy.md).
 
-It takes 8-12 minutes on a fresh 2-core machine (12 min 16 s in the last run, 2026-12-17) (most of it the first image build, which later
-runs take from the layer cache, SPF_SMOKE_CACHE): more than the whole rest of the suite, so CI
+It takes 8-12 minutes on a fresh 2-core machine (12 min 16 s in the last run, 2026-12-17) (most of it the first
+image build, which later runs take from the layer cache, SPF_SMOKE_CACHE): more than the whole rest of the suite, so CI
 does not run it; `SPF_COMPOSE_DOCKER=1` does, and then it fails on anything missing (it never
 skips once asked for). docs/deploy.md has the output of the last real run.
 """
@@ -34,7 +34,8 @@ def test_smoke_script_parses():
 
 @pytest.mark.slow
 @pytest.mark.timeout(2400)
-@pytest.mark.skipif(not WANTED, reason="real Docker run (8-12 min, outside CI's budget): set SPF_COMPOSE_DOCKER=1 (needs root)")
+@pytest.mark.skipif(not WANTED, reason="real Docker run (8-12 min, outside CI's budget): "
+                                       "set SPF_COMPOSE_DOCKER=1 (needs root)")
 def test_compose_up_on_a_real_docker_engine(tmp_path):
     assert os.geteuid() == 0, "deploy/compose-smoke.sh installs packages and starts dockerd: run as root"
     env = {**os.environ, "SPF_SMOKE_PYTHON": sys.executable}

@@ -523,7 +523,8 @@ def test_compose_topology_runs_over_mutual_tls(compose, tmp_path):
         if isinstance(value, str)})
     services: list[Service] = []
     try:
-        router = start_service("router", [SPF, "router", "--listen", endpoint, "--config", str(config)], base_env(), logs)
+        router = start_service("router", [SPF, "router", "--listen", endpoint, "--config", str(config)], base_env(),
+                               logs)
         services.append(router)
         wait_for_port("127.0.0.1", port, 20, router)
         for name, base in (("recorder", "recorder"), ("learner", "learner"), ("actor-0", "actor")):
@@ -567,7 +568,8 @@ def test_the_one_tls_override_gives_every_identity_its_own_certificate_and_the_r
     assert volumes(router)["/deploy/zenoh-router-tls.json5"] == "./deploy/zenoh-router-tls.json5"
     acl_config = config_value(zenoh.Config.from_file(str(TLS_ROUTER_CONFIG)), "access_control")
     names = {n for subject in acl_config["subjects"] for n in subject["cert_common_names"]}
-    assert acl_config["default_permission"] == "deny" and names == {"learner", "recorder", *(f"actor-{a}" for a in "0123")}
+    assert acl_config["default_permission"] == "deny"
+    assert names == {"learner", "recorder", *(f"actor-{a}" for a in "0123")}
     assert services["actor"]["profiles"] == ["scaled"]
     started = {name: s for name, s in services.items() if name != "router" and "profiles" not in s}
     assert set(started) == {"learner", "recorder", "actor-0", "actor-1", "actor-2", "actor-3"}

@@ -30,7 +30,8 @@ def test_spf_version():
     import sys
     from importlib.metadata import version
 
-    out = subprocess.run([sys.executable, "-m", "services.cli", "--version"], capture_output=True, text=True, timeout=60)
+    out = subprocess.run([sys.executable, "-m", "services.cli", "--version"], capture_output=True, text=True,
+                         timeout=60)
     assert out.returncode == 0 and out.stdout.strip() == f"spf {version('spf')}", out.stdout + out.stderr
 
 

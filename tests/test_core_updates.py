@@ -107,11 +107,13 @@ VARIANTS = [(algo, aux, ()) for algo in ("sac", "ppo") for aux in AUX_KINDS]
 VARIANTS += [("sac", "spf", (ab,)) for ab in ABLATIONS]
 
 
-@pytest.mark.parametrize("algo,aux,ablations", VARIANTS, ids=lambda v: v if isinstance(v, str) else "-".join(v) or "base")
+@pytest.mark.parametrize("algo,aux,ablations", VARIANTS,
+                         ids=lambda v: v if isinstance(v, str) else "-".join(v) or "base")
 def test_every_variant_trains_with_finite_loss(algo, aux, ablations):
     cfg = make_config("HalfCheetah-v5", algo, aux, "small", ablations=ablations, overrides={
         "train": {"total_steps": 160, "warmup_steps": 64, "pretrain_updates": 3, "eval_interval": 10_000},
-        "ppo": {"rollout_steps": 48, "epochs": 1, "aux_interval": 4}, "aux": {"batch_size": 32}, "sac": {"batch_size": 32}})
+        "ppo": {"rollout_steps": 48, "epochs": 1, "aux_interval": 4}, "aux": {"batch_size": 32},
+        "sac": {"batch_size": 32}})
     trainer = LocalTrainer(cfg)
     trainer.run()
     losses = {k: v for k, v in trainer.metrics.items() if "loss" in k}

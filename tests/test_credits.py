@@ -484,8 +484,8 @@ def test_an_id_whose_grant_lapsed_gets_credit_when_its_process_comes_back():
 # ---- the actor's credit state ---------------------------------------------------------------------------------
 def credits_msg(seq: int, granted: int, received_seq: int = -1, received_steps: int = 0,
                 min_version: int = -1) -> messages.Credits:
-    return messages.Credits(messages.Header(RUN, "learner", seq, 0.0), actor="a", granted=granted, received_seq=received_seq,
-                        received_steps=received_steps, min_version=min_version)
+    return messages.Credits(messages.Header(RUN, "learner", seq, 0.0), actor="a", granted=granted,
+                            received_seq=received_seq, received_steps=received_steps, min_version=min_version)
 
 
 def test_actor_steps_and_sends_only_within_its_grant():
@@ -722,7 +722,8 @@ def test_five_thousand_one_shot_ids_are_retired_and_cost_no_credit_messages():
     ledger.grant(20_000, now=100.0)
     assert set(ledger.actors) == {"0"} and len(ledger.actors.retired) == 5000
     assert [c.actor for c in ledger.credits(lambda a: messages.Header("r", "learner", 0, 0.0))] == ["0"]
-    assert len(ledger.actors.positions()) == 5001 and ledger.env_steps == sum(r for r, _ in ledger.actors.positions().values())
+    positions = ledger.actors.positions()
+    assert len(positions) == 5001 and ledger.env_steps == sum(r for r, _ in positions.values())
 
 
 def test_a_retired_id_that_comes_back_continues_its_seqs():

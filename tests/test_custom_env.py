@@ -33,7 +33,8 @@ def test_a_module_env_id_passes_the_start_up_check_and_a_bad_one_is_named():
     check_env(CUSTOM)
     with pytest.raises(ValueError, match="cannot import module 'tests.no_such_module'"):
         check_env("tests.no_such_module:TinyReach-v0")
-    with pytest.raises(ValueError, match="unknown env id 'tests.tiny_env:TinyRaech-v0'; closest registered ids: TinyReach-v0"):
+    with pytest.raises(ValueError, match="unknown env id 'tests.tiny_env:TinyRaech-v0'; "
+                                         "closest registered ids: TinyReach-v0"):
         check_env("tests.tiny_env:TinyRaech-v0")
 
 
@@ -46,7 +47,8 @@ def test_a_sweep_plans_and_validates_runs_of_a_module_env_id():
 
 @pytest.mark.slow
 def test_spf_local_trains_on_a_module_env_id(tmp_path):
-    out = spf("local", "--env", CUSTOM, "--algo", "sac", "--aux", "raw", "--steps", "300", "--out", str(tmp_path), *SMALL)
+    out = spf("local", "--env", CUSTOM, "--algo", "sac", "--aux", "raw", "--steps", "300", "--out", str(tmp_path),
+              *SMALL)
     assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
     assert "final eval return" in out.stdout
 

@@ -11,8 +11,8 @@ RUN = "clock"
 
 def batch(actor: str, seq: int, first_step: int, n: int) -> messages.TransitionBatch:
     z = np.zeros((n, 1), np.float32)
-    return messages.TransitionBatch(messages.Header(RUN, actor, seq, 0.0), policy_version=0, first_step=first_step, obs=z,
-                                act=z, rew=z[:, 0], next_obs=z, terminated=np.zeros(n, bool),
+    return messages.TransitionBatch(messages.Header(RUN, actor, seq, 0.0), policy_version=0, first_step=first_step,
+                                obs=z, act=z, rew=z[:, 0], next_obs=z, terminated=np.zeros(n, bool),
                                 truncated=np.zeros(n, bool), episode=np.zeros(n, np.int64))
 
 

@@ -189,7 +189,8 @@ def sweep(tmp_path_factory):
     try:
         deadline = time.monotonic() + 300
         while time.monotonic() < deadline and proc.poll() is None:  # kill mid-run once the second run checkpointed
-            if (out / RAW / DONE_MARKER).exists() and ckpt.exists() and any(evals_in(p) for p in (out / OFE).glob("*.mcap")):
+            ofe_evaluated = any(evals_in(p) for p in (out / OFE).glob("*.mcap"))
+            if (out / RAW / DONE_MARKER).exists() and ckpt.exists() and ofe_evaluated:
                 break
             time.sleep(0.5)
         assert proc.poll() is None, "the sweep ended before it could be killed: " + first_log.read_text()[-3000:]
@@ -237,7 +238,8 @@ def test_a_sweep_killed_with_all_its_processes_resumes_its_run_and_skips_the_fin
 @pytest.mark.slow
 def test_a_sweep_without_a_terminal_prints_progress_lines_and_resumed_logs_keep_the_first_attempt(sweep):
     lines = [line for line in sweep["first_log"].splitlines() if " updates/s eval " in line]
-    assert any(line.startswith(OFE) and "/1,600 (" in line and "ETA" in line for line in lines), sweep["first_log"][-3000:]
+    assert any(line.startswith(OFE) and "/1,600 (" in line and "ETA" in line for line in lines), \
+        sweep["first_log"][-3000:]
     learner_log = (sweep["out"] / OFE / "logs" / "learner.log").read_text()
     assert learner_log.count("==== spf: start learner") == 2, learner_log[:2000]  # the killed attempt's log is kept
     assert "learner: resumed" in learner_log.split("==== spf: start learner")[2]
@@ -309,7 +311,8 @@ def test_the_sweep_report_is_made_from_the_recordings(sweep):
         final = np.mean([by_step[step] for step in sorted(by_step)[-3:]])  # the last 3 evaluations
         assert float(runs[run]["final_return"]) == pytest.approx(final, abs=1e-3)
         assert float(variants[label]["final_return_mean"]) == pytest.approx(final, abs=1e-3)
-        assert float(variants[label]["mean_ci_low"]) == float(variants[label]["mean_ci_high"]) == pytest.approx(final, abs=1e-3)
+        ci_low, ci_high = float(variants[label]["mean_ci_low"]), float(variants[label]["mean_ci_high"])
+        assert ci_low == ci_high == pytest.approx(final, abs=1e-3)
         assert float(runs[run]["wall_s"]) > 0
         with open(dest / "curves" / f"{run}.csv") as f:
             curve = [(int(row["env_steps"]), float(row["mean_return"])) for row in csv.DictReader(f)]
@@ -435,7 +438,8 @@ def test_video_of_a_checkpoint_has_one_frame_per_step_and_is_not_blank(tmp_path)
     cfg = make_config("HalfCheetah-v5", "sac", "raw", "small", (), {})
     save_checkpoint(tmp_path / "cheetah.pt", make_agent(cfg, *env_dims("HalfCheetah-v5"), device="cpu"))
     proc = render_or_skip("--checkpoint", tmp_path / "cheetah.pt", "--episodes", "2", "--max-steps", "4",
-                          "--width", "160", "--height", "128", "-o", tmp_path / "cheetah.mp4", "--still", tmp_path / "still.png")
+                          "--width", "160", "--height", "128", "-o", tmp_path / "cheetah.mp4",
+                          "--still", tmp_path / "still.png")
     assert "10 frames" in proc.stdout  # HalfCheetah never terminates: 2 x (reset + 4 steps)
     frames = video_frames(tmp_path / "cheetah.mp4")
     assert len(frames) == 10 and frames[0].shape == (128, 160, 3)
@@ -483,7 +487,8 @@ def test_a_run_starts_from_the_recipe_file_the_sweep_validated(tmp_path):
     assert ran == validated
     assert ran.learner.checkpoint_every == 250 and ran.run_id == run.run_id
     resolved = ran.agent.resolve()
-    assert (resolved.aux.kind, resolved.train.seed, resolved.train.total_steps, resolved.sac.utd) == ("ofe", 3, 5000, 0.5)
+    resolved_fields = (resolved.aux.kind, resolved.train.seed, resolved.train.total_steps, resolved.sac.utd)
+    assert resolved_fields == ("ofe", 3, 5000, 0.5)
 
 
 @pytest.mark.slow
@@ -596,7 +601,8 @@ def test_a_runs_mean_over_the_run_is_the_area_under_its_scheduled_curve_over_its
 
     steps_returns = [(10_000, 0.0), (20_000, 100.0), (25_123, 9999.0), (40_000, 400.0)]
     run = RunResult(run_id_for("Hopper-v5", "sac", "raw", 0), "Hopper-v5", "SAC-RAW", 0, [],
-                    [EvalPoint(s, i, r, r, r, 10) for i, (s, r) in enumerate(steps_returns)], 60.0, eval_interval=10_000)
+                    [EvalPoint(s, i, r, r, r, 10) for i, (s, r) in enumerate(steps_returns)], 60.0,
+                    eval_interval=10_000)
     assert run.mean_over_run == pytest.approx((50.0 * 10_000 + 250.0 * 20_000) / 30_000)
     one = RunResult(run.run, "Hopper-v5", "SAC-RAW", 0, [], run.evals[1:2], None, eval_interval=10_000)
     assert one.mean_over_run == 100.0  # one evaluation spans no steps: its return
@@ -653,8 +659,8 @@ def test_the_report_names_every_final_return_the_off_grid_rule_changed(tmp_path)
                                                    ("spf", 2): sorted(grid + [(15_000, -50.0)])})
     markdown = write_report(folder, tmp_path / "out").markdown.read_text()
     spf0, spf1 = run_id_for("Hopper-v5", "sac", "spf", 0), run_id_for("Hopper-v5", "sac", "spf", 1)
-    # scheduled, each scores (80 + 90 + 100) / 3 = 90; counted, spf0's last 3 are 90k, 95.5k and 100k: (90 + 0 + 100) / 3,
-    # spf1's 81k, 90k and 100k: (1000 + 90 + 100) / 3; spf2's 15k is not among its last 3
+    # scheduled, each scores (80 + 90 + 100) / 3 = 90; counted, spf0's last 3 are 90k, 95.5k and 100k:
+    # (90 + 0 + 100) / 3, spf1's 81k, 90k and 100k: (1000 + 90 + 100) / 3; spf2's 15k is not among its last 3
     assert ("Leaving the off-grid evaluations out changed 2 final returns (every evaluation of the curve counted -> "
             f"scheduled ones only): {spf0} 63.3 -> 90.0; {spf1} 396.7 -> 90.0.") in markdown
     assert run_id_for("Hopper-v5", "sac", "spf", 2) + " " not in markdown.split("changed 2 final returns")[1]
@@ -675,11 +681,14 @@ def test_the_report_gives_a_late_window_mean_and_the_seeds_a_difference_would_ne
             ("spf", 0): [250.0] * 4, ("spf", 1): [300.0] * 4, ("spf", 2): [400.0, 400.0, 400.0, 200.0]}
     curves = {key: early + list(zip(range(70_000, 100_001, 10_000), returns)) + [(75_500, 9999.0)]
               for key, returns in late.items()}
-    report = write_report(write_report_folder(tmp_path / "in", {k: sorted(v) for k, v in curves.items()}), tmp_path / "out")
+    folder = write_report_folder(tmp_path / "in", {k: sorted(v) for k, v in curves.items()})
+    report = write_report(folder, tmp_path / "out")
     markdown = report.markdown.read_text()
     raw, spf = [250.0, 150.0, 200.0], [250.0, 300.0, 350.0]  # each seed's mean of its 4 late evaluations
-    assert "| Hopper-v5 | SAC-RAW | 3 | 70,000-100,000 | 200.0 [150.0, 250.0] | 0: 250.0, 1: 150.0, 2: 200.0 |" in markdown
-    assert "| Hopper-v5 | SAC-SPF | 3 | 70,000-100,000 | 300.0 [250.0, 350.0] | 0: 250.0, 1: 300.0, 2: 350.0 |" in markdown
+    assert ("| Hopper-v5 | SAC-RAW | 3 | 70,000-100,000 | 200.0 [150.0, 250.0] | "
+            "0: 250.0, 1: 150.0, 2: 200.0 |") in markdown
+    assert ("| Hopper-v5 | SAC-SPF | 3 | 70,000-100,000 | 300.0 [250.0, 350.0] | "
+            "0: 250.0, 1: 300.0, 2: 350.0 |") in markdown
     sd = np.sqrt((np.var(raw, ddof=1) + np.var(spf, ddof=1)) / 2)
     z = NormalDist().inv_cdf(0.975) + NormalDist().inv_cdf(0.8)
     seeds = int(np.ceil(2 * z ** 2 * sd ** 2 / (np.mean(spf) - np.mean(raw)) ** 2))
@@ -705,7 +714,8 @@ def test_video_of_a_classic_control_task_renders_through_pygame(tmp_path):
     from spf_core.checkpoint import save_checkpoint
     from spf_core.config import make_config
 
-    save_checkpoint(tmp_path / "pendulum.pt", make_agent(make_config("Pendulum-v1", "sac", "raw", "small"), 3, 1, device="cpu"))
+    agent = make_agent(make_config("Pendulum-v1", "sac", "raw", "small"), 3, 1, device="cpu")
+    save_checkpoint(tmp_path / "pendulum.pt", agent)
     proc = render_or_skip("--checkpoint", tmp_path / "pendulum.pt", "--episodes", "1", "--max-steps", "3",
                           "-o", tmp_path / "pendulum.mp4")
     frames = video_frames(tmp_path / "pendulum.mp4")

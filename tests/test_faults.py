@@ -1,5 +1,6 @@
 """Faults survived by real processes on loopback: actor SIGKILL and restart, learner SIGKILL and --resume,
-a hung learner replaced before its liveliness expires, router restart, recorder SIGKILL and restart, an unwritable log directory, and a soak with periodic kills."""
+a hung learner replaced before its liveliness expires, router restart, recorder SIGKILL and restart, an unwritable
+log directory, and a soak with periodic kills."""
 from __future__ import annotations
 
 import json
@@ -137,7 +138,8 @@ def test_actor_sigkill_then_restart_with_same_id(topology):
         topology.start("learner", "learner")
         topology.start("actor-0", "actor", "--id", "0", "--envs", "2")
         topology.start("actor-1", "actor", "--id", "1", "--envs", "3")
-        assert wait_until(lambda: m.reached("env_steps", 1500) and m.equals("actors_alive", 5), 120), topology.log("learner")
+        assert wait_until(lambda: m.reached("env_steps", 1500) and m.equals("actors_alive", 5), 120), \
+            topology.log("learner")
         topology.procs["actor-1"].send_signal(signal.SIGKILL)
         topology.procs["actor-1"].wait(10)
         assert wait_until(lambda: m.equals("actors_alive", 2), 30), "liveliness did not report the killed actor's envs"
@@ -213,7 +215,8 @@ def test_hung_learner_replaced_before_its_liveliness_expires(topology):
         # The hung learner announces a 2-minute lease: the router keeps its link (and its token) that long
         # after it stops answering, so the replacement surely comes up while the old token stands.
         long_lease = topology.tmp / "long-lease.json5"
-        long_lease.write_text('{ transport: { link: { tx: { lease: 120000 } } }, scouting: { multicast: { enabled: false } } }')
+        long_lease.write_text('{ transport: { link: { tx: { lease: 120000 } } }, '
+                              'scouting: { multicast: { enabled: false } } }')
         topology.start("learner", "learner", SPF_BUS__CONFIG_FILE=str(long_lease))
         topology.start("actor-0", "actor", "--id", "0")
         ckpt = topology.tmp / "ckpt" / RUN / "latest.pt"
@@ -251,7 +254,8 @@ def test_router_restart_services_reconnect_and_finish(topology):
 
 
 def spf_cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "services.cli", *args], capture_output=True, text=True, timeout=timeout)
+    return subprocess.run([sys.executable, "-m", "services.cli", *args], capture_output=True, text=True,
+                          timeout=timeout)
 
 
 EVAL_OFTEN = overrides(eval_interval=1000)

@@ -1,5 +1,6 @@
 """Architecture: spf_core is pure algorithm; importing all of it loads no transport or recording code. And no
-module, class or function of services/ or spf_core/ outgrows the size limits that keep each readable whole."""
+module, class or function of services/ or spf_core/ outgrows the size limits that keep each readable whole, and no
+line of a .py file of the repository is over 120 characters (ruff's E501)."""
 import ast
 import subprocess
 import sys
@@ -79,6 +80,15 @@ def test_no_module_class_or_function_of_services_or_spf_core_is_over_its_size_li
     assert len(trees) > 50  # the packages were found
     offenders = size_offenders(trees)
     assert not offenders, "over the size limits (split into well-named pieces):\n" + "\n".join(offenders)
+
+
+def test_no_line_of_a_python_file_of_the_repository_is_over_120_characters():
+    """Every .py file of the repository, by ruff's E501 with pyproject.toml's [tool.ruff] (line-length 120, that
+    rule alone): the size limits above are not to be met by longer lines. Wrap an offending line by hand."""
+    command = [sys.executable, "-m", "ruff", "check", "--no-cache", "--select", "E501",
+               "--output-format", "concise", "."]
+    out = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, "lines over 120 characters:\n" + out.stdout + out.stderr
 
 
 pytestmark = pytest.mark.quick  # sub-second unit tests: bash scripts/test.sh -m quick

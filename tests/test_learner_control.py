@@ -32,7 +32,8 @@ def test_a_stop_on_control_ends_the_learner_loop(tmp_path):
         sender = bus.open_session(bus.BusConfig(connect=[endpoint]))
         publisher = bus.data_publisher(sender, keys.control_key(RUN))
         assert bus.wait_for_subscriber(publisher, 30)
-        publisher.put(codec.encode(messages.Control(messages.Stamper(RUN, "operator")(), command="stop", reason="test")))
+        stop = messages.Control(messages.Stamper(RUN, "operator")(), command="stop", reason="test")
+        publisher.put(codec.encode(stop))
         loop.join(120)
         assert not loop.is_alive(), "the learner kept running after a stop on control"
         assert result == [0] and learner.env_steps == 0
@@ -85,5 +86,6 @@ def test_an_interrupted_learner_adds_no_evaluation_off_the_grid(tmp_path):
     learner.stop.set()
     learner.finish_evals(final=not learner.stop.is_set())  # what finish() asks for after an interrupt
     assert not learner.evaluator.ready and not learner.evaluator.pending  # (an evaluation would need the bus)
-    learner.evaluator.schedule(learner.env_steps, learner.schedule.pretrained, final=True)  # the budget's end does evaluate
+    # the budget's end does evaluate
+    learner.evaluator.schedule(learner.env_steps, learner.schedule.pretrained, final=True)
     assert learner.evaluator.ready

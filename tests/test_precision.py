@@ -198,7 +198,8 @@ def test_each_compiled_loss_is_one_graph_without_breaks(hopper_buffer):
     batch = agent.sample(hopper_buffer, 64, agent.n_future)
     with agent.runtime.autocast():
         z_s = agent.aux.encoder.state(batch.obs)
-        for fn, args in ((agent.aux.loss, (batch, agent.next_action)), (agent.rl.critic_loss, (batch, agent.aux.encoder)),
+        for fn, args in ((agent.aux.loss, (batch, agent.next_action)),
+                         (agent.rl.critic_loss, (batch, agent.aux.encoder)),
                          (agent.rl.actor_loss, (z_s, agent.aux.encoder))):
             explained = torch._dynamo.explain(fn)(*args)
             assert (explained.graph_count, explained.graph_break_count) == (1, 0), explained.break_reasons

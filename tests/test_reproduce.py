@@ -16,7 +16,8 @@ pytestmark = [pytest.mark.slow, pytest.mark.xdist_group(SHARED_RUN_GROUP)]  # th
 
 
 def spf(*args, timeout=300):
-    return subprocess.run([sys.executable, "-m", "services.cli", *args], capture_output=True, text=True, timeout=timeout)
+    return subprocess.run([sys.executable, "-m", "services.cli", *args], capture_output=True, text=True,
+                          timeout=timeout)
 
 
 def test_reproduce_gives_identical_final_weights(recorded_run):
@@ -97,7 +98,8 @@ def copy_recording(source, target, skip=lambda topic, i: False, after=lambda top
                 ids[("s", schema.id)] = writer.register_schema(schema.name, schema.encoding, schema.data)
             for channel in summary.channels.values():
                 ids[channel.id] = by_topic[channel.topic] = writer.register_channel(
-                    channel.topic, channel.message_encoding, ids.get(("s", channel.schema_id), 0), dict(channel.metadata))
+                    channel.topic, channel.message_encoding, ids.get(("s", channel.schema_id), 0),
+                    dict(channel.metadata))
             for record in reader.iter_metadata():
                 writer.add_metadata(record.name, dict(record.metadata))
             seen: dict[str, int] = {}
@@ -140,10 +142,10 @@ def test_a_recording_with_refused_and_spoofed_batches_reproduces_identically(rec
 
 
 def test_distributed_ppo_assembles_epochs_from_two_actors_and_reproduces(tmp_path):
-    proc = spf("up", "--env", "InvertedPendulum-v5", "--algo", "ppo", "--aux", "spf", "--steps", "2500", "--actors", "2",
-               "--run-id", "ppo", "--out", str(tmp_path), "--set", "train.warmup_steps=1000",
-               "--set", "train.pretrain_updates=20", "--set", "ppo.rollout_steps=500", "--set", "train.eval_interval=1250",
-               "--set", "train.eval_episodes=2")
+    proc = spf("up", "--env", "InvertedPendulum-v5", "--algo", "ppo", "--aux", "spf", "--steps", "2500",
+               "--actors", "2", "--run-id", "ppo", "--out", str(tmp_path), "--set", "train.warmup_steps=1000",
+               "--set", "train.pretrain_updates=20", "--set", "ppo.rollout_steps=500",
+               "--set", "train.eval_interval=1250", "--set", "train.eval_episodes=2")
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
     learner_log = (tmp_path / "ppo" / "logs" / "learner.log").read_text()
     assert "step budget reached at 2500 env steps, 3 updates" in learner_log  # (2500 - 1000) / 500 epochs

@@ -157,7 +157,8 @@ def test_ppo_gae_over_segments_bootstraps_truncations_and_stops_at_every_end(mon
     cfg = make_config("Hopper-v5", "ppo", "raw", "small", overrides={"ppo": {"gamma": 0.9, "gae_lambda": 0.7}})
     agent = make_agent(cfg, OBS_DIM, ACT_DIM, device="cpu")
     rng, n = np.random.default_rng(0), 8
-    segments = [{"obs": rng.normal(size=(n, OBS_DIM)).astype(np.float32), "act": rng.normal(size=(n, ACT_DIM)).astype(np.float32),
+    segments = [{"obs": rng.normal(size=(n, OBS_DIM)).astype(np.float32),
+                 "act": rng.normal(size=(n, ACT_DIM)).astype(np.float32),
                  "logp": rng.normal(size=n).astype(np.float32), "rew": rng.normal(size=n).astype(np.float32),
                  "next_obs": rng.normal(size=(n, OBS_DIM)).astype(np.float32),
                  "terminated": np.arange(n) == 2, "truncated": np.arange(n) == 5} for _ in range(2)]
@@ -167,7 +168,8 @@ def test_ppo_gae_over_segments_bootstraps_truncations_and_stops_at_every_end(mon
     want_adv, want_ret = [], []
     with torch.no_grad():
         for s in segments:
-            v, v_next = (agent.rl.value(agent.obs_norm(torch.from_numpy(s[k]))).double().numpy() for k in ("obs", "next_obs"))
+            v, v_next = (agent.rl.value(agent.obs_norm(torch.from_numpy(s[k]))).double().numpy()
+                         for k in ("obs", "next_obs"))
             adv = hand_gae(s["rew"].astype(np.float64), v, v_next, s["terminated"], s["truncated"], 0.9, 0.7)
             want_adv.append(adv), want_ret.append(adv + v)
     np.testing.assert_allclose(seen["adv"].numpy(), np.concatenate(want_adv), rtol=1e-5, atol=1e-5)

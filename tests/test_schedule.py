@@ -162,7 +162,8 @@ def test_a_single_process_completes_the_last_shorter_epoch_without_naming_outsta
 def test_a_runs_schedule_is_read_from_its_config():
     from spf_core.config import make_config
 
-    cfg = make_config("Hopper-v5", "ppo", "spf", "small", overrides={"train": {"total_steps": 500, "warmup_steps": 800}})
+    cfg = make_config("Hopper-v5", "ppo", "spf", "small",
+                      overrides={"train": {"total_steps": 500, "warmup_steps": 800}})
     s = TrainingSchedule.for_run(cfg, free_running=True)
     assert (s.algo, s.total_steps, s.warmup, s.pretrain_updates) == ("ppo", 500, 500, cfg.train.pretrain_updates)
     assert (s.utd, s.rollout_steps, s.aux_interval, s.max_policy_lag, s.free_running) == (

@@ -41,7 +41,8 @@ class Tap:
         with self.lock:
             try:
                 if stream == "transitions":
-                    self.first_version.setdefault(who, codec.decode(payload, messages.TransitionBatch, RUN).policy_version)
+                    batch = codec.decode(payload, messages.TransitionBatch, RUN)
+                    self.first_version.setdefault(who, batch.policy_version)
                 elif stream == "metrics" and who == "learner":
                     self.learner_metrics = codec.decode(payload, messages.Metrics, RUN).values
                 elif stream == "metrics":
@@ -56,7 +57,8 @@ def valid_batch(sender: str, seq: int, obs_dim: int = 3, run: str = RUN, n: int 
     obs = np.zeros((n, obs_dim), np.float32)
     return messages.TransitionBatch(messages.Header(run, sender, seq, 0.0), policy_version=0, first_step=0, obs=obs,
                                 act=np.zeros((n, 1), np.float32), rew=np.zeros(n), next_obs=obs,
-                                terminated=np.zeros(n, bool), truncated=np.zeros(n, bool), episode=np.zeros(n, np.int64))
+                                terminated=np.zeros(n, bool), truncated=np.zeros(n, bool),
+                                episode=np.zeros(n, np.int64))
 
 
 def bad_payloads() -> dict[str, bytes]:
@@ -65,7 +67,8 @@ def bad_payloads() -> dict[str, bytes]:
     nan = dict(wire_map, rew={"dtype": "<f4", "shape": [4], "data": np.full(4, np.nan, np.float32).tobytes()})
     bomb = dict(wire_map, obs={"dtype": "<f4", "shape": [2**40, 3], "data": b""})
     return {"malformed": b"\x00not msgpack at all", "truncated": good[: len(good) // 2],
-            "version": msgpack.packb(dict(wire_map, v=99)), "run": codec.encode(valid_batch("intruder", 1, run="other")),
+            "version": msgpack.packb(dict(wire_map, v=99)),
+            "run": codec.encode(valid_batch("intruder", 1, run="other")),
             "shape": codec.encode(valid_batch("intruder", 2, obs_dim=5)), "nonfinite": msgpack.packb(nan),
             "too_large": msgpack.packb(bomb)}
 
@@ -92,8 +95,9 @@ def test_late_actor_gets_weights_at_once_and_bad_input_is_counted_not_fatal(topo
         assert tap.first_version["0"] == -1
 
         # Weights of another shape (an 11-dim task) on the weights key: the actors refuse them, clearly.
-        bad = messages.Weights(messages.Header(RUN, "learner", 0, 0.0), version=10_000, updates=0, env_steps=0, obs_dim=11,
-                           act_dim=3, algo="sac", aux="raw", tensors={"actor.net.0.weight": np.zeros((64, 11))})
+        bad = messages.Weights(messages.Header(RUN, "learner", 0, 0.0), version=10_000, updates=0, env_steps=0,
+                               obs_dim=11, act_dim=3, algo="sac", aux="raw",
+                               tensors={"actor.net.0.weight": np.zeros((64, 11))})
         session.put(keys.weights_key(RUN), codec.encode(bad))
         for kind, payload in bad_payloads().items():
             session.put(keys.transitions_key(RUN, "intruder"), payload)
@@ -125,8 +129,8 @@ def test_late_actor_gets_weights_at_once_and_bad_input_is_counted_not_fatal(topo
 def pendulum_weights(version: int) -> messages.Weights:
     """Valid weights for the actors of AGENT (SAC, raw states, small preset, Pendulum: obs 3, act 1)."""
     policy = make_policy(make_config("Pendulum-v1", "sac", "raw", "small"), 3, 1)
-    return messages.Weights(messages.Header(RUN, "learner", version, 0.0), version=version, updates=0, env_steps=0, obs_dim=3,
-                        act_dim=1, algo="sac", aux="raw",
+    return messages.Weights(messages.Header(RUN, "learner", version, 0.0), version=version, updates=0, env_steps=0,
+                            obs_dim=3, act_dim=1, algo="sac", aux="raw",
                         tensors={k: v.numpy() for k, v in policy_tensors(policy).items()})
 
 
@@ -161,8 +165,8 @@ def test_actor_spends_a_credit_only_with_the_weights_it_names(topology):
         assert wait_until(lambda: tap.actor_metrics.get("actor-0", {}).get("sent_steps") == 200, 60), \
             (tap.actor_metrics, topology.log("actor-0"))
         assert tap.first_version["0"] == 1
-        session.put(keys.control_key(RUN), codec.encode(messages.Control(messages.Header(RUN, "learner", 0, 0.0), command="stop",
-                                                                    reason="test over")))
+        stop = messages.Control(messages.Header(RUN, "learner", 0, 0.0), command="stop", reason="test over")
+        session.put(keys.control_key(RUN), codec.encode(stop))
         assert topology.wait("actor-0", 30) == 0, topology.log("actor-0")
         queryable.undeclare()
     finally:
@@ -172,10 +176,10 @@ def test_actor_spends_a_credit_only_with_the_weights_it_names(topology):
 
 
 def test_a_clean_leave_delivers_its_last_partial_batch_and_voids_nothing(topology):
-    """SIGTERM mid-batch (1000-row batches, within a 50,000-step warm-up grant): the actor sends its partial batch and waits
-    for the learner's grant to count it before its token goes. Its closing line says every step was delivered and
-    none voided, and the learner holds exactly those steps with none voided (before: the partial batch was never
-    sent, so the actor had stepped more than it sent)."""
+    """SIGTERM mid-batch (1000-row batches, within a 50,000-step warm-up grant): the actor sends its partial batch
+    and waits for the learner's grant to count it before its token goes. Its closing line says every step was
+    delivered and none voided, and the learner holds exactly those steps with none voided (before: the partial
+    batch was never sent, so the actor had stepped more than it sent)."""
     warmup = {"SPF_AGENT__STEPS": "100000",
               "SPF_AGENT__OVERRIDES": '{"train": {"warmup_steps": 50000, "eval_interval": 100000, "eval_episodes": 1}}'}
     session = topology.session()

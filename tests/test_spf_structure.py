@@ -74,7 +74,8 @@ def test_td_target_is_the_dtft_recursion_on_the_target_networks_weights():
     assert 0 < float(batch.not_done.sum()) < 64, "the batch mixes terminated and bootstrapped rows"
     a_next = torch.rand(64, ACT_DIM) * 2 - 1
     y_re, y_im = aux.td_target(batch, lambda s: a_next)
-    encoder, predictor = with_weights_of(aux.encoder, aux.target_encoder), with_weights_of(aux.predictor, aux.target_predictor)
+    encoder = with_weights_of(aux.encoder, aux.target_encoder)
+    predictor = with_weights_of(aux.predictor, aux.target_predictor)
     with torch.no_grad():
         f_re, f_im = predictor(encoder.state_action(encoder.state(batch.next_obs), a_next))
     want_re, want_im = dtft_recursion(batch.next_obs, f_re, f_im, batch.not_done, aux.cfg.gamma, aux.cfg.L)

@@ -58,6 +58,7 @@ def test_seeds_for_power_is_the_normal_approximation_from_the_pooled_spread():
     assert need.difference == pytest.approx(4.0) and need.pooled_sd == pytest.approx(sd)
     assert need.seeds == int(np.ceil(2 * z ** 2 * sd ** 2 / 4.0 ** 2)) == 12 and need.seeds_text() == "12"
     assert stats.seeds_for_power(y, x).seeds == 12  # the sign of the difference does not matter
-    assert stats.seeds_for_power(x, y, power=0.9).seeds == int(np.ceil(2 * (scipy_stats.norm.ppf(0.975) + scipy_stats.norm.ppf(0.9)) ** 2 * sd ** 2 / 16))
+    z_90 = scipy_stats.norm.ppf(0.975) + scipy_stats.norm.ppf(0.9)
+    assert stats.seeds_for_power(x, y, power=0.9).seeds == int(np.ceil(2 * z_90 ** 2 * sd ** 2 / 16))
     assert stats.seeds_for_power([1.0, 3.0], [3.0, 1.0]).seeds_text() == "-"
     assert stats.seeds_for_power([1.0], [2.0, 3.0]) is None

@@ -83,7 +83,8 @@ def test_a_line_run_by_a_shell_makes_a_run_the_report_reads(tmp_path):
     assert report.returncode == 0, report.stdout[-2000:] + report.stderr[-2000:]
     with open(tmp_path / "report" / "runs.csv") as f:
         (row,) = csv.DictReader(f)
-    assert (row["run"], row["variant"], row["seed"]) == ("Pendulum-v1-sac-raw-sac-utd-0-5-s0", "SAC-RAW (sac.utd=0.5)", "0")
+    assert (row["run"], row["variant"], row["seed"]) == ("Pendulum-v1-sac-raw-sac-utd-0-5-s0",
+                                                         "SAC-RAW (sac.utd=0.5)", "0")
 
 
 @pytest.mark.quick

@@ -41,7 +41,8 @@ def test_eval_mode_predict_and_loss_after_acting_leave_batchnorm_statistics_alon
         agent.aux.predict(batch.obs, batch.act)
         assert moved(before, agent.aux) == []
         for seed in range(3):  # held-out batches: the TD target calls next_action, which acts
-            agent.aux.loss(agent.normalize(random_buffer(64, OBS_DIM, ACT_DIM, seed=seed + 1).gather(np.arange(64))), agent.next_action)
+            held_out = random_buffer(64, OBS_DIM, ACT_DIM, seed=seed + 1).gather(np.arange(64))
+            agent.aux.loss(agent.normalize(held_out), agent.next_action)
     assert moved(before, agent.aux) == []
     assert not any(m.training for m in agent.aux.modules())
 

@@ -31,8 +31,12 @@ def interrupted(tmp_path_factory):
     up = SpfUp(tmp_path_factory.mktemp("up"), "cut", 100_000, 1, "--checkpoint-every", "50")
     up.wait_line("join: ")
     learner_log = up.base / "logs" / "learner.log"
+
+    def learner_text() -> str:
+        return learner_log.read_text() if learner_log.exists() else ""
+
     deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and "learner: run cut" not in (learner_log.read_text() if learner_log.exists() else ""):
+    while time.monotonic() < deadline and "learner: run cut" not in learner_text():
         time.sleep(0.2)
     up.proc.send_signal(signal.SIGINT)
     return up, up.finish(timeout=120)

@@ -27,7 +27,8 @@ def run(tmp_path_factory):
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     base = run_dir / "e2e"
     logs = {p.name: p.read_text() for p in (base / "logs").glob("*.log")}
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:] + str({k: v[-1500:] for k, v in logs.items()})
+    log_tails = str({k: v[-1500:] for k, v in logs.items()})
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:] + log_tails
     mcaps = list(base.glob("*.mcap"))
     assert len(mcaps) == 1
     return base, mcaps[0], proc.stdout
@@ -109,7 +110,8 @@ def test_online_evaluations_are_reproduced_offline_from_the_recorded_weights(run
     """2400 steps are too few for SAC to beat random on Pendulum reliably (test_learning checks learning);
     what must hold is that each evaluation ran the recorded weights of its version on the evaluation seeds."""
     _, mcap_path, _ = run
-    evals = [codec.decode(m.data, messages.Eval, "e2e") for c, m in read_messages(mcap_path) if c.topic == "spf/e2e/eval"]
+    evals = [codec.decode(m.data, messages.Eval, "e2e") for c, m in read_messages(mcap_path)
+             if c.topic == "spf/e2e/eval"]
     assert [e.env_steps for e in evals] == [1200, 2400]
     assert all(np.isfinite(e.returns).all() for e in evals)
     assert [e.lengths for e in evals] == [[200, 200], [200, 200]]  # Pendulum episodes are truncated at 200

@@ -155,7 +155,8 @@ def test_a_docs_only_actor_joins_while_ghosts_and_a_seq_jump_cannot_stall_the_ru
     joined = up.join_args()
     endpoint, run_id = joined["--connect"], joined["--run-id"]
     assert run_id == run
-    snippet = re.search(r"## An actor with zenoh and msgpack only.*?```python\n(.*?)```", DOC.read_text(), re.S).group(1)
+    snippet = re.search(r"## An actor with zenoh and msgpack only.*?```python\n(.*?)```", DOC.read_text(),
+                        re.S).group(1)
     assert "services" not in snippet and "spf_core" not in snippet  # someone else's script: no project imports
     script = snippet.replace('ENDPOINT, RUN, ME = "tcp/127.0.0.1:7447", "my-run", "outside"',
                              f'ENDPOINT, RUN, ME = "{endpoint}", "{run}", "outside"')

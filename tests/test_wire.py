@@ -242,7 +242,8 @@ def test_missing_extra_or_wrong_typed_fields_are_malformed(tamper):
 @pytest.mark.parametrize("ops", [
     "ingest", [["ingest", "actor-0"]], [["ingest", "actor/0", 1]], [["ingest", "actor-0", -1]],
     [["ingest", "actor-0", 1.0]], [["ingest", "actor-0", 1, ""]], [["ingest", "actor-0", 1, 7]],
-    [["ingest", "actor-0", 1, "d" * 65]], [["ingest", "actor-0", 1, "d", "e"]], [["sac"]], [["sac", -2]], [["sac", True]], [["aux", 1, -2]], [["aux", 1, 2, 3]], [["bogus", 1]], [[]],
+    [["ingest", "actor-0", 1, "d" * 65]], [["ingest", "actor-0", 1, "d", "e"]], [["sac"]], [["sac", -2]],
+    [["sac", True]], [["aux", 1, -2]], [["aux", 1, 2, 3]], [["bogus", 1]], [[]],
     [["ppo", "actor-0"]], [["ppo", [["actor-0"]]]], [["ppo", [["actor-0", -1]]]], [["final", ""]],
     [["final", "x" * 65]], [["final", 3]], [[["sac"], 1]],
 ])
@@ -427,8 +428,8 @@ def test_decoding_arbitrary_bytes_raises_only_wire_error(payload, expected_type)
 def test_zero_dim_tensors_keep_their_shape():
     import numpy as np
 
-    msg = messages.Weights(messages.Header("r", "learner", 0, 0.0), version=1, updates=0, env_steps=0, obs_dim=3, act_dim=1,
-                       algo="sac", aux="spf", tensors={"scalar": np.ones((), np.float32)})
+    msg = messages.Weights(messages.Header("r", "learner", 0, 0.0), version=1, updates=0, env_steps=0, obs_dim=3,
+                           act_dim=1, algo="sac", aux="spf", tensors={"scalar": np.ones((), np.float32)})
     assert codec.decode(codec.encode(msg), messages.Weights, "r").tensors["scalar"].shape == ()
 
 

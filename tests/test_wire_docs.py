@@ -14,13 +14,15 @@ DOC = Path(__file__).resolve().parents[1] / "docs" / "wire.md"
 
 
 def test_documented_plain_decoder_reads_transitions_from_the_bus(tmp_path):
-    snippet = re.search(r"## Decoding with zenoh and msgpack only\s+```python\n(.*?)```", DOC.read_text(), re.S).group(1)
+    snippet = re.search(r"## Decoding with zenoh and msgpack only\s+```python\n(.*?)```", DOC.read_text(),
+                        re.S).group(1)
     assert "services" not in snippet and "spf_core" not in snippet  # someone else's script: no project imports
     topo = Topology(tmp_path, "docs-run", {})
     topo.start_router()
     script = snippet.replace("tcp/127.0.0.1:7447", topo.endpoint).replace("my-run", "docs-run")
     script = script.replace("time.sleep(60)", "time.sleep(6)")
-    reader = subprocess.Popen([sys.executable, "-u", "-c", script], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    reader = subprocess.Popen([sys.executable, "-u", "-c", script], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                              text=True)
     session = topo.session()
     try:
         pub = bus.data_publisher(session, keys.transitions_key("docs-run", "7"))

@@ -245,8 +245,9 @@ class Actor:
     def wait_first_credit(self) -> bool:
         deadline = self.ports.clock() + self.cfg.actor.first_credit_timeout_s
         with self.changed:
-            return self.changed.wait_for(lambda: any(lane.credits.has_grant for lane in self.lanes) or self.stop.is_set(),
-                                         timeout=max(deadline - self.ports.clock(), 0.0)) and not self.stop.is_set()
+            return self.changed.wait_for(
+                lambda: any(lane.credits.has_grant for lane in self.lanes) or self.stop.is_set(),
+                timeout=max(deadline - self.ports.clock(), 0.0)) and not self.stop.is_set()
 
     def begin(self, ports: ActorPorts) -> None:
         self.ports = ports
@@ -357,7 +358,8 @@ class WeightsSlot:
         self._arrived = threading.Event()
 
     def offer(self, msg: messages.Weights) -> None:
-        """Keep ``msg`` if it fits this policy and is newer than what waits; raise WeightsMismatch if it does not fit."""
+        """Keep ``msg`` if it fits this policy and is newer than what waits; raise WeightsMismatch if it does not
+        fit."""
         check_weights(self.shapes, msg, self.obs_dim, self.act_dim)
         with self._lock:
             if self._latest is None or msg.version > self._latest.version:

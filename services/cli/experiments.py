@@ -78,12 +78,15 @@ def sweep(ctx: typer.Context, env: str = SweepEnvOpt, algo: str = SweepAlgoOpt, 
           actors: int = SweepActorsOpt,
           parallel: int = typer.Option(1, "--parallel", min=1, help="Runs at once."),
           name: Optional[str] = SweepNameOpt,
-          out: Optional[Path] = typer.Option(None, "--out", "-o", help="Folder of the sweep instead (<out>/<run>/ per run)."),
+          out: Optional[Path] = typer.Option(None, "--out", "-o",
+                                             help="Folder of the sweep instead (<out>/<run>/ per run)."),
           nice: int = typer.Option(0, "--nice", min=0, max=19, help="Run every child process at this niceness."),
           allow_code_change: bool = typer.Option(False, "--allow-code-change",
-                                                 help="Resume runs begun with other code (the report marks them mixed)."),
+                                                 help="Resume runs begun with other code "
+                                                      "(the report marks them mixed)."),
           progress_every: float = typer.Option(30.0, "--progress-every", min=0.5,
-                                               help="Without a terminal: a progress line per running run this often (s)."),
+                                               help="Without a terminal: a progress line per running run "
+                                                    "this often (s)."),
           set_: list[str] = SweepSetOpt, ablation: list[str] = SweepAblationOpt, grid: list[str] = SweepGridOpt,
           tensorboard: Optional[Path] = SweepTensorboardOpt,
           checkpoint_every: Optional[int] = SweepCheckpointOpt) -> None:
@@ -122,7 +125,8 @@ def sweep(ctx: typer.Context, env: str = SweepEnvOpt, algo: str = SweepAlgoOpt, 
 def sweep_plan(env: str = SweepEnvOpt, algo: str = SweepAlgoOpt, aux: str = SweepAuxOpt, seeds: str = SweepSeedsOpt,
                steps: Optional[int] = SweepStepsOpt, preset: str = SweepPresetOpt, actors: int = SweepActorsOpt,
                name: Optional[str] = typer.Option(None, "--name", help="The sweep's name, for the default --runs "
-                                                  "folder (default <env>-<algo>)."), set_: list[str] = SweepSetOpt, ablation: list[str] = SweepAblationOpt,
+                                                  "folder (default <env>-<algo>)."),
+               set_: list[str] = SweepSetOpt, ablation: list[str] = SweepAblationOpt,
                grid: list[str] = SweepGridOpt, tensorboard: Optional[str] = SweepTensorboardOpt,
                checkpoint_every: Optional[int] = SweepCheckpointOpt,
                runs: Optional[str] = typer.Option(None, "--runs", show_default="runs/<name>",
@@ -175,7 +179,9 @@ def sweep_status(sweep: str = typer.Argument(..., help="A sweep's name or folder
     for column in ("run", "state", "env steps", "updates/s", "ETA", "last eval", "code"):
         table.add_column(column, no_wrap=True)
     for r in rows:
-        table.add_row(r.run, r.state + (f" (STALLED {r.stalled_s:.0f} s)" if r.stalled_s else ""), f"{r.env_steps:,}/{r.total:,} ({100 * r.env_steps / max(r.total, 1):.0f}%)",
+        stalled = f" (STALLED {r.stalled_s:.0f} s)" if r.stalled_s else ""
+        done_pct = 100 * r.env_steps / max(r.total, 1)
+        table.add_row(r.run, r.state + stalled, f"{r.env_steps:,}/{r.total:,} ({done_pct:.0f}%)",
                       "-" if r.updates_per_s is None else f"{r.updates_per_s:.1f}", format_duration(r.eta_s),
                       "-" if r.eval_return is None else f"{r.eval_return:.1f} @ {r.eval_steps:,}",
                       ", ".join(r.codes) or "-")
@@ -185,7 +191,8 @@ def sweep_status(sweep: str = typer.Argument(..., help="A sweep's name or folder
 @sweep_app.command("report")
 def sweep_report(folders: list[Path] = typer.Argument(..., help="Sweeps' --out folders, folders of recordings, or "
                                                                   "folders of earlier reports (runs.csv + curves/)."),
-                 dest: Optional[Path] = typer.Option(None, "--out", "-o", help="Where to write (default: the first folder).")) -> None:
+                 dest: Optional[Path] = typer.Option(None, "--out", "-o",
+                                                     help="Where to write (default: the first folder).")) -> None:
     """results.md + results.csv (per variant), runs.csv, curves/<run>.csv and curves.png, from the recordings
     (and, for runs whose recordings are gone, from what an earlier report wrote of them)."""
     require_inputs(folders)
@@ -207,7 +214,8 @@ def _report(folders: Path | list[Path], dest: Optional[Path]) -> None:
 # ---- export ------------------------------------------------------------------------------------------------------
 @export_app.command("tensorboard")
 def export_tensorboard(paths: list[Path] = typer.Argument(..., help="Recordings (files of one run are merged)."),
-                       logdir: Path = typer.Option(..., "--out", "-o", help="Folder (TensorBoard's log dir): <out>/<run>/ per run.")) -> None:
+                       logdir: Path = typer.Option(..., "--out", "-o", help="Folder (TensorBoard's log dir): "
+                                                                           "<out>/<run>/ per run.")) -> None:
     """Every metrics, episode and eval stream as TensorBoard scalars (<service>/<name>, step = global env steps)."""
     require_inputs(paths)
     from services.experiments import export
@@ -238,16 +246,20 @@ def export_csv(paths: list[Path] = typer.Argument(..., help="Recordings (files o
 
 # ---- video -------------------------------------------------------------------------------------------------------
 def video(path: Optional[Path] = typer.Argument(None, help="A recording holding Weights messages."),
-          version: Optional[str] = typer.Option(None, "--version", help="Weights version, or 'latest' (default with a recording)."),
-          checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="Render this checkpoint's policy instead."),
+          version: Optional[str] = typer.Option(None, "--version",
+                                                help="Weights version, or 'latest' (default with a recording)."),
+          checkpoint: Optional[Path] = typer.Option(None, "--checkpoint",
+                                                    help="Render this checkpoint's policy instead."),
           out: Path = typer.Option(Path("policy.mp4"), "--out", "-o", help="MP4 to write."),
           episodes: int = typer.Option(3, "--episodes", min=1, help="Episodes to render."),
           max_steps: int = typer.Option(1000, "--max-steps", min=1, help="Longest episode to render."),
-          seed: Optional[int] = typer.Option(None, "--seed", help="First env seed (default: the learner's evaluation seed)."),
+          seed: Optional[int] = typer.Option(None, "--seed",
+                                             help="First env seed (default: the learner's evaluation seed)."),
           fps: int = typer.Option(30, "--fps", min=1, help="Frames per second."),
           width: int = typer.Option(480, "--width", min=16, help="Frame width (pixels)."),
           height: int = typer.Option(320, "--height", min=16, help="Frame height (pixels)."),
-          still: Optional[Path] = typer.Option(None, "--still", help="Also save the first episode's last frame as PNG.")) -> None:
+          still: Optional[Path] = typer.Option(None, "--still",
+                                               help="Also save the first episode's last frame as PNG.")) -> None:
     """Render deterministic episodes of a policy headless (MuJoCo offscreen) to an MP4 with the return drawn on it."""
     require_inputs(path, checkpoint)
     from services.experiments.video import use_offscreen_gl
@@ -279,9 +291,11 @@ def video(path: Optional[Path] = typer.Argument(None, help="A recording holding 
 
 
 # ---- the live TensorBoard writer (a service of `spf up --tensorboard`) --------------------------------------------
-def tensorboard_writer(config: Optional[str] = typer.Option(None, "--config", help="Service config file (as spf up writes)."),
+def tensorboard_writer(config: Optional[str] = typer.Option(None, "--config",
+                                                            help="Service config file (as spf up writes)."),
                        run_id: Optional[str] = typer.Option(None, "--run-id", help="Run id."),
-                       connect: list[str] = typer.Option([], "--connect", help="Zenoh endpoint to connect to (repeatable)."),
+                       connect: list[str] = typer.Option([], "--connect",
+                                                         help="Zenoh endpoint to connect to (repeatable)."),
                        logdir: Path = typer.Option(..., "--out", "-o", help="Folder: event files go here.")) -> None:
     """Write a live run's metrics, episodes and evaluations as TensorBoard scalars until the run stops."""
     import logging

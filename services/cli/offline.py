@@ -50,7 +50,8 @@ def extra_values(ctx: typer.Context, given: list, convert: Callable, option: str
 
 # ---- replay -------------------------------------------------------------------------------------------------
 @app.command("inspect")
-def inspect(paths: list[str] = typer.Argument(..., help="MCAP files written by the recorder (several: one run's files).")) -> None:
+def inspect(paths: list[str] = typer.Argument(..., help="MCAP files written by the recorder "
+                                                         "(several: one run's files).")) -> None:
     """Channels, message counts, time span and run config of a recording (and totals over several files)."""
     from services.recording.reader import format_inspection, inspect_mcap, inspection_totals
 
@@ -80,14 +81,19 @@ def is_mcap(path: str) -> bool:
 @app.command("replay", context_settings=MULTI_VALUE)
 def replay(ctx: typer.Context,
            path: Path = typer.Argument(..., help="A recording written by the spf recorder."),
-           speed: str = typer.Option("1.0", "--speed", help="Pace: 1.0 = as recorded, 2 = twice as fast, max = as fast as possible."),
-           topics: list[str] = typer.Option([], "--topics", help="Zenoh key expressions to replay (default: every wire channel); "
-                                            "relative ones are under spf/<run>/, e.g. 'transitions/*'. Several may follow."),
+           speed: str = typer.Option("1.0", "--speed", help="Pace: 1.0 = as recorded, 2 = twice as fast, "
+                                                            "max = as fast as possible."),
+           topics: list[str] = typer.Option([], "--topics", help="Zenoh key expressions to replay "
+                                            "(default: every wire channel); relative ones are under spf/<run>/, "
+                                            "e.g. 'transitions/*'. Several may follow."),
            connect: list[str] = typer.Option([], "--connect", help="Zenoh endpoint to connect to (repeatable)."),
-           listen: list[str] = typer.Option([], "--listen", help="Zenoh endpoint to listen on (peer default: tcp/127.0.0.1:0)."),
+           listen: list[str] = typer.Option([], "--listen", help="Zenoh endpoint to listen on "
+                                                                 "(peer default: tcp/127.0.0.1:0)."),
            mode: str = typer.Option("peer", "--mode", help="Zenoh mode: peer, client or router."),
-           wait_subscriber: bool = typer.Option(False, "--wait-subscriber", help="Before a key's first message, wait for a subscriber to match it."),
-           wait_timeout: float = typer.Option(5.0, "--wait-timeout", help="Seconds --wait-subscriber waits per key.")) -> None:
+           wait_subscriber: bool = typer.Option(False, "--wait-subscriber", help="Before a key's first message, "
+                                                "wait for a subscriber to match it."),
+           wait_timeout: float = typer.Option(5.0, "--wait-timeout",
+                                              help="Seconds --wait-subscriber waits per key.")) -> None:
     """Re-publish a recording's wire messages on the Zenoh bus: same keys, identical bytes, log-time order."""
     require_inputs(path)
     from rich.console import Console
@@ -102,7 +108,8 @@ def replay(ctx: typer.Context,
         recording = open_recording(path)
         selected = offline_replay.select_topics(recording, topics)
         # A replaying peer needs no listener reachable from elsewhere: keep Zenoh's any-interface default off.
-        cfg = bus.BusConfig(mode=mode, connect=connect, listen=listen or (["tcp/127.0.0.1:0"] if mode == "peer" else []))
+        default_listen = ["tcp/127.0.0.1:0"] if mode == "peer" else []
+        cfg = bus.BusConfig(mode=mode, connect=connect, listen=listen or default_listen)
     except ValueError as error:  # RecordingError, a bad pattern or speed, pydantic's ValidationError
         raise fail(str(error)) from None
     if not selected:
@@ -163,16 +170,26 @@ def report_replay(console, stats, recording, path: Path, speed: str, wait_timeou
 def learn_offline(path: Path = typer.Argument(..., help="A recording with transitions."),
                   algo: Optional[str] = typer.Option(None, "--algo", help="sac (default: the recorded one)."),
                   aux: Optional[str] = typer.Option(None, "--aux", help=AUX_HELP + " Default: the recorded one."),
-                  preset: Optional[str] = typer.Option(None, "--preset", help="Merge this preset's sizes onto the recorded config."),
+                  preset: Optional[str] = typer.Option(None, "--preset",
+                                                       help="Merge this preset's sizes onto the recorded config."),
                   set_: list[str] = typer.Option([], "--set", help=SET_HELP),
-                  updates: int = typer.Option(1000, "--updates", min=0, help="Updates to run (SAC: aux + SAC update each)."),
-                  aux_only: bool = typer.Option(False, "--aux-only", help="Only train the representation (aux updates)."),
-                  pretrain_updates: int = typer.Option(0, "--pretrain-updates", min=0, help="Aux-only updates before the main ones."),
-                  log_every: Optional[int] = typer.Option(None, "--log-every", min=1, help="Print losses every this many updates (default: 10 lines)."),
-                  device: Optional[str] = typer.Option(None, "--device", help="torch device (default: the recorded train.device)."),
-                  out: Optional[Path] = typer.Option(None, "--out", "-o", help="Checkpoint path (default: next to the recording)."),
-                  eval_episodes: int = typer.Option(0, "--eval-episodes", min=0, help="Evaluate the result on this many episodes."),
-                  seed: Optional[int] = typer.Option(None, "--seed", help="Evaluation env seed (default: the learner's).")) -> None:
+                  updates: int = typer.Option(1000, "--updates", min=0,
+                                              help="Updates to run (SAC: aux + SAC update each)."),
+                  aux_only: bool = typer.Option(False, "--aux-only",
+                                                help="Only train the representation (aux updates)."),
+                  pretrain_updates: int = typer.Option(0, "--pretrain-updates", min=0,
+                                                       help="Aux-only updates before the main ones."),
+                  log_every: Optional[int] = typer.Option(None, "--log-every", min=1,
+                                                          help="Print losses every this many updates "
+                                                               "(default: 10 lines)."),
+                  device: Optional[str] = typer.Option(None, "--device",
+                                                       help="torch device (default: the recorded train.device)."),
+                  out: Optional[Path] = typer.Option(None, "--out", "-o",
+                                                     help="Checkpoint path (default: next to the recording)."),
+                  eval_episodes: int = typer.Option(0, "--eval-episodes", min=0,
+                                                    help="Evaluate the result on this many episodes."),
+                  seed: Optional[int] = typer.Option(None, "--seed",
+                                                     help="Evaluation env seed (default: the learner's).")) -> None:
     """Train a fresh agent in-process on a recording's transitions (no env stepping), save a checkpoint."""
     require_inputs(path)
     from rich.console import Console
@@ -194,7 +211,8 @@ def learn_offline(path: Path = typer.Argument(..., help="A recording with transi
 
     def show(i: int, metrics: dict[str, float]) -> None:
         shown = {k: v for k, v in sorted(metrics.items()) if "loss" in k or k == "alpha"}
-        console.print(f"update {i:>7}/{updates}  " + "  ".join(f"{k}={v:.4g}" for k, v in shown.items()), soft_wrap=True)
+        losses = "  ".join(f"{k}={v:.4g}" for k, v in shown.items())
+        console.print(f"update {i:>7}/{updates}  " + losses, soft_wrap=True)
 
     try:
         result = learn.learn_offline(recording, cfg, updates, aux_only=aux_only, pretrain_updates=pretrain_updates,
@@ -211,10 +229,13 @@ def learn_offline(path: Path = typer.Argument(..., help="A recording with transi
 # ---- eval ---------------------------------------------------------------------------------------------------
 @app.command("eval")
 def eval_policy(path: Optional[Path] = typer.Argument(None, help="A recording holding Weights messages."),
-                version: Optional[str] = typer.Option(None, "--version", help="Weights version to evaluate, or 'latest' (default with a recording)."),
-                checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="Evaluate this checkpoint instead of a recording."),
+                version: Optional[str] = typer.Option(None, "--version", help="Weights version to evaluate, "
+                                                      "or 'latest' (default with a recording)."),
+                checkpoint: Optional[Path] = typer.Option(None, "--checkpoint",
+                                                          help="Evaluate this checkpoint instead of a recording."),
                 episodes: int = typer.Option(10, "--episodes", min=1, help="Episodes to run."),
-                seed: Optional[int] = typer.Option(None, "--seed", help="First env seed (default: the learner's evaluation seed, run seed + EVAL_SEED_OFFSET).")) -> None:
+                seed: Optional[int] = typer.Option(None, "--seed", help="First env seed (default: the learner's "
+                                                   "evaluation seed, run seed + EVAL_SEED_OFFSET).")) -> None:
     """Evaluate a recorded policy version or a checkpoint with the deterministic policy."""
     require_inputs(path, checkpoint)
     from services.offline import evaluate
@@ -240,15 +261,17 @@ def require_policy_source(path: Optional[Path], checkpoint: Optional[Path], vers
 
 
 def _format_eval(summary) -> str:
+    mean_length = sum(summary.lengths) / len(summary.lengths)
     return (f"{summary.source}\n"
             f"return over {len(summary.returns)} episodes: mean {summary.mean:.2f}  std {summary.std:.2f}  "
-            f"min {summary.min:.2f}  max {summary.max:.2f}  (mean length {sum(summary.lengths) / len(summary.lengths):.0f})")
+            f"min {summary.min:.2f}  max {summary.max:.2f}  (mean length {mean_length:.0f})")
 
 
 # ---- recover ------------------------------------------------------------------------------------------------
 @app.command("recover")
 def recover(broken: Path = typer.Argument(..., help="An MCAP file whose writer was killed."),
-            out: Optional[Path] = typer.Option(None, "--out", "-o", help="Output file (default: BROKEN.recovered.mcap).")) -> None:
+            out: Optional[Path] = typer.Option(None, "--out", "-o",
+                                               help="Output file (default: BROKEN.recovered.mcap).")) -> None:
     """Rewrite a torn recording into a valid MCAP file with every complete chunk."""
     require_inputs(broken)
     from rich.console import Console
@@ -275,7 +298,8 @@ def recover(broken: Path = typer.Argument(..., help="An MCAP file whose writer w
 
 # ---- plots --------------------------------------------------------------------------------------------------
 @plot_app.command("curves")
-def plot_curves(paths: list[Path] = typer.Argument(..., help="Recordings; runs of the same variant are averaged as seeds."),
+def plot_curves(paths: list[Path] = typer.Argument(..., help="Recordings; runs of the same variant are averaged "
+                                                             "as seeds."),
                 out: Path = typer.Option(Path("curves.png"), "--out", "-o", help="PNG to write."),
                 label_by: str = typer.Option("variant", "--label-by", help="variant (algo-aux), algo, aux, run, env, "
                                              "or a dotted config field such as encoder.block."),
@@ -297,9 +321,12 @@ def plot_curves(paths: list[Path] = typer.Argument(..., help="Recordings; runs o
 @plot_app.command("recovered", context_settings=MULTI_VALUE)
 def plot_recovered(ctx: typer.Context,
                    checkpoint: Path = typer.Option(..., "--checkpoint", help="An SPF agent's checkpoint."),
-                   episode_steps: int = typer.Option(300, "--episode-steps", min=2, help="Longest episode to roll out."),
-                   dims: list[int] = typer.Option([], "--dims", help="State dimensions to draw (default: the first 4)."),
-                   seed: Optional[int] = typer.Option(None, "--seed", help="Env seed (default: the learner's evaluation seed)."),
+                   episode_steps: int = typer.Option(300, "--episode-steps", min=2,
+                                                     help="Longest episode to roll out."),
+                   dims: list[int] = typer.Option([], "--dims",
+                                                  help="State dimensions to draw (default: the first 4)."),
+                   seed: Optional[int] = typer.Option(None, "--seed",
+                                                      help="Env seed (default: the learner's evaluation seed)."),
                    out: Path = typer.Option(Path("recovered.png"), "--out", "-o", help="PNG to write.")) -> None:
     """True states vs states recovered from the SPF prediction k = 1..5 steps earlier (inverse DTFT)."""
     require_inputs(checkpoint)
@@ -317,9 +344,11 @@ def plot_recovered(ctx: typer.Context,
 def plot_dtft(ctx: typer.Context,
               checkpoint: Path = typer.Option(..., "--checkpoint", help="An SPF agent's checkpoint."),
               episode_steps: int = typer.Option(1000, "--episode-steps", min=2, help="Longest episode to roll out."),
-              window: int = typer.Option(200, "--window", min=1, help="Compare the DTFT of the episode's last this many states."),
+              window: int = typer.Option(200, "--window", min=1,
+                                         help="Compare the DTFT of the episode's last this many states."),
               dims: list[int] = typer.Option([], "--dims", help="State dimensions to draw (default: the first 4)."),
-              seed: Optional[int] = typer.Option(None, "--seed", help="Env seed (default: the learner's evaluation seed)."),
+              seed: Optional[int] = typer.Option(None, "--seed",
+                                                 help="Env seed (default: the learner's evaluation seed)."),
               out: Path = typer.Option(Path("dtft.png"), "--out", "-o", help="PNG to write.")) -> None:
     """True discounted DTFT of an episode's last states vs the SPF prediction at that step (magnitudes)."""
     require_inputs(checkpoint)
@@ -334,9 +363,12 @@ def plot_dtft(ctx: typer.Context,
 
 
 @app.command("reproduce")
-def reproduce(path: str = typer.Argument(..., help="An MCAP file of a whole run (recorder started before the learner)."),
-              checkpoint: Optional[str] = typer.Option(None, "--checkpoint", help="Also compare with this checkpoint's agent."),
-              out: Optional[str] = typer.Option(None, "--out", "-o", help="Save the reproduced agent as a checkpoint (file).")) -> None:
+def reproduce(path: str = typer.Argument(..., help="An MCAP file of a whole run "
+                                                   "(recorder started before the learner)."),
+              checkpoint: Optional[str] = typer.Option(None, "--checkpoint",
+                                                       help="Also compare with this checkpoint's agent."),
+              out: Optional[str] = typer.Option(None, "--out", "-o",
+                                                help="Save the reproduced agent as a checkpoint (file).")) -> None:
     """Re-run the recorded learner offline from its trace; exit 0 only if the final weights are identical."""
     require_inputs(path, checkpoint)
     from spf_core.checkpoint import save_checkpoint

@@ -177,9 +177,11 @@ def learner(config: Optional[str] = ConfigOpt, run_id: Optional[str] = RunIdOpt,
             algo: Optional[str] = SvcAlgoOpt, aux: Optional[str] = SvcAuxOpt, preset: Optional[str] = SvcPresetOpt,
             steps: Optional[int] = StepsOpt, seed: Optional[int] = SvcSeedOpt, device: Optional[str] = SvcDeviceOpt,
             ablation: list[str] = AblationOpt, set_: list[str] = SetOpt,
-            resume: Optional[bool] = typer.Option(None, "--resume/--no-resume", help="Continue from the latest checkpoint."),
+            resume: Optional[bool] = typer.Option(None, "--resume/--no-resume",
+                                                  help="Continue from the latest checkpoint."),
             checkpoint_dir: Optional[str] = typer.Option(None, "--checkpoint-dir", help="Checkpoint directory."),
-            free_running: Optional[bool] = typer.Option(None, "--free-running/--paced", help="SAC: ignore the update-to-data ratio.")) -> None:
+            free_running: Optional[bool] = typer.Option(None, "--free-running/--paced",
+                                                        help="SAC: ignore the update-to-data ratio.")) -> None:
     """The learner: trains on transitions from the bus, publishes weights, grants credits."""
     flags = service_flags(run_id, connect, listen, mode, env, algo, aux, preset, steps, seed, device, ablation, set_)
     learner_flags = {k: v for k, v in {"resume": resume, "checkpoint_dir": checkpoint_dir,
@@ -198,7 +200,8 @@ def actor(config: Optional[str] = ConfigOpt, run_id: Optional[str] = RunIdOpt, c
           listen: list[str] = ListenOpt, mode: Optional[str] = ModeOpt, env: Optional[str] = SvcEnvOpt,
           algo: Optional[str] = SvcAlgoOpt, aux: Optional[str] = SvcAuxOpt, preset: Optional[str] = SvcPresetOpt,
           steps: Optional[int] = StepsOpt, seed: Optional[int] = SvcSeedOpt, ablation: list[str] = AblationOpt,
-          set_: list[str] = SetOpt, id: Optional[str] = typer.Option(None, "--id", help="Actor id (default: host name)."),
+          set_: list[str] = SetOpt,
+          id: Optional[str] = typer.Option(None, "--id", help="Actor id (default: host name)."),
           envs: Optional[int] = typer.Option(None, "--envs", min=1, help="Envs stepped together (default 1).")) -> None:
     """An actor: steps its envs with the latest weights and streams transitions to the learner."""
     flags = service_flags(run_id, connect, listen, mode, env, algo, aux, preset, steps, seed, None, ablation, set_)
@@ -230,7 +233,8 @@ def recorder(config: Optional[str] = ConfigOpt, run_id: Optional[str] = RunIdOpt
 @app.command()
 def router(listen: list[str] = typer.Option([], "--listen", help="Endpoints to listen on (default: the config "
                                                                  "file's, else tcp/0.0.0.0:7447)."),
-           config: Optional[str] = typer.Option(None, "--config", help="Zenoh JSON5 router config (auth, ACL).")) -> None:
+           config: Optional[str] = typer.Option(None, "--config",
+                                                help="Zenoh JSON5 router config (auth, ACL).")) -> None:
     """A Zenoh router in Python, for machines without Docker (compose uses the eclipse/zenoh image)."""
     setup_logging()
     from services.protocol.bus import run_router
@@ -239,7 +243,8 @@ def router(listen: list[str] = typer.Option([], "--listen", help="Endpoints to l
 
 
 @app.command()
-def credentials(actors: int = typer.Option(0, "--actors", min=0, help="Actor ids 0 .. N-1 (what `spf up` and compose use)."),
+def credentials(actors: int = typer.Option(0, "--actors", min=0,
+                                           help="Actor ids 0 .. N-1 (what `spf up` and compose use)."),
                 ids: list[str] = typer.Option([], "--id", help="An actor id (repeatable), in addition to --actors, "
                                                                "e.g. an actor on another machine."),
                 out: str = typer.Option("deploy", "--out", "-o", help="Folder for the files written."),
@@ -247,13 +252,15 @@ def credentials(actors: int = typer.Option(0, "--actors", min=0, help="Actor ids
                 force: bool = typer.Option(False, "--force", help="Overwrite an existing credentials.txt."),
                 envs_per_actor: int = typer.Option(1, "--envs-per-actor", min=1, max=256,
                                                    help="Envs each actor steps (actor.envs): the ACL allows exactly "
-                                                        "these streams per identity, <id> for 1, <id>-0..<id>-(K-1) for K."),
+                                                        "these streams per identity, <id> for 1, "
+                                                        "<id>-0..<id>-(K-1) for K."),
                 tls: bool = typer.Option(False, "--tls", help="Also a CA and TLS certificates for the router and every "
                                                              "identity in <out>/tls/, <out>/zenoh-router-tls.json5 "
                                                              "(mutual TLS on tls/0.0.0.0:7447 and the per-identity ACL "
                                                              "over certificate names) and docker-compose.tls.yml."),
                 host: list[str] = typer.Option(["localhost", "127.0.0.1"], "--host",
-                                               help="With --tls: a name or address actors dial the router by (repeatable).")) -> None:
+                                               help="With --tls: a name or address actors dial the router by "
+                                                    "(repeatable).")) -> None:
     """Write <out>/credentials.txt and credentials.env (fresh random passwords, mode 600), <out>/zenoh-router-auth.json5
     (one user and ACL rule set per actor id: `actor-<id>` may put only on its own keys) and, for the --actors
     ids, <out>/docker-compose.auth.yml (one compose service and login per actor)."""

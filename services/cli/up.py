@@ -31,19 +31,24 @@ def up(config: Optional[str] = ConfigOpt, run_id: Optional[str] = RunIdOpt, env:
        actors: int = typer.Option(2, "--actors", min=1, help="Number of actor processes."),
        envs_per_actor: Optional[int] = typer.Option(None, "--envs-per-actor", min=1,
                                                     help="Envs each actor steps together (default 1)."),
-       run_dir: str = typer.Option("runs", "--out", "-o", help="Folder: logs, MCAP files and checkpoints go under <out>/<run-id>/."),
-       resume: bool = typer.Option(False, "--resume", help="The learner continues from <out>/<run-id>/checkpoints/latest.pt "
+       run_dir: str = typer.Option("runs", "--out", "-o", help="Folder: logs, MCAP files and checkpoints go under "
+                                                               "<out>/<run-id>/."),
+       resume: bool = typer.Option(False, "--resume", help="The learner continues from "
+                                   "<out>/<run-id>/checkpoints/latest.pt "
                                    "(without it, a run id whose folder holds a run is refused)."),
        checkpoint_every: Optional[int] = typer.Option(None, "--checkpoint-every", min=1,
-                                                      help="Learner checkpoints every this many updates (default 5000): "
-                                                           "how much a killed run can lose."),
+                                                      help="Learner checkpoints every this many updates "
+                                                           "(default 5000): how much a killed run can lose."),
        keep_checkpoints: Optional[int] = typer.Option(None, "--keep-checkpoints", min=0,
                                                       help="Also keep the newest N checkpoints as "
-                                                           "checkpoints/step-<env steps>.pt (without the replay buffer)."),
-       router: Optional[str] = typer.Option(None, "--router", help="Join this running Zenoh router (e.g. tcp/127.0.0.1:7447) "
-                                            "instead of starting one; spf sweep shares one router between its runs."),
+                                                           "checkpoints/step-<env steps>.pt "
+                                                           "(without the replay buffer)."),
+       router: Optional[str] = typer.Option(None, "--router", help="Join this running Zenoh router "
+                                            "(e.g. tcp/127.0.0.1:7447) instead of starting one; "
+                                            "spf sweep shares one router between its runs."),
        listen: Optional[str] = typer.Option(None, "--listen", help="Endpoint of the router spf up starts, e.g. "
-                                            "tcp/0.0.0.0:7447 to let other machines join (default: a free loopback port)."),
+                                            "tcp/0.0.0.0:7447 to let other machines join "
+                                            "(default: a free loopback port)."),
        tensorboard: Optional[str] = typer.Option(None, "--tensorboard", help="Also write TensorBoard event files to "
                                                  "DIR/<run-id>/, live from the bus (a subscriber process).")) -> None:
     """The whole topology on this machine: Zenoh router on loopback, recorder, learner, N actors."""

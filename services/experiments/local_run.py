@@ -66,8 +66,10 @@ class LocalScalars:
     def __call__(self, info: dict) -> None:
         step, wall = int(info["env_steps"]), time.time()
         returns = np.asarray(self.result.evals[-1].returns, np.float64)
-        rows = [Row(self.run, "eval", step, wall, {"mean_return": float(returns.mean()), "std_return": float(returns.std()),
-                                                   "min_return": float(returns.min()), "max_return": float(returns.max()),
+        rows = [Row(self.run, "eval", step, wall, {"mean_return": float(returns.mean()),
+                                                   "std_return": float(returns.std()),
+                                                   "min_return": float(returns.min()),
+                                                   "max_return": float(returns.max()),
                                                    "episodes": float(len(returns))}),
                 Row(self.run, keys.LEARNER_SERVICE, step, wall,
                     {"env_steps": float(step), "rl_updates": float(info["rl_updates"]),

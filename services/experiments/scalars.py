@@ -58,7 +58,8 @@ class EpisodeClock:
 
     received: dict[str, int] = field(default_factory=dict)  # run -> global env steps received so far
     seen: set[tuple[str, str, int]] = field(default_factory=set)  # (run, actor, seq): a batch counts once
-    last: dict[tuple[str, str], tuple[int, int, int]] = field(default_factory=dict)  # (run, actor) -> first, end, global end
+    # (run, actor) -> first, end, global end
+    last: dict[tuple[str, str], tuple[int, int, int]] = field(default_factory=dict)
     waiting: dict[tuple[str, str], list[Row]] = field(default_factory=dict)
 
     def batch(self, run: str, msg: messages.TransitionBatch) -> list[Row]:
@@ -98,12 +99,14 @@ def actor_of(row: Row) -> str:
     return row.group.removeprefix("episodes/")
 
 
-def row_of(key: str, msg: messages.Metrics | messages.Episode | messages.Eval, steps: GlobalSteps, wall_s: float) -> Row | None:
+def row_of(key: str, msg: messages.Metrics | messages.Episode | messages.Eval, steps: GlobalSteps,
+           wall_s: float) -> Row | None:
     """The row of one decoded message on ``key`` (None for an evaluation without episodes)."""
     run, stream, who = keys.parse_key(key)
     if isinstance(msg, messages.Metrics):
         values = {k: float(v) for k, v in msg.values.items() if np.isfinite(v)}
-        step = steps.see(run, values["env_steps"]) if who == keys.LEARNER_SERVICE and "env_steps" in values else steps.now(run)
+        learner_steps = who == keys.LEARNER_SERVICE and "env_steps" in values
+        step = steps.see(run, values["env_steps"]) if learner_steps else steps.now(run)
         return Row(run, str(who), step, wall_s, values)
     if isinstance(msg, messages.Episode):
         return Row(run, f"episodes/{who}", steps.now(run), wall_s,

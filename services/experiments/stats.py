@@ -19,7 +19,8 @@ from statistics import NormalDist
 
 import numpy as np
 
-BOOTSTRAP_REPS = 2000  # rliable's default is 50,000: 2,000 keep a report under a few seconds, CIs to ~0.01 of their width
+# rliable's default is 50,000: 2,000 keep a report under a few seconds, CIs to ~0.01 of their width
+BOOTSTRAP_REPS = 2000
 CONFIDENCE = 0.95
 SEED = 0  # the bootstrap's random state: the same recordings give the same report
 MIN_RUNS_FOR_P = 2  # P(X > Y) of one run against one has a bootstrap interval of no width ([1, 1]): not given
@@ -88,7 +89,8 @@ def probability_of_improvement(finals: dict[str, list[float]], baselines: list[s
     MIN_RUNS_FOR_P runs (with one, resampling cannot vary the runs: the interval would claim a certainty)."""
     library, metrics = _library()
     enough = {v for v, x in finals.items() if len(x) >= MIN_RUNS_FOR_P}
-    pairs = {f"{x}|{y}": (np.asarray(finals[x], np.float64).reshape(-1, 1), np.asarray(finals[y], np.float64).reshape(-1, 1))
+    pairs = {f"{x}|{y}": (np.asarray(finals[x], np.float64).reshape(-1, 1),
+                          np.asarray(finals[y], np.float64).reshape(-1, 1))
              for y in baselines if y in enough for x in sorted(enough) if x != y}
     if not pairs:
         return {}

@@ -192,7 +192,8 @@ class Sweep:
         folder.mkdir(parents=True, exist_ok=True)
         log_path = folder / "up.log"
         record_code(folder, self.code)
-        command = up_command(self.spec, write_recipe(folder, self.spec, run), self.out, router, resume=state == "resume")
+        recipe = write_recipe(folder, self.spec, run)
+        command = up_command(self.spec, recipe, self.out, router, resume=state == "resume")
         proc = start_child(f"{run.run_id} ({state})", command, log_path, nice=self.spec.nice,
                            on_parent_death=signal.SIGINT)  # SIGINT: a clean stop, it checkpoints
         progress.status, progress.note = "starting", "resumed" if state == "resume" else ""
@@ -210,7 +211,8 @@ class Sweep:
             self.console.print(f"done {run_id} in {format_duration(progress.wall_s)}", soft_wrap=True)
         elif self.stopping:
             progress.status = "stopped"
-            resumes = "resumes from its checkpoint" if run_state(self.out, run_id) == "resume" else "had no checkpoint yet: starts afresh"
+            resumes = ("resumes from its checkpoint" if run_state(self.out, run_id) == "resume"
+                       else "had no checkpoint yet: starts afresh")
             self.console.print(f"stopped {run_id} ({resumes} next time)", soft_wrap=True)
         else:
             reason = up_failure_line(running.log_path)

@@ -224,7 +224,8 @@ def up_line(spec: SweepSpec, run: PlannedRun, runs: str) -> str:
     variant_fields = agent.pop("variant_fields", [])
     if agent or config:  # a recipe field with no flag here would be lost on the batch system: refuse it
         raise ValueError(f"run {run.run_id}: no spf up flag for {sorted(agent) + sorted(config)}")
-    args += ["--actors", str(spec.actors), "--out", runs, *(["--tensorboard", spec.tensorboard] if spec.tensorboard else [])]
+    tensorboard = ["--tensorboard", spec.tensorboard] if spec.tensorboard else []
+    args += ["--actors", str(spec.actors), "--out", runs, *tensorboard]
     prefix = [f"SPF_AGENT__VARIANT_FIELDS={shlex.quote(json.dumps(variant_fields))}"] if variant_fields else []
     return " ".join([*prefix, shlex.join(args)])
 

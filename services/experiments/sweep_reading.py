@@ -71,8 +71,8 @@ def missing_lines(results: list["RunResult"]) -> list[str]:
     if not gaps:
         return []
     return ["", "Scheduled evaluations missing from a run's curve (every `train.eval_interval` env steps up to its "
-                "last; runs.csv's `missing_evals`): " + "; ".join(gaps) + ". Such a run's final return is the mean of the "
-                "last scheduled evaluations it has, its mean over the run interpolates across the gap, and its "
+                "last; runs.csv's `missing_evals`): " + "; ".join(gaps) + ". Such a run's final return is the mean "
+                "of the last scheduled evaluations it has, its mean over the run interpolates across the gap, and its "
                 "late-window mean leaves them out."]
 
 
@@ -96,15 +96,16 @@ def late_window_lines(results: list["RunResult"], with_stats: bool) -> list[str]
     lines = ["", "Late window, a score that rests on more evaluations than the final return's: the mean of each run's "
                  f"scheduled evaluations from "
                  f"{LATE_FROM:.0%} of its last env step on; per variant the seeds' mean [{interval}]:", "",
-             f"| env | variant | seeds | late window | late-window mean [{interval}] | per seed (seed: mean) |", "|---|---|---|---|---|---|"]
+             f"| env | variant | seeds | late window | late-window mean [{interval}] | per seed (seed: mean) |",
+             "|---|---|---|---|---|---|"]
     for env_id in sorted({env for env, _ in groups}):
         mine = {v: runs for (env, v), runs in groups.items() if env == env_id}
         means = variant_interval({v: [float(np.mean(late_window(r))) for r in runs] for v, runs in mine.items()})
         for variant, runs in mine.items():
             last = runs[0].evals[-1].env_steps
             per_seed = ", ".join(f"{r.seed}: {np.mean(late_window(r)):.1f}{seed_count(r)}" for r in runs)
-            lines.append(f"| {env_id} | {variant} | {len(runs)} | {LATE_FROM * last:,.0f}-{last:,} | {means[variant]} | "
-                         f"{per_seed} |")
+            lines.append(f"| {env_id} | {variant} | {len(runs)} | {LATE_FROM * last:,.0f}-{last:,} | "
+                         f"{means[variant]} | {per_seed} |")
     return lines
 
 
@@ -135,7 +136,8 @@ def power_lines(results: list["RunResult"], baselines: tuple[str, ...]) -> list[
                 f"two-sided test at alpha {stats.ALPHA} (normal approximation, n = 2 (z_{1 - stats.ALPHA / 2} + "
                 f"z_{stats.POWER})^2 sd^2 / (X - Y)^2 per variant, sd the two variants' pooled sample SD over their "
                 "seeds; at a few seeds a t-test needs somewhat more):", "",
-            "| env | X | Y | statistic | X - Y | pooled SD | seeds per variant |", "|---|---|---|---|---|---|---|", *rows]
+            "| env | X | Y | statistic | X - Y | pooled SD | seeds per variant |", "|---|---|---|---|---|---|---|",
+            *rows]
 
 
 def reading_lines(results: list["RunResult"], baselines: tuple[str, ...], with_stats: bool) -> list[str]:

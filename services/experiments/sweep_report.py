@@ -219,7 +219,8 @@ class VariantSummary:
     high: float
     wall_s: list[float | None]
     finals: list[float] = field(default_factory=list)
-    over_run: list[float] = field(default_factory=list)  # each seed's mean return along the run (RunResult.mean_over_run)
+    # each seed's mean return along the run (RunResult.mean_over_run)
+    over_run: list[float] = field(default_factory=list)
     stats: object | None = None  # stats.VariantStats of the finals when rliable is installed
     over_run_stats: object | None = None  # and of over_run
 
@@ -237,9 +238,9 @@ def summarise(results: list[RunResult]) -> list[VariantSummary]:
     out = []
     for (env_id, variant), runs in sorted(groups.items()):
         finals = np.array([r.final_return for r in runs])
-        out.append(VariantSummary(env_id, variant, len(runs), min(r.final.env_steps for r in runs), float(finals.mean()),
-                                  float(finals.min()), float(finals.max()), [r.wall_s for r in runs], finals.tolist(),
-                                  [r.mean_over_run for r in runs]))
+        out.append(VariantSummary(env_id, variant, len(runs), min(r.final.env_steps for r in runs),
+                                  float(finals.mean()), float(finals.min()), float(finals.max()),
+                                  [r.wall_s for r in runs], finals.tolist(), [r.mean_over_run for r in runs]))
     if stats.available():
         for env_id in {s.env_id for s in out}:
             mine = [s for s in out if s.env_id == env_id]
@@ -257,7 +258,8 @@ def improvements(summaries: list[VariantSummary]) -> dict[tuple[str, str, str], 
     out = {}
     for env_id in sorted({s.env_id for s in summaries}):
         finals = {s.variant: s.finals for s in summaries if s.env_id == env_id}
-        out.update({(env_id, x, y): p for (x, y), p in stats.probability_of_improvement(finals, list(BASELINES)).items()})
+        improvements = stats.probability_of_improvement(finals, list(BASELINES))
+        out.update({(env_id, x, y): p for (x, y), p in improvements.items()})
     return out
 
 
@@ -413,8 +415,8 @@ def definitions(folders: list[Path], summaries: list[VariantSummary], results: l
                    "run's recordings span (`-`: not known).")
 
 
-def results_markdown(folders: list[Path], summaries: list[VariantSummary], results: list[RunResult], figure: Path | None,
-                     dest: Path, better: dict | None = None) -> str:
+def results_markdown(folders: list[Path], summaries: list[VariantSummary], results: list[RunResult],
+                     figure: Path | None, dest: Path, better: dict | None = None) -> str:
     with_stats = all(s.stats is not None for s in summaries)
     lines = [definitions(folders, summaries, results, with_stats), ""]
     head = "| env | variant | seeds | final env steps | final return mean | min | max |"
@@ -439,8 +441,18 @@ def results_markdown(folders: list[Path], summaries: list[VariantSummary], resul
         lines += ["", f"No probability of improvement for {', '.join(lone)}: one run each, and P(X > Y) of one run "
                       f"against others is 0 or 1 with an interval of no width; it needs {stats.MIN_RUNS_FOR_P} seeds "
                       f"or more of both variants."]
-    lines += ["", "| run | variant | seed | final env steps | final return | mean over the run | wall time | files | code |",
-              "|---|---|---|---|---|---|---|---|---|"]
+    lines += run_table_lines(results)
+    lines += sweep_reading.reading_lines(results, BASELINES, with_stats)
+    if figure is not None:
+        lines += ["", f"![learning curves]({os.path.relpath(figure, dest)})"]
+    return "\n".join(lines) + "\n"
+
+
+def run_table_lines(results: list[RunResult]) -> list[str]:
+    """The report's table of runs, one row a run (a run still in progress is marked so)."""
+    lines = ["", "| run | variant | seed | final env steps | final return | mean over the run | wall time | files "
+                 "| code |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for r in results:
         final = r.final
         code = "-" if not r.codes else (r.codes[0] if len(r.codes) == 1 else "mixed: " + ", ".join(r.codes))
@@ -449,7 +461,4 @@ def results_markdown(folders: list[Path], summaries: list[VariantSummary], resul
                      f"{f'{r.final_return:.1f}' if final else '-'} | {f'{r.mean_over_run:.1f}' if final else '-'} | "
                      f"{format_duration(r.wall_s)} | {len(r.files) or '-'} | "
                      f"{code} |")
-    lines += sweep_reading.reading_lines(results, BASELINES, with_stats)
-    if figure is not None:
-        lines += ["", f"![learning curves]({os.path.relpath(figure, dest)})"]
-    return "\n".join(lines) + "\n"
+    return lines

@@ -24,7 +24,8 @@ the `messages.Credits` it returns. The rules:
   liveliness token that never delivers (a ghost) so costs at most one `first_grant`, for at most
   `lease_s`; and while the step `budget` has room, the unspent first grants of ids that have not
   delivered yet do not count against the pace limit, so ghosts do not slow the actors that deliver; once every
-  step of the budget is granted and an actor that delivers waits for credit, the first grants of ids that never delivered lapse after `PROBATION_S` instead of
+  step of the budget is granted and an actor that delivers waits for credit, the first grants of ids that never
+  delivered lapse after `PROBATION_S` instead of
   `lease_s` (they were all that held the run's last steps back; a late batch within one is still taken
   while the budget has room);
 - free steps are split evenly; the remainder of a split goes round robin (the next split starts after

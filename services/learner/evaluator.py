@@ -31,7 +31,8 @@ class Evaluator:
         self._last_return: float | None = None
 
     def schedule(self, env_steps: int, pretrained: bool, final: bool = False) -> None:
-        """Queue the evaluations due at ``env_steps`` (periodic ones only after pre-training; ``final``: one at the end).
+        """Queue the evaluations due at ``env_steps`` (periodic ones only after pre-training; ``final``: one at the
+        end).
 
         A grid point at the step budget waits for ``final``: updates still due when the last env step arrives
         change the policy, and the run's last evaluation must be of the policy it ends with."""

@@ -59,6 +59,6 @@ def log_final_counts(learner: "Learner", reason: str) -> None:
     ledger = learner.ledger
     log.info("learner: %s at %d env steps, %d updates, weights v%d; checkpoint %s; seq gaps %d, duplicates %d, "
              "rejected %d, over credit %d, implausible seq %d, lapsed grants %d, voided %d, stale %d", reason,
-             learner.env_steps, int(learner.agent.rl_updates), learner.version, learner.ckpt_path, ledger.gaps, ledger.duplicates,
-             learner.intake.rejects.total, ledger.over_credit, ledger.implausible_seq, ledger.lapsed, ledger.voided,
-             learner.schedule.stale)
+             learner.env_steps, int(learner.agent.rl_updates), learner.version, learner.ckpt_path, ledger.gaps,
+             ledger.duplicates, learner.intake.rejects.total, ledger.over_credit, ledger.implausible_seq,
+             ledger.lapsed, ledger.voided, learner.schedule.stale)

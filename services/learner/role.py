@@ -200,8 +200,8 @@ class Learner:
         recover_from_nonfinite(self)
         self.ports.out.trace(self.core.take_trace())
         updates, marks = int(self.agent.rl_updates), self.marks
-        if (self.schedule.pretrained and not was_pretrained) or (self.rc.algo == "ppo" and updates > updates_before) or \
-                updates - marks.updates_at_weights >= self.cfg.learner.weights_every:
+        if (self.schedule.pretrained and not was_pretrained) or (self.rc.algo == "ppo" and updates > updates_before) \
+                or updates - marks.updates_at_weights >= self.cfg.learner.weights_every:
             self.publish_policy(self.ports.clock())
             marks.updates_at_weights = updates
         if updates - marks.updates_at_ckpt >= self.cfg.learner.checkpoint_every:

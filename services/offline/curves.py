@@ -10,7 +10,8 @@ from typing import Any, Iterable
 import numpy as np
 
 from services.protocol import keys, messages
-from services.recording.reader import Recording, RecordingError, decoded, iter_messages, open_recording, topics_of_stream
+from services.recording.reader import (Recording, RecordingError, decoded, iter_messages, open_recording,
+                                       topics_of_stream)
 
 logger = logging.getLogger(__name__)
 
@@ -48,7 +49,8 @@ def variant_label(recording: Recording, label_by: str = "variant") -> str:
     cfg = recording.run_config()
     if label_by == "variant":
         agent = recording.config.get("agent", {})
-        marks = [*(agent.get("ablations") or []), *(variant_label(recording, f) for f in agent.get("variant_fields") or [])]
+        marks = [*(agent.get("ablations") or []),
+                 *(variant_label(recording, f) for f in agent.get("variant_fields") or [])]
         base = f"{cfg.algo}-{cfg.aux.kind}".upper()
         return f"{base} ({', '.join(marks)})" if marks else base
     if label_by == "algo":

@@ -17,7 +17,8 @@ def find_weights(recording: Recording, version: int | str = "latest") -> message
     wanted = None if version == "latest" else int(version)
     best: messages.Weights | None = None
     seen: list[int] = []
-    for _, msg in decoded(recording, iter_messages(recording.path, topics_of_stream(recording, "weights")), messages.Weights):
+    weights = iter_messages(recording.path, topics_of_stream(recording, "weights"))
+    for _, msg in decoded(recording, weights, messages.Weights):
         seen.append(msg.version)
         if wanted is not None and msg.version == wanted:
             return msg
@@ -29,7 +30,8 @@ def find_weights(recording: Recording, version: int | str = "latest") -> message
     return best
 
 
-def policy_from_recording(recording: Recording, version: int | str = "latest") -> tuple[Policy, RunConfig, messages.Weights]:
+def policy_from_recording(recording: Recording,
+                          version: int | str = "latest") -> tuple[Policy, RunConfig, messages.Weights]:
     """A policy loaded with a recorded Weights message, built from the recorded run config."""
     cfg = recording.run_config()
     msg = find_weights(recording, version)

@@ -156,7 +156,8 @@ def dtft_figure(comparison: analysis.SpectrumComparison, dims: Sequence[int], ti
     w = 2 * np.pi * np.arange(comparison.true.shape[0]) / comparison.L
     for ax, d in zip(axes, dims):
         ax.plot(w, np.abs(comparison.true[:, d]), color="black", lw=2, label="true (last states of the episode)")
-        ax.plot(w, np.abs(comparison.predicted[:, d]), color="tab:red", lw=1.5, ls="--", label="predicted $F(s_t, a_t)$")
+        ax.plot(w, np.abs(comparison.predicted[:, d]), color="tab:red", lw=1.5, ls="--",
+                label="predicted $F(s_t, a_t)$")
         ax.set_title(f"state dimension {d}")
         ax.set_xlabel(r"frequency $\omega_k = 2\pi k / L$")
         ax.set_ylabel("magnitude")

@@ -104,7 +104,8 @@ def _wait_for_subscribers(publishers: dict[str, zenoh.Publisher], timeout: float
     unmatched = []
     for topic, publisher in publishers.items():
         if not bus.wait_for_subscriber(publisher, max(deadline - time.monotonic(), 0.0)):
-            logger.warning("replay: no subscriber matched %s within %.1f s; its messages may go nowhere", topic, timeout)
+            logger.warning("replay: no subscriber matched %s within %.1f s; its messages may go nowhere",
+                           topic, timeout)
             unmatched.append(topic)
     return unmatched
 

@@ -145,13 +145,15 @@ def replay(rc: RunConfig, run: str, payloads: dict[tuple[str, int], list[bytes]]
                                      f"from its first file)")
             elif name == "restore":
                 raise ReproduceError(f"the learner reloaded its checkpoint (state {args[0][:12]}) after repeated "
-                                     f"non-finite updates at trace op {n_ops}: the recording cannot be replayed past it")
+                                     f"non-finite updates at trace op {n_ops}: the recording cannot be replayed "
+                                     f"past it")
             elif name == "final":
                 recorded_hash = args[0]
     return Reproduction(run, n_ops, state_hash(core.agent), recorded_hash, core)
 
 
-def taken_batch(candidates: list[bytes], run: str, actor: str, seq: int, digest: str | None) -> messages.TransitionBatch:
+def taken_batch(candidates: list[bytes], run: str, actor: str, seq: int,
+                digest: str | None) -> messages.TransitionBatch:
     """The batch the learner took at (``actor``, ``seq``) among the recorded ``candidates`` that pass its own checks:
     the one of the trace's `batch_digest` (another may have been refused by its ledger, which moves no seq either:
     beyond its credit, say), or, in recordings before the digest, the first."""

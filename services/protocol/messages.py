@@ -312,9 +312,9 @@ class Trace:
     ``["pretrain", n]`` / ``["sac", n]`` / ``["aux", n]`` (n updates of that kind),
     ``["ppo", [[actor, seq, digest], ...]]`` (one PPO update on exactly those batches) and
     ``["resumed", sha256]`` (the learner started from a checkpoint of that state hash: the history
-    before it is in an earlier recording), ``["restore", sha256]`` (after repeated non-finite updates the agent was reloaded from its last
-    checkpoint, of that hash: a reproduction cannot go past it) and ``["final", sha256]`` (hash of
-    the final agent state). With the recorded transitions this
+    before it is in an earlier recording), ``["restore", sha256]`` (after repeated non-finite updates the agent
+    was reloaded from its last checkpoint, of that hash: a reproduction cannot go past it) and
+    ``["final", sha256]`` (hash of the final agent state). With the recorded transitions this
     is everything needed to re-run the learner offline to bit-identical weights.
     """
 

@@ -108,7 +108,8 @@ def close_recording(recorder: Recorder, rejects: refusals.RejectCounter) -> int:
 def report_losses(recorder: Recorder, control_rejects: refusals.RejectCounter) -> None:
     """Say at exit what was received but not written, and what failed strict decoding (kept in the file)."""
     rejected = {k: v for k, v in recorder.rejects.counts().items() if v}
+    rejected_kinds = f" ({', '.join(f'{k} {v}' for k, v in sorted(rejected.items()))})" if rejected else ""
     log.info("recorder: %d messages dropped (not written); %d rejected by strict decoding but kept as received%s; "
              "%d on keys of no run or another run (not written); %d bad control messages", recorder.dropped,
-             sum(rejected.values()), f" ({', '.join(f'{k} {v}' for k, v in sorted(rejected.items()))})" if rejected else "",
+             sum(rejected.values()), rejected_kinds,
              recorder.foreign.total, control_rejects.total)

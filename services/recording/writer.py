@@ -77,8 +77,8 @@ class Recorder:
     entry per top-level key with its value as JSON text. When the learner's own config arrives
     (``spf/<run>/config``), it is written again as ``spf.config`` with ``config_source`` "learner";
     readers take the last one, so the recording holds the learner's truth whatever the recorder's
-    settings (no ``config_source``: only the recorder's own config was ever known). Raises :class:`RecorderError` at once if
-    the file cannot be created or written; a write failure later is logged, kept in ``error``,
+    settings (no ``config_source``: only the recorder's own config was ever known). Raises :class:`RecorderError`
+    at once if the file cannot be created or written; a write failure later is logged, kept in ``error``,
     stops the recording (messages are then dropped, never blocking the bus) and is raised by
     :meth:`close`.
     """
