@@ -22,8 +22,9 @@ class Rows:
 
 
 def schedule(algo="sac", total=1000, warmup=100, pretrain=0, utd=1.0, rollout=100, aux=10, lag=1, free=False):
-    return TrainingSchedule(on_policy=family(algo).on_policy, total_steps=total, warmup=warmup, pretrain_updates=pretrain, utd=utd,
-                            rollout_steps=rollout, aux_interval=aux, max_policy_lag=lag, free_running=free)
+    return TrainingSchedule(on_policy=family(algo).on_policy, total_steps=total, warmup=warmup,
+                            pretrain_updates=pretrain, utd=utd, rollout_steps=rollout, aux_interval=aux,
+                            max_policy_lag=lag, free_running=free)
 
 
 def test_nothing_is_due_during_warmup_then_pretraining_runs_in_slices():
@@ -163,7 +164,8 @@ def test_a_single_process_completes_the_last_shorter_epoch_without_naming_outsta
 def test_a_runs_schedule_is_read_from_its_config():
     from spf_core.config import make_config
 
-    cfg = make_config("Hopper-v5", "ppo", "spf", "small", overrides={"train": {"total_steps": 500, "warmup_steps": 800}})
+    cfg = make_config("Hopper-v5", "ppo", "spf", "small",
+                      overrides={"train": {"total_steps": 500, "warmup_steps": 800}})
     s = TrainingSchedule.for_run(cfg, free_running=True)
     assert (s.on_policy, s.total_steps, s.warmup, s.pretrain_updates) == (True, 500, 500, cfg.train.pretrain_updates)
     assert (s.utd, s.rollout_steps, s.aux_interval, s.max_policy_lag, s.free_running) == (

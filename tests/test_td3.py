@@ -105,7 +105,8 @@ def test_exploration_adds_clipped_gaussian_noise_and_evaluation_does_not():
 
 
 def test_td3_agents_update_through_the_shared_encoder_frozen_and_publish_the_actors_policy():
-    cfg = make_config("Hopper-v5", "td3", "spf", "small", overrides={"td3": {"batch_size": 8}, "aux": {"batch_size": 8}})
+    cfg = make_config("Hopper-v5", "td3", "spf", "small",
+                      overrides={"td3": {"batch_size": 8}, "aux": {"batch_size": 8}})
     agent = make_agent(cfg, OBS_DIM, ACT_DIM)
     buffer = ReplayBuffer(64, OBS_DIM, ACT_DIM)
     rng = np.random.default_rng(0)
