@@ -15,13 +15,13 @@ from typing import Callable
 
 import numpy as np
 
-from .agent import Agent, make_agent
-from .buffers import ReplayBuffer
-from .config import RunConfig
+from .agent import Agent
 from .analysis import evaluate_policy
-from .envs import EnvRunner, Step, clip_action, env_dims, step_columns, uniform_policy
+from .config import RunConfig
+from .envs import EnvRunner, Step, env_dims, step_columns, uniform_policy
 from .runtime import apply_threads
-from .schedule import Aux, Op, Pretrain, RlUpdates, Rollout, TrainingSchedule
+from .schedule import Rollout
+from .trainer import EvalGrid, Rows, Trainer
 
 
 @dataclass
@@ -42,44 +42,29 @@ class LocalResult:
 
 Progress = Callable[[dict], None]
 ALL_AT_ONCE = 1 << 62  # a single process does every due update at once (a learner slices them to stay live)
+LOCAL_ACTOR = "local"  # the trainer's name for the one env's stream
 
 
-@dataclass
-class Collected:
-    """A step as the schedule's PPO batch: one row, taken with the weights of `policy_version` PPO updates."""
-
-    step: Step
-    policy_version: int
-    n: int = 1
-
-    @property
-    def logp(self) -> float:
-        return self.step.logp
-
-
-def store(buffer: ReplayBuffer, s: Step) -> None:
-    # The env saw the clipped action; PPO keeps the raw sample only for its log-prob.
-    c = step_columns([s])
-    buffer.add(c["obs"], clip_action(c["act"]), c["rew"], c["next_obs"], c["terminated"], c["truncated"], c["episode"])
+def step_rows(s: Step, policy_version: int) -> Rows:
+    """One env step as the trainer's `Rows`."""
+    return Rows(**step_columns([s]), policy_version=policy_version)
 
 
 class LocalTrainer:
-    """State of one local run; `run()` drives it to `train.total_steps`."""
+    """One env and a `Trainer`; `run()` drives it to `train.total_steps`."""
 
     def __init__(self, cfg: RunConfig, progress: Progress | None = None):
         apply_threads(cfg.train)
         self.cfg = cfg
         self.obs_dim, self.act_dim = env_dims(cfg.train.env_id)
-        self.agent = make_agent(cfg, self.obs_dim, self.act_dim)
-        self.buffer = ReplayBuffer(cfg.train.replay_size, self.obs_dim, self.act_dim)
+        self.trainer = Trainer(cfg, self.obs_dim, self.act_dim)
+        self.agent, self.schedule = self.trainer.agent, self.trainer.schedule
+        self.grid = EvalGrid.for_run(cfg)
         self.runner = EnvRunner(cfg.train.env_id, cfg.train.seed)
         self.random_policy = uniform_policy(np.random.default_rng(cfg.train.seed + 1), self.act_dim)
         self.result = LocalResult(self.agent)
         self.progress = progress or (lambda info: None)
-        self.metrics: dict[str, float] = {}
-        self.schedule = TrainingSchedule.for_run(cfg)
         self.schedule.published(0, 0)
-        self.trace: list[tuple[int, Op]] = []  # the updates done, in order, with the env steps taken by then
         self._t0 = time.perf_counter()
 
     def policy(self, obs: np.ndarray) -> tuple[np.ndarray, float]:
@@ -88,33 +73,27 @@ class LocalTrainer:
 
     def env_step(self, act_fn) -> Step:
         s = self.runner.step(act_fn)
-        self.agent.env_steps += 1
-        self.agent.observe(s.obs[None])
-        store(self.buffer, s)
+        self.trainer.store(step_rows(s, self.trainer.rl_updates), LOCAL_ACTOR, self.trainer.env_steps)
         if s.episode_return is not None:
             self.result.episode_returns.append(s.episode_return)
-            self.result.episodes.append((int(self.agent.env_steps), float(s.episode_return),
-                                         int(s.episode_length or 0)))
+            self.result.episodes.append((self.trainer.env_steps, float(s.episode_return), int(s.episode_length or 0)))
         return s
 
     def maybe_evaluate(self) -> None:
-        """Evaluate the agent after the updates due at this step, so that the last evaluation is of the final
-        agent (what the run's checkpoint holds), as the distributed learner's is."""
-        step = int(self.agent.env_steps)
-        if step % self.cfg.train.eval_interval != 0 and step != self.cfg.train.total_steps:
-            return
-        returns = evaluate_policy(self.agent.policy, self.cfg).returns
-        point = EvalPoint(step, float(np.mean(returns)), returns)
-        self.result.evals.append(point)
-        self.progress({"env_steps": step, "eval_return": point.mean_return, "rl_updates": int(self.agent.rl_updates),
-                       "elapsed": time.perf_counter() - self._t0, **self.metrics})
+        """Evaluate the agent at the grid's points due after the updates of this step (the last is of the final
+        agent, what the run's checkpoint holds), as the distributed learner does."""
+        step = self.trainer.env_steps
+        for at in self.grid.due(step, self.schedule.pretrained, final=step >= self.cfg.train.total_steps):
+            returns = evaluate_policy(self.agent.policy, self.cfg).returns
+            point = EvalPoint(at, float(np.mean(returns)), returns)
+            self.result.evals.append(point)
+            self.progress({"env_steps": at, "eval_return": point.mean_return, "rl_updates": self.trainer.rl_updates,
+                           "elapsed": time.perf_counter() - self._t0, **self.trainer.metrics})
 
     def run(self) -> LocalResult:
         self.train_due()  # without warm-up the schedule starts pre-trained
-        while int(self.agent.env_steps) < self.cfg.train.total_steps:
-            s = self.env_step(self.policy if self.schedule.pretrained else self.random_policy)
-            if self.schedule.on_policy and self.schedule.pretrained:
-                self.schedule.collected(Collected(s, int(self.agent.rl_updates)), int(self.agent.rl_updates))
+        while self.trainer.env_steps < self.cfg.train.total_steps:
+            self.env_step(self.policy if self.schedule.pretrained else self.random_policy)
             self.train_due()
             self.maybe_evaluate()
         self.result.seconds = time.perf_counter() - self._t0
@@ -122,30 +101,14 @@ class LocalTrainer:
         return self.result
 
     def train_due(self) -> None:
-        for op in self.schedule.due(int(self.agent.env_steps), int(self.agent.rl_updates), len(self.buffer),
-                                    ALL_AT_ONCE):
-            self.trace.append((int(self.agent.env_steps), op))
-            self.do(op)
+        for op in self.trainer.due(ALL_AT_ONCE):
+            self.trainer.apply(op)
+            if isinstance(op, Rollout):
+                self.schedule.published(self.trainer.rl_updates, self.trainer.rl_updates)
+        self.traced(self.trainer.take_trace())
 
-    def do(self, op: Op) -> None:
-        match op:
-            case Pretrain(n):
-                self.metrics.update(self.agent.pretrain(self.buffer, n))
-            case RlUpdates(n):
-                for _ in range(n):
-                    self.metrics.update(self.agent.rl_step(self.buffer))
-            case Aux(n, recent):
-                for _ in range(n):
-                    self.metrics.update(self.agent.aux_step(self.buffer, recent=recent))
-            case Rollout(batches):
-                self.metrics.update(self.agent.ppo_update([rollout_segment([b.step for b in batches])]))
-                self.schedule.published(int(self.agent.rl_updates), int(self.agent.rl_updates))
-
-
-def rollout_segment(rows: list[Step]) -> dict[str, np.ndarray]:
-    """One actor's consecutive steps as the GAE segment `Agent.ppo_update` takes."""
-    columns = step_columns(rows)
-    return {k: columns[k] for k in ("obs", "act", "logp", "rew", "next_obs", "terminated", "truncated")}
+    def traced(self, ops: list[list]) -> None:
+        """What the trainer did since the last call, as the learner records it (a local run keeps none)."""
 
 
 def run_local(cfg: RunConfig, progress: Progress | None = None) -> LocalResult:

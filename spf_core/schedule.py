@@ -36,7 +36,7 @@ class RlUpdates:
 @dataclass(frozen=True)
 class Aux:
     n: int
-    recent: int  # sampled from the last `recent` rows (the current rollout)
+    recent: int | None = None  # sampled from the last `recent` rows (PPO: the current rollout); None: all
 
 
 @dataclass(frozen=True)

@@ -105,6 +105,7 @@ def test_with_target_networks_no_gradient_flows_through_the_td_target(hopper_buf
 
 VARIANTS = [(algo, aux, ()) for algo in ("sac", "ppo") for aux in AUX_KINDS]
 VARIANTS += [("sac", "spf", (ab,)) for ab in ABLATIONS]
+VARIANTS += [("td3", aux, ()) for aux in ("raw", "ofe", "spf")]
 
 
 @pytest.mark.parametrize("algo,aux,ablations", VARIANTS,
@@ -113,10 +114,10 @@ def test_every_variant_trains_with_finite_loss(algo, aux, ablations):
     cfg = make_config("HalfCheetah-v5", algo, aux, "small", ablations=ablations, overrides={
         "train": {"total_steps": 160, "warmup_steps": 64, "pretrain_updates": 3, "eval_interval": 10_000},
         "ppo": {"rollout_steps": 48, "epochs": 1, "aux_interval": 4}, "aux": {"batch_size": 32},
-        "sac": {"batch_size": 32}})
+        "sac": {"batch_size": 32}, "td3": {"batch_size": 32}})
     trainer = LocalTrainer(cfg)
     trainer.run()
-    losses = {k: v for k, v in trainer.metrics.items() if "loss" in k}
+    losses = {k: v for k, v in trainer.trainer.metrics.items() if "loss" in k}
     assert losses, "no loss was reported"
     assert all(np.isfinite(v) for v in losses.values()), losses
     assert int(trainer.agent.rl_updates) > 0

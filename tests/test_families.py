@@ -9,6 +9,7 @@ from spf_core.config import RunConfig, make_config
 from spf_core.families import FAMILIES, family
 from spf_core.schedule import TrainingSchedule
 from services.protocol import messages
+from spf_core import trace
 
 pytestmark = pytest.mark.quick
 
@@ -55,7 +56,7 @@ def test_every_family_has_its_config_section_and_its_trace_name():
         assert name in RunConfig.model_fields, f"config.RunConfig has no section {name!r}"
         cfg = make_config("Hopper-v5", name)
         assert cfg.rl is getattr(cfg, name)
-        assert (name in messages.RL_UPDATE_OPS) == (not f.on_policy)
+        assert (name in trace.RL_UPDATE_NAMES) == (not f.on_policy)
     messages.Trace(messages.Header("r", "learner", 0, 0.0), [["td3", 3], ["sac", 2], ["ppo", []]])  # accepted
 
 

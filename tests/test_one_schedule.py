@@ -13,7 +13,6 @@ import pytest
 
 from spf_core.envs import step_columns
 from spf_core.loop import LocalTrainer
-from spf_core.schedule import Aux, Pretrain, RlUpdates, Rollout
 from services.learner.role import Learner
 from services.protocol import codec, keys, messages
 from services.settings import ServiceConfig
@@ -23,43 +22,29 @@ RECIPES = {
     "sac": {"steps": 150, "overrides": {"train": {"warmup_steps": 60, "pretrain_updates": 20, "eval_interval": 10**6},
                                         "sac": {"batch_size": 16}, "aux": {"batch_size": 16}}},
     # a rollout that is no multiple of the aux block: the remainder carries over in both
+    "td3": {"steps": 150, "overrides": {"train": {"warmup_steps": 60, "pretrain_updates": 20, "eval_interval": 10**6},
+                                        "td3": {"batch_size": 16}, "aux": {"batch_size": 16}}},
     "ppo": {"steps": 150, "overrides": {"train": {"warmup_steps": 40, "pretrain_updates": 10, "eval_interval": 10**6},
                                         "ppo": {"rollout_steps": 48, "aux_interval": 10, "epochs": 1,
                                                 "minibatch": 16}, "aux": {"batch_size": 16}}},
 }
 
 
-def loop_units(trace, steps) -> list[tuple]:
-    """The loop's (env steps, op) list as single updates (a PPO update names its rows by step index)."""
-    index = {id(s): i for i, s in enumerate(steps)}
-    units = []
-    for env_steps, op in trace:
-        match op:
-            case Pretrain(n):
-                units += [(env_steps, "pretrain")] * n
-            case RlUpdates(n):
-                units += [(env_steps, "sac")] * n
-            case Aux(n, recent):
-                units += [(env_steps, "aux", recent)] * n
-            case Rollout(batches):
-                units.append((env_steps, "ppo", [index[id(b.step)] for b in batches]))
-    return units
-
-
-def learner_units(trace) -> list[tuple]:
-    """The learner's traced ops as the same single updates (ingests move the env-step count)."""
-    units, env_steps = [], 0
+def units(trace: list[list]) -> list[tuple]:
+    """Traced entries (as the wire carries them) as single updates stamped with the env steps stored by then (a
+    rollout names its rows by seq)."""
+    out, env_steps = [], 0
     for op in trace:
         kind = op[0]
         if kind == "ingest":
             env_steps += 1
-        elif kind in ("pretrain", "sac"):
-            units += [(env_steps, kind)] * op[1]
+        elif kind in ("pretrain", "sac", "td3"):
+            out += [(env_steps, kind)] * op[1]
         elif kind == "aux":
-            units += [(env_steps, "aux", op[2])] * op[1]
+            out += [(env_steps, "aux", op[2])] * op[1]
         elif kind == "ppo":
-            units.append((env_steps, "ppo", [pair[1] for pair in op[1]]))
-    return units
+            out.append((env_steps, "ppo", [pair[1] for pair in op[1]]))
+    return out
 
 
 def batch(step, seq: int, version: int) -> messages.TransitionBatch:
@@ -75,7 +60,10 @@ class RecordingLoop(LocalTrainer):
 
     def __init__(self, cfg):
         super().__init__(cfg)
-        self.steps = []
+        self.steps, self.trace = [], []
+
+    def traced(self, ops: list[list]) -> None:
+        self.trace += ops
 
     def env_step(self, act_fn):
         s = super().env_step(act_fn)
@@ -98,7 +86,7 @@ def drive_learner(learner: Learner, steps, algo: str) -> None:
                 learner.schedule.published(ppo_updates, ppo_updates)
 
 
-@pytest.mark.parametrize("algo", ["sac", "ppo"])
+@pytest.mark.parametrize("algo", ["sac", "ppo", "td3"])
 def test_the_loop_and_the_learner_do_the_same_updates_in_the_same_order(algo, tmp_path):
     cfg = ServiceConfig(run_id=RUN, agent={"env": "Pendulum-v1", "algo": algo, "aux": "spf", **RECIPES[algo]},
                         learner={"checkpoint_dir": str(tmp_path), "max_updates_per_poll": 8})
@@ -106,7 +94,7 @@ def test_the_loop_and_the_learner_do_the_same_updates_in_the_same_order(algo, tm
     loop.run()
     learner = Learner(cfg)
     drive_learner(learner, loop.steps, algo)
-    expected = loop_units(loop.trace, loop.steps)
+    expected = units(loop.trace)
     assert learner.env_steps == len(loop.steps) == cfg.agent.steps
-    assert {u[1] for u in expected} >= ({"pretrain", "sac"} if algo == "sac" else {"pretrain", "aux", "ppo"})
-    assert learner_units(learner.core.trace) == expected
+    assert {u[1] for u in expected} >= ({"pretrain", algo} if algo != "ppo" else {"pretrain", "aux", "ppo"})
+    assert units(learner.trainer.take_trace()) == expected

@@ -129,13 +129,13 @@ def test_repeated_non_finite_updates_restore_the_last_checkpoint(learner):
         for p in learner.agent.rl.actor.parameters():
             p.add_(1.0)
     assert state_hash(learner.agent) != saved
-    learner.core.consecutive_nonfinite = learner.cfg.learner.max_nonfinite_skips - 1
+    learner.trainer.consecutive_nonfinite = learner.cfg.learner.max_nonfinite_skips - 1
     recover_from_nonfinite(learner)
     assert state_hash(learner.agent) != saved and learner.restores == 0  # not yet
-    learner.core.consecutive_nonfinite += 1
+    learner.trainer.consecutive_nonfinite += 1
     recover_from_nonfinite(learner)
     assert state_hash(learner.agent) == saved and learner.restores == 1
-    assert learner.core.take_trace()[-1] == ["restore", saved]
+    assert learner.trainer.take_trace()[-1] == ["restore", saved]
 
 
 def test_weights_that_fail_the_wire_checks_are_refused_not_fatal(learner):

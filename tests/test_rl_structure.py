@@ -18,7 +18,8 @@ from spf_core.buffers import Batch, ReplayBuffer
 from spf_core.config import SACConfig, make_config
 from spf_core.encoders import IdentityEncoder
 from spf_core.envs import EnvRunner
-from spf_core.loop import rollout_segment, store
+from spf_core.loop import step_rows
+from spf_core.trainer import Collected, Trainer, rollout_segments
 from spf_core.sac import SAC, TwinCritic, frozen
 
 pytestmark = pytest.mark.quick
@@ -181,10 +182,11 @@ def test_the_step_keeps_the_raw_sample_for_ppo_and_the_ring_stores_the_clipped_a
     step = runner.step_with(np.array([3.0], np.float32), -1.5)
     runner.close()
     assert step.act.tolist() == [3.0] and step.logp == -1.5
-    assert rollout_segment([step])["act"].tolist() == [[3.0]]
-    buf = ReplayBuffer(2, 3, 1)
-    store(buf, step)
-    assert buf.act[0].tolist() == [1.0]
+    rows = step_rows(step, policy_version=0)
+    assert rollout_segments([Collected("local", 0, None, rows)])[0]["act"].tolist() == [[3.0]]
+    trainer = Trainer(make_config("Pendulum-v1", "ppo", "raw", "small"), 3, 1)
+    trainer.store(rows, "local", 0)
+    assert trainer.buffer.act[0].tolist() == [1.0]
 
 
 def test_the_episode_links_follow_each_episode_and_stop_at_its_end():

@@ -380,18 +380,18 @@ def reproduce(path: str = typer.Argument(..., help="An MCAP file of a whole run 
         result = run_reproduction(path)
     except ReproduceError as exc:
         raise fail(f"reproduce: {exc}", code=ExitCode.UNREADABLE_INPUT) from exc
-    typer.echo(f"run {result.run}: replayed {result.ops} ops; {int(result.core.agent.env_steps)} env steps, "
-               f"{int(result.core.agent.rl_updates)} RL updates")
+    typer.echo(f"run {result.run}: replayed {result.ops} ops; {int(result.trainer.agent.env_steps)} env steps, "
+               f"{int(result.trainer.agent.rl_updates)} RL updates")
     typer.echo(f"reproduced final state sha256 {result.final_hash}")
     typer.echo(f"recorded   final state sha256 {result.recorded_hash or '(none: the run did not finish)'}")
     same = result.identical
     if checkpoint:
-        refuse_other_attempts_checkpoint(checkpoint, path, int(result.core.agent.env_steps), same)
-        ckpt_hash = checkpoint_hash(checkpoint, result.core)
+        refuse_other_attempts_checkpoint(checkpoint, path, int(result.trainer.agent.env_steps), same)
+        ckpt_hash = checkpoint_hash(checkpoint, result.trainer)
         typer.echo(f"checkpoint final state sha256 {ckpt_hash}")
         same = same and ckpt_hash == result.final_hash
     if out:
-        save_checkpoint(out, result.core.agent, result.core.buffer)
+        save_checkpoint(out, result.trainer.agent, result.trainer.buffer)
     typer.echo("identical" if same else "DIFFERENT")
     raise typer.Exit(ExitCode.OK if same else ExitCode.FAILED)
 

@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from spf_core.checkpoint import load_checkpoint, restore, state_hash
+from spf_core.trace import Restore, Resumed
 
 if TYPE_CHECKING:
     from services.settings import ServiceConfig
@@ -26,9 +27,9 @@ def checkpoint_path(cfg: "ServiceConfig") -> Path:
 
 def positions(learner: "Learner") -> dict:
     return {"env_steps": learner.env_steps, "version": learner.version, **learner.schedule.position(),
-            "next_eval": learner.evaluator.next_at,
+            "next_eval": learner.evaluator.grid.next_at,
             "best_eval": None if learner.best.best == -math.inf else learner.best.best,  # what best.pt scored
-            "actors": {a: [learner.core.stream(a), received, next_seq]
+            "actors": {a: [learner.trainer.stream(a), received, next_seq]
                        for a, (received, next_seq) in learner.ledger.actors.positions().items()}}
 
 
@@ -38,7 +39,7 @@ def resume(learner: "Learner") -> None:
         log.warning("learner: --resume but no checkpoint at %s; starting fresh", learner.ckpt_path)
         return
     restore_positions(learner, restore(learner.agent, load_checkpoint(learner.ckpt_path), learner.buffer))
-    learner.core.trace.append(["resumed", state_hash(learner.agent)])  # a reproduction of this recording stops here
+    learner.trainer.trace.append(Resumed(state_hash(learner.agent)))  # a reproduction of this recording stops here
     log.info("learner: resumed %s at %d env steps, %d updates, weights v%d", learner.ckpt_path, learner.env_steps,
              int(learner.agent.rl_updates), learner.version)
 
@@ -46,27 +47,27 @@ def resume(learner: "Learner") -> None:
 def restore_positions(learner: "Learner", extra: dict) -> None:
     learner.version = int(extra["version"])
     learner.schedule.restore(extra)
-    learner.evaluator.next_at = int(extra["next_eval"])
+    learner.evaluator.grid.next_at = int(extra["next_eval"])
     if extra.get("best_eval") is not None:  # (a checkpoint from before best.pt has none)
         learner.best.best = float(extra["best_eval"])
     books = {}
     for actor, (stream, received, next_seq) in extra["actors"].items():
-        learner.core.streams[actor] = int(stream)
+        learner.trainer.streams[actor] = int(stream)
         books[actor] = (int(received), int(next_seq))
     learner.ledger.restore(int(extra["env_steps"]), books)
 
 
 def recover_from_nonfinite(learner: "Learner") -> None:
     """After max_nonfinite_skips updates in a row were skipped as non-finite, reload the last checkpoint's agent."""
-    if learner.core.consecutive_nonfinite < learner.cfg.learner.max_nonfinite_skips:
+    if learner.trainer.consecutive_nonfinite < learner.cfg.learner.max_nonfinite_skips:
         return
-    learner.core.consecutive_nonfinite = 0
+    learner.trainer.consecutive_nonfinite = 0
     if not learner.ckpt_path.exists():
         log.error("learner: %d updates in a row were non-finite and skipped; no checkpoint to restore yet",
                   learner.cfg.learner.max_nonfinite_skips)
         return
     restore(learner.agent, load_checkpoint(learner.ckpt_path))  # the agent only: the replay data stays
     learner.restores += 1
-    learner.core.trace.append(["restore", state_hash(learner.agent)])
+    learner.trainer.trace.append(Restore(state_hash(learner.agent)))
     log.error("learner: %d updates in a row were non-finite and skipped; restored the agent of %s (%d updates)",
               learner.cfg.learner.max_nonfinite_skips, learner.ckpt_path, int(learner.agent.rl_updates))

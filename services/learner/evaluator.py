@@ -1,8 +1,10 @@
 """The learner's evaluations: deterministic episodes of a published policy, in a background thread.
 
-One evaluation runs at a time, in order of the env steps at which they fell due (every
-`train.eval_interval` global env steps, and one at the end). The loop publishes weights first and
-hands their copy here, so the evaluated policy is exactly the recorded weights of that version.
+One evaluation runs at a time, in order of the env steps at which they fell due: the points of
+`spf_core.trainer.EvalGrid`, the grid `spf local` evaluates on. After pre-training the loop publishes weights
+first and hands their copy here, so the evaluated policy is exactly the recorded weights of that version; a
+point inside the warm-up evaluates the initial policy (weights version 0, never sent: the actors keep their
+uniform warm-up policy).
 The thread only touches this object's own results (under its lock), never the learner's state.
 """
 from __future__ import annotations
@@ -15,35 +17,24 @@ import numpy as np
 from spf_core.agent import Policy, make_policy
 from spf_core.analysis import evaluate_policy
 from spf_core.config import RunConfig
+from spf_core.trainer import EvalGrid
 
 Publish = Callable[[int, int, list[float], list[int]], None]  # (at env steps, version, returns, lengths)
 
 
 class Evaluator:
-    def __init__(self, rc: RunConfig, obs_dim: int, act_dim: int, next_at: int):
+    def __init__(self, rc: RunConfig, obs_dim: int, act_dim: int):
         self.rc, self.obs_dim, self.act_dim = rc, obs_dim, act_dim
-        self.next_at = next_at  # env steps of the next periodic evaluation (checkpointed)
+        self.grid = EvalGrid.for_run(rc)  # its next_at is checkpointed
         self._queue: list[int] = []
-        self._last_scheduled = -1
         self._thread: threading.Thread | None = None
         self._lock = threading.Lock()
         self._evals = 0
         self._last_return: float | None = None
 
     def schedule(self, env_steps: int, pretrained: bool, final: bool = False) -> None:
-        """Queue the evaluations due at ``env_steps`` (periodic ones only after pre-training; ``final``: one at the
-        end).
-
-        A grid point at the step budget waits for ``final``: updates still due when the last env step arrives
-        change the policy, and the run's last evaluation must be of the policy it ends with."""
-        budget = self.rc.train.total_steps
-        while pretrained and env_steps >= self.next_at and (final or self.next_at < budget):
-            self._queue.append(self.next_at)
-            self._last_scheduled = self.next_at
-            self.next_at += self.rc.train.eval_interval
-        if final and self._last_scheduled != env_steps:
-            self._queue.append(env_steps)
-            self._last_scheduled = env_steps
+        """Queue the grid's evaluations due at ``env_steps`` (``final``: the run is over)."""
+        self._queue += self.grid.due(env_steps, pretrained, final)
 
     @property
     def ready(self) -> bool:

@@ -15,7 +15,7 @@ log = logging.getLogger("spf.learner")
 
 
 def learner_metrics(learner: "Learner") -> dict[str, float]:
-    values: dict[str, float] = {k: float(v) for k, v in learner.core.metrics.items() if np.isfinite(v)}
+    values: dict[str, float] = {k: float(v) for k, v in learner.trainer.metrics.items() if np.isfinite(v)}
     values.update(learner.evaluator.metrics())
     values.update(learner.future_fit.values)
     values.update(progress(learner))
@@ -38,7 +38,7 @@ def refusals(learner: "Learner") -> dict[str, float]:
               "stale": learner.schedule.stale, "wrong_sender": ledger.wrong_sender,
               "implausible_seq": ledger.implausible_seq, "lapsed": ledger.lapsed, "voided": ledger.voided,
               "voided_steps": ledger.voided_steps,
-              "nonfinite_updates": learner.core.nonfinite_updates, "restores": learner.restores,
+              "nonfinite_updates": learner.trainer.nonfinite_updates, "restores": learner.restores,
               "weights_refused": learner.unpublishable}
     values.update({f"rejected_{k}": v for k, v in learner.intake.rejects.counts().items()})
     return values

@@ -22,7 +22,8 @@ from dataclasses import dataclass
 from spf_core.checkpoint import save_checkpoint, state_hash
 from spf_core.envs import env_dims
 from spf_core.runtime import apply_threads
-from spf_core.schedule import TrainingSchedule
+from spf_core.trace import Final
+from spf_core.trainer import Trainer
 from services.protocol import errors, messages
 from services.protocol.policy_sync import weights_message
 from services.settings import ServiceConfig
@@ -37,7 +38,7 @@ from .kept import BestCheckpoint, keep_step_checkpoint, keeping_the_best
 from .metrics import learner_metrics, log_final_counts, send_metrics_when_due
 from .stall import StallWatch
 from .ports import LearnerPorts
-from .training import TrainingCore
+from .training import store_batch
 
 log = logging.getLogger("spf.learner")
 
@@ -63,16 +64,15 @@ class Learner:
         apply_threads(rc.train)
         self.run_id = cfg.run_id
         self.obs_dim, self.act_dim = env_dims(rc.train.env_id)
-        self.core = TrainingCore(rc, self.obs_dim, self.act_dim)
-        self.agent, self.buffer = self.core.agent, self.core.buffer
+        self.trainer = Trainer(rc, self.obs_dim, self.act_dim, free_running=cfg.learner.free_running)
+        self.agent, self.buffer, self.schedule = self.trainer.agent, self.trainer.buffer, self.trainer.schedule
         self.credit_policy = CreditPolicy.for_run(rc, cfg.learner.credit_window, cfg.learner.free_running)
         self.ledger = CreditLedger(first_grant=cfg.learner.first_grant, lease_s=cfg.learner.lease_s,
                                    budget=self.credit_policy.total_steps)
-        self.schedule = TrainingSchedule.for_run(rc, free_running=cfg.learner.free_running)
-        self.evaluator = Evaluator(rc, self.obs_dim, self.act_dim, next_at=rc.train.eval_interval)
+        self.evaluator = Evaluator(rc, self.obs_dim, self.act_dim)
         self.intake = Intake(self.run_id, (self.obs_dim, self.act_dim),
                              ValueBounds(obs=cfg.learner.obs_bound, reward=cfg.learner.reward_bound), self.ledger,
-                             seen=self.core.stream)
+                             seen=self.trainer.stream)
         self.version = 0
         self.rollout_version = -1  # PPO: the weights this epoch's credits must be spent with (Credits.min_version)
         self.future_fit = FutureFitWatch(rc)
@@ -89,8 +89,8 @@ class Learner:
 
     @property
     def env_steps(self) -> int:
-        """Global env steps received (exact: credits never let the actors exceed the budget)."""
-        return self.ledger.env_steps
+        """Global env steps stored (exact: credits never let the actors exceed the budget)."""
+        return self.trainer.env_steps
 
     # checkpoints
     def checkpoint(self) -> None:
@@ -104,10 +104,8 @@ class Learner:
             self.store(msg)
 
     def store(self, msg: messages.TransitionBatch) -> None:
-        self.core.store(msg)
+        store_batch(self.trainer, msg)
         self.future_fit.add(msg.header.sender, msg)
-        if self.schedule.on_policy and self.schedule.pretrained:
-            self.schedule.collected(msg, int(self.agent.rl_updates))
 
     def on_control(self, key: str, payload: bytes) -> None:
         """A stop on ``control`` (under the auth config only the learner's own credential may send one)."""
@@ -120,10 +118,9 @@ class Learner:
     def train(self) -> bool:
         """Do the updates the schedule says are due (at most max_updates_per_poll); True if anything changed."""
         before = (self.schedule.pretrained, self.schedule.epoch_start)
-        ops = self.schedule.due(self.env_steps, int(self.agent.rl_updates), len(self.buffer),
-                                self.cfg.learner.max_updates_per_poll, self.ledger.outstanding)
+        ops = self.trainer.due(self.cfg.learner.max_updates_per_poll, self.ledger.outstanding)
         for op in ops:
-            self.core.apply(op)
+            self.trainer.apply(op)
         return bool(ops) or before != (self.schedule.pretrained, self.schedule.epoch_start)
 
     def credit_limit(self, now: float) -> int:
@@ -137,7 +134,7 @@ class Learner:
         ``published``: the latest published version is the agent's current state (after training)."""
         self.evaluator.schedule(self.env_steps, self.schedule.pretrained, final)
         if self.evaluator.ready:
-            if not published:
+            if not published and self.schedule.pretrained:  # in the warm-up: the initial policy, not sent
                 self.publish_weights()
             candidate = self.best.candidate(self.agent, {"env_steps": self.env_steps, "version": self.version})
             self.evaluator.start(self.agent.policy, self.version, keeping_the_best(self.ports.out.eval, candidate))
@@ -154,7 +151,7 @@ class Learner:
     # the loop
     @property
     def done(self) -> bool:
-        return self.schedule.finished(self.env_steps, int(self.agent.rl_updates), len(self.buffer))
+        return self.trainer.finished()
 
     def run(self, ports: LearnerPorts) -> int:
         """Begin, step until the budget is spent or a stop comes, finish."""
@@ -198,7 +195,7 @@ class Learner:
         was_pretrained, updates_before = self.schedule.pretrained, int(self.agent.rl_updates)
         worked = self.train()
         recover_from_nonfinite(self)
-        self.ports.out.trace(self.core.take_trace())
+        self.ports.out.trace(self.trainer.take_trace())
         updates, marks = int(self.agent.rl_updates), self.marks
         if (self.schedule.pretrained and not was_pretrained) or (self.schedule.on_policy and updates > updates_before) \
                 or updates - marks.updates_at_weights >= self.cfg.learner.weights_every:
@@ -221,8 +218,8 @@ class Learner:
         self.publish_weights()  # the final weights: the checkpoint's version, and every evaluation left is of it
         self.finish_evals(final=not self.stop.is_set())
         self.checkpoint()
-        self.core.trace.append(["final", state_hash(self.agent)])
-        self.ports.out.trace(self.core.take_trace())
+        self.trainer.trace.append(Final(state_hash(self.agent)))
+        self.ports.out.trace(self.trainer.take_trace())
         self.ports.out.metrics(learner_metrics(self))
         reason = "interrupted" if self.stop.is_set() else "step budget reached"
         self.stop.set()  # our own stop, heard back on control, is not a request

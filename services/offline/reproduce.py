@@ -1,7 +1,7 @@
 """`spf reproduce run.mcap`: re-run a recorded learner offline to the same final weights.
 
 The online learner is asynchronous (several actors, credits, clocks), but every state change of
-its training goes through `TrainingCore` and is recorded on `spf/<run>/trace`. Replaying those
+its training goes through `spf_core.trainer.Trainer` and is recorded on `spf/<run>/trace`. Replaying those
 ops on the recorded transition batches, from the recorded config and seed, rebuilds the agent
 exactly; the result is checked against the `final` hash the learner recorded.
 
@@ -24,9 +24,12 @@ from spf_core.checkpoint import load_checkpoint, state_hash
 from spf_core.config import RunConfig
 from spf_core.envs import env_dims
 from spf_core.runtime import apply_threads
+from spf_core import trace
+from spf_core.schedule import Rollout
+from spf_core.trainer import Collected, Trainer
 from services.learner.bounds import ValueBounds
 from services.learner.intake import BatchChecks
-from services.learner.training import TrainingCore, batch_digest
+from services.learner.training import batch_digest
 from services.protocol import codec, keys, messages, refusals
 from services.recording.reader import RecordingError, iter_messages, open_recording, topics_of_stream
 from services.settings import LearnerSettings
@@ -44,7 +47,7 @@ class Reproduction:
     ops: int
     final_hash: str
     recorded_hash: str | None
-    core: TrainingCore
+    trainer: Trainer
 
     @property
     def identical(self) -> bool:
@@ -113,43 +116,39 @@ def reproduce(path: str | Path) -> Reproduction:
 
 def replay(rc: RunConfig, run: str, payloads: dict[tuple[str, int], list[bytes]], traces: list[messages.Trace],
            source: str = "the recording") -> Reproduction:
-    """Carry out the traced ops on the transition payloads (by arrival key's actor and seq, in arrival order) from a
-    fresh agent:
-    what `spf reproduce` does with a recording, and the simulator with what its network carried."""
-    path = source
+    """Carry out the traced entries on the transition payloads (by arrival key's actor and seq, in arrival order)
+    with a fresh `Trainer`: what `spf reproduce` does with a recording, and the simulator with what its network
+    carried."""
     apply_threads(rc.train)
-    core = TrainingCore(rc, *env_dims(rc.train.env_id), device="cpu")
+    trainer = Trainer(rc, *env_dims(rc.train.env_id), device="cpu")
     recorded_hash, n_ops = None, 0
 
-    def batch(actor: str, seq: int, digest: str | None = None) -> messages.TransitionBatch:
-        return taken_batch(payloads.get((actor, seq), []), run, actor, seq, digest)
+    def collected(ref: trace.Ingest) -> Collected:
+        msg = taken_batch(payloads.get((ref.actor, ref.seq), []), run, ref.actor, ref.seq, ref.digest)
+        return Collected(ref.actor, ref.seq, ref.digest, msg)
 
-    for trace in traces:
-        for op in trace.ops:
+    for recorded in traces:
+        for op in recorded.ops:
             n_ops += 1
-            name, args = op[0], op[1:]
-            if name == "ingest":
-                core.store(batch(*args))
-            elif name == "pretrain":
-                core.pretrain(args[0])
-            elif name in messages.RL_UPDATE_OPS:
-                core.rl(args[0])
-            elif name == "aux":
-                core.aux(*args)
-            elif name in messages.ROLLOUT_OPS:
-                core.ppo([batch(*pair) for pair in args[0]])
-            elif name == "resumed":
-                raise ReproduceError(f"{path} is the recording of a learner resumed from a checkpoint (state "
-                                     f"{args[0][:12]}): its earlier history is in the run's first recording; "
-                                     f"reproduce that file (a resumed run is reproducible attempt by attempt only "
-                                     f"from its first file)")
-            elif name == "restore":
-                raise ReproduceError(f"the learner reloaded its checkpoint (state {args[0][:12]}) after repeated "
-                                     f"non-finite updates at trace op {n_ops}: the recording cannot be replayed "
-                                     f"past it")
-            elif name == "final":
-                recorded_hash = args[0]
-    return Reproduction(run, n_ops, state_hash(core.agent), recorded_hash, core)
+            match trace.decode(op):  # the wire checked the grammar already
+                case trace.Ingest() as ref:
+                    trainer.store(collected(ref).rows, ref.actor, ref.seq, ref.digest)
+                case Rollout(refs):
+                    trainer.apply(Rollout([collected(ref) for ref in refs]))
+                case trace.Resumed(h):
+                    raise ReproduceError(f"{source} is the recording of a learner resumed from a checkpoint (state "
+                                         f"{h[:12]}): its earlier history is in the run's first recording; reproduce "
+                                         f"that file (a resumed run is reproducible attempt by attempt only from its "
+                                         f"first file)")
+                case trace.Restore(h):
+                    raise ReproduceError(f"the learner reloaded its checkpoint (state {h[:12]}) after repeated "
+                                         f"non-finite updates at trace op {n_ops}: the recording cannot be replayed "
+                                         f"past it")
+                case trace.Final(h):
+                    recorded_hash = h
+                case update:
+                    trainer.apply(update)
+    return Reproduction(run, n_ops, state_hash(trainer.agent), recorded_hash, trainer)
 
 
 def taken_batch(candidates: list[bytes], run: str, actor: str, seq: int,
@@ -166,7 +165,7 @@ def taken_batch(candidates: list[bytes], run: str, actor: str, seq: int,
                             if candidates else ""))
 
 
-def checkpoint_hash(path: str | Path, like: TrainingCore) -> str:
+def checkpoint_hash(path: str | Path, like: Trainer) -> str:
     """The state hash of a checkpoint's agent, rebuilt with the reproduction's config and dims (CPU)."""
     online = make_agent(like.rc, like.agent.obs_dim, like.agent.act_dim, device="cpu")
     online.load_state_dict_full(load_checkpoint(path)["agent"])

@@ -16,7 +16,8 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from spf_core.families import FAMILIES
+from spf_core import trace
+from spf_core.schedule import Rollout
 
 from . import checks, keys
 from . import wire_types as wire
@@ -302,25 +303,13 @@ def _check_json_value(value: Any, name: str, depth: int) -> None:
         raise WireError("malformed", f"{name} is a {type(value).__name__}, not JSON data")
 
 
-RL_UPDATE_OPS = tuple(name for name, f in FAMILIES.items() if not f.on_policy)  # ["sac", n], ["td3", n]
-ROLLOUT_OPS = tuple(name for name, f in FAMILIES.items() if f.on_policy)  # ["ppo", [[actor, seq, digest], ...]]
-TRACE_OPS = ("resumed", "ingest", "pretrain", *RL_UPDATE_OPS, "aux", *ROLLOUT_OPS, "restore", "final")
-
-
 @dataclass(frozen=True, slots=True)
 class Trace:
     """Learner -> recorder: what the learner did, in order, since its previous Trace.
 
-    ``ops`` is a list of ``["ingest", actor, seq, digest]`` (the transition batch that arrived on actor's key at
-    that seq, with that `batch_digest`, entered the replay; recordings before the digest have no 4th element),
-    ``["pretrain", n]`` / ``["sac", n]`` / ``["td3", n]`` / ``["aux", n]`` (n updates of that kind; an off-policy
-    family's RL updates go by its name, spf_core.families),
-    ``["ppo", [[actor, seq, digest], ...]]`` (one PPO update on exactly those batches) and
-    ``["resumed", sha256]`` (the learner started from a checkpoint of that state hash: the history
-    before it is in an earlier recording), ``["restore", sha256]`` (after repeated non-finite updates the agent
-    was reloaded from its last checkpoint, of that hash: a reproduction cannot go past it) and
-    ``["final", sha256]`` (hash of the final agent state). With the recorded transitions this
-    is everything needed to re-run the learner offline to bit-identical weights.
+    ``ops`` are `spf_core.trace` entries, encoded by its one codec (the grammar is written there): the batches
+    that entered the replay, the updates done on them, and the state hashes at a resume, a restore and the end.
+    With the recorded transitions this is everything needed to re-run the learner offline to bit-identical weights.
     """
 
     TYPE: ClassVar[str] = "trace"
@@ -335,23 +324,15 @@ class Trace:
 
 
 def _check_trace_op(op: Any) -> None:
-    if type(op) is not list or not op or op[0] not in TRACE_OPS:
-        raise WireError("malformed", f"trace op {op!r:.60} is not [name, ...] with name in {TRACE_OPS}")
-    name, args = op[0], op[1:]
-    if name == "ingest" and len(args) in (2, 3):  # [actor, seq] in recordings before the batch digest
-        checks.require_id(args[0], "trace actor")
-        checks.require_int(args[1], "trace seq", minimum=0)
-        if len(args) == 3:
-            checks.require_text(args[2], "trace batch digest", keys.MAX_ID_LEN, allow_empty=False)
-    elif name in ("pretrain", *RL_UPDATE_OPS, "aux") and len(args) == 1:
-        checks.require_int(args[0], f"trace {name} count", minimum=0)
-    elif name == "aux" and len(args) == 2:  # PPO: [aux, count, rows of the current rollout sampled]
-        checks.require_int(args[0], "trace aux count", minimum=0)
-        checks.require_int(args[1], "trace aux recent rows", minimum=0)
-    elif name in ROLLOUT_OPS and len(args) == 1 and type(args[0]) is list:
-        for pair in args[0]:
-            _check_trace_op(["ingest", *pair] if type(pair) is list else pair)
-    elif name in ("resumed", "restore", "final") and len(args) == 1:
-        checks.require_text(args[0], "trace hash", keys.MAX_ID_LEN, allow_empty=False)
-    else:
-        raise WireError("malformed", f"trace op {op!r:.60} has the wrong arguments")
+    """One of `spf_core.trace`'s entries, with the wire's own rules on its ids and hashes."""
+    try:
+        entry = trace.decode(op)
+    except trace.TraceError as error:
+        raise WireError("malformed", str(error)) from None
+    for ref in entry.batches if isinstance(entry, Rollout) else [entry]:
+        if isinstance(ref, trace.Ingest):
+            checks.require_id(ref.actor, "trace actor")
+            if ref.digest is not None:
+                checks.require_text(ref.digest, "trace batch digest", keys.MAX_ID_LEN, allow_empty=False)
+        elif isinstance(ref, (trace.Resumed, trace.Restore, trace.Final)):
+            checks.require_text(ref.hash, "trace hash", keys.MAX_ID_LEN, allow_empty=False)

@@ -78,6 +78,9 @@ class Watch:
         ledger = learner.ledger
         if ledger.env_steps > spec.budget:
             self.fail(f"budget: {ledger.env_steps} env steps received on a budget of {spec.budget}")
+        if ledger.env_steps != learner.trainer.env_steps:  # one count: what the ledger took is what was trained on
+            self.fail(f"count: the ledger received {ledger.env_steps} env steps, the trainer stored "
+                      f"{learner.trainer.env_steps}")
         for actor, book in ledger.actors.items():
             self.ids_seen.add(actor)
             if book.received > self.granted.get(actor, 0):

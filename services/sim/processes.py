@@ -116,8 +116,8 @@ class LearnerProcess(Process):
         inbox = SimInbox(self.transport, keys.transitions_wildcard(world.run))
         ports = self.stack.enter_context(learner_ports(self.transport, self.learner, inbox, self.clock, SimPresence))
         self.learner.begin(ports)
-        apply = self.learner.core.apply
-        self.learner.core.apply = lambda op: (apply(op), self.spend(op))  # the cost model of an update
+        apply = self.learner.trainer.apply
+        self.learner.trainer.apply = lambda op: (apply(op), self.spend(op))  # the cost model of an update
         self.finished = False
         self.schedule(0.0)
 
