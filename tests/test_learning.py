@@ -2,18 +2,31 @@
 
 The Pendulum runs are sanity checks of the RL loop: SAC-raw passes the SPF threshold too, so they
 cannot tell a working SPF from a no-op one. That is the job of the fixed-dataset tests below.
-Each threshold sits below the worst of 5 seeds measured on a 2-core AMD EPYC (AVX2, 2026-12-18)
-with a margin, and above what a broken variant reaches; another CPU's float kernels take a seed
-elsewhere, so a threshold must hold for any seed, not for the one that was measured:
+Each RL test asserts that the median final return of seeds 0, 1, 2 is above its threshold: one late
+seed (about one in five at these budgets) cannot fail it, and another CPU's float kernels, which take
+every seed elsewhere, would have to make two of three late. The median needs all three seeds in one
+test (not one parametrized case per seed, which would spread the load over the workers but has to pass
+on every seed); two seeds on one side of the threshold decide it, so seed 2 runs only when seeds 0 and 1
+fall on either side. Each threshold sits below the worst of 5 seeds with a margin, and above the best
+of the broken variant's 3. Measured 2026-12-25 on a 2-core AMD EPYC (AVX2), one torch thread,
+`final_return` below on seeds 0-4 with an evaluation every 1,000 (SAC) or 2,000 (PPO) steps:
 
-  SAC-raw Pendulum, 5k steps:   seeds 0-4: -125, -122, -150, -150, -597 (one seed in five has not
-                                learned yet at 5k): asserted on the better of seeds 0 and 1 > -400
-                                (both would have to miss; a broken actor misses with every seed)
-  SAC-SPF(small) Pendulum, 5k:  seeds 0-4: -314, -210, -350, -234, -467: seed 0 > -700
-  broken (actor lr 1e-12):      SAC-SPF seed 0 -1071; SAC-raw seeds 0, 1: -1271, -1121; a uniform-random
-                                policy scores about -1200
-  PPO-raw InvertedPendulum 36k: seeds 0-2: 1000, 1000, 1000 (the maximum): seed 0 > 500;
-                                a uniform-random policy scores 5-10
+  SAC-raw Pendulum:           3k: -790 .. -1017 (none has learned); 4k: -130, -153, -182, -211, -1082;
+                              5k: -125, -122, -150, -150, -585: median at 5k > -800
+  SAC-SPF(small) Pendulum:    3k: -212, -1037, -1168, -1110, -904; 4k: -158, -223, -500, -787, -529;
+                              5k: -313, -210, -369, -234, -466: median at 5k > -700
+  PPO-raw InvertedPendulum:   24k: 661, 275, 133, 326, 255; 28k: 645, 477, 448, 207, 122;
+                              30k: 603, 1000, 1000, 396, 219; 32k: 647, 1000, 1000, 1000, 1000 (1000 is
+                              the maximum; every seed from 34k): median at 32k > 250
+  broken (actor lr 1e-12 for SAC, lr 1e-12 for PPO), seeds 0-2 at the tests' budgets:
+                              SAC-raw -1271, -1121, -1409; SAC-SPF -1071, -1209, -1208; PPO 81, 6, 8
+  a uniform-random policy:    about -1200 on Pendulum, 5-10 on InvertedPendulum
+
+Shorter budgets leave no margin: at 4k one SAC-raw seed in five scores what a broken actor does and a
+SAC-SPF seed -787; at 24k-30k a PPO seed in five is still at 120-260.
+One uncontended run takes about 35 s (SAC-raw 5k), 84 s (SAC-SPF 5k) and 39 s (PPO 32k): the three tests
+cost 2 runs each (seeds 0 and 1 agree), 316 s, against 197 s for the 2 + 1 + 1 runs of one seed each
+before (-400 on the better of seeds 0 and 1, -700 and 500 at 36k on seed 0); a third run where they disagree.
 
 Fixed dataset (Hopper-v5, 100 uniform-random episodes, all terminated, so the empirical
 discounted DTFT of the 20 held-out episodes is exact; small preset, 1,000 aux updates; seed 0):
@@ -61,6 +74,9 @@ from spf_core.loop import run_local
 pytestmark = pytest.mark.slow
 
 
+SEEDS = (0, 1, 2)
+
+
 def final_return(env, algo, aux, steps, warmup, seed=0, **over):
     cfg = make_config(env, algo, aux, "small", overrides={
         "train": {"total_steps": steps, "warmup_steps": warmup, "eval_interval": steps, "eval_episodes": 5,
@@ -69,25 +85,33 @@ def final_return(env, algo, aux, steps, warmup, seed=0, **over):
     return result.evals[-1].mean_return
 
 
+def median_return_above(threshold, env, algo, aux, steps, warmup, **over) -> tuple[bool, dict[int, float]]:
+    """Whether the median final return of seeds 0, 1, 2 is above `threshold`, and the returns it ran. Two
+    seeds on one side of the threshold decide the median, so seed 2 runs only when seeds 0 and 1 disagree."""
+    returns = {seed: final_return(env, algo, aux, steps, warmup, seed=seed, **over) for seed in SEEDS[:2]}
+    if (returns[0] > threshold) != (returns[1] > threshold):
+        returns[2] = final_return(env, algo, aux, steps, warmup, seed=2, **over)
+    return sum(r > threshold for r in returns.values()) >= 2, returns
+
+
 def test_sac_raw_learns_pendulum():
-    returns = [final_return("Pendulum-v1", "sac", "raw", 5000, 1000, seed=seed) for seed in (0, 1)]
-    assert max(returns) > -400, returns
+    above, returns = median_return_above(-800, "Pendulum-v1", "sac", "raw", 5000, 1000)
+    assert above, returns
 
 
 def test_sac_spf_small_learns_pendulum():
-    assert final_return("Pendulum-v1", "sac", "spf", 5000, 1000) > -700
+    above, returns = median_return_above(-700, "Pendulum-v1", "sac", "spf", 5000, 1000)
+    assert above, returns
 
 
 def test_ppo_raw_learns_inverted_pendulum():
-    assert final_return("InvertedPendulum-v5", "ppo", "raw", 36_000, 2000) > 500
+    above, returns = median_return_above(250, "InvertedPendulum-v5", "ppo", "raw", 32_000, 2000)
+    assert above, returns
 
 
 @pytest.fixture(scope="module")
 def hopper_episodes():
     return collect("Hopper-v5", 100, seed=0), collect("Hopper-v5", 20, seed=1000)
-
-
-SEEDS = (0, 1, 2)
 
 
 def fixed_dataset_fit(episodes, distance: str, seed: int, precision: str = "fp32") -> dict:
