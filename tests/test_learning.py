@@ -23,10 +23,10 @@ of the broken variant's 3. Measured 2026-12-25 on a 2-core AMD EPYC (AVX2), one 
   a uniform-random policy:    about -1200 on Pendulum, 5-10 on InvertedPendulum
 
 Shorter budgets leave no margin: at 4k one SAC-raw seed in five scores what a broken actor does and a
-SAC-SPF seed -787; at 24k-30k a PPO seed in five is still at 120-260.
-One uncontended run takes about 35 s (SAC-raw 5k), 84 s (SAC-SPF 5k) and 39 s (PPO 32k): the three tests
-cost 2 runs each (seeds 0 and 1 agree), 316 s, against 197 s for the 2 + 1 + 1 runs of one seed each
-before (-400 on the better of seeds 0 and 1, -700 and 500 at 36k on seed 0); a third run where they disagree.
+SAC-SPF seed -787; at 24k, 28k and 30k one or two PPO seeds in five are still at 120-260.
+One uncontended run takes about 35 s (SAC-raw 5k), 84 s (SAC-SPF 5k) and 39 s (PPO 32k): where seeds 0 and 1
+agree the three tests cost 2 runs each, about 316 s (1.6x the 197 s measured for the 2 + 1 + 1 one-seed runs
+before: -400 on the better of seeds 0 and 1, -700 and 500 at 36k on seed 0), and a third where they disagree.
 
 Fixed dataset (Hopper-v5, 100 uniform-random episodes, all terminated, so the empirical
 discounted DTFT of the 20 held-out episodes is exact; small preset, 1,000 aux updates; seed 0):
