@@ -79,4 +79,38 @@ def test_recover_states_inverts_discounted_dtft(L, T):
     np.testing.assert_allclose(rec_t.numpy(), rec, atol=1e-9)
 
 
+
+def test_float32_inputs_keep_float32_kinds_and_values():
+    """A model's fp32 predictions: the torch paths compute in 64 bits and hand back the input's precision."""
+    seq = random_walk(20, 3)
+    F = discounted_dtft(torch.from_numpy(seq).float(), 0.9, 16)
+    assert F.dtype == torch.complex64
+    np.testing.assert_allclose(F.numpy(), discounted_dtft(seq, 0.9, 16), rtol=1e-5, atol=1e-5)
+    want = recover_states(F.numpy().real, F.numpy().imag, 0.9, 16)
+    rec = recover_states(F.real.contiguous(), F.imag.contiguous(), 0.9, 16)
+    assert rec.dtype == torch.float32
+    np.testing.assert_allclose(rec.numpy(), want, rtol=1e-5, atol=1e-5)
+
+
+def test_td_target_takes_the_predictions_dtype_whatever_the_mask_is():
+    rng = np.random.default_rng(2)
+    s, re = torch.from_numpy(rng.normal(size=(2, 3))).float(), torch.from_numpy(rng.normal(size=(2, 5, 3))).float()
+    for not_done in (np.array([1.0, 0.0]), torch.tensor([True, False])):
+        y_re, y_im = fourier_td_target(s, re, re, 0.9, 8, not_done)
+        assert y_re.dtype == y_im.dtype == torch.float32
+        torch.testing.assert_close(y_re[1], s[1].expand(5, 3), rtol=0, atol=0)
+
+
+def test_every_torch_path_stays_on_its_inputs_device():
+    """On the meta device (shapes without data) a constant built on the CPU instead of the inputs' device
+    raises, as it would beside CUDA tensors: this checks the device plumbing on a CPU-only build."""
+    meta = {"device": "meta"}
+    B, L, D = 3, 8, 2
+    K = num_rows(L)
+    assert discounted_dtft(torch.zeros(L, D, **meta), 0.9, L).device.type == "meta"
+    y_re, y_im = fourier_td_target(torch.zeros(B, D, **meta), torch.zeros(B, K, D, **meta),
+                                   torch.zeros(B, K, D, **meta), 0.9, L, torch.ones(B, **meta))
+    assert y_re.device.type == y_im.device.type == "meta"
+    assert recover_states(torch.zeros(K, D, **meta), torch.zeros(K, D, **meta), 0.9, L).device.type == "meta"
+
 pytestmark = pytest.mark.quick  # sub-second unit tests: bash scripts/test.sh -m quick
