@@ -2,6 +2,7 @@
 tensor, clip_grad_norm_. The fast step (one gathered table, hand-written Gaussian log-prob, FlatAdam)
 must give the same losses, gradients and weights to float tolerance."""
 import copy
+import math
 
 import numpy as np
 import pytest
@@ -10,7 +11,7 @@ from torch import nn
 
 from spf_core.config import PPOConfig
 from spf_core.optim import FlatAdam
-from spf_core.ppo import PPO
+from spf_core.ppo import PPO, STATS
 
 pytestmark = pytest.mark.quick
 
@@ -121,3 +122,84 @@ def test_an_update_on_a_rollout_reports_its_statistics_by_name():
     # log_std starts at 0 and moves by at most lr a step: the mean entropy of 8 steps is the start's, nearly
     assert stats["entropy"] == pytest.approx(3 * (0.5 + 0.9189385), abs=0.01)
     assert 0.0 <= stats["clip_frac"] <= 1.0 and stats["approx_kl"] >= 0.0 and stats["value_loss"] > 0.0
+
+
+def tanh_mlp(net: nn.Sequential, z: torch.Tensor) -> torch.Tensor:
+    """The network written out from its Linear layers' weights: tanh between them, nothing after the last."""
+    linears = [m for m in net if isinstance(m, nn.Linear)]
+    for i, lin in enumerate(linears):
+        z = z @ lin.weight.T + lin.bias
+        z = torch.tanh(z) if i < len(linears) - 1 else z
+    return z
+
+
+def test_the_actor_mean_and_the_critic_are_tanh_mlps_of_the_configured_widths():
+    torch.manual_seed(0)
+    ppo = PPO(4, 2, PPOConfig(hidden=[5, 7]))
+    z = torch.randn(8, 4)
+    with torch.no_grad():
+        for net, out in ((ppo.actor.mean, 2), (ppo.critic, 1)):
+            assert [(m.in_features, m.out_features) for m in net if isinstance(m, nn.Linear)] == [(4, 5), (5, 7),
+                                                                                                   (7, out)]
+            torch.testing.assert_close(net(z), tanh_mlp(net, z))
+        torch.testing.assert_close(ppo.value(z), tanh_mlp(ppo.critic, z).squeeze(-1))
+
+
+def test_a_sample_is_the_mean_plus_std_times_a_standard_normal_with_its_log_prob_per_row():
+    torch.manual_seed(0)
+    actor = PPO(4, 2, PPOConfig(hidden=[5, 7])).actor
+    z = torch.randn(6, 4)
+    with torch.no_grad():
+        actor.log_std.copy_(torch.tensor([-0.5, 0.3]))
+        torch.manual_seed(1)
+        a, logp = actor(z, deterministic=False)
+        torch.manual_seed(1)
+        eps = torch.randn(6, 2)
+        mean, std = tanh_mlp(actor.mean, z), actor.log_std.exp()
+        torch.testing.assert_close(a, mean + std * eps)
+        torch.testing.assert_close(logp, (-0.5 * eps ** 2 - actor.log_std - 0.5 * math.log(2 * math.pi)).sum(-1))
+        a, logp = actor(z, deterministic=True)
+        torch.testing.assert_close(a, mean)
+        torch.testing.assert_close(logp, (-actor.log_std - 0.5 * math.log(2 * math.pi)).sum().expand(6))
+
+
+def test_the_minibatch_statistics_are_its_losses_entropy_approximate_kl_and_clipped_fraction():
+    cfg = PPOConfig(ent_coef=0.01, clip=0.2)
+    ppo = PPO(11, 3, cfg)
+    z, a, _, adv, ret = rollout(64)
+    with torch.no_grad():
+        ppo.actor.log_std.fill_(-0.3)
+        logp_new = ppo.actor.log_prob(z, a)
+        value_loss = float(0.5 * (tanh_mlp(ppo.critic, z).squeeze(-1) - ret).square().mean())
+    logp_old = logp_new + 0.3 * torch.randn(64, generator=torch.Generator().manual_seed(2))
+    log_ratio = logp_new - logp_old
+    ratio = log_ratio.exp()
+    clip_frac = float(((ratio - 1).abs() > 0.2).float().mean())
+    assert 0.0 < clip_frac < 1.0  # some ratios inside the clip range, some outside
+    stats = dict(zip(STATS, ppo.minibatch_step(z, a, logp_old, adv, ret).tolist()))
+    assert stats["clip_frac"] == pytest.approx(clip_frac, abs=1e-6)
+    assert stats["approx_kl"] == pytest.approx(float(((ratio - 1) - log_ratio).mean()), rel=1e-5)
+    assert stats["value_loss"] == pytest.approx(value_loss, rel=1e-5)
+    assert stats["entropy"] == pytest.approx(3 * (0.5 + 0.5 * math.log(2 * math.pi) - 0.3), rel=1e-6)
+
+
+@pytest.mark.parametrize("n,mb,epochs", [(12, 4, 2), (11, 4, 2), (4, 4, 1)])
+def test_each_epoch_takes_full_minibatches_of_distinct_rows_and_the_statistics_are_their_mean(n, mb, epochs,
+                                                                                              monkeypatch):
+    ppo = PPO(1, 1, PPOConfig(minibatch=mb, epochs=epochs))
+    seen = []
+
+    def record(z_s, act, logp_old, adv, ret):
+        seen.append(z_s[:, 0].long().tolist())
+        return torch.full((len(STATS),), float(len(seen)))
+
+    monkeypatch.setattr(ppo, "minibatch_step", record)
+    zeros = torch.zeros(n)
+    stats = ppo.update(torch.arange(n, dtype=torch.float32)[:, None], zeros[:, None], zeros, zeros, zeros,
+                       np.random.default_rng(0))
+    per_epoch = n // mb  # a remainder smaller than a minibatch is left out of that epoch
+    assert len(seen) == epochs * per_epoch and all(len(rows) == mb for rows in seen)
+    for e in range(epochs):
+        rows = sum(seen[e * per_epoch:(e + 1) * per_epoch], [])
+        assert len(set(rows)) == per_epoch * mb and set(rows) <= set(range(n))
+    assert stats == {name: pytest.approx((len(seen) + 1) / 2) for name in STATS}  # the mean of 1..steps
