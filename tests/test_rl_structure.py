@@ -7,11 +7,13 @@ Q to the action while the encoder stays frozen. PPO: GAE over an actor's segment
 stops the lambda-recursion there and at terminations; the log-prob is the raw sample's, the env and the
 replay ring see the clipped action.
 """
+import copy
 import math
 
 import numpy as np
 import pytest
 import torch
+from torch import nn
 
 from spf_core.agent import make_agent
 from spf_core.buffers import Batch, ReplayBuffer
@@ -19,7 +21,7 @@ from spf_core.config import SACConfig, make_config
 from spf_core.encoders import IdentityEncoder
 from spf_core.envs import EnvRunner
 from spf_core.loop import rollout_segment, store
-from spf_core.sac import SAC, TwinCritic, frozen
+from spf_core.sac import SAC, SquashedGaussianActor, TwinCritic, frozen
 
 pytestmark = pytest.mark.quick
 
@@ -80,6 +82,26 @@ def test_sac_update_moves_the_target_critics_by_exactly_tau():
         torch.testing.assert_close(t, b + 0.1 * (o.detach() - b), rtol=0, atol=1e-6)
         assert not torch.equal(t, b)
 
+
+
+def test_the_sac_update_reports_its_losses_the_temperature_and_the_entropy():
+    """Each reported value against its own computation: the critic loss is the sum of the twins' MSEs before
+    the step, the actor loss reads the critics after theirs, the temperature's is taken at the old alpha."""
+    sac, enc = raw_sac()
+    batch, before = random_batch(), copy.deepcopy(sac)
+    torch.manual_seed(7)
+    metrics = sac.update(batch, enc)
+    torch.manual_seed(7)  # the same draws: a' ~ pi(.|s') for the target, then a ~ pi(.|s) for the actor step
+    with torch.no_grad():
+        target = before.target_q(batch, enc)
+        a, logp = before.actor(batch.obs)
+        q = twin_q(before.critic, torch.cat([batch.obs, batch.act], -1))
+        q_new = twin_q(sac.critic, torch.cat([batch.obs, a], -1)).min(0).values
+    want = {"critic_loss": float(((q - target) ** 2).mean(1).sum()), "actor_loss": float((0.3 * logp - q_new).mean()),
+            "alpha_loss": float(-(math.log(0.3) * (logp - ACT_DIM)).mean()),
+            "alpha": float(sac.log_alpha.detach().exp()), "entropy": float(-logp.mean())}
+    assert metrics == {name: pytest.approx(value, rel=1e-4, abs=1e-6) for name, value in want.items()}
+    assert metrics["alpha"] != pytest.approx(0.3, abs=1e-6)  # the temperature did step
 
 @pytest.mark.parametrize("logp,rises", [(5.0, True), (-1.0, False)])  # entropy -5 and 1 against the target -2
 def test_temperature_rises_below_the_target_entropy_and_falls_above(logp, rises):
@@ -212,3 +234,39 @@ def test_a_link_from_an_overwritten_tail_is_not_followed_into_another_stream():
     fut, mask = buf.future_windows(np.array([0]), 2)
     assert fut[0, 0, 0] == 20.0
     np.testing.assert_array_equal(mask[0], [1, 0])
+
+
+def relu_mlp(net: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
+    linears = [m for m in net if isinstance(m, nn.Linear)]
+    for i, lin in enumerate(linears):
+        x = x @ lin.weight.T + lin.bias
+        x = torch.relu(x) if i < len(linears) - 1 else x
+    return x
+
+
+def test_the_networks_have_the_configured_layers_two_critics_and_gradient_free_targets():
+    torch.manual_seed(0)
+    sac = SAC(4, 6, 2, SACConfig(hidden=[5, 7]))
+    net = sac.actor.net
+    assert [(m.in_features, m.out_features) for m in net if isinstance(m, nn.Linear)] == [(4, 5), (5, 7), (7, 4)]
+    z = torch.randn(8, 4)
+    with torch.no_grad():
+        torch.testing.assert_close(net(z), relu_mlp(net, z))
+    for critic in (sac.critic, sac.target_critic):
+        assert [tuple(w.shape) for w in critic.weights] == [(2, 6, 5), (2, 5, 7), (2, 7, 1)]
+        assert [tuple(b.shape) for b in critic.biases] == [(2, 1, 5), (2, 1, 7), (2, 1, 1)]
+    assert all(p.requires_grad for p in sac.critic.parameters())
+    assert not any(p.requires_grad for p in sac.target_critic.parameters())
+
+
+def test_the_deterministic_action_is_the_squashed_mean_with_a_zero_log_prob_per_row_on_its_device():
+    torch.manual_seed(0)
+    actor = SquashedGaussianActor(4, 2, [5])
+    z = torch.randn(6, 4)
+    with torch.no_grad():
+        a, logp = actor(z, deterministic=True)
+        torch.testing.assert_close(a, torch.tanh(relu_mlp(actor.net, z)[:, :2]))
+    assert torch.equal(logp, torch.zeros(6))
+    # meta tensors (shapes without data): a log-prob made on the CPU beside them shows as a device mismatch
+    _, logp = actor.to("meta")(torch.zeros(6, 4, device="meta"), deterministic=True)
+    assert logp.device.type == "meta" and logp.shape == (6,)
