@@ -66,8 +66,9 @@ def dtft_recursion(next_state, next_re, next_im, not_done, gamma: float, L: int)
     return y.real, y.imag
 
 
-def test_td_target_is_the_dtft_recursion_on_the_target_networks_weights():
-    agent = spf_agent()
+@pytest.mark.parametrize("kind", ["spf", "rewft"])  # the signal: the next state; the reward
+def test_td_target_is_the_dtft_recursion_on_the_target_networks_weights(kind):
+    agent = spf_agent(kind)
     aux: FourierSequence = agent.aux
     perturb_online(aux)
     batch = agent.sample(random_buffer(terminated_every=5), 64)
@@ -77,12 +78,14 @@ def test_td_target_is_the_dtft_recursion_on_the_target_networks_weights():
     encoder, predictor = with_weights_of(aux.encoder, aux.target_encoder), with_weights_of(aux.predictor, aux.target_predictor)
     with torch.no_grad():
         f_re, f_im = predictor(encoder.state_action(encoder.state(batch.next_obs), a_next))
-    want_re, want_im = dtft_recursion(batch.next_obs, f_re, f_im, batch.not_done, aux.cfg.gamma, aux.cfg.L)
+    signal = batch.rew[:, None] if kind == "rewft" else batch.next_obs
+    want_re, want_im = dtft_recursion(signal, f_re, f_im, batch.not_done, aux.cfg.gamma, aux.cfg.L)
+    assert y_re.shape == want_re.shape == (64, aux.rows, signal.shape[1])
     np.testing.assert_allclose(y_re.numpy(), want_re, rtol=1e-5, atol=1e-4)
     np.testing.assert_allclose(y_im.numpy(), want_im, rtol=1e-5, atol=1e-4)
     with torch.no_grad():  # the check can fail: the online networks give another target
         o_re, o_im = aux.predictor(aux.encoder.state_action(aux.encoder.state(batch.next_obs), a_next))
-    assert np.abs(dtft_recursion(batch.next_obs, o_re, o_im, batch.not_done, aux.cfg.gamma, aux.cfg.L)[0]
+    assert np.abs(dtft_recursion(signal, o_re, o_im, batch.not_done, aux.cfg.gamma, aux.cfg.L)[0]
                   - want_re).max() > 1e-2
 
 
@@ -126,6 +129,21 @@ def test_ema_moves_every_target_parameter_by_exactly_tau_on_scheduled_main_loop_
     assert int(aux.main_updates) == (0 if pretraining else 2 * K)
     assert any(not torch.equal(t, o) for t, o in zip(aux.target_encoder.parameters(), aux.encoder.parameters()))
 
+
+
+def test_every_update_counts_once_and_one_without_the_pretraining_flag_is_a_main_loop_update():
+    """The fixed-data study and the analytic oscillator call `update` without the flag: theirs are main-loop
+    updates, each moving the targets on the schedule."""
+    agent = spf_agent(target_interval=1, tau=0.5)
+    aux: FourierSequence = agent.aux
+    perturb_online(aux)
+    batch = agent.sample(random_buffer(), 64)
+    before = [t.detach().clone() for t in aux.target_encoder.parameters()]
+    aux.update(batch, agent.next_action)
+    assert (int(aux.updates), int(aux.main_updates)) == (1, 1)
+    assert not all(torch.equal(t, b) for t, b in zip(aux.target_encoder.parameters(), before))
+    aux.update(batch, agent.next_action, pretraining=True)
+    assert (int(aux.updates), int(aux.main_updates)) == (2, 1)
 
 def test_the_paper_defaults_of_the_spf_target():
     cfg = AuxConfig()
