@@ -108,9 +108,10 @@ def test_every_torch_path_stays_on_its_inputs_device():
     B, L, D = 3, 8, 2
     K = num_rows(L)
     assert discounted_dtft(torch.zeros(L, D, **meta), 0.9, L).device.type == "meta"
-    y_re, y_im = fourier_td_target(torch.zeros(B, D, **meta), torch.zeros(B, K, D, **meta),
-                                   torch.zeros(B, K, D, **meta), 0.9, L, torch.ones(B, **meta))
-    assert y_re.device.type == y_im.device.type == "meta"
+    for not_done in (torch.ones(B, **meta), np.ones(B)):  # a mask from elsewhere joins the predictions' device
+        y_re, y_im = fourier_td_target(torch.zeros(B, D, **meta), torch.zeros(B, K, D, **meta),
+                                       torch.zeros(B, K, D, **meta), 0.9, L, not_done)
+        assert y_re.device.type == y_im.device.type == "meta"
     assert recover_states(torch.zeros(K, D, **meta), torch.zeros(K, D, **meta), 0.9, L).device.type == "meta"
 
 pytestmark = pytest.mark.quick  # sub-second unit tests: bash scripts/test.sh -m quick
