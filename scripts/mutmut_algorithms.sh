@@ -5,6 +5,7 @@
 #   bash scripts/mutmut_algorithms.sh                  # generate, run every mutant, print the score and survivors
 #   bash scripts/mutmut_algorithms.sh --fresh          # forget the previous results first
 #   bash scripts/mutmut_algorithms.sh --report         # only the score and survivors of the last run
+#   bash scripts/mutmut_algorithms.sh 'spf_core.fourier.x_fourier_td_target__mutmut_2*'  # rerun these mutants only
 #
 # mutmut 3 reads its settings from pyproject.toml's [tool.mutmut], which measures the credit modules; this
 # script runs it in a copy of the tree (build/mutmut-algorithms, or $SPF_MUTMUT_DIR) whose pyproject.toml
@@ -15,12 +16,13 @@ root=$(cd "$(dirname "$0")/.." && pwd)
 work=${SPF_MUTMUT_DIR:-$root/build/mutmut-algorithms}
 python=${PYTHON:-$root/.venv/bin/python}
 mutmut=$(dirname "$python")/mutmut
-fresh=0 report_only=0
+fresh=0 report_only=0 only=()
 for arg in "$@"; do
     case $arg in
         --fresh) fresh=1 ;;
         --report) report_only=1 ;;
-        *) echo "unknown argument: $arg" >&2; exit 2 ;;
+        -*) echo "unknown option: $arg" >&2; exit 2 ;;
+        *) only+=("$arg") ;;
     esac
 done
 
@@ -107,7 +109,8 @@ for package in ("spf_core", "services", "tests"):
                 continue
             write_if_changed(dest, undecorate_no_grad(text) if package == "spf_core" else text)
 pyproject = (root / "pyproject.toml").read_text()
-head, _, tail = pyproject.partition("[tool.mutmut]")
+section = re.search(r"^\[tool\.mutmut\]\n", pyproject, re.M)
+head, tail = pyproject[:section.start()], pyproject[section.end():]
 rest = re.search(r"^\[", tail, re.M)
 write_if_changed(work / "pyproject.toml", head + SECTION + (tail[rest.start():] if rest else ""))
 EOF
@@ -155,6 +158,8 @@ if [ "$report_only" = 0 ]; then
     prepare
     cd "$work"
     # One worker: the tests of one mutant already fill a core.
-    "$mutmut" run --max-children 1 "${patterns[@]}" || true
+    # A mutant named here is run again even with a result (mutmut's rule), so each run measures the tree as it is.
+    [ ${#only[@]} -gt 0 ] || only=("${patterns[@]}")
+    "$mutmut" run --max-children 1 "${only[@]}" || true
 fi
 report
