@@ -98,7 +98,7 @@ def test_td_target_takes_the_predictions_dtype_whatever_the_mask_is():
     for not_done in (np.array([1.0, 0.0]), torch.tensor([True, False])):
         y_re, y_im = fourier_td_target(s, re, re, 0.9, 8, not_done)
         assert y_re.dtype == y_im.dtype == torch.float32
-        torch.testing.assert_close(y_re[1], s[1].expand(5, 3), rtol=0, atol=0)
+        assert torch.equal(y_re[1], s[1].expand(5, 3))  # a terminated row is its next state alone
 
 
 def test_every_torch_path_stays_on_its_inputs_device():
