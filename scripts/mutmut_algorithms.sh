@@ -160,6 +160,6 @@ if [ "$report_only" = 0 ]; then
     # One worker: the tests of one mutant already fill a core.
     # A mutant named here is run again even with a result (mutmut's rule), so each run measures the tree as it is.
     [ ${#only[@]} -gt 0 ] || only=("${patterns[@]}")
-    "$mutmut" run --max-children 1 "${only[@]}" || true
+    "$mutmut" run --max-children 1 "${only[@]}"  # exits 0 with survivors: a failure here is a broken setup
 fi
 report
