@@ -13,7 +13,8 @@ policy, minibatch sampling, pre-training, checkpoints); each algorithm is one su
 between policies and algorithms), so no method asks which algorithm it is in.
 
 Updates run as `train.precision` and `train.compile` say (`runtime.Runtime`): bf16 autocast
-around the aux, SAC and PPO updates, the aux loss and SAC's losses compiled.
+around the aux, SAC and PPO updates, the aux loss and SAC's losses compiled (with
+`train.compile_scope = "step"`, SAC's whole update as one compiled function: `fused_step.WholeStep`).
 
 `Policy` is the part an actor needs (observation normaliser, phi_s, actor head); `make_policy`
 builds the same module stand-alone, so weights published by a learner load into an actor.
@@ -33,6 +34,7 @@ from .auxiliary import Auxiliary, make_auxiliary
 from .buffers import Batch, ReplayBuffer
 from .config import RunConfig
 from .encoders import make_block
+from .fused_step import WholeStep
 from .ppo import PPO, GaussianActor
 from .runtime import Runtime
 from .sac import SAC, SquashedGaussianActor
@@ -318,7 +320,12 @@ class SacAgent(Agent):
         enc = self.aux.encoder
         return SAC(enc.state_dim, enc.state_action_dim, self.act_dim, self.cfg.sac)
 
+    whole_step: WholeStep | None = None  # train.compile_scope = "step": the update as one compiled function
+
     def compile_losses(self) -> None:
+        if self.cfg.train.compile_scope == "step":
+            self.whole_step = WholeStep(self)
+            return
         super().compile_losses()
         self.rl.critic_loss = self.runtime.compile(self.rl.critic_loss, "SAC critic loss")
         self.rl.actor_loss = self.runtime.compile(self.rl.actor_loss, "SAC actor loss")
@@ -326,6 +333,9 @@ class SacAgent(Agent):
     @drawing
     def sac_step(self, buffer: ReplayBuffer) -> dict[str, float]:
         """The paper's per-env-step SAC update: aux on one minibatch, SAC on a separately sampled one."""
+        if self.whole_step is not None:
+            self.rl_updates += 1
+            return self.whole_step(buffer)
         metrics = self.aux_step(buffer)
         batch = self.sample(buffer, self.cfg.sac.batch_size)
         with self.runtime.autocast():

@@ -128,6 +128,10 @@ class TrainConfig(Strict):
     torch_threads: int = Field(0, ge=0, description="torch intra-op threads of the learner; 0 = every core this process may use (its affinity).")
     precision: Literal["fp32", "bf16"] = Field("fp32", description="Updates in fp32, or bf16 autocast with fp32 master weights, optimiser state, TD targets and losses.")
     compile: bool = Field(False, description="Compile the aux and SAC update steps with torch.compile (eager, with a warning, where unavailable).")
+    compile_scope: Literal["step", "losses"] = Field(
+        "step", description="What train.compile compiles: step = SAC's whole update (aux and SAC losses, "
+        "gradients, Adam steps, Polyak) as one graph (spf_core/fused_step.py); losses = the aux loss and SAC's "
+        "critic and actor losses, each its own graph, optimiser steps eager. PPO compiles its aux loss either way.")
 
 
 class RunConfig(Strict):

@@ -18,9 +18,10 @@ Precision (`train.precision`):
 Compilation (`train.compile`): the forward (and, through AOTAutograd, the backward) of the aux
 loss and of SAC's critic and actor losses are compiled with `torch.compile` (inductor, default
 mode: its kernel choice does not depend on timing, so a run and its `spf reproduce` compile to
-the same code). Optimiser steps stay eager (fused Adam is one kernel per group already). Where
-compilation is unavailable (no C++ compiler, an unsupported platform), a warning says so once
-and the update runs eagerly.
+the same code). Optimiser steps stay eager (fused Adam is one kernel per group already). With
+`train.compile_scope = "step"`, SAC's whole update, optimiser steps included, is one compiled
+function instead (`fused_step.WholeStep`). Where compilation is unavailable (no C++ compiler, an
+unsupported platform), a warning says so once and the update runs eagerly.
 """
 from __future__ import annotations
 
