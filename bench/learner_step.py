@@ -1,5 +1,4 @@
-"""One learner update (aux + SAC, the per-env-step unit): this tree's compile modes side by side, or this tree
-against another commit.
+"""One learner update (aux + SAC, per env step): this tree's compile modes side by side, or against a commit.
 
     python bench/learner_step.py --modes off,losses,step [--env Hopper-v5] [--preset cpu] [--aux spf] [--threads 1]
     python bench/learner_step.py --against 5931d3e [--env Hopper-v5] [--preset cpu] [--aux ofe,spf,spf+mse]
