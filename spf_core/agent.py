@@ -14,7 +14,8 @@ policy, minibatch sampling, pre-training, checkpoints); each algorithm is one su
 between policies and algorithms), so no method asks which algorithm it is in.
 
 Updates run as `train.precision` and `train.compile` say (`runtime.Runtime`): bf16 autocast
-around the aux, SAC and PPO updates, the aux loss and SAC's losses compiled.
+around the aux, SAC and PPO updates, the aux loss and SAC's losses compiled (with
+`train.compile_scope = "step"`, SAC's whole update as one compiled function: `fused_step.WholeStep`).
 
 `Policy` is the part an actor needs (observation normaliser, phi_s, actor head); `make_policy`
 builds the same module stand-alone, so weights published by a learner load into an actor.
@@ -35,6 +36,7 @@ from .buffers import Batch, ReplayBuffer
 from .config import RunConfig
 from .encoders import make_block
 from .families import family
+from .fused_step import WholeStep
 from .ppo import PPO, GaussianActor
 from .runtime import Runtime
 from .sac import SAC, SquashedGaussianActor
@@ -355,6 +357,21 @@ class SacAgent(OffPolicyAgent):
     @classmethod
     def actor_head(cls, cfg: RunConfig, z_dim: int, act_dim: int) -> nn.Module:
         return SquashedGaussianActor(z_dim, act_dim, cfg.sac.hidden)
+
+    whole_step: WholeStep | None = None  # train.compile_scope = "step": the update as one compiled function
+
+    def compile_losses(self) -> None:
+        if self.cfg.train.compile_scope == "step":
+            self.whole_step = WholeStep(self)
+            return
+        super().compile_losses()
+
+    @drawing
+    def rl_step(self, buffer: ReplayBuffer) -> dict[str, float]:
+        if self.whole_step is None:
+            return super().rl_step(buffer)
+        self.rl_updates += 1
+        return self.whole_step(buffer)
 
 
 class PpoAgent(Agent):

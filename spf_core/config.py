@@ -154,6 +154,11 @@ class TrainConfig(Strict):
                                                                    "losses.")
     compile: bool = Field(False, description="Compile the aux and SAC update steps with torch.compile (eager, with "
                                              "a warning, where unavailable).")
+    compile_scope: Literal["step", "losses"] = Field(
+        "step", description="What train.compile compiles: step = SAC's whole update (aux and SAC losses, "
+        "gradients, Adam steps, Polyak) as one graph (spf_core/fused_step.py); losses = the aux loss and SAC's "
+        "critic and actor losses, each its own graph, optimiser steps eager. PPO compiles its aux loss and TD3 "
+        "its losses either way.")
 
 
 class RunConfig(Strict):
@@ -167,6 +172,15 @@ class RunConfig(Strict):
     sac: SACConfig = Field(default_factory=SACConfig)
     ppo: PPOConfig = Field(default_factory=PPOConfig)
     td3: TD3Config = Field(default_factory=TD3Config)
+
+    @classmethod
+    def recorded(cls, resolved: dict[str, Any]) -> "RunConfig":
+        """A resolved config as a recording or checkpoint holds it, read as the run ran: a run recorded before
+        `train.compile_scope` existed compiled the losses."""
+        train = resolved.get("train")
+        if isinstance(train, dict) and "compile_scope" not in train:
+            resolved = {**resolved, "train": {**train, "compile_scope": "losses"}}
+        return cls.model_validate(resolved)
 
     @property
     def rl(self) -> OffPolicyConfig | PPOConfig:

@@ -2,7 +2,7 @@
 import pytest
 
 from spf_core import trace
-from spf_core.config import PRESETS, make_config
+from spf_core.config import PRESETS, RunConfig, make_config
 from spf_core.families import FAMILIES
 from spf_core.loop import LocalTrainer
 from spf_core.schedule import Aux, Pretrain, RlUpdates, Rollout
@@ -76,3 +76,10 @@ def test_an_off_grid_budget_gets_one_last_point_and_the_grid_is_the_learners_and
     rc = make_config("Pendulum-v1", "sac", "raw", "small", overrides={"train": {"total_steps": 4500}})
     assert local_points(EvalGrid.for_run(rc), 4500, 1000) == [2000, 4000, 4500]
     assert isinstance(LocalTrainer(rc).grid, EvalGrid) and isinstance(Evaluator(rc, 3, 1).grid, EvalGrid)
+
+
+def test_a_config_recorded_before_the_compile_scope_reads_as_the_losses_it_compiled():
+    resolved = make_config("Hopper-v5", "sac", "spf", "small", overrides={"train": {"compile": True}}).model_dump()
+    del resolved["train"]["compile_scope"]
+    assert RunConfig.recorded(resolved).train.compile_scope == "losses"
+    assert RunConfig.recorded(make_config("Hopper-v5").model_dump()).train.compile_scope == "step"

@@ -117,7 +117,7 @@ class Recording:
         if not isinstance(resolved, dict):
             raise RecordingError(f"{self.path} has no resolved run config (metadata {CONFIG_METADATA}/resolved); "
                                  f"was it written by the spf recorder?")
-        return RunConfig.model_validate(resolved)
+        return RunConfig.recorded(resolved)
 
 
 def open_recording(path: str | Path) -> Recording:
