@@ -18,6 +18,8 @@ of the broken variant's 3. Measured 2026-12-25 on a 2-core AMD EPYC (AVX2), one 
   PPO-raw InvertedPendulum:   24k: 661, 275, 133, 326, 255; 28k: 645, 477, 448, 207, 122;
                               30k: 603, 1000, 1000, 396, 219; 32k: 647, 1000, 1000, 1000, 1000 (1000 is
                               the maximum; every seed from 34k): median at 32k > 250
+  TD3-raw Pendulum:           6k: -137, -158, -240, -216, -221: median at 6k > -600 (broken, actor lr
+                              1e-12: seeds 0, 1 -1339, -1112; about 20 s a run uncontended)
   broken (actor lr 1e-12 for SAC, lr 1e-12 for PPO), seeds 0-2 at the tests' budgets:
                               SAC-raw -1271, -1121, -1409; SAC-SPF -1071, -1209, -1208; PPO 81, 6, 8
   a uniform-random policy:    about -1200 on Pendulum, 5-10 on InvertedPendulum
@@ -101,6 +103,11 @@ def test_sac_raw_learns_pendulum():
 
 def test_sac_spf_small_learns_pendulum():
     above, returns = median_return_above(-700, "Pendulum-v1", "sac", "spf", 5000, 1000)
+    assert above, returns
+
+
+def test_td3_raw_learns_pendulum():
+    above, returns = median_return_above(-600, "Pendulum-v1", "td3", "raw", 6000, 1000)
     assert above, returns
 
 
