@@ -31,7 +31,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from .auxiliary import Auxiliary, make_auxiliary
+from .auxiliary import Auxiliary, aux_task, make_auxiliary
 from .buffers import Batch, ReplayBuffer
 from .config import RunConfig
 from .encoders import make_block
@@ -133,7 +133,7 @@ def policy_tensors(policy: Policy) -> dict[str, torch.Tensor]:
 
 
 def _phi_s(cfg: RunConfig, obs_dim: int) -> tuple[nn.Module, int]:
-    if cfg.aux.kind == "raw":
+    if not aux_task(cfg.aux.kind).encoder:
         return nn.Identity(), obs_dim
     block = make_block(obs_dim, cfg.encoder)
     return block, block.out_dim
@@ -185,7 +185,7 @@ class Agent(nn.Module):
             self.rl = self.make_rl()
             self._torch_rng = self._rng_states()
         self.obs_norm = RunningMeanStd(obs_dim) if self.normalises_obs(cfg) else nn.Identity()
-        phi_s = self.aux.encoder.phi_s if cfg.aux.kind != "raw" else nn.Identity()
+        phi_s = self.aux.encoder.phi_s if aux_task(cfg.aux.kind).encoder else nn.Identity()
         self.policy = Policy(self.obs_norm, phi_s, self.rl.actor)
         self.register_buffer("env_steps", torch.zeros((), dtype=torch.int64))
         self.register_buffer("rl_updates", torch.zeros((), dtype=torch.int64))

@@ -19,6 +19,7 @@ import numpy as np
 import torch
 
 from .agent import Agent, Policy, RunningMeanStd, make_agent
+from .auxiliary import aux_task
 from .checkpoint import load_checkpoint, restore
 from .config import RunConfig
 from .envs import EnvRunner, clip_action, evaluate
@@ -119,7 +120,7 @@ def rollout_episode(agent: Agent, env_id: str, max_steps: int, seed: int) -> Epi
 
 def require_fourier_agent(agent: Agent) -> None:
     """Recovery needs a predictor of the state sequence's DTFT, i.e. aux kind spf."""
-    if agent.cfg.aux.kind != "spf":
+    if not aux_task(agent.cfg.aux.kind).state_dtft:
         raise ValueError(f"this plot needs an SPF agent (aux.kind=spf); the checkpoint's agent is "
                          f"{agent.cfg.algo}-{agent.cfg.aux.kind}")
 

@@ -15,6 +15,7 @@ sequence, learned by the TD-style target of `fourier.fourier_td_target`).
 from __future__ import annotations
 
 import copy
+from dataclasses import dataclass
 from typing import Callable
 
 import torch
@@ -76,7 +77,7 @@ class RawStates(Auxiliary):
 
     trains = False
 
-    def __init__(self, obs_dim: int, act_dim: int, cfg: AuxConfig):
+    def __init__(self, obs_dim: int, act_dim: int, cfg: AuxConfig, enc_cfg: EncoderConfig | None = None):
         super().__init__(IdentityEncoder(obs_dim, act_dim), cfg)
 
 
@@ -260,11 +261,31 @@ class FourierSequence(Auxiliary):
                 t.lerp_(o, tau)
 
 
+@dataclass(frozen=True)
+class AuxTask:
+    """An auxiliary task as `aux.kind` names it: its class (which owns its future length, `n_future`, and the
+    batch fields its loss reads), whether it learns an encoder (raw states: phi_s is the identity), and whether
+    it predicts the state sequence's DTFT (what the future fit and `spf plot` compare with the real future)."""
+
+    cls: type[Auxiliary]
+    encoder: bool = True
+    state_dtft: bool = False
+
+
+AUX_TASKS: dict[str, AuxTask] = {
+    "raw": AuxTask(RawStates, encoder=False),
+    "ofe": AuxTask(NextStateRegression), "sta1": AuxTask(NextStateRegression), "stan": AuxTask(NextStateRegression),
+    "rew1": AuxTask(NextStateRegression),
+    "spf": AuxTask(FourierSequence, state_dtft=True), "rewft": AuxTask(FourierSequence),
+}
+
+
+def aux_task(kind: str) -> AuxTask:
+    try:
+        return AUX_TASKS[kind]
+    except KeyError:
+        raise ValueError(f"aux.kind={kind!r} is unknown; choose one of {', '.join(AUX_TASKS)}") from None
+
+
 def make_auxiliary(kind: str, obs_dim: int, act_dim: int, cfg: AuxConfig, enc_cfg: EncoderConfig) -> Auxiliary:
-    if kind == "raw":
-        return RawStates(obs_dim, act_dim, cfg)
-    if kind in ("spf", "rewft"):
-        return FourierSequence(obs_dim, act_dim, cfg, enc_cfg)
-    if kind in ("ofe", "sta1", "stan", "rew1"):
-        return NextStateRegression(obs_dim, act_dim, cfg, enc_cfg)
-    raise ValueError(f"aux.kind={kind!r} is unknown")
+    return aux_task(kind).cls(obs_dim, act_dim, cfg, enc_cfg)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import logging
 import math
 
+from spf_core.auxiliary import aux_task
 from spf_core.config import RunConfig
 from spf_core.prediction_quality import FUTURE_TAIL, RecentEpisodes, horizon_for, predictor_fit
 
@@ -20,12 +21,12 @@ class FutureFitWatch:
 
     def add(self, sender: str, batch) -> None:
         """Follow an accepted batch's episodes (only SPF has a predictor to compare)."""
-        if self.rc.aux.kind == "spf":
+        if aux_task(self.rc.aux.kind).state_dtft:
             self.recent.add(sender, batch.obs, batch.act, batch.next_obs, batch.terminated, batch.truncated,
                             batch.episode)
 
     def measure(self, agent) -> None:
-        if self.rc.aux.kind != "spf" or not self.recent.completed:
+        if not aux_task(self.rc.aux.kind).state_dtft or not self.recent.completed:
             return
         rc = self.rc
         fit = predictor_fit(agent.aux, self.recent.completed, rc.aux.edge_rows,
