@@ -108,19 +108,18 @@ torch.save({"metrics": metrics, "state": agent.state_dict(), "hash": state_hash(
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(1800)  # two processes compile the whole update (minutes each on 2 busy cores)
-def test_compiled_whole_update_matches_eager_and_repeats_its_bits(hopper_buffer, tmp_path):
+@pytest.mark.timeout(1800)  # a process compiles the whole update (minutes on 2 busy cores)
+def test_compiled_whole_update_matches_eager(hopper_buffer, tmp_path):
     """Three compiled whole updates (after two eager pre-training updates, whose Adam state they continue) in a
     process of their own against eager ones here: the same metrics and weights up to rounding, the same tensors
-    moved, the same counters; and a second process (as `spf reproduce`) gets the same bits."""
+    moved, the same counters. That a second process (as `spf reproduce`) gets the same bits is
+    tests/test_precision.py's compiled test (the whole step, in bf16): one compile of each is what the suite
+    can afford."""
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    runs = []
-    for i in range(2):
-        r = subprocess.run([sys.executable, "-c", RUN, str(tmp_path / f"{i}.pt")], check=False, capture_output=True,
-                           text=True, timeout=1500, cwd=root)
-        assert r.returncode == 0, r.stderr[-3000:]
-        runs.append(torch.load(tmp_path / f"{i}.pt"))
-    assert runs[0]["hash"] == runs[1]["hash"]
+    r = subprocess.run([sys.executable, "-c", RUN, str(tmp_path / "0.pt")], check=False, capture_output=True,
+                       text=True, timeout=1500, cwd=root)
+    assert r.returncode == 0, r.stderr[-3000:]
+    runs = [torch.load(tmp_path / "0.pt")]
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # as the compiled runs: another thread count rounds otherwise, and near-dead ReLUs flip
     try:

@@ -130,7 +130,8 @@ def test_without_a_cxx_compiler_compile_warns_and_runs_eagerly(monkeypatch, capl
 @pytest.mark.slow
 @pytest.mark.timeout(1800)  # two processes compile the updates (minutes each on 2 busy cores)
 def test_compiled_bf16_updates_train_and_stay_deterministic(hopper_buffer):
-    """torch.compile (inductor) of the aux and SAC update in bf16: finite, close to eager, same bits twice.
+    """torch.compile (inductor) of SAC's whole update (`train.compile_scope`'s default) in bf16: finite, close to
+    eager, same bits twice.
 
     The second agent reuses the first one's compiled code only through inductor's on-disk cache, as a
     `spf reproduce` process would. One encoder layer, not the preset's two: the same code paths, and a

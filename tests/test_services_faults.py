@@ -165,8 +165,8 @@ def test_actor_spends_a_credit_only_with_the_weights_it_names(topology):
         assert wait_until(lambda: tap.actor_metrics.get("actor-0", {}).get("sent_steps") == 200, 60), \
             (tap.actor_metrics, topology.log("actor-0"))
         assert tap.first_version["0"] == 1
-        stop = messages.Control(messages.Header(RUN, "learner", 0, 0.0), command="stop", reason="test over")
-        session.put(keys.control_key(RUN), codec.encode(stop))
+        stop_message = messages.Control(messages.Header(RUN, "learner", 0, 0.0), command="stop", reason="test over")
+        session.put(keys.control_key(RUN), codec.encode(stop_message))
         assert topology.wait("actor-0", 30) == 0, topology.log("actor-0")
         queryable.undeclare()
     finally:

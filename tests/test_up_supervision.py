@@ -208,7 +208,10 @@ def test_a_docs_only_actor_joins_while_ghosts_and_a_seq_jump_cannot_stall_the_ru
     held = re.search(r"the learner holds (\d+)", out)
     assert held and int(held.group(1)) > 0, out
     assert learner["actors"]["outside"][1] > 0  # (stream, received, next seq): its batches were accepted
-    assert learner["actors"]["evil"][1:] == [1, 1]  # one row taken (seq 0); the 1e9 seq never moved the count
+    received, next_seq = learner["actors"]["evil"][1:]
+    # one row taken (seq 0); the 1e9 seq never moved the count (a lapse of evil's unspent grant, on a slow machine,
+    # may void it, which skips the seqs that grant allowed: still far from 1e9)
+    assert received == 1 and 1 <= next_seq < 10**6, (received, next_seq)
     ghosts = {a: g for a, g in most_granted.items() if a.startswith("ghost-")}
     assert len(ghosts) == 20 and all(g <= FIRST_GRANT for g in ghosts.values()), ghosts
     (mcap,) = up.base.glob("*.mcap")
