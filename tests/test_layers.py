@@ -92,3 +92,54 @@ def test_no_line_of_a_python_file_of_the_repository_is_over_120_characters():
 
 
 pytestmark = pytest.mark.quick  # sub-second unit tests: bash scripts/test.sh -m quick
+
+
+def module_imports(path: Path) -> set[str]:
+    """The project modules a file imports at the top of the module or under TYPE_CHECKING (function-level imports
+    are deferred on purpose and left out)."""
+    name = ".".join(path.relative_to(ROOT).with_suffix("").parts)
+    package = name.rsplit(".", 1)[0] if path.name != "__init__.py" else name
+    found = set()
+    body = ast.parse(path.read_text()).body
+    nodes = [*body, *(n for node in body if isinstance(node, ast.If) for n in node.body)]
+    for node in nodes:
+        if isinstance(node, ast.Import):
+            found |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                parent = package.rsplit(".", node.level - 1)[0] if node.level > 1 else package
+                base = f"{parent}.{base}" if base else parent
+            found |= {base} | {f"{base}.{a.name}" for a in node.names}
+    return {m for m in found if m.split(".")[0] in PACKAGES}
+
+
+def import_cycle(graph: dict[str, set[str]]) -> list[str]:
+    """One cycle of the graph as a path (empty without one)."""
+    state: dict[str, int] = {}
+    stack: list[str] = []
+
+    def visit(node: str) -> list[str]:
+        state[node] = 1
+        stack.append(node)
+        for nxt in sorted(graph.get(node, ())):
+            if state.get(nxt) == 1:
+                return stack[stack.index(nxt):] + [nxt]
+            if nxt not in state and (found := visit(nxt)):
+                return found
+        state[node] = 2
+        stack.pop()
+        return []
+
+    for node in sorted(graph):
+        if node not in state and (found := visit(node)):
+            return found
+    return []
+
+
+def test_no_two_modules_import_each_other_even_for_types_only():
+    files = {".".join(p.relative_to(ROOT).with_suffix("").parts): p for pkg in PACKAGES
+             for p in (ROOT / pkg).rglob("*.py") if p.name != "__init__.py"}
+    graph = {name: {m for m in module_imports(path) if m in files and m != name} for name, path in files.items()}
+    assert not import_cycle(graph), " -> ".join(import_cycle(graph))
+    assert import_cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]

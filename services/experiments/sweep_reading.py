@@ -18,7 +18,7 @@ import numpy as np
 from services.experiments import stats
 
 if TYPE_CHECKING:
-    from services.experiments.sweep_report import RunResult
+    from services.experiments.run_result import RunResult
 
 LATE_FROM = 0.7  # the late window starts at 70% of a run's last env step: 140k of 200k
 

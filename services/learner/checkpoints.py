@@ -11,10 +11,10 @@ from typing import TYPE_CHECKING
 from spf_core.checkpoint import load_checkpoint, restore, state_hash
 from spf_core.trace import Restore, Resumed
 
+from .state import LearnerState
+
 if TYPE_CHECKING:
     from services.settings import ServiceConfig
-
-    from .role import Learner
 
 log = logging.getLogger("spf.learner")
 
@@ -25,7 +25,7 @@ def checkpoint_path(cfg: "ServiceConfig") -> Path:
     return (folder / cfg.run_id if cfg.learner.checkpoint_per_run else folder) / "latest.pt"
 
 
-def positions(learner: "Learner") -> dict:
+def positions(learner: LearnerState) -> dict:
     return {"env_steps": learner.env_steps, "version": learner.version, **learner.schedule.position(),
             "next_eval": learner.evaluator.grid.next_at,
             "best_eval": None if learner.best.best == -math.inf else learner.best.best,  # what best.pt scored
@@ -33,7 +33,7 @@ def positions(learner: "Learner") -> dict:
                        for a, (received, next_seq) in learner.ledger.actors.positions().items()}}
 
 
-def resume(learner: "Learner") -> None:
+def resume(learner: LearnerState) -> None:
     """The agent, the replay buffer and the positions of the last checkpoint (none yet: start fresh)."""
     if not learner.ckpt_path.exists():
         log.warning("learner: --resume but no checkpoint at %s; starting fresh", learner.ckpt_path)
@@ -44,7 +44,7 @@ def resume(learner: "Learner") -> None:
              int(learner.agent.rl_updates), learner.version)
 
 
-def restore_positions(learner: "Learner", extra: dict) -> None:
+def restore_positions(learner: LearnerState, extra: dict) -> None:
     learner.version = int(extra["version"])
     learner.schedule.restore(extra)
     learner.evaluator.grid.next_at = int(extra["next_eval"])
@@ -57,7 +57,7 @@ def restore_positions(learner: "Learner", extra: dict) -> None:
     learner.ledger.restore(int(extra["env_steps"]), books)
 
 
-def recover_from_nonfinite(learner: "Learner") -> None:
+def recover_from_nonfinite(learner: LearnerState) -> None:
     """After max_nonfinite_skips updates in a row were skipped as non-finite, reload the last checkpoint's agent."""
     if learner.trainer.consecutive_nonfinite < learner.cfg.learner.max_nonfinite_skips:
         return

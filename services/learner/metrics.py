@@ -4,17 +4,14 @@ TensorBoard show)."""
 from __future__ import annotations
 
 import logging
-from typing import TYPE_CHECKING
-
 import numpy as np
 
-if TYPE_CHECKING:
-    from .role import Learner
+from .state import LearnerState
 
 log = logging.getLogger("spf.learner")
 
 
-def learner_metrics(learner: "Learner") -> dict[str, float]:
+def learner_metrics(learner: LearnerState) -> dict[str, float]:
     values: dict[str, float] = {k: float(v) for k, v in learner.trainer.metrics.items() if np.isfinite(v)}
     values.update(learner.evaluator.metrics())
     values.update(learner.future_fit.values)
@@ -23,7 +20,7 @@ def learner_metrics(learner: "Learner") -> dict[str, float]:
     return values
 
 
-def progress(learner: "Learner") -> dict[str, float]:
+def progress(learner: LearnerState) -> dict[str, float]:
     inbox = learner.ports.inbox
     return {"env_steps": learner.env_steps, "rl_updates": int(learner.agent.rl_updates),
             "aux_updates": int(learner.agent.aux.updates), "updates_per_s": learner.last_update_rate,
@@ -31,7 +28,7 @@ def progress(learner: "Learner") -> dict[str, float]:
             "actors_alive": learner.ledger.alive, "stalled_s": learner.marks.stall.last}
 
 
-def refusals(learner: "Learner") -> dict[str, float]:
+def refusals(learner: LearnerState) -> dict[str, float]:
     ledger = learner.ledger
     values = {"inbox_dropped": learner.ports.inbox.dropped, "gaps": ledger.gaps, "duplicates": ledger.duplicates,
               "over_credit": ledger.over_credit, "over_credit_steps": ledger.over_credit_steps,
@@ -44,7 +41,7 @@ def refusals(learner: "Learner") -> dict[str, float]:
     return values
 
 
-def send_metrics_when_due(learner: "Learner", now: float) -> None:
+def send_metrics_when_due(learner: LearnerState, now: float) -> None:
     """The metrics message every ``learner.metrics_interval_s``, with the update rate since the last one."""
     marks, updates = learner.marks, int(learner.agent.rl_updates)
     if now - marks.t_metrics >= learner.cfg.learner.metrics_interval_s:
@@ -54,7 +51,7 @@ def send_metrics_when_due(learner: "Learner", now: float) -> None:
         marks.t_metrics, marks.updates_at_metrics = now, updates
 
 
-def log_final_counts(learner: "Learner", reason: str) -> None:
+def log_final_counts(learner: LearnerState, reason: str) -> None:
     """The run's last line in the learner's log: where it stopped and every count of lost or refused input."""
     ledger = learner.ledger
     log.info("learner: %s at %d env steps, %d updates, weights v%d; checkpoint %s; seq gaps %d, duplicates %d, "

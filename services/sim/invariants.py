@@ -14,13 +14,26 @@
 """
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Protocol
 
 from services.protocol import codec, errors, keys, messages
 
+from .network import Scheduler
+from .spec import SimResult, SimSpec
+
 if TYPE_CHECKING:
     from .processes import LearnerProcess
-    from .world import SimResult, SimWorld
+
+
+class SimWorld(Protocol):
+    """What the watch reads of the world (`world.SimWorld`)."""
+
+    run: str
+    spec: SimSpec
+    sched: Scheduler
+    learner: "LearnerProcess | None"
+    lives: int
+    done: bool
 
 
 class Watch:
@@ -100,9 +113,7 @@ class Watch:
                 f"alive {b.alive}" for a, b in sorted(learner.ledger.actors.items())]
         return "; ".join(rows) + f"; retired {sorted(learner.ledger.actors.retired)}"
 
-    def result(self, cap: float) -> "SimResult":
-        from .world import SimResult
-
+    def result(self, cap: float) -> SimResult:
         world, spec = self.world, self.world.spec
         learner = world.learner.learner
         steps = learner.ledger.env_steps

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
-from typing import TYPE_CHECKING, Callable
+from typing import Callable, Protocol
 
 import numpy as np
 
@@ -20,11 +20,28 @@ from services.learner.process import transport_ports as learner_ports
 from services.learner.role import Learner
 from services.protocol import codec, keys, messages
 from services.protocol.transport import Presence
+from services.settings import ServiceConfig
 
-from .network import ZENOH_LEASE_S, Node, SimTransport
+from .network import ZENOH_LEASE_S, Node, Scheduler, SimNetwork, SimTransport
+from .spec import SimSpec
 
-if TYPE_CHECKING:
-    from .world import SimWorld
+
+class SimWorld(Protocol):
+    """What a simulated process reads and calls of the world it lives in (`world.SimWorld`)."""
+
+    run: str
+    spec: SimSpec
+    sched: Scheduler
+    net: SimNetwork
+    attacker_sent: int
+
+    def service_config(self, resume: bool = False, actor_id: str = "") -> ServiceConfig: ...
+
+    def take_slow_update(self) -> float: ...
+
+    def learner_finished(self, learner: "LearnerProcess") -> None: ...
+
+    def check_learner(self, learner: "LearnerProcess") -> None: ...
 
 log = logging.getLogger("spf.sim")
 
