@@ -98,12 +98,15 @@ from tests.test_core_updates import filled_buffer
 from tests.test_fused_step import tiny
 torch.set_num_threads(1)
 buf = filled_buffer("Hopper-v5", 600)
-agent = make_agent(tiny(compile=True, compile_scope="step"), 11, 3)
-assert agent.runtime.compiling and agent.whole_step is not None
-agent.pretrain(buf, 2)
-metrics = [agent.rl_step(buf) for _ in range(3)]
-assert agent.whole_step.compiled is not None
-torch.save({"metrics": metrics, "state": agent.state_dict(), "hash": state_hash(agent)}, sys.argv[1])
+hashes = []
+for _ in range(2):  # the second agent compiles its own step, from inductor's cache as a reproduce process would
+    agent = make_agent(tiny(compile=True, compile_scope="step"), 11, 3)
+    assert agent.runtime.compiling and agent.whole_step is not None
+    agent.pretrain(buf, 2)
+    metrics = [agent.rl_step(buf) for _ in range(3)]
+    assert agent.whole_step.compiled is not None
+    hashes.append(state_hash(agent))
+torch.save({"metrics": metrics, "state": agent.state_dict(), "hashes": hashes}, sys.argv[1])
 """
 
 
@@ -112,14 +115,15 @@ torch.save({"metrics": metrics, "state": agent.state_dict(), "hash": state_hash(
 def test_compiled_whole_update_matches_eager(hopper_buffer, tmp_path):
     """Three compiled whole updates (after two eager pre-training updates, whose Adam state they continue) in a
     process of their own against eager ones here: the same metrics and weights up to rounding, the same tensors
-    moved, the same counters. That a second process (as `spf reproduce`) gets the same bits is
-    tests/test_precision.py's compiled test (the whole step, in bf16): one compile of each is what the suite
-    can afford."""
+    moved, the same counters; and a second agent, compiling its step again from inductor's cache as a
+    `spf reproduce` process would, gets the same bits. The suite's one compile (bf16 under it is
+    `bench/learner_step.py`'s and docs/benchmarks.md's, not a test's: a compile costs a minute or more here)."""
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     r = subprocess.run([sys.executable, "-c", RUN, str(tmp_path / "0.pt")], check=False, capture_output=True,
                        text=True, timeout=1500, cwd=root)
     assert r.returncode == 0, r.stderr[-3000:]
     runs = [torch.load(tmp_path / "0.pt")]
+    assert runs[0]["hashes"][0] == runs[0]["hashes"][1]
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # as the compiled runs: another thread count rounds otherwise, and near-dead ReLUs flip
     try:

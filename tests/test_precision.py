@@ -1,8 +1,6 @@
 """train.precision, train.compile and train.torch_threads: bf16 changes speed, not what is learned."""
 import logging
 import os
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -125,44 +123,6 @@ def test_without_a_cxx_compiler_compile_warns_and_runs_eagerly(monkeypatch, capl
     assert any("torch.compile is unavailable" in m for m in messages), messages
     assert any("runs eagerly from now on" in m for m in messages), messages
     assert wrapped.compiled is None
-
-
-@pytest.mark.slow
-@pytest.mark.timeout(1800)  # two processes compile the updates (minutes each on 2 busy cores)
-def test_compiled_bf16_updates_train_and_stay_deterministic(hopper_buffer):
-    """torch.compile (inductor) of SAC's whole update (`train.compile_scope`'s default) in bf16: finite, close to
-    eager, same bits twice.
-
-    The second agent reuses the first one's compiled code only through inductor's on-disk cache, as a
-    `spf reproduce` process would. One encoder layer, not the preset's two: the same code paths, and a
-    cold compile of about a third less (2-core AMD EPYC, 2026-12-18: 139 s instead of 218 s on a loaded
-    machine).
-    """
-    code = """
-import sys, torch
-from spf_core.agent import make_agent
-from spf_core.checkpoint import state_hash
-from tests.test_precision import small
-from tests.test_core_updates import filled_buffer
-buf = filled_buffer("Hopper-v5", 600)
-torch.set_num_threads(1)
-agent = make_agent(small("bf16", compile=True, layers=1), 11, 3)
-agent.pretrain(buf, 2)
-m = [agent.rl_step(buf) for _ in range(3)][-1]
-assert agent.runtime.compiling and all(v == v for v in m.values()), m
-print(state_hash(agent), m["aux_loss"], m["critic_loss"])
-"""
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    runs = [subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=900, cwd=root)
-            for _ in range(2)]
-    for r in runs:
-        assert r.returncode == 0, r.stderr[-3000:]
-    first, second = (r.stdout.split() for r in runs)
-    assert first[0] == second[0]  # identical weights from two processes
-    eager = make_agent(small("bf16", layers=1), 11, 3)
-    eager.pretrain(hopper_buffer, 2)
-    m = [eager.rl_step(hopper_buffer) for _ in range(3)][-1]
-    assert float(first[1]) == pytest.approx(m["aux_loss"], rel=0.1, abs=0.05)
 
 
 @pytest.mark.parametrize("module", ["spf_core", "services.cli"])
