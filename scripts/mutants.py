@@ -32,7 +32,7 @@ from tests.mutant_catalogue import MUTANTS, Mutant  # noqa: E402
 # The spf_core unit and structural tests that need no learning run: seconds in all.
 FAST_SELECTION = ["tests/test_fourier.py", "tests/test_buffers.py", "tests/test_numpy_policy.py",
                   "tests/test_ppo_update.py", "tests/test_fidelity.py", "tests/test_train_modes.py",
-                  "tests/test_spf_structure.py", "tests/test_rl_structure.py",
+                  "tests/test_spf_structure.py", "tests/test_rl_structure.py", "tests/test_td3.py",
                   "tests/test_core_updates.py", "-k", "not every_variant_trains"]
 COPIED = ("spf_core", "services", "tests", "pyproject.toml")
 CATALOGUE_TEST = "tests/test_mutant_catalogue.py"

@@ -70,6 +70,7 @@ class TrainingSchedule:
     pretrain_done: int = 0        # pre-training updates so far
     epoch_start: int = 0          # PPO: the env steps when the current rollout began
     rollout: list = field(default_factory=list)
+    rollout_rows: int = 0         # PPO: the rows of `rollout` (kept, not summed: a local run adds one row a step)
     aux_debt: int = 0             # PPO: collected steps not yet paid for with aux updates
     stale: int = 0                # PPO: batches dropped (weights too old, or no behaviour log-probs)
     version_updates: dict[int, int] = field(default_factory=dict)  # weights version -> RL updates at publication
@@ -124,7 +125,7 @@ class TrainingSchedule:
         if self.rollout_complete(env_steps, outstanding):
             if self.rollout:
                 ops.append(Rollout(self.rollout))
-            self.rollout = []
+            self.rollout, self.rollout_rows = [], 0
             self.epoch_start = env_steps
         return ops
 
@@ -134,8 +135,7 @@ class TrainingSchedule:
 
     def rollout_complete(self, env_steps: int, outstanding: int) -> bool:
         """A full rollout, or the epoch's whole credit received (the last, shorter epoch)."""
-        rows = sum(m.n for m in self.rollout)
-        return rows >= self.rollout_steps or (
+        return self.rollout_rows >= self.rollout_steps or (
             env_steps >= self.epoch_limit() and outstanding == 0 and env_steps > self.epoch_start)
 
     # PPO's rollout
@@ -145,6 +145,7 @@ class TrainingSchedule:
             self.stale += 1
         else:
             self.rollout.append(batch)
+            self.rollout_rows += batch.n
         self.aux_debt += batch.n
 
     def published(self, version: int, rl_updates: int) -> None:

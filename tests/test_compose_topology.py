@@ -11,7 +11,9 @@ in substituted and nothing else:
 - the `./runs:/runs` volume becomes tmp_path/runs (every /runs path in the environment follows);
 - each actor replica gets SPF_ACTOR__ID (in compose, the container's host name differs per
   replica; here all processes share one host name);
-- the step budget and preset shrink to a test-sized run (SPF_AGENT__STEPS, SPF_AGENT__PRESET);
+- the run shrinks to a test-sized one: its step budget, preset and task (SPF_AGENT__STEPS, SPF_AGENT__PRESET,
+  SPF_AGENT__ENV: Pendulum, 200-step episodes, for the default HalfCheetah's 1,000) and, in SPF_AGENT__OVERRIDES,
+  20 pre-training updates and one evaluation episode (the learner's work, not the topology, was most of a run);
 - the image's own environment (MUJOCO_GL=disable, unbuffered Python) is set, plus
   OMP_NUM_THREADS=1 so five processes share two cores.
 
@@ -50,7 +52,6 @@ TLS_OVERRIDE = REPO / "deploy" / "docker-compose.tls.yml"
 CREDENTIALS_EXAMPLE = REPO / "deploy" / "credentials.txt.example"
 SPF_SERVICES = ("learner", "actor", "recorder")
 TEST_STEPS = 1500
-TEST_ENVS = ("Pendulum-v1", "HalfCheetah-v5")
 IMAGE_ENV = {"MUJOCO_GL": "disable", "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1"}
 
 
@@ -378,9 +379,10 @@ def service_env(compose: dict, name: str, port: int, runs: Path, replica: int | 
         assert container != "/runs" or Path(host) == Path("./runs"), f"unexpected volume {host}:{container}"
         env = {k: str(mounts[container]) + v[len(container):] if v == container or v.startswith(container + "/") else v
                for k, v in env.items()}
-    assert env["SPF_AGENT__ENV"] in TEST_ENVS, f"a test-sized run needs one of {TEST_ENVS}"
     env["SPF_AGENT__STEPS"] = str(TEST_STEPS)
     env["SPF_AGENT__PRESET"] = "small"
+    env["SPF_AGENT__ENV"] = "Pendulum-v1"
+    env["SPF_AGENT__OVERRIDES"] = json.dumps({"train": {"pretrain_updates": 20, "eval_episodes": 1}})
     if replica is not None:
         env["SPF_ACTOR__ID"] = f"actor-{replica}"
     return {**base_env(), **env}

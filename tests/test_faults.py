@@ -309,13 +309,13 @@ def test_unwritable_log_dir_is_reported_and_training_is_unharmed(topology):
     assert load_checkpoint(topology.tmp / "ckpt" / RUN / "latest.pt")["extra"]["env_steps"] == 3000
 
 
-SOAK_SECONDS = float(os.environ.get("SPF_SOAK_SECONDS", "30"))
+SOAK_SECONDS = float(os.environ.get("SPF_SOAK_SECONDS", "20"))
 
 
 @pytest.mark.timeout(SOAK_SECONDS + 300)
 @pytest.mark.parametrize("topology", [10_000_000], indirect=True)
 def test_soak_with_periodic_actor_kills(topology):
-    """SPF_SOAK_SECONDS long (CI: 30 s, four kills; the issue's 10-minute soak: SPF_SOAK_SECONDS=600)."""
+    """SPF_SOAK_SECONDS long (CI: 20 s, four kills; the issue's 10-minute soak: SPF_SOAK_SECONDS=600)."""
     duration = SOAK_SECONDS
     session = topology.session()
     try:

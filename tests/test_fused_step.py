@@ -14,9 +14,9 @@ from spf_core.fused_step import WholeStep, adam_state, masked_adam
 from tests.test_core_updates import filled_buffer
 
 
-def tiny(**train):
+def tiny(aux: str = "spf", **train):
     """The small preset on Hopper with one encoder layer (a compile's cost grows with its kernels)."""
-    return make_config("Hopper-v5", "sac", "spf", "small", overrides={"encoder": {"layers": 1}, "train": train})
+    return make_config("Hopper-v5", "sac", aux, "small", overrides={"encoder": {"layers": 1}, "train": train})
 
 
 @pytest.fixture(scope="module")
@@ -100,7 +100,7 @@ torch.set_num_threads(1)
 buf = filled_buffer("Hopper-v5", 600)
 hashes = []
 for _ in range(2):  # the second agent compiles its own step, from inductor's cache as a reproduce process would
-    agent = make_agent(tiny(compile=True, compile_scope="step"), 11, 3)
+    agent = make_agent(tiny("ofe", compile=True, compile_scope="step"), 11, 3)
     assert agent.runtime.compiling and agent.whole_step is not None
     agent.pretrain(buf, 2)
     metrics = [agent.rl_step(buf) for _ in range(3)]
@@ -117,7 +117,10 @@ def test_compiled_whole_update_matches_eager(hopper_buffer, tmp_path):
     process of their own against eager ones here: the same metrics and weights up to rounding, the same tensors
     moved, the same counters; and a second agent, compiling its step again from inductor's cache as a
     `spf reproduce` process would, gets the same bits. The suite's one compile (bf16 under it is
-    `bench/learner_step.py`'s and docs/benchmarks.md's, not a test's: a compile costs a minute or more here)."""
+    `bench/learner_step.py`'s and docs/benchmarks.md's, not a test's), on OFENet's aux task: the same whole step
+    (an aux loss training the encoder, SAC's three losses, every Adam step, the Polyak average) in fewer kernels
+    than SPF's, whose cold compile took 69 s against OFE's 43 s (2026-12-25, 2-core AMD EPYC, a fresh
+    TORCHINDUCTOR_CACHE_DIR). SPF's whole update is held to one graph and to the eager update by the tests above."""
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     r = subprocess.run([sys.executable, "-c", RUN, str(tmp_path / "0.pt")], check=False, capture_output=True,
                        text=True, timeout=1500, cwd=root)
@@ -127,7 +130,7 @@ def test_compiled_whole_update_matches_eager(hopper_buffer, tmp_path):
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # as the compiled runs: another thread count rounds otherwise, and near-dead ReLUs flip
     try:
-        eager = make_agent(tiny(), 11, 3)
+        eager = make_agent(tiny("ofe"), 11, 3)
         start = {k: v.clone() for k, v in eager.state_dict().items()}
         eager.pretrain(hopper_buffer, 2)
         for compiled in runs[0]["metrics"]:

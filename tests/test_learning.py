@@ -1,7 +1,11 @@
 """Learning: seeded runs on cheap tasks, and what only a working SPF does on real env data.
 
 The Pendulum runs are sanity checks of the RL loop: SAC-raw passes the SPF threshold too, so they
-cannot tell a working SPF from a no-op one. That is the job of the fixed-dataset tests below.
+cannot tell a working SPF from a no-op one. That is the job of the fixed-dataset tests below. One test
+per family: SAC on SPF (every line of SAC, and an encoder trained by the aux task under it), TD3 on raw
+states (the raw path, off-policy), PPO on raw states; SAC on raw states was a fourth test until
+2026-12-25 (measured below, about 40 s of the suite) and left for the suite's 12-minute budget: its
+code is SAC-SPF's with the identity encoder, which tests/test_rl_structure.py and the SAC mutants hold.
 Each RL test asserts that the median final return of seeds 0, 1, 2 is above its threshold: one late
 seed (about one in five at these budgets) cannot fail it, and another CPU's float kernels, which take
 every seed elsewhere, would have to make two of three late. The median needs all three seeds in one
@@ -12,23 +16,27 @@ of the broken variant's 3. Measured 2026-12-25 on a 2-core AMD EPYC (AVX2), one 
 `final_return` below on seeds 0-4 with an evaluation every 1,000 (SAC) or 2,000 (PPO) steps:
 
   SAC-raw Pendulum:           3k: -790 .. -1017 (none has learned); 4k: -130, -153, -182, -211, -1082;
-                              5k: -125, -122, -150, -150, -585: median at 5k > -800
+                              5k: -125, -122, -150, -150, -585 (no test now: see above)
   SAC-SPF(small) Pendulum:    3k: -212, -1037, -1168, -1110, -904; 4k: -158, -223, -500, -787, -529;
-                              5k: -313, -210, -369, -234, -466: median at 5k > -700
+                              5k: -313, -210, -369, -234, -466 (the small preset's two encoder layers)
+  SAC-SPF(small, 1 encoder    5k: -132, -162, -173, -208, -397 (2026-12-25): median at 5k > -700; broken (actor
+  layer) Pendulum:            lr 1e-12), seeds 0-2: -1004, -1098, -1302; about 50 s a run uncontended against
+                              84 s with two layers, so the test runs one layer (the same code paths)
   PPO-raw InvertedPendulum:   24k: 661, 275, 133, 326, 255; 28k: 645, 477, 448, 207, 122;
                               30k: 603, 1000, 1000, 396, 219; 32k: 647, 1000, 1000, 1000, 1000 (1000 is
                               the maximum; every seed from 34k): median at 32k > 250
   TD3-raw Pendulum:           6k: -137, -158, -240, -216, -221: median at 6k > -600 (broken, actor lr
                               1e-12: seeds 0, 1 -1339, -1112; about 20 s a run uncontended)
   broken (actor lr 1e-12 for SAC, lr 1e-12 for PPO), seeds 0-2 at the tests' budgets:
-                              SAC-raw -1271, -1121, -1409; SAC-SPF -1071, -1209, -1208; PPO 81, 6, 8
+                              SAC-raw -1271, -1121, -1409; SAC-SPF (2 layers) -1071, -1209, -1208; PPO 81, 6, 8
   a uniform-random policy:    about -1200 on Pendulum, 5-10 on InvertedPendulum
 
 Shorter budgets leave no margin: at 4k one SAC-raw seed in five scores what a broken actor does and a
 SAC-SPF seed -787; at 24k, 28k and 30k one or two PPO seeds in five are still at 120-260.
-One uncontended run takes about 35 s (SAC-raw 5k), 84 s (SAC-SPF 5k) and 39 s (PPO 32k): where seeds 0 and 1
-agree the three tests cost 2 runs each, about 316 s (1.6x the 197 s measured for the 2 + 1 + 1 one-seed runs
-before: -400 on the better of seeds 0 and 1, -700 and 500 at 36k on seed 0), and a third where they disagree.
+One uncontended run took about 35 s (SAC-raw 5k), 84 s (SAC-SPF 5k, two encoder layers; one layer: 50 s) and
+39 s (PPO 32k; seed 0 on 2026-12-25: 44 s, then 33 s with the same return once the rollout kept a running row
+count instead of summing its rows every step):
+where seeds 0 and 1 agree each test costs 2 runs, and a third where they disagree.
 
 Fixed dataset (Hopper-v5, 100 uniform-random episodes, all terminated, so the empirical
 discounted DTFT of the 20 held-out episodes is exact; small preset, 1,000 aux updates; seed 0):
@@ -96,13 +104,8 @@ def median_return_above(threshold, env, algo, aux, steps, warmup, **over) -> tup
     return sum(r > threshold for r in returns.values()) >= 2, returns
 
 
-def test_sac_raw_learns_pendulum():
-    above, returns = median_return_above(-800, "Pendulum-v1", "sac", "raw", 5000, 1000)
-    assert above, returns
-
-
 def test_sac_spf_small_learns_pendulum():
-    above, returns = median_return_above(-700, "Pendulum-v1", "sac", "spf", 5000, 1000)
+    above, returns = median_return_above(-700, "Pendulum-v1", "sac", "spf", 5000, 1000, encoder={"layers": 1})
     assert above, returns
 
 

@@ -184,7 +184,8 @@ def test_actor_host_partitioned_for_10s_reconnects_without_duplicates(hosts, tmp
     services: list[Service] = []
     try:
         start_router_host(hosts, logs, services)
-        over = {"SPF_AGENT__STEPS": str(steps), "SPF_AGENT__OVERRIDES": '{"train": {"warmup_steps": 500}}',
+        over = {"SPF_AGENT__STEPS": str(steps),  # a quarter update per step: the partition, not the learning, is tested
+                "SPF_AGENT__OVERRIDES": '{"train": {"warmup_steps": 500}, "sac": {"utd": 0.25}}',
                 "SPF_LEARNER__CHECKPOINT_EVERY": "100"}
         learner = start_service("learner", [SPF, "learner"],
                                 service_env(LINKS["learner"][0], SPF_LEARNER__CHECKPOINT_DIR=str(checkpoints), **over),

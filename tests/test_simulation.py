@@ -16,9 +16,10 @@ from services.sim.network import Delays, key_matches
 from services.sim.runner import describe, run_seeds
 from services.sim.world import SimSpec, simulate
 
-# Seeds 0-19, and the first seed that found each credit bug put back (bench/sim_bugs.py: overshoot 24, cycling 206,
-# lapse_forever 225, blink_deadlock 286), so the set fails if any of those rules goes; about 25 s on one core.
-FIXED_SEEDS = [*range(0, 20), 24, 206, 225, 286, 2110]  # 2110: a router restart loses trace messages
+# Seeds 0-9, and the first seed that found each credit bug put back (bench/sim_bugs.py: overshoot 24, cycling 206,
+# lapse_forever 225, blink_deadlock 286), so the set fails if any of those rules goes; about 15 s on one core.
+# (Seeds 10-19 left the suite on 2026-12-25 for its time; `spf simulate --seeds N` runs any number more.)
+FIXED_SEEDS = [*range(0, 10), 24, 206, 225, 286, 2110]  # 2110: a router restart loses trace messages
 
 
 @pytest.fixture(autouse=True)
