@@ -65,7 +65,8 @@ The tests below run 500 updates on each of seeds 0, 1, 2 (3 fits for the time of
 2026-12-24, 2-core AMD EPYC (AVX2), one thread, `spf_core.fixed_dataset.train_fixed` at 500 updates:
 
   mse, seeds 0-4:               cos mid 0.251 .. 0.292, cos edge 0.304 .. 0.329, |pred|/|true| 0.286 .. 0.302,
-                                loss drop 7.9 .. 8.5 (bf16, seeds 0-2: the same to 0.001)
+                                loss drop 7.9 .. 8.5 (bf16, seeds 0-2: the same to 0.001; the bf16 test compares
+                                the two at 200 updates)
   mse, zero bootstrap, 0-2:     cos mid 0.181 .. 0.186, cos edge 0.254 .. 0.273, |pred|/|true| 0.202 .. 0.237
   cosine, seeds 0-4:            cos edge 0.293 .. 0.320, cos row0 0.677 .. 0.759, |cos mid| <= 0.013,
                                 last / first loss 4.5 .. 5.4
@@ -124,20 +125,30 @@ def hopper_episodes():
     return collect("Hopper-v5", 100, seed=0), collect("Hopper-v5", 20, seed=1000)
 
 
-def fixed_dataset_fit(episodes, distance: str, seed: int, precision: str = "fp32") -> dict:
+def fixed_dataset_fit(episodes, distance: str, seed: int, precision: str = "fp32", updates: int = 500) -> dict:
     torch.set_num_threads(1)  # small networks: a second thread only adds contention (and changes the numbers)
     train, test = episodes
-    return train_fixed("Hopper-v5", "small", distance, 500, train, test, seed=seed, precision=precision)
+    return train_fixed("Hopper-v5", "small", distance, updates, train, test, seed=seed, precision=precision)
 
 
-# bf16 must not change what is learned (issue 10): on seed 0, since bf16 gave seeds 0-2 the fp32 statistics to 0.001
-@pytest.mark.parametrize("precision,seed", [*(("fp32", s) for s in SEEDS), ("bf16", 0)])
-def test_spf_with_mse_learns_the_future_that_the_data_shows(hopper_episodes, precision, seed):
-    fit = fixed_dataset_fit(hopper_episodes, "mse", seed, precision)
+@pytest.mark.parametrize("seed", SEEDS)
+def test_spf_with_mse_learns_the_future_that_the_data_shows(hopper_episodes, seed):
+    fit = fixed_dataset_fit(hopper_episodes, "mse", seed)
     assert fit["last_loss"] < fit["first_loss"] - 5.0
     assert fit["future_cos_mid"] > 0.22  # worst seed 0.251; zero bootstrap 0.186, untrained -0.01
     assert fit["future_cos_edge"] > 0.25  # worst seed 0.304; untrained 0.015
     assert fit["future_mag_ratio"] > 0.26  # worst seed 0.286; zero bootstrap 0.237, untrained 0.04
+
+
+def test_bf16_learns_what_fp32_learns_on_the_same_data(hopper_episodes):
+    """bf16 must not change what is learned (issue 10): its fixed-dataset fit follows fp32's on the same seed, data
+    and updates, statistic by statistic. Measured 2026-12-25 (seed 0, 200 updates): every statistic within 0.0005
+    of fp32's (at 500 updates, seeds 0-2: within 0.001). Emulated bf16 costs 3.5x fp32 on a CPU without bf16
+    matmuls, so the comparison runs 200 updates; the learned thresholds above are fp32's, on 3 seeds."""
+    fp32, bf16 = (fixed_dataset_fit(hopper_episodes, "mse", 0, p, updates=200) for p in ("fp32", "bf16"))
+    assert bf16["last_loss"] < bf16["first_loss"] - 5.0
+    for name in ("future_cos_edge", "future_cos_mid", "future_cos_row0", "future_mag_ratio", "last_loss"):
+        assert abs(bf16[name] - fp32[name]) < 0.005, (name, bf16[name], fp32[name])
 
 
 @pytest.mark.parametrize("seed", SEEDS)

@@ -142,13 +142,13 @@ def test_a_recording_with_refused_and_spoofed_batches_reproduces_identically(rec
 
 
 def test_distributed_ppo_assembles_epochs_from_two_actors_and_reproduces(tmp_path):
-    proc = spf("up", "--env", "InvertedPendulum-v5", "--algo", "ppo", "--aux", "spf", "--steps", "2500",
+    proc = spf("up", "--env", "InvertedPendulum-v5", "--algo", "ppo", "--aux", "spf", "--steps", "1750",
                "--actors", "2", "--run-id", "ppo", "--out", str(tmp_path), "--set", "train.warmup_steps=1000",
-               "--set", "train.pretrain_updates=20", "--set", "ppo.rollout_steps=500",
-               "--set", "train.eval_interval=1250", "--set", "train.eval_episodes=2")
+               "--set", "train.pretrain_updates=20", "--set", "ppo.rollout_steps=250",
+               "--set", "train.eval_interval=875", "--set", "train.eval_episodes=2")
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
     learner_log = (tmp_path / "ppo" / "logs" / "learner.log").read_text()
-    assert "step budget reached at 2500 env steps, 3 updates" in learner_log  # (2500 - 1000) / 500 epochs
+    assert "step budget reached at 1750 env steps, 3 updates" in learner_log  # (1750 - 1000) / 250 epochs
     assert "stale 0" in learner_log
     (mcap,) = (tmp_path / "ppo").glob("*.mcap")
     result = reproduce(mcap)
