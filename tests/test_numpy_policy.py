@@ -64,6 +64,21 @@ def test_sampled_actions_and_log_probs_match_the_torch_policy_on_the_same_noise(
     np.testing.assert_allclose(logp_np, logp_torch.numpy(), rtol=1e-4, atol=1e-4)
 
 
+@pytest.mark.parametrize("algo", ["sac", "ppo", "td3"])
+def test_sampling_draws_its_own_noise_for_every_row_and_action_dimension(algo):
+    """One draw per action element: the noise asked for has the actions' shape, so N copies of one observation get
+    different actions (one draw for the whole batch, `noise(None)`, gave them all one)."""
+    fast = NumpyPolicy(scrambled_policy(algo, "raw", {}), seed=0)
+    asked, draw = [], fast.noise
+    fast.noise = lambda shape: asked.append(shape) or draw(shape)
+    a, logp = fast.act(np.repeat(observations()[:1], N, axis=0))
+    assert asked == [(N, ACT_DIM)]
+    assert a.shape == (N, ACT_DIM) and logp.shape == (N,) and a.dtype == logp.dtype == np.float32
+    assert len({tuple(row) for row in a}) > N // 2  # TD3's clip at the bounds may make a few equal
+    a, logp = fast.act(observations(), deterministic=True)
+    assert a.dtype == logp.dtype == np.float32
+
+
 def test_refresh_takes_new_weights_and_the_noise_is_seeded():
     policy = scrambled_policy("sac", "spf", {})
     obs = observations()
