@@ -4,6 +4,7 @@ TensorBoard show)."""
 from __future__ import annotations
 
 import logging
+
 import numpy as np
 
 from .state import LearnerState

@@ -14,26 +14,14 @@
 """
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Protocol
+from typing import TYPE_CHECKING
 
 from services.protocol import codec, errors, keys, messages
 
-from .network import Scheduler
-from .spec import SimResult, SimSpec
+from .spec import SimResult
 
 if TYPE_CHECKING:
-    from .processes import LearnerProcess
-
-
-class SimWorld(Protocol):
-    """What the watch reads of the world (`world.SimWorld`)."""
-
-    run: str
-    spec: SimSpec
-    sched: Scheduler
-    learner: "LearnerProcess | None"
-    lives: int
-    done: bool
+    from .processes import LearnerProcess, SimWorld
 
 
 class Watch:

@@ -27,13 +27,16 @@ from .spec import SimSpec
 
 
 class SimWorld(Protocol):
-    """What a simulated process reads and calls of the world it lives in (`world.SimWorld`)."""
+    """What the simulated processes and the invariants' watch read and call of the world (`world.SimWorld`)."""
 
     run: str
     spec: SimSpec
     sched: Scheduler
     net: SimNetwork
     attacker_sent: int
+    learner: "LearnerProcess | None"
+    lives: int
+    done: bool
 
     def service_config(self, resume: bool = False, actor_id: str = "") -> ServiceConfig: ...
 

@@ -21,6 +21,7 @@ from .network import Scheduler, SimNetwork
 from .processes import ActorProcess, Attacker, LearnerProcess
 from .spec import ENV, LEASE_S, SimResult, SimSpec
 
+
 class SimWorld:
     def __init__(self, spec: SimSpec, folder: Path):
         self.spec, self.folder, self.run = spec, folder, f"sim{spec.seed}"
