@@ -184,3 +184,18 @@ def test_a_run_is_finished_when_the_budget_is_in_and_nothing_is_owed_to_it():
     assert not ppo.finished(1000, 3, 1000)  # the last rollout still to train on
     ppo.rollout = []
     assert ppo.finished(1000, 3, 1000)
+
+
+def test_each_ppo_rollout_fills_to_its_own_size_from_one_row_batches():
+    """`spf local` stores one row a step: every rollout, the second as the first, waits for its full size (the
+    rollout's row count starts again from zero with it)."""
+    s = schedule("ppo", total=1000, warmup=0, rollout=50, aux=1000, lag=1)
+    s.due(0, 0, 0, 10)
+    s.published(1, 0)
+    rollouts, steps = [], 0
+    for seq in range(120):
+        s.collected(Rows(seq, 1, 1), rl_updates=0)
+        steps += 1
+        rollouts += [(steps, len(op.batches)) for op in s.due(steps, 0, steps, 10, outstanding=1000)
+                     if isinstance(op, Rollout)]
+    assert rollouts == [(50, 50), (100, 50)] and len(s.rollout) == 20
